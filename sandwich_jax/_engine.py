@@ -1,0 +1,236 @@
+"""The sampled-data closed loop (DESIGN.md section 4) as pure JAX: one step, time by ``lax.scan``,
+draws by ``vmap``. Every per-draw metric of DESIGN.md section 5 is carried in the scan, so memory
+grows with the number of draws, not with draws x steps.
+
+At each control sample t_k = k dt: the sensors read y_k = phi(x_k) (2.2), the law computes v_k
+from y_k alone, the actuator maps the held v_k to u_k (dead zone (2.3) or sampled backlash (2.4)),
+and the plant (2.1) is integrated over [t_k, t_k + dt] by fixed-step RK4 with u_k held. The
+switching law is never evaluated inside the RK stages.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from ._laws import ControllerState, init_controller, law_step
+from ._nonlinearities import GAP, LEFT, RIGHT, backlash_mode, dead_zone
+from ._scenario import Scenario
+
+X_LIMIT = 1e6  # |x_i| above this counts as divergence: the draw is reported as failed (nonfinite)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static settings of one simulation (hashable: part of the compiled program)."""
+
+    t_final: float = 10.0
+    dt: float = 1e-3
+    substeps: int = 1
+    record: str | None = None  # None | "envelope" (x, s, v, u) | "trace" (every signal)
+    record_every: int = 1
+    dtype: str = "float32"
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.t_final / self.dt))
+
+
+class Metrics(NamedTuple):
+    """Per-draw statistics carried in the scan (DESIGN.md section 5)."""
+
+    reached: jnp.ndarray  # bool: some sample had |s| <= eps(t)
+    k_reach: jnp.ndarray  # int32: first such sample (-1 if none)
+    width_upper: jnp.ndarray  # max s(t_k) over k >= k_reach
+    width_lower: jnp.ndarray  # max -s(t_k) over k >= k_reach
+    eps1_max: jnp.ndarray
+    eps2_max: jnp.ndarray
+    forbidden_steps: jnp.ndarray  # int32: v != 0 and the actuator not on the commanded line
+    active_steps: jnp.ndarray  # int32: samples with v != 0
+    x_max: jnp.ndarray  # (n,) max |x_i|
+    nonfinite: jnp.ndarray  # bool: NaN/inf or |x| > X_LIMIT at some sample
+    ds_max: jnp.ndarray  # max |s_k - s_{k-1}| after reaching: the measured sampling allowance
+    v_max: jnp.ndarray  # max |v|
+    u_abs_sum: jnp.ndarray  # sum |u_k| (control effort = u_abs_sum / n_steps)
+    s_prev: jnp.ndarray  # s at the previous sample (internal)
+
+
+class Obs(NamedTuple):
+    """What one control sample shows (recorded for traces and envelopes)."""
+
+    x: jnp.ndarray
+    s: jnp.ndarray
+    eps1: jnp.ndarray
+    eps2: jnp.ndarray
+    s_min: jnp.ndarray
+    s_max: jnp.ndarray
+    v: jnp.ndarray
+    u: jnp.ndarray
+    mode: jnp.ndarray  # int8: RIGHT / LEFT / GAP (actuator engaged on which line)
+
+
+ENVELOPE_SIGNALS = ("x", "s", "v", "u")
+
+
+class Carry(NamedTuple):
+    x: tuple  # n per-draw scalars (see rk4)
+    u: jnp.ndarray  # actuator output (the backlash remembers it)
+    ctrl: ControllerState
+    metrics: Metrics
+
+
+def init_metrics(n: int, dtype) -> Metrics:
+    f = lambda v: jnp.full((), v, dtype)
+    i = lambda v: jnp.full((), v, jnp.int32)
+    return Metrics(
+        reached=jnp.zeros((), bool),
+        k_reach=i(-1),
+        width_upper=f(-jnp.inf),
+        width_lower=f(-jnp.inf),
+        eps1_max=f(0.0),
+        eps2_max=f(0.0),
+        forbidden_steps=i(0),
+        active_steps=i(0),
+        x_max=jnp.zeros((n,), dtype),
+        nonfinite=jnp.zeros((), bool),
+        ds_max=f(0.0),
+        v_max=f(0.0),
+        u_abs_sum=f(0.0),
+        s_prev=f(0.0),
+    )
+
+
+def sensor_outputs(sc: Scenario, x, p):
+    """y = phi(x) (2.2) with the TRUE breakpoints of this draw."""
+    n = sc.order
+    b_r = jnp.stack([p[f"b_r{i + 1}"] for i in range(n)])
+    b_l = jnp.stack([p[f"b_l{i + 1}"] for i in range(n)])
+    dtype = x.dtype
+    return dead_zone(x, jnp.asarray(sc.m_r, dtype), jnp.asarray(sc.m_l, dtype), b_r, b_l)
+
+
+def actuate(sc: Scenario, u_prev, v, p):
+    """The TRUE actuator: ``(u, mode)`` for the held command v."""
+    if sc.actuator == "backlash":
+        return backlash_mode(u_prev, v, p["nu"], p["c_r"], p["c_l"])
+    u = dead_zone(v, p["mu_r"], p["mu_l"], p["beta_r"], p["beta_l"])
+    mode = jnp.where(v >= p["beta_r"], RIGHT, jnp.where(v <= -p["beta_l"], LEFT, GAP)).astype(jnp.int8)
+    return u, mode
+
+
+def rk4(sc: Scenario, x: tuple, u, p, dt: float, substeps: int) -> tuple:
+    """Fixed-step RK4 of (2.1) over one control period with u held (zero-order hold).
+
+    The state is a tuple of n per-draw scalars (structure of arrays): batched, each component is its
+    own contiguous array, which lets XLA vectorise every stage on the CPU (an (N, n) array made
+    each stage evaluate h for every component, doubling the cost at n = 2).
+    """
+    h = dt / substeps
+
+    def f(z):
+        xv = jnp.stack(z)
+        return (*z[1:], sc.plant.h(xv, p) + sc.plant.g(xv, p) * u)
+
+    def axpy(a, z, dz):
+        return tuple(zi + a * dzi for zi, dzi in zip(z, dz))
+
+    for _ in range(substeps):
+        k1 = f(x)
+        k2 = f(axpy(0.5 * h, x, k1))
+        k3 = f(axpy(0.5 * h, x, k2))
+        k4 = f(axpy(h, x, k3))
+        x = tuple(xi + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4))
+    return x
+
+
+def _update_metrics(m: Metrics, k, x, s, eps1, eps2, v, u, forbidden) -> Metrics:
+    eps = jnp.minimum(eps1, eps2)
+    was_reached = m.reached
+    reached = was_reached | (jnp.abs(s) <= eps)  # widths count from the first sample in the layer on
+    bad = ~jnp.all(jnp.isfinite(x) & (jnp.abs(x) <= X_LIMIT)) | ~jnp.isfinite(v)
+    return Metrics(
+        reached=reached,
+        k_reach=jnp.where(reached & ~was_reached, k, m.k_reach),
+        width_upper=jnp.where(reached, jnp.maximum(m.width_upper, s), m.width_upper),
+        width_lower=jnp.where(reached, jnp.maximum(m.width_lower, -s), m.width_lower),
+        eps1_max=jnp.maximum(m.eps1_max, eps1),
+        eps2_max=jnp.maximum(m.eps2_max, eps2),
+        forbidden_steps=m.forbidden_steps + forbidden.astype(jnp.int32),
+        active_steps=m.active_steps + (v != 0).astype(jnp.int32),
+        x_max=jnp.maximum(m.x_max, jnp.abs(x)),
+        nonfinite=m.nonfinite | bad,
+        ds_max=jnp.where(was_reached, jnp.maximum(m.ds_max, jnp.abs(s - m.s_prev)), m.ds_max),
+        v_max=jnp.maximum(m.v_max, jnp.abs(v)),
+        u_abs_sum=m.u_abs_sum + jnp.abs(u),
+        s_prev=s,
+    )
+
+
+def _materialized(k, fn):
+    """``fn()``, computed once per step.
+
+    XLA on the CPU has no multi-output fusion: every consumer of the law's outputs (actuator,
+    observer, metrics, the RK4 stages) got its own fused kernel that recomputed the interval bounds
+    and sin/cos of the whole law, about 8 times per step. Optimisation barriers are removed before
+    fusion there; a conditional is not, and its outputs are buffers. ``k >= 0`` always holds but is
+    not known to the compiler. This made the closed loop 3x faster (README, design section).
+    """
+    return lax.cond(k >= 0, fn, fn)
+
+
+def step(sc: Scenario, cfg: SimConfig, carry: Carry, k, p) -> tuple[Carry, Obs]:
+    """One control period of the closed loop for one draw with true parameters ``p``."""
+    x = jnp.stack(carry.x)
+    y = sensor_outputs(sc, x, p)
+    v, ctrl, info = _materialized(k, lambda: law_step(carry.ctrl, y, sc))
+    u, mode = actuate(sc, carry.u, v, p)
+    forbidden = ((v > 0) & (mode != RIGHT)) | ((v < 0) & (mode != LEFT))
+    s = sum(c_i * x_i for c_i, x_i in zip(sc.c, carry.x))  # (2.5), the TRUE sliding variable
+    metrics = _update_metrics(carry.metrics, k, x, s, info.eps1, info.eps2, v, u, forbidden)
+    x_next = rk4(sc, carry.x, u, p, cfg.dt, cfg.substeps)
+    obs = Obs(x, s, info.eps1, info.eps2, info.s_min, info.s_max, v, u, mode)
+    return Carry(x_next, u, ctrl, metrics), obs
+
+
+def _record(cfg: SimConfig, obs: Obs):
+    if cfg.record == "envelope":
+        return {name: getattr(obs, name) for name in ENVELOPE_SIGNALS}
+    return obs._asdict()
+
+
+def simulate(sc: Scenario, cfg: SimConfig, p: dict) -> tuple[Metrics, dict | None]:
+    """Run one draw over ``cfg.n_steps`` samples: final metrics and, if asked, recorded signals.
+
+    Recorded signals (``cfg.record``) are kept every ``cfg.record_every`` samples, shape (T, ...).
+    """
+    dtype = jnp.dtype(cfg.dtype)
+    n = sc.order
+    carry = Carry(
+        x=tuple(jnp.asarray(x0_i, dtype) for x0_i in sc.x0),
+        u=jnp.zeros((), dtype),
+        ctrl=init_controller(sc, dtype),
+        metrics=init_metrics(n, dtype),
+    )
+    one = lambda c, k: step(sc, cfg, c, k, p)
+
+    def run(c, ks):  # steps without recording
+        return lax.scan(lambda c, k: (one(c, k)[0], None), c, ks)[0]
+
+    n_steps, every = cfg.n_steps, cfg.record_every
+    if cfg.record is None:
+        return run(carry, jnp.arange(n_steps)).metrics, None
+
+    n_blocks = n_steps // every
+
+    def block(c, k0):
+        c, obs = one(c, k0)
+        c = run(c, k0 + 1 + jnp.arange(every - 1))
+        return c, _record(cfg, obs)
+
+    carry, rec = lax.scan(block, carry, every * jnp.arange(n_blocks))
+    carry = run(carry, n_blocks * every + jnp.arange(n_steps - n_blocks * every))
+    return carry.metrics, rec

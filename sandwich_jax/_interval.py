@@ -1,0 +1,287 @@
+"""Natural inclusion functions: interval bounds of a plain jnp function, by interval arithmetic.
+
+``inclusion(f)`` turns ``f(*arrays)`` into ``F(*intervals)`` that returns an ``Interval`` containing
+``f`` over the box of its arguments. It walks the jaxpr of ``f`` and replaces every primitive by its
+interval extension. This is what ``immrax.natif`` does; we keep our own because the bound is
+evaluated at every control sample of every draw, inside a vmapped scan, and immrax's rules for
+sin, cos and integer powers use ``lax.switch``/``lax.cond``, which made the whole closed loop 5x
+slower here (measured; see the README's design section). Every rule below is branch-free
+elementwise jnp code, so XLA fuses it with the rest of the step. The tests check soundness on
+random boxes and compare with immrax.
+
+Rounding is not directed: the bounds are exact up to the float rounding of the endpoints.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.extend import core as jcore
+
+
+class Interval(NamedTuple):
+    """A box ``[lo, hi]`` (elementwise)."""
+
+    lo: jax.Array
+    hi: jax.Array
+
+
+class _Unknown:
+    """A boolean computed from intervals: its value is not known, so selects take the hull."""
+
+
+_UNKNOWN = _Unknown()
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _hull(*xs: Interval) -> Interval:
+    lo = xs[0].lo
+    hi = xs[0].hi
+    for x in xs[1:]:
+        lo = jnp.minimum(lo, x.lo)
+        hi = jnp.maximum(hi, x.hi)
+    return Interval(lo, hi)
+
+
+def _contains_point(lo, hi, phase, period=_TWO_PI):
+    """Whether [lo, hi] contains ``phase + k * period`` for some integer k (branch-free)."""
+    return jnp.ceil((lo - phase) / period) <= jnp.floor((hi - phase) / period)
+
+
+def _iv(x) -> Interval:
+    return x if isinstance(x, Interval) else Interval(x, x)
+
+
+def _add(x, y, **_):
+    x, y = _iv(x), _iv(y)
+    return Interval(x.lo + y.lo, x.hi + y.hi)
+
+
+def _sub(x, y, **_):
+    x, y = _iv(x), _iv(y)
+    return Interval(x.lo - y.hi, x.hi - y.lo)
+
+
+def _neg(x, **_):
+    return Interval(-x.hi, -x.lo)
+
+
+def _mul(x, y):
+    if not isinstance(y, Interval):
+        x, y = y, x
+    if not isinstance(x, Interval):  # constant times interval
+        a, b = x * y.lo, x * y.hi
+        return Interval(jnp.minimum(a, b), jnp.maximum(a, b))
+    p = (x.lo * y.lo, x.lo * y.hi, x.hi * y.lo, x.hi * y.hi)
+    return Interval(
+        jnp.minimum(jnp.minimum(p[0], p[1]), jnp.minimum(p[2], p[3])),
+        jnp.maximum(jnp.maximum(p[0], p[1]), jnp.maximum(p[2], p[3])),
+    )
+
+
+def _reciprocal(x: Interval) -> Interval:
+    straddles = (x.lo <= 0) & (x.hi >= 0)
+    inf = jnp.full_like(x.lo, jnp.inf)
+    return Interval(jnp.where(straddles, -inf, 1 / x.hi), jnp.where(straddles, inf, 1 / x.lo))
+
+
+def _div(x, y, **_):
+    if isinstance(y, Interval):
+        return _mul(x, _reciprocal(y))
+    return _mul(x, 1 / y)
+
+
+def _integer_pow(x, *, y):
+    if y < 0:
+        return _integer_pow(_reciprocal(x), y=-y)
+    a, b = x.lo**y, x.hi**y
+    if y % 2:  # odd powers are increasing
+        return Interval(a, b)
+    straddles = (x.lo <= 0) & (x.hi >= 0)
+    return Interval(jnp.where(straddles, 0.0, jnp.minimum(a, b)), jnp.maximum(a, b))
+
+
+def _abs(x, **_):
+    a, b = jnp.abs(x.lo), jnp.abs(x.hi)
+    straddles = (x.lo <= 0) & (x.hi >= 0)
+    return Interval(jnp.where(straddles, 0.0, jnp.minimum(a, b)), jnp.maximum(a, b))
+
+
+def _sin(x, **_):
+    a, b = jnp.sin(x.lo), jnp.sin(x.hi)
+    hi = jnp.where(_contains_point(x.lo, x.hi, 0.5 * math.pi), 1.0, jnp.maximum(a, b))
+    lo = jnp.where(_contains_point(x.lo, x.hi, -0.5 * math.pi), -1.0, jnp.minimum(a, b))
+    return Interval(lo, hi)
+
+
+def _cos(x, **_):
+    a, b = jnp.cos(x.lo), jnp.cos(x.hi)
+    hi = jnp.where(_contains_point(x.lo, x.hi, 0.0), 1.0, jnp.maximum(a, b))
+    lo = jnp.where(_contains_point(x.lo, x.hi, math.pi), -1.0, jnp.minimum(a, b))
+    return Interval(lo, hi)
+
+
+def _increasing(fn):
+    return lambda x, **kw: Interval(fn(x.lo), fn(x.hi))
+
+
+def _minmax(fn):
+    def rule(x, y, **_):
+        x, y = _iv(x), _iv(y)
+        return Interval(fn(x.lo, y.lo), fn(x.hi, y.hi))
+
+    return rule
+
+
+def _passthrough(prim):
+    """Structural primitives (slicing, reshaping, broadcasting) act on both endpoints alike."""
+
+    def rule(*args, **params):
+        if len(args) > 1 and any(not isinstance(a, Interval) for a in args):
+            args = tuple(_iv(a) for a in args)
+        lo = prim.bind(*(a.lo for a in args), **params)
+        hi = prim.bind(*(a.hi for a in args), **params)
+        return Interval(lo, hi)
+
+    return rule
+
+
+def _index_passthrough(prim):
+    """Gather-like primitives: the data operand is an interval, index operands are plain arrays."""
+
+    def rule(operand, *indices, **params):
+        return Interval(prim.bind(operand.lo, *indices, **params), prim.bind(operand.hi, *indices, **params))
+
+    return rule
+
+
+def _reduce_sum(x, **params):
+    return Interval(lax.reduce_sum_p.bind(x.lo, **params), lax.reduce_sum_p.bind(x.hi, **params))
+
+
+def _convert(x, **params):
+    return Interval(lax.convert_element_type_p.bind(x.lo, **params), lax.convert_element_type_p.bind(x.hi, **params))
+
+
+def _compare(*_, **__):
+    return _UNKNOWN
+
+
+def _select_n(pred, *cases):
+    if pred is _UNKNOWN:
+        return _hull(*(_iv(c) for c in cases))
+    cases = [_iv(c) for c in cases]
+    return Interval(lax.select_n(pred, *(c.lo for c in cases)), lax.select_n(pred, *(c.hi for c in cases)))
+
+
+def _integer_power_of(x, y):
+    """``x ** y`` for a constant y: integer exponents use the integer rule, others need x >= 0."""
+    if isinstance(y, Interval):
+        raise NotImplementedError("x ** y with an uncertain exponent y has no interval rule here")
+    y = float(y)
+    if y.is_integer():
+        return _integer_pow(x, y=int(y))
+    if y > 0:
+        return Interval(jnp.where(x.lo < 0, jnp.nan, x.lo**y), x.hi**y)
+    return Interval(x.hi**y, jnp.where(x.lo <= 0, jnp.inf, x.lo**y))
+
+
+def _sqrt(x, **_):
+    return Interval(jnp.where(x.lo < 0, jnp.nan, jnp.sqrt(jnp.maximum(x.lo, 0.0))), jnp.sqrt(x.hi))
+
+
+def _log(x, **_):
+    return Interval(jnp.where(x.lo <= 0, -jnp.inf, jnp.log(x.lo)), jnp.log(x.hi))
+
+
+_RULES: dict = {
+    lax.add_p: _add,
+    lax.sub_p: _sub,
+    lax.mul_p: lambda x, y, **_: _mul(x, y),
+    lax.div_p: _div,
+    lax.neg_p: _neg,
+    lax.integer_pow_p: _integer_pow,
+    lax.square_p: lambda x, **_: _integer_pow(x, y=2),
+    lax.abs_p: _abs,
+    lax.sin_p: _sin,
+    lax.cos_p: _cos,
+    lax.exp_p: _increasing(jnp.exp),
+    lax.log_p: _log,
+    lax.sqrt_p: _sqrt,
+    lax.tanh_p: _increasing(jnp.tanh),
+    lax.atan_p: _increasing(jnp.arctan),
+    lax.logistic_p: _increasing(jax.nn.sigmoid),
+    lax.log1p_p: _increasing(jnp.log1p),
+    lax.expm1_p: _increasing(jnp.expm1),
+    lax.max_p: _minmax(jnp.maximum),
+    lax.min_p: _minmax(jnp.minimum),
+    lax.pow_p: lambda x, y, **_: _integer_power_of(x, y),
+    lax.convert_element_type_p: _convert,
+    lax.reduce_sum_p: _reduce_sum,
+    lax.select_n_p: _select_n,
+    lax.copy_p: _passthrough(lax.copy_p),
+    lax.broadcast_in_dim_p: _passthrough(lax.broadcast_in_dim_p),
+    lax.reshape_p: _passthrough(lax.reshape_p),
+    lax.squeeze_p: _passthrough(lax.squeeze_p),
+    lax.slice_p: _passthrough(lax.slice_p),
+    lax.concatenate_p: _passthrough(lax.concatenate_p),
+    lax.transpose_p: _passthrough(lax.transpose_p),
+    lax.gather_p: _index_passthrough(lax.gather_p),
+    lax.dynamic_slice_p: _index_passthrough(lax.dynamic_slice_p),
+}
+for _p in (lax.lt_p, lax.le_p, lax.gt_p, lax.ge_p, lax.eq_p, lax.ne_p, lax.and_p, lax.or_p, lax.not_p):
+    _RULES[_p] = _compare
+
+
+def _eval_jaxpr(jaxpr, consts, *args):
+    env: dict = {}
+
+    def read(v):
+        return v.val if isinstance(v, jcore.Literal) else env[v]
+
+    for var, val in zip(jaxpr.constvars, consts):
+        env[var] = val
+    for var, val in zip(jaxpr.invars, args):
+        env[var] = val
+    for eqn in jaxpr.eqns:
+        invals = [read(v) for v in eqn.invars]
+        if not any(isinstance(v, (Interval, _Unknown)) for v in invals):
+            out = eqn.primitive.bind(*invals, **eqn.params)
+        elif "jaxpr" in eqn.params or "call_jaxpr" in eqn.params:  # pjit, closed_call, custom_jvp
+            inner = eqn.params.get("jaxpr", eqn.params.get("call_jaxpr"))
+            out = _eval_jaxpr(inner.jaxpr, inner.consts, *invals)
+        elif eqn.primitive in _RULES:
+            out = _RULES[eqn.primitive](*invals, **eqn.params)
+        else:
+            raise NotImplementedError(
+                f"no interval rule for the primitive '{eqn.primitive}' in this plant function; "
+                "give the Plant a hand-written bound= instead"
+            )
+        if eqn.primitive.multiple_results:
+            for var, val in zip(eqn.outvars, out):
+                env[var] = val
+        else:
+            env[eqn.outvars[0]] = out
+    return [read(v) for v in jaxpr.outvars]
+
+
+def inclusion(f: Callable) -> Callable:
+    """The natural inclusion function of ``f``: ``F(*args)`` with Interval args returns an Interval.
+
+    ``f`` takes positional arrays and returns one array. Arguments that are not ``Interval`` are
+    treated as exact. Use inside jit/vmap freely: the jaxpr is traced on the lower endpoints.
+    """
+
+    def wrapped(*args):
+        lows = [a.lo if isinstance(a, Interval) else a for a in args]
+        closed = jax.make_jaxpr(f)(*lows)
+        (out,) = _eval_jaxpr(closed.jaxpr, closed.consts, *args)
+        return _iv(out)
+
+    return wrapped

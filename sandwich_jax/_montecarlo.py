@@ -1,0 +1,333 @@
+"""The Monte Carlo driver: draws in chunks, each chunk sharded over the local devices, results
+merged on the host into a :class:`Report`.
+
+Draw i's true parameters come from ``fold_in(key(seed), i)``, and every draw is simulated
+independently, so per-draw results do not depend on the chunk size or the number of devices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from ._devices import DRAWS, draw_devices, draw_mesh
+from ._engine import SimConfig, simulate
+from ._envelope import EnvelopeAccumulator
+from ._io import atomic_savez
+from ._report import Report, Traces
+from ._scenario import Scenario, check_positive_sets
+from ._uncertain import SAMPLINGS, flat_names, flat_nominal_radius, sample_true
+
+DEFAULT_CHUNK = 16384  # draws per chunk: large enough to amortise each scan step over the batch
+MAX_TRACE_POINTS = 20000
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarloSettings:
+    """Every setting needed to rerun a Monte Carlo (recorded in the summary)."""
+
+    n: int
+    seed: int
+    t_final: float
+    dt: float
+    substeps: int
+    spread: float
+    sampling: str
+    dtype: str
+    chunk_size: int
+    envelope_points: int
+    traces: int
+    worst: int
+
+    def fingerprint(self, sc: Scenario) -> str:
+        blob = json.dumps({"scenario": sc.describe(), "settings": dataclasses.asdict(self)}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _check_positive_int(name, value, minimum=1):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name}={value!r} is invalid: use an integer >= {minimum}")
+
+
+def _check_positive_float(name, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not np.isfinite(value) or value <= 0:
+        raise ValueError(f"{name}={value!r} is invalid: use a finite number > 0")
+
+
+def resolve_dtype(dtype) -> str:
+    x64 = bool(jax.config.jax_enable_x64)
+    name = jnp.dtype(dtype).name if dtype is not None else ("float64" if x64 else "float32")
+    if name not in ("float32", "float64"):
+        raise ValueError(f"dtype={dtype!r} is invalid: use float32 or float64")
+    if name == "float64" and not x64:
+        raise ValueError("dtype=float64 needs jax.config.update('jax_enable_x64', True) before any JAX computation")
+    return name
+
+
+def validate_settings(sc: Scenario, n, *, seed, t_final, dt, substeps, spread, sampling, chunk_size, envelope_points, traces, worst, ndev, dtype):
+    """Check every setting before any compilation; return the resolved MonteCarloSettings."""
+    if not isinstance(sc, Scenario):
+        raise ValueError(f"scenario={sc!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
+    _check_positive_int("n", n)
+    _check_positive_int("seed", seed, minimum=0)
+    _check_positive_float("t_final", t_final)
+    _check_positive_float("dt", dt)
+    if dt > t_final:
+        raise ValueError(f"dt={dt} is invalid: the control period must not exceed t_final={t_final}")
+    _check_positive_int("substeps", substeps)
+    _check_positive_float("spread", spread)
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling={sampling!r} is invalid: use one of {SAMPLINGS}")
+    check_positive_sets(sc, spread)
+    _check_positive_int("envelope_points", envelope_points, minimum=0)
+    _check_positive_int("traces", traces, minimum=0)
+    _check_positive_int("worst", worst, minimum=0)
+    if chunk_size is None:
+        chunk_size = min(n, DEFAULT_CHUNK)
+    _check_positive_int("chunk_size", chunk_size)
+    chunk_size = -(-chunk_size // ndev) * ndev  # a multiple of the device count
+    return MonteCarloSettings(
+        n=int(n),
+        seed=int(seed),
+        t_final=float(t_final),
+        dt=float(dt),
+        substeps=int(substeps),
+        spread=float(spread),
+        sampling=sampling,
+        dtype=resolve_dtype(dtype),
+        chunk_size=int(chunk_size),
+        envelope_points=int(envelope_points),
+        traces=int(traces),
+        worst=int(worst),
+    )
+
+
+def _sim_config(s: MonteCarloSettings, record: str | None, points: int) -> SimConfig:
+    n_steps = int(round(s.t_final / s.dt))
+    every = max(1, n_steps // points) if points else 1
+    return SimConfig(t_final=s.t_final, dt=s.dt, substeps=s.substeps, record=record, record_every=every, dtype=s.dtype)
+
+
+@functools.lru_cache(maxsize=32)
+def _chunk_fn(sc: Scenario, cfg: SimConfig, sampling: str, devices: tuple):
+    """Compiled: (seed, spread, draw indices) -> (true params, metrics, recorded signals)."""
+    mesh = draw_mesh(list(devices))
+    dtype = jnp.dtype(cfg.dtype)
+    sets = sc.uncertain_params()
+
+    def chunk(seed, spread, indices):
+        p = sample_true(jax.random.key(seed), indices, sets, spread=spread, sampling=sampling, dtype=dtype)
+        metrics, rec = jax.vmap(lambda q: simulate(sc, cfg, q))(p)
+        return p, metrics, rec
+
+    sharded = jax.shard_map(chunk, mesh=mesh, in_specs=(P(), P(), P(DRAWS)), out_specs=P(DRAWS), check_vma=False)
+    return jax.jit(sharded), NamedSharding(mesh, P(DRAWS))
+
+
+@functools.lru_cache(maxsize=32)
+def _replay_fn(sc: Scenario, cfg: SimConfig):
+    """Compiled: explicit true params (k draws) -> (metrics, recorded signals), on one device."""
+    return jax.jit(jax.vmap(lambda q: simulate(sc, cfg, q)))
+
+
+def _to_numpy(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def _metric_arrays(metrics) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v) for k, v in metrics._asdict().items() if k != "s_prev"}
+
+
+def replay(sc: Scenario, settings: MonteCarloSettings, params: dict[str, np.ndarray], *, points: int = MAX_TRACE_POINTS):
+    """Re-simulate draws with given true parameters, recording every signal: (metrics, signals, t)."""
+    cfg = _sim_config(settings, "trace", points)
+    dtype = jnp.dtype(settings.dtype)
+    p = {k: jnp.asarray(v, dtype) for k, v in params.items()}
+    metrics, rec = _to_numpy(_replay_fn(sc, cfg)(p))
+    n_rec = rec["s"].shape[1]
+    t = np.arange(n_rec) * cfg.record_every * cfg.dt
+    return _metric_arrays(metrics), rec, t
+
+
+def nominal_params(sc: Scenario) -> dict[str, np.ndarray]:
+    nom, _ = flat_nominal_radius(sc.uncertain_params())
+    return {k: np.array([v]) for k, v in zip(flat_names(sc.uncertain_params()), nom)}
+
+
+def _select_traced(report_arrays: dict, params: dict, settings: MonteCarloSettings, sc: Scenario):
+    """Which draws to trace: the nominal one, the worst ones, and k random ones."""
+    ratio = report_arrays["width_ratio"]
+    order = np.argsort(-np.where(np.isfinite(ratio), ratio, -np.inf), kind="stable")
+    failed = np.flatnonzero(report_arrays["nonfinite"] | ~report_arrays["reached"])
+    worst = list(dict.fromkeys([*failed[: settings.worst].tolist(), *order[: settings.worst].tolist()]))[: settings.worst]
+    rng = np.random.default_rng(settings.seed)
+    rest = np.setdiff1d(np.arange(settings.n), worst)
+    rand = rng.choice(rest, size=min(settings.traces, rest.size), replace=False).tolist() if rest.size else []
+    labels = ["nominal"] + [f"worst #{j + 1} (draw {i})" for j, i in enumerate(worst)] + [f"random (draw {i})" for i in rand]
+    indices = np.array([-1] + worst + rand, dtype=np.int64)
+    nom = nominal_params(sc)
+    sel = {k: np.concatenate([nom[k], params[k][indices[1:]]]) for k in params}
+    return labels, indices, sel
+
+
+def run_montecarlo(
+    scenario: Scenario,
+    n: int,
+    *,
+    seed: int = 0,
+    t_final: float = 10.0,
+    dt: float = 1e-3,
+    spread: float = 1.0,
+    sampling: str = "uniform",
+    substeps: int = 1,
+    devices=None,
+    chunk_size: int | None = None,
+    envelope_points: int = 250,
+    traces: int = 0,
+    worst: int = 3,
+    dtype=None,
+    progress: Callable[[int, int], None] | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+) -> Report:
+    """Simulate ``n`` draws of the true parameters inside the uncertainty sets (scaled by ``spread``).
+
+    Args:
+      scenario: from ``sj.paper_scenario`` or ``sj.make_scenario``.
+      n: number of draws. seed: fixes every draw (draw i uses ``fold_in(key(seed), i)``).
+      t_final, dt: simulated time and control period (s); substeps: RK4 steps per period.
+      spread: 1.0 draws inside the design sets, > 1 further out (stress test).
+      sampling: "uniform" inside the box, or "vertices" (random corners).
+      devices: None (all local devices; on a CPU one per core), an int (the first k) or a list.
+      chunk_size: draws per compiled call (default min(n, 16384)), rounded up to the device count.
+      envelope_points: time points of the ensemble envelopes (0: none).
+      traces: number of random draws to trace in full, besides the nominal and the ``worst`` ones.
+      dtype: float32 (default) or float64 (needs jax_enable_x64).
+      progress: called as ``progress(draws_done, n)`` after each chunk.
+      checkpoint_dir: if given, each finished chunk is saved there atomically and a rerun with the
+        same settings resumes from the saved chunks (an interrupted run loses only the chunk in
+        flight).
+
+    Returns a :class:`Report` with per-draw arrays of shape (n,), the true parameters, envelopes,
+    traces, and ``summary()``.
+    """
+    devs = draw_devices(devices)
+    s = validate_settings(
+        scenario, n, seed=seed, t_final=t_final, dt=dt, substeps=substeps, spread=spread, sampling=sampling,
+        chunk_size=chunk_size, envelope_points=envelope_points, traces=traces, worst=worst, ndev=len(devs), dtype=dtype,
+    )  # fmt: skip
+    cfg = _sim_config(s, "envelope" if s.envelope_points else None, s.envelope_points)
+    wall0 = time.perf_counter()
+    fn, sharding = _chunk_fn(scenario, cfg, s.sampling, tuple(devs))
+    seed_arr = jnp.asarray(s.seed, jnp.uint32)
+    spread_arr = jnp.asarray(s.spread, jnp.dtype(s.dtype))
+    idx0 = jax.device_put(jnp.arange(s.chunk_size, dtype=jnp.int32), sharding)
+    t0 = time.perf_counter()
+    compiled = fn.lower(seed_arr, spread_arr, idx0).compile()
+    compile_s = time.perf_counter() - t0
+
+    ckpt = _Checkpoint(checkpoint_dir, s.fingerprint(scenario)) if checkpoint_dir is not None else None
+    starts = list(range(0, s.n, s.chunk_size))
+    arrays: dict[str, np.ndarray] = {}
+    env = EnvelopeAccumulator(cfg.record_every * cfg.dt) if s.envelope_points else None
+    resumed, done = 0, 0
+
+    def launch(start):
+        idx = jax.device_put(jnp.arange(start, start + s.chunk_size, dtype=jnp.int32), sharding)
+        return compiled(seed_arr, spread_arr, idx)  # asynchronous: returns before the chunk is done
+
+    def absorb(start, chunk: dict, env_stats):
+        m = min(s.chunk_size, s.n - start)
+        for k, v in chunk.items():
+            if k not in arrays:
+                arrays[k] = np.empty((s.n, *v.shape[1:]), v.dtype)
+            arrays[k][start : start + m] = v[:m]
+        if env is not None:
+            env.add(env_stats)
+        return m
+
+    todo = []
+    for start in starts:
+        saved = ckpt.load(start) if ckpt else None
+        if saved is None:
+            todo.append(start)
+        else:
+            done += absorb(start, *saved)
+            resumed += 1
+    done_before = done
+    if progress and done:
+        progress(done, s.n)
+    t_sim = time.perf_counter()
+    pending = launch(todo[0]) if todo else None
+    for j, start in enumerate(todo):
+        out = pending
+        pending = launch(todo[j + 1]) if j + 1 < len(todo) else None  # the next chunk runs while we merge
+        p, metrics, rec = _to_numpy(out)
+        m = min(s.chunk_size, s.n - start)
+        chunk = {**_metric_arrays(metrics), **{f"param:{k}": v for k, v in p.items()}}
+        env_stats = EnvelopeAccumulator.chunk_stats(rec, ~chunk["nonfinite"][:m], m) if env is not None else None
+        if ckpt:
+            ckpt.save(start, chunk, env_stats)
+        done += absorb(start, chunk, env_stats)
+        if progress:
+            progress(done, s.n)
+    sim_s = time.perf_counter() - t_sim
+
+    params = {k.split(":", 1)[1]: arrays.pop(k) for k in list(arrays) if k.startswith("param:")}
+    report = Report.from_arrays(scenario, s, arrays, params, envelope=env.result() if env else None)
+    t_trace = time.perf_counter()
+    if s.traces or s.worst:
+        labels, indices, sel = _select_traced(report.arrays(), params, s, scenario)
+        metrics, rec, t = replay(scenario, s, sel)
+        report.traces = Traces(t=t, labels=labels, indices=indices, params=sel, signals=rec, metrics=metrics)
+    report.timing = {
+        "compile_s": compile_s,
+        "simulate_s": sim_s,
+        "traces_s": time.perf_counter() - t_trace,
+        "wall_s": time.perf_counter() - wall0,
+        "draw_steps_per_s": (s.n - done_before) * cfg.n_steps / sim_s if todo and sim_s > 0 else None,
+        "chunks": len(starts),
+        "chunks_resumed": resumed,
+    }
+    report.devices = [f"{d.platform}:{d.id}" for d in devs]
+    return report
+
+
+class _Checkpoint:
+    """Per-chunk results on disk, keyed by the settings fingerprint (for interrupted runs)."""
+
+    def __init__(self, folder, fingerprint: str):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        stamp = self.folder / "fingerprint.txt"
+        if stamp.exists() and stamp.read_text().strip() != fingerprint:
+            for old in self.folder.glob("chunk_*.npz"):
+                old.unlink()
+        stamp.write_text(fingerprint)
+
+    def _path(self, start: int) -> Path:
+        return self.folder / f"chunk_{start:010d}.npz"
+
+    def save(self, start: int, chunk: dict, env_stats) -> None:
+        extra = {f"env:{k}": v for k, v in (env_stats or {}).items()}
+        atomic_savez(self._path(start), {**chunk, **extra}, compress=False)
+
+    def load(self, start: int):
+        path = self._path(start)
+        if not path.exists():
+            return None
+        with np.load(path) as z:
+            chunk = {k: z[k] for k in z.files if not k.startswith("env:")}
+            env = {k[4:]: z[k] for k in z.files if k.startswith("env:")} or None
+        return chunk, env

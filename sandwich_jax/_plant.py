@@ -1,0 +1,97 @@
+"""Plants in the form (2.1): a chain of integrators with ``x_n' = h(x, p) + g(x, p) u``.
+
+A plant is its order, two jnp functions ``h(x, p)`` and ``g(x, p)`` of the state (shape (n,)) and
+the parameter dict ``p`` ({name: scalar}), and the uncertainty set P of its parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+
+import jax.numpy as jnp
+
+from ._uncertain import Uncertain
+
+
+@dataclasses.dataclass(frozen=True)
+class Plant:
+    """``x_i' = x_{i+1}`` (i < n), ``x_n' = h(x, p) + g(x, p) u`` (2.1), with ``g > 0`` (2.6).
+
+    Args:
+      order: n >= 1.
+      h, g: ``(x, p) -> scalar`` written with jnp; x has shape (n,), p is {name: scalar}.
+      params: {name: Uncertain}, the set P. The controller knows the sets, the Monte Carlo draws
+        the true values.
+      bound: optional hand-written bound ``(lo, hi, p_lo, p_hi) -> (h_M, g_m, g_M)`` over the box
+        [lo, hi] x P, used instead of the interval inclusion of h and g (it must be sound).
+      name: used in reports and file names.
+    """
+
+    order: int
+    h: Callable
+    g: Callable
+    params: Mapping[str, Uncertain]
+    bound: Callable | None = None
+    name: str = "plant"
+
+    def __post_init__(self):
+        if not isinstance(self.order, int) or self.order < 1:
+            raise ValueError(f"order={self.order!r} is invalid: a plant (2.1) has an integer order n >= 1")
+        if not callable(self.h) or not callable(self.g):
+            raise ValueError("h and g must be callables (x, p) -> scalar written with jax.numpy")
+        params = dict(self.params)
+        for key, unc in params.items():
+            if not isinstance(unc, Uncertain) or unc.size != 1:
+                raise ValueError(f"params[{key!r}]={unc!r} is invalid: each plant parameter is a scalar sj.Uncertain")
+        # A tuple of items keeps the dataclass hashable (a static jit argument).
+        object.__setattr__(self, "params", tuple(params.items()))
+
+    @property
+    def param_sets(self) -> dict[str, Uncertain]:
+        return dict(self.params)
+
+    def xdot(self, x, u, p):
+        """Right-hand side of (2.1) for a held input u."""
+        xn_dot = self.h(x, p) + self.g(x, p) * u
+        return jnp.concatenate([x[1:], jnp.reshape(xn_dot, (1,))])
+
+
+def robot_arm(T: float = 1.0, m: float = 1.0, a: float = 3.5, grav: float = 9.81, rho: float = 0.15) -> Plant:
+    """The one-link robot of Section 5 (Lewis et al. 1997, rotated by pi/2).
+
+    ``x1' = x2``, ``x2' = -a1 x2 + a2 x2^2 cos(x1) - a3 sin(x1) + u`` with a1 = 1/T, a2 = m a,
+    a3 = m grav a, each uncertain by ``rho`` (15% in the paper); g = 1.
+    """
+
+    def h(x, p):
+        return -p["a1"] * x[1] + p["a2"] * x[1] ** 2 * jnp.cos(x[0]) - p["a3"] * jnp.sin(x[0])
+
+    def g(x, p):
+        return jnp.ones_like(x[0])
+
+    params = {"a1": Uncertain(1.0 / T, rho), "a2": Uncertain(m * a, rho), "a3": Uncertain(m * grav * a, rho)}
+    return Plant(order=2, h=h, g=g, params=params, name="robot_arm")
+
+
+def jerk_duffing(rho: float = 0.15) -> Plant:
+    """A third-order example: a Duffing spring behind an integrator, with a state-dependent gain.
+
+    ``x1''' = -a1 x3 - a2 x2 - a3 x1 - a4 x1^3 + b (1 + 0.5 cos(x1)^2) u``. It exercises the
+    n-dimensional code (n = 3) and a g that varies over Q (so g_m < g_M).
+    """
+
+    def h(x, p):
+        return -p["a1"] * x[2] - p["a2"] * x[1] - p["a3"] * x[0] - p["a4"] * x[0] ** 3
+
+    def g(x, p):
+        return p["b"] * (1.0 + 0.5 * jnp.cos(x[0]) ** 2)
+
+    params = {
+        "a1": Uncertain(1.0, rho),
+        "a2": Uncertain(2.0, rho),
+        "a3": Uncertain(1.0, rho),
+        "a4": Uncertain(0.5, rho),
+        "b": Uncertain(1.0, rho),
+    }
+    return Plant(order=3, h=h, g=g, params=params, name="jerk_duffing")

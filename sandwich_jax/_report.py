@@ -1,0 +1,227 @@
+"""The analyser's result: per-draw arrays (DESIGN.md section 5), their true parameters, and the
+summary over all draws (counts, quantiles of width/eps, worst draws, Clopper-Pearson bounds)."""
+
+from __future__ import annotations
+
+import dataclasses
+import platform
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from ._envelope import Envelope
+
+PER_DRAW = (
+    "reached",
+    "t_reach",
+    "width_upper",
+    "width_lower",
+    "eps1_max",
+    "eps2_max",
+    "violated",
+    "forbidden_steps",
+    "x_max",
+    "nonfinite",
+    "width_ratio",
+    "ds_max",
+    "active_steps",
+    "v_max",
+    "u_mean_abs",
+)
+QUANTILE_LEVELS = (0.0, 0.5, 0.9, 0.99, 0.999, 1.0)
+
+
+def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
+    """Exact one-sided upper confidence bound on a probability from k events in n trials."""
+    if n <= 0:
+        return 1.0
+    if k >= n:
+        return 1.0
+    return float(stats.beta.ppf(confidence, k + 1, n - k))
+
+
+@dataclasses.dataclass
+class Traces:
+    """Full trajectories of a few draws (the nominal one, the worst ones, random ones)."""
+
+    t: np.ndarray  # (T,) s
+    labels: list
+    indices: np.ndarray  # draw index, -1 for the nominal draw
+    params: dict  # {name: (k,)}
+    signals: dict  # {"x": (k, T, n), "s", "eps1", "eps2", "s_min", "s_max", "v", "u", "mode": (k, T)}
+    metrics: dict  # per traced draw, as in the Monte Carlo
+
+
+def _finite_or_none(x):
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def _quantiles(values: np.ndarray) -> dict:
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return {}
+    q = np.quantile(values, QUANTILE_LEVELS)
+    names = ["min", "q50", "q90", "q99", "q999", "max"]
+    return {name: float(v) for name, v in zip(names, q)}
+
+
+@dataclasses.dataclass
+class Report:
+    """Result of :func:`run_montecarlo`. Per-draw numpy arrays of shape (n,) (x_max: (n, order)):
+
+    reached, t_reach (s, NaN if never), width_upper = max s(t) and width_lower = max -s(t) after
+    reaching, eps1_max, eps2_max, violated, forbidden_steps, x_max, nonfinite, and derived:
+    width_ratio = max(width_upper/eps1_max, width_lower/eps2_max), ds_max (the measured sampling
+    allowance max |s_k - s_{k-1}|), active_steps (samples with v != 0), v_max, u_mean_abs.
+    ``params``: {name: (n,)} true parameters of each draw.
+    """
+
+    scenario: Any
+    settings: Any
+    reached: np.ndarray
+    t_reach: np.ndarray
+    width_upper: np.ndarray
+    width_lower: np.ndarray
+    eps1_max: np.ndarray
+    eps2_max: np.ndarray
+    violated: np.ndarray
+    forbidden_steps: np.ndarray
+    x_max: np.ndarray
+    nonfinite: np.ndarray
+    width_ratio: np.ndarray
+    ds_max: np.ndarray
+    active_steps: np.ndarray
+    v_max: np.ndarray
+    u_mean_abs: np.ndarray
+    params: dict
+    envelope: Envelope | None = None
+    traces: Traces | None = None
+    timing: dict = dataclasses.field(default_factory=dict)
+    devices: list = dataclasses.field(default_factory=list)
+
+    @classmethod
+    def from_arrays(cls, scenario, settings, m: dict, params: dict, envelope=None) -> Report:
+        """Derive the per-draw report from the raw metrics carried in the scan."""
+        n_steps = int(round(settings.t_final / settings.dt))
+        ok = m["reached"] & ~m["nonfinite"]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.maximum(m["width_upper"] / m["eps1_max"], m["width_lower"] / m["eps2_max"])
+        ratio = np.where(ok, ratio, np.nan).astype(np.float64)
+        violated = ok & ((m["width_upper"] > m["eps1_max"]) | (m["width_lower"] > m["eps2_max"]))
+        return cls(
+            scenario=scenario,
+            settings=settings,
+            reached=m["reached"],
+            t_reach=np.where(m["reached"], m["k_reach"] * settings.dt, np.nan),
+            width_upper=np.where(ok, m["width_upper"], np.nan),
+            width_lower=np.where(ok, m["width_lower"], np.nan),
+            eps1_max=m["eps1_max"],
+            eps2_max=m["eps2_max"],
+            violated=violated,
+            forbidden_steps=m["forbidden_steps"],
+            x_max=m["x_max"],
+            nonfinite=m["nonfinite"],
+            width_ratio=ratio,
+            ds_max=m["ds_max"],
+            active_steps=m["active_steps"],
+            v_max=m["v_max"],
+            u_mean_abs=m["u_abs_sum"] / n_steps,
+            params=params,
+            envelope=envelope,
+        )
+
+    @property
+    def n(self) -> int:
+        return int(self.reached.shape[0])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every per-draw array, by name."""
+        return {k: getattr(self, k) for k in PER_DRAW}
+
+    @property
+    def failed(self) -> np.ndarray:
+        """Any guarantee broken: not reached, layer width exceeded, forbidden region, or non-finite."""
+        return ~self.reached | self.violated | (self.forbidden_steps > 0) | self.nonfinite
+
+    def worst(self, k: int = 5) -> list[dict]:
+        """The k draws with the largest width/eps, with their true parameters."""
+        ratio = np.where(np.isfinite(self.width_ratio), self.width_ratio, -np.inf)
+        idx = np.argsort(-ratio, kind="stable")[:k]
+        out = []
+        for i in idx:
+            if not np.isfinite(self.width_ratio[i]):
+                break
+            out.append(
+                {
+                    "draw": int(i),
+                    "width_ratio": float(self.width_ratio[i]),
+                    "width_upper": float(self.width_upper[i]),
+                    "width_lower": float(self.width_lower[i]),
+                    "eps1_max": float(self.eps1_max[i]),
+                    "eps2_max": float(self.eps2_max[i]),
+                    "ds_max": float(self.ds_max[i]),
+                    "forbidden_steps": int(self.forbidden_steps[i]),
+                    "params": {name: float(v[i]) for name, v in self.params.items()},
+                }
+            )
+        return out
+
+    def summary(self) -> dict:
+        """Everything a reader needs to judge the run and to rerun it; JSON-serialisable."""
+        import jax
+
+        from . import __version__
+
+        n = self.n
+        ok = self.reached & ~self.nonfinite
+        n_violated = int(self.violated.sum())
+        n_failed = int(self.failed.sum())
+        beyond = ok & (
+            (self.width_upper > self.eps1_max + self.ds_max) | (self.width_lower > self.eps2_max + self.ds_max)
+        )
+        n_steps = int(round(self.settings.t_final / self.settings.dt))
+        timing = {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.timing.items()}
+        return {
+            "scenario": self.scenario.describe(),
+            "settings": dataclasses.asdict(self.settings),
+            "counts": {
+                "draws": n,
+                "reached": int(self.reached.sum()),
+                "not_reached": int((~self.reached).sum()),
+                "violated": n_violated,
+                "violated_upper": int((ok & (self.width_upper > self.eps1_max)).sum()),
+                "violated_lower": int((ok & (self.width_lower > self.eps2_max)).sum()),
+                "violated_beyond_sampling_allowance": int(beyond.sum()),
+                "forbidden_draws": int((self.forbidden_steps > 0).sum()),
+                "forbidden_steps": int(self.forbidden_steps.sum()),
+                "nonfinite": int(self.nonfinite.sum()),
+                "failed_any": n_failed,
+            },
+            "violation_probability_upper95": clopper_pearson_upper(n_violated, n),
+            "failure_probability_upper95": clopper_pearson_upper(n_failed, n),
+            "width_ratio": _quantiles(self.width_ratio),
+            "width_upper_over_eps1": _quantiles(np.where(ok, self.width_upper / self.eps1_max, np.nan)),
+            "width_lower_over_eps2": _quantiles(np.where(ok, self.width_lower / self.eps2_max, np.nan)),
+            "eps1_max": _quantiles(self.eps1_max.astype(float)),
+            "sampling_allowance_ds_max": _quantiles(np.where(ok, self.ds_max, np.nan).astype(float)),
+            "t_reach_s": _quantiles(self.t_reach.astype(float)),
+            "active_fraction": _quantiles(self.active_steps / n_steps),
+            "forbidden_fraction": _quantiles(self.forbidden_steps / n_steps),
+            "v_max": _quantiles(self.v_max.astype(float)),
+            "u_mean_abs": _quantiles(self.u_mean_abs.astype(float)),
+            "x_max": [_quantiles(self.x_max[:, i].astype(float)) for i in range(self.x_max.shape[1])],
+            "worst": self.worst(5),
+            "timing": timing,
+            "environment": {
+                "sandwich_jax": __version__,
+                "python": platform.python_version(),
+                "jax": jax.__version__,
+                "jaxlib": jax.lib.__version__ if hasattr(jax.lib, "__version__") else None,
+                "numpy": np.__version__,
+                "platform": platform.platform(),
+                "devices": self.devices,
+                "device_count": len(self.devices),
+            },
+        }

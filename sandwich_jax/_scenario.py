@@ -1,0 +1,250 @@
+"""A validated closed-loop scenario: plant, sensors, actuator, sliding surface and law settings.
+
+``make_scenario`` builds one for any plant; ``paper_scenario`` holds every number of Section 5
+(DESIGN.md section 6). A scenario is a frozen, hashable dataclass: the engine closes over it, so
+its numbers are compile-time constants of the simulation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import numpy as np
+
+from ._bounds import plant_bounds
+from ._nonlinearities import dead_zone
+from ._plant import Plant, robot_arm
+from ._uncertain import Uncertain
+
+ACTUATORS = ("backlash", "deadzone")
+GAINS = ("derived", "as_printed")
+THETA_RULES = ("adaptive", "constant")
+CONTROLLERS = ("paper", "pd", "naive_smc")
+
+ACTUATOR_PARAM_NAMES = {"deadzone": ("mu_r", "mu_l", "beta_r", "beta_l"), "backlash": ("nu", "c_r", "c_l")}
+
+
+def _tuple(x, n=None, what="value"):
+    arr = np.atleast_1d(np.asarray(x, dtype=float))
+    if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
+        raise ValueError(f"{what}={x!r} is invalid: expected {n} numbers (one per state of the order-{n} plant)")
+    return tuple(float(a) for a in arr)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """Everything the closed loop needs; build it with :func:`make_scenario` or :func:`paper_scenario`."""
+
+    plant: Plant
+    actuator: str
+    actuator_params: tuple  # ((name, Uncertain), ...) in ACTUATOR_PARAM_NAMES order
+    m_r: tuple  # sensor slopes (exact, Assumption 2.3), one per channel
+    m_l: tuple
+    b_r: Uncertain  # sensor breakpoints, vector Uncertain (one entry per channel)
+    b_l: Uncertain
+    c: tuple  # sliding surface (2.5)
+    eta: float
+    theta: tuple  # (theta1, theta2): constant gains, or the minimum of the adaptive rule (4.5)
+    theta_rule: str
+    gain: str
+    x0: tuple
+    controller: str = "paper"
+    baseline_gains: tuple = ()  # (kp, kd) of the PD baseline / K of the naive SMC, see _laws
+    name: str = ""
+
+    @property
+    def order(self) -> int:
+        return self.plant.order
+
+    @property
+    def act(self) -> dict[str, Uncertain]:
+        return dict(self.actuator_params)
+
+    def uncertain_params(self) -> dict[str, Uncertain]:
+        """Every uncertain coefficient the Monte Carlo draws: plant, actuator, sensor breakpoints."""
+        return {**self.plant.param_sets, **self.act, "b_r": self.b_r, "b_l": self.b_l}
+
+    def with_(self, **changes) -> Scenario:
+        """A copy with some fields changed, validated again."""
+        new = dataclasses.replace(self, **changes)
+        validate(new)
+        return new
+
+    def describe(self) -> dict:
+        """Every number of the scenario, JSON-serialisable (for summaries)."""
+        unc = {k: {"nominal": u.nominal, "rho": u.rho} for k, u in self.uncertain_params().items()}
+        return {
+            "name": self.name,
+            "plant": self.plant.name,
+            "order": self.order,
+            "actuator": self.actuator,
+            "controller": self.controller,
+            "uncertain": unc,
+            "m_r": list(self.m_r),
+            "m_l": list(self.m_l),
+            "c": list(self.c),
+            "eta": self.eta,
+            "theta": list(self.theta),
+            "theta_rule": self.theta_rule,
+            "gain": self.gain,
+            "x0": list(self.x0),
+            "baseline_gains": list(self.baseline_gains),
+        }
+
+
+def validate(sc: Scenario) -> None:
+    """Raise ValueError naming the first invalid setting and what would be valid."""
+    n = sc.plant.order
+    if sc.actuator not in ACTUATORS:
+        raise ValueError(f"actuator={sc.actuator!r} is invalid: use one of {ACTUATORS}")
+    if sc.gain not in GAINS:
+        raise ValueError(f"gain={sc.gain!r} is invalid: use one of {GAINS}")
+    if sc.theta_rule not in THETA_RULES:
+        raise ValueError(f"theta_rule={sc.theta_rule!r} is invalid: use one of {THETA_RULES}")
+    if sc.actuator == "deadzone" and sc.theta_rule == "adaptive":
+        raise ValueError("theta_rule='adaptive' is invalid for the dead-zone actuator: Theorem 3 has constant theta; use 'constant'")
+    if sc.controller not in CONTROLLERS:
+        raise ValueError(f"controller={sc.controller!r} is invalid: use one of {CONTROLLERS}")
+    for what, vec in (("c", sc.c), ("x0", sc.x0), ("m_r", sc.m_r), ("m_l", sc.m_l)):
+        if len(vec) != n:
+            raise ValueError(f"{what} has {len(vec)} entries but the plant has order {n}: give one per state")
+    for what, unc in (("b_r", sc.b_r), ("b_l", sc.b_l)):
+        if unc.size != n:
+            raise ValueError(f"{what} has {unc.size} channels but the plant has order {n}: give one per sensor")
+    if not all(np.isfinite(sc.x0)):
+        raise ValueError(f"x0={sc.x0} is invalid: it must be finite")
+    for i, ci in enumerate(sc.c):
+        if not ci > 0:
+            raise ValueError(f"c{i + 1}={ci} is invalid: the sliding surface (2.5) needs every c_i > 0")
+    if not sc.eta > 0:
+        raise ValueError(f"eta={sc.eta} is invalid: the reaching condition needs eta > 0")
+    for what, vec in (("m_r", sc.m_r), ("m_l", sc.m_l)):
+        for i, m in enumerate(vec):
+            if not m > 0:
+                raise ValueError(f"{what}{i + 1}={m} is invalid: sensor slopes (2.2) must be > 0")
+    if len(sc.theta) != 2:
+        raise ValueError(f"theta={sc.theta} is invalid: give (theta1, theta2)")
+    if sc.actuator == "deadzone" and not min(sc.theta) > 1:
+        raise ValueError(f"theta={sc.theta} is invalid: Theorem 3 needs theta1 > 1 and theta2 > 1")
+    if sc.actuator == "backlash" and not min(sc.theta) >= 1:
+        raise ValueError(f"theta={sc.theta} is invalid: (4.5) needs theta1 >= 1 and theta2 >= 1")
+    names = tuple(k for k, _ in sc.actuator_params)
+    if names != ACTUATOR_PARAM_NAMES[sc.actuator]:
+        raise ValueError(f"actuator parameters {names} are invalid for {sc.actuator!r}: give {ACTUATOR_PARAM_NAMES[sc.actuator]}")
+    check_positive_sets(sc, spread=1.0)
+    _check_g_m(sc)
+
+
+def check_positive_sets(sc: Scenario, spread: float) -> None:
+    """The sets (scaled by ``spread``) must keep slopes positive and the backlash lines ordered."""
+    act = {k: u.scaled(spread) for k, u in sc.act.items()}
+    where = "" if spread == 1.0 else f" at spread={spread}"
+    rho_txt = lambda u: f"rho*spread={u.rho:g}" if spread != 1.0 else f"rho={u.rho:g}"
+    for slope in ("mu_r", "mu_l", "nu"):
+        if slope in act and not act[slope].lo > 0:
+            u = act[slope]
+            raise ValueError(
+                f"{rho_txt(u)} makes {slope}^min = {float(u.lo):g} <= 0{where}: the actuator slope must stay positive (rho*spread < 1)"
+            )
+    for brk in ("beta_r", "beta_l"):
+        if brk in act and not act[brk].lo >= 0:
+            raise ValueError(f"{rho_txt(act[brk])} makes {brk}^min < 0{where}: dead-zone breakpoints must stay >= 0")
+    if sc.actuator == "backlash" and not act["c_l"].hi < act["c_r"].lo:
+        raise ValueError(
+            f"c_l^max = {float(act['c_l'].hi):g} >= c_r^min = {float(act['c_r'].lo):g}{where}: "
+            "the backlash needs c_l < c_r for every value in the sets"
+        )
+
+
+def _check_g_m(sc: Scenario) -> None:
+    """g_m > 0 over P and the box of the first measurement (Assumption 2.1 as the law sees it)."""
+    from ._laws import box_of  # local: _laws imports this module
+
+    y0 = dead_zone(np.asarray(sc.x0), np.asarray(sc.m_r), np.asarray(sc.m_l), np.asarray(sc.b_r.nominal), np.asarray(sc.b_l.nominal))
+    lo, hi = box_of(sc, y0)
+    p = sc.plant.param_sets
+    p_lo = np.array([float(u.lo) for u in p.values()])
+    p_hi = np.array([float(u.hi) for u in p.values()])
+    g_m = float(plant_bounds(sc.plant, lo, hi, sc.c, p_lo, p_hi).g_m)
+    if not g_m > 0:
+        raise ValueError(f"g_m = {g_m:g} <= 0 over Q x P at x0: the uncertainty on the plant (rho) is too large for Assumption 2.1")
+
+
+def make_scenario(
+    plant: Plant,
+    actuator: str,
+    *,
+    c,
+    x0,
+    eta: float,
+    theta=(1.1, 1.1),
+    theta_rule: str | None = None,
+    gain: str = "derived",
+    rho: float = 0.15,
+    actuator_nominal: Mapping[str, float] | None = None,
+    m_r=1.0,
+    m_l=0.7,
+    b_r_hat=0.1,
+    b_l_hat=0.1,
+    controller: str = "paper",
+    baseline_gains=(),
+    name: str | None = None,
+) -> Scenario:
+    """A validated scenario for ``plant``; actuator and sensor numbers default to Section 5's.
+
+    ``rho`` is the relative uncertainty of every actuator and sensor coefficient (not m_r, m_l)
+    and ``theta_rule`` defaults to "adaptive" for the backlash, "constant" for the dead zone.
+    """
+    if actuator not in ACTUATORS:
+        raise ValueError(f"actuator={actuator!r} is invalid: use one of {ACTUATORS}")
+    if not (np.isfinite(rho) and 0 <= rho):
+        raise ValueError(f"rho={rho!r} is invalid: the relative uncertainty must be >= 0 (and < 1)")
+    n = plant.order
+    nominal = dict(actuator_nominal or _SECTION5_ACTUATOR[actuator])
+    act = tuple((k, Uncertain(nominal[k], rho)) for k in ACTUATOR_PARAM_NAMES[actuator])
+    broadcast = lambda v, what: _tuple(np.broadcast_to(np.asarray(v, float), (n,)), n, what)
+    sc = Scenario(
+        plant=plant,
+        actuator=actuator,
+        actuator_params=act,
+        m_r=broadcast(m_r, "m_r"),
+        m_l=broadcast(m_l, "m_l"),
+        b_r=Uncertain(broadcast(b_r_hat, "b_r_hat"), rho),
+        b_l=Uncertain(broadcast(b_l_hat, "b_l_hat"), rho),
+        c=_tuple(c, None, "c"),
+        eta=float(eta),
+        theta=_tuple(theta, None, "theta"),
+        theta_rule=theta_rule or ("adaptive" if actuator == "backlash" else "constant"),
+        gain=gain,
+        x0=_tuple(x0, None, "x0"),
+        controller=controller,
+        baseline_gains=tuple(float(g) for g in baseline_gains),
+        name=name or actuator,
+    )
+    validate(sc)
+    return sc
+
+
+_SECTION5_ACTUATOR = {
+    "deadzone": {"mu_r": 1.0, "mu_l": 0.7, "beta_r": 0.1, "beta_l": 0.1},
+    "backlash": {"nu": 1.0, "c_r": 0.1, "c_l": -0.1},
+}
+
+SECTION5 = {"c": (0.1, 1.5), "x0": (0.5, 0.0), "eta": 0.01, "theta": (1.1, 1.1)}
+
+_OVERRIDES = ("theta", "theta_rule", "gain", "x0", "eta", "c", "controller", "baseline_gains", "name")
+
+
+def paper_scenario(actuator: str, rho: float = 0.15, **overrides) -> Scenario:
+    """The Section 5 scenario: the one-link robot, 15% uncertainty, x(0) = (0.5, 0), eta = 0.01,
+    c = (0.1, 1.5). The paper simulated the backlash case; the dead-zone case uses the same numbers.
+
+    ``overrides``: theta=(t1, t2), theta_rule="adaptive"|"constant", gain="derived"|"as_printed",
+    x0, eta, c, controller, baseline_gains, name.
+    """
+    bad = sorted(set(overrides) - set(_OVERRIDES))
+    if bad:
+        raise ValueError(f"unknown override {bad[0]!r}: valid overrides are {', '.join(_OVERRIDES)}")
+    settings = {**SECTION5, **overrides}
+    return make_scenario(robot_arm(rho=rho), actuator, rho=rho, **settings)

@@ -1,0 +1,127 @@
+"""Uncertain coefficients ("nominal +/- rho") and the sampling of true values from them.
+
+Every uncertain coefficient of the paper is written ``a = a^ + da, |da| <= rho_a`` ((2.7), (2.8)).
+Here ``rho`` is RELATIVE (like MATLAB's ``ureal('a', 1, 'Percentage', 15)``): the absolute bound
+of the paper is ``radius = rho * |nominal|``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SAMPLINGS = ("uniform", "vertices")
+
+
+def _as_tuple(value) -> float | tuple[float, ...]:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        return float(arr)
+    if arr.ndim == 1:
+        return tuple(float(a) for a in arr)
+    raise ValueError(f"an uncertain coefficient is a scalar or a 1-d vector, got shape {arr.shape}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Uncertain:
+    """A coefficient known to lie in ``nominal +/- rho * |nominal|`` (relative ``rho >= 0``).
+
+    ``nominal`` may be a scalar or a vector (one entry per sensor channel). Hashable, so a scenario
+    that holds it can be a static argument of ``jax.jit``.
+    """
+
+    nominal: float | tuple[float, ...]
+    rho: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "nominal", _as_tuple(self.nominal))
+        rho = float(self.rho)
+        if not np.isfinite(rho) or rho < 0:
+            raise ValueError(f"rho={self.rho!r} is invalid: the relative uncertainty must be a finite number >= 0")
+        if not np.all(np.isfinite(self.nominal)):
+            raise ValueError(f"nominal={self.nominal!r} is invalid: it must be finite")
+        object.__setattr__(self, "rho", rho)
+
+    @property
+    def size(self) -> int:
+        """Number of scalar coefficients (1 for a scalar)."""
+        return 1 if isinstance(self.nominal, float) else len(self.nominal)
+
+    @property
+    def radius(self) -> np.ndarray:
+        """The paper's absolute bound ``rho_a = rho * |a^|`` ((2.7), (2.8))."""
+        return self.rho * np.abs(np.asarray(self.nominal))
+
+    @property
+    def lo(self) -> np.ndarray:
+        return np.asarray(self.nominal) - self.radius
+
+    @property
+    def hi(self) -> np.ndarray:
+        return np.asarray(self.nominal) + self.radius
+
+    @property
+    def abs_max(self) -> np.ndarray:
+        """``|a|^max = |a^| + rho_a``, the largest magnitude in the set."""
+        return np.abs(np.asarray(self.nominal)) + self.radius
+
+    def scaled(self, spread: float) -> Uncertain:
+        """The set ``spread`` times wider (the one the Monte Carlo draws from)."""
+        return Uncertain(self.nominal, self.rho * spread)
+
+
+def flat_names(params: Mapping[str, Uncertain]) -> tuple[str, ...]:
+    """Scalar names in a fixed order: a vector coefficient ``b_r`` of size n becomes b_r1..b_rn."""
+    names = []
+    for name, unc in params.items():
+        if unc.size == 1 and isinstance(unc.nominal, float):
+            names.append(name)
+        else:
+            names.extend(f"{name}{i + 1}" for i in range(unc.size))
+    return tuple(names)
+
+
+def flat_nominal_radius(params: Mapping[str, Uncertain]) -> tuple[np.ndarray, np.ndarray]:
+    """Nominals and absolute radii, in the order of :func:`flat_names`."""
+    nom = np.concatenate([np.atleast_1d(np.asarray(u.nominal, float)) for u in params.values()])
+    rad = np.concatenate([np.atleast_1d(u.radius) for u in params.values()])
+    return nom, rad
+
+
+def draw_unit(key: jax.Array, index, n_params: int, sampling: str, dtype) -> jax.Array:
+    """Unit deviation z in [-1, 1]^P of draw ``index``: uniform inside the box or a random vertex.
+
+    The key of draw i is ``fold_in(key, i)``, so draw i is the same whatever batch, chunk or device
+    it is drawn in.
+    """
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling={sampling!r} is invalid: use one of {SAMPLINGS}")
+    k = jax.random.fold_in(key, index)
+    if sampling == "uniform":
+        return jax.random.uniform(k, (n_params,), dtype=dtype, minval=-1.0, maxval=1.0)
+    return jax.random.rademacher(k, (n_params,), dtype=dtype)
+
+
+def sample_true(
+    key: jax.Array,
+    indices: jax.Array,
+    params: Mapping[str, Uncertain],
+    *,
+    spread: float = 1.0,
+    sampling: str = "uniform",
+    dtype=jnp.float32,
+) -> dict[str, jax.Array]:
+    """True values of every scalar coefficient for the draws ``indices``: ``nominal + spread*radius*z``.
+
+    Returns ``{flat name: array of shape indices.shape}``. ``spread = 1`` stays inside the sets the
+    controller was designed for (DESIGN.md section 7); ``spread > 1`` draws outside them.
+    """
+    names = flat_names(params)
+    nom, rad = flat_nominal_radius(params)
+    z = jax.vmap(lambda i: draw_unit(key, i, len(names), sampling, dtype))(indices)
+    values = jnp.asarray(nom, dtype) + jnp.asarray(spread * rad, dtype) * z
+    return {name: values[..., j] for j, name in enumerate(names)}

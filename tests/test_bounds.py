@@ -1,0 +1,113 @@
+"""Interval inclusions and the sound bounds h_M, g_m, g_M, sigma_M, rho_M over Q x P (3.12)-(3.14)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import sandwich_jax as sj
+from cases import unit_deviations
+
+FUNCTIONS = {
+    "robot h": lambda x: -1.1 * x[1] + 3.5 * x[1] ** 2 * jnp.cos(x[0]) - 34.3 * jnp.sin(x[0]),
+    "polynomial": lambda x: x[0] ** 3 - 2.0 * x[0] * x[1] + x[1] ** 2 - x[0] ** 4 / (1.0 + x[1] ** 2),
+    "transcendental": lambda x: jnp.exp(-x[0]) * jnp.tanh(x[1]) + jnp.abs(x[0] - x[1]) + jnp.sqrt(1.0 + x[0] ** 2),
+    "piecewise": lambda x: jnp.where(x[0] > 0, jnp.sin(3 * x[0]), jnp.cos(x[1])) + jnp.maximum(x[0], x[1]) - jnp.minimum(x[0], 0.2),
+    "wide trig": lambda x: jnp.sin(x[0]) * jnp.cos(x[1]) + jnp.cos(2.0 * x[0] + x[1]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(FUNCTIONS))
+@given(centre=st.tuples(st.floats(-4, 4), st.floats(-4, 4)), half=st.tuples(st.floats(0, 3.5), st.floats(0, 3.5)))
+def test_inclusion_contains_every_sampled_value(name, centre, half):
+    f = FUNCTIONS[name]
+    lo = np.array(centre) - np.array(half)
+    hi = np.array(centre) + np.array(half)
+    with jax.enable_x64(True):
+        box = sj.inclusion(f)(sj.Interval(jnp.asarray(lo), jnp.asarray(hi)))
+        u = np.random.default_rng(0).random((4000, 2))
+        corners = np.array([[a, b] for a in (0, 1) for b in (0, 1)])
+        pts = lo + np.vstack([u, corners]) * (hi - lo)
+        vals = np.asarray(jax.vmap(f)(jnp.asarray(pts)))
+    tol = 1e-9 * (1 + np.abs(vals).max())
+    assert np.all(vals >= float(box.lo) - tol) and np.all(vals <= float(box.hi) + tol)
+
+
+def test_inclusion_matches_immrax_natural_inclusion():
+    immrax = pytest.importorskip("immrax")
+    f = FUNCTIONS["robot h"]
+    rng = np.random.default_rng(5)
+    lo = rng.uniform(-3, 3, (200, 2))
+    hi = lo + rng.uniform(0, 2.5, (200, 2))
+    ours = jax.vmap(lambda a, b: sj.inclusion(f)(sj.Interval(a, b)))(jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))
+    natif = immrax.natif(f)
+    theirs = jax.jit(jax.vmap(lambda a, b: (lambda r: (r.lower, r.upper))(natif(immrax.interval(a, b)))))
+    t_lo, t_hi = theirs(jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))
+    np.testing.assert_allclose(np.asarray(ours.lo), np.asarray(t_lo), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ours.hi), np.asarray(t_hi), rtol=1e-5, atol=1e-5)
+
+
+def test_inclusion_refuses_unknown_primitives_with_a_clear_message():
+    with pytest.raises(NotImplementedError, match="bound="):
+        sj.inclusion(lambda x: jax.lax.erf_inv(x))(sj.Interval(jnp.float32(0.1), jnp.float32(0.2)))
+
+
+def _random_boxes(rng, n, count, scale):
+    centre = rng.uniform(-1, 1, (count, n)) * scale
+    half = rng.uniform(0, 0.3, (count, n)) * rng.choice([0.1, 1.0], (count, n))
+    return centre - half, centre + half
+
+
+@pytest.mark.parametrize("plant", [sj.robot_arm(), sj.jerk_duffing()], ids=lambda p: p.name)
+def test_plant_bounds_are_sound_over_Q_and_P(plant):
+    rng = np.random.default_rng(6)
+    n, names = plant.order, [k for k, _ in plant.params]
+    sets = plant.param_sets
+    p_lo = np.array([float(sets[k].lo) for k in names])
+    p_hi = np.array([float(sets[k].hi) for k in names])
+    c = rng.uniform(0.1, 2.0, n)
+    lo, hi = _random_boxes(rng, n, 300, scale=2.0)
+    with jax.enable_x64(True):
+        b = jax.vmap(lambda a, z: sj.plant_bounds(plant, a, z, c, p_lo, p_hi))(jnp.asarray(lo), jnp.asarray(hi))
+        m = 400
+        xs = lo[:, None, :] + (0.5 + 0.5 * unit_deviations(rng, (300, m, n))) * (hi - lo)[:, None, :]
+        ps = p_lo + (0.5 + 0.5 * unit_deviations(rng, (300, m, len(names)))) * (p_hi - p_lo)
+        as_dict = lambda pv: {k: pv[j] for j, k in enumerate(names)}
+        ev = jax.vmap(jax.vmap(lambda x, pv: (plant.h(x, as_dict(pv)), plant.g(x, as_dict(pv)))))
+        h, g = map(np.asarray, ev(jnp.asarray(xs), jnp.asarray(ps)))
+    tol = 1e-9
+    assert np.all(np.abs(h).max(1) <= np.asarray(b.h_M) + tol)
+    assert np.all(g.max(1) <= np.asarray(b.g_M) + tol) and np.all(g.min(1) >= np.asarray(b.g_m) - tol)
+    sigma = (np.abs(xs[..., 1:]) * c[:-1]).sum(-1).max(1)
+    assert np.all(sigma <= np.asarray(b.sigma_M) + tol)
+    np.testing.assert_allclose(np.asarray(b.rho_M), np.asarray(b.sigma_M) + c[-1] * np.asarray(b.h_M), rtol=1e-12)
+
+
+ROBOT_TIGHTNESS = 1.05  # stated factor: interval h_M <= 1.05 x the sampled maximum of |h| over Q x P
+
+
+def test_robot_interval_bound_is_not_absurdly_loose():
+    """Over the boxes the Section 5 sensors produce, the natural inclusion is close to the truth."""
+    plant = sj.robot_arm()
+    sc = sj.paper_scenario("backlash")
+    names = [k for k, _ in plant.params]
+    p_lo = np.array([float(plant.param_sets[k].lo) for k in names])
+    p_hi = np.array([float(plant.param_sets[k].hi) for k in names])
+    rng = np.random.default_rng(7)
+    x = np.stack([rng.uniform(-1.5, 1.5, 400), rng.uniform(-1.0, 1.0, 400)], 1)
+    with jax.enable_x64(True):
+        y = sj.dead_zone(jnp.asarray(x), 1.0, 0.7, 0.1, 0.1)
+        lo, hi = map(np.asarray, sj.state_box(y, 1.0, 0.7, 0.1, 0.1, 0.015, 0.015))
+        h_M = np.asarray(jax.vmap(lambda a, z: sj.plant_bounds(plant, a, z, sc.c, p_lo, p_hi).h_M)(jnp.asarray(lo), jnp.asarray(hi)))
+        g1 = np.linspace(0, 1, 25)
+        grid = np.stack(np.meshgrid(g1, g1, indexing="ij"), -1).reshape(-1, 2)
+        corners = np.array(np.meshgrid(*[[0, 1]] * 3, indexing="ij")).reshape(3, -1).T
+        xs = lo[:, None, :] + grid[None] * (hi - lo)[:, None, :]
+        ps = p_lo + corners * (p_hi - p_lo)  # |h| is linear in p: its maximum is at a vertex of P
+        hv = jax.vmap(jax.vmap(jax.vmap(lambda xx, pv: plant.h(xx, dict(zip(names, pv))), (None, 0)), (0, None)), (0, None))
+        sampled = np.abs(np.asarray(hv(jnp.asarray(xs), jnp.asarray(ps)))).max(axis=(1, 2))
+    ratio = h_M / sampled
+    assert np.all(ratio >= 1 - 1e-12), "the bound must not be below the sampled maximum"
+    assert ratio.max() <= ROBOT_TIGHTNESS, f"interval bound is {ratio.max():.2f}x the sampled maximum"

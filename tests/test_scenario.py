@@ -1,0 +1,112 @@
+"""Uncertain sets, the sampling of true parameters, and the validation of scenarios."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sandwich_jax as sj
+
+
+def test_uncertain_is_nominal_plus_minus_rho_times_its_magnitude():
+    c_l = sj.Uncertain(-0.1, 0.15)
+    assert c_l.nominal == -0.1
+    assert float(c_l.lo) == pytest.approx(-0.115) and float(c_l.hi) == pytest.approx(-0.085)
+    assert float(c_l.radius) == pytest.approx(0.015) and float(c_l.abs_max) == pytest.approx(0.115)
+    b = sj.Uncertain([0.1, 0.2], 0.5)
+    np.testing.assert_allclose(b.lo, [0.05, 0.1])
+    np.testing.assert_allclose(b.hi, [0.15, 0.3])
+    assert hash(b) == hash(sj.Uncertain((0.1, 0.2), 0.5))  # hashable: scenarios are static jit arguments
+    with pytest.raises(ValueError, match=r"rho=-0.1 is invalid"):
+        sj.Uncertain(1.0, -0.1)
+
+
+def _draw(indices, spread=1.0, sampling="uniform"):
+    sets = sj.paper_scenario("backlash").uncertain_params()
+    return sj.sample_true(jax.random.key(3), jnp.asarray(indices), sets, spread=spread, sampling=sampling), sets
+
+
+def _unit(p, sets):
+    """Deviation of each draw from its nominal, in units of the set's radius."""
+    out = {}
+    for name, unc in sets.items():
+        nom, rad = np.atleast_1d(unc.nominal), np.atleast_1d(unc.radius)
+        keys = [name] if unc.size == 1 and isinstance(unc.nominal, float) else [f"{name}{i + 1}" for i in range(unc.size)]
+        for j, k in enumerate(keys):
+            out[k] = (np.asarray(p[k]) - nom[j]) / rad[j]
+    return out
+
+
+def test_uniform_draws_fill_the_box_and_vertices_sit_on_its_corners():
+    p, sets = _draw(np.arange(4000))
+    z = np.stack(list(_unit(p, sets).values()))
+    assert np.all(np.abs(z) <= 1 + 1e-5)
+    assert z.min() < -0.99 and z.max() > 0.99 and abs(z.mean()) < 0.02
+    pv, _ = _draw(np.arange(4000), sampling="vertices")
+    zv = np.stack(list(_unit(pv, sets).values()))
+    np.testing.assert_allclose(np.abs(zv), 1.0, rtol=1e-4)
+    assert 0.45 < (zv > 0).mean() < 0.55
+
+
+def test_spread_scales_the_deviation_beyond_the_design_set():
+    p1, sets = _draw(np.arange(2000), spread=1.0)
+    p3, _ = _draw(np.arange(2000), spread=3.0)
+    z1, z3 = np.stack(list(_unit(p1, sets).values())), np.stack(list(_unit(p3, sets).values()))
+    np.testing.assert_allclose(z3, 3.0 * z1, rtol=1e-4, atol=1e-4)
+    assert np.abs(z3).max() > 2.9
+
+
+def test_draw_i_is_the_same_whatever_batch_it_is_drawn_in():
+    full, _ = _draw(np.arange(100))
+    part, _ = _draw(np.array([57, 3, 99, 3]))
+    for k in full:
+        np.testing.assert_array_equal(np.asarray(part[k]), np.asarray(full[k])[[57, 3, 99, 3]])
+
+
+def test_paper_scenario_holds_the_section5_numbers():
+    sc = sj.paper_scenario("backlash")
+    assert sc.c == (0.1, 1.5) and sc.x0 == (0.5, 0.0) and sc.eta == 0.01
+    assert sc.theta_rule == "adaptive" and sc.gain == "derived"
+    p = sc.plant.param_sets
+    assert p["a1"].nominal == 1.0 and p["a2"].nominal == 3.5 and p["a3"].nominal == pytest.approx(3.5 * 9.81)
+    assert all(u.rho == 0.15 for u in sc.uncertain_params().values())
+    assert sc.act["nu"].nominal == 1.0 and sc.act["c_r"].nominal == 0.1 and sc.act["c_l"].nominal == -0.1
+    assert sc.m_r == (1.0, 1.0) and sc.m_l == (0.7, 0.7) and sc.b_r.nominal == (0.1, 0.1)
+    dz = sj.paper_scenario("deadzone")
+    assert dz.theta_rule == "constant"
+    assert {k: u.nominal for k, u in dz.act.items()} == {"mu_r": 1.0, "mu_l": 0.7, "beta_r": 0.1, "beta_l": 0.1}
+    assert sj.paper_scenario("backlash", theta=(1.5, 2.0), gain="as_printed").theta == (1.5, 2.0)
+
+
+ROBOT = dict(c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: sj.paper_scenario("deadzone", rho=1.0), r"rho=1 makes mu_r\^min = 0 <= 0"),
+        (lambda: sj.paper_scenario("backlash", rho=1.2), r"rho=1.2 makes nu\^min = -0.2 <= 0"),
+        (lambda: sj.make_scenario(sj.jerk_duffing(rho=1.0), "deadzone", c=(1, 2, 1), x0=(0, 0, 0), eta=0.1), r"g_m = 0 <= 0"),
+        (lambda: sj.paper_scenario("backlash", c=(0.1, -1.5)), r"c2=-1.5 is invalid: .* every c_i > 0"),
+        (lambda: sj.paper_scenario("backlash", eta=0.0), r"eta=0.0 is invalid: .* eta > 0"),
+        (lambda: sj.paper_scenario("deadzone", theta=(1.0, 1.2)), r"theta=\(1.0, 1.2\) is invalid: Theorem 3 needs theta1 > 1"),
+        (lambda: sj.paper_scenario("backlash", theta=(0.9, 1.0)), r"theta=\(0.9, 1.0\) is invalid: \(4.5\) needs theta1 >= 1"),
+        (
+            lambda: sj.make_scenario(sj.robot_arm(), "backlash", actuator_nominal={"nu": 1.0, "c_r": 0.1, "c_l": 0.12}, **ROBOT),
+            r"c_l\^max = 0.138 >= c_r\^min = 0.085: the backlash needs c_l < c_r",
+        ),
+        (lambda: sj.make_scenario(sj.robot_arm(), "deadzone", m_r=0.0, **ROBOT), r"m_r1=0.0 is invalid: sensor slopes"),
+        (lambda: sj.make_scenario(sj.robot_arm(), "deadzone", m_l=(0.7, -1.0), **ROBOT), r"m_l2=-1.0 is invalid"),
+        (lambda: sj.paper_scenario("backlash", x0=(0.5, 0.0, 0.0)), r"x0 has 3 entries but the plant has order 2"),
+        (lambda: sj.paper_scenario("backlash", c=(0.1, 1.5, 1.0)), r"c has 3 entries but the plant has order 2"),
+        (lambda: sj.paper_scenario("backlash", gain="printed"), r"gain='printed' is invalid: use one of"),
+        (lambda: sj.paper_scenario("backlash", theta_rule="fixed"), r"theta_rule='fixed' is invalid"),
+        (lambda: sj.paper_scenario("deadzone", theta_rule="adaptive"), r"theta_rule='adaptive' is invalid for the dead-zone"),
+        (lambda: sj.paper_scenario("hysteresis"), r"actuator='hysteresis' is invalid: use one of"),
+        (lambda: sj.paper_scenario("backlash", mu=1.0), r"unknown override 'mu': valid overrides are"),
+        (lambda: sj.Plant(0, lambda x, p: x[0], lambda x, p: 1.0, {}), r"order=0 is invalid"),
+    ],
+)
+def test_invalid_settings_raise_a_value_error_naming_the_value(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
