@@ -77,7 +77,7 @@ ENVELOPE_SIGNALS = ("x", "s", "v", "u")
 
 
 class Carry(NamedTuple):
-    x: tuple  # n per-draw scalars (see rk4)
+    x: tuple  # the state, packed (see pack_state)
     u: jnp.ndarray  # actuator output (the backlash remembers it)
     ctrl: ControllerState
     metrics: Metrics
@@ -147,6 +147,27 @@ def rk4(sc: Scenario, x: tuple, u, p, dt: float, substeps: int) -> tuple:
     return x
 
 
+def pack_state(x: tuple) -> tuple:
+    """Pairs of state components as complex numbers (the last one alone if n is odd).
+
+    XLA on the CPU has no multi-output fusion: with x_{n-1} and x_n carried as two arrays, each got
+    its own fused RK4 kernel and the h evaluations they share (k1..k3) ran twice. A complex carry
+    puts both components of a pair in one element of one output, so the shared stages are
+    computed once (measured: the backlash loop ran about 25% faster; README, design section).
+    """
+    tail = len(x) % 2
+    head = (x[0],) if tail else ()
+    return head + tuple(lax.complex(a, b) for a, b in zip(x[tail::2], x[tail + 1 :: 2]))
+
+
+def unpack_state(packed: tuple, n: int) -> tuple:
+    tail = n % 2
+    out = list(packed[:tail])
+    for z in packed[tail:]:
+        out += [jnp.real(z), jnp.imag(z)]
+    return tuple(out)
+
+
 def _update_metrics(m: Metrics, k, x, s, eps1, eps2, v, u, forbidden) -> Metrics:
     eps = jnp.minimum(eps1, eps2)
     was_reached = m.reached
@@ -184,14 +205,15 @@ def _materialized(k, fn):
 
 def step(sc: Scenario, cfg: SimConfig, carry: Carry, k, p) -> tuple[Carry, Obs]:
     """One control period of the closed loop for one draw with true parameters ``p``."""
-    x = jnp.stack(carry.x)
+    xt = unpack_state(carry.x, sc.order)
+    x = jnp.stack(xt)
     y = sensor_outputs(sc, x, p)
     v, ctrl, info = _materialized(k, lambda: law_step(carry.ctrl, y, sc))
     u, mode = actuate(sc, carry.u, v, p)
     forbidden = ((v > 0) & (mode != RIGHT)) | ((v < 0) & (mode != LEFT))
-    s = sum(c_i * x_i for c_i, x_i in zip(sc.c, carry.x))  # (2.5), the TRUE sliding variable
+    s = sum(c_i * x_i for c_i, x_i in zip(sc.c, xt))  # (2.5), the TRUE sliding variable
     metrics = _update_metrics(carry.metrics, k, x, s, info.eps1, info.eps2, v, u, forbidden)
-    x_next = rk4(sc, carry.x, u, p, cfg.dt, cfg.substeps)
+    x_next = pack_state(rk4(sc, xt, u, p, cfg.dt, cfg.substeps))
     obs = Obs(x, s, info.eps1, info.eps2, info.s_min, info.s_max, v, u, mode)
     return Carry(x_next, u, ctrl, metrics), obs
 
@@ -210,7 +232,7 @@ def simulate(sc: Scenario, cfg: SimConfig, p: dict) -> tuple[Metrics, dict | Non
     dtype = jnp.dtype(cfg.dtype)
     n = sc.order
     carry = Carry(
-        x=tuple(jnp.asarray(x0_i, dtype) for x0_i in sc.x0),
+        x=pack_state(tuple(jnp.asarray(x0_i, dtype) for x0_i in sc.x0)),
         u=jnp.zeros((), dtype),
         ctrl=init_controller(sc, dtype),
         metrics=init_metrics(n, dtype),
@@ -221,16 +243,17 @@ def simulate(sc: Scenario, cfg: SimConfig, p: dict) -> tuple[Metrics, dict | Non
         return lax.scan(lambda c, k: (one(c, k)[0], None), c, ks)[0]
 
     n_steps, every = cfg.n_steps, cfg.record_every
+    steps = lambda first, count: first + jnp.arange(count, dtype=jnp.int32)
     if cfg.record is None:
-        return run(carry, jnp.arange(n_steps)).metrics, None
+        return run(carry, steps(0, n_steps)).metrics, None
 
     n_blocks = n_steps // every
 
     def block(c, k0):
         c, obs = one(c, k0)
-        c = run(c, k0 + 1 + jnp.arange(every - 1))
+        c = run(c, steps(k0 + 1, every - 1))
         return c, _record(cfg, obs)
 
-    carry, rec = lax.scan(block, carry, every * jnp.arange(n_blocks))
-    carry = run(carry, n_blocks * every + jnp.arange(n_steps - n_blocks * every))
+    carry, rec = lax.scan(block, carry, steps(0, n_blocks) * every)
+    carry = run(carry, steps(n_blocks * every, n_steps - n_blocks * every))
     return carry.metrics, rec

@@ -32,6 +32,7 @@ from ._uncertain import SAMPLINGS, flat_names, flat_nominal_radius, sample_true
 
 DEFAULT_CHUNK = 16384  # draws per chunk: large enough to amortise each scan step over the batch
 MAX_TRACE_POINTS = 20000
+LANES = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,10 +95,13 @@ def validate_settings(sc: Scenario, n, *, seed, t_final, dt, substeps, spread, s
     _check_positive_int("envelope_points", envelope_points, minimum=0)
     _check_positive_int("traces", traces, minimum=0)
     _check_positive_int("worst", worst, minimum=0)
-    if chunk_size is None:
-        chunk_size = min(n, DEFAULT_CHUNK)
+    if chunk_size is None:  # balanced chunks of at most DEFAULT_CHUNK draws
+        n_chunks = -(-n // DEFAULT_CHUNK)
+        chunk_size = -(-n // n_chunks)
     _check_positive_int("chunk_size", chunk_size)
-    chunk_size = -(-chunk_size // ndev) * ndev  # a multiple of the device count
+    # A multiple of LANES draws per device: an odd per-device batch ran the loop 2x slower on the
+    # CPU (measured; the vectorised kernels need aligned, full vectors).
+    chunk_size = -(-chunk_size // (LANES * ndev)) * (LANES * ndev)
     return MonteCarloSettings(
         n=int(n),
         seed=int(seed),
@@ -210,7 +214,8 @@ def run_montecarlo(
       spread: 1.0 draws inside the design sets, > 1 further out (stress test).
       sampling: "uniform" inside the box, or "vertices" (random corners).
       devices: None (all local devices; on a CPU one per core), an int (the first k) or a list.
-      chunk_size: draws per compiled call (default min(n, 16384)), rounded up to the device count.
+      chunk_size: draws per compiled call (default: balanced chunks of at most 16384), rounded up
+        to a multiple of 16 x the device count.
       envelope_points: time points of the ensemble envelopes (0: none).
       traces: number of random draws to trace in full, besides the nominal and the ``worst`` ones.
       dtype: float32 (default) or float64 (needs jax_enable_x64).

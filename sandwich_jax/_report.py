@@ -168,39 +168,49 @@ class Report:
             )
         return out
 
-    def summary(self) -> dict:
-        """Everything a reader needs to judge the run and to rerun it; JSON-serialisable."""
-        import jax
-
-        from . import __version__
-
-        n = self.n
+    def counts(self) -> dict:
+        """How many draws reached the layer, violated it, entered the forbidden region, failed."""
         ok = self.reached & ~self.nonfinite
-        n_violated = int(self.violated.sum())
-        n_failed = int(self.failed.sum())
         beyond = ok & (
             (self.width_upper > self.eps1_max + self.ds_max) | (self.width_lower > self.eps2_max + self.ds_max)
         )
+        return {
+            "draws": self.n,
+            "reached": int(self.reached.sum()),
+            "not_reached": int((~self.reached).sum()),
+            "violated": int(self.violated.sum()),
+            "violated_upper": int((ok & (self.width_upper > self.eps1_max)).sum()),
+            "violated_lower": int((ok & (self.width_lower > self.eps2_max)).sum()),
+            "violated_beyond_sampling_allowance": int(beyond.sum()),
+            "forbidden_draws": int((self.forbidden_steps > 0).sum()),
+            "forbidden_steps": int(self.forbidden_steps.sum()),
+            "nonfinite": int(self.nonfinite.sum()),
+            "failed_any": int(self.failed.sum()),
+        }
+
+    def replay(self, draw: int):
+        """Re-simulate draw ``draw`` alone from its recorded true parameters: (metrics, signals, t)."""
+        from ._montecarlo import replay  # the driver imports this module
+
+        return replay(self.scenario, self.settings, {k: v[[draw]] for k, v in self.params.items()})
+
+    def summary(self) -> dict:
+        """Everything a reader needs to judge the run and to rerun it; JSON-serialisable."""
+        import jax
+        import jaxlib
+
+        from . import __version__
+
+        ok = self.reached & ~self.nonfinite
+        counts = self.counts()
         n_steps = int(round(self.settings.t_final / self.settings.dt))
         timing = {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.timing.items()}
         return {
             "scenario": self.scenario.describe(),
             "settings": dataclasses.asdict(self.settings),
-            "counts": {
-                "draws": n,
-                "reached": int(self.reached.sum()),
-                "not_reached": int((~self.reached).sum()),
-                "violated": n_violated,
-                "violated_upper": int((ok & (self.width_upper > self.eps1_max)).sum()),
-                "violated_lower": int((ok & (self.width_lower > self.eps2_max)).sum()),
-                "violated_beyond_sampling_allowance": int(beyond.sum()),
-                "forbidden_draws": int((self.forbidden_steps > 0).sum()),
-                "forbidden_steps": int(self.forbidden_steps.sum()),
-                "nonfinite": int(self.nonfinite.sum()),
-                "failed_any": n_failed,
-            },
-            "violation_probability_upper95": clopper_pearson_upper(n_violated, n),
-            "failure_probability_upper95": clopper_pearson_upper(n_failed, n),
+            "counts": counts,
+            "violation_probability_upper95": clopper_pearson_upper(counts["violated"], self.n),
+            "failure_probability_upper95": clopper_pearson_upper(counts["failed_any"], self.n),
             "width_ratio": _quantiles(self.width_ratio),
             "width_upper_over_eps1": _quantiles(np.where(ok, self.width_upper / self.eps1_max, np.nan)),
             "width_lower_over_eps2": _quantiles(np.where(ok, self.width_lower / self.eps2_max, np.nan)),
@@ -218,7 +228,7 @@ class Report:
                 "sandwich_jax": __version__,
                 "python": platform.python_version(),
                 "jax": jax.__version__,
-                "jaxlib": jax.lib.__version__ if hasattr(jax.lib, "__version__") else None,
+                "jaxlib": jaxlib.__version__,
                 "numpy": np.__version__,
                 "platform": platform.platform(),
                 "devices": self.devices,

@@ -92,18 +92,18 @@ def flat_nominal_radius(params: Mapping[str, Uncertain]) -> tuple[np.ndarray, np
     return nom, rad
 
 
-def draw_unit(key: jax.Array, index, n_params: int, sampling: str, dtype) -> jax.Array:
+def draw_unit(key: jax.Array, index, n_params: int, sampling: str) -> jax.Array:
     """Unit deviation z in [-1, 1]^P of draw ``index``: uniform inside the box or a random vertex.
 
     The key of draw i is ``fold_in(key, i)``, so draw i is the same whatever batch, chunk or device
-    it is drawn in.
+    it is drawn in. z is always drawn in float32, so float32 and float64 runs share their draws.
     """
     if sampling not in SAMPLINGS:
         raise ValueError(f"sampling={sampling!r} is invalid: use one of {SAMPLINGS}")
     k = jax.random.fold_in(key, index)
     if sampling == "uniform":
-        return jax.random.uniform(k, (n_params,), dtype=dtype, minval=-1.0, maxval=1.0)
-    return jax.random.rademacher(k, (n_params,), dtype=dtype)
+        return jax.random.uniform(k, (n_params,), dtype=jnp.float32, minval=-1.0, maxval=1.0)
+    return jax.random.rademacher(k, (n_params,), dtype=jnp.float32)
 
 
 def sample_true(
@@ -122,6 +122,6 @@ def sample_true(
     """
     names = flat_names(params)
     nom, rad = flat_nominal_radius(params)
-    z = jax.vmap(lambda i: draw_unit(key, i, len(names), sampling, dtype))(indices)
+    z = jax.vmap(lambda i: draw_unit(key, i, len(names), sampling))(indices).astype(dtype)
     values = jnp.asarray(nom, dtype) + jnp.asarray(spread * rad, dtype) * z
     return {name: values[..., j] for j, name in enumerate(names)}

@@ -1,0 +1,173 @@
+"""Figures of a Monte Carlo report (matplotlib; the core never imports this module).
+
+Units: x1 in rad, x2 in rad/s, s in rad/s (s = c1 x1 + c2 x2 with c1 in 1/s), v and u in the
+plant's input units (rad/s^2 for the robot of Section 5, whose input enters x2' directly).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ._report import Report  # noqa: E402
+
+STATE_UNITS = ("rad", "rad/s", "rad/s$^2$", "rad/s$^3$")
+NOMINAL_COLOR = "black"
+WORST_COLOR = "tab:red"
+RANDOM_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+
+
+def _title(report: Report) -> str:
+    s = report.settings
+    return (
+        f"{report.scenario.name}: {report.n} draws, rho={next(iter(report.scenario.uncertain_params().values())).rho:g}, "
+        f"spread={s.spread:g}, {s.sampling}, dt={s.dt:g} s"
+    )
+
+
+def _trace_style(label: str, j: int):
+    if label == "nominal":
+        return dict(color=NOMINAL_COLOR, lw=1.4, zorder=5)
+    if label.startswith("worst"):
+        return dict(color=WORST_COLOR, lw=1.0, zorder=4, alpha=0.9)
+    return dict(color=RANDOM_COLORS[j % len(RANDOM_COLORS)], lw=0.8, alpha=0.7, zorder=3)
+
+
+def _band(ax, t, band, idx=None, label="Monte Carlo"):
+    pick = (lambda a: a[:, idx]) if idx is not None else (lambda a: a)
+    ax.fill_between(t, pick(band["min"]), pick(band["max"]), color="tab:blue", alpha=0.15, lw=0, label=f"{label} min-max")
+    ax.fill_between(t, pick(band["q05"]), pick(band["q95"]), color="tab:blue", alpha=0.35, lw=0, label=f"{label} 5-95%")
+
+
+def figure_paper(report: Report, path) -> Path:
+    """Figs. 4, 5, 6 of the paper (x1, x2, v against time) for the nominal draw, inside the envelope."""
+    tr, env = report.traces, report.envelope
+    n = report.scenario.order
+    panels = [("x", i, f"$x_{i + 1}$ [{STATE_UNITS[i]}]", f"Fig. {4 + i}" if i < 2 else "") for i in range(min(n, 2))]
+    panels.append(("v", None, f"$v$ [{STATE_UNITS[n]}]", "Fig. 6"))
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.6 * len(panels)), sharex=True)
+    for ax, (name, idx, ylabel, paper_fig) in zip(axes, panels):
+        if env is not None:
+            _band(ax, env.t, env.bands[name], idx)
+        nominal = tr.signals[name][0] if idx is None else tr.signals[name][0][:, idx]
+        ax.plot(tr.t, nominal, color=NOMINAL_COLOR, lw=1.0, label="nominal draw")
+        ax.set_ylabel(ylabel)
+        what = ylabel.split(" [")[0] + (" (controller output, actuator input)" if name == "v" else "")
+        ax.set_title(f"{paper_fig}: {what} against time" if paper_fig else what, fontsize=10, loc="left")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"Theorem {'4' if report.scenario.actuator == 'backlash' else '3'}, {_title(report)}", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def figure_sliding_band(report: Report, path, max_panels: int = 4) -> Path:
+    """s(t) against its band [-eps2(t), eps1(t)] (3.9)-(3.11) for the nominal, worst and random draws."""
+    tr = report.traces
+    order = [0] + [j for j, lab in enumerate(tr.labels) if lab.startswith("worst")][:1]
+    order += [j for j, lab in enumerate(tr.labels) if lab.startswith("random")][: max_panels - len(order)]
+    fig, axes = plt.subplots(len(order), 1, figsize=(8, 2.4 * len(order)), sharex=True, squeeze=False)
+    for ax, j in zip(axes[:, 0], order):
+        s, e1, e2 = tr.signals["s"][j], tr.signals["eps1"][j], tr.signals["eps2"][j]
+        ax.fill_between(tr.t, -e2, e1, step="post", color="0.85", lw=0, label=r"band $[-\epsilon_2(t), \epsilon_1(t)]$ of Lemma 2")
+        e1m, e2m = tr.metrics["eps1_max"][j], tr.metrics["eps2_max"][j]
+        ax.axhline(e1m, color="0.4", ls="--", lw=0.8, label=r"$\epsilon_1^{max}$, $-\epsilon_2^{max}$")
+        ax.axhline(-e2m, color="0.4", ls="--", lw=0.8)
+        ax.plot(tr.t, s, lw=0.8, **{k: v for k, v in _trace_style(tr.labels[j], j).items() if k != "lw"})
+        ratio = max(tr.metrics["width_upper"][j] / e1m, tr.metrics["width_lower"][j] / e2m)
+        ax.set_title(f"{tr.labels[j]}: width/eps = {ratio:.3f}", fontsize=9, loc="left")
+        ax.set_ylabel("s [rad/s]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(
+        f"Sliding variable s = c.x (2.5) against the layer (3.9)-(3.11); the band is wide while a sensor reads 0\n{_title(report)}",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def figure_width_histogram(report: Report, path) -> Path:
+    """Histogram over all draws of the boundary-layer width relative to eps (1 = the paper's bound)."""
+    ratio = report.width_ratio[np.isfinite(report.width_ratio)]
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    hi = max(1.1, float(ratio.max(initial=1.0)) * 1.05)
+    ax.hist(ratio, bins=np.linspace(0, hi, 80), color="tab:blue", alpha=0.8)
+    ax.axvline(1.0, color="tab:red", lw=1.5, label="bound: width = eps (Theorems 3, 4)")
+    ax.set_yscale("log")
+    ax.set_ylim(bottom=0.8)
+    if ratio.size:
+        ax.axvline(ratio.max(), color="0.3", ls=":", lw=1, label=f"largest: {ratio.max():.3f}")
+    ax.set_xlabel(r"max$(w_{up}/\epsilon_1^{max},\ w_{low}/\epsilon_2^{max})$ per draw")
+    ax.set_ylabel("draws")
+    counts = report.counts()
+    ax.set_title(
+        f"{_title(report)}\nviolations: {counts['violated']} of {report.n}; not reached {counts['not_reached']}; "
+        f"nonfinite {counts['nonfinite']}",
+        fontsize=9,
+    )
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def figure_phase_portrait(report: Report, path) -> Path:
+    """(x1, x2) of the traced draws with the sliding line s = 0, the layer and the sensor dead zones."""
+    tr, sc = report.traces, report.scenario
+    fig, ax = plt.subplots(figsize=(6.5, 5))
+    x_all = tr.signals["x"]
+    lim1 = np.abs(x_all[..., 0]).max() * 1.1
+    lim2 = np.abs(x_all[..., 1]).max() * 1.3
+    c1, c2 = sc.c[0], sc.c[1]
+    eps = float(np.max(report.eps1_max))
+    lim2 = max(lim2, 1.15 * (eps + c1 * lim1) / c2)
+    bl, br = np.asarray(sc.b_l.hi), np.asarray(sc.b_r.hi)
+    ax.axhspan(-bl[1], br[1], color="0.92", label="sensor dead zones (largest)")
+    ax.axvspan(-bl[0], br[0], color="0.92")
+    x1 = np.linspace(-lim1, lim1, 3)
+    ax.plot(x1, -c1 / c2 * x1, color="0.3", lw=1, label="s = 0")
+    ax.plot(x1, (eps - c1 * x1) / c2, color="0.3", lw=0.8, ls="--", label=r"$s = \pm\epsilon^{max}$")
+    ax.plot(x1, (-eps - c1 * x1) / c2, color="0.3", lw=0.8, ls="--")
+    for j, lab in enumerate(tr.labels):
+        ax.plot(x_all[j, :, 0], x_all[j, :, 1], label=lab if j < 6 else None, **_trace_style(lab, j))
+    ax.plot([sc.x0[0]], [sc.x0[1]], "ko", ms=4)
+    ax.set_xlim(-lim1, lim1)
+    ax.set_ylim(-lim2, lim2)
+    ax.set_xlabel("$x_1$ [rad]")
+    ax.set_ylabel("$x_2$ [rad/s]")
+    ax.set_title(f"Phase portrait; {_title(report)}", fontsize=9)
+    ax.legend(fontsize=7, loc="lower left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+FIGURES = {
+    "fig_4_5_6_nominal_envelope.png": figure_paper,
+    "sliding_band.png": figure_sliding_band,
+    "width_ratio_histogram.png": figure_width_histogram,
+    "phase_portrait.png": figure_phase_portrait,
+}
+
+
+def save_figures(report: Report, folder) -> list[Path]:
+    """Every figure of the report, as PNG files in ``folder`` (written atomically)."""
+    return [fn(report, Path(folder) / name) for name, fn in FIGURES.items()]
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path

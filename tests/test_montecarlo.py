@@ -1,0 +1,220 @@
+"""The Monte Carlo engine and analyser: the paper's claims on many draws, the analyser seeing
+failures, agreement with an independent NumPy implementation, determinism, failed draws."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sandwich_jax as sj
+from reference import simulate_reference
+
+QUIET = dict(worst=0, traces=0, envelope_points=0)
+
+
+@pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
+@pytest.mark.parametrize("sampling", ["uniform", "vertices"])
+def test_theorems_3_and_4_hold_on_1000_draws_inside_the_sets(actuator, sampling):
+    """Section 5, t_final 10 s, dt 1e-3: every draw reaches the layer and stays inside it, the
+    actuator never enters its forbidden region, no draw fails."""
+    r = sj.run_montecarlo(sj.paper_scenario(actuator), 1000, sampling=sampling, **QUIET)
+    c = r.counts()
+    assert c["reached"] == 1000 and c["violated"] == 0 and c["forbidden_steps"] == 0 and c["nonfinite"] == 0
+    assert np.nanmax(r.width_ratio) < 1.0
+    assert r.summary()["violation_probability_upper95"] == pytest.approx(1 - 0.05 ** (1 / 1000), rel=1e-6)
+
+
+def test_the_analyser_reports_violations_when_true_parameters_leave_the_sets():
+    r = sj.run_montecarlo(sj.paper_scenario("backlash"), 400, spread=3.0, t_final=5.0, **QUIET)
+    c = r.counts()
+    assert c["violated"] > 20, c
+    assert np.nanmax(r.width_ratio) > 2.0
+    assert r.summary()["violation_probability_upper95"] > c["violated"] / 400
+
+
+def test_the_analyser_reports_forbidden_steps_with_constant_theta():
+    r = sj.run_montecarlo(sj.paper_scenario("backlash", theta_rule="constant"), 300, t_final=5.0, **QUIET)
+    c = r.counts()
+    assert c["forbidden_draws"] > 100 and c["forbidden_steps"] > 10000, c
+    adaptive = sj.run_montecarlo(sj.paper_scenario("backlash"), 300, t_final=5.0, **QUIET).counts()
+    assert adaptive["forbidden_steps"] == 0
+
+
+def test_the_analyser_reports_violations_when_the_control_period_is_far_too_long():
+    r = sj.run_montecarlo(sj.paper_scenario("deadzone"), 300, dt=2e-2, **QUIET)
+    c = r.counts()
+    assert c["violated"] == 300, c
+    # The measured sampling allowance explains it: the chatter per sample is larger than eps.
+    assert np.median(r.ds_max) > np.median(r.eps1_max)
+
+
+@pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
+@pytest.mark.parametrize("spread", [1.0, 3.0])
+def test_jax_engine_matches_the_numpy_reference(actuator, spread):
+    """Same draws, float64: every metric agrees to 1e-9 (an independent implementation of the loop)."""
+    sc = sj.paper_scenario(actuator)
+    with jax.enable_x64(True):
+        r = sj.run_montecarlo(sc, 200, t_final=3.0, spread=spread, sampling="vertices" if spread == 1.0 else "uniform", dtype="float64", **QUIET)
+    ref = simulate_reference(sc, {k: v.astype(np.float64) for k, v in r.params.items()}, t_final=3.0, dt=1e-3)
+    np.testing.assert_array_equal(r.reached, ref["reached"])
+    np.testing.assert_array_equal(np.round(r.t_reach / 1e-3).astype(int), ref["k_reach"])
+    np.testing.assert_array_equal(r.forbidden_steps, ref["forbidden_steps"])
+    np.testing.assert_array_equal(r.active_steps, ref["active_steps"])
+    for name in ("width_upper", "width_lower", "eps1_max", "ds_max", "x_max"):
+        np.testing.assert_allclose(getattr(r, name), ref[name], rtol=0, atol=1e-9, err_msg=name)
+    if spread > 1:
+        assert r.violated.any()  # the comparison covered violating draws too
+
+
+def test_the_third_order_plant_runs_through_the_engine():
+    sc = sj.make_scenario(sj.jerk_duffing(), "backlash", c=(1.0, 2.0, 1.0), x0=(1.5, 1.0, -0.5), eta=0.05)
+    r = sj.run_montecarlo(sc, 200, t_final=5.0, **QUIET)
+    c = r.counts()
+    assert r.x_max.shape == (200, 3)
+    assert c["reached"] == 200 and c["violated"] == 0 and c["forbidden_steps"] == 0 and c["nonfinite"] == 0
+
+
+def _per_draw(r):
+    return {**r.arrays(), **{f"param_{k}": v for k, v in r.params.items()}}
+
+
+def _assert_identical(a: dict, b: dict):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_same_seed_same_results_whatever_the_chunk_size_and_device_count():
+    sc = sj.paper_scenario("backlash")
+    kw = dict(t_final=2.0, **QUIET)
+    base = _per_draw(sj.run_montecarlo(sc, 300, **kw))
+    _assert_identical(base, _per_draw(sj.run_montecarlo(sc, 300, **kw)))
+    _assert_identical(base, _per_draw(sj.run_montecarlo(sc, 300, chunk_size=64, **kw)))
+    _assert_identical(base, _per_draw(sj.run_montecarlo(sc, 300, chunk_size=100, devices=1, **kw)))
+    other = _per_draw(sj.run_montecarlo(sc, 300, seed=1, **kw))
+    assert not np.array_equal(other["param_a1"], base["param_a1"])
+
+
+def test_one_cpu_device_in_a_fresh_process_gives_identical_per_draw_results(tmp_path):
+    """A process that only ever had one CPU device (JAX_NUM_CPU_DEVICES=1) against this one."""
+    script = (
+        "import numpy as np, sandwich_jax as sj, jax\n"
+        "assert len(jax.devices()) == 1\n"
+        "r = sj.run_montecarlo(sj.paper_scenario('deadzone'), 300, t_final=2.0, worst=0, traces=0, envelope_points=0)\n"
+        f"np.savez({str(tmp_path / 'one.npz')!r}, **r.arrays(), **{{'param_' + k: v for k, v in r.params.items()}})\n"
+    )
+    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "1"}
+    subprocess.run([sys.executable, "-c", script], check=True, env=env, timeout=300)
+    here = sj.run_montecarlo(sj.paper_scenario("deadzone"), 300, t_final=2.0, **QUIET)
+    assert len(jax.devices()) > 1 or os.cpu_count() == 1
+    with np.load(tmp_path / "one.npz") as z:
+        _assert_identical({k: z[k] for k in z.files}, _per_draw(here))
+
+
+def test_float32_and_float64_agree_on_the_summary():
+    sc = sj.paper_scenario("backlash")
+    r32 = sj.run_montecarlo(sc, 300, t_final=3.0, **QUIET)
+    with jax.enable_x64(True):
+        r64 = sj.run_montecarlo(sc, 300, t_final=3.0, dtype="float64", **QUIET)
+    s32, s64 = r32.summary(), r64.summary()
+    assert s32["counts"] == s64["counts"]
+    for q in ("q50", "q90", "max"):
+        assert s32["width_ratio"][q] == pytest.approx(s64["width_ratio"][q], abs=2e-3)
+    np.testing.assert_allclose(r32.params["a1"], r64.params["a1"], rtol=1e-6)  # the same draws
+
+
+def _nan_plant(with_nan: bool):
+    """The robot with an extra parameter q: h gains 0 * sqrt(q - 1), NaN for the draws with q < 1."""
+    robot = sj.robot_arm()
+
+    def h(x, p):
+        extra = 0.0 * jnp.sqrt(p["q"] - 1.0) if with_nan else 0.0
+        return robot.h(x, p) + extra
+
+    def bound(lo, hi, p_lo, p_hi):  # the robot's own bound; q does not enter it
+        sets = robot.param_sets
+        x2 = jnp.maximum(jnp.abs(lo[1]), jnp.abs(hi[1]))
+        return sets["a1"].hi * x2 + sets["a2"].hi * x2**2 + sets["a3"].hi, 1.0, 1.0
+
+    params = {**robot.param_sets, "q": sj.Uncertain(1.5, 0.6)}
+    return sj.Plant(2, h, robot.g, params, bound=bound, name="robot_with_nan")
+
+
+def test_a_failed_draw_is_reported_as_nonfinite_and_the_others_are_unaffected():
+    mk = lambda nan: sj.make_scenario(_nan_plant(nan), "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
+    bad = sj.run_montecarlo(mk(True), 300, t_final=2.0, **QUIET)
+    good = sj.run_montecarlo(mk(False), 300, t_final=2.0, **QUIET)
+    expected_nan = bad.params["q"] < 1.0
+    assert expected_nan.sum() > 10
+    np.testing.assert_array_equal(bad.nonfinite, expected_nan)
+    assert bad.counts()["nonfinite"] == expected_nan.sum() and bad.failed[expected_nan].all()
+    ok = ~expected_nan
+    for name, arr in bad.arrays().items():
+        np.testing.assert_array_equal(arr[ok], good.arrays()[name][ok], err_msg=name)
+    assert np.isnan(bad.width_ratio[expected_nan]).all()  # reported as failed, not as a width
+
+
+def test_an_interrupted_run_resumes_from_its_saved_chunks(tmp_path):
+    sc = sj.paper_scenario("deadzone")
+    kw = dict(t_final=1.0, chunk_size=96, envelope_points=20, worst=0, traces=0, checkpoint_dir=tmp_path)
+    full = sj.run_montecarlo(sc, 300, **kw)
+    chunks = sorted(tmp_path.glob("chunk_*.npz"))
+    assert len(chunks) == 4
+    chunks[2].unlink()  # the chunk that was in flight when the run was killed
+    resumed = sj.run_montecarlo(sc, 300, **kw)
+    assert resumed.timing["chunks_resumed"] == 3
+    _assert_identical(_per_draw(full), _per_draw(resumed))
+    np.testing.assert_allclose(resumed.envelope.bands["s"]["q50"], full.envelope.bands["s"]["q50"])
+    other = sj.run_montecarlo(sc, 300, **{**kw, "seed": 5})  # other settings: nothing reused
+    assert other.timing["chunks_resumed"] == 0
+
+
+def test_envelopes_contain_the_traced_draws_and_replay_reproduces_a_draw():
+    r = sj.run_montecarlo(sj.paper_scenario("backlash"), 200, t_final=2.0, traces=3, worst=2, envelope_points=100)
+    env, tr = r.envelope, r.traces
+    assert tr.labels[0] == "nominal" and len(tr.labels) == 6
+    every = int(round(env.t[1] / (tr.t[1] - tr.t[0])))
+    for j in range(1, len(tr.labels)):  # every traced draw lies inside the min-max envelope
+        s_on_grid = tr.signals["s"][j][::every][: env.t.size]
+        assert np.all(s_on_grid >= env.bands["s"]["min"] - 1e-6) and np.all(s_on_grid <= env.bands["s"]["max"] + 1e-6)
+    b = env.bands["x"]
+    assert np.all(b["min"] <= b["q05"]) and np.all(b["q05"] <= b["q50"]) and np.all(b["q95"] <= b["max"])
+    i = int(tr.indices[1])
+    metrics, signals, _ = r.replay(i)  # the worst draw, alone, from its recorded parameters
+    for name in ("width_upper", "width_lower", "ds_max", "eps1_max", "forbidden_steps", "active_steps"):
+        assert float(metrics[name][0]) == float(getattr(r, name)[i]), name
+    np.testing.assert_array_equal(signals["s"][0], tr.signals["s"][1])
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(n=0), r"n=0 is invalid: use an integer >= 1"),
+        (dict(dt=0.0), r"dt=0.0 is invalid: use a finite number > 0"),
+        (dict(dt=20.0), r"dt=20.0 is invalid: the control period must not exceed t_final"),
+        (dict(spread=-1.0), r"spread=-1.0 is invalid"),
+        (dict(spread=7.0), r"rho\*spread=1.05 makes nu\^min = -0.05 <= 0 at spread=7"),
+        (dict(sampling="sobol"), r"sampling='sobol' is invalid"),
+        (dict(substeps=0), r"substeps=0 is invalid"),
+        (dict(devices=99), r"devices=99 is invalid: this process has"),
+        (dict(dtype="float16"), r"dtype='float16' is invalid"),
+    ],
+)
+def test_invalid_monte_carlo_settings_raise_before_any_simulation(kwargs, message):
+    kw = {"n": 10, **kwargs}
+    with pytest.raises(ValueError, match=message):
+        sj.run_montecarlo(sj.paper_scenario("backlash"), kw.pop("n"), **kw)
+
+
+def test_summary_is_json_and_records_what_is_needed_to_rerun():
+    r = sj.run_montecarlo(sj.paper_scenario("backlash"), 64, t_final=0.5, seed=7, traces=1)
+    s = json.loads(json.dumps(r.summary(), allow_nan=False))
+    assert s["settings"]["seed"] == 7 and s["settings"]["n"] == 64 and s["settings"]["dt"] == 1e-3
+    assert s["environment"]["device_count"] == len(jax.devices()) and s["environment"]["jax"] == jax.__version__
+    assert s["scenario"]["uncertain"]["c_l"] == {"nominal": -0.1, "rho": 0.15}
+    assert s["timing"]["draw_steps_per_s"] > 0
