@@ -10,6 +10,7 @@ has are used.
 from __future__ import annotations
 
 import os
+import warnings
 
 import jax
 import numpy as np
@@ -38,6 +39,13 @@ def draw_devices(devices=None) -> list:
     an explicit list."""
     local = jax.local_devices()
     if devices is None:
+        cores = os.cpu_count() or 1
+        if len(local) == 1 and local[0].platform == "cpu" and cores > 1 and not _user_chose_cpu_devices():
+            warnings.warn(
+                f"JAX has one CPU device on this {cores}-core machine, so the draws run on about one core: "
+                "import sandwich_jax before any other JAX computation to get one device per core",
+                stacklevel=3,
+            )
         return local
     if isinstance(devices, int):
         if not 1 <= devices <= len(local):
