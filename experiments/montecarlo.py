@@ -77,7 +77,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-size", type=_positive(int, "--chunk-size"), default=None, help="draws per compiled call (default: balanced chunks of at most 4096)")
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder; results go to OUT/<actuator>/ (default results/)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    viewer = p.add_mutually_exclusive_group()
+    viewer.add_argument("--rerun", action="store_true", help="open the Rerun viewer on the run (with no display: save OUT/<actuator>/run.rrd instead)")
+    viewer.add_argument("--rerun-save", type=Path, metavar="PATH", help="write the Rerun recording to PATH (.rrd; with both actuators PATH_<actuator>.rrd)")
+    viewer.add_argument("--rerun-connect", metavar="URL", help="stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     return p
+
+
+def _rerun_sink(args, act: str, folder: Path) -> dict | None:
+    """Where this actuator's recording goes, or None when Rerun was not asked for."""
+    if args.rerun_save is not None:
+        path = args.rerun_save
+        if args.actuator == "both":
+            path = path.with_name(f"{path.stem}_{act}{path.suffix or '.rrd'}")
+        return {"save": path}
+    if args.rerun_connect:
+        return {"connect": args.rerun_connect}
+    if args.rerun:
+        from sandwich_jax.rerun_log import has_display
+
+        return {"spawn": True} if has_display() else {"save": folder / "run.rrd", "fallback": True}
+    return None
 
 
 def _unwritable(folder: Path) -> str | None:
@@ -160,7 +180,20 @@ def main(argv=None) -> int:
             from sandwich_jax.plotting import save_figures
 
             figures = [p.name for p in save_figures(report, folder)]
-        write_results(report, folder, figures)
+        written = write_results(report, folder, figures)
+        sink = _rerun_sink(args, act, folder)
+        if sink is not None:
+            from sandwich_jax.rerun_log import log_report, open_recording
+
+            fallback = sink.pop("fallback", False)
+            rec = open_recording(report, **sink)
+            log_report(report, rec, written["report"].read_text())
+            rec.flush()
+            rec.disconnect()
+            if fallback:
+                print(f"no display for the Rerun viewer: saved {sink['save']}; open it with: rerun {sink['save']}", file=sys.stderr)
+            elif "save" in sink:
+                print(f"Rerun recording: {sink['save']} (open it with: rerun {sink['save']})", file=sys.stderr)
         for old in (folder / "partial").glob("*"):
             old.unlink()
         (folder / "partial").rmdir()

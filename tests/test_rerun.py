@@ -1,0 +1,109 @@
+"""Rerun logging: the recording read back from an .rrd, the CLI flags, the no-display fallback."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rr = pytest.importorskip("rerun")
+from rerun.chunk import RrdReader  # noqa: E402
+
+import sandwich_jax as sj  # noqa: E402
+from sandwich_jax import rerun_log  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def report():
+    return sj.run_montecarlo(sj.paper_scenario("backlash"), 96, t_final=0.5, traces=3, worst=2, envelope_points=50)
+
+
+def _read(path):
+    rows, values, times = {}, {}, {}
+    reader = RrdReader(path)
+    for ch in reader.stream():
+        if ch.is_static:
+            continue
+        batch = ch.to_record_batch()
+        rows[ch.entity_path] = rows.get(ch.entity_path, 0) + ch.num_rows
+        if "Scalars:scalars" in batch.schema.names:
+            values.setdefault(ch.entity_path, []).extend(batch.column("Scalars:scalars").to_pylist())
+            times.setdefault(ch.entity_path, []).extend(batch.column("time").cast("int64").to_pylist())
+    return reader, rows, values, times
+
+
+def test_a_logged_report_reads_back_with_its_entities_values_and_blueprint(report, tmp_path):
+    path = tmp_path / "run.rrd"
+    rec = rr.RecordingStream("test")
+    rec.save(path, default_blueprint=rerun_log.blueprint(report))
+    rerun_log.log_report(report, rec)
+    rec.flush()
+    rec.disconnect()
+    reader, rows, values, times = _read(path)
+    tr = report.traces
+    T, k = tr.t.size, len(tr.labels)
+    expected = {f"/backlash/traces/{s}" for s in ("x1", "x2", "s", "eps1", "minus_eps2", "v", "u")}
+    expected |= {f"/backlash/envelope/{s}" for s in ("x1", "x2", "s", "v", "u")} | {"/backlash/phase/now"}
+    assert expected <= set(rows), expected - set(rows)
+    for name in ("x1", "s", "eps1", "v", "u"):
+        assert rows[f"/backlash/traces/{name}"] == T
+    assert rows["/backlash/envelope/s"] == report.envelope.t.size
+    # Values: one row per time, one series per traced draw, equal to the traces.
+    got_s = np.array(values["/backlash/traces/s"])
+    order = np.argsort(times["/backlash/traces/s"], kind="stable")
+    np.testing.assert_allclose(got_s[order], tr.signals["s"].T, rtol=1e-6)
+    assert got_s.shape == (T, k)
+    got_x2 = np.array(values["/backlash/traces/x2"])[np.argsort(times["/backlash/traces/x2"], kind="stable")]
+    np.testing.assert_allclose(got_x2, tr.signals["x"][:, :, 1].T, rtol=1e-6)
+    got_t = np.sort(times["/backlash/traces/s"]) / 1e9
+    np.testing.assert_allclose(got_t, tr.t, atol=1e-9)
+    band = np.array(values["/backlash/envelope/s"])
+    assert band.shape == (report.envelope.t.size, 5)
+    # The blueprint travels in the file.
+    (bp,) = reader.blueprints()
+    paths = {ch.entity_path for ch in reader.stream(store=bp)}
+    assert "/viewport" in paths and sum(p.startswith("/view/") for p in paths) >= 5
+    static = {ch.entity_path for ch in reader.stream() if ch.is_static}
+    assert {"/backlash/summary", "/backlash/phase/trajectories"} <= static
+
+
+def _cli(*args, env=None):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / "montecarlo.py"), "--n", "64", "--t-final", "0.3", "--traces", "2", "--no-figures", *map(str, args)],
+        capture_output=True, text=True, timeout=300, env=env, cwd=ROOT,
+    )  # fmt: skip
+
+
+def test_cli_rerun_save_writes_a_file_that_rerun_verifies(tmp_path):
+    res = _cli("--actuator", "deadzone", "--out", tmp_path, "--rerun-save", tmp_path / "rec.rrd")
+    assert res.returncode == 0, res.stderr
+    rerun_cli = Path(sys.executable).parent / "rerun"
+    verify = subprocess.run([str(rerun_cli), "rrd", "verify", str(tmp_path / "rec.rrd")], capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    _, rows, _, _ = _read(tmp_path / "rec.rrd")
+    assert "/deadzone/traces/s" in rows
+
+
+def test_cli_rerun_without_a_display_falls_back_to_a_file(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    res = _cli("--actuator", "backlash", "--out", tmp_path, "--rerun", env=env)
+    assert res.returncode == 0, res.stderr
+    path = tmp_path / "backlash" / "run.rrd"
+    assert path.exists() and f"rerun {path}" in res.stderr
+    _, rows, _, _ = _read(path)
+    assert rows["/backlash/traces/s"] == 300  # nothing lost: every sample of t_final / dt
+
+
+def test_rerun_is_not_imported_without_the_flags(tmp_path):
+    code = (
+        "import sys, runpy\n"
+        f"sys.argv = ['montecarlo.py', '--n', '32', '--t-final', '0.1', '--traces', '0', '--no-figures', '--out', {str(tmp_path)!r}]\n"
+        "try:\n    runpy.run_path('experiments/montecarlo.py', run_name='__main__')\nexcept SystemExit:\n    pass\n"
+        "assert 'rerun' not in sys.modules, 'rerun was imported'\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert res.returncode == 0, res.stderr
