@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from ._laws import ControllerState, init_controller, law_step
+from ._limitcycle import CycleStats, init_cycle_stats, update_cycle_stats
 from ._nonlinearities import GAP, LEFT, RIGHT, backlash_mode, dead_zone
 from ._scenario import Scenario
 
@@ -56,6 +57,7 @@ class Metrics(NamedTuple):
     ds_max: jnp.ndarray  # max |s_k - s_{k-1}| after reaching: the measured sampling allowance
     v_max: jnp.ndarray  # max |v|
     u_abs_sum: jnp.ndarray  # sum |u_k| (control effort = u_abs_sum / n_steps)
+    cycle: CycleStats  # limit-cycle statistics of x1, x2 over the last half of the run
     s_prev: jnp.ndarray  # s at the previous sample (internal)
 
 
@@ -100,6 +102,7 @@ def init_metrics(n: int, dtype) -> Metrics:
         ds_max=f(0.0),
         v_max=f(0.0),
         u_abs_sum=f(0.0),
+        cycle=init_cycle_stats(dtype),
         s_prev=f(0.0),
     )
 
@@ -168,7 +171,7 @@ def unpack_state(packed: tuple, n: int) -> tuple:
     return tuple(out)
 
 
-def _update_metrics(m: Metrics, k, x, s, eps1, eps2, v, u, forbidden) -> Metrics:
+def _update_metrics(m: Metrics, k, n_steps: int, x, s, eps1, eps2, v, u, forbidden) -> Metrics:
     eps = jnp.minimum(eps1, eps2)
     was_reached = m.reached
     reached = was_reached | (jnp.abs(s) <= eps)  # widths count from the first sample in the layer on
@@ -187,6 +190,7 @@ def _update_metrics(m: Metrics, k, x, s, eps1, eps2, v, u, forbidden) -> Metrics
         ds_max=jnp.where(was_reached, jnp.maximum(m.ds_max, jnp.abs(s - m.s_prev)), m.ds_max),
         v_max=jnp.maximum(m.v_max, jnp.abs(v)),
         u_abs_sum=m.u_abs_sum + jnp.abs(u),
+        cycle=update_cycle_stats(m.cycle, k, n_steps, x[0], x[1] if x.shape[0] > 1 else x[0]),
         s_prev=s,
     )
 
@@ -212,7 +216,7 @@ def step(sc: Scenario, cfg: SimConfig, carry: Carry, k, p) -> tuple[Carry, Obs]:
     u, mode = actuate(sc, carry.u, v, p)
     forbidden = ((v > 0) & (mode != RIGHT)) | ((v < 0) & (mode != LEFT))
     s = sum(c_i * x_i for c_i, x_i in zip(sc.c, xt))  # (2.5), the TRUE sliding variable
-    metrics = _update_metrics(carry.metrics, k, x, s, info.eps1, info.eps2, v, u, forbidden)
+    metrics = _update_metrics(carry.metrics, k, cfg.n_steps, x, s, info.eps1, info.eps2, v, u, forbidden)
     x_next = pack_state(rk4(sc, xt, u, p, cfg.dt, cfg.substeps))
     obs = Obs(x, s, info.eps1, info.eps2, info.s_min, info.s_max, v, u, mode)
     return Carry(x_next, u, ctrl, metrics), obs
@@ -224,15 +228,17 @@ def _record(cfg: SimConfig, obs: Obs):
     return obs._asdict()
 
 
-def simulate(sc: Scenario, cfg: SimConfig, p: dict) -> tuple[Metrics, dict | None]:
+def simulate(sc: Scenario, cfg: SimConfig, p: dict, x0=None) -> tuple[Metrics, dict | None]:
     """Run one draw over ``cfg.n_steps`` samples: final metrics and, if asked, recorded signals.
 
-    Recorded signals (``cfg.record``) are kept every ``cfg.record_every`` samples, shape (T, ...).
+    ``x0`` (shape (n,)) overrides the scenario's initial state. Recorded signals (``cfg.record``)
+    are kept every ``cfg.record_every`` samples, shape (T, ...).
     """
     dtype = jnp.dtype(cfg.dtype)
     n = sc.order
+    x0 = jnp.asarray(sc.x0 if x0 is None else x0, dtype)
     carry = Carry(
-        x=pack_state(tuple(jnp.asarray(x0_i, dtype) for x0_i in sc.x0)),
+        x=pack_state(tuple(x0[i] for i in range(n))),
         u=jnp.zeros((), dtype),
         ctrl=init_controller(sc, dtype),
         metrics=init_metrics(n, dtype),

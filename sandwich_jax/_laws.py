@@ -84,11 +84,19 @@ def backlash_gap(sc: Scenario) -> tuple[float, float]:
 
 
 def law_step(state: ControllerState, y, sc: Scenario):
-    """One control sample: ``(v, new state, LawInfo)`` from the sensor outputs y (shape (n,))."""
-    dtype = jnp.result_type(y)
+    """One control sample: ``(v, new state, LawInfo)`` from the sensor outputs y (shape (n,)).
+
+    ``sc.controller`` selects the paper's law (Theorem 3 or 4) or a baseline; the band of Lemma 2
+    is computed for every controller, since the analyser measures all of them against it.
+    """
     lo, hi = box_of(sc, y)
     s_min, s_max, eps1, eps2 = sliding_bounds(lo, hi, sc.c)  # (3.9)-(3.11)
-    p_lo, p_hi = _plant_set_arrays(sc, dtype)
+    if sc.controller == "pd":
+        return pd_baseline(y, sc), state, LawInfo(s_min, s_max, eps1, eps2, None)
+    p_lo, p_hi = _plant_set_arrays(sc, jnp.result_type(y))
+    if sc.controller == "naive_smc":
+        b = plant_bounds(sc.plant, y, y, sc.c, p_lo, p_hi)  # treats y as the state: Q = {y}
+        return naive_smc_baseline(y, b, sc), state, LawInfo(s_min, s_max, eps1, eps2, b)
     b = plant_bounds(sc.plant, lo, hi, sc.c, p_lo, p_hi)  # (3.12)-(3.14)
     A_r, A_l, D_r, D_l = allowances(sc)
     # The fractions of (3.15)/(4.4); undefined (NaN, reported as a failed draw) if g_m <= 0.
@@ -106,6 +114,20 @@ def law_step(state: ControllerState, y, sc: Scenario):
     if sc.actuator == "backlash":
         state = observe_engagement(state, v, d_min, d_max)
     return v, state, LawInfo(s_min, s_max, eps1, eps2, b)
+
+
+def pd_baseline(y, sc: Scenario):
+    """The PD loop the paper's introduction argues against: v = -sum_i k_i y_i (y taken as x)."""
+    return -sum(k * y[i] for i, k in enumerate(sc.baseline_gains))
+
+
+def naive_smc_baseline(y, b: Bounds, sc: Scenario):
+    """A textbook sliding-mode law that ignores the nonlinearities: y is taken as the state, and
+    the gain has no dead-zone or backlash allowance: v = -K sign(c.y) with
+    K = (eta + rho_M) / (c_n g_m) evaluated at x = y."""
+    s_hat = sum(c_i * y[i] for i, c_i in enumerate(sc.c))
+    K = (sc.eta + b.rho_M) / (sc.c[-1] * b.g_m)
+    return -K * jnp.sign(s_hat)
 
 
 def observe_engagement(state: ControllerState, v, d_min: float, d_max: float) -> ControllerState:

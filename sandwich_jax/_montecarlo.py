@@ -141,9 +141,12 @@ def _chunk_fn(sc: Scenario, cfg: SimConfig, sampling: str, devices: tuple):
 
 
 @functools.lru_cache(maxsize=32)
-def _replay_fn(sc: Scenario, cfg: SimConfig):
-    """Compiled: explicit true params (k draws) -> (metrics, recorded signals), on one device."""
-    return jax.jit(jax.vmap(lambda q: simulate(sc, cfg, q)))
+def _explicit_fn(sc: Scenario, cfg: SimConfig, devices: tuple):
+    """Compiled: explicit true params and initial states -> (metrics, recorded signals), sharded."""
+    mesh = draw_mesh(list(devices))
+    run = lambda p, x0: jax.vmap(lambda q, x: simulate(sc, cfg, q, x))(p, x0)
+    sharded = jax.shard_map(run, mesh=mesh, in_specs=P(DRAWS), out_specs=P(DRAWS), check_vma=False)
+    return jax.jit(sharded), NamedSharding(mesh, P(DRAWS))
 
 
 def _to_numpy(tree):
@@ -151,18 +154,41 @@ def _to_numpy(tree):
 
 
 def _metric_arrays(metrics) -> dict[str, np.ndarray]:
-    return {k: np.asarray(v) for k, v in metrics._asdict().items() if k != "s_prev"}
+    """Flat {name: array} of the carried metrics (nested statistics become prefix_field)."""
+    out = {}
+    for k, v in metrics._asdict().items():
+        if hasattr(v, "_asdict"):
+            out.update({f"{k}_{f}": np.asarray(w) for f, w in v._asdict().items()})
+        elif k != "s_prev":
+            out[k] = np.asarray(v)
+    return out
 
 
-def replay(sc: Scenario, settings: MonteCarloSettings, params: dict[str, np.ndarray], *, points: int = MAX_TRACE_POINTS):
-    """Re-simulate draws with given true parameters, recording every signal: (metrics, signals, t)."""
-    cfg = _sim_config(settings, "trace", points)
+def evaluate(sc: Scenario, settings: MonteCarloSettings, params: dict[str, np.ndarray], x0=None, *, record=None, points=MAX_TRACE_POINTS, devices=None):
+    """Simulate k draws with given true parameters (and initial states, (k, n)) in one batched,
+    sharded call: ({metric: (k,)}, recorded signals or None). The batch is padded to a multiple
+    of 16 x the device count with copies of the first draw, which are dropped again."""
+    devs = tuple(draw_devices(devices))
+    cfg = _sim_config(settings, record, points)
     dtype = jnp.dtype(settings.dtype)
-    p = {k: jnp.asarray(v, dtype) for k, v in params.items()}
-    metrics, rec = _to_numpy(_replay_fn(sc, cfg)(p))
-    n_rec = rec["s"].shape[1]
-    t = np.arange(n_rec) * cfg.record_every * cfg.dt
-    return _metric_arrays(metrics), rec, t
+    k = len(next(iter(params.values())))
+    x0 = np.broadcast_to(np.asarray(sc.x0 if x0 is None else x0, float), (k, sc.order))
+    m = -(-k // (LANES * len(devs))) * LANES * len(devs)
+    pad = lambda a: np.concatenate([a, np.repeat(a[:1], m - k, axis=0)]) if m > k else a
+    fn, sharding = _explicit_fn(sc, cfg, devs)
+    p = jax.device_put({name: jnp.asarray(pad(np.asarray(v)), dtype) for name, v in params.items()}, sharding)
+    metrics, rec = _to_numpy(fn(p, jax.device_put(jnp.asarray(pad(x0), dtype), sharding)))
+    rec = None if rec is None else {name: v[:k] for name, v in rec.items()}
+    return {name: v[:k] for name, v in _metric_arrays(metrics).items()}, rec
+
+
+def replay(sc: Scenario, settings: MonteCarloSettings, params: dict[str, np.ndarray], x0=None, *, points: int = MAX_TRACE_POINTS):
+    """Re-simulate draws with given true parameters (and initial states), recording every signal:
+    (metrics, signals, t)."""
+    metrics, rec = evaluate(sc, settings, params, x0, record="trace", points=points)
+    cfg = _sim_config(settings, "trace", points)
+    t = np.arange(rec["s"].shape[1]) * cfg.record_every * cfg.dt
+    return metrics, rec, t
 
 
 def nominal_params(sc: Scenario) -> dict[str, np.ndarray]:

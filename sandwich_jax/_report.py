@@ -11,6 +11,7 @@ import numpy as np
 from scipy import stats
 
 from ._envelope import Envelope
+from ._limitcycle import is_limit_cycle
 
 PER_DRAW = (
     "reached",
@@ -28,6 +29,8 @@ PER_DRAW = (
     "active_steps",
     "v_max",
     "u_mean_abs",
+    "limit_cycle",
+    "cycle_amplitude",
 )
 QUANTILE_LEVELS = (0.0, 0.5, 0.9, 0.99, 0.999, 1.0)
 
@@ -74,7 +77,9 @@ class Report:
     reached, t_reach (s, NaN if never), width_upper = max s(t) and width_lower = max -s(t) after
     reaching, eps1_max, eps2_max, violated, forbidden_steps, x_max, nonfinite, and derived:
     width_ratio = max(width_upper/eps1_max, width_lower/eps2_max), ds_max (the measured sampling
-    allowance max |s_k - s_{k-1}|), active_steps (samples with v != 0), v_max, u_mean_abs.
+    allowance max |s_k - s_{k-1}|), active_steps (samples with v != 0), v_max, u_mean_abs,
+    limit_cycle (a persistent oscillation of x1 over the last quarter, see _limitcycle) and
+    cycle_amplitude (the range of x1 over the last quarter).
     ``params``: {name: (n,)} true parameters of each draw.
     """
 
@@ -95,6 +100,8 @@ class Report:
     active_steps: np.ndarray
     v_max: np.ndarray
     u_mean_abs: np.ndarray
+    limit_cycle: np.ndarray
+    cycle_amplitude: np.ndarray
     params: dict
     envelope: Envelope | None = None
     traces: Traces | None = None
@@ -128,6 +135,8 @@ class Report:
             active_steps=m["active_steps"],
             v_max=m["v_max"],
             u_mean_abs=m["u_abs_sum"] / n_steps,
+            limit_cycle=is_limit_cycle(m["cycle_lo_a"], m["cycle_hi_a"], m["cycle_lo_b"], m["cycle_hi_b"], m["cycle_crossings"]) & ~m["nonfinite"],
+            cycle_amplitude=np.where(np.isfinite(m["cycle_hi_b"] - m["cycle_lo_b"]), m["cycle_hi_b"] - m["cycle_lo_b"], np.nan),
             params=params,
             envelope=envelope,
         )
@@ -185,6 +194,7 @@ class Report:
             "forbidden_draws": int((self.forbidden_steps > 0).sum()),
             "forbidden_steps": int(self.forbidden_steps.sum()),
             "nonfinite": int(self.nonfinite.sum()),
+            "limit_cycles": int(self.limit_cycle.sum()),
             "failed_any": int(self.failed.sum()),
         }
 

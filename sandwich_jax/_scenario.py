@@ -50,7 +50,7 @@ class Scenario:
     gain: str
     x0: tuple
     controller: str = "paper"
-    baseline_gains: tuple = ()  # (kp, kd) of the PD baseline / K of the naive SMC, see _laws
+    baseline_gains: tuple = ()  # (k_1, .., k_n) of the PD baseline v = -sum k_i y_i, see _laws
     name: str = ""
 
     @property
@@ -102,7 +102,7 @@ def validate(sc: Scenario) -> None:
         raise ValueError(f"gain={sc.gain!r} is invalid: use one of {GAINS}")
     if sc.theta_rule not in THETA_RULES:
         raise ValueError(f"theta_rule={sc.theta_rule!r} is invalid: use one of {THETA_RULES}")
-    if sc.actuator == "deadzone" and sc.theta_rule == "adaptive":
+    if sc.actuator == "deadzone" and sc.theta_rule == "adaptive" and sc.controller == "paper":
         raise ValueError("theta_rule='adaptive' is invalid for the dead-zone actuator: Theorem 3 has constant theta; use 'constant'")
     if sc.controller not in CONTROLLERS:
         raise ValueError(f"controller={sc.controller!r} is invalid: use one of {CONTROLLERS}")
@@ -129,6 +129,8 @@ def validate(sc: Scenario) -> None:
         raise ValueError(f"theta={sc.theta} is invalid: Theorem 3 needs theta1 > 1 and theta2 > 1")
     if sc.actuator == "backlash" and not min(sc.theta) >= 1:
         raise ValueError(f"theta={sc.theta} is invalid: (4.5) needs theta1 >= 1 and theta2 >= 1")
+    if sc.controller == "pd" and (len(sc.baseline_gains) != n or not all(k > 0 for k in sc.baseline_gains)):
+        raise ValueError(f"baseline_gains={sc.baseline_gains} is invalid for the PD baseline: give {n} gains > 0 (kp, kd, ...)")
     names = tuple(k for k, _ in sc.actuator_params)
     if names != ACTUATOR_PARAM_NAMES[sc.actuator]:
         raise ValueError(f"actuator parameters {names} are invalid for {sc.actuator!r}: give {ACTUATOR_PARAM_NAMES[sc.actuator]}")

@@ -64,7 +64,7 @@ def figure_paper(report: Report, path) -> Path:
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(f"Theorem {'4' if report.scenario.actuator == 'backlash' else '3'}, {_title(report)}", fontsize=10)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def figure_sliding_band(report: Report, path, max_panels: int = 4) -> Path:
@@ -91,7 +91,7 @@ def figure_sliding_band(report: Report, path, max_panels: int = 4) -> Path:
         fontsize=9,
     )
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def figure_width_histogram(report: Report, path) -> Path:
@@ -116,7 +116,7 @@ def figure_width_histogram(report: Report, path) -> Path:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def figure_phase_portrait(report: Report, path) -> Path:
@@ -147,7 +147,7 @@ def figure_phase_portrait(report: Report, path) -> Path:
     ax.legend(fontsize=7, loc="lower left")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 FIGURES = {
@@ -163,7 +163,7 @@ def save_figures(report: Report, folder) -> list[Path]:
     return [fn(report, Path(folder) / name) for name, fn in FIGURES.items()]
 
 
-def _save(fig, path) -> Path:
+def save_figure(fig, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.png")
@@ -171,3 +171,71 @@ def _save(fig, path) -> Path:
     plt.close(fig)
     tmp.replace(path)
     return path
+
+
+def figure_search(result, trace: dict, t: np.ndarray, path, title: str) -> Path:
+    """Worst-case search: best value against simulations (search vs uniform draws), and s(t) of
+    the worst draw found against its band."""
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.8))
+    h, r = np.array(result.history), np.array(result.random_history)
+    ax1.step(h[:, 0], h[:, 1], where="post", color=WORST_COLOR, label="CMA-ES search")
+    ax1.step(r[:, 0], r[:, 1], where="post", color="tab:blue", label="uniform random draws")
+    if result.objective == "width":
+        ax1.axhline(1.0, color="0.3", ls="--", lw=1, label="bound (Theorems 3, 4)")
+    ax1.set_xlabel("simulations")
+    ax1.set_ylabel("width/eps" if result.objective == "width" else "reaching time [s]")
+    ax1.set_title("best found so far", fontsize=9, loc="left")
+    ax1.legend(fontsize=8)
+    ax1.grid(alpha=0.3)
+    s, e1, e2 = trace["s"][0], trace["eps1"][0], trace["eps2"][0]
+    ax2.fill_between(t, -e2, e1, step="post", color="0.85", lw=0, label=r"band $[-\epsilon_2(t), \epsilon_1(t)]$")
+    ax2.plot(t, s, color=WORST_COLOR, lw=0.8, label="s of the worst draw found")
+    ax2.set_xlabel("t [s]")
+    ax2.set_ylabel("s [rad/s]")
+    ax2.set_title(f"worst draw: {result.best_value:.3f}", fontsize=9, loc="left")
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+SWEEP_LABELS = {
+    "spread": "spread: true deviation / design deviation",
+    "rho": "design uncertainty rho (controller redesigned)",
+    "dt": "control period dt [s]",
+}
+ACTUATOR_COLORS = {"backlash": "tab:blue", "deadzone": "tab:orange"}
+
+
+def figure_sweep(rows: list, what: str, path, note: str = "") -> Path:
+    """Violation probability (Clopper-Pearson 95%) and width/eps quantiles against one setting."""
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7.5, 6.2), sharex=True)
+    for act in dict.fromkeys(r["actuator"] for r in rows):
+        sel = [r for r in rows if r["actuator"] == act]
+        x = np.array([r["value"] for r in sel])
+        p = np.array([r["p_violation"] for r in sel])
+        lo = np.array([r["p_violation_lo95"] for r in sel])
+        hi = np.array([r["p_violation_hi95"] for r in sel])
+        col = ACTUATOR_COLORS.get(act, "k")
+        ax1.errorbar(x, p, yerr=[p - lo, hi - p], fmt="o-", color=col, ms=4, capsize=3, label=f"{act} (n = {sel[0]['n']} per point)")
+        q = lambda key: np.array([np.nan if r[key] is None else r[key] for r in sel], float)
+        ax2.plot(x, q("width_ratio_q50"), "o-", color=col, ms=3, label=f"{act}: median")
+        ax2.plot(x, q("width_ratio_q90"), "s--", color=col, ms=3, lw=0.9, label=f"{act}: 90%")
+        ax2.plot(x, q("width_ratio_max"), "^:", color=col, ms=3, lw=0.9, label=f"{act}: max")
+        if what == "dt":
+            ax2.plot(x, q("allowance_over_eps_q50"), "x-.", color=col, ms=4, lw=0.8, label=f"{act}: sampling allowance / eps (median)")
+    ax2.axhline(1.0, color="tab:red", lw=1.2, label="bound: width = eps")
+    ax1.set_ylabel("P(violation), 95% CP interval")
+    ax1.set_ylim(-0.02, 1.02)
+    ax2.set_ylabel("width/eps over the draws")
+    ax2.set_xlabel(SWEEP_LABELS[what])
+    if what == "dt":
+        ax2.set_xscale("log")
+    ax2.set_yscale("log")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Sweep over {what}; Section 5 scenario{note}", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)

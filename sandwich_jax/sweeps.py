@@ -1,0 +1,74 @@
+"""Sweeps of the Monte Carlo analyser over one setting: where does each guarantee stop holding?
+
+(a) ``spread``: true parameters further and further outside the design set (same controller);
+(b) ``rho``: the design uncertainty itself, the controller redesigned for each value, up to where
+    the law stops being defined (rho -> 1 makes mu^min, nu^min -> 0);
+(c) ``dt``: the control period, to see the measured width approach its limit as dt -> 0.
+Every point is one ``run_montecarlo`` call with the same seed, so the same unit draws are reused.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import stats
+
+from ._montecarlo import run_montecarlo
+from ._scenario import paper_scenario
+
+SWEEPS = ("spread", "rho", "dt")
+DEFAULT_VALUES = {
+    "spread": (1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0),
+    "rho": (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95),
+    "dt": (1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2e-2),
+}
+
+
+def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Exact two-sided interval for a probability from k events in n trials."""
+    a = (1 - confidence) / 2
+    lo = 0.0 if k == 0 else float(stats.beta.ppf(a, k, n - k + 1))
+    hi = 1.0 if k == n else float(stats.beta.ppf(1 - a, k + 1, n - k))
+    return lo, hi
+
+
+def sweep_point(actuator: str, what: str, value: float, *, n: int, seed: int = 0, t_final: float = 10.0, dt: float = 1e-3, spread: float = 1.0, rho: float = 0.15) -> dict:
+    """One Monte Carlo at ``what = value`` (the other settings as given); a row of the sweep table."""
+    if what not in SWEEPS:
+        raise ValueError(f"what={what!r} is invalid: use one of {SWEEPS}")
+    settings = {"spread": spread, "rho": rho, "dt": dt, what: value}
+    sc = paper_scenario(actuator, rho=settings["rho"])
+    r = run_montecarlo(sc, n, seed=seed, t_final=t_final, dt=settings["dt"], spread=settings["spread"], worst=0, traces=0, envelope_points=0)
+    c = r.counts()
+    lo, hi = clopper_pearson(c["violated"], n)
+    ratio = r.width_ratio[np.isfinite(r.width_ratio)]
+    q = lambda p: float(np.quantile(ratio, p)) if ratio.size else None
+    with np.errstate(invalid="ignore", divide="ignore"):
+        allowance = np.nanmedian(np.where(r.reached, r.ds_max / r.eps1_max, np.nan))
+    return {
+        "actuator": actuator,
+        "what": what,
+        "value": value,
+        **settings,
+        "n": n,
+        **{k: c[k] for k in ("violated", "violated_beyond_sampling_allowance", "not_reached", "forbidden_draws", "nonfinite", "limit_cycles")},
+        "p_violation": c["violated"] / n,
+        "p_violation_lo95": lo,
+        "p_violation_hi95": hi,
+        "width_ratio_q50": q(0.5),
+        "width_ratio_q90": q(0.9),
+        "width_ratio_max": q(1.0),
+        "allowance_over_eps_q50": float(allowance),
+        "eps1_max": float(np.max(r.eps1_max)),
+    }
+
+
+def run_sweep(what: str, values=None, actuators=("backlash", "deadzone"), *, n: int = 2000, progress=None, **kw) -> list[dict]:
+    """Rows of a sweep of ``what`` over ``values`` (default: DEFAULT_VALUES) for each actuator."""
+    values = DEFAULT_VALUES[what] if values is None else values
+    rows = []
+    for act in actuators:
+        for v in values:
+            rows.append(sweep_point(act, what, float(v), n=n, **kw))
+            if progress:
+                progress(rows[-1])
+    return rows
