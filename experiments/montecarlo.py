@@ -36,7 +36,7 @@ def _positive(kind, name):
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be a {'positive integer' if kind is int else 'positive number'}, got {text!r}") from None
-        if not value > 0 or (kind is float and value != value) or value == float("inf"):
+        if not value > 0 or value == float("inf"):
             raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text}")
         return value
 
@@ -69,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--substeps", type=_positive(int, "--substeps"), default=1, help="RK4 steps per control period (default 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed: fixes every draw (default 0)")
     p.add_argument("--x64", action="store_true", help="simulate in float64 (2-3x slower)")
-    p.add_argument("--theta-rule", choices=("adaptive", "constant"), default=None, help="backlash theta of (4.5): adaptive engagement observer (default) or constant")
+    p.add_argument("--theta-rule", choices=("adaptive", "constant"), default=None, help="backlash only, theta of (4.5): adaptive engagement observer (default) or constant; the dead-zone law of Theorem 3 has constant theta")
     p.add_argument("--gain", choices=("derived", "as_printed"), default="derived", help="backlash left gain (4.4b): derived |c_l|^max (default) or as printed (c^_l + rho_cl)")
     p.add_argument("--theta", type=float, nargs=2, metavar=("T1", "T2"), default=(1.1, 1.1), help="theta1 theta2 (the minimum of the adaptive rule); default 1.1 1.1")
     p.add_argument("--traces", type=int, default=8, help="random draws traced in full for the figures, besides the nominal and worst 3 (default 8)")
@@ -137,15 +137,13 @@ def main(argv=None) -> int:
     if args.seed < 0:
         return _fail(f"--seed must be >= 0, got {args.seed}")
     actuators = ACTUATORS if args.actuator == "both" else (args.actuator,)
-    for act in actuators:
-        if problem := _unwritable(args.out / act):
-            return _fail(problem)
 
     import jax
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
     import sandwich_jax as sj
+    from sandwich_jax._devices import draw_devices
     from sandwich_jax._montecarlo import validate_settings
     from sandwich_jax.results import write_results
 
@@ -157,11 +155,14 @@ def main(argv=None) -> int:
                 overrides["theta_rule"] = args.theta_rule
             sc = sj.paper_scenario(act, rho=args.rho, **overrides)
             kw = dict(seed=args.seed, t_final=args.t_final, dt=args.dt, spread=args.spread, sampling=args.sampling, substeps=args.substeps, traces=args.traces)
-            n_dev = args.devices or len(jax.local_devices())
+            n_dev = len(draw_devices(args.devices))
             validate_settings(sc, args.n, chunk_size=args.chunk_size, envelope_points=250, worst=3, ndev=n_dev, dtype=None, **kw)
             jobs.append((act, sc, kw))
     except ValueError as e:
         return _fail(str(e))
+    for act in actuators:
+        if problem := _unwritable(args.out / act):
+            return _fail(problem)
 
     # Balanced chunks of at most 4096 draws by default, so that the progress bar moves.
     chunk = args.chunk_size or -(-args.n // -(-args.n // 4096))
@@ -204,7 +205,10 @@ def main(argv=None) -> int:
 
 
 def print_table(rows, total_s: float, out: Path) -> None:
-    head = f"{'actuator':9s} {'draws':>7s} {'violations':>10s} {'CP95 bound':>10s} {'worst w/eps':>11s} {'forbidden':>9s} {'nonfinite':>9s} {'draw-steps/s':>12s} {'time':>7s}"
+    head = (
+        f"{'actuator':9s} {'draws':>7s} {'violations':>10s} {'CP95 bound':>10s} {'worst w/eps':>11s} {'forbidden':>9s} "
+        f"{'nonfinite':>9s} {'any failure':>11s} {'CP95':>8s} {'draw-steps/s':>12s} {'time':>7s}"
+    )
     print(head)
     print("-" * len(head))
     for act, s, t in rows:
@@ -213,8 +217,10 @@ def print_table(rows, total_s: float, out: Path) -> None:
         print(
             f"{act:9s} {c['draws']:7d} {c['violated']:10d} {s['violation_probability_upper95']:10.2e} "
             f"{s['width_ratio'].get('max', float('nan')):11.4f} {c['forbidden_steps']:9d} {c['nonfinite']:9d} "
-            f"{(rate or 0):12.3g} {t:6.1f}s"
+            f"{c['failed_any']:11d} {s['failure_probability_upper95']:8.2e} {(rate or 0):12.3g} {t:6.1f}s"
         )
+    print("violations: draws whose s left [-eps2_max, eps1_max] after reaching the layer; any failure: a violation, the layer never")
+    print("reached, the forbidden region entered, or a NaN/divergence; CP95: exact 95% upper bounds on their probabilities")
     print(f"total {total_s:.1f} s; results in {out}/<actuator>/ (summary.json, draws.npz, report.md, figures)")
 
 

@@ -72,13 +72,18 @@ def _neg(x, **_):
     return Interval(-x.hi, -x.lo)
 
 
+def _times(a, b):
+    """a * b with 0 * inf = 0: an endpoint product of interval arithmetic, never NaN."""
+    return jnp.where((a == 0) | (b == 0), 0.0, a * b)
+
+
 def _mul(x, y):
     if not isinstance(y, Interval):
         x, y = y, x
     if not isinstance(x, Interval):  # constant times interval
-        a, b = x * y.lo, x * y.hi
+        a, b = _times(x, y.lo), _times(x, y.hi)
         return Interval(jnp.minimum(a, b), jnp.maximum(a, b))
-    p = (x.lo * y.lo, x.lo * y.hi, x.hi * y.lo, x.hi * y.hi)
+    p = (_times(x.lo, y.lo), _times(x.lo, y.hi), _times(x.hi, y.lo), _times(x.hi, y.hi))
     return Interval(
         jnp.minimum(jnp.minimum(p[0], p[1]), jnp.minimum(p[2], p[3])),
         jnp.maximum(jnp.maximum(p[0], p[1]), jnp.maximum(p[2], p[3])),
@@ -98,6 +103,8 @@ def _div(x, y, **_):
 
 
 def _integer_pow(x, *, y):
+    if y == 0:
+        return Interval(jnp.ones_like(x.lo), jnp.ones_like(x.hi))
     if y < 0:
         return _integer_pow(_reciprocal(x), y=-y)
     a, b = x.lo**y, x.hi**y
@@ -166,6 +173,9 @@ def _reduce_sum(x, **params):
 
 
 def _convert(x, **params):
+    if x is _UNKNOWN:  # a boolean of unknown value, as a number: somewhere in [0, 1]
+        dtype = params["new_dtype"]
+        return Interval(jnp.zeros((), dtype), jnp.ones((), dtype))
     return Interval(lax.convert_element_type_p.bind(x.lo, **params), lax.convert_element_type_p.bind(x.hi, **params))
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
-import numpy as np
 
 from ._bounds import Bounds, plant_bounds
 from ._measurement import sliding_bounds, state_box
@@ -62,6 +61,8 @@ def allowances(sc: Scenario) -> tuple[float, float, float, float]:
     Dead zone (3.15): A = c_n mu^max beta^max, D = c_n mu^min. Backlash (4.4): A_r = c_n nu^max
     |c_r|^max; A_l = c_n nu^max |c_l|^max (derived from the reaching condition on the left line,
     DESIGN.md section 3) or c_n nu^max (c^_l + rho_cl) as printed in (4.4b); D = c_n nu^min.
+    |c_r|^max equals the printed c^_r + rho_cr whenever c^_r > 0 (Section 5); for a c_r that may
+    be negative it is the value that keeps the reaching condition, as |c_l|^max does on the left.
     """
     a, c_n = sc.act, sc.c[-1]
     if sc.actuator == "deadzone":
@@ -144,8 +145,3 @@ def control_law(state: ControllerState, y, sc: Scenario):
     v, state, _ = law_step(state, y, sc)
     return v, state
 
-
-def forbidden_interval(sc: Scenario) -> tuple[float, float]:
-    """The dead-zone actuator's forbidden region for every beta in the set: [-beta_l^max, beta_r^max]."""
-    a = sc.act
-    return -float(np.max(a["beta_l"].hi)), float(np.max(a["beta_r"].hi))

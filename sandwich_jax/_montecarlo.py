@@ -52,14 +52,23 @@ class MonteCarloSettings:
     traces: int
     worst: int
 
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.t_final / self.dt))
+
     def fingerprint(self, sc: Scenario) -> str:
-        blob = json.dumps({"scenario": sc.describe(), "settings": dataclasses.asdict(self)}, sort_keys=True)
+        """What the per-chunk results depend on: the scenario with its plant's code, the settings
+        that enter the simulation (not traces or worst, which do not change a chunk)."""
+        settings = {k: v for k, v in dataclasses.asdict(self).items() if k not in ("traces", "worst")}
+        code = [getattr(getattr(f, "__code__", None), "co_code", repr(f)) for f in (sc.plant.h, sc.plant.g, sc.plant.bound)]
+        blob = json.dumps({"scenario": sc.describe(), "settings": settings, "plant_code": [hashlib.sha256(c if isinstance(c, bytes) else c.encode()).hexdigest() for c in code]}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _check_positive_int(name, value, minimum=1):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name}={value!r} is invalid: use an integer >= {minimum}")
+def _check_int(name, value, minimum=1, maximum=None):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum or (maximum is not None and value > maximum):
+        valid = f">= {minimum}" if maximum is None else f"in {minimum}..{maximum}"
+        raise ValueError(f"{name}={value!r} is invalid: use an integer {valid}")
 
 
 def _check_positive_float(name, value):
@@ -68,6 +77,7 @@ def _check_positive_float(name, value):
 
 
 def resolve_dtype(dtype) -> str:
+    """float32, or float64 when asked for or when jax_enable_x64 is on and nothing was asked."""
     x64 = bool(jax.config.jax_enable_x64)
     name = jnp.dtype(dtype).name if dtype is not None else ("float64" if x64 else "float32")
     if name not in ("float32", "float64"):
@@ -81,24 +91,24 @@ def validate_settings(sc: Scenario, n, *, seed, t_final, dt, substeps, spread, s
     """Check every setting before any compilation; return the resolved MonteCarloSettings."""
     if not isinstance(sc, Scenario):
         raise ValueError(f"scenario={sc!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
-    _check_positive_int("n", n)
-    _check_positive_int("seed", seed, minimum=0)
+    _check_int("n", n)
+    _check_int("seed", seed, minimum=0, maximum=2**32 - 1)
     _check_positive_float("t_final", t_final)
     _check_positive_float("dt", dt)
     if dt > t_final:
         raise ValueError(f"dt={dt} is invalid: the control period must not exceed t_final={t_final}")
-    _check_positive_int("substeps", substeps)
+    _check_int("substeps", substeps)
     _check_positive_float("spread", spread)
     if sampling not in SAMPLINGS:
         raise ValueError(f"sampling={sampling!r} is invalid: use one of {SAMPLINGS}")
     check_positive_sets(sc, spread)
-    _check_positive_int("envelope_points", envelope_points, minimum=0)
-    _check_positive_int("traces", traces, minimum=0)
-    _check_positive_int("worst", worst, minimum=0)
+    _check_int("envelope_points", envelope_points, minimum=0)
+    _check_int("traces", traces, minimum=0)
+    _check_int("worst", worst, minimum=0)
     if chunk_size is None:  # balanced chunks of at most DEFAULT_CHUNK draws
         n_chunks = -(-n // DEFAULT_CHUNK)
         chunk_size = -(-n // n_chunks)
-    _check_positive_int("chunk_size", chunk_size)
+    _check_int("chunk_size", chunk_size)
     # A multiple of LANES draws per device: an odd per-device batch ran the loop 2x slower on the
     # CPU (measured; the vectorised kernels need aligned, full vectors).
     chunk_size = -(-chunk_size // (LANES * ndev)) * (LANES * ndev)
@@ -119,8 +129,7 @@ def validate_settings(sc: Scenario, n, *, seed, t_final, dt, substeps, spread, s
 
 
 def _sim_config(s: MonteCarloSettings, record: str | None, points: int) -> SimConfig:
-    n_steps = int(round(s.t_final / s.dt))
-    every = max(1, n_steps // points) if points else 1
+    every = max(1, s.n_steps // points) if points else 1
     return SimConfig(t_final=s.t_final, dt=s.dt, substeps=s.substeps, record=record, record_every=every, dtype=s.dtype)
 
 
@@ -244,7 +253,7 @@ def run_montecarlo(
         to a multiple of 16 x the device count.
       envelope_points: time points of the ensemble envelopes (0: none).
       traces: number of random draws to trace in full, besides the nominal and the ``worst`` ones.
-      dtype: float32 (default) or float64 (needs jax_enable_x64).
+      dtype: float32 or float64 (needs jax_enable_x64); default float32, float64 under x64.
       progress: called as ``progress(draws_done, n)`` after each chunk.
       checkpoint_dir: if given, each finished chunk is saved there atomically and a rerun with the
         same settings resumes from the saved chunks (an interrupted run loses only the chunk in
@@ -263,11 +272,6 @@ def run_montecarlo(
     fn, sharding = _chunk_fn(scenario, cfg, s.sampling, tuple(devs))
     seed_arr = jnp.asarray(s.seed, jnp.uint32)
     spread_arr = jnp.asarray(s.spread, jnp.dtype(s.dtype))
-    idx0 = jax.device_put(jnp.arange(s.chunk_size, dtype=jnp.int32), sharding)
-    t0 = time.perf_counter()
-    compiled = fn.lower(seed_arr, spread_arr, idx0).compile()
-    compile_s = time.perf_counter() - t0
-
     ckpt = _Checkpoint(checkpoint_dir, s.fingerprint(scenario)) if checkpoint_dir is not None else None
     starts = list(range(0, s.n, s.chunk_size))
     arrays: dict[str, np.ndarray] = {}
@@ -299,6 +303,11 @@ def run_montecarlo(
     done_before = done
     if progress and done:
         progress(done, s.n)
+    t0 = time.perf_counter()
+    if todo:  # compile once, outside the timed loop (nothing to compile if every chunk was saved)
+        idx0 = jax.device_put(jnp.arange(s.chunk_size, dtype=jnp.int32), sharding)
+        compiled = fn.lower(seed_arr, spread_arr, idx0).compile()
+    compile_s = time.perf_counter() - t0
     t_sim = time.perf_counter()
     pending = launch(todo[0]) if todo else None
     for j, start in enumerate(todo):

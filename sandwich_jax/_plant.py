@@ -57,21 +57,34 @@ class Plant:
         return jnp.concatenate([x[1:], jnp.reshape(xn_dot, (1,))])
 
 
+# Plant functions live at module level, so two equal plants are equal objects: a scenario built
+# twice hits the compilation caches instead of compiling again.
+
+
+def _robot_h(x, p):
+    return -p["a1"] * x[1] + p["a2"] * x[1] ** 2 * jnp.cos(x[0]) - p["a3"] * jnp.sin(x[0])
+
+
+def _unit_gain(x, p):
+    return jnp.ones_like(x[0])
+
+
 def robot_arm(T: float = 1.0, m: float = 1.0, a: float = 3.5, grav: float = 9.81, rho: float = 0.15) -> Plant:
     """The one-link robot of Section 5 (Lewis et al. 1997, rotated by pi/2).
 
     ``x1' = x2``, ``x2' = -a1 x2 + a2 x2^2 cos(x1) - a3 sin(x1) + u`` with a1 = 1/T, a2 = m a,
     a3 = m grav a, each uncertain by ``rho`` (15% in the paper); g = 1.
     """
-
-    def h(x, p):
-        return -p["a1"] * x[1] + p["a2"] * x[1] ** 2 * jnp.cos(x[0]) - p["a3"] * jnp.sin(x[0])
-
-    def g(x, p):
-        return jnp.ones_like(x[0])
-
     params = {"a1": Uncertain(1.0 / T, rho), "a2": Uncertain(m * a, rho), "a3": Uncertain(m * grav * a, rho)}
-    return Plant(order=2, h=h, g=g, params=params, name="robot_arm")
+    return Plant(order=2, h=_robot_h, g=_unit_gain, params=params, name="robot_arm")
+
+
+def _jerk_h(x, p):
+    return -p["a1"] * x[2] - p["a2"] * x[1] - p["a3"] * x[0] - p["a4"] * x[0] ** 3
+
+
+def _jerk_g(x, p):
+    return p["b"] * (1.0 + 0.5 * jnp.cos(x[0]) ** 2)
 
 
 def jerk_duffing(rho: float = 0.15) -> Plant:
@@ -80,13 +93,6 @@ def jerk_duffing(rho: float = 0.15) -> Plant:
     ``x1''' = -a1 x3 - a2 x2 - a3 x1 - a4 x1^3 + b (1 + 0.5 cos(x1)^2) u``. It exercises the
     n-dimensional code (n = 3) and a g that varies over Q (so g_m < g_M).
     """
-
-    def h(x, p):
-        return -p["a1"] * x[2] - p["a2"] * x[1] - p["a3"] * x[0] - p["a4"] * x[0] ** 3
-
-    def g(x, p):
-        return p["b"] * (1.0 + 0.5 * jnp.cos(x[0]) ** 2)
-
     params = {
         "a1": Uncertain(1.0, rho),
         "a2": Uncertain(2.0, rho),
@@ -94,4 +100,4 @@ def jerk_duffing(rho: float = 0.15) -> Plant:
         "a4": Uncertain(0.5, rho),
         "b": Uncertain(1.0, rho),
     }
-    return Plant(order=3, h=h, g=g, params=params, name="jerk_duffing")
+    return Plant(order=3, h=_jerk_h, g=_jerk_g, params=params, name="jerk_duffing")

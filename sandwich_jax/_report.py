@@ -37,11 +37,25 @@ QUANTILE_LEVELS = (0.0, 0.5, 0.9, 0.99, 0.999, 1.0)
 
 def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
     """Exact one-sided upper confidence bound on a probability from k events in n trials."""
-    if n <= 0:
-        return 1.0
-    if k >= n:
+    if n <= 0 or k >= n:
         return 1.0
     return float(stats.beta.ppf(confidence, k + 1, n - k))
+
+
+def clopper_pearson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Exact two-sided confidence interval for a probability from k events in n trials."""
+    a = (1 - confidence) / 2
+    lo = 0.0 if k <= 0 else float(stats.beta.ppf(a, k, n - k + 1))
+    return lo, clopper_pearson_upper(k, n, 1 - a)
+
+
+def width_ratio(m: dict) -> np.ndarray:
+    """max(width_upper / eps1_max, width_lower / eps2_max) per draw; NaN where the draw never
+    reached the layer or failed (its widths mean nothing then)."""
+    ok = m["reached"] & ~m["nonfinite"]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.maximum(m["width_upper"] / m["eps1_max"], m["width_lower"] / m["eps2_max"])
+    return np.where(ok, ratio, np.nan).astype(np.float64)
 
 
 @dataclasses.dataclass
@@ -111,11 +125,9 @@ class Report:
     @classmethod
     def from_arrays(cls, scenario, settings, m: dict, params: dict, envelope=None) -> Report:
         """Derive the per-draw report from the raw metrics carried in the scan."""
-        n_steps = int(round(settings.t_final / settings.dt))
+        n_steps = settings.n_steps
         ok = m["reached"] & ~m["nonfinite"]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.maximum(m["width_upper"] / m["eps1_max"], m["width_lower"] / m["eps2_max"])
-        ratio = np.where(ok, ratio, np.nan).astype(np.float64)
+        ratio = width_ratio(m)
         violated = ok & ((m["width_upper"] > m["eps1_max"]) | (m["width_lower"] > m["eps2_max"]))
         return cls(
             scenario=scenario,
@@ -213,7 +225,7 @@ class Report:
 
         ok = self.reached & ~self.nonfinite
         counts = self.counts()
-        n_steps = int(round(self.settings.t_final / self.settings.dt))
+        n_steps = self.settings.n_steps
         timing = {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.timing.items()}
         return {
             "scenario": self.scenario.describe(),

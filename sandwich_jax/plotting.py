@@ -16,7 +16,10 @@ import numpy as np  # noqa: E402
 
 from ._report import Report  # noqa: E402
 
-STATE_UNITS = ("rad", "rad/s", "rad/s$^2$", "rad/s$^3$")
+def state_unit(i: int) -> str:
+    """Unit of x_(i+1) (and of the input, i = n) for a plant whose x1 is an angle in rad."""
+    return "rad" if i == 0 else "rad/s" if i == 1 else f"rad/s$^{i}$"
+
 NOMINAL_COLOR = "black"
 WORST_COLOR = "tab:red"
 RANDOM_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
@@ -48,8 +51,8 @@ def figure_paper(report: Report, path) -> Path:
     """Figs. 4, 5, 6 of the paper (x1, x2, v against time) for the nominal draw, inside the envelope."""
     tr, env = report.traces, report.envelope
     n = report.scenario.order
-    panels = [("x", i, f"$x_{i + 1}$ [{STATE_UNITS[i]}]", f"Fig. {4 + i}" if i < 2 else "") for i in range(min(n, 2))]
-    panels.append(("v", None, f"$v$ [{STATE_UNITS[n]}]", "Fig. 6"))
+    panels = [("x", i, f"$x_{i + 1}$ [{state_unit(i)}]", f"Fig. {4 + i}" if i < 2 else "") for i in range(min(n, 2))]
+    panels.append(("v", None, f"$v$ [{state_unit(n)}]", "Fig. 6"))
     fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.6 * len(panels)), sharex=True)
     for ax, (name, idx, ylabel, paper_fig) in zip(axes, panels):
         if env is not None:
@@ -150,17 +153,17 @@ def figure_phase_portrait(report: Report, path) -> Path:
     return save_figure(fig, path)
 
 
-FIGURES = {
-    "fig_4_5_6_nominal_envelope.png": figure_paper,
-    "sliding_band.png": figure_sliding_band,
-    "width_ratio_histogram.png": figure_width_histogram,
-    "phase_portrait.png": figure_phase_portrait,
+FIGURES = {  # name: (figure function, needs traces)
+    "fig_4_5_6_nominal_envelope.png": (figure_paper, True),
+    "sliding_band.png": (figure_sliding_band, True),
+    "width_ratio_histogram.png": (figure_width_histogram, False),
+    "phase_portrait.png": (figure_phase_portrait, True),
 }
 
 
 def save_figures(report: Report, folder) -> list[Path]:
-    """Every figure of the report, as PNG files in ``folder`` (written atomically)."""
-    return [fn(report, Path(folder) / name) for name, fn in FIGURES.items()]
+    """Every figure the report has data for, as PNG files in ``folder`` (written atomically)."""
+    return [fn(report, Path(folder) / name) for name, (fn, traced) in FIGURES.items() if report.traces is not None or not traced]
 
 
 def save_figure(fig, path) -> Path:

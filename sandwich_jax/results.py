@@ -70,11 +70,12 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
 
 
 def write_results(report: Report, folder, figures: list[str] = ()) -> dict:
-    """summary.json, draws.npz (per-draw results and true parameters, float32) and report.md."""
+    """summary.json, draws.npz and report.md. draws.npz holds the per-draw results (float32) and
+    the true parameters in the run's own dtype, so that any draw can be replayed exactly."""
     folder = Path(folder)
     summary = report.summary()
     draws = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in report.arrays().items()}
-    draws.update({f"param_{k}": v.astype(np.float32) for k, v in report.params.items()})
+    draws.update({f"param_{k}": v for k, v in report.params.items()})
     return {
         "summary": atomic_write_json(folder / "summary.json", summary),
         "draws": atomic_savez(folder / "draws.npz", draws),

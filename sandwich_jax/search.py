@@ -16,6 +16,7 @@ import dataclasses
 import numpy as np
 
 from ._montecarlo import evaluate, validate_settings
+from ._report import width_ratio
 from ._scenario import Scenario
 from ._uncertain import flat_names, flat_nominal_radius
 
@@ -23,13 +24,12 @@ OBJECTIVES = ("width", "reach_time")
 FAILED = 1e3  # objective of a draw that never reached the layer or went non-finite: the worst
 
 
-def objective_values(metrics: dict, objective: str, t_final: float, dt: float) -> np.ndarray:
+def objective_values(metrics: dict, objective: str, dt: float) -> np.ndarray:
     """width: max(width_upper/eps1_max, width_lower/eps2_max); reach_time: t_reach in s. Draws
     that never reached the layer, or failed, score FAILED (they break the guarantee outright)."""
     ok = metrics["reached"] & ~metrics["nonfinite"]
     if objective == "width":
-        with np.errstate(divide="ignore", invalid="ignore"):
-            value = np.maximum(metrics["width_upper"] / metrics["eps1_max"], metrics["width_lower"] / metrics["eps2_max"])
+        value = width_ratio(metrics)
     elif objective == "reach_time":
         value = metrics["k_reach"] * dt
     else:
@@ -90,7 +90,7 @@ class _Problem:
     def __call__(self, z: np.ndarray) -> np.ndarray:
         params, x0 = self.decode(z)
         metrics, _ = evaluate(self.sc, self.settings, params, x0, devices=self.devices)
-        return objective_values(metrics, self.objective, self.settings.t_final, self.settings.dt)
+        return objective_values(metrics, self.objective, self.settings.dt)
 
 
 def worst_case_search(

@@ -10,9 +10,9 @@ Every point is one ``run_montecarlo`` call with the same seed, so the same unit 
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats
 
 from ._montecarlo import run_montecarlo
+from ._report import clopper_pearson_interval
 from ._scenario import paper_scenario
 
 SWEEPS = ("spread", "rho", "dt")
@@ -23,14 +23,6 @@ DEFAULT_VALUES = {
 }
 
 
-def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Exact two-sided interval for a probability from k events in n trials."""
-    a = (1 - confidence) / 2
-    lo = 0.0 if k == 0 else float(stats.beta.ppf(a, k, n - k + 1))
-    hi = 1.0 if k == n else float(stats.beta.ppf(1 - a, k + 1, n - k))
-    return lo, hi
-
-
 def sweep_point(actuator: str, what: str, value: float, *, n: int, seed: int = 0, t_final: float = 10.0, dt: float = 1e-3, spread: float = 1.0, rho: float = 0.15) -> dict:
     """One Monte Carlo at ``what = value`` (the other settings as given); a row of the sweep table."""
     if what not in SWEEPS:
@@ -39,7 +31,7 @@ def sweep_point(actuator: str, what: str, value: float, *, n: int, seed: int = 0
     sc = paper_scenario(actuator, rho=settings["rho"])
     r = run_montecarlo(sc, n, seed=seed, t_final=t_final, dt=settings["dt"], spread=settings["spread"], worst=0, traces=0, envelope_points=0)
     c = r.counts()
-    lo, hi = clopper_pearson(c["violated"], n)
+    lo, hi = clopper_pearson_interval(c["violated"], n)
     ratio = r.width_ratio[np.isfinite(r.width_ratio)]
     q = lambda p: float(np.quantile(ratio, p)) if ratio.size else None
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -78,7 +78,10 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
     else:
         nu, cr, cl = bounds_of("nu"), bounds_of("c_r"), bounds_of("c_l")
         A_r = c2 * nu[1] * max(abs(cr[0]), abs(cr[1]))  # (4.4a)
-        A_l = c2 * nu[1] * max(abs(cl[0]), abs(cl[1]))  # (4.4b) as derived: |c_l|^max
+        if sc.gain == "derived":  # (4.4b) derived from the reaching condition: |c_l|^max
+            A_l = c2 * nu[1] * max(abs(cl[0]), abs(cl[1]))
+        else:  # (4.4b) as printed: (c^_l + rho_cl)
+            A_l = c2 * nu[1] * cl[1]
         D_r = D_l = c2 * nu[0]
         d_min, d_max = cr[0] - cl[1], cr[1] - cl[0]
 
@@ -97,6 +100,8 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
     s_prev = np.zeros(N)
     ds_max = np.zeros(N)
     x_max = np.zeros((N, 2))
+    v_max = np.zeros(N)
+    u_abs_sum = np.zeros(N)
     a1, a2, a3 = params["a1"], params["a2"], params["a3"]
     n_steps = int(round(t_final / dt))
     h = dt / substeps
@@ -122,7 +127,7 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
         if sc.actuator == "backlash":
             wlo, whi = np.clip(wlo, v, v + d_min), np.clip(whi, v, v + d_max)
             right, left = params["nu"] * (v - params["c_r"]), params["nu"] * (v - params["c_l"])
-            tol = 1e-9 * (np.abs(u) + np.abs(right) + np.abs(left))
+            tol = 64 * np.finfo(float).eps * (np.abs(u) + np.abs(right) + np.abs(left))
             on_right, on_left = right >= u - tol, left <= u + tol
             u = np.minimum(np.maximum(u, right), left)
         else:
@@ -130,6 +135,8 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
             u = _dead_zone(v, params["mu_r"], params["mu_l"], params["beta_r"], params["beta_l"])
         forbidden += ((v > 0) & ~on_right) | ((v < 0) & ~on_left)
         active += v != 0
+        v_max = np.maximum(v_max, np.abs(v))
+        u_abs_sum += np.abs(u)
         s = c1 * x1 + c2 * x2
         was = reached
         reached = reached | (np.abs(s) <= eps)
@@ -154,7 +161,10 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
         "width_upper": w_up,
         "width_lower": w_lo,
         "eps1_max": eps_max,
+        "eps2_max": eps_max,
         "forbidden_steps": forbidden,
+        "v_max": v_max,
+        "u_mean_abs": u_abs_sum / n_steps,
         "active_steps": active,
         "ds_max": ds_max,
         "x_max": x_max,

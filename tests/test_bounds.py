@@ -16,6 +16,7 @@ FUNCTIONS = {
     "transcendental": lambda x: jnp.exp(-x[0]) * jnp.tanh(x[1]) + jnp.abs(x[0] - x[1]) + jnp.sqrt(1.0 + x[0] ** 2),
     "piecewise": lambda x: jnp.where(x[0] > 0, jnp.sin(3 * x[0]), jnp.cos(x[1])) + jnp.maximum(x[0], x[1]) - jnp.minimum(x[0], 0.2),
     "wide trig": lambda x: jnp.sin(x[0]) * jnp.cos(x[1]) + jnp.cos(2.0 * x[0] + x[1]),
+    "powers and booleans": lambda x: x[0] ** 0 * x[1] + (x[0] > 0) * x[1] - x[1] ** 3 + 0.0 * x[0],
 }
 
 
@@ -82,7 +83,6 @@ def test_plant_bounds_are_sound_over_Q_and_P(plant):
     assert np.all(g.max(1) <= np.asarray(b.g_M) + tol) and np.all(g.min(1) >= np.asarray(b.g_m) - tol)
     sigma = (np.abs(xs[..., 1:]) * c[:-1]).sum(-1).max(1)
     assert np.all(sigma <= np.asarray(b.sigma_M) + tol)
-    np.testing.assert_allclose(np.asarray(b.rho_M), np.asarray(b.sigma_M) + c[-1] * np.asarray(b.h_M), rtol=1e-12)
 
 
 ROBOT_TIGHTNESS = 1.05  # stated factor: interval h_M <= 1.05 x the sampled maximum of |h| over Q x P

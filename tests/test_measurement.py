@@ -61,7 +61,7 @@ def test_eps1_and_eps2_equal_the_width_of_Q_along_c():
         with jax.enable_x64(True):
             s_min, s_max, eps1, eps2 = map(np.asarray, sj.sliding_bounds(jnp.asarray(lo), jnp.asarray(hi), c))
         np.testing.assert_allclose(eps1, ((hi - lo) * c).sum(-1), rtol=1e-12)
-        np.testing.assert_array_equal(eps1, eps2)
+        np.testing.assert_allclose(eps2, ((hi - lo) * c).sum(-1), rtol=1e-12)
         np.testing.assert_allclose(s_min, (lo * c).sum(-1), rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(s_max, (hi * c).sum(-1), rtol=1e-12, atol=1e-12)
 

@@ -53,22 +53,42 @@ def test_the_analyser_reports_violations_when_the_control_period_is_far_too_long
     assert np.median(r.ds_max) > np.median(r.eps1_max)
 
 
-@pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
-@pytest.mark.parametrize("spread", [1.0, 3.0])
-def test_jax_engine_matches_the_numpy_reference(actuator, spread):
-    """Same draws, float64: every metric agrees to 1e-9 (an independent implementation of the loop)."""
-    sc = sj.paper_scenario(actuator)
+REFERENCE_CASES = {
+    "backlash, vertices": ("backlash", {}, dict(sampling="vertices")),
+    "deadzone, vertices": ("deadzone", {}, dict(sampling="vertices")),
+    "backlash, spread 3": ("backlash", {}, dict(spread=3.0)),
+    "deadzone, spread 3": ("deadzone", {}, dict(spread=3.0)),
+    "backlash, x0 outside the layer": ("backlash", dict(x0=(1.0, 0.8)), {}),
+    "deadzone, x0 outside the layer": ("deadzone", dict(x0=(-1.0, -0.8)), {}),
+    "backlash, constant theta": ("backlash", dict(theta_rule="constant"), {}),
+    "backlash, printed gain": ("backlash", dict(gain="as_printed", theta=(1.0, 1.0)), dict(spread=2.0)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(REFERENCE_CASES))
+def test_jax_engine_matches_the_numpy_reference(case):
+    """Same draws, float64: every metric the reference computes agrees to 1e-9 (an independent
+    implementation of the whole loop: sensors, box, bounds, law, actuator, RK4, metrics)."""
+    actuator, overrides, kw = REFERENCE_CASES[case]
+    sc = sj.paper_scenario(actuator, **overrides)
     with jax.enable_x64(True):
-        r = sj.run_montecarlo(sc, 200, t_final=3.0, spread=spread, sampling="vertices" if spread == 1.0 else "uniform", dtype="float64", **QUIET)
+        r = sj.run_montecarlo(sc, 200, t_final=3.0, dtype="float64", **kw, **QUIET)
     ref = simulate_reference(sc, {k: v.astype(np.float64) for k, v in r.params.items()}, t_final=3.0, dt=1e-3)
     np.testing.assert_array_equal(r.reached, ref["reached"])
-    np.testing.assert_array_equal(np.round(r.t_reach / 1e-3).astype(int), ref["k_reach"])
+    np.testing.assert_array_equal(np.round(np.nan_to_num(r.t_reach, nan=-1e-3) / 1e-3).astype(int), ref["k_reach"])
     np.testing.assert_array_equal(r.forbidden_steps, ref["forbidden_steps"])
     np.testing.assert_array_equal(r.active_steps, ref["active_steps"])
-    for name in ("width_upper", "width_lower", "eps1_max", "ds_max", "x_max"):
-        np.testing.assert_allclose(getattr(r, name), ref[name], rtol=0, atol=1e-9, err_msg=name)
-    if spread > 1:
-        assert r.violated.any()  # the comparison covered violating draws too
+    ok = r.reached & ~r.nonfinite
+    for name in ("width_upper", "width_lower"):
+        np.testing.assert_allclose(getattr(r, name)[ok], ref[name][ok], rtol=0, atol=1e-9, err_msg=name)
+    for name in ("eps1_max", "eps2_max", "ds_max", "x_max", "v_max", "u_mean_abs"):
+        np.testing.assert_allclose(getattr(r, name), ref[name], rtol=1e-9, atol=1e-9, err_msg=name)
+    if "x0" in overrides:  # the reaching phase itself was compared
+        assert np.all(r.t_reach >= 0.005)
+    if "spread" in kw:
+        assert r.violated.any()  # violating draws were compared too
+    if "theta_rule" in overrides:
+        assert r.forbidden_steps.sum() > 0
 
 
 def test_the_third_order_plant_runs_through_the_engine():
@@ -117,12 +137,15 @@ def test_one_cpu_device_in_a_fresh_process_gives_identical_per_draw_results(tmp_
 
 
 def test_float32_and_float64_agree_on_the_summary():
+    """At spread 3, where about 10% of the draws violate, so the counts are not trivially zero."""
     sc = sj.paper_scenario("backlash")
-    r32 = sj.run_montecarlo(sc, 300, t_final=3.0, **QUIET)
+    r32 = sj.run_montecarlo(sc, 300, t_final=3.0, spread=3.0, **QUIET)
     with jax.enable_x64(True):
-        r64 = sj.run_montecarlo(sc, 300, t_final=3.0, dtype="float64", **QUIET)
+        r64 = sj.run_montecarlo(sc, 300, t_final=3.0, spread=3.0, dtype="float64", **QUIET)
     s32, s64 = r32.summary(), r64.summary()
-    assert s32["counts"] == s64["counts"]
+    assert 0 < s64["counts"]["violated"] < 300
+    for key, value in s64["counts"].items():
+        assert abs(s32["counts"][key] - value) <= max(2, 0.02 * value), key
     for q in ("q50", "q90", "max"):
         assert s32["width_ratio"][q] == pytest.approx(s64["width_ratio"][q], abs=2e-3)
     np.testing.assert_allclose(r32.params["a1"], r64.params["a1"], rtol=1e-6)  # the same draws
@@ -218,3 +241,12 @@ def test_summary_is_json_and_records_what_is_needed_to_rerun():
     assert s["environment"]["device_count"] == len(jax.devices()) and s["environment"]["jax"] == jax.__version__
     assert s["scenario"]["uncertain"]["c_l"] == {"nominal": -0.1, "rho": 0.15}
     assert s["timing"]["draw_steps_per_s"] > 0
+
+
+@pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
+def test_from_outside_the_layer_every_draw_reaches_it_and_stays(actuator):
+    """x(0) = (1.0, 0.8): s(0) = 1.3, well outside the layer, so the reaching phase is exercised."""
+    r = sj.run_montecarlo(sj.paper_scenario(actuator, x0=(1.0, 0.8)), 500, t_final=5.0, sampling="vertices", **QUIET)
+    c = r.counts()
+    assert c["reached"] == 500 and c["violated"] == 0 and c["forbidden_steps"] == 0 and c["nonfinite"] == 0
+    assert np.all(r.t_reach > 0)

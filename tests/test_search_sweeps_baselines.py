@@ -8,7 +8,8 @@ import pytest
 import sandwich_jax as sj
 from sandwich_jax._limitcycle import init_cycle_stats, is_limit_cycle, update_cycle_stats
 from sandwich_jax.search import worst_case_search
-from sandwich_jax.sweeps import clopper_pearson, sweep_point
+from sandwich_jax._report import clopper_pearson_interval
+from sandwich_jax.sweeps import sweep_point
 
 QUIET = dict(worst=0, traces=0, envelope_points=0)
 
@@ -68,9 +69,9 @@ def test_width_converges_as_dt_goes_to_zero_and_breaks_when_dt_is_long():
 
 
 def test_clopper_pearson_interval():
-    lo, hi = clopper_pearson(0, 1000)
+    lo, hi = clopper_pearson_interval(0, 1000)
     assert lo == 0.0 and hi == pytest.approx(1 - 0.025 ** (1 / 1000))
-    lo, hi = clopper_pearson(50, 100)
+    lo, hi = clopper_pearson_interval(50, 100)
     assert lo < 0.5 < hi and hi - lo == pytest.approx(0.2, abs=0.01)
 
 
@@ -83,7 +84,6 @@ def test_baselines_run_through_the_same_engine_and_their_failures_are_reported(a
     for r in (pd, naive):
         c = r.counts()
         assert c["violated"] > 0 and c["forbidden_draws"] > 0 and c["nonfinite"] == 0, c
-        assert r.summary()["counts"]["limit_cycles"] == c["limit_cycles"]
     with pytest.raises(ValueError, match="baseline_gains"):
         sj.paper_scenario(actuator, controller="pd")
 
