@@ -12,11 +12,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from _args import add_run_options, run_options_error
 CONTROLLERS = {
     "paper": {},  # Theorem 3 (dead zone) / Theorem 4 (backlash)
     "pd": {"baseline_gains": (30.0, 15.0)},  # critically damped for the nominal linearisation
@@ -26,14 +25,10 @@ CONTROLLERS = {
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=2000)
-    ap.add_argument("--t-final", type=float, default=10.0)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=ROOT / "results" / "baselines")
+    add_run_options(ap, "baselines")
     args = ap.parse_args(argv)
-    if args.n < 1 or args.t_final <= 0:
-        print("baselines.py: error: --n must be >= 1 and --t-final > 0", file=sys.stderr)
-        return 2
+    if (code := run_options_error(args, "baselines.py")) is not None:
+        return code
 
     import matplotlib.pyplot as plt
 

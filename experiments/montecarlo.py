@@ -16,7 +16,6 @@ report.md and figures (PNG). Example:
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time

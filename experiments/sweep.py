@@ -13,23 +13,18 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from _args import add_run_options, run_options_error
 NOTES = {"spread": ", rho = 0.15, dt = 1e-3 s", "rho": ", spread = 1, dt = 1e-3 s", "dt": ", rho = 0.15, spread = 1"}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--what", choices=("spread", "rho", "dt", "all"), default="all")
-    ap.add_argument("--n", type=int, default=2000, help="draws per point (default 2000)")
-    ap.add_argument("--t-final", type=float, default=10.0)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=ROOT / "results" / "sweeps")
+    add_run_options(ap, "sweeps")
     args = ap.parse_args(argv)
-    if args.n < 1 or args.t_final <= 0:
-        print("sweep.py: error: --n must be >= 1 and --t-final > 0", file=sys.stderr)
-        return 2
+    if (code := run_options_error(args, "sweep.py")) is not None:
+        return code
 
     from sandwich_jax._io import atomic_write_json, atomic_write_text
     from sandwich_jax.plotting import figure_sweep

@@ -23,7 +23,7 @@ class Bounds(NamedTuple):
     rho_M: jnp.ndarray  # sigma_M + c_n h_M (3.14)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=64)
 def _inclusions(plant: Plant):
     names = tuple(name for name, _ in plant.params)
 
