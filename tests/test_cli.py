@@ -74,3 +74,18 @@ def test_an_unwritable_out_folder_exits_2(tmp_path):
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "is not writable" in lines[0] and "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize(
+    "script, args, files",
+    [
+        ("worstcase.py", ["--actuator", "deadzone", "--budget", "32", "--spread", "1.0", "--t-final", "0.3"], ["summary.json", "worstcase.md", "deadzone_width_spread1.png"]),
+        ("sweep.py", ["--what", "dt", "--n", "16", "--t-final", "0.3"], ["sweeps.json", "sweeps.md", "sweep_dt.png"]),
+        ("baselines.py", ["--n", "16", "--t-final", "0.3"], ["baselines.json", "baselines.md", "nominal_trajectories.png"]),
+    ],
+)
+def test_the_experiment_scripts_write_their_results(tmp_path, script, args, files):
+    res = subprocess.run([sys.executable, str(ROOT / "experiments" / script), *args, "--out", str(tmp_path)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert res.returncode == 0, res.stderr
+    for name in files:
+        assert (tmp_path / name).stat().st_size > 0, name
