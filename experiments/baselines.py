@@ -25,6 +25,7 @@ CONTROLLERS = {
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--actuator", choices=("backlash", "deadzone", "both"), default="both")
     add_run_options(ap, "baselines")
     args = ap.parse_args(argv)
     if (code := run_options_error(args, "baselines.py")) is not None:
@@ -36,8 +37,9 @@ def main(argv=None) -> int:
     from sandwich_jax._io import atomic_write_json, atomic_write_text
     from sandwich_jax.plotting import save_figure
 
+    actuators = ("backlash", "deadzone") if args.actuator == "both" else (args.actuator,)
     rows, traces = [], {}
-    for act in ("backlash", "deadzone"):
+    for act in actuators:
         for ctrl, extra in CONTROLLERS.items():
             t0 = time.perf_counter()
             sc = sj.paper_scenario(act, controller=ctrl, name=f"{act}-{ctrl}", **extra)
@@ -79,8 +81,8 @@ def main(argv=None) -> int:
         )
     atomic_write_text(args.out / "baselines.md", "\n".join(md) + "\n")
 
-    fig, axes = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
-    for j, act in enumerate(("backlash", "deadzone")):
+    fig, axes = plt.subplots(3, len(actuators), figsize=(5.5 * len(actuators), 7), sharex=True, squeeze=False)
+    for j, act in enumerate(actuators):
         for ctrl in CONTROLLERS:
             t, rec = traces[(act, ctrl)]
             axes[0, j].plot(t, rec["x"][0][:, 0], lw=0.9, label=ctrl)

@@ -1,10 +1,14 @@
-"""Shared test setup. sandwich_jax is imported first so the CPU is split into one device per core."""
+"""Shared test setup. sandwich_jax is imported first so the CPU is split into one device per core.
+
+Hypothesis runs derandomized by default, so a CI run is reproducible; HYPOTHESIS_PROFILE=explore
+draws new random examples (and more of them) on every run.
+"""
 
 import os
 
 import sandwich_jax  # noqa: F401  (device setup before any JAX computation)
 from hypothesis import HealthCheck, settings
 
-settings.register_profile("default", max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-settings.register_profile("ci", max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("default", max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("explore", max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))

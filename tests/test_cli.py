@@ -80,8 +80,8 @@ def test_an_unwritable_out_folder_exits_2(tmp_path):
     "script, args, files",
     [
         ("worstcase.py", ["--actuator", "deadzone", "--budget", "32", "--spread", "1.0", "--t-final", "0.3"], ["summary.json", "worstcase.md", "deadzone_width_spread1.png"]),
-        ("sweep.py", ["--what", "dt", "--n", "16", "--t-final", "0.3"], ["sweeps.json", "sweeps.md", "sweep_dt.png"]),
-        ("baselines.py", ["--n", "16", "--t-final", "0.3"], ["baselines.json", "baselines.md", "nominal_trajectories.png"]),
+        ("sweep.py", ["--what", "spread", "--n", "16", "--t-final", "0.3"], ["sweeps.json", "sweeps.md", "sweep_spread.png"]),
+        ("baselines.py", ["--actuator", "deadzone", "--n", "16", "--t-final", "0.3"], ["baselines.json", "baselines.md", "nominal_trajectories.png"]),
     ],
 )
 def test_the_experiment_scripts_write_their_results(tmp_path, script, args, files):

@@ -15,12 +15,13 @@ x_any = st.floats(-5.0, 5.0)
 
 @given(x=x_any, m_r=pos, m_l=pos, b_r=pos, b_l=pos)
 def test_dead_zone_piecewise_values(x, m_r, m_l, b_r, b_l):
-    y = float(sj.dead_zone(x, m_r, m_l, b_r, b_l))
+    with jax.enable_x64(True):  # exact comparison with the Python float pieces
+        y = float(sj.dead_zone(jnp.float64(x), m_r, m_l, b_r, b_l))
     if x >= b_r:
-        assert y == pytest.approx(m_r * (x - b_r), rel=1e-5, abs=1e-6)
+        assert y == pytest.approx(m_r * (x - b_r), rel=1e-12, abs=1e-12)
         assert y >= 0
     elif x <= -b_l:
-        assert y == pytest.approx(m_l * (x + b_l), rel=1e-5, abs=1e-6)
+        assert y == pytest.approx(m_l * (x + b_l), rel=1e-12, abs=1e-12)
         assert y <= 0
     else:
         assert y == 0.0
