@@ -146,6 +146,8 @@ def main(argv=None) -> int:
     from sandwich_jax._montecarlo import validate_settings
     from sandwich_jax.results import write_results
 
+    # Balanced chunks of at most 4096 draws by default, so that the progress bar moves.
+    chunk = args.chunk_size or -(-args.n // -(-args.n // 4096))
     jobs = []
     try:  # every setting is validated before the first simulation
         for act in actuators:
@@ -155,7 +157,7 @@ def main(argv=None) -> int:
             sc = sj.paper_scenario(act, rho=args.rho, **overrides)
             kw = dict(seed=args.seed, t_final=args.t_final, dt=args.dt, spread=args.spread, sampling=args.sampling, substeps=args.substeps, traces=args.traces)
             n_dev = len(draw_devices(args.devices))
-            validate_settings(sc, args.n, chunk_size=args.chunk_size, envelope_points=250, worst=3, ndev=n_dev, dtype=None, **kw)
+            validate_settings(sc, args.n, chunk_size=chunk, envelope_points=250, worst=3, ndev=n_dev, dtype=None, **kw)
             jobs.append((act, sc, kw))
     except ValueError as e:
         return _fail(str(e))
@@ -163,8 +165,6 @@ def main(argv=None) -> int:
         if problem := _unwritable(args.out / act):
             return _fail(problem)
 
-    # Balanced chunks of at most 4096 draws by default, so that the progress bar moves.
-    chunk = args.chunk_size or -(-args.n // -(-args.n // 4096))
     rows = []
     t_all = time.perf_counter()
     for act, sc, kw in jobs:

@@ -39,7 +39,6 @@ def main(argv=None) -> int:
 
     import sandwich_jax as sj
     from sandwich_jax._io import atomic_write_json, atomic_write_text
-    from sandwich_jax._montecarlo import replay, validate_settings
     from sandwich_jax.plotting import figure_search
     from sandwich_jax.search import worst_case_search
 
@@ -52,10 +51,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         res = worst_case_search(sc, objective=objective, budget=args.budget, popsize=args.popsize, spread=spread, x0_box=box, seed=args.seed, t_final=args.t_final, dt=args.dt)
         elapsed = time.perf_counter() - t0
-        settings = validate_settings(sc, 1, seed=args.seed, t_final=args.t_final, dt=args.dt, substeps=1, spread=spread, sampling="uniform", chunk_size=None, envelope_points=0, traces=0, worst=0, ndev=1, dtype=None)
-        params = {k: [v] for k, v in res.best_params.items()}
-        x0 = None if res.best_x0 is None else [res.best_x0]
-        _, trace, t = replay(sc, settings, params, x0)
+        _, trace, t = res.replay()
         name = f"{act}_{objective}_spread{spread:g}"
         label = "width/eps" if objective == "width" else "reaching time [s]"
         figure_search(res, trace, t, args.out / f"{name}.png", f"{act}: worst {label} at spread {spread:g}, {res.evaluations} simulations")

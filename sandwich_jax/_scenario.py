@@ -65,12 +65,6 @@ class Scenario:
         """Every uncertain coefficient the Monte Carlo draws: plant, actuator, sensor breakpoints."""
         return {**self.plant.param_sets, **self.act, "b_r": self.b_r, "b_l": self.b_l}
 
-    def with_(self, **changes) -> Scenario:
-        """A copy with some fields changed, validated again."""
-        new = dataclasses.replace(self, **changes)
-        validate(new)
-        return new
-
     def describe(self) -> dict:
         """Every number of the scenario, JSON-serialisable (for summaries)."""
         unc = {k: {"nominal": u.nominal, "rho": u.rho} for k, u in self.uncertain_params().items()}

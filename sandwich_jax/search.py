@@ -15,7 +15,7 @@ import dataclasses
 
 import numpy as np
 
-from ._montecarlo import evaluate, validate_settings
+from ._montecarlo import evaluate, replay, validate_settings
 from ._report import width_ratio
 from ._scenario import Scenario
 from ._uncertain import flat_names, flat_nominal_radius
@@ -50,6 +50,14 @@ class SearchResult:
     random_best_params: dict
     random_history: list
     settings: dict
+    scenario: Scenario
+    run_settings: object  # the MonteCarloSettings the population was simulated with
+
+    def replay(self):
+        """The worst draw found, simulated alone with every signal recorded: (metrics, signals, t)."""
+        params = {k: np.array([v]) for k, v in self.best_params.items()}
+        x0 = None if self.best_x0 is None else np.array([self.best_x0])
+        return replay(self.scenario, self.run_settings, params, x0)
 
     def summary(self) -> dict:
         return {
@@ -171,5 +179,7 @@ def worst_case_search(
         random_best_value=rand_best,
         random_best_params={k: float(v[0]) for k, v in rparams.items()},
         random_history=rand_history,
+        scenario=scenario,
+        run_settings=settings,
         settings={**dataclasses.asdict(settings), "budget": budget, "popsize": popsize, "x0_box": None if x0_box is None else np.asarray(x0_box).tolist(), "sigma0": sigma0},
     )

@@ -23,14 +23,11 @@ def test_search_finds_a_failure_that_uniform_sampling_misses_at_equal_budget():
     assert res.evaluations == 1024 and res.random_history[-1][0] == 1024
     assert res.best_value > res.random_best_value
     assert res.best_value > 1.0 > res.random_best_value
-    # The worst case found is a genuine draw: replaying its parameters reproduces its width.
-    sc = sj.paper_scenario("backlash")
-    from sandwich_jax._montecarlo import evaluate, validate_settings
-
-    s = validate_settings(sc, 1, seed=0, t_final=4.0, dt=1e-3, substeps=1, spread=1.6, sampling="uniform", chunk_size=None, envelope_points=0, traces=0, worst=0, ndev=1, dtype=None)
-    m, _ = evaluate(sc, s, {k: [v] for k, v in res.best_params.items()})
-    ratio = max(m["width_upper"][0] / m["eps1_max"][0], m["width_lower"][0] / m["eps2_max"][0])
+    # The worst case found is a genuine draw: replaying its parameters alone reproduces its width.
+    metrics, signals, t = res.replay()
+    ratio = max(metrics["width_upper"][0] / metrics["eps1_max"][0], metrics["width_lower"][0] / metrics["eps2_max"][0])
     assert ratio == pytest.approx(res.best_value, rel=1e-6)
+    assert signals["s"].shape == (1, t.size)
 
 
 def test_search_over_initial_states_maximises_the_reaching_time():
