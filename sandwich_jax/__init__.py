@@ -16,12 +16,14 @@ __version__ = "0.1.0"
 
 from ._bounds import Bounds as Bounds, plant_bounds as plant_bounds  # noqa: E402
 from ._interval import Interval as Interval, inclusion as inclusion  # noqa: E402
+from ._controllers import NAIVE_SMC as NAIVE_SMC, PD as PD, THEOREM3 as THEOREM3, THEOREM4 as THEOREM4, Controller as Controller  # noqa: E402
 from ._laws import (  # noqa: E402
-    ControllerState as ControllerState,
+    EngagementInterval as EngagementInterval,
+    Gains as Gains,
     allowances as allowances,
-    control_law as control_law,
-    init_controller as init_controller,
-    law_step as law_step,
+    law_gains as law_gains,
+    law_v as law_v,
+    measured_box as measured_box,
 )
 from ._measurement import sliding_bounds as sliding_bounds, state_box as state_box  # noqa: E402
 from ._montecarlo import run_montecarlo as run_montecarlo  # noqa: E402

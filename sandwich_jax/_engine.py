@@ -16,7 +16,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import lax
 
-from ._laws import ControllerState, init_controller, law_step
+from ._laws import measured_box
+from ._measurement import sliding_bounds
 from ._limitcycle import CycleStats, init_cycle_stats, update_cycle_stats
 from ._nonlinearities import GAP, LEFT, RIGHT, backlash_mode, dead_zone
 from ._scenario import Scenario
@@ -80,7 +81,7 @@ ENVELOPE_SIGNALS = ("x", "s", "v", "u")
 class Carry(NamedTuple):
     x: tuple  # the state, packed (see pack_state)
     u: jnp.ndarray  # actuator output (the backlash remembers it)
-    ctrl: ControllerState
+    ctrl: object  # the controller's own state (a pytree)
     metrics: Metrics
 
 
@@ -206,12 +207,29 @@ def _materialized(k, fn):
     return lax.cond(k >= 0, fn, fn)
 
 
+class Band(NamedTuple):
+    """The band of Lemma 2 at one sample, from y alone (3.9)-(3.11): the analyser measures every
+    controller against it."""
+
+    s_min: jnp.ndarray
+    s_max: jnp.ndarray
+    eps1: jnp.ndarray
+    eps2: jnp.ndarray
+
+
+def _sample(ctrl, y, sc: Scenario):
+    """What happens at a control sample: the controller's command and the band of Lemma 2."""
+    v, ctrl = sc.controller.step(ctrl, y, sc)
+    band = Band(*sliding_bounds(*measured_box(sc, y), sc.c))
+    return v, ctrl, band
+
+
 def step(sc: Scenario, cfg: SimConfig, carry: Carry, k, p) -> tuple[Carry, Obs]:
     """One control period of the closed loop for one draw with true parameters ``p``."""
     xt = unpack_state(carry.x, sc.order)
     x = jnp.stack(xt)
     y = sensor_outputs(sc, x, p)
-    v, ctrl, info = _materialized(k, lambda: law_step(carry.ctrl, y, sc))
+    v, ctrl, info = _materialized(k, lambda: _sample(carry.ctrl, y, sc))
     u, mode = actuate(sc, carry.u, v, p)
     forbidden = ((v > 0) & (mode != RIGHT)) | ((v < 0) & (mode != LEFT))
     s = sum(c_i * x_i for c_i, x_i in zip(sc.c, xt))  # (2.5), the TRUE sliding variable
@@ -239,7 +257,7 @@ def simulate(sc: Scenario, cfg: SimConfig, p: dict, x0=None) -> tuple[Metrics, d
     carry = Carry(
         x=pack_state(tuple(x0[i] for i in range(n))),
         u=jnp.zeros((), dtype),
-        ctrl=init_controller(sc, dtype),
+        ctrl=sc.controller.init(sc, dtype),
         metrics=init_metrics(n, dtype),
     )
     one = lambda c, k: step(sc, cfg, c, k, p)

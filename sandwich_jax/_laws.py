@@ -1,56 +1,54 @@
-"""The sliding-mode laws: Theorem 3 (3.15) for the dead-zone actuator, Theorem 4 (4.4)-(4.5) for
-the backlash, with the engagement-point interval observer that makes (4.5) computable.
+"""The paper's sliding-mode laws: Theorem 3 (3.15) for the dead-zone actuator, Theorem 4 (4.4)-(4.5)
+for the backlash, with the engagement-point interval observer that makes (4.5) computable
+(docs/design.md section 3).
 
-A law is a pure function ``(controller state, y, scenario) -> (v, new controller state)``: it sees
-only the sensor outputs y, the nominal values and the uncertainty bounds, never the true plant.
+The law is split in two, so that the Monte Carlo and the certificate share one implementation:
+
+- ``law_gains(box, sc)``: the bounds (3.12)-(3.14) over a box Q x P and the gains K_r, K_l of
+  (3.15)/(4.4). Built from natural inclusions, so a smaller box gives gains inside the gains of a
+  larger one (inclusion isotonicity; the certificate evaluates them on an inner and an outer box).
+- ``law_v(s_min, s_max, gains, state, sc)``: the switching rule and, for the backlash, theta of
+  (4.5) and the observer update.
+
+Only the sensor outputs y, the nominal values and the uncertainty bounds enter: never the true plant.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax.numpy as jnp
 
 from ._bounds import Bounds, plant_bounds
 from ._measurement import sliding_bounds, state_box
-from ._scenario import Scenario
+
+if TYPE_CHECKING:
+    from ._scenario import Scenario
 
 
-class ControllerState(NamedTuple):
-    """Interval ``[wlo, whi]`` that contains the backlash's right engagement point w = u/nu + c_r.
-
-    Unused (carried unchanged) by the dead-zone law.
-    """
+class EngagementInterval(NamedTuple):
+    """``[wlo, whi]``, an interval that contains the backlash's right engagement point w = u/nu + c_r."""
 
     wlo: jnp.ndarray
     whi: jnp.ndarray
 
 
-class LawInfo(NamedTuple):
-    """What the law computed on the way to v (for the analyser)."""
+class Gains(NamedTuple):
+    """What ``law_gains`` computes from a box: the gains of both branches and the bounds behind them."""
 
-    s_min: jnp.ndarray
-    s_max: jnp.ndarray
-    eps1: jnp.ndarray
-    eps2: jnp.ndarray
+    K_r: jnp.ndarray
+    K_l: jnp.ndarray
     bounds: Bounds
 
 
-def init_controller(sc: Scenario, dtype=jnp.float32) -> ControllerState:
-    """w_0 = u_0/nu + c_r = c_r in [c_r^min, c_r^max] (the backlash starts at u = 0)."""
-    if sc.actuator == "backlash":
-        c_r = sc.act["c_r"]
-        return ControllerState(jnp.asarray(c_r.lo, dtype), jnp.asarray(c_r.hi, dtype))
-    return ControllerState(jnp.zeros((), dtype), jnp.zeros((), dtype))
-
-
-def box_of(sc: Scenario, y):
-    """The box Q (3.6) of the states consistent with y, from the KNOWN sensor data."""
+def measured_box(sc: Scenario, y):
+    """The box Q (3.6) of the states consistent with y, from the KNOWN sensor data: ``(lo, hi)``."""
     arr = lambda v: jnp.asarray(v, dtype=jnp.result_type(y))
     return state_box(y, arr(sc.m_r), arr(sc.m_l), arr(sc.b_r.nominal), arr(sc.b_l.nominal), arr(sc.b_r.radius), arr(sc.b_l.radius))
 
 
-def _plant_set_arrays(sc: Scenario, dtype):
+def plant_set_arrays(sc: Scenario, dtype):
+    """``(p_lo, p_hi)``: the box P of the plant parameters, in the order of ``plant.params``."""
     sets = sc.plant.param_sets.values()
     return jnp.asarray([float(u.lo) for u in sets], dtype), jnp.asarray([float(u.hi) for u in sets], dtype)
 
@@ -60,7 +58,7 @@ def allowances(sc: Scenario) -> tuple[float, float, float, float]:
 
     Dead zone (3.15): A = c_n mu^max beta^max, D = c_n mu^min. Backlash (4.4): A_r = c_n nu^max
     |c_r|^max; A_l = c_n nu^max |c_l|^max (derived from the reaching condition on the left line,
-    DESIGN.md section 3) or c_n nu^max (c^_l + rho_cl) as printed in (4.4b); D = c_n nu^min.
+    docs/design.md section 3) or c_n nu^max (c^_l + rho_cl) as printed in (4.4b); D = c_n nu^min.
     |c_r|^max equals the printed c^_r + rho_cr whenever c^_r > 0 (Section 5); for a c_r that may
     be negative it is the value that keeps the reaching condition, as |c_l|^max does on the left.
     """
@@ -84,64 +82,60 @@ def backlash_gap(sc: Scenario) -> tuple[float, float]:
     return float(a["c_r"].lo - a["c_l"].hi), float(a["c_r"].hi - a["c_l"].lo)
 
 
-def law_step(state: ControllerState, y, sc: Scenario):
-    """One control sample: ``(v, new state, LawInfo)`` from the sensor outputs y (shape (n,)).
+def law_gains(box, sc: Scenario) -> Gains:
+    """K_r and K_l of (3.15)/(4.4) over the box ``box = (lo, hi)`` (each shape (n,)) and P.
 
-    ``sc.controller`` selects the paper's law (Theorem 3 or 4) or a baseline; the band of Lemma 2
-    is computed for every controller, since the analyser measures all of them against it.
+    Undefined (NaN, reported as a failed draw) where g_m <= 0: Assumption 2.1 fails on the box.
     """
-    lo, hi = box_of(sc, y)
-    s_min, s_max, eps1, eps2 = sliding_bounds(lo, hi, sc.c)  # (3.9)-(3.11)
-    if sc.controller == "pd":
-        return pd_baseline(y, sc), state, LawInfo(s_min, s_max, eps1, eps2, None)
-    p_lo, p_hi = _plant_set_arrays(sc, jnp.result_type(y))
-    if sc.controller == "naive_smc":
-        b = plant_bounds(sc.plant, y, y, sc.c, p_lo, p_hi)  # treats y as the state: Q = {y}
-        return naive_smc_baseline(y, b, sc), state, LawInfo(s_min, s_max, eps1, eps2, b)
+    lo, hi = box
+    p_lo, p_hi = plant_set_arrays(sc, jnp.result_type(lo))
     b = plant_bounds(sc.plant, lo, hi, sc.c, p_lo, p_hi)  # (3.12)-(3.14)
     A_r, A_l, D_r, D_l = allowances(sc)
-    # The fractions of (3.15)/(4.4); undefined (NaN, reported as a failed draw) if g_m <= 0.
     g_m = jnp.where(b.g_m > 0, b.g_m, jnp.nan)
     K_r = (sc.eta + b.rho_M + b.g_M * A_r) / (g_m * D_r)
     K_l = (sc.eta + b.rho_M + b.g_M * A_l) / (g_m * D_l)
+    return Gains(K_r, K_l, b)
+
+
+def law_v(s_min, s_max, gains: Gains, state, sc: Scenario):
+    """The switching rule of (3.15)/(4.4): ``(v, new state)``.
+
+    v = theta1 K_r if s_max < 0, -theta2 K_l if s_min > 0, 0 otherwise. For the backlash with the
+    adaptive rule (4.5), theta1 = max(theta1_min, v_r^max / K_r) with v_r^max = whi and
+    theta2 = max(theta2_min, -v_l^min / K_l) with v_l^min = wlo - d_max, so v reaches the
+    engagement point; the observer then takes the command in. ``state`` is an
+    :class:`EngagementInterval` for the backlash and ``()`` for the dead zone.
+    """
+    K_r, K_l = gains.K_r, gains.K_l
     theta1, theta2 = sc.theta
     if sc.actuator == "backlash":
         d_min, d_max = backlash_gap(sc)
         if sc.theta_rule == "adaptive":
-            # (4.5) with v_r^max = whi and v_l^min = wlo - d_max: v reaches the engagement point.
             theta1 = jnp.maximum(theta1, state.whi / K_r)
             theta2 = jnp.maximum(theta2, -(state.wlo - d_max) / K_l)
     v = jnp.where(s_max < 0, theta1 * K_r, jnp.where(s_min > 0, -theta2 * K_l, jnp.zeros_like(K_r)))
     if sc.actuator == "backlash":
         state = observe_engagement(state, v, d_min, d_max)
-    return v, state, LawInfo(s_min, s_max, eps1, eps2, b)
+    return v, state
 
 
-def pd_baseline(y, sc: Scenario):
-    """The PD loop the paper's introduction argues against: v = -sum_i k_i y_i (y taken as x)."""
-    return -sum(k * y[i] for i, k in enumerate(sc.baseline_gains))
-
-
-def naive_smc_baseline(y, b: Bounds, sc: Scenario):
-    """A textbook sliding-mode law that ignores the nonlinearities: y is taken as the state, and
-    the gain has no dead-zone or backlash allowance: v = -K sign(c.y) with
-    K = (eta + rho_M) / (c_n g_m) evaluated at x = y."""
-    s_hat = sum(c_i * y[i] for i, c_i in enumerate(sc.c))
-    K = (sc.eta + b.rho_M) / (sc.c[-1] * b.g_m)
-    return -K * jnp.sign(s_hat)
-
-
-def observe_engagement(state: ControllerState, v, d_min: float, d_max: float) -> ControllerState:
+def observe_engagement(state: EngagementInterval, v, d_min: float, d_max: float) -> EngagementInterval:
     """Interval observer of the right engagement point w = u/nu + c_r after the command v.
 
     The sampled backlash gives w_{k+1} = clip(w_k, v_k, v_k + d) with the gap d = c_r - c_l; clip is
     non-decreasing in w and in d, so [wlo, whi] maps to [clip(wlo, v, v + d_min), clip(whi, v, v + d_max)].
     """
-    return ControllerState(jnp.clip(state.wlo, v, v + d_min), jnp.clip(state.whi, v, v + d_max))
+    return EngagementInterval(jnp.clip(state.wlo, v, v + d_min), jnp.clip(state.whi, v, v + d_max))
 
 
-def control_law(state: ControllerState, y, sc: Scenario):
-    """The law of Theorem 3 or 4 for ``sc``: ``(v, new controller state)`` from y."""
-    v, state, _ = law_step(state, y, sc)
-    return v, state
+def init_engagement(sc: Scenario, dtype) -> EngagementInterval:
+    """w_0 = u_0/nu + c_r = c_r in [c_r^min, c_r^max] (the backlash starts at u = 0)."""
+    c_r = sc.act["c_r"]
+    return EngagementInterval(jnp.asarray(c_r.lo, dtype), jnp.asarray(c_r.hi, dtype))
 
+
+def paper_step(state, y, sc: Scenario):
+    """One sample of the law of Theorem 3 or 4: ``(v, new state)`` from the sensor outputs y (n,)."""
+    box = measured_box(sc, y)
+    s_min, s_max, _, _ = sliding_bounds(*box, sc.c)  # (3.9)-(3.11)
+    return law_v(s_min, s_max, law_gains(box, sc), state, sc)

@@ -1,7 +1,7 @@
 """A validated closed-loop scenario: plant, sensors, actuator, sliding surface and law settings.
 
 ``make_scenario`` builds one for any plant; ``paper_scenario`` holds every number of Section 5
-(DESIGN.md section 6). A scenario is a frozen, hashable dataclass: the engine closes over it, so
+(docs/design.md section 6). A scenario is a frozen, hashable dataclass: the engine closes over it, so
 its numbers are compile-time constants of the simulation.
 """
 
@@ -13,6 +13,8 @@ from collections.abc import Mapping
 import numpy as np
 
 from ._bounds import plant_bounds
+from ._controllers import BUILT_IN, PD, THEOREM3, THEOREM4, Controller, resolve_controller
+from ._laws import measured_box
 from ._nonlinearities import dead_zone
 from ._plant import Plant, robot_arm
 from ._uncertain import Uncertain
@@ -20,7 +22,6 @@ from ._uncertain import Uncertain
 ACTUATORS = ("backlash", "deadzone")
 GAINS = ("derived", "as_printed")
 THETA_RULES = ("adaptive", "constant")
-CONTROLLERS = ("paper", "pd", "naive_smc")
 
 ACTUATOR_PARAM_NAMES = {"deadzone": ("mu_r", "mu_l", "beta_r", "beta_l"), "backlash": ("nu", "c_r", "c_l")}
 
@@ -49,8 +50,8 @@ class Scenario:
     theta_rule: str
     gain: str
     x0: tuple
-    controller: str = "paper"
-    baseline_gains: tuple = ()  # (k_1, .., k_n) of the PD baseline v = -sum k_i y_i, see _laws
+    controller: Controller = THEOREM4  # make_scenario resolves a name ("paper", "pd", ...) to one
+    baseline_gains: tuple = ()  # (k_1, .., k_n) of the PD baseline v = -sum k_i y_i, see _controllers
     name: str = ""
 
     @property
@@ -73,7 +74,7 @@ class Scenario:
             "plant": self.plant.name,
             "order": self.order,
             "actuator": self.actuator,
-            "controller": self.controller,
+            "controller": self.controller.name,
             "uncertain": unc,
             "m_r": list(self.m_r),
             "m_l": list(self.m_l),
@@ -96,10 +97,12 @@ def validate(sc: Scenario) -> None:
         raise ValueError(f"gain={sc.gain!r} is invalid: use one of {GAINS}")
     if sc.theta_rule not in THETA_RULES:
         raise ValueError(f"theta_rule={sc.theta_rule!r} is invalid: use one of {THETA_RULES}")
-    if sc.actuator == "deadzone" and sc.theta_rule == "adaptive" and sc.controller == "paper":
+    if not isinstance(sc.controller, Controller):
+        raise ValueError(f"controller={sc.controller!r} is invalid: use one of {BUILT_IN} or an sj.Controller(name, init, step)")
+    if sc.controller == THEOREM3 and sc.actuator != "deadzone" or sc.controller == THEOREM4 and sc.actuator != "backlash":
+        raise ValueError(f"controller={sc.controller.name!r} is invalid for the {sc.actuator!r} actuator: use 'paper', which picks its law")
+    if sc.controller == THEOREM3 and sc.theta_rule == "adaptive":
         raise ValueError("theta_rule='adaptive' is invalid for the dead-zone actuator: Theorem 3 has constant theta; use 'constant'")
-    if sc.controller not in CONTROLLERS:
-        raise ValueError(f"controller={sc.controller!r} is invalid: use one of {CONTROLLERS}")
     for what, vec in (("c", sc.c), ("x0", sc.x0), ("m_r", sc.m_r), ("m_l", sc.m_l)):
         if len(vec) != n:
             raise ValueError(f"{what} has {len(vec)} entries but the plant has order {n}: give one per state")
@@ -123,7 +126,7 @@ def validate(sc: Scenario) -> None:
         raise ValueError(f"theta={sc.theta} is invalid: Theorem 3 needs theta1 > 1 and theta2 > 1")
     if sc.actuator == "backlash" and not min(sc.theta) >= 1:
         raise ValueError(f"theta={sc.theta} is invalid: (4.5) needs theta1 >= 1 and theta2 >= 1")
-    if sc.controller == "pd" and (len(sc.baseline_gains) != n or not all(k > 0 for k in sc.baseline_gains)):
+    if sc.controller == PD and (len(sc.baseline_gains) != n or not all(k > 0 for k in sc.baseline_gains)):
         raise ValueError(f"baseline_gains={sc.baseline_gains} is invalid for the PD baseline: give {n} gains > 0 (kp, kd, ...)")
     names = tuple(k for k, _ in sc.actuator_params)
     if names != ACTUATOR_PARAM_NAMES[sc.actuator]:
@@ -155,10 +158,8 @@ def check_positive_sets(sc: Scenario, spread: float) -> None:
 
 def _check_g_m(sc: Scenario) -> None:
     """g_m > 0 over P and the box of the first measurement (Assumption 2.1 as the law sees it)."""
-    from ._laws import box_of  # local: _laws imports this module
-
     y0 = dead_zone(np.asarray(sc.x0), np.asarray(sc.m_r), np.asarray(sc.m_l), np.asarray(sc.b_r.nominal), np.asarray(sc.b_l.nominal))
-    lo, hi = box_of(sc, y0)
+    lo, hi = measured_box(sc, y0)
     p = sc.plant.param_sets
     p_lo = np.array([float(u.lo) for u in p.values()])
     p_hi = np.array([float(u.hi) for u in p.values()])
@@ -183,7 +184,7 @@ def make_scenario(
     m_l=0.7,
     b_r_hat=0.1,
     b_l_hat=0.1,
-    controller: str = "paper",
+    controller: str | Controller = "paper",
     baseline_gains=(),
     name: str | None = None,
 ) -> Scenario:
@@ -191,6 +192,8 @@ def make_scenario(
 
     ``rho`` is the relative uncertainty of every actuator and sensor coefficient (not m_r, m_l)
     and ``theta_rule`` defaults to "adaptive" for the backlash, "constant" for the dead zone.
+    ``controller``: "paper" (Theorem 3 for the dead zone, Theorem 4 for the backlash), "pd",
+    "naive_smc", or a user's own ``sj.Controller(name, init, step)``.
     """
     if actuator not in ACTUATORS:
         raise ValueError(f"actuator={actuator!r} is invalid: use one of {ACTUATORS}")
@@ -214,7 +217,7 @@ def make_scenario(
         theta_rule=theta_rule or ("adaptive" if actuator == "backlash" else "constant"),
         gain=gain,
         x0=_tuple(x0, None, "x0"),
-        controller=controller,
+        controller=resolve_controller(controller, actuator),
         baseline_gains=tuple(float(g) for g in baseline_gains),
         name=name or actuator,
     )

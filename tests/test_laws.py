@@ -47,13 +47,13 @@ def _states_consistent_with_y(rng, sc):
 
 def _law(sc, y, state):
     with jax.enable_x64(True):
-        v, _, info = jax.vmap(lambda yy, st: sj.law_step(st, yy, sc))(jnp.asarray(y), state)
-        return np.asarray(v), info
+        v, _ = jax.vmap(lambda yy, st: sc.controller.step(st, yy, sc))(jnp.asarray(y), state)
+        return np.asarray(v), None
 
 
 def _controller_states(rng, sc):
     wlo = rng.uniform(-30, 30, N)
-    return sj.ControllerState(jnp.asarray(wlo), jnp.asarray(wlo + rng.uniform(0, 1, N)))
+    return sj.EngagementInterval(jnp.asarray(wlo), jnp.asarray(wlo + rng.uniform(0, 1, N)))
 
 
 def _engaged_output(sc, v, a):
@@ -108,11 +108,12 @@ def test_reaching_condition_holds_at_the_worst_corner_for_the_derived_gain_and_f
         x_meas = np.array([-0.9, 0.4])  # both sensors out of their dead zones, s_min > 0, h > 0
         with jax.enable_x64(True):
             y = np.asarray(sj.dead_zone(jnp.asarray(x_meas), 1.0, 0.7, 0.1, 0.1))
-            state = sj.init_controller(sc, jnp.float64)
-            v, _, info = sj.law_step(state, jnp.asarray(y), sc)
+            state = sc.controller.init(sc, jnp.float64)
+            v, _ = sc.controller.step(state, jnp.asarray(y), sc)
+            s_min = sj.sliding_bounds(*sj.measured_box(sc, jnp.asarray(y)), sc.c)[0]
             lo, hi = map(np.asarray, sj.state_box(jnp.asarray(y), 1.0, 0.7, 0.1, 0.1, 0.015, 0.015))
         v = float(v)
-        assert v < 0 and float(info.s_min) > 0
+        assert v < 0 and float(s_min) > 0
         best = -np.inf
         sets = sc.plant.param_sets
         for corner in itertools.product(*zip(lo, hi)):
@@ -157,8 +158,8 @@ def test_engagement_observer_contains_the_true_engagement_point(seed):
         return (u, observe_engagement(state, v, d_min, d_max)), inside
 
     with jax.enable_x64(True):
-        st0 = sj.init_controller(sc, jnp.float64)
-        st0 = sj.ControllerState(jnp.full(n_seq, st0.wlo), jnp.full(n_seq, st0.whi))
+        st0 = sc.controller.init(sc, jnp.float64)
+        st0 = sj.EngagementInterval(jnp.full(n_seq, st0.wlo), jnp.full(n_seq, st0.whi))
         _, inside = jax.lax.scan(step, (jnp.zeros(n_seq), st0), jnp.asarray(v_seq))
     assert bool(np.all(np.asarray(inside)))
 
@@ -169,8 +170,8 @@ def test_adaptive_theta_reaches_the_engagement_point_and_constant_theta_does_not
     sc_const = sj.paper_scenario("backlash", theta_rule="constant")
     with jax.enable_x64(True):
         y = jnp.asarray([-0.5, -0.4])  # s_max < 0: the right branch
-        state = sj.ControllerState(jnp.float64(80.0), jnp.float64(80.5))  # the backlash was driven far right
-        v_adapt, _ = sj.control_law(state, y, sc)
-        v_const, _ = sj.control_law(state, y, sc_const)
+        state = sj.EngagementInterval(jnp.float64(80.0), jnp.float64(80.5))  # the backlash was driven far right
+        v_adapt, _ = sc.controller.step(state, y, sc)
+        v_const, _ = sc_const.controller.step(state, y, sc_const)
     assert float(v_adapt) >= 80.5
     assert 0 < float(v_const) < 80.0
