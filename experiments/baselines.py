@@ -14,8 +14,8 @@ import sys
 import time
 
 import numpy as np
-
 from _args import add_run_options, run_options_error
+
 CONTROLLERS = {
     "paper": {},  # Theorem 3 (dead zone) / Theorem 4 (backlash)
     "pd": {"baseline_gains": (30.0, 15.0)},  # critically damped for the nominal linearisation
@@ -68,7 +68,10 @@ def main(argv=None) -> int:
             )
             metrics, rec, t = r.replay(0)
             traces[(act, ctrl)] = (t, rec)
-            print(f"{act:9s} {ctrl:10s} violations {c['violated']:5d}/{c['draws']}  limit cycles {c['limit_cycles']:4d}  forbidden draws {c['forbidden_draws']:5d}", flush=True)
+            print(
+                f"{act:9s} {ctrl:10s} violations {c['violated']:5d}/{c['draws']}  limit cycles {c['limit_cycles']:4d}  forbidden draws {c['forbidden_draws']:5d}",
+                flush=True,
+            )
     atomic_write_json(args.out / "baselines.json", rows)
     head = "| actuator | controller | violations | width/eps median | width/eps max | limit cycles | x1 range, last quarter (median, rad) | forbidden draws | forbidden share of samples (median) | mean abs(u) (median) | max abs(v) (median) |"
     md = [head, "|---" * 11 + "|"]

@@ -43,7 +43,14 @@ def _engine_row(label, sc, n, t_final, reps, **kw):
     first = sj.run_montecarlo(sc, n, t_final=t_final, **quiet)  # compiles and warms up
     rates = [sj.run_montecarlo(sc, n, t_final=t_final, **quiet).timing["draw_steps_per_s"] for _ in range(reps)]
     rates.sort()
-    return {"label": label, "draws": n, "steps": int(round(t_final / 1e-3)), "rate": rates[len(rates) // 2], "best": rates[-1], "compile_s": first.timing["compile_s"]}
+    return {
+        "label": label,
+        "draws": n,
+        "steps": int(round(t_final / 1e-3)),
+        "rate": rates[len(rates) // 2],
+        "best": rates[-1],
+        "compile_s": first.timing["compile_s"],
+    }
 
 
 def _reference_row(sc, n, t_final):
@@ -57,7 +64,14 @@ def _reference_row(sc, n, t_final):
     simulate_reference(sc, {k: v.astype(np.float64) for k, v in params.items()}, t_final=t_final, dt=1e-3)
     dt = time.perf_counter() - t
     steps = int(round(t_final / 1e-3))
-    return {"label": "NumPy reference (float64, vectorised)", "draws": n, "steps": steps, "rate": n * steps / dt, "best": n * steps / dt, "compile_s": 0.0}
+    return {
+        "label": "NumPy reference (float64, vectorised)",
+        "draws": n,
+        "steps": steps,
+        "rate": n * steps / dt,
+        "best": n * steps / dt,
+        "compile_s": 0.0,
+    }
 
 
 def _million(n: int) -> dict:

@@ -34,7 +34,9 @@ def _positive(kind, name):
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a {'positive integer' if kind is int else 'positive number'}, got {text!r}") from None
+            raise argparse.ArgumentTypeError(
+                f"{name} must be a {'positive integer' if kind is int else 'positive number'}, got {text!r}"
+            ) from None
         if not value > 0 or value == float("inf"):
             raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text}")
         return value
@@ -48,7 +50,9 @@ def _rho(text):
     except ValueError:
         raise argparse.ArgumentTypeError(f"--rho must be a number in [0, 1), got {text!r}") from None
     if not 0 <= value < 1:
-        raise argparse.ArgumentTypeError(f"--rho={text} is invalid: the relative uncertainty must be in [0, 1) (mu^min, nu^min must stay > 0)")
+        raise argparse.ArgumentTypeError(
+            f"--rho={text} is invalid: the relative uncertainty must be in [0, 1) (mu^min, nu^min must stay > 0)"
+        )
     return value
 
 
@@ -59,26 +63,75 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--n", type=_positive(int, "--n"), default=10000, help="number of parameter draws per actuator (default 10000)")
-    p.add_argument("--actuator", choices=(*ACTUATORS, "both"), default="both", help="backlash (Theorem 4), deadzone (Theorem 3) or both (default)")
-    p.add_argument("--rho", type=_rho, default=0.15, help="relative uncertainty of every coefficient the controller is designed for (default 0.15, Section 5)")
-    p.add_argument("--spread", type=_positive(float, "--spread"), default=1.0, help="draw true parameters spread x further from nominal than the design set (1 = inside; >1 = stress test)")
-    p.add_argument("--sampling", choices=("uniform", "vertices"), default="uniform", help="uniform inside the box, or random vertices (corners) of it")
+    p.add_argument(
+        "--actuator", choices=(*ACTUATORS, "both"), default="both", help="backlash (Theorem 4), deadzone (Theorem 3) or both (default)"
+    )
+    p.add_argument(
+        "--rho",
+        type=_rho,
+        default=0.15,
+        help="relative uncertainty of every coefficient the controller is designed for (default 0.15, Section 5)",
+    )
+    p.add_argument(
+        "--spread",
+        type=_positive(float, "--spread"),
+        default=1.0,
+        help="draw true parameters spread x further from nominal than the design set (1 = inside; >1 = stress test)",
+    )
+    p.add_argument(
+        "--sampling", choices=("uniform", "vertices"), default="uniform", help="uniform inside the box, or random vertices (corners) of it"
+    )
     p.add_argument("--t-final", type=_positive(float, "--t-final"), default=10.0, help="simulated time in s (default 10)")
-    p.add_argument("--dt", type=_positive(float, "--dt"), default=1e-3, help="control period in s: sensors read, v computed and held (default 1e-3)")
+    p.add_argument(
+        "--dt", type=_positive(float, "--dt"), default=1e-3, help="control period in s: sensors read, v computed and held (default 1e-3)"
+    )
     p.add_argument("--substeps", type=_positive(int, "--substeps"), default=1, help="RK4 steps per control period (default 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed: fixes every draw (default 0)")
     p.add_argument("--x64", action="store_true", help="simulate in float64 (2-3x slower)")
-    p.add_argument("--theta-rule", choices=("adaptive", "constant"), default=None, help="backlash only, theta of (4.5): adaptive engagement observer (default) or constant; the dead-zone law of Theorem 3 has constant theta")
-    p.add_argument("--gain", choices=("derived", "as_printed"), default="derived", help="backlash left gain (4.4b): derived |c_l|^max (default) or as printed (c^_l + rho_cl)")
-    p.add_argument("--theta", type=float, nargs=2, metavar=("T1", "T2"), default=(1.1, 1.1), help="theta1 theta2 (the minimum of the adaptive rule); default 1.1 1.1")
-    p.add_argument("--traces", type=int, default=8, help="random draws traced in full for the figures, besides the nominal and worst 3 (default 8)")
-    p.add_argument("--devices", type=_positive(int, "--devices"), default=None, help="devices to shard the draws over (default: all; on a CPU one per core)")
-    p.add_argument("--chunk-size", type=_positive(int, "--chunk-size"), default=None, help="draws per compiled call (default: balanced chunks of at most 4096)")
+    p.add_argument(
+        "--theta-rule",
+        choices=("adaptive", "constant"),
+        default=None,
+        help="backlash only, theta of (4.5): adaptive engagement observer (default) or constant; the dead-zone law of Theorem 3 has constant theta",
+    )
+    p.add_argument(
+        "--gain",
+        choices=("derived", "as_printed"),
+        default="derived",
+        help="backlash left gain (4.4b): derived |c_l|^max (default) or as printed (c^_l + rho_cl)",
+    )
+    p.add_argument(
+        "--theta",
+        type=float,
+        nargs=2,
+        metavar=("T1", "T2"),
+        default=(1.1, 1.1),
+        help="theta1 theta2 (the minimum of the adaptive rule); default 1.1 1.1",
+    )
+    p.add_argument(
+        "--traces", type=int, default=8, help="random draws traced in full for the figures, besides the nominal and worst 3 (default 8)"
+    )
+    p.add_argument(
+        "--devices",
+        type=_positive(int, "--devices"),
+        default=None,
+        help="devices to shard the draws over (default: all; on a CPU one per core)",
+    )
+    p.add_argument(
+        "--chunk-size",
+        type=_positive(int, "--chunk-size"),
+        default=None,
+        help="draws per compiled call (default: balanced chunks of at most 4096)",
+    )
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder; results go to OUT/<actuator>/ (default results/)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     viewer = p.add_mutually_exclusive_group()
-    viewer.add_argument("--rerun", action="store_true", help="open the Rerun viewer on the run (with no display: save OUT/<actuator>/run.rrd instead)")
-    viewer.add_argument("--rerun-save", type=Path, metavar="PATH", help="write the Rerun recording to PATH (.rrd; with both actuators PATH_<actuator>.rrd)")
+    viewer.add_argument(
+        "--rerun", action="store_true", help="open the Rerun viewer on the run (with no display: save OUT/<actuator>/run.rrd instead)"
+    )
+    viewer.add_argument(
+        "--rerun-save", type=Path, metavar="PATH", help="write the Rerun recording to PATH (.rrd; with both actuators PATH_<actuator>.rrd)"
+    )
     viewer.add_argument("--rerun-connect", metavar="URL", help="stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     return p
 
@@ -155,7 +208,15 @@ def main(argv=None) -> int:
             if args.theta_rule and act == "backlash":
                 overrides["theta_rule"] = args.theta_rule
             sc = sj.paper_scenario(act, rho=args.rho, **overrides)
-            kw = dict(seed=args.seed, t_final=args.t_final, dt=args.dt, spread=args.spread, sampling=args.sampling, substeps=args.substeps, traces=args.traces)
+            kw = dict(
+                seed=args.seed,
+                t_final=args.t_final,
+                dt=args.dt,
+                spread=args.spread,
+                sampling=args.sampling,
+                substeps=args.substeps,
+                traces=args.traces,
+            )
             n_dev = len(draw_devices(args.devices))
             validate_settings(sc, args.n, chunk_size=chunk, envelope_points=250, worst=3, ndev=n_dev, dtype=None, **kw)
             jobs.append((act, sc, kw))
@@ -171,7 +232,9 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         folder = args.out / act
         try:
-            report = sj.run_montecarlo(sc, args.n, devices=args.devices, chunk_size=chunk, progress=_Progress(act), checkpoint_dir=folder / "partial", **kw)
+            report = sj.run_montecarlo(
+                sc, args.n, devices=args.devices, chunk_size=chunk, progress=_Progress(act), checkpoint_dir=folder / "partial", **kw
+            )
         except KeyboardInterrupt:
             print(f"\ninterrupted: finished chunks are kept in {folder / 'partial'}; rerun the same command to resume", file=sys.stderr)
             return 130

@@ -15,6 +15,7 @@ import sys
 import time
 
 from _args import add_run_options, run_options_error
+
 NOTES = {"spread": ", rho = 0.15, dt = 1e-3 s", "rho": ", spread = 1, dt = 1e-3 s", "dt": ", rho = 0.15, spread = 1"}
 
 
@@ -34,7 +35,10 @@ def main(argv=None) -> int:
     table = {}
     for what in whats:
         t0 = time.perf_counter()
-        show = lambda r: print(f"  {r['actuator']:9s} {what}={r['value']:<8g} violations {r['violated']:5d}/{r['n']}  width/eps median {r['width_ratio_q50'] or float('nan'):.3f} max {r['width_ratio_max'] or float('nan'):.3f}", flush=True)
+        show = lambda r, what=what: print(
+            f"  {r['actuator']:9s} {what}={r['value']:<8g} violations {r['violated']:5d}/{r['n']}  width/eps median {r['width_ratio_q50'] or float('nan'):.3f} max {r['width_ratio_max'] or float('nan'):.3f}",
+            flush=True,
+        )
         rows = run_sweep(what, n=args.n, seed=args.seed, t_final=args.t_final, progress=show)
         figure_sweep(rows, what, args.out / f"sweep_{what}.png", NOTES[what])
         table[what] = rows
@@ -42,7 +46,12 @@ def main(argv=None) -> int:
     atomic_write_json(args.out / "sweeps.json", table)
     md = []
     for what, rows in table.items():
-        md += [f"## {what}", "", "| actuator | value | violations | P 95% CP | width/eps median | 90% | max | sampling allowance/eps |", "|---|---|---|---|---|---|---|---|"]
+        md += [
+            f"## {what}",
+            "",
+            "| actuator | value | violations | P 95% CP | width/eps median | 90% | max | sampling allowance/eps |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         fmt = lambda v: "n/a" if v is None else f"{v:.3f}"
         md += [
             f"| {r['actuator']} | {r['value']:g} | {r['violated']}/{r['n']} | [{r['p_violation_lo95']:.2g}, {r['p_violation_hi95']:.2g}] | {fmt(r['width_ratio_q50'])} | {fmt(r['width_ratio_q90'])} | {fmt(r['width_ratio_max'])} | {fmt(r['allowance_over_eps_q50'])} |"

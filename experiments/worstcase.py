@@ -49,7 +49,17 @@ def main(argv=None) -> int:
     for act, spread, objective, box in cases:
         sc = sj.paper_scenario(act)
         t0 = time.perf_counter()
-        res = worst_case_search(sc, objective=objective, budget=args.budget, popsize=args.popsize, spread=spread, x0_box=box, seed=args.seed, t_final=args.t_final, dt=args.dt)
+        res = worst_case_search(
+            sc,
+            objective=objective,
+            budget=args.budget,
+            popsize=args.popsize,
+            spread=spread,
+            x0_box=box,
+            seed=args.seed,
+            t_final=args.t_final,
+            dt=args.dt,
+        )
         elapsed = time.perf_counter() - t0
         _, trace, t = res.replay()
         name = f"{act}_{objective}_spread{spread:g}"
@@ -57,7 +67,10 @@ def main(argv=None) -> int:
         figure_search(res, trace, t, args.out / f"{name}.png", f"{act}: worst {label} at spread {spread:g}, {res.evaluations} simulations")
         rows.append((act, spread, objective, res.best_value, res.random_best_value, res.evaluations, elapsed))
         out.append({"case": name, **res.summary(), "seconds": elapsed, "figure": f"{name}.png"})
-        print(f"{name:36s} search {res.best_value:8.4f}  uniform {res.random_best_value:8.4f}  ({res.evaluations} each, {elapsed:.1f} s)", flush=True)
+        print(
+            f"{name:36s} search {res.best_value:8.4f}  uniform {res.random_best_value:8.4f}  ({res.evaluations} each, {elapsed:.1f} s)",
+            flush=True,
+        )
     atomic_write_json(args.out / "summary.json", out)
     md = ["| actuator | spread | objective | CMA-ES best | uniform best (same budget) | simulations |", "|---|---|---|---|---|---|"]
     md += [f"| {a} | {sp:g} | {o} | {b:.4f} | {r:.4f} | {n} |" for a, sp, o, b, r, n, _ in rows]

@@ -17,8 +17,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from ._laws import measured_box
-from ._measurement import sliding_bounds
 from ._limitcycle import CycleStats, init_cycle_stats, update_cycle_stats
+from ._measurement import sliding_bounds
 from ._nonlinearities import GAP, LEFT, RIGHT, backlash_mode, dead_zone
 from ._scenario import Scenario
 

@@ -270,8 +270,7 @@ def _eval_jaxpr(jaxpr, consts, *args):
             out = _RULES[eqn.primitive](*invals, **eqn.params)
         else:
             raise NotImplementedError(
-                f"no interval rule for the primitive '{eqn.primitive}' in this plant function; "
-                "give the Plant a hand-written bound= instead"
+                f"no interval rule for the primitive '{eqn.primitive}' in this plant function; give the Plant a hand-written bound= instead"
             )
         if eqn.primitive.multiple_results:
             for var, val in zip(eqn.outvars, out):

@@ -19,8 +19,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding
-from jax.sharding import PartitionSpec as P
+from jax.sharding import NamedSharding, PartitionSpec as P
 
 from ._devices import DRAWS, draw_devices, draw_mesh
 from ._engine import SimConfig, simulate
@@ -61,7 +60,14 @@ class MonteCarloSettings:
         that enter the simulation (not traces or worst, which do not change a chunk)."""
         settings = {k: v for k, v in dataclasses.asdict(self).items() if k not in ("traces", "worst")}
         code = [getattr(getattr(f, "__code__", None), "co_code", repr(f)) for f in (sc.plant.h, sc.plant.g, sc.plant.bound)]
-        blob = json.dumps({"scenario": sc.describe(), "settings": settings, "plant_code": [hashlib.sha256(c if isinstance(c, bytes) else c.encode()).hexdigest() for c in code]}, sort_keys=True)
+        blob = json.dumps(
+            {
+                "scenario": sc.describe(),
+                "settings": settings,
+                "plant_code": [hashlib.sha256(c if isinstance(c, bytes) else c.encode()).hexdigest() for c in code],
+            },
+            sort_keys=True,
+        )
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -87,7 +93,9 @@ def resolve_dtype(dtype) -> str:
     return name
 
 
-def validate_settings(sc: Scenario, n, *, seed, t_final, dt, substeps, spread, sampling, chunk_size, envelope_points, traces, worst, ndev, dtype):
+def validate_settings(
+    sc: Scenario, n, *, seed, t_final, dt, substeps, spread, sampling, chunk_size, envelope_points, traces, worst, ndev, dtype
+):
     """Check every setting before any compilation; return the resolved MonteCarloSettings."""
     if not isinstance(sc, Scenario):
         raise ValueError(f"scenario={sc!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
@@ -173,7 +181,16 @@ def _metric_arrays(metrics) -> dict[str, np.ndarray]:
     return out
 
 
-def evaluate(sc: Scenario, settings: MonteCarloSettings, params: dict[str, np.ndarray], x0=None, *, record=None, points=MAX_TRACE_POINTS, devices=None):
+def evaluate(
+    sc: Scenario,
+    settings: MonteCarloSettings,
+    params: dict[str, np.ndarray],
+    x0=None,
+    *,
+    record=None,
+    points=MAX_TRACE_POINTS,
+    devices=None,
+):
     """Simulate k draws with given true parameters (and initial states, (k, n)) in one batched,
     sharded call: ({metric: (k,)}, recorded signals or None). The batch is padded to a multiple
     of 16 x the device count with copies of the first draw, which are dropped again."""

@@ -147,7 +147,8 @@ class Report:
             active_steps=m["active_steps"],
             v_max=m["v_max"],
             u_mean_abs=m["u_abs_sum"] / n_steps,
-            limit_cycle=is_limit_cycle(m["cycle_lo_a"], m["cycle_hi_a"], m["cycle_lo_b"], m["cycle_hi_b"], m["cycle_crossings"]) & ~m["nonfinite"],
+            limit_cycle=is_limit_cycle(m["cycle_lo_a"], m["cycle_hi_a"], m["cycle_lo_b"], m["cycle_hi_b"], m["cycle_crossings"])
+            & ~m["nonfinite"],
             cycle_amplitude=np.where(np.isfinite(m["cycle_hi_b"] - m["cycle_lo_b"]), m["cycle_hi_b"] - m["cycle_lo_b"], np.nan),
             params=params,
             envelope=envelope,
@@ -192,9 +193,7 @@ class Report:
     def counts(self) -> dict:
         """How many draws reached the layer, violated it, entered the forbidden region, failed."""
         ok = self.reached & ~self.nonfinite
-        beyond = ok & (
-            (self.width_upper > self.eps1_max + self.ds_max) | (self.width_lower > self.eps2_max + self.ds_max)
-        )
+        beyond = ok & ((self.width_upper > self.eps1_max + self.ds_max) | (self.width_lower > self.eps2_max + self.ds_max))
         return {
             "draws": self.n,
             "reached": int(self.reached.sum()),

@@ -16,9 +16,11 @@ import numpy as np  # noqa: E402
 
 from ._report import Report  # noqa: E402
 
+
 def state_unit(i: int) -> str:
     """Unit of x_(i+1) (and of the input, i = n) for a plant whose x1 is an angle in rad."""
     return "rad" if i == 0 else "rad/s" if i == 1 else f"rad/s$^{i}$"
+
 
 NOMINAL_COLOR = "black"
 WORST_COLOR = "tab:red"
@@ -222,7 +224,7 @@ def figure_sweep(rows: list, what: str, path, note: str = "") -> Path:
         hi = np.array([r["p_violation_hi95"] for r in sel])
         col = ACTUATOR_COLORS.get(act, "k")
         ax1.errorbar(x, p, yerr=[p - lo, hi - p], fmt="o-", color=col, ms=4, capsize=3, label=f"{act} (n = {sel[0]['n']} per point)")
-        q = lambda key: np.array([np.nan if r[key] is None else r[key] for r in sel], float)
+        q = lambda key, sel=sel: np.array([np.nan if r[key] is None else r[key] for r in sel], float)
         ax2.plot(x, q("width_ratio_q50"), "o-", color=col, ms=3, label=f"{act}: median")
         ax2.plot(x, q("width_ratio_q90"), "s--", color=col, ms=3, lw=0.9, label=f"{act}: 90%")
         ax2.plot(x, q("width_ratio_max"), "^:", color=col, ms=3, lw=0.9, label=f"{act}: max")

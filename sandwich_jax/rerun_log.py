@@ -65,9 +65,13 @@ def blueprint(report: Report) -> rrb.Blueprint:
     n = report.scenario.order
     x_views = [rrb.TimeSeriesView(name=f"x{i + 1}", origin=f"{root}/traces/x{i + 1}") for i in range(n)]
     s_view = rrb.TimeSeriesView(
-        name="s and its band [-eps2, eps1]", origin=f"{root}/traces", contents=[f"{root}/traces/s", f"{root}/traces/eps1", f"{root}/traces/minus_eps2"]
+        name="s and its band [-eps2, eps1]",
+        origin=f"{root}/traces",
+        contents=[f"{root}/traces/s", f"{root}/traces/eps1", f"{root}/traces/minus_eps2"],
     )
-    vu_view = rrb.TimeSeriesView(name="v (command) and u (actuator)", origin=f"{root}/traces", contents=[f"{root}/traces/v", f"{root}/traces/u"])
+    vu_view = rrb.TimeSeriesView(
+        name="v (command) and u (actuator)", origin=f"{root}/traces", contents=[f"{root}/traces/v", f"{root}/traces/u"]
+    )
     env_view = rrb.TimeSeriesView(name="envelope over all draws: s", origin=f"{root}/envelope/s")
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -105,14 +109,20 @@ def log_report(report: Report, rec: rr.RecordingStream, summary_markdown: str | 
             stats = np.stack([band[s] for s in ENVELOPE_SERIES], axis=-1)  # (T, [n,] 5)
             parts = [(name, stats)] if stats.ndim == 2 else [(f"{name}{i + 1}", stats[:, i]) for i in range(stats.shape[1])]
             for label, values in parts:
-                _series(rec, f"{root}/envelope/{label}", env.t, values, list(ENVELOPE_NAMES), list(ENVELOPE_COLORS), [1.0, 1.0, 2.0, 1.0, 1.0])
+                _series(
+                    rec, f"{root}/envelope/{label}", env.t, values, list(ENVELOPE_NAMES), list(ENVELOPE_COLORS), [1.0, 1.0, 2.0, 1.0, 1.0]
+                )
     rec.log(f"{root}/summary", rr.TextDocument(summary_markdown or _summary_text(report), media_type=rr.MediaType.MARKDOWN), static=True)
 
 
 def _phase(rec, root, tr, colors):
     x = tr.signals["x"]
     strips = [np.stack([x[j, :, 0], -x[j, :, 1]], axis=1) for j in range(x.shape[0])]  # y axis points down
-    rec.log(f"{root}/phase/trajectories", rr.LineStrips2D(strips, colors=colors, labels=list(tr.labels), radii=rr.Radius.ui_points(1.0)), static=True)
+    rec.log(
+        f"{root}/phase/trajectories",
+        rr.LineStrips2D(strips, colors=colors, labels=list(tr.labels), radii=rr.Radius.ui_points(1.0)),
+        static=True,
+    )
     idx = np.arange(0, tr.t.size, CURSOR_EVERY)
     k = x.shape[0]
     pos = np.stack([x[:, idx, 0], -x[:, idx, 1]], axis=-1).transpose(1, 0, 2).reshape(-1, 2)  # (T' * k, 2)
@@ -135,7 +145,14 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def open_recording(report: Report, *, spawn: bool = False, save: str | os.PathLike | None = None, connect: str | None = None, application_id: str = "sandwich_jax") -> rr.RecordingStream:
+def open_recording(
+    report: Report,
+    *,
+    spawn: bool = False,
+    save: str | os.PathLike | None = None,
+    connect: str | None = None,
+    application_id: str = "sandwich_jax",
+) -> rr.RecordingStream:
     """A recording for ``report`` with its blueprint, sent to one sink: a spawned viewer, a file,
     or a running viewer at ``connect`` (e.g. ``rerun+http://127.0.0.1:9876/proxy``)."""
     rec = rr.RecordingStream(application_id, recording_id=f"{application_id}-{report.scenario.name}-seed{report.settings.seed}")

@@ -181,5 +181,11 @@ def worst_case_search(
         random_history=rand_history,
         scenario=scenario,
         run_settings=settings,
-        settings={**dataclasses.asdict(settings), "budget": budget, "popsize": popsize, "x0_box": None if x0_box is None else np.asarray(x0_box).tolist(), "sigma0": sigma0},
+        settings={
+            **dataclasses.asdict(settings),
+            "budget": budget,
+            "popsize": popsize,
+            "x0_box": None if x0_box is None else np.asarray(x0_box).tolist(),
+            "sigma0": sigma0,
+        },
     )

@@ -23,13 +23,26 @@ DEFAULT_VALUES = {
 }
 
 
-def sweep_point(actuator: str, what: str, value: float, *, n: int, seed: int = 0, t_final: float = 10.0, dt: float = 1e-3, spread: float = 1.0, rho: float = 0.15) -> dict:
+def sweep_point(
+    actuator: str,
+    what: str,
+    value: float,
+    *,
+    n: int,
+    seed: int = 0,
+    t_final: float = 10.0,
+    dt: float = 1e-3,
+    spread: float = 1.0,
+    rho: float = 0.15,
+) -> dict:
     """One Monte Carlo at ``what = value`` (the other settings as given); a row of the sweep table."""
     if what not in SWEEPS:
         raise ValueError(f"what={what!r} is invalid: use one of {SWEEPS}")
     settings = {"spread": spread, "rho": rho, "dt": dt, what: value}
     sc = paper_scenario(actuator, rho=settings["rho"])
-    r = run_montecarlo(sc, n, seed=seed, t_final=t_final, dt=settings["dt"], spread=settings["spread"], worst=0, traces=0, envelope_points=0)
+    r = run_montecarlo(
+        sc, n, seed=seed, t_final=t_final, dt=settings["dt"], spread=settings["spread"], worst=0, traces=0, envelope_points=0
+    )
     c = r.counts()
     lo, hi = clopper_pearson_interval(c["violated"], n)
     ratio = r.width_ratio[np.isfinite(r.width_ratio)]
@@ -42,7 +55,10 @@ def sweep_point(actuator: str, what: str, value: float, *, n: int, seed: int = 0
         "value": value,
         **settings,
         "n": n,
-        **{k: c[k] for k in ("violated", "violated_beyond_sampling_allowance", "not_reached", "forbidden_draws", "nonfinite", "limit_cycles")},
+        **{
+            k: c[k]
+            for k in ("violated", "violated_beyond_sampling_allowance", "not_reached", "forbidden_draws", "nonfinite", "limit_cycles")
+        },
         "p_violation": c["violated"] / n,
         "p_violation_lo95": lo,
         "p_violation_hi95": hi,

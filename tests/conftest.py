@@ -6,8 +6,9 @@ draws new random examples (and more of them) on every run.
 
 import os
 
-import sandwich_jax  # noqa: F401  (device setup before any JAX computation)
 from hypothesis import HealthCheck, settings
+
+import sandwich_jax  # noqa: F401  (device setup before any JAX computation)
 
 settings.register_profile("default", max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("explore", max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])

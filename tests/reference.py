@@ -110,8 +110,12 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
         lo, hi = [], []
         for i, xi in enumerate((x1, x2)):
             y = _dead_zone(xi, m_r[i], m_l[i], b_r[i], b_l[i])
-            lo.append(np.where(y > 0, y / m_r[i] + br_hat[i] - rbr[i], np.where(y < 0, y / m_l[i] - bl_hat[i] - rbl[i], -(bl_hat[i] + rbl[i]))))
-            hi.append(np.where(y > 0, y / m_r[i] + br_hat[i] + rbr[i], np.where(y < 0, y / m_l[i] - bl_hat[i] + rbl[i], br_hat[i] + rbr[i])))
+            lo.append(
+                np.where(y > 0, y / m_r[i] + br_hat[i] - rbr[i], np.where(y < 0, y / m_l[i] - bl_hat[i] - rbl[i], -(bl_hat[i] + rbl[i])))
+            )
+            hi.append(
+                np.where(y > 0, y / m_r[i] + br_hat[i] + rbr[i], np.where(y < 0, y / m_l[i] - bl_hat[i] + rbl[i], br_hat[i] + rbr[i]))
+            )
         s_min = c1 * lo[0] + c2 * lo[1]
         s_max = c1 * hi[0] + c2 * hi[1]
         eps = s_max - s_min
@@ -148,7 +152,7 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
         eps_max = np.maximum(eps_max, eps)
         x_max = np.maximum(x_max, np.abs(np.stack([x1, x2], 1)))
         for _ in range(substeps):  # RK4 with u held
-            f = lambda z1, z2: (z2, _robot_h(z1, z2, a1, a2, a3) + u)
+            f = lambda z1, z2, u=u: (z2, _robot_h(z1, z2, a1, a2, a3) + u)
             k1 = f(x1, x2)
             k2 = f(x1 + 0.5 * h * k1[0], x2 + 0.5 * h * k1[1])
             k3 = f(x1 + 0.5 * h * k2[0], x2 + 0.5 * h * k2[1])

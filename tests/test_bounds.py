@@ -4,11 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
+from cases import unit_deviations
+from hypothesis import given, strategies as st
 
 import sandwich_jax as sj
-from cases import unit_deviations
 
 FUNCTIONS = {
     "robot h": lambda x: -1.1 * x[1] + 3.5 * x[1] ** 2 * jnp.cos(x[0]) - 34.3 * jnp.sin(x[0]),

@@ -22,7 +22,15 @@ def test_a_small_run_writes_every_promised_file(tmp_path):
     for act in ("backlash", "deadzone"):
         folder = tmp_path / act
         names = {p.name for p in folder.iterdir()}
-        expected = {"summary.json", "draws.npz", "report.md", "fig_4_5_6_nominal_envelope.png", "sliding_band.png", "width_ratio_histogram.png", "phase_portrait.png"}
+        expected = {
+            "summary.json",
+            "draws.npz",
+            "report.md",
+            "fig_4_5_6_nominal_envelope.png",
+            "sliding_band.png",
+            "width_ratio_histogram.png",
+            "phase_portrait.png",
+        }
         assert expected <= names, expected - names
         assert "partial" not in names  # the resume chunks are gone once the results are written
         summary = json.loads((folder / "summary.json").read_text())
@@ -38,7 +46,23 @@ def test_a_small_run_writes_every_promised_file(tmp_path):
 def test_help_explains_the_options():
     res = run_cli("--help")
     assert res.returncode == 0
-    for flag in ("--n", "--actuator", "--rho", "--spread", "--sampling", "--t-final", "--dt", "--substeps", "--seed", "--x64", "--theta-rule", "--gain", "--traces", "--devices", "--out"):
+    for flag in (
+        "--n",
+        "--actuator",
+        "--rho",
+        "--spread",
+        "--sampling",
+        "--t-final",
+        "--dt",
+        "--substeps",
+        "--seed",
+        "--x64",
+        "--theta-rule",
+        "--gain",
+        "--traces",
+        "--devices",
+        "--out",
+    ):
         assert flag in res.stdout
 
 
@@ -79,13 +103,27 @@ def test_an_unwritable_out_folder_exits_2(tmp_path):
 @pytest.mark.parametrize(
     "script, args, files",
     [
-        ("worstcase.py", ["--actuator", "deadzone", "--budget", "32", "--spread", "1.0", "--t-final", "0.3"], ["summary.json", "worstcase.md", "deadzone_width_spread1.png"]),
+        (
+            "worstcase.py",
+            ["--actuator", "deadzone", "--budget", "32", "--spread", "1.0", "--t-final", "0.3"],
+            ["summary.json", "worstcase.md", "deadzone_width_spread1.png"],
+        ),
         ("sweep.py", ["--what", "spread", "--n", "16", "--t-final", "0.3"], ["sweeps.json", "sweeps.md", "sweep_spread.png"]),
-        ("baselines.py", ["--actuator", "deadzone", "--n", "16", "--t-final", "0.3"], ["baselines.json", "baselines.md", "nominal_trajectories.png"]),
+        (
+            "baselines.py",
+            ["--actuator", "deadzone", "--n", "16", "--t-final", "0.3"],
+            ["baselines.json", "baselines.md", "nominal_trajectories.png"],
+        ),
     ],
 )
 def test_the_experiment_scripts_write_their_results(tmp_path, script, args, files):
-    res = subprocess.run([sys.executable, str(ROOT / "experiments" / script), *args, "--out", str(tmp_path)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / script), *args, "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert res.returncode == 0, res.stderr
     for name in files:
         assert (tmp_path / name).stat().st_size > 0, name

@@ -11,9 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import unit_deviations
 
 import sandwich_jax as sj
-from cases import unit_deviations
 from sandwich_jax._laws import backlash_gap, observe_engagement
 
 N = 4000
@@ -39,7 +39,18 @@ def _states_consistent_with_y(rng, sc):
     b_l = np.asarray(sc.b_l.nominal) + np.asarray(sc.b_l.radius) * unit_deviations(rng, (N, n))
     with jax.enable_x64(True):
         y = np.asarray(sj.dead_zone(jnp.asarray(x_meas), np.array(sc.m_r), np.array(sc.m_l), b_r, b_l))
-        lo, hi = map(np.asarray, sj.state_box(jnp.asarray(y), np.array(sc.m_r), np.array(sc.m_l), np.asarray(sc.b_r.nominal), np.asarray(sc.b_l.nominal), sc.b_r.radius, sc.b_l.radius))
+        lo, hi = map(
+            np.asarray,
+            sj.state_box(
+                jnp.asarray(y),
+                np.array(sc.m_r),
+                np.array(sc.m_l),
+                np.asarray(sc.b_r.nominal),
+                np.asarray(sc.b_l.nominal),
+                sc.b_r.radius,
+                sc.b_l.radius,
+            ),
+        )
     # Any x in Q is produced by some breakpoints in the sets: the true state may be anywhere in Q.
     x = lo + (0.5 + 0.5 * unit_deviations(rng, (N, n), vertex_share=0.5)) * (hi - lo)
     return y, x
@@ -148,7 +159,11 @@ def test_engagement_observer_contains_the_true_engagement_point(seed):
     n_seq, n_steps = 500, 300
     a = _true_values(rng, sc.act, (n_seq,))
     kind = rng.integers(0, 4, (n_steps, n_seq))
-    v_seq = np.select([kind == 0, kind == 1, kind == 2], [0.0, rng.uniform(-0.3, 0.3, (n_steps, n_seq)), rng.uniform(-60, 60, (n_steps, n_seq))], np.cumsum(rng.normal(0, 0.05, (n_steps, n_seq)), 0))
+    v_seq = np.select(
+        [kind == 0, kind == 1, kind == 2],
+        [0.0, rng.uniform(-0.3, 0.3, (n_steps, n_seq)), rng.uniform(-60, 60, (n_steps, n_seq))],
+        np.cumsum(rng.normal(0, 0.05, (n_steps, n_seq)), 0),
+    )
 
     def step(carry, v):
         u, state = carry

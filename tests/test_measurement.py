@@ -3,9 +3,9 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+from cases import unit_deviations
 
 import sandwich_jax as sj
-from cases import unit_deviations
 
 N_CASES = 20000
 

@@ -10,9 +10,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from reference import simulate_reference
 
 import sandwich_jax as sj
-from reference import simulate_reference
 
 QUIET = dict(worst=0, traces=0, envelope_points=0)
 

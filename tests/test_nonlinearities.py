@@ -4,8 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
+from hypothesis import given, strategies as st
 
 import sandwich_jax as sj
 
@@ -48,7 +47,9 @@ def test_dead_zone_and_backlash_are_grad_and_vmap_safe():
     gb = jax.grad(lambda v: sj.backlash(0.0, v, 2.0, 0.1, -0.1))
     assert float(gb(1.0)) == pytest.approx(2.0)  # engaged right: du/dv = nu
     assert float(gb(0.05)) == 0.0  # in the gap: the output is held
-    batched = jax.jit(jax.vmap(sj.backlash))(jnp.zeros(4), jnp.array([-1.0, 0.0, 0.05, 1.0]), jnp.ones(4), jnp.full(4, 0.1), jnp.full(4, -0.1))
+    batched = jax.jit(jax.vmap(sj.backlash))(
+        jnp.zeros(4), jnp.array([-1.0, 0.0, 0.05, 1.0]), jnp.ones(4), jnp.full(4, 0.1), jnp.full(4, -0.1)
+    )
     np.testing.assert_allclose(batched, [-0.9, 0.0, 0.0, 0.9], rtol=1e-6)
 
 

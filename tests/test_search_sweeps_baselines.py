@@ -7,8 +7,8 @@ import pytest
 
 import sandwich_jax as sj
 from sandwich_jax._limitcycle import init_cycle_stats, is_limit_cycle, update_cycle_stats
-from sandwich_jax.search import worst_case_search
 from sandwich_jax._report import clopper_pearson_interval
+from sandwich_jax.search import worst_case_search
 from sandwich_jax.sweeps import sweep_point
 
 QUIET = dict(worst=0, traces=0, envelope_points=0)
@@ -92,7 +92,9 @@ def _detect(x1, x2):
         k, a, b = kx
         return update_cycle_stats(st, k, n, a, b), None
 
-    st, _ = jax.lax.scan(step, init_cycle_stats(jnp.float32), (jnp.arange(n, dtype=jnp.int32), jnp.asarray(x1, jnp.float32), jnp.asarray(x2, jnp.float32)))
+    st, _ = jax.lax.scan(
+        step, init_cycle_stats(jnp.float32), (jnp.arange(n, dtype=jnp.int32), jnp.asarray(x1, jnp.float32), jnp.asarray(x2, jnp.float32))
+    )
     return bool(is_limit_cycle(st.lo_a, st.hi_a, st.lo_b, st.hi_b, st.crossings))
 
 
