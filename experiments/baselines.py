@@ -34,7 +34,6 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     import sandwich_jax as sj
-    from sandwich_jax._io import atomic_write_json, atomic_write_text
     from sandwich_jax.plotting import save_figure
 
     actuators = ("backlash", "deadzone") if args.actuator == "both" else (args.actuator,)
@@ -66,13 +65,13 @@ def main(argv=None) -> int:
                     "seconds": time.perf_counter() - t0,
                 }
             )
-            metrics, rec, t = r.replay(0)
+            metrics, rec, t = sj.replay(r, 0)
             traces[(act, ctrl)] = (t, rec)
             print(
                 f"{act:9s} {ctrl:10s} violations {c['violated']:5d}/{c['draws']}  limit cycles {c['limit_cycles']:4d}  forbidden draws {c['forbidden_draws']:5d}",
                 flush=True,
             )
-    atomic_write_json(args.out / "baselines.json", rows)
+    sj.atomic_write_json(args.out / "baselines.json", rows)
     head = "| actuator | controller | violations | width/eps median | width/eps max | limit cycles | x1 range, last quarter (median, rad) | forbidden draws | forbidden share of samples (median) | mean abs(u) (median) | max abs(v) (median) |"
     md = [head, "|---" * 11 + "|"]
     fmt = lambda v, f=".3f": "n/a" if v is None else format(v, f)
@@ -82,7 +81,7 @@ def main(argv=None) -> int:
             f"| {r_['actuator']} | {name} | {r_['violated']}/{r_['draws']} | {fmt(r_['width_ratio_q50'])} | {fmt(r_['width_ratio_max'])} | {r_['limit_cycles']} | "
             f"{fmt(r_['final_x1_range_q50'], '.2g')} | {r_['forbidden_draws']} | {fmt(r_['forbidden_fraction_q50'])} | {fmt(r_['u_mean_abs_q50'])} | {fmt(r_['v_max_q50'], '.3g')} |"
         )
-    atomic_write_text(args.out / "baselines.md", "\n".join(md) + "\n")
+    sj.atomic_write_text(args.out / "baselines.md", "\n".join(md) + "\n")
 
     fig, axes = plt.subplots(3, len(actuators), figsize=(5.5 * len(actuators), 7), sharex=True, squeeze=False)
     for j, act in enumerate(actuators):

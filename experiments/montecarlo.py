@@ -195,8 +195,6 @@ def main(argv=None) -> int:
     if args.x64:
         jax.config.update("jax_enable_x64", True)
     import sandwich_jax as sj
-    from sandwich_jax._devices import draw_devices
-    from sandwich_jax._montecarlo import validate_settings
     from sandwich_jax.results import write_results
 
     # Balanced chunks of at most 4096 draws by default, so that the progress bar moves.
@@ -210,15 +208,14 @@ def main(argv=None) -> int:
             sc = sj.paper_scenario(act, rho=args.rho, **overrides)
             kw = dict(
                 seed=args.seed,
-                t_final=args.t_final,
-                dt=args.dt,
+                config=sj.SimConfig(t_final=args.t_final, dt=args.dt, substeps=args.substeps),
+                recording=sj.Recording(traces=args.traces),
                 spread=args.spread,
                 sampling=args.sampling,
-                substeps=args.substeps,
-                traces=args.traces,
+                chunk_size=chunk,
+                devices=args.devices,
             )
-            n_dev = len(draw_devices(args.devices))
-            validate_settings(sc, args.n, chunk_size=chunk, envelope_points=250, worst=3, ndev=n_dev, dtype=None, **kw)
+            sj.plan_montecarlo(sc, args.n, **kw)
             jobs.append((act, sc, kw))
     except ValueError as e:
         return _fail(str(e))
@@ -232,9 +229,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         folder = args.out / act
         try:
-            report = sj.run_montecarlo(
-                sc, args.n, devices=args.devices, chunk_size=chunk, progress=_Progress(act), checkpoint_dir=folder / "partial", **kw
-            )
+            report = sj.run_montecarlo(sc, args.n, progress=_Progress(act), checkpoint_dir=folder / "partial", **kw)
         except KeyboardInterrupt:
             print(f"\ninterrupted: finished chunks are kept in {folder / 'partial'}; rerun the same command to resume", file=sys.stderr)
             return 130

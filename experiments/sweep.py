@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     if (code := run_options_error(args, "sweep.py")) is not None:
         return code
 
-    from sandwich_jax._io import atomic_write_json, atomic_write_text
+    import sandwich_jax as sj
     from sandwich_jax.plotting import figure_sweep
     from sandwich_jax.sweeps import run_sweep
 
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
         figure_sweep(rows, what, args.out / f"sweep_{what}.png", NOTES[what])
         table[what] = rows
         print(f"{what}: {len(rows)} points in {time.perf_counter() - t0:.0f} s", flush=True)
-    atomic_write_json(args.out / "sweeps.json", table)
+    sj.atomic_write_json(args.out / "sweeps.json", table)
     md = []
     for what, rows in table.items():
         md += [
@@ -58,7 +58,7 @@ def main(argv=None) -> int:
             for r in rows
         ]
         md.append("")
-    atomic_write_text(args.out / "sweeps.md", "\n".join(md))
+    sj.atomic_write_text(args.out / "sweeps.md", "\n".join(md))
     return 0
 
 

@@ -38,7 +38,6 @@ def main(argv=None) -> int:
         return 2
 
     import sandwich_jax as sj
-    from sandwich_jax._io import atomic_write_json, atomic_write_text
     from sandwich_jax.plotting import figure_search
     from sandwich_jax.search import worst_case_search
 
@@ -71,10 +70,10 @@ def main(argv=None) -> int:
             f"{name:36s} search {res.best_value:8.4f}  uniform {res.random_best_value:8.4f}  ({res.evaluations} each, {elapsed:.1f} s)",
             flush=True,
         )
-    atomic_write_json(args.out / "summary.json", out)
+    sj.atomic_write_json(args.out / "summary.json", out)
     md = ["| actuator | spread | objective | CMA-ES best | uniform best (same budget) | simulations |", "|---|---|---|---|---|---|"]
     md += [f"| {a} | {sp:g} | {o} | {b:.4f} | {r:.4f} | {n} |" for a, sp, o, b, r, n, _ in rows]
-    atomic_write_text(args.out / "worstcase.md", "\n".join(md) + "\n")
+    sj.atomic_write_text(args.out / "worstcase.md", "\n".join(md) + "\n")
     return 0
 
 

@@ -3,7 +3,18 @@ actuator has a dead zone or backlash and its sensors have dead zones ("sandwich 
 
 Implements the controllers of Theorems 3 and 4 of "Practical stabilization of a class of nonlinear
 plants with uncertain input and output nonlinearities" and a Monte Carlo analyser of the closed loop.
-Equation numbers in the code are the paper's.
+Equation numbers in the code are the paper's; docs/design.md holds the maths as implemented.
+
+The modules form tiers, and a module imports only from its own tier or lower ones (a test checks
+this and that there is no import cycle). The data path reads down the list:
+
+1. maths       _uncertain, _nonlinearities, _measurement, _interval, _plant, _bounds
+2. control     _laws (Theorems 3 and 4, split into gains and v), _controllers (the Controller family)
+3. scenario    _scenario (plant + sensors + actuator + controller, validated)
+4. closed loop _config (SimConfig, Recording), _limitcycle, _engine (one draw: step, scan, Metrics)
+5. analysis    _envelope, _report (per-draw arrays, frozen Report, summary)
+6. drivers     _devices, _io, _montecarlo (draws -> sharded chunks -> Report, replay), search, sweeps
+7. outputs     results (files), plotting (figures), rerun_log (Rerun)
 """
 
 from ._devices import request_cpu_devices as _request_cpu_devices
@@ -14,10 +25,24 @@ _request_cpu_devices()
 
 __version__ = "0.1.0"
 
-from ._bounds import Bounds as Bounds, plant_bounds as plant_bounds  # noqa: E402
-from ._controllers import NAIVE_SMC as NAIVE_SMC, PD as PD, THEOREM3 as THEOREM3, THEOREM4 as THEOREM4, Controller as Controller  # noqa: E402
-from ._interval import Interval as Interval, inclusion as inclusion  # noqa: E402
-from ._laws import (  # noqa: E402
+TIERS = (
+    ("_uncertain", "_nonlinearities", "_measurement", "_interval", "_plant", "_bounds"),
+    ("_laws", "_controllers"),
+    ("_scenario",),
+    ("_config", "_limitcycle", "_engine"),
+    ("_envelope", "_report"),
+    ("_devices", "_io", "_montecarlo", "search", "sweeps"),
+    ("results", "plotting", "rerun_log"),
+)
+
+from ._bounds import Bounds as Bounds, plant_bounds as plant_bounds
+from ._config import Recording as Recording, SimConfig as SimConfig
+from ._controllers import NAIVE_SMC as NAIVE_SMC, PD as PD, THEOREM3 as THEOREM3, THEOREM4 as THEOREM4, Controller as Controller
+from ._devices import draw_devices as draw_devices
+from ._engine import Metrics as Metrics, Signals as Signals, simulate as simulate
+from ._interval import Interval as Interval, inclusion as inclusion
+from ._io import atomic_write_json as atomic_write_json, atomic_write_text as atomic_write_text
+from ._laws import (
     EngagementInterval as EngagementInterval,
     Gains as Gains,
     allowances as allowances,
@@ -25,9 +50,16 @@ from ._laws import (  # noqa: E402
     law_v as law_v,
     measured_box as measured_box,
 )
-from ._measurement import sliding_bounds as sliding_bounds, state_box as state_box  # noqa: E402
-from ._montecarlo import run_montecarlo as run_montecarlo  # noqa: E402
-from ._nonlinearities import (  # noqa: E402
+from ._measurement import sliding_bounds as sliding_bounds, state_box as state_box
+from ._montecarlo import (
+    MonteCarloSettings as MonteCarloSettings,
+    plan_montecarlo as plan_montecarlo,
+    replay as replay,
+    run_montecarlo as run_montecarlo,
+    simulate_draws as simulate_draws,
+    trace_draws as trace_draws,
+)
+from ._nonlinearities import (
     GAP as GAP,
     LEFT as LEFT,
     RIGHT as RIGHT,
@@ -35,7 +67,7 @@ from ._nonlinearities import (  # noqa: E402
     backlash_mode as backlash_mode,
     dead_zone as dead_zone,
 )
-from ._plant import Plant as Plant, jerk_duffing as jerk_duffing, robot_arm as robot_arm  # noqa: E402
-from ._report import Report as Report, clopper_pearson_upper as clopper_pearson_upper  # noqa: E402
-from ._scenario import Scenario as Scenario, make_scenario as make_scenario, paper_scenario as paper_scenario  # noqa: E402
-from ._uncertain import Uncertain as Uncertain, sample_true as sample_true  # noqa: E402
+from ._plant import Plant as Plant, jerk_duffing as jerk_duffing, robot_arm as robot_arm
+from ._report import Report as Report, Traces as Traces, clopper_pearson_upper as clopper_pearson_upper
+from ._scenario import Scenario as Scenario, make_scenario as make_scenario, paper_scenario as paper_scenario
+from ._uncertain import Uncertain as Uncertain, flat_names as flat_names, sample_true as sample_true

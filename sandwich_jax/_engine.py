@@ -1,5 +1,5 @@
-"""The sampled-data closed loop (DESIGN.md section 4) as pure JAX: one step, time by ``lax.scan``,
-draws by ``vmap``. Every per-draw metric of DESIGN.md section 5 is carried in the scan, so memory
+"""The sampled-data closed loop (docs/design.md section 4) as pure JAX: one step, time by ``lax.scan``,
+draws by ``vmap``. Every per-draw metric of docs/design.md section 5 is carried in the scan, so memory
 grows with the number of draws, not with draws x steps.
 
 At each control sample t_k = k dt: the sensors read y_k = phi(x_k) (2.2), the law computes v_k
@@ -10,12 +10,12 @@ switching law is never evaluated inside the RK stages.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax.numpy as jnp
 from jax import lax
 
+from ._config import SimConfig
 from ._laws import measured_box
 from ._limitcycle import CycleStats, init_cycle_stats, update_cycle_stats
 from ._measurement import sliding_bounds
@@ -25,24 +25,8 @@ from ._scenario import Scenario
 X_LIMIT = 1e6  # |x_i| above this counts as divergence: the draw is reported as failed (nonfinite)
 
 
-@dataclasses.dataclass(frozen=True)
-class SimConfig:
-    """Static settings of one simulation (hashable: part of the compiled program)."""
-
-    t_final: float = 10.0
-    dt: float = 1e-3
-    substeps: int = 1
-    record: str | None = None  # None | "envelope" (x, s, v, u) | "trace" (every signal)
-    record_every: int = 1
-    dtype: str = "float32"
-
-    @property
-    def n_steps(self) -> int:
-        return int(round(self.t_final / self.dt))
-
-
 class Metrics(NamedTuple):
-    """Per-draw statistics carried in the scan (DESIGN.md section 5)."""
+    """Per-draw statistics carried in the scan (docs/design.md section 5), of the TRUE state and s."""
 
     reached: jnp.ndarray  # bool: some sample had |s| <= eps(t)
     k_reach: jnp.ndarray  # int32: first such sample (-1 if none)
@@ -58,11 +42,11 @@ class Metrics(NamedTuple):
     v_max: jnp.ndarray  # max |v|
     u_abs_sum: jnp.ndarray  # sum |u_k| (control effort = u_abs_sum / n_steps)
     cycle: CycleStats  # limit-cycle statistics of x1, x2 over the last half of the run
-    s_prev: jnp.ndarray  # s at the previous sample (internal)
 
 
-class Obs(NamedTuple):
-    """What one control sample shows (recorded for traces and envelopes)."""
+class Signals(NamedTuple):
+    """What one control sample shows (recorded for traces and envelopes): the TRUE state x and
+    sliding variable s, the band the controller can compute from y, the command and the output."""
 
     x: jnp.ndarray
     s: jnp.ndarray
@@ -79,9 +63,10 @@ ENVELOPE_SIGNALS = ("x", "s", "v", "u")
 
 
 class Carry(NamedTuple):
-    x: tuple  # the state, packed (see pack_state)
+    x: tuple  # the true state, packed (see pack_state)
     u: jnp.ndarray  # actuator output (the backlash remembers it)
     ctrl: object  # the controller's own state (a pytree)
+    s_prev: jnp.ndarray  # the true s at the previous sample (for ds_max)
     metrics: Metrics
 
 
@@ -103,17 +88,13 @@ def init_metrics(n: int, dtype) -> Metrics:
         v_max=f(0.0),
         u_abs_sum=f(0.0),
         cycle=init_cycle_stats(dtype),
-        s_prev=f(0.0),
     )
 
 
 def sensor_outputs(sc: Scenario, x, p):
     """y = phi(x) (2.2) with the TRUE breakpoints of this draw."""
-    n = sc.order
-    b_r = jnp.stack([p[f"b_r{i + 1}"] for i in range(n)])
-    b_l = jnp.stack([p[f"b_l{i + 1}"] for i in range(n)])
     dtype = x.dtype
-    return dead_zone(x, jnp.asarray(sc.m_r, dtype), jnp.asarray(sc.m_l, dtype), b_r, b_l)
+    return dead_zone(x, jnp.asarray(sc.m_r, dtype), jnp.asarray(sc.m_l, dtype), p["b_r"], p["b_l"])
 
 
 def actuate(sc: Scenario, u_prev, v, p):
@@ -171,7 +152,7 @@ def unpack_state(packed: tuple, n: int) -> tuple:
     return tuple(out)
 
 
-def _update_metrics(m: Metrics, k, n_steps: int, x, s, eps1, eps2, v, u, forbidden) -> Metrics:
+def _update_metrics(m: Metrics, k, n_steps: int, x, s, s_prev, eps1, eps2, v, u, forbidden) -> Metrics:
     eps = jnp.minimum(eps1, eps2)
     was_reached = m.reached
     reached = was_reached | (jnp.abs(s) <= eps)  # widths count from the first sample in the layer on
@@ -187,11 +168,10 @@ def _update_metrics(m: Metrics, k, n_steps: int, x, s, eps1, eps2, v, u, forbidd
         active_steps=m.active_steps + (v != 0).astype(jnp.int32),
         x_max=jnp.maximum(m.x_max, jnp.abs(x)),
         nonfinite=m.nonfinite | bad,
-        ds_max=jnp.where(was_reached, jnp.maximum(m.ds_max, jnp.abs(s - m.s_prev)), m.ds_max),
+        ds_max=jnp.where(was_reached, jnp.maximum(m.ds_max, jnp.abs(s - s_prev)), m.ds_max),
         v_max=jnp.maximum(m.v_max, jnp.abs(v)),
         u_abs_sum=m.u_abs_sum + jnp.abs(u),
         cycle=update_cycle_stats(m.cycle, k, n_steps, x[0], x[1] if x.shape[0] > 1 else x[0]),
-        s_prev=s,
     )
 
 
@@ -224,32 +204,32 @@ def _sample(ctrl, y, sc: Scenario):
     return v, ctrl, band
 
 
-def step(sc: Scenario, cfg: SimConfig, carry: Carry, k, p) -> tuple[Carry, Obs]:
+def step(sc: Scenario, cfg: SimConfig, carry: Carry, k, p) -> tuple[Carry, Signals]:
     """One control period of the closed loop for one draw with true parameters ``p``."""
     xt = unpack_state(carry.x, sc.order)
     x = jnp.stack(xt)
     y = sensor_outputs(sc, x, p)
-    v, ctrl, info = _materialized(k, lambda: _sample(carry.ctrl, y, sc))
+    v, ctrl, band = _materialized(k, lambda: _sample(carry.ctrl, y, sc))
     u, mode = actuate(sc, carry.u, v, p)
     forbidden = ((v > 0) & (mode != RIGHT)) | ((v < 0) & (mode != LEFT))
     s = sum(c_i * x_i for c_i, x_i in zip(sc.c, xt))  # (2.5), the TRUE sliding variable
-    metrics = _update_metrics(carry.metrics, k, cfg.n_steps, x, s, info.eps1, info.eps2, v, u, forbidden)
+    metrics = _update_metrics(carry.metrics, k, cfg.n_steps, x, s, carry.s_prev, band.eps1, band.eps2, v, u, forbidden)
     x_next = pack_state(rk4(sc, xt, u, p, cfg.dt, cfg.substeps))
-    obs = Obs(x, s, info.eps1, info.eps2, info.s_min, info.s_max, v, u, mode)
-    return Carry(x_next, u, ctrl, metrics), obs
+    signals = Signals(x, s, band.eps1, band.eps2, band.s_min, band.s_max, v, u, mode)
+    return Carry(x_next, u, ctrl, s, metrics), signals
 
 
-def _record(cfg: SimConfig, obs: Obs):
-    if cfg.record == "envelope":
-        return {name: getattr(obs, name) for name in ENVELOPE_SIGNALS}
-    return obs._asdict()
+def _recorded(record: str, signals: Signals) -> dict:
+    if record == "envelope":
+        return {name: getattr(signals, name) for name in ENVELOPE_SIGNALS}
+    return signals._asdict()
 
 
-def simulate(sc: Scenario, cfg: SimConfig, p: dict, x0=None) -> tuple[Metrics, dict | None]:
+def run_loop(sc: Scenario, cfg: SimConfig, p: dict, x0=None, record: str | None = None, every: int = 1) -> tuple[Metrics, dict | None]:
     """Run one draw over ``cfg.n_steps`` samples: final metrics and, if asked, recorded signals.
 
-    ``x0`` (shape (n,)) overrides the scenario's initial state. Recorded signals (``cfg.record``)
-    are kept every ``cfg.record_every`` samples, shape (T, ...).
+    ``record``: None, "envelope" (x, s, v, u) or "trace" (every field of :class:`Signals`), kept
+    every ``every`` samples, shape (T, ...).
     """
     dtype = jnp.dtype(cfg.dtype)
     n = sc.order
@@ -258,6 +238,7 @@ def simulate(sc: Scenario, cfg: SimConfig, p: dict, x0=None) -> tuple[Metrics, d
         x=pack_state(tuple(x0[i] for i in range(n))),
         u=jnp.zeros((), dtype),
         ctrl=sc.controller.init(sc, dtype),
+        s_prev=jnp.zeros((), dtype),
         metrics=init_metrics(n, dtype),
     )
     one = lambda c, k: step(sc, cfg, c, k, p)
@@ -265,18 +246,28 @@ def simulate(sc: Scenario, cfg: SimConfig, p: dict, x0=None) -> tuple[Metrics, d
     def run(c, ks):  # steps without recording
         return lax.scan(lambda c, k: (one(c, k)[0], None), c, ks)[0]
 
-    n_steps, every = cfg.n_steps, cfg.record_every
+    n_steps = cfg.n_steps
     steps = lambda first, count: first + jnp.arange(count, dtype=jnp.int32)
-    if cfg.record is None:
+    if record is None:
         return run(carry, steps(0, n_steps)).metrics, None
 
     n_blocks = n_steps // every
 
     def block(c, k0):
-        c, obs = one(c, k0)
+        c, signals = one(c, k0)
         c = run(c, steps(k0 + 1, every - 1))
-        return c, _record(cfg, obs)
+        return c, _recorded(record, signals)
 
     carry, rec = lax.scan(block, carry, steps(0, n_blocks) * every)
     carry = run(carry, steps(n_blocks * every, n_steps - n_blocks * every))
     return carry.metrics, rec
+
+
+def simulate(scenario: Scenario, config: SimConfig, params: dict, x0=None) -> Metrics:
+    """One draw of the sampled-data closed loop: its :class:`Metrics` (docs/design.md section 5).
+
+    ``params``: the TRUE parameters {name: value} as :func:`sj.sample_true` gives them (a vector
+    coefficient such as ``b_r`` stays a vector of shape (n,)); ``x0`` (shape (n,)) overrides the
+    scenario's initial state. Pure: safe under ``jit``, ``vmap`` and ``grad``.
+    """
+    return run_loop(scenario, config, params, x0)[0]

@@ -10,6 +10,7 @@ sampling error of the quantile estimate otherwise).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -17,56 +18,45 @@ QUANTILES = (0.05, 0.5, 0.95)
 STATS = ("min", "max", "q05", "q50", "q95")
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
 class Envelope:
     t: np.ndarray  # (T,) seconds
     bands: dict  # {signal: {stat: (T,) or (T, n) for x}}
     draws: int  # finite draws that entered the envelope
 
 
-class EnvelopeAccumulator:
-    def __init__(self, dt_record: float):
-        self.dt_record = dt_record
-        self.count = 0
-        self.sums: dict[str, np.ndarray] = {}
+def chunk_stats(rec: dict, finite: np.ndarray) -> dict:
+    """Stats of one chunk's recorded signals ({signal: (m, T, ...)}) over its draws that stayed
+    finite: ``{"count": k, "<signal>/<stat>": (T, ...)}``."""
+    out = {"count": np.array(int(finite.sum()))}
+    for name, arr in rec.items():
+        vals = np.asarray(arr[finite], dtype=np.float64)
+        if vals.shape[0] == 0:
+            vals = np.full((1, *arr.shape[1:]), np.nan)
+        qs = np.quantile(vals, QUANTILES, axis=0)
+        for stat, value in zip(STATS, (vals.min(0), vals.max(0), *qs)):
+            out[f"{name}/{stat}"] = value
+    return out
 
-    @staticmethod
-    def chunk_stats(rec: dict, finite: np.ndarray, m: int) -> dict:
-        """Stats of one chunk's recorded signals over its first m draws that stayed finite."""
-        out = {"count": np.array(int(finite.sum()))}
-        for name, arr in rec.items():
-            vals = np.asarray(arr[:m][finite], dtype=np.float64)
-            if vals.shape[0] == 0:
-                vals = np.full((1, *arr.shape[1:]), np.nan)
-            qs = np.quantile(vals, QUANTILES, axis=0)
-            for stat, value in zip(STATS, (vals.min(0), vals.max(0), *qs)):
-                out[f"{name}/{stat}"] = value
-        return out
 
-    def add(self, stats: dict) -> None:
-        c = int(stats["count"])
-        if c == 0:
-            return
-        for key, value in stats.items():
-            if key == "count":
-                continue
-            stat = key.split("/")[1]
-            if key not in self.sums:
-                self.sums[key] = value * c if stat.startswith("q") else value.copy()
-            elif stat == "min":
-                self.sums[key] = np.minimum(self.sums[key], value)
-            elif stat == "max":
-                self.sums[key] = np.maximum(self.sums[key], value)
-            else:
-                self.sums[key] = self.sums[key] + value * c
-        self.count += c
-
-    def result(self) -> Envelope | None:
-        if not self.count:
-            return None
-        bands: dict = {}
-        for key, value in self.sums.items():
-            name, stat = key.split("/")
-            bands.setdefault(name, {})[stat] = value / self.count if stat.startswith("q") else value
-        n_t = next(iter(bands.values()))["min"].shape[0]
-        return Envelope(t=np.arange(n_t) * self.dt_record, bands=bands, draws=self.count)
+def merge(chunks: list[dict], dt_record: float) -> Envelope | None:
+    """The envelope over all chunks (in draw order): exact min and max, draw-weighted quantiles."""
+    chunks = [c for c in chunks if int(c["count"])]
+    if not chunks:
+        return None
+    count = sum(int(c["count"]) for c in chunks)
+    bands: dict = {}
+    for key in chunks[0]:
+        if key == "count":
+            continue
+        name, stat = key.split("/")
+        values = [c[key] for c in chunks]
+        if stat == "min":
+            merged = functools.reduce(np.minimum, values)
+        elif stat == "max":
+            merged = functools.reduce(np.maximum, values)
+        else:
+            merged = functools.reduce(np.add, [v * int(c["count"]) for v, c in zip(values, chunks)]) / count
+        bands.setdefault(name, {})[stat] = merged
+    n_t = next(iter(bands.values()))["min"].shape[0]
+    return Envelope(t=np.arange(n_t) * dt_record, bands=bands, draws=count)

@@ -1,4 +1,4 @@
-"""The analyser's result: per-draw arrays (DESIGN.md section 5), their true parameters, and the
+"""The analyser's result: per-draw arrays (docs/design.md section 5), their true parameters, and the
 summary over all draws (counts, quantiles of width/eps, worst draws, Clopper-Pearson bounds)."""
 
 from __future__ import annotations
@@ -49,25 +49,53 @@ def clopper_pearson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[
     return lo, clopper_pearson_upper(k, n, 1 - a)
 
 
-def width_ratio(m: dict) -> np.ndarray:
+def _width_ratio(width_upper, width_lower, eps1_max, eps2_max, ok) -> np.ndarray:
     """max(width_upper / eps1_max, width_lower / eps2_max) per draw; NaN where the draw never
     reached the layer or failed (its widths mean nothing then)."""
-    ok = m["reached"] & ~m["nonfinite"]
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.maximum(m["width_upper"] / m["eps1_max"], m["width_lower"] / m["eps2_max"])
+        ratio = np.maximum(width_upper / eps1_max, width_lower / eps2_max)
     return np.where(ok, ratio, np.nan).astype(np.float64)
 
 
-@dataclasses.dataclass
+def per_draw_arrays(metrics, n_steps: int, dt: float) -> dict[str, np.ndarray]:
+    """The per-draw results of :data:`PER_DRAW` from the metrics carried in the scan (numpy arrays)."""
+    m = metrics
+    ok = m.reached & ~m.nonfinite
+    ratio = _width_ratio(m.width_upper, m.width_lower, m.eps1_max, m.eps2_max, ok)
+    violated = ok & ((m.width_upper > m.eps1_max) | (m.width_lower > m.eps2_max))
+    c = m.cycle
+    amplitude = c.hi_b - c.lo_b
+    return {
+        "reached": m.reached,
+        "t_reach": np.where(m.reached, m.k_reach * dt, np.nan),
+        "width_upper": np.where(ok, m.width_upper, np.nan),
+        "width_lower": np.where(ok, m.width_lower, np.nan),
+        "eps1_max": m.eps1_max,
+        "eps2_max": m.eps2_max,
+        "violated": violated,
+        "forbidden_steps": m.forbidden_steps,
+        "x_max": m.x_max,
+        "nonfinite": m.nonfinite,
+        "width_ratio": ratio,
+        "ds_max": m.ds_max,
+        "active_steps": m.active_steps,
+        "v_max": m.v_max,
+        "u_mean_abs": m.u_abs_sum / n_steps,
+        "limit_cycle": is_limit_cycle(c.lo_a, c.hi_a, c.lo_b, c.hi_b, c.crossings) & ~m.nonfinite,
+        "cycle_amplitude": np.where(np.isfinite(amplitude), amplitude, np.nan),
+    }
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class Traces:
     """Full trajectories of a few draws (the nominal one, the worst ones, random ones)."""
 
     t: np.ndarray  # (T,) s
-    labels: list
+    labels: tuple
     indices: np.ndarray  # draw index, -1 for the nominal draw
-    params: dict  # {name: (k,)}
-    signals: dict  # {"x": (k, T, n), "s", "eps1", "eps2", "s_min", "s_max", "v", "u", "mode": (k, T)}
-    metrics: dict  # per traced draw, as in the Monte Carlo
+    params: dict  # {flat name: (k,)}
+    signals: dict  # {"x": (k, T, n), "s", "eps1", "eps2", "s_min", "s_max", "v", "u", "mode": (k, T)}: TRUE x and s
+    per_draw: dict  # per traced draw, the arrays of PER_DRAW
 
 
 def _finite_or_none(x):
@@ -84,21 +112,23 @@ def _quantiles(values: np.ndarray) -> dict:
     return {name: float(v) for name, v in zip(names, q)}
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
 class Report:
-    """Result of :func:`run_montecarlo`. Per-draw numpy arrays of shape (n,) (x_max: (n, order)):
+    """Result of :func:`run_montecarlo`, built once and frozen. Per-draw numpy arrays of shape (n,)
+    (x_max: (n, order)):
 
     reached, t_reach (s, NaN if never), width_upper = max s(t) and width_lower = max -s(t) after
-    reaching, eps1_max, eps2_max, violated, forbidden_steps, x_max, nonfinite, and derived:
-    width_ratio = max(width_upper/eps1_max, width_lower/eps2_max), ds_max (the measured sampling
-    allowance max |s_k - s_{k-1}|), active_steps (samples with v != 0), v_max, u_mean_abs,
+    reaching (the TRUE s), eps1_max, eps2_max, violated, forbidden_steps, x_max, nonfinite, and
+    derived: width_ratio = max(width_upper/eps1_max, width_lower/eps2_max), ds_max (the measured
+    sampling allowance max |s_k - s_{k-1}|), active_steps (samples with v != 0), v_max, u_mean_abs,
     limit_cycle (a persistent oscillation of x1 over the last quarter, see _limitcycle) and
     cycle_amplitude (the range of x1 over the last quarter).
-    ``params``: {name: (n,)} true parameters of each draw.
+    ``params``: {flat name: (n,)} true parameters of each draw (b_r1, b_r2, ... for vectors).
+    ``sj.replay(report, i)`` re-simulates draw i alone.
     """
 
     scenario: Any
-    settings: Any
+    settings: Any  # the MonteCarloSettings of the run
     reached: np.ndarray
     t_reach: np.ndarray
     width_upper: np.ndarray
@@ -120,39 +150,7 @@ class Report:
     envelope: Envelope | None = None
     traces: Traces | None = None
     timing: dict = dataclasses.field(default_factory=dict)
-    devices: list = dataclasses.field(default_factory=list)
-
-    @classmethod
-    def from_arrays(cls, scenario, settings, m: dict, params: dict, envelope=None) -> Report:
-        """Derive the per-draw report from the raw metrics carried in the scan."""
-        n_steps = settings.n_steps
-        ok = m["reached"] & ~m["nonfinite"]
-        ratio = width_ratio(m)
-        violated = ok & ((m["width_upper"] > m["eps1_max"]) | (m["width_lower"] > m["eps2_max"]))
-        return cls(
-            scenario=scenario,
-            settings=settings,
-            reached=m["reached"],
-            t_reach=np.where(m["reached"], m["k_reach"] * settings.dt, np.nan),
-            width_upper=np.where(ok, m["width_upper"], np.nan),
-            width_lower=np.where(ok, m["width_lower"], np.nan),
-            eps1_max=m["eps1_max"],
-            eps2_max=m["eps2_max"],
-            violated=violated,
-            forbidden_steps=m["forbidden_steps"],
-            x_max=m["x_max"],
-            nonfinite=m["nonfinite"],
-            width_ratio=ratio,
-            ds_max=m["ds_max"],
-            active_steps=m["active_steps"],
-            v_max=m["v_max"],
-            u_mean_abs=m["u_abs_sum"] / n_steps,
-            limit_cycle=is_limit_cycle(m["cycle_lo_a"], m["cycle_hi_a"], m["cycle_lo_b"], m["cycle_hi_b"], m["cycle_crossings"])
-            & ~m["nonfinite"],
-            cycle_amplitude=np.where(np.isfinite(m["cycle_hi_b"] - m["cycle_lo_b"]), m["cycle_hi_b"] - m["cycle_lo_b"], np.nan),
-            params=params,
-            envelope=envelope,
-        )
+    devices: tuple = ()
 
     @property
     def n(self) -> int:
@@ -209,12 +207,6 @@ class Report:
             "failed_any": int(self.failed.sum()),
         }
 
-    def replay(self, draw: int):
-        """Re-simulate draw ``draw`` alone from its recorded true parameters: (metrics, signals, t)."""
-        from ._montecarlo import replay  # the driver imports this module
-
-        return replay(self.scenario, self.settings, {k: v[[draw]] for k, v in self.params.items()})
-
     def summary(self) -> dict:
         """Everything a reader needs to judge the run and to rerun it; JSON-serialisable."""
         import jax
@@ -224,11 +216,11 @@ class Report:
 
         ok = self.reached & ~self.nonfinite
         counts = self.counts()
-        n_steps = self.settings.n_steps
+        n_steps = self.settings.config.n_steps
         timing = {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.timing.items()}
         return {
             "scenario": self.scenario.describe(),
-            "settings": dataclasses.asdict(self.settings),
+            "settings": self.settings.as_dict(),
             "counts": counts,
             "violation_probability_upper95": clopper_pearson_upper(counts["violated"], self.n),
             "failure_probability_upper95": clopper_pearson_upper(counts["failed_any"], self.n),
@@ -252,7 +244,7 @@ class Report:
                 "jaxlib": jaxlib.__version__,
                 "numpy": np.__version__,
                 "platform": platform.platform(),
-                "devices": self.devices,
+                "devices": list(self.devices),
                 "device_count": len(self.devices),
             },
         }

@@ -74,14 +74,16 @@ class Uncertain:
         return Uncertain(self.nominal, self.rho * spread)
 
 
+def _is_vector(unc: Uncertain) -> bool:
+    return not isinstance(unc.nominal, float)
+
+
 def flat_names(params: Mapping[str, Uncertain]) -> tuple[str, ...]:
-    """Scalar names in a fixed order: a vector coefficient ``b_r`` of size n becomes b_r1..b_rn."""
+    """Scalar names in a fixed order, for reports and files: a vector coefficient ``b_r`` of size n
+    becomes b_r1..b_rn. Inside the simulation parameters stay structured (see :func:`sample_true`)."""
     names = []
     for name, unc in params.items():
-        if unc.size == 1 and isinstance(unc.nominal, float):
-            names.append(name)
-        else:
-            names.extend(f"{name}{i + 1}" for i in range(unc.size))
+        names += [f"{name}{i + 1}" for i in range(unc.size)] if _is_vector(unc) else [name]
     return tuple(names)
 
 
@@ -90,6 +92,31 @@ def flat_nominal_radius(params: Mapping[str, Uncertain]) -> tuple[np.ndarray, np
     nom = np.concatenate([np.atleast_1d(np.asarray(u.nominal, float)) for u in params.values()])
     rad = np.concatenate([np.atleast_1d(u.radius) for u in params.values()])
     return nom, rad
+
+
+def structure(params: Mapping[str, Uncertain], flat):
+    """``{name: value}`` from the flat vector (last axis, in :func:`flat_names` order) or from a
+    dict of flat names: a vector coefficient gets its own last axis of size ``unc.size``."""
+    if isinstance(flat, Mapping):
+        names = flat_names(params)
+        flat = np.stack([np.asarray(flat[k]) for k in names], axis=-1) if names else flat
+    out, j = {}, 0
+    for name, unc in params.items():
+        out[name] = flat[..., j : j + unc.size] if _is_vector(unc) else flat[..., j]
+        j += unc.size
+    return out
+
+
+def flatten(params: Mapping[str, Uncertain], structured: Mapping) -> dict:
+    """The inverse of :func:`structure`: ``{flat name: value}`` for reports and files."""
+    out = {}
+    for name, unc in params.items():
+        value = structured[name]
+        if _is_vector(unc):
+            out.update({f"{name}{i + 1}": value[..., i] for i in range(unc.size)})
+        else:
+            out[name] = value
+    return out
 
 
 def draw_unit(key: jax.Array, index, n_params: int, sampling: str) -> jax.Array:
@@ -115,13 +142,13 @@ def sample_true(
     sampling: str = "uniform",
     dtype=jnp.float32,
 ) -> dict[str, jax.Array]:
-    """True values of every scalar coefficient for the draws ``indices``: ``nominal + spread*radius*z``.
+    """True values of every coefficient for the draws ``indices``: ``nominal + spread*radius*z``.
 
-    Returns ``{flat name: array of shape indices.shape}``. ``spread = 1`` stays inside the sets the
-    controller was designed for (DESIGN.md section 7); ``spread > 1`` draws outside them.
+    Returns ``{name: array}`` of shape ``indices.shape`` for a scalar coefficient and
+    ``indices.shape + (size,)`` for a vector one (one entry per sensor channel). ``spread = 1``
+    stays inside the sets the controller was designed for (docs/design.md section 7);
+    ``spread > 1`` draws outside them.
     """
-    names = flat_names(params)
     nom, rad = flat_nominal_radius(params)
-    z = jax.vmap(lambda i: draw_unit(key, i, len(names), sampling))(indices).astype(dtype)
-    values = jnp.asarray(nom, dtype) + jnp.asarray(spread * rad, dtype) * z
-    return {name: values[..., j] for j, name in enumerate(names)}
+    z = jax.vmap(lambda i: draw_unit(key, i, nom.size, sampling))(indices).astype(dtype)
+    return structure(params, jnp.asarray(nom, dtype) + jnp.asarray(spread * rad, dtype) * z)

@@ -31,7 +31,7 @@ def _title(report: Report) -> str:
     s = report.settings
     return (
         f"{report.scenario.name}: {report.n} draws, rho={next(iter(report.scenario.uncertain_params().values())).rho:g}, "
-        f"spread={s.spread:g}, {s.sampling}, dt={s.dt:g} s"
+        f"spread={s.spread:g}, {s.sampling}, dt={s.config.dt:g} s"
     )
 
 
@@ -81,11 +81,11 @@ def figure_sliding_band(report: Report, path, max_panels: int = 4) -> Path:
     for ax, j in zip(axes[:, 0], order):
         s, e1, e2 = tr.signals["s"][j], tr.signals["eps1"][j], tr.signals["eps2"][j]
         ax.fill_between(tr.t, -e2, e1, step="post", color="0.85", lw=0, label=r"band $[-\epsilon_2(t), \epsilon_1(t)]$ of Lemma 2")
-        e1m, e2m = tr.metrics["eps1_max"][j], tr.metrics["eps2_max"][j]
+        e1m, e2m = tr.per_draw["eps1_max"][j], tr.per_draw["eps2_max"][j]
         ax.axhline(e1m, color="0.4", ls="--", lw=0.8, label=r"$\epsilon_1^{max}$, $-\epsilon_2^{max}$")
         ax.axhline(-e2m, color="0.4", ls="--", lw=0.8)
         ax.plot(tr.t, s, lw=0.8, **{k: v for k, v in _trace_style(tr.labels[j], j).items() if k != "lw"})
-        ratio = max(tr.metrics["width_upper"][j] / e1m, tr.metrics["width_lower"][j] / e2m)
+        ratio = max(tr.per_draw["width_upper"][j] / e1m, tr.per_draw["width_lower"][j] / e2m)
         ax.set_title(f"{tr.labels[j]}: width/eps = {ratio:.3f}", fontsize=9, loc="left")
         ax.set_ylabel("s [rad/s]")
         ax.grid(alpha=0.3)

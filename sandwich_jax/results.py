@@ -55,7 +55,7 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
         lines.append(
             f"| {w['draw']} | {w['width_ratio']:.4f} | {w['width_upper']:.4g} | {w['width_lower']:.4g} | {w['eps1_max']:.4g} | {w['ds_max']:.3g} | {params} |"
         )
-    lines += ["", "Reproduce one draw alone: `report.replay(draw)`, or rerun with the same seed and settings.", ""]
+    lines += ["", "Reproduce one draw alone: `sj.replay(report, draw)`, or rerun with the same seed and settings.", ""]
     if figures:
         lines += ["## Figures", ""] + [f"![{name}]({name})" for name in figures] + [""]
     t = summary["timing"]

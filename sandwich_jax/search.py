@@ -15,23 +15,25 @@ import dataclasses
 
 import numpy as np
 
-from ._montecarlo import evaluate, replay, validate_settings
-from ._report import width_ratio
-from ._scenario import Scenario
-from ._uncertain import flat_names, flat_nominal_radius
+from ._config import SimConfig, check_int, check_positive, with_overrides
+from ._montecarlo import simulate_draws, trace_draws
+from ._report import per_draw_arrays
+from ._scenario import Scenario, check_positive_sets
+from ._uncertain import flat_names, flat_nominal_radius, structure
 
 OBJECTIVES = ("width", "reach_time")
 FAILED = 1e3  # objective of a draw that never reached the layer or went non-finite: the worst
 
 
-def objective_values(metrics: dict, objective: str, dt: float) -> np.ndarray:
-    """width: max(width_upper/eps1_max, width_lower/eps2_max); reach_time: t_reach in s. Draws
-    that never reached the layer, or failed, score FAILED (they break the guarantee outright)."""
-    ok = metrics["reached"] & ~metrics["nonfinite"]
+def objective_values(draws: dict, objective: str) -> np.ndarray:
+    """width: max(width_upper/eps1_max, width_lower/eps2_max); reach_time: t_reach in s, from the
+    per-draw arrays. Draws that never reached the layer, or failed, score FAILED (they break the
+    guarantee outright)."""
+    ok = draws["reached"] & ~draws["nonfinite"]
     if objective == "width":
-        value = width_ratio(metrics)
+        value = draws["width_ratio"]
     elif objective == "reach_time":
-        value = metrics["k_reach"] * dt
+        value = draws["t_reach"]
     else:
         raise ValueError(f"objective={objective!r} is invalid: use one of {OBJECTIVES}")
     return np.where(ok, value, FAILED).astype(np.float64)
@@ -51,13 +53,13 @@ class SearchResult:
     random_history: list
     settings: dict
     scenario: Scenario
-    run_settings: object  # the MonteCarloSettings the population was simulated with
+    config: SimConfig  # how the population was simulated
 
     def replay(self):
-        """The worst draw found, simulated alone with every signal recorded: (metrics, signals, t)."""
-        params = {k: np.array([v]) for k, v in self.best_params.items()}
+        """The worst draw found, simulated alone with every signal recorded: (per-draw arrays, signals, t)."""
+        params = structure(self.scenario.uncertain_params(), {k: np.array([v]) for k, v in self.best_params.items()})
         x0 = None if self.best_x0 is None else np.array([self.best_x0])
-        return replay(self.scenario, self.run_settings, params, x0)
+        return trace_draws(self.scenario, self.config, params, x0)
 
     def summary(self) -> dict:
         return {
@@ -77,9 +79,9 @@ class SearchResult:
 class _Problem:
     """Unit deviations -> true parameters (and x0) -> objective, one batched engine call."""
 
-    def __init__(self, sc: Scenario, settings, objective: str, spread: float, x0_box, devices):
+    def __init__(self, sc: Scenario, config: SimConfig, objective: str, spread: float, x0_box, devices):
         sets = sc.uncertain_params()
-        self.sc, self.settings, self.objective, self.devices = sc, settings, objective, devices
+        self.sc, self.config, self.objective, self.devices = sc, config, objective, devices
         self.names = flat_names(sets)
         self.nominal, radius = flat_nominal_radius(sets)
         self.scale = spread * radius
@@ -87,6 +89,7 @@ class _Problem:
         self.dim = len(self.names) + (sc.order if x0_box is not None else 0)
 
     def decode(self, z: np.ndarray):
+        """Flat true parameters {name: (k,)} and initial states (k, n) or None."""
         P = len(self.names)
         params = {name: self.nominal[j] + self.scale[j] * z[:, j] for j, name in enumerate(self.names)}
         x0 = None
@@ -97,8 +100,8 @@ class _Problem:
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
         params, x0 = self.decode(z)
-        metrics, _ = evaluate(self.sc, self.settings, params, x0, devices=self.devices)
-        return objective_values(metrics, self.objective, self.settings.dt)
+        metrics = simulate_draws(self.sc, self.config, structure(self.sc.uncertain_params(), params), x0, devices=self.devices)
+        return objective_values(per_draw_arrays(metrics, self.config.n_steps, self.config.dt), self.objective)
 
 
 def worst_case_search(
@@ -110,9 +113,10 @@ def worst_case_search(
     spread: float = 1.0,
     x0_box=None,
     seed: int = 0,
-    t_final: float = 10.0,
-    dt: float = 1e-3,
-    substeps: int = 1,
+    config: SimConfig | None = None,
+    t_final: float | None = None,
+    dt: float | None = None,
+    substeps: int | None = None,
     sigma0: float = 1.0,
     devices=None,
     progress=None,
@@ -137,11 +141,13 @@ def worst_case_search(
         raise ValueError(f"budget={budget!r} is invalid: give at least one population ({popsize}) of simulations")
     if x0_box is not None and (np.shape(x0_box) != (2, scenario.order) or np.any(np.asarray(x0_box[0]) > np.asarray(x0_box[1]))):
         raise ValueError(f"x0_box={x0_box!r} is invalid: give (lo, hi), each with {scenario.order} entries, lo <= hi")
-    settings = validate_settings(
-        scenario, popsize, seed=seed, t_final=t_final, dt=dt, substeps=substeps, spread=spread, sampling="uniform",
-        chunk_size=None, envelope_points=0, traces=0, worst=0, ndev=1, dtype=None,
-    )  # fmt: skip
-    problem = _Problem(scenario, settings, objective, spread, x0_box, devices)
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario={scenario!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
+    config = with_overrides(config or SimConfig(), t_final=t_final, dt=dt, substeps=substeps)
+    check_positive("spread", spread)
+    check_int("seed", seed, minimum=0, maximum=2**32 - 2)
+    check_positive_sets(scenario, spread)
+    problem = _Problem(scenario, config, objective, spread, x0_box, devices)
     es = cma.CMAEvolutionStrategy(
         np.zeros(problem.dim), sigma0, {"bounds": [-1.0, 1.0], "popsize": popsize, "seed": seed + 1, "verbose": -9}
     )
@@ -180,9 +186,11 @@ def worst_case_search(
         random_best_params={k: float(v[0]) for k, v in rparams.items()},
         random_history=rand_history,
         scenario=scenario,
-        run_settings=settings,
+        config=config,
         settings={
-            **dataclasses.asdict(settings),
+            **dataclasses.asdict(config),
+            "seed": seed,
+            "spread": spread,
             "budget": budget,
             "popsize": popsize,
             "x0_box": None if x0_box is None else np.asarray(x0_box).tolist(),

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._config import SimConfig, with_overrides
 from ._montecarlo import run_montecarlo
 from ._report import clopper_pearson_interval
-from ._scenario import paper_scenario
+from ._scenario import Scenario, paper_scenario
 
 SWEEPS = ("spread", "rho", "dt")
 DEFAULT_VALUES = {
@@ -23,26 +24,48 @@ DEFAULT_VALUES = {
 }
 
 
+def _scenario_for(design, rho: float, what: str) -> Scenario:
+    """The scenario of one sweep point: ``design`` is an actuator name (the Section 5 scenario with
+    that actuator), a Scenario (its own rho is kept: not for the rho sweep), or a function
+    ``rho -> Scenario`` (any plant and controller, redesigned for each rho)."""
+    if isinstance(design, str):
+        return paper_scenario(design, rho=rho)
+    if isinstance(design, Scenario):
+        if what == "rho":
+            raise ValueError(
+                "the rho sweep redesigns the controller for each rho: give design as an actuator name or a function rho -> Scenario"
+            )
+        return design
+    if callable(design):
+        return design(rho)
+    raise ValueError(f"design={design!r} is invalid: give an actuator name, an sj.Scenario, or a function rho -> Scenario")
+
+
 def sweep_point(
-    actuator: str,
+    design,
     what: str,
     value: float,
     *,
     n: int,
     seed: int = 0,
-    t_final: float = 10.0,
-    dt: float = 1e-3,
+    config: SimConfig | None = None,
+    t_final: float | None = None,
+    dt: float | None = None,
     spread: float = 1.0,
     rho: float = 0.15,
 ) -> dict:
-    """One Monte Carlo at ``what = value`` (the other settings as given); a row of the sweep table."""
+    """One Monte Carlo at ``what = value`` (the other settings as given); a row of the sweep table.
+
+    ``design``: "backlash" | "deadzone" (Section 5), an ``sj.Scenario``, or a function
+    ``rho -> Scenario`` (a user's plant or controller; needed for the rho sweep).
+    """
     if what not in SWEEPS:
         raise ValueError(f"what={what!r} is invalid: use one of {SWEEPS}")
-    settings = {"spread": spread, "rho": rho, "dt": dt, what: value}
-    sc = paper_scenario(actuator, rho=settings["rho"])
-    r = run_montecarlo(
-        sc, n, seed=seed, t_final=t_final, dt=settings["dt"], spread=settings["spread"], worst=0, traces=0, envelope_points=0
-    )
+    config = with_overrides(config or SimConfig(), t_final=t_final, dt=dt)
+    settings = {"spread": spread, "rho": rho, "dt": config.dt, what: value}
+    sc = _scenario_for(design, settings["rho"], what)
+    config = with_overrides(config, dt=settings["dt"])
+    r = run_montecarlo(sc, n, seed=seed, config=config, spread=settings["spread"], worst=0, traces=0, envelope_points=0)
     c = r.counts()
     lo, hi = clopper_pearson_interval(c["violated"], n)
     ratio = r.width_ratio[np.isfinite(r.width_ratio)]
@@ -50,7 +73,8 @@ def sweep_point(
     with np.errstate(invalid="ignore", divide="ignore"):
         allowance = np.nanmedian(np.where(r.reached, r.ds_max / r.eps1_max, np.nan))
     return {
-        "actuator": actuator,
+        "actuator": sc.actuator,
+        "controller": sc.controller.name,
         "what": what,
         "value": value,
         **settings,
@@ -70,13 +94,14 @@ def sweep_point(
     }
 
 
-def run_sweep(what: str, values=None, actuators=("backlash", "deadzone"), *, n: int = 2000, progress=None, **kw) -> list[dict]:
-    """Rows of a sweep of ``what`` over ``values`` (default: DEFAULT_VALUES) for each actuator."""
+def run_sweep(what: str, values=None, designs=("backlash", "deadzone"), *, n: int = 2000, progress=None, **kw) -> list[dict]:
+    """Rows of a sweep of ``what`` over ``values`` (default: DEFAULT_VALUES) for each design (see
+    :func:`sweep_point`; default: the Section 5 scenario with each actuator)."""
     values = DEFAULT_VALUES[what] if values is None else values
     rows = []
-    for act in actuators:
+    for design in designs:
         for v in values:
-            rows.append(sweep_point(act, what, float(v), n=n, **kw))
+            rows.append(sweep_point(design, what, float(v), n=n, **kw))
             if progress:
                 progress(rows[-1])
     return rows

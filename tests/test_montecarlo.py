@@ -208,7 +208,7 @@ def test_envelopes_contain_the_traced_draws_and_replay_reproduces_a_draw():
     b = env.bands["x"]
     assert np.all(b["min"] <= b["q05"]) and np.all(b["q05"] <= b["q50"]) and np.all(b["q95"] <= b["max"])
     i = int(tr.indices[1])
-    metrics, signals, _ = r.replay(i)  # the worst draw, alone, from its recorded parameters
+    metrics, signals, _ = sj.replay(r, i)  # the worst draw, alone, from its recorded parameters
     for name in ("width_upper", "width_lower", "ds_max", "eps1_max", "forbidden_steps", "active_steps"):
         assert float(metrics[name][0]) == float(getattr(r, name)[i]), name
     np.testing.assert_array_equal(signals["s"][0], tr.signals["s"][1])

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import sandwich_jax as sj
+from sandwich_jax._uncertain import flatten
 
 
 def test_uncertain_is_nominal_plus_minus_rho_times_its_magnitude():
@@ -22,8 +23,11 @@ def test_uncertain_is_nominal_plus_minus_rho_times_its_magnitude():
 
 
 def _draw(indices, spread=1.0, sampling="uniform"):
+    """Flat true values {b_r1, ...} of draws ``indices``; inside jit a vector set stays a vector."""
     sets = sj.paper_scenario("backlash").uncertain_params()
-    return sj.sample_true(jax.random.key(3), jnp.asarray(indices), sets, spread=spread, sampling=sampling), sets
+    p = sj.sample_true(jax.random.key(3), jnp.asarray(indices), sets, spread=spread, sampling=sampling)
+    assert p["b_r"].shape == (len(indices), 2) and p["a1"].shape == (len(indices),)
+    return flatten(sets, p), sets
 
 
 def _unit(p, sets):
