@@ -1,7 +1,7 @@
 """Local devices for the draw axis: on a CPU host, one XLA device per core.
 
 XLA shows all CPU cores as ONE device, and a vmapped scan then runs on about one core. Splitting the
-host into one device per core and sharding the draws over them uses every core (../shared/NOTES.md).
+host into one device per core and sharding the draws over them uses every core (measured: 2.35x on 2 cores; README, design section).
 That split must happen before JAX initialises its backends, so ``import sandwich_jax`` requests it
 (unless the user already chose a device count); if JAX was already initialised, the devices it
 has are used.

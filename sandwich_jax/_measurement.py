@@ -34,7 +34,7 @@ def sliding_bounds(lo, hi, c):
 
     ``s_min = sum c_i lo_i`` and ``s_max = sum c_i hi_i`` (Section 3, c_i > 0). eps1 = eps2 =
     ``s_max - s_min``, the width of Q along c: (3.10)-(3.11) with the KNOWN ``b^ + rho`` in the
-    ``y = 0`` terms where the printed paper has the unknown true breakpoints (DESIGN.md section 2).
+    ``y = 0`` terms where the printed paper has the unknown true breakpoints (docs/design.md section 2).
     Lemma 2: outside ``-eps2 < s < eps1`` the sign of s equals the sign of s_min and of s_max.
     """
     c = jnp.asarray(c, dtype=jnp.result_type(lo))

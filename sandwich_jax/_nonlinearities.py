@@ -25,7 +25,7 @@ def dead_zone(x, m_r, m_l, b_r, b_l):
 def backlash_mode(u_prev, v, nu, c_r, c_l, rtol=None):
     """Sampled backlash (2.4) for an input held at ``v``: ``(u, mode)``.
 
-    The play operator ``u = clip(u_prev, nu (v - c_r), nu (v - c_l))`` (DESIGN.md section 1) is the
+    The play operator ``u = clip(u_prev, nu (v - c_r), nu (v - c_l))`` (docs/design.md section 1) is the
     exact response (4.1)-(4.2) to a monotone move of the input from its previous value to ``v``.
     ``mode`` is RIGHT (+1) when the right line ``nu (v - c_r)`` was taken, LEFT (-1) when the left
     line was, GAP (0) when the output was held. It is decided from the comparisons that choose the

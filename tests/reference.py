@@ -1,7 +1,7 @@
 """An independent NumPy implementation of the Section 5 closed loop (robot arm, both actuators).
 
 Used by the tests and the benchmark, never by the package. It shares no code with sandwich_jax:
-only the scenario's numbers are read. Written from the paper and DESIGN.md, vectorised over draws
+only the scenario's numbers are read. Written from the paper and docs/design.md, vectorised over draws
 with plain NumPy, float64 throughout.
 """
 
@@ -51,7 +51,7 @@ def _dead_zone(x, m_r, m_l, b_r, b_l):
 
 
 def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: int = 1) -> dict:
-    """Simulate every draw of ``params`` ({name: (N,)}) and return the metrics of DESIGN.md section 5."""
+    """Simulate every draw of ``params`` ({name: (N,)}) and return the metrics of docs/design.md section 5."""
     assert sc.plant.name == "robot_arm", "the reference implements the Section 5 robot only"
     N = len(params["a1"])
     c1, c2 = sc.c

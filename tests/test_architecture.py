@@ -1,0 +1,148 @@
+"""The shape of the package: import tiers without cycles, the public pure core, one settings object,
+and controllers as a family that a user extends."""
+
+import ast
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sandwich_jax as sj
+from sandwich_jax.search import worst_case_search
+from sandwich_jax.sweeps import sweep_point
+
+PACKAGE = Path(sj.__file__).parent
+QUIET = dict(worst=0, traces=0, envelope_points=0)
+
+
+def _imports() -> dict[str, set[str]]:
+    """{module: package modules it imports}, from every import statement (function-level ones too;
+    not the annotation-only imports under ``if TYPE_CHECKING:``)."""
+    modules = {p.stem for p in PACKAGE.glob("*.py") if p.stem != "__init__"}
+    graph = {}
+    for name in modules:
+        found = set()
+        tree = ast.parse((PACKAGE / f"{name}.py").read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING":
+                node.body = []
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level >= 1:
+                target = node.module.split(".")[0] if node.module else None
+                found.update([target] if target else [a.name for a in node.names])
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("sandwich_jax."):
+                found.add(node.module.split(".")[1])
+        graph[name] = found & modules
+    return graph
+
+
+def test_no_module_imports_a_higher_tier_and_there_is_no_cycle():
+    graph = _imports()
+    tier = {m: i for i, mods in enumerate(sj.TIERS) for m in mods}
+    assert set(tier) == set(graph), f"modules missing from sj.TIERS: {set(graph) ^ set(tier)}"
+    for module, targets in graph.items():
+        for target in targets:
+            assert tier[target] <= tier[module], f"{module} (tier {tier[module] + 1}) imports {target} (tier {tier[target] + 1})"
+    state = {}  # depth-first search: 1 = on the stack, 2 = done
+
+    def visit(m, path):
+        assert state.get(m) != 1, f"import cycle: {' -> '.join([*path, m])}"
+        if state.get(m) is None:
+            state[m] = 1
+            for t in graph[m]:
+                visit(t, [*path, m])
+            state[m] = 2
+
+    for m in graph:
+        visit(m, [])
+
+
+def _pd_by_hand(state, y, scenario):
+    k1, k2 = scenario.baseline_gains
+    return -(k1 * y[0] + k2 * y[1]), state
+
+
+MY_PD = sj.Controller("my_pd", lambda scenario, dtype: (), _pd_by_hand)
+
+
+@pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
+def test_a_user_defined_pd_gives_exactly_the_built_in_baseline(actuator):
+    kw = dict(baseline_gains=(30.0, 15.0), theta_rule="constant")
+    built_in = sj.run_montecarlo(sj.paper_scenario(actuator, controller="pd", **kw), 96, t_final=2.0, spread=2.0, **QUIET)
+    mine = sj.run_montecarlo(sj.paper_scenario(actuator, controller=MY_PD, **kw), 96, t_final=2.0, spread=2.0, **QUIET)
+    assert mine.scenario.controller.name == "my_pd" and built_in.scenario.controller is sj.PD
+    for name, arr in built_in.arrays().items():
+        np.testing.assert_array_equal(mine.arrays()[name], arr, err_msg=name)
+    assert mine.summary()["scenario"]["controller"] == "my_pd"
+
+
+def _bang_bang(state, y, scenario):
+    """A user's law with memory: v = -20 sign(c.y), and a count of the samples with v != 0."""
+    s_hat = scenario.c[0] * y[0] + scenario.c[1] * y[1]
+    v = -20.0 * jnp.sign(s_hat)
+    return v, state + (v != 0).astype(state.dtype)
+
+
+BANG_BANG = sj.Controller("bang_bang", lambda scenario, dtype: jnp.zeros((), dtype), _bang_bang)
+
+
+def test_a_user_controller_runs_through_the_monte_carlo_the_search_and_the_sweeps():
+    sc = sj.paper_scenario("backlash", controller=BANG_BANG)
+    r = sj.run_montecarlo(sc, 64, t_final=1.0, traces=1, worst=1, envelope_points=20)
+    assert r.n == 64 and r.traces is not None and np.all(r.active_steps > 0)
+    assert r.summary()["scenario"]["controller"] == "bang_bang"
+    res = worst_case_search(sc, budget=64, popsize=32, t_final=1.0)
+    assert res.evaluations == 64 and np.isfinite(res.best_value)
+    row = sweep_point(sc, "spread", 2.0, n=32, t_final=1.0)
+    assert row["controller"] == "bang_bang" and row["n"] == 32
+    with pytest.raises(ValueError, match="rho sweep"):
+        sweep_point(sc, "rho", 0.2, n=32, t_final=1.0)
+
+
+def test_simulate_is_the_engine_one_draw_at_a_time_and_is_jit_vmap_and_grad_safe():
+    sc = sj.paper_scenario("backlash")
+    config = sj.SimConfig(t_final=0.5, dt=1e-3)
+    sets = sc.uncertain_params()
+    p = sj.sample_true(jax.random.key(0), jnp.arange(16), sets, spread=2.0)
+    assert p["b_r"].shape == (16, 2)  # a vector set stays a vector inside jit
+    one = jax.jit(jax.vmap(lambda q: sj.simulate(sc, config, q)))(p)
+    batch = sj.simulate_draws(sc, config, {k: np.asarray(v) for k, v in p.items()})
+    for name in ("width_upper", "eps1_max", "ds_max", "forbidden_steps", "x_max"):
+        np.testing.assert_array_equal(np.asarray(getattr(one, name)), getattr(batch, name), err_msg=name)
+    q0 = jax.tree.map(lambda a: a[0], p)
+    grad = jax.grad(lambda x0: sj.simulate(sc, config, q0, x0).x_max[0])(jnp.asarray(sc.x0, jnp.float32))
+    assert grad.shape == (2,) and np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_the_report_is_frozen_and_replay_is_a_function_of_it():
+    r = sj.run_montecarlo(sj.paper_scenario("deadzone"), 32, t_final=0.5, **QUIET)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.traces = None
+    per_draw, signals, t = sj.replay(r, 5)
+    assert float(per_draw["width_upper"][0]) == float(r.width_upper[5]) and signals["s"].shape == (1, t.size)
+    with pytest.raises(ValueError, match="draw=32 is invalid"):
+        sj.replay(r, 32)
+
+
+def test_settings_objects_validate_themselves_and_the_keywords_override_them():
+    for kwargs, message in [
+        (dict(t_final=-1.0), "t_final=-1.0 is invalid"),
+        (dict(dt=0.0), "dt=0.0 is invalid"),
+        (dict(t_final=1.0, dt=0.3), "t_final=1.0 is not a multiple of dt=0.3: use t_final=0.9 or 1.2"),
+        (dict(substeps=0), "substeps=0 is invalid"),
+        (dict(dtype="int8"), "dtype='int8' is invalid"),
+        (dict(dt=2.0, t_final=1.0), "must not exceed t_final"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            sj.SimConfig(**kwargs)
+    with pytest.raises(ValueError, match="traces=-1 is invalid"):
+        sj.Recording(traces=-1)
+    sc = sj.paper_scenario("deadzone")
+    base = sj.SimConfig(t_final=5.0, dt=1e-3)
+    a = sj.run_montecarlo(sc, 32, config=base, t_final=0.5, **QUIET)
+    b = sj.run_montecarlo(sc, 32, config=sj.SimConfig(t_final=0.5), **QUIET)
+    assert a.settings.config == b.settings.config and a.summary()["settings"]["t_final"] == 0.5
+    np.testing.assert_array_equal(a.width_ratio, b.width_ratio)
