@@ -15,8 +15,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import lax
 
+from ._bounds import plant_bounds
 from ._config import SimConfig
-from ._laws import measured_box
+from ._laws import measured_box, plant_set_arrays
 from ._limitcycle import CycleStats, init_cycle_stats, update_cycle_stats
 from ._measurement import sliding_bounds
 from ._nonlinearities import GAP, LEFT, RIGHT, backlash_mode, dead_zone
@@ -38,6 +39,7 @@ class Metrics(NamedTuple):
     active_steps: jnp.ndarray  # int32: samples with v != 0
     x_max: jnp.ndarray  # (n,) max |x_i|
     nonfinite: jnp.ndarray  # bool: NaN/inf or |x| > X_LIMIT at some sample
+    g_fail_steps: jnp.ndarray  # int32: samples where g_m <= 0 over Q(y) x P (Assumption 2.1 fails)
     ds_max: jnp.ndarray  # max |s_k - s_{k-1}| after reaching: the measured sampling allowance
     v_max: jnp.ndarray  # max |v|
     u_abs_sum: jnp.ndarray  # sum |u_k| (control effort = u_abs_sum / n_steps)
@@ -84,6 +86,7 @@ def init_metrics(n: int, dtype) -> Metrics:
         active_steps=i(0),
         x_max=jnp.zeros((n,), dtype),
         nonfinite=jnp.zeros((), bool),
+        g_fail_steps=i(0),
         ds_max=f(0.0),
         v_max=f(0.0),
         u_abs_sum=f(0.0),
@@ -152,7 +155,8 @@ def unpack_state(packed: tuple, n: int) -> tuple:
     return tuple(out)
 
 
-def _update_metrics(m: Metrics, k, n_steps: int, x, s, s_prev, eps1, eps2, v, u, forbidden) -> Metrics:
+def _update_metrics(m: Metrics, k, n_steps: int, x, s, s_prev, band, v, u, forbidden) -> Metrics:
+    eps1, eps2 = band.eps1, band.eps2
     eps = jnp.minimum(eps1, eps2)
     was_reached = m.reached
     reached = was_reached | (jnp.abs(s) <= eps)  # widths count from the first sample in the layer on
@@ -168,6 +172,7 @@ def _update_metrics(m: Metrics, k, n_steps: int, x, s, s_prev, eps1, eps2, v, u,
         active_steps=m.active_steps + (v != 0).astype(jnp.int32),
         x_max=jnp.maximum(m.x_max, jnp.abs(x)),
         nonfinite=m.nonfinite | bad,
+        g_fail_steps=m.g_fail_steps + (~(band.g_m > 0)).astype(jnp.int32),
         ds_max=jnp.where(was_reached, jnp.maximum(m.ds_max, jnp.abs(s - s_prev)), m.ds_max),
         v_max=jnp.maximum(m.v_max, jnp.abs(v)),
         u_abs_sum=m.u_abs_sum + jnp.abs(u),
@@ -188,19 +193,22 @@ def _materialized(k, fn):
 
 
 class Band(NamedTuple):
-    """The band of Lemma 2 at one sample, from y alone (3.9)-(3.11): the analyser measures every
-    controller against it."""
+    """What y alone tells at one sample: the band of Lemma 2 (3.9)-(3.11), against which the
+    analyser measures every controller, and g_m over Q(y) x P, which Assumption 2.1 needs > 0."""
 
     s_min: jnp.ndarray
     s_max: jnp.ndarray
     eps1: jnp.ndarray
     eps2: jnp.ndarray
+    g_m: jnp.ndarray
 
 
 def _sample(ctrl, y, sc: Scenario):
     """What happens at a control sample: the controller's command and the band of Lemma 2."""
     v, ctrl = sc.controller.step(ctrl, y, sc)
-    band = Band(*sliding_bounds(*measured_box(sc, y), sc.c))
+    lo, hi = measured_box(sc, y)
+    g_m = plant_bounds(sc.plant, lo, hi, sc.c, *plant_set_arrays(sc, y.dtype)).g_m  # shared with the law's gains (CSE)
+    band = Band(*sliding_bounds(lo, hi, sc.c), g_m)
     return v, ctrl, band
 
 
@@ -213,7 +221,7 @@ def step(sc: Scenario, cfg: SimConfig, carry: Carry, k, p) -> tuple[Carry, Signa
     u, mode = actuate(sc, carry.u, v, p)
     forbidden = ((v > 0) & (mode != RIGHT)) | ((v < 0) & (mode != LEFT))
     s = sum(c_i * x_i for c_i, x_i in zip(sc.c, xt))  # (2.5), the TRUE sliding variable
-    metrics = _update_metrics(carry.metrics, k, cfg.n_steps, x, s, carry.s_prev, band.eps1, band.eps2, v, u, forbidden)
+    metrics = _update_metrics(carry.metrics, k, cfg.n_steps, x, s, carry.s_prev, band, v, u, forbidden)
     x_next = pack_state(rk4(sc, xt, u, p, cfg.dt, cfg.substeps))
     signals = Signals(x, s, band.eps1, band.eps2, band.s_min, band.s_max, v, u, mode)
     return Carry(x_next, u, ctrl, s, metrics), signals

@@ -24,6 +24,7 @@ PER_DRAW = (
     "forbidden_steps",
     "x_max",
     "nonfinite",
+    "g_fail_steps",
     "width_ratio",
     "ds_max",
     "active_steps",
@@ -76,6 +77,7 @@ def per_draw_arrays(metrics, n_steps: int, dt: float) -> dict[str, np.ndarray]:
         "forbidden_steps": m.forbidden_steps,
         "x_max": m.x_max,
         "nonfinite": m.nonfinite,
+        "g_fail_steps": m.g_fail_steps,
         "width_ratio": ratio,
         "ds_max": m.ds_max,
         "active_steps": m.active_steps,
@@ -118,7 +120,8 @@ class Report:
     (x_max: (n, order)):
 
     reached, t_reach (s, NaN if never), width_upper = max s(t) and width_lower = max -s(t) after
-    reaching (the TRUE s), eps1_max, eps2_max, violated, forbidden_steps, x_max, nonfinite, and
+    reaching (the TRUE s), eps1_max, eps2_max, violated, forbidden_steps, x_max, nonfinite,
+    g_fail_steps (samples where g_m <= 0 over Q x P: Assumption 2.1 failed), and
     derived: width_ratio = max(width_upper/eps1_max, width_lower/eps2_max), ds_max (the measured
     sampling allowance max |s_k - s_{k-1}|), active_steps (samples with v != 0), v_max, u_mean_abs,
     limit_cycle (a persistent oscillation of x1 over the last quarter, see _limitcycle) and
@@ -139,6 +142,7 @@ class Report:
     forbidden_steps: np.ndarray
     x_max: np.ndarray
     nonfinite: np.ndarray
+    g_fail_steps: np.ndarray
     width_ratio: np.ndarray
     ds_max: np.ndarray
     active_steps: np.ndarray
@@ -162,8 +166,9 @@ class Report:
 
     @property
     def failed(self) -> np.ndarray:
-        """Any guarantee broken: not reached, layer width exceeded, forbidden region, or non-finite."""
-        return ~self.reached | self.violated | (self.forbidden_steps > 0) | self.nonfinite
+        """Any guarantee broken: not reached, layer width exceeded, forbidden region, non-finite, or
+        Assumption 2.1 (g_m > 0 over Q x P) failed at some sample."""
+        return ~self.reached | self.violated | (self.forbidden_steps > 0) | self.nonfinite | (self.g_fail_steps > 0)
 
     def worst(self, k: int = 5) -> list[dict]:
         """The k draws with the largest width/eps, with their true parameters."""
@@ -189,7 +194,12 @@ class Report:
         return out
 
     def counts(self) -> dict:
-        """How many draws reached the layer, violated it, entered the forbidden region, failed."""
+        """How many draws reached the layer, violated it, entered the forbidden region, failed.
+
+        The failure classes do not mix: ``violated`` counts finite draws that reached the layer;
+        ``nonfinite`` (diverged) counts NaN/inf/|x| > 1e6; ``g_assumption_failed`` counts draws where
+        g_m <= 0 over Q x P at some sample (Assumption 2.1; the law is undefined there, so such a
+        draw usually diverges too); ``not_reached`` counts draws that never entered the layer."""
         ok = self.reached & ~self.nonfinite
         beyond = ok & ((self.width_upper > self.eps1_max + self.ds_max) | (self.width_lower > self.eps2_max + self.ds_max))
         return {
@@ -203,6 +213,7 @@ class Report:
             "forbidden_draws": int((self.forbidden_steps > 0).sum()),
             "forbidden_steps": int(self.forbidden_steps.sum()),
             "nonfinite": int(self.nonfinite.sum()),
+            "g_assumption_failed": int((self.g_fail_steps > 0).sum()),
             "limit_cycles": int(self.limit_cycle.sum()),
             "failed_any": int(self.failed.sum()),
         }

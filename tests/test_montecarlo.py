@@ -250,3 +250,21 @@ def test_from_outside_the_layer_every_draw_reaches_it_and_stays(actuator):
     c = r.counts()
     assert c["reached"] == 500 and c["violated"] == 0 and c["forbidden_steps"] == 0 and c["nonfinite"] == 0
     assert np.all(r.t_reach > 0)
+
+
+def _vanishing_gain(x, p):
+    return x[0] + 0.1  # > 0 around x(0) = (0.5, 0); g_m <= 0 once Q reaches x1 <= -0.1
+
+
+def test_a_gain_that_vanishes_along_the_run_is_named_as_the_failed_assumption():
+    """Assumption 2.1 (g > 0 on the whole set) holds over Q x P at x(0) but not once x1 enters its
+    sensor's dead zone: every such draw is counted under g_assumption_failed, and only those."""
+    robot = sj.robot_arm()
+    plant = sj.Plant(2, robot.h, _vanishing_gain, dict(robot.param_sets), name="robot_g_vanishes")
+    sc = sj.make_scenario(plant, "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
+    early = sj.run_montecarlo(sc, 32, t_final=1.0, **QUIET)
+    late = sj.run_montecarlo(sc, 32, t_final=5.0, **QUIET)
+    assert early.counts()["g_assumption_failed"] == 0 and not early.failed.any()
+    c = late.counts()
+    assert c["g_assumption_failed"] == 32 and np.all(late.g_fail_steps > 0) and late.failed.all()
+    assert late.summary()["counts"]["g_assumption_failed"] == 32
