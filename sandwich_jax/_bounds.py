@@ -23,37 +23,57 @@ class Bounds(NamedTuple):
     rho_M: jnp.ndarray  # sigma_M + c_n h_M (3.14)
 
 
-@functools.lru_cache(maxsize=64)
-def _inclusions(plant: Plant):
+def flat_params(plant: Plant, fn):
+    """``fn(x, p)`` as ``(x, pv)`` with the parameters as one array in the order of ``plant.params``."""
     names = tuple(name for name, _ in plant.params)
-
-    def flat(fn):
-        return lambda x, pv: fn(x, {name: pv[j] for j, name in enumerate(names)})
-
-    return inclusion(flat(plant.h)), inclusion(flat(plant.g))
+    return lambda x, pv: fn(x, {name: pv[j] for j, name in enumerate(names)})
 
 
-def sigma_bound(lo, hi, c):
+@functools.lru_cache(maxsize=64)
+def _inclusions(plant: Plant, rounding: str | None = None):
+    return inclusion(flat_params(plant, plant.h), rounding), inclusion(flat_params(plant, plant.g), rounding)
+
+
+def directed(x, rounding: str | None, up: bool):
+    """One ulp up or down when the bound must round that way ("outward" rounds bounds up, g_m down,
+    "inward" the opposite); unchanged without rounding."""
+    if rounding is None:
+        return x
+    towards = jnp.inf if up == (rounding == "outward") else -jnp.inf
+    return jnp.nextafter(x, jnp.asarray(towards, jnp.result_type(x)))
+
+
+def sigma_bound(lo, hi, c, rounding=None):
     """(3.13): the sum is separable, so its maximum over the box is exact."""
     n = len(c)
-    return sum(c[i] * jnp.maximum(jnp.abs(lo[i + 1]), jnp.abs(hi[i + 1])) for i in range(n - 1)) + jnp.zeros_like(lo[0])
+    up = lambda x: directed(x, rounding, up=True)
+    terms = [up(c[i] * jnp.maximum(jnp.abs(lo[i + 1]), jnp.abs(hi[i + 1]))) for i in range(n - 1)]
+    total = jnp.zeros_like(lo[0])
+    for t in terms:
+        total = up(total + t)
+    return total
 
 
-def plant_bounds(plant: Plant, lo, hi, c, p_lo, p_hi) -> Bounds:
+def plant_bounds(plant: Plant, lo, hi, c, p_lo, p_hi, rounding: str | None = None) -> Bounds:
     """h_M, g_m, g_M, sigma_M, rho_M over the box ``Q = [lo, hi]`` (shape (n,)) and ``P = [p_lo, p_hi]``.
 
     ``p_lo, p_hi`` are arrays in the order of ``plant.params``. Sound: a larger h_M or g_M, or a
     smaller g_m, than the true extremum is safe, never the opposite.
+
+    ``rounding`` (for the certificate, docs/design.md section 8): "outward" returns values at
+    least the real-arithmetic ones (g_m at most), "inward" at most (g_m at least; NaN where the
+    inward interval of h or g is empty). A hand-written ``plant.bound`` is used as given.
     """
     if plant.bound is not None:
         h_M, g_m, g_M = plant.bound(lo, hi, p_lo, p_hi)
     else:
-        h_inc, g_inc = _inclusions(plant)
+        h_inc, g_inc = _inclusions(plant, rounding)
         q, p = Interval(lo, hi), Interval(p_lo, p_hi)
         h_box = h_inc(q, p)
         g_box = g_inc(q, p)
         h_M = jnp.maximum(jnp.abs(h_box.lo), jnp.abs(h_box.hi))
         g_m, g_M = g_box.lo, g_box.hi
-    sigma_M = sigma_bound(lo, hi, c)
-    rho_M = sigma_M + c[-1] * h_M  # (3.14)
+    up = lambda x: directed(x, rounding, up=True)
+    sigma_M = sigma_bound(lo, hi, c, rounding)
+    rho_M = up(sigma_M + up(c[-1] * h_M))  # (3.14)
     return Bounds(h_M, g_m, g_M, sigma_M, rho_M)

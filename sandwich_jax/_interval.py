@@ -9,7 +9,12 @@ slower here (measured; see the README's design section). Every rule below is bra
 elementwise jnp code, so XLA fuses it with the rest of the step. The tests check soundness on
 random boxes and compare with immrax.
 
-Rounding is not directed: the bounds are exact up to the float rounding of the endpoints.
+By default rounding is not directed: the bounds are exact up to the float rounding of the
+endpoints (the Monte Carlo's path). ``inclusion(f, rounding="outward")`` widens every rounded
+result by as many ulps as the rule rounds (``jnp.nextafter``), so the interval contains the
+real-arithmetic natural inclusion; ``rounding="inward"`` narrows instead, so the interval lies
+inside it (NaN where it would invert). Transcendental functions (sin, exp, ...) are trusted to 1
+ulp. The certificate (docs/design.md section 8) uses both.
 """
 
 from __future__ import annotations
@@ -249,7 +254,62 @@ for _p in (lax.lt_p, lax.le_p, lax.gt_p, lax.ge_p, lax.eq_p, lax.ne_p, lax.and_p
     _RULES[_p] = _compare
 
 
-def _eval_jaxpr(jaxpr, consts, *args):
+# Roundings a rule makes per endpoint (ulps to widen by); primitives absent here are exact
+# (negation, abs, min/max, selects, slicing and other structural ones).
+_ULPS: dict = {
+    lax.add_p: 1,
+    lax.sub_p: 1,
+    lax.mul_p: 1,
+    lax.div_p: 3,
+    lax.square_p: 1,
+    lax.sin_p: 1,
+    lax.cos_p: 1,
+    lax.exp_p: 1,
+    lax.log_p: 1,
+    lax.sqrt_p: 1,
+    lax.tanh_p: 1,
+    lax.atan_p: 1,
+    lax.logistic_p: 4,
+    lax.log1p_p: 1,
+    lax.expm1_p: 1,
+    lax.pow_p: 4,
+    lax.convert_element_type_p: 1,
+}
+
+ROUNDINGS = (None, "outward", "inward")
+
+
+def _step(x, k: int, towards: float):
+    for _ in range(k):
+        x = jnp.nextafter(x, jnp.asarray(towards, x.dtype))
+    return x
+
+
+def _directed(out: Interval, k: int, rounding: str) -> Interval:
+    """``out`` moved k ulps outward (a superset) or inward (a subset; NaN where it would invert)."""
+    if rounding == "outward":
+        return Interval(_step(out.lo, k, -jnp.inf), _step(out.hi, k, jnp.inf))
+    lo, hi = _step(out.lo, k, jnp.inf), _step(out.hi, k, -jnp.inf)
+    bad = lo > hi
+    return Interval(jnp.where(bad, jnp.nan, lo), jnp.where(bad, jnp.nan, hi))
+
+
+def _rounded(prim, out, invals, params, rounding: str):
+    if not isinstance(out, Interval):
+        return out
+    if prim is lax.reduce_sum_p:  # m - 1 additions: error <= (m - 1) u sum |x_i|, not relative to the sum
+        x = invals[0]
+        m = math.prod(x.lo.shape[a] for a in params["axes"])
+        err = lambda e: (m * jnp.finfo(e.dtype).eps) * lax.reduce_sum_p.bind(jnp.abs(e), **params)
+        sign = 1.0 if rounding == "outward" else -1.0
+        return _directed(Interval(out.lo - sign * err(x.lo), out.hi + sign * err(x.hi)), 1, rounding)
+    if prim is lax.integer_pow_p:
+        return _directed(out, abs(params["y"]) + 1, rounding)
+    k = _ULPS.get(prim, 0)
+    return _directed(out, k, rounding) if k else out
+
+
+def _eval_jaxpr(jaxpr, consts, *args, rounding=None):
     env: dict = {}
 
     def read(v):
@@ -265,9 +325,11 @@ def _eval_jaxpr(jaxpr, consts, *args):
             out = eqn.primitive.bind(*invals, **eqn.params)
         elif "jaxpr" in eqn.params or "call_jaxpr" in eqn.params:  # pjit, closed_call, custom_jvp
             inner = eqn.params.get("jaxpr", eqn.params.get("call_jaxpr"))
-            out = _eval_jaxpr(inner.jaxpr, inner.consts, *invals)
+            out = _eval_jaxpr(inner.jaxpr, inner.consts, *invals, rounding=rounding)
         elif eqn.primitive in _RULES:
             out = _RULES[eqn.primitive](*invals, **eqn.params)
+            if rounding is not None:
+                out = _rounded(eqn.primitive, out, invals, eqn.params, rounding)
         else:
             raise NotImplementedError(
                 f"no interval rule for the primitive '{eqn.primitive}' in this plant function; give the Plant a hand-written bound= instead"
@@ -280,17 +342,21 @@ def _eval_jaxpr(jaxpr, consts, *args):
     return [read(v) for v in jaxpr.outvars]
 
 
-def inclusion(f: Callable) -> Callable:
+def inclusion(f: Callable, rounding: str | None = None) -> Callable:
     """The natural inclusion function of ``f``: ``F(*args)`` with Interval args returns an Interval.
 
     ``f`` takes positional arrays and returns one array. Arguments that are not ``Interval`` are
     treated as exact. Use inside jit/vmap freely: the jaxpr is traced on the lower endpoints.
+    ``rounding``: None (round to nearest), "outward" (contains the real-arithmetic inclusion) or
+    "inward" (inside it), see the module docstring.
     """
+    if rounding not in ROUNDINGS:
+        raise ValueError(f"rounding={rounding!r} is invalid: use one of {ROUNDINGS}")
 
     def wrapped(*args):
         lows = [a.lo if isinstance(a, Interval) else a for a in args]
         closed = jax.make_jaxpr(f)(*lows)
-        (out,) = _eval_jaxpr(closed.jaxpr, closed.consts, *args)
+        (out,) = _eval_jaxpr(closed.jaxpr, closed.consts, *args, rounding=rounding)
         return _iv(out)
 
     return wrapped

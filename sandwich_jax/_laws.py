@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import jax.numpy as jnp
 
-from ._bounds import Bounds, plant_bounds
+from ._bounds import Bounds, directed, plant_bounds
 from ._measurement import sliding_bounds, state_box
 
 if TYPE_CHECKING:
@@ -82,18 +82,22 @@ def backlash_gap(sc: Scenario) -> tuple[float, float]:
     return float(a["c_r"].lo - a["c_l"].hi), float(a["c_r"].hi - a["c_l"].lo)
 
 
-def law_gains(box, sc: Scenario) -> Gains:
+def law_gains(box, sc: Scenario, rounding: str | None = None) -> Gains:
     """K_r and K_l of (3.15)/(4.4) over the box ``box = (lo, hi)`` (each shape (n,)) and P.
 
     Undefined (NaN, reported as a failed draw) where g_m <= 0: Assumption 2.1 fails on the box.
+    ``rounding`` "outward" / "inward" gives gains at least / at most the real-arithmetic ones
+    (the certificate's upper and lower gains, docs/design.md section 8); None rounds to nearest.
     """
     lo, hi = box
     p_lo, p_hi = plant_set_arrays(sc, jnp.result_type(lo))
-    b = plant_bounds(sc.plant, lo, hi, sc.c, p_lo, p_hi)  # (3.12)-(3.14)
+    b = plant_bounds(sc.plant, lo, hi, sc.c, p_lo, p_hi, rounding)  # (3.12)-(3.14)
     A_r, A_l, D_r, D_l = allowances(sc)
     g_m = jnp.where(b.g_m > 0, b.g_m, jnp.nan)
-    K_r = (sc.eta + b.rho_M + b.g_M * A_r) / (g_m * D_r)
-    K_l = (sc.eta + b.rho_M + b.g_M * A_l) / (g_m * D_l)
+    up = lambda x: directed(x, rounding, up=True)
+    down = lambda x: directed(x, rounding, up=False)
+    K_r = up(up(up(sc.eta + b.rho_M) + up(b.g_M * A_r)) / down(g_m * D_r))
+    K_l = up(up(up(sc.eta + b.rho_M) + up(b.g_M * A_l)) / down(g_m * D_l))
     return Gains(K_r, K_l, b)
 
 

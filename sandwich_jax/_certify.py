@@ -1,0 +1,786 @@
+"""The certificate: for EVERY parameter in the set, the SAMPLED closed loop keeps s in [-Lam2, Lam1]
+(docs/design.md section 8), or a real point where the argument fails, or "undecided".
+
+The paper's argument (Lemma 2, Theorems 3 and 4) as three one-step lemmas about one control period
+Ts with the command held, proven by interval arithmetic over boxes ("cells") of measurements y,
+pieces of the held command v, every state consistent with y and every p in P:
+
+- UP (s_max(y) < 0, v = theta1 K_r > 0): inf S >= 0 over the period (>= eta when dt = 0), so s rises
+  and s_{k+1} <= s_max + Ts sup S;
+- ZERO (s_min <= 0 <= s_max, v = 0): s_{k+1} in [s_min + Ts inf S, s_max + Ts sup S];
+- DOWN (s_min(y) > 0): symmetric to UP,
+
+with S = sum_{i<n} c_i x_{i+1} + c_n (h + g u) the derivative of s (2.5) under the held input u.
+By induction on the samples, once |s_k| <= eps(y_k), s stays in [-Lam2, Lam1] (Lam = the largest
+of eps^max and the cells' bounds on s over the next period).
+
+Soundness: float64 with outward rounding everywhere (every interval result widened by the ulps it
+rounds, ``_interval.inclusion(rounding="outward")``), transcendental functions trusted to 1 ulp;
+the law's gains come from the law's own code (``law_gains``) on an inner box Q_in (a lower bound
+of the gain the controller computes anywhere in the cell, with inward rounding) and the outer box
+Q_out (an upper bound); the gains are further widened by GAIN_RTOL, which covers the controller's
+own float32 evaluation of the law. The plant's h and g enter S through their natural inclusions;
+a hand-written ``Plant.bound`` enters only through the law's gains, as the controller uses it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._bounds import flat_params
+from ._interval import Interval, inclusion
+from ._laws import backlash_gap, law_gains, measured_box
+from ._measurement import sliding_bounds
+from ._scenario import Scenario, check_positive_sets
+
+UP, ZERO, DOWN = 1, 0, -1
+CASE_NAMES = {UP: "UP", ZERO: "ZERO", DOWN: "DOWN"}
+STATUSES = ("certified", "refuted", "undecided")
+GAIN_RTOL = 1e-5  # relative widening of the gains: the controller's float32 law is within ~1e-6 of the real one
+CASE_TOL = 1e-5  # a cell may take a case if its s_min/s_max is within this of the sign test (float32 decisions)
+U_PIECE = 5.0  # initial width of the pieces of the held command (docs/design.md section 8)
+ENCLOSURE_ROUNDS = 6  # rounds of the a-priori enclosure iteration before a cell is given up
+REGION_ROUNDS = 4  # rounds of the n = 2 region iteration X -> Lam -> X
+BATCH = 8192  # cells per vmapped evaluation
+WITNESS_ITEMS = 32  # failed cells searched for a witness per round
+
+
+@dataclasses.dataclass
+class Certificate:
+    """The result of :func:`certify` (field names are a contract).
+
+    ``status``: "certified" (every lemma proven: for every p in P, once |s_k| <= eps(y_k), s stays
+    in [-lam2, lam1] while the state is in ``region``), "refuted" (``witness`` is a real point where
+    a lemma's sign is wrong) or "undecided". ``eta_up``/``eta_down``: the smallest proven s' on UP
+    cells and -s' on DOWN cells. ``region_proven``: the region was derived (n = 2), not given.
+    ``cells``: cell evaluations; ``undecided_cells``: cells left unproven. ``cell_boxes``: the
+    final cells (y_lo, y_hi, case, status) for figures.
+    """
+
+    status: str
+    lam1: float
+    lam2: float
+    eps1_max: float
+    eps2_max: float
+    eta_up: float
+    eta_down: float
+    region: tuple
+    region_proven: bool
+    cells: int
+    undecided_cells: int
+    witness: dict | None
+    seconds: float
+    dt: float = 0.0
+    spread: float = 1.0
+    reason: str = ""
+    cell_boxes: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    @property
+    def allowance(self) -> tuple[float, float]:
+        """The certified sampling allowance (Lam1 - eps1^max, Lam2 - eps2^max)."""
+        return self.lam1 - self.eps1_max, self.lam2 - self.eps2_max
+
+    def summary(self) -> dict:
+        """Every field but the cell list, JSON-safe (inf as None)."""
+        num = lambda v: float(v) if math.isfinite(v) else None
+        return {
+            "status": self.status,
+            "lam1": num(self.lam1),
+            "lam2": num(self.lam2),
+            "eps1_max": num(self.eps1_max),
+            "eps2_max": num(self.eps2_max),
+            "allowance": [num(a) for a in self.allowance],
+            "eta_up": num(self.eta_up),
+            "eta_down": num(self.eta_down),
+            "region": [[float(v) for v in self.region[0]], [float(v) for v in self.region[1]]],
+            "region_proven": bool(self.region_proven),
+            "cells": int(self.cells),
+            "undecided_cells": int(self.undecided_cells),
+            "witness": self.witness,
+            "seconds": float(self.seconds),
+            "dt": float(self.dt),
+            "spread": float(self.spread),
+            "reason": self.reason,
+        }
+
+
+# ------------------------------------------------------------------ float64, directed rounding
+
+
+def _dn(x):
+    return jnp.nextafter(x, jnp.asarray(-jnp.inf, jnp.result_type(x)))
+
+
+def _up(x):
+    return jnp.nextafter(x, jnp.asarray(jnp.inf, jnp.result_type(x)))
+
+
+def _enclose(v):
+    """A real number computed in float64 by numpy: the float64 interval around it."""
+    v = np.asarray(v, float)
+    return np.nextafter(v, -np.inf), np.nextafter(v, np.inf)
+
+
+def _dot_c(c, x, r):
+    """sum_i c_i x_i (2.5), every operation rounded by r (_dn or _up)."""
+    total = r(c[0] * x[..., 0])
+    for i in range(1, len(c)):
+        total = r(total + r(c[i] * x[..., i]))
+    return total
+
+
+def _scaled_times(lo, hi, a_lo, a_hi):
+    """[min, max] of a * z over a in [a_lo, a_hi], z in [lo, hi], rounded outward."""
+    p = (a_lo * lo, a_lo * hi, a_hi * lo, a_hi * hi)
+    return _dn(jnp.minimum(jnp.minimum(p[0], p[1]), jnp.minimum(p[2], p[3]))), _up(
+        jnp.maximum(jnp.maximum(p[0], p[1]), jnp.maximum(p[2], p[3]))
+    )
+
+
+def _rhs(sc: Scenario):
+    """(x, pv, u) -> x' of (2.1) with the held input u."""
+    h, g = flat_params(sc.plant, sc.plant.h), flat_params(sc.plant, sc.plant.g)
+    return lambda x, pv, u: jnp.concatenate([x[1:], jnp.reshape(h(x, pv) + g(x, pv) * u, (1,))])
+
+
+def _sdot(sc: Scenario):
+    """(x, pv, u) -> S, the derivative of s (2.5) under the held input u."""
+    h, g = flat_params(sc.plant, sc.plant.h), flat_params(sc.plant, sc.plant.g)
+    n = sc.order
+    return lambda x, pv, u: sum(sc.c[i] * x[i + 1] for i in range(n - 1)) + sc.c[-1] * (h(x, pv) + g(x, pv) * u)
+
+
+# ------------------------------------------------------------------ the static numbers of one certificate
+
+
+class _Ends:
+    """The ends of the box of states consistent with y per channel (3.1)-(3.5), for breakpoints in
+    [b_lo, b_hi] (a set, or the controller's b^ +- rho):
+
+        y > 0: x = y/m_r + b_r;   y < 0: x = y/m_l - b_l;   y = 0: x in [-b_l, b_r].
+
+    ``lo(y, cls, r)`` / ``hi(y, cls, r)`` evaluate an end rounded by r (_dn or _up): both are
+    increasing in y on each class, so a cell [ylo, yhi] has the outer box [lo(ylo), hi(yhi)] and
+    the inner box [lo(yhi), hi(ylo)] (docs/design.md section 8).
+    """
+
+    def __init__(self, sc: Scenario, br, bl):
+        self.m_r, self.m_l = np.asarray(sc.m_r), np.asarray(sc.m_l)
+        (br_lo, br_hi), (bl_lo, bl_hi) = br, bl
+        # offsets enclosed in float64 (they are sums of the scenario's numbers)
+        self.lo_pos, self.lo_neg, self.hi_pos, self.hi_neg = (_enclose(v) for v in (br_lo, -bl_hi, br_hi, -bl_lo))
+
+    def lo(self, y, cls, r):
+        i = 0 if r is _dn else 1
+        pos, neg = r(r(y / self.m_r) + self.lo_pos[i]), r(r(y / self.m_l) + self.lo_neg[i])
+        return jnp.where(cls > 0, pos, jnp.where(cls < 0, neg, self.lo_neg[i]))  # y = 0: -b_l^max
+
+    def hi(self, y, cls, r):
+        i = 0 if r is _dn else 1
+        pos, neg = r(r(y / self.m_r) + self.hi_pos[i]), r(r(y / self.m_l) + self.hi_neg[i])
+        return jnp.where(cls > 0, pos, jnp.where(cls < 0, neg, self.hi_pos[i]))  # y = 0: b_r^max
+
+
+@dataclasses.dataclass(frozen=True)
+class _Setup:
+    sc: Scenario
+    dt: float
+    spread: float
+
+    @functools.cached_property
+    def true_sets(self):
+        """Float64 boxes (outward) of the TRUE sets, scaled by spread: P, actuator, breakpoints."""
+        sc, s = self.sc, self.spread
+        out = lambda u: (np.nextafter(np.asarray(u.scaled(s).lo, float), -np.inf), np.nextafter(np.asarray(u.scaled(s).hi, float), np.inf))
+        p = [out(u) for u in sc.plant.param_sets.values()]
+        p_lo, p_hi = np.array([a for a, _ in p]), np.array([b for _, b in p])
+        return p_lo, p_hi, {k: out(u) for k, u in sc.act.items()}, out(sc.b_r), out(sc.b_l)
+
+    @functools.cached_property
+    def true_ends(self) -> _Ends:
+        _, _, _, br, bl = self.true_sets
+        return _Ends(self.sc, br, bl)
+
+    @functools.cached_property
+    def ctrl_ends(self) -> _Ends:
+        """The controller's Q(y): breakpoints b^ +- rho (the law knows only these)."""
+        sc = self.sc
+        br = (np.asarray(sc.b_r.nominal) - sc.b_r.radius, np.asarray(sc.b_r.nominal) + sc.b_r.radius)
+        bl = (np.asarray(sc.b_l.nominal) - sc.b_l.radius, np.asarray(sc.b_l.nominal) + sc.b_l.radius)
+        return _Ends(sc, br, bl)
+
+    @functools.cached_property
+    def eps_max(self) -> float:
+        """eps^max = sum_i c_i (width of the widest Q_i, the y = 0 box) (3.9)-(3.11), rounded up."""
+        sc = self.sc
+        w = (np.asarray(sc.b_r.nominal) + sc.b_r.radius) + (np.asarray(sc.b_l.nominal) + sc.b_l.radius)
+        return float(np.nextafter(np.sum(np.asarray(sc.c) * np.nextafter(w, np.inf)), np.inf) * (1 + 1e-14))
+
+
+# ------------------------------------------------------------------ one cell: the lemma of its case
+
+
+def _input_set(sts: _Setup, case, va, vb):
+    """[u_lo, u_hi]: every actuator output for a held command v in [va, vb] and every true actuator
+    parameter, whatever the history (docs/design.md section 8): backlash (2.4) nu (v - c_r) <= u <=
+    nu (v - c_l); dead zone (2.3) u = max(0, mu_r (v - beta_r)) for v >= 0, min(0, mu_l (v + beta_l))
+    for v <= 0."""
+    _, _, act, _, _ = sts.true_sets
+    if sts.sc.actuator == "backlash":
+        (nu_lo, nu_hi), (_cr_lo, cr_hi), (cl_lo, _cl_hi) = act["nu"], act["c_r"], act["c_l"]
+        lo = _scaled_times(_dn(va - cr_hi), _dn(va - cr_hi), nu_lo, nu_hi)[0]
+        hi = _scaled_times(_up(vb - cl_lo), _up(vb - cl_lo), nu_lo, nu_hi)[1]
+        return lo, hi
+    (mr_lo, mr_hi), (ml_lo, ml_hi) = act["mu_r"], act["mu_l"]
+    (br_lo, br_hi), (bl_lo, bl_hi) = act["beta_r"], act["beta_l"]
+    up_lo = jnp.maximum(0.0, _scaled_times(_dn(va - br_hi), _dn(va - br_hi), mr_lo, mr_hi)[0])
+    up_hi = jnp.maximum(0.0, _scaled_times(_up(vb - br_lo), _up(vb - br_lo), mr_lo, mr_hi)[1])
+    dn_lo = jnp.minimum(0.0, _scaled_times(_dn(va + bl_lo), _dn(va + bl_lo), ml_lo, ml_hi)[0])
+    dn_hi = jnp.minimum(0.0, _scaled_times(_up(vb + bl_hi), _up(vb + bl_hi), ml_lo, ml_hi)[1])
+    zero = jnp.zeros_like(va)
+    return jnp.where(case == UP, up_lo, jnp.where(case == DOWN, dn_lo, zero)), jnp.where(
+        case == UP, up_hi, jnp.where(case == DOWN, dn_hi, zero)
+    )
+
+
+def enclosure(sts: _Setup, x_lo, x_hi, u_lo, u_hi):
+    """The one-period a-priori enclosure R (docs/design.md section 8): ``(R, found)``.
+
+    R_{j+1} = X0 + [0, Ts] F(R_j, P, U), from an inflated first guess; once R_{j+1} is inside R_j,
+    every trajectory from X0 with u in U and p in P stays in R_{j+1} over the period.
+    """
+    dt = sts.dt
+    p_lo, p_hi = sts.true_sets[:2]
+    f_inc = inclusion(_rhs(sts.sc), rounding="outward")
+    P, U = Interval(jnp.asarray(p_lo), jnp.asarray(p_hi)), Interval(u_lo, u_hi)
+
+    def grow(r_lo, r_hi):
+        F = f_inc(Interval(r_lo, r_hi), P, U)
+        return _dn(x_lo + _dn(dt * jnp.minimum(F.lo, 0.0))), _up(x_hi + _up(dt * jnp.maximum(F.hi, 0.0)))
+
+    def inflate(lo, hi):
+        w = 0.1 * (hi - lo) + 1e-12 * (1.0 + jnp.abs(lo) + jnp.abs(hi))
+        return lo - w, hi + w
+
+    def round_(_, carry):
+        r_lo, r_hi, f_lo, f_hi, done = carry
+        n_lo, n_hi = grow(r_lo, r_hi)
+        inside = jnp.all((n_lo >= r_lo) & (n_hi <= r_hi))
+        take = inside & ~done
+        f_lo, f_hi = jnp.where(take, n_lo, f_lo), jnp.where(take, n_hi, f_hi)
+        done = done | inside
+        g_lo, g_hi = inflate(jnp.minimum(n_lo, r_lo), jnp.maximum(n_hi, r_hi))
+        return jnp.where(done, r_lo, g_lo), jnp.where(done, r_hi, g_hi), f_lo, f_hi, done
+
+    r_lo, r_hi = inflate(*grow(x_lo, x_hi))
+    _, _, f_lo, f_hi, done = jax.lax.fori_loop(0, ENCLOSURE_ROUNDS, round_, (r_lo, r_hi, r_lo, r_hi, jnp.zeros((), bool)))
+    return (f_lo, f_hi), done
+
+
+def _cell(sts: _Setup, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg_hi, vup_hi, vdn_hi):
+    """One cell (y-box x piece [t0, t1] of the command range) under one case: its lemma and bounds."""
+    sc, dt = sts.sc, sts.dt
+    c = np.asarray(sc.c)
+    ce, te = sts.ctrl_ends, sts.true_ends
+    # the controller's boxes: outer hull and inner intersection of Q(y) over the cell
+    q_out = (ce.lo(ylo, cls, _dn), ce.hi(yhi, cls, _up))
+    q_in = (ce.lo(yhi, cls, _up), ce.hi(ylo, cls, _dn))
+    in_ok = jnp.all(q_in[0] <= q_in[1])
+    smax_lo, smax_hi = _dot_c(c, q_in[1], _dn), _dot_c(c, q_out[1], _up)
+    smin_lo, smin_hi = _dot_c(c, q_out[0], _dn), _dot_c(c, q_in[0], _up)
+    possible = jnp.where(
+        case == UP, smax_lo < CASE_TOL, jnp.where(case == DOWN, smin_hi > -CASE_TOL, (smin_lo <= CASE_TOL) & (smax_hi >= -CASE_TOL))
+    )
+    # the TRUE states consistent with the cell (breakpoints in their true sets), inside the region
+    x_lo = jnp.maximum(te.lo(ylo, cls, _dn), x_reg_lo)
+    x_hi = jnp.minimum(te.hi(yhi, cls, _up), x_reg_hi)
+    nonempty = jnp.all(x_lo <= x_hi)
+    # the law's own gains: K(Q_in) <= K(Q(y)) <= K(Q_out) for every y in the cell (isotonicity)
+    g_in, g_out = law_gains(q_in, sc, rounding="inward"), law_gains(q_out, sc, rounding="outward")
+    theta1, theta2 = sc.theta
+    lo_r, lo_l = _dn(_dn(theta1 * g_in.K_r) * (1 - GAIN_RTOL)), _dn(_dn(theta2 * g_in.K_l) * (1 - GAIN_RTOL))
+    hi_r, hi_l = _up(_up(theta1 * g_out.K_r) * (1 + GAIN_RTOL)), _up(_up(theta2 * g_out.K_l) * (1 + GAIN_RTOL))
+    if sc.actuator == "backlash" and sc.theta_rule == "adaptive":  # (4.5): v is the running max, bounded over the region
+        hi_r, hi_l = jnp.maximum(hi_r, vup_hi), jnp.maximum(hi_l, vdn_hi)
+    mag_lo, mag_hi = jnp.where(case == UP, lo_r, lo_l), jnp.where(case == UP, hi_r, hi_l)
+    gains_ok = (case == ZERO) | (in_ok & (mag_lo > 0) & jnp.isfinite(mag_lo) & jnp.isfinite(mag_hi) & (mag_hi >= mag_lo))
+    if dt == 0:  # continuous time: x is the sample's state, and S grows with u (g > 0): the least |v| decides
+        a = b = mag_lo
+    else:
+        d = mag_hi - mag_lo
+        a = jnp.where(t0 <= 0, mag_lo, _dn(_dn(mag_lo + t0 * d)))
+        b = jnp.where(t1 >= 1, mag_hi, _up(_up(mag_lo + t1 * d)))
+    va = jnp.where(case == UP, a, jnp.where(case == DOWN, -b, 0.0))
+    vb = jnp.where(case == UP, b, jnp.where(case == DOWN, -a, 0.0))
+    u_lo, u_hi = _input_set(sts, case, va, vb)
+    p_lo, p_hi = sts.true_sets[:2]
+    P = Interval(jnp.asarray(p_lo), jnp.asarray(p_hi))
+    if dt == 0:
+        (r_lo, r_hi), found = (x_lo, x_hi), jnp.ones((), bool)
+        g_pos = inclusion(flat_params(sc.plant, sc.plant.g), rounding="outward")(Interval(r_lo, r_hi), P).lo > 0
+    else:
+        (r_lo, r_hi), found = enclosure(sts, x_lo, x_hi, u_lo, u_hi)
+        g_pos = jnp.ones((), bool)
+    S = inclusion(_sdot(sc), rounding="outward")(Interval(r_lo, r_hi), P, Interval(u_lo, u_hi))
+    margin = sc.eta if dt == 0 else 0.0  # dt = 0: the reaching condition of Theorems 3/4 itself
+    lemma = jnp.where(case == UP, S.lo >= margin, jnp.where(case == DOWN, S.hi <= -margin, True))
+    ok = found & gains_ok & g_pos & lemma & jnp.isfinite(S.lo) & jnp.isfinite(S.hi)
+    status = jnp.where(possible & nonempty, jnp.where(ok, 1, 2), 0).astype(jnp.int8)
+    s_lo, s_hi = _dot_c(c, x_lo, _dn), _dot_c(c, x_hi, _up)
+    lam1 = _up(s_hi + _up(jnp.maximum(0.0, dt * S.hi)))  # s over the next period, from above
+    lam2 = _up(-s_lo + _up(jnp.maximum(0.0, -dt * S.lo)))
+    lam1 = jnp.where(case == DOWN, -jnp.inf, lam1)  # s falls on DOWN cells, rises on UP cells
+    lam2 = jnp.where(case == UP, -jnp.inf, lam2)
+    sign_failed = found & gains_ok & ~lemma
+    # where to split: the y direction along which S changes most over the cell (a heuristic only)
+    centre = lambda lo, hi: jnp.where(jnp.isfinite(lo) & jnp.isfinite(hi), 0.5 * (lo + hi), 0.0)
+    grad = jax.grad(_sdot(sc))(centre(x_lo, x_hi), jnp.asarray(0.5 * (p_lo + p_hi)), centre(u_lo, u_hi))
+    score = jnp.where(cls != 0, jnp.abs(grad) * (yhi - ylo) / np.minimum(sc.m_r, sc.m_l), -1.0)
+    return {
+        "status": status,
+        "S_lo": S.lo,
+        "S_hi": S.hi,
+        "lam1": lam1,
+        "lam2": lam2,
+        "mag_lo": a,
+        "mag_hi": b,
+        "s_lo": s_lo,
+        "sign_failed": sign_failed,
+        "score": score,
+    }
+
+
+@functools.lru_cache(maxsize=16)
+def _batch_kernel(sts: _Setup):
+    cell = functools.partial(_cell, sts)
+    return jax.jit(jax.vmap(cell, in_axes=(0, 0, 0, 0, 0, 0, None, None, None, None)))
+
+
+# ------------------------------------------------------------------ witnesses: real points, true values
+
+
+def _point_sdot(sts: _Setup, y, x, pv, a1, a2, case):
+    """At a real point: the case the law decides from y, its command v (the law's own code, round to
+    nearest) and S with the TRUE plant and actuator values (a1, a2 = nu, c_r / c_l or mu, beta)."""
+    sc = sts.sc
+    s_min, s_max, _, _ = sliding_bounds(*measured_box(sc, y), sc.c)
+    gains = law_gains(measured_box(sc, y), sc)
+    theta1, theta2 = sc.theta
+    v = jnp.where(case == UP, theta1 * gains.K_r, -theta2 * gains.K_l)
+    if sc.actuator == "backlash":  # engaged on the commanded line, the least favourable input
+        u = a1 * (v - a2)
+    else:
+        u = jnp.where(case == UP, jnp.maximum(0.0, a1 * (v - a2)), jnp.minimum(0.0, a1 * (v + a2)))
+    in_case = jnp.where(case == UP, s_max < 0, s_min > 0)
+    return _sdot(sc)(x, pv, u), in_case, u
+
+
+@functools.lru_cache(maxsize=16)
+def _witness_kernel(sts: _Setup):
+    return jax.jit(jax.vmap(functools.partial(_point_sdot, sts)))
+
+
+def _witness_points(sts: _Setup, ylo, yhi, cls, case, region):
+    """Candidate real points of a cell: y at 3 levels per channel, breakpoints, plant and actuator
+    parameters at the corners of their TRUE sets; x consistent with y (2.2) and inside the region."""
+    sc, spread = sts.sc, sts.spread
+    n = sc.order
+    levels = []
+    for i in range(n):
+        if cls[i] == 0:
+            levels.append([0.0])
+        else:
+            w = yhi[i] - ylo[i]
+            levels.append([ylo[i] + f * w for f in (1e-6, 0.5, 1 - 1e-6)])
+    sets = [u.scaled(spread) for u in sc.plant.param_sets.values()]
+    p_corners = np.array(list(itertools.product(*[(float(u.lo), float(u.hi)) for u in sets])))
+    act = {k: u.scaled(spread) for k, u in sc.act.items()}
+    if sc.actuator == "backlash":
+        pair = (act["nu"], act["c_r"] if case == UP else act["c_l"])
+    else:
+        pair = (act["mu_r"], act["beta_r"]) if case == UP else (act["mu_l"], act["beta_l"])
+    a_corners = np.array(list(itertools.product((float(pair[0].lo), float(pair[0].hi)), (float(pair[1].lo), float(pair[1].hi)))))
+    br, bl = sc.b_r.scaled(spread), sc.b_l.scaled(spread)
+    rows = []
+    for y in itertools.product(*levels):
+        y = np.array(y)
+        choices = []
+        for i in range(n):
+            if y[i] > 0:
+                choices.append([y[i] / sc.m_r[i] + br.lo[i], y[i] / sc.m_r[i] + br.hi[i]])
+            elif y[i] < 0:
+                choices.append([y[i] / sc.m_l[i] - bl.lo[i], y[i] / sc.m_l[i] - bl.hi[i]])
+            else:
+                choices.append([-bl.hi[i], br.hi[i]])
+        for x in itertools.product(*choices):
+            x = np.array(x)
+            if np.all(x >= region[0]) and np.all(x <= region[1]):
+                rows.append(np.concatenate([y, x]))
+    if not rows:
+        return None
+    yx = np.array(rows)
+    grid = np.array(list(itertools.product(range(len(yx)), range(len(p_corners)), range(len(a_corners)))))
+    return yx[grid[:, 0], :n], yx[grid[:, 0], n:], p_corners[grid[:, 1]], a_corners[grid[:, 2]]
+
+
+def _find_witness(sts: _Setup, items: dict, order, region) -> dict | None:
+    """A real point among the failed cells where the lemma's sign is wrong (the most violated one)."""
+    sc = sts.sc
+    margin = sc.eta if sts.dt == 0 else 0.0
+    pts, owner = [], []
+    for j in order:
+        got = _witness_points(sts, items["ylo"][j], items["yhi"][j], items["cls"][j], int(items["case"][j]), region)
+        if got is not None:
+            pts.append(got)
+            owner.append(np.full(len(got[0]), j))
+    if not pts:
+        return None
+    y, x, pv, a = (np.concatenate([p[i] for p in pts]) for i in range(4))
+    owner = np.concatenate(owner)
+    case = items["case"][owner].astype(np.int32)
+    S, in_case, u = map(np.asarray, _witness_kernel(sts)(y, x, pv, a[:, 0], a[:, 1], case))
+    tol = 1e-9 * (1.0 + np.abs(S))
+    wrong = np.where(case == UP, margin - S, S + margin)  # > 0: the lemma's sign is wrong
+    bad = in_case & (wrong > tol)
+    if not bad.any():
+        return None
+    k = int(np.flatnonzero(bad)[np.argmax(wrong[bad])])
+    up = case[k] == UP
+    act = ("nu", "c_r" if up else "c_l") if sc.actuator == "backlash" else (("mu_r", "beta_r") if up else ("mu_l", "beta_l"))
+    p = {name: float(pv[k, i]) for i, (name, _) in enumerate(sc.plant.params)}
+    p.update({act[0]: float(a[k, 0]), act[1]: float(a[k, 1])})
+    return {"case": CASE_NAMES[int(case[k])], "y": y[k].tolist(), "x": x[k].tolist(), "p": p, "u": float(u[k]), "s_dot": float(S[k])}
+
+
+# ------------------------------------------------------------------ branch and bound over the cells
+
+
+def _initial_cells(sts: _Setup, region, width: float) -> dict:
+    """Cells covering phi(region) (2.2): per channel y < 0, y = 0 and y > 0 never share a cell."""
+    sc = sts.sc
+    _, _, _, (br_lo, _), (bl_lo, _) = sts.true_sets
+    per_channel = []
+    for i in range(sc.order):
+        y_min = min(0.0, sc.m_l[i] * (region[0][i] + bl_lo[i]))
+        y_max = max(0.0, sc.m_r[i] * (region[1][i] - br_lo[i]))
+        pieces = [(0.0, 0.0, 0)]
+        for lo, hi, cls in ((y_min, 0.0, -1), (0.0, y_max, 1)):
+            if hi > lo:
+                edges = np.linspace(lo, hi, max(1, math.ceil((hi - lo) / width)) + 1)
+                pieces += [(a, b, cls) for a, b in zip(edges[:-1], edges[1:])]
+        per_channel.append(pieces)
+    combos = list(itertools.product(*per_channel))
+    ylo = np.array([[p[0] for p in cmb] for cmb in combos])
+    yhi = np.array([[p[1] for p in cmb] for cmb in combos])
+    cls = np.array([[p[2] for p in cmb] for cmb in combos], dtype=np.int8)
+    m = len(combos)
+    cases = np.repeat(np.array([UP, ZERO, DOWN], np.int8)[None], m, 0).reshape(-1)
+    rep = lambda a: np.repeat(a, 3, axis=0)
+    return {"ylo": rep(ylo), "yhi": rep(yhi), "cls": rep(cls), "case": cases, "t0": np.zeros(3 * m), "t1": np.ones(3 * m)}
+
+
+def _take(items: dict, idx) -> dict:
+    return {k: v[idx] for k, v in items.items()}
+
+
+def _concat(parts: list[dict]) -> dict:
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _split(sts: _Setup, items: dict, mag_width, split_y, score, min_width: float):
+    """Children of cells: halves along the y direction of the largest ``score`` among those wider
+    than ``min_width``, where ``split_y`` (cells too narrow are returned as left over), and the
+    command piece cut into pieces of at most U_PIECE (halved once it is that narrow)."""
+    w = np.where(items["cls"] != 0, items["yhi"] - items["ylo"], 0.0)
+    wide = w > min_width
+    splittable = ~split_y | wide.any(axis=1)
+    par, mw, sy = _take(items, splittable), mag_width[splittable], split_y[splittable]
+    dim = np.argmax(np.where(wide, np.nan_to_num(score, nan=0.0) + 1e-30, -1.0)[splittable], axis=1)
+    rows = np.flatnonzero(sy)
+    mid = 0.5 * (par["ylo"][rows, dim[rows]] + par["yhi"][rows, dim[rows]])
+    low = {k: v.copy() for k, v in par.items()}
+    low["yhi"][rows, dim[rows]] = mid
+    high = _take(par, rows)
+    high["ylo"][np.arange(len(rows)), dim[rows]] = mid
+    children = _concat([low, high])
+    mw = np.concatenate([mw, mw[rows]])
+    cut = (children["case"] != ZERO) & (sts.dt > 0)
+    n_pieces = np.where(cut, np.clip(np.ceil(np.nan_to_num(mw, nan=0.0, posinf=0.0) / U_PIECE), 2, 64), 1).astype(int)
+    rep = np.repeat(np.arange(len(n_pieces)), n_pieces)
+    k = np.concatenate([np.arange(m) for m in n_pieces]) if len(n_pieces) else np.zeros(0, int)
+    out = _take(children, rep)
+    span = out["t1"] - out["t0"]
+    out["t0"], out["t1"] = out["t0"] + span * k / n_pieces[rep], out["t0"] + span * (k + 1) / n_pieces[rep]
+    return out, _take(items, ~splittable)
+
+
+def _bnb(sts: _Setup, region, vup_hi, vdn_hi, width0, min_width, max_cells):
+    """Branch and bound until every cell is proven, a witness is found, or the budget runs out."""
+    kernel = _batch_kernel(sts)
+    drift = sts.dt > 0 and sts.sc.actuator == "backlash" and sts.sc.theta_rule == "adaptive"
+    queue = _initial_cells(sts, region, width0)
+    reg = (jnp.asarray(region[0]), jnp.asarray(region[1]))
+    acc = {"lam1": -np.inf, "lam2": -np.inf, "eta_up": np.inf, "eta_down": np.inf}
+    proven, stuck, down = [], [], []
+    evaluated, witness = 0, None
+    while len(queue["case"]) and evaluated < max_cells and witness is None:
+        m = min(len(queue["case"]), BATCH, max_cells - evaluated)
+        batch, queue = _take(queue, slice(0, m)), _take(queue, slice(m, None))
+        pad = {k: np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for k, v in batch.items()}
+        out = kernel(pad["ylo"], pad["yhi"], pad["cls"], pad["case"], pad["t0"], pad["t1"], *reg, vup_hi, vdn_hi)
+        out = {k: np.asarray(v)[:m] for k, v in out.items()}
+        evaluated += m
+        ok, failed = out["status"] == 1, out["status"] == 2
+        ok_final = ok & ~((batch["case"] == DOWN) & drift & (out["mag_hi"] - out["mag_lo"] > U_PIECE))
+        if ok_final.any():
+            acc["lam1"] = max(acc["lam1"], float(out["lam1"][ok_final].max()))
+            acc["lam2"] = max(acc["lam2"], float(out["lam2"][ok_final].max()))
+            up_ok, dn_ok = ok_final & (batch["case"] == UP), ok_final & (batch["case"] == DOWN)
+            if up_ok.any():
+                acc["eta_up"] = min(acc["eta_up"], float(out["S_lo"][up_ok].min()))
+            if dn_ok.any():
+                acc["eta_down"] = min(acc["eta_down"], float((-out["S_hi"][dn_ok]).min()))
+                down.append((out["mag_hi"][dn_ok], -out["S_hi"][dn_ok], out["s_lo"][dn_ok]))
+            proven.append(_take(batch, ok_final))
+        # DOWN pieces of the adaptive rule are cut to U_PIECE even when proven: the streak bound
+        # (_streak_bound) needs the decrease as a function of |v|
+        refine = ok & ~ok_final
+        if failed.any():
+            bad = _take(batch, failed)
+            sign = out["sign_failed"][failed]
+            if sign.any():
+                wrong = np.where(batch["case"][failed] == UP, out["S_lo"][failed], -out["S_hi"][failed])
+                order = [j for j in np.argsort(wrong) if sign[j]][:WITNESS_ITEMS]
+                witness = _find_witness(sts, bad, order, region)
+        again = failed | refine
+        if again.any():
+            more = _take(batch, again)
+            mag_width = np.where(more["case"] == ZERO, 0.0, out["mag_hi"][again] - out["mag_lo"][again])
+            children, left = _split(sts, more, mag_width, failed[again], out["score"][again], min_width)
+            stuck.append(left)
+            queue = _concat([queue, children]) if len(children["case"]) else queue
+    undecided = sum(len(s["case"]) for s in stuck) + len(queue["case"])
+    cells = {"proven": _concat(proven) if proven else None, "undecided": _concat([*stuck, queue]) if undecided else None}
+    return acc, evaluated, undecided, witness, cells, down
+
+
+def _streak_bound(sts: _Setup, down, drop: float, base: float, delta: float) -> float:
+    """Largest |v| a DOWN streak can reach under the adaptive rule (4.5): the observer's left bound
+    moves by delta = d_max - d_min per DOWN sample, so |v_j| <= base + j delta, while every DOWN
+    sample lowers s by at least Ts psi(|v_j|) >= Ts psi(j delta) (psi: the proven -sup S of the
+    pieces reaching that |v|), and s can fall by at most ``drop`` before the streak ends."""
+    if not down:
+        return base
+    mag = np.concatenate([d[0] for d in down])
+    rate = np.concatenate([d[1] for d in down])
+    order = np.argsort(-mag)
+    psi_sorted = np.minimum.accumulate(rate[order])  # min rate over pieces with mag >= mag[order[k]]
+    mags = mag[order]
+    total, j = 0.0, 0
+    while True:
+        w = j * delta
+        k = np.searchsorted(-mags, -w, side="right") - 1  # pieces with mag >= w
+        if k < 0:
+            return base + j * delta  # the streak may reach beyond the proven pieces: prove more
+        psi = float(psi_sorted[k])
+        if not psi > 0:
+            return math.inf
+        if total > drop:
+            return base + j * delta
+        total += sts.dt * psi
+        j += 1
+        if j > 10_000_000:
+            return math.inf
+
+
+# ------------------------------------------------------------------ the public functions
+
+
+def _check(scenario, dt, spread, region, min_width, max_cells, width):
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario (sj.paper_scenario or sj.make_scenario)")
+    from ._controllers import PAPER_LAWS
+
+    if scenario.controller not in PAPER_LAWS:
+        raise ValueError(
+            f"controller={scenario.controller.name!r} is invalid: the certificate covers the paper's laws (controller='paper')"
+        )
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt >= 0):
+        raise ValueError(f"dt={dt!r} is invalid: the control period must be a finite number >= 0 (0: the continuous-time theorem)")
+    if not (isinstance(spread, (int, float)) and math.isfinite(spread) and spread > 0):
+        raise ValueError(f"spread={spread!r} is invalid: it must be a finite number > 0 (1 = the design set)")
+    if not (isinstance(max_cells, int) and max_cells >= 1):
+        raise ValueError(f"max_cells={max_cells!r} is invalid: give an integer >= 1")
+    for name, v in (("min_width", min_width), ("cell_width", width)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{name}={v!r} is invalid: give a number > 0")
+    n = scenario.order
+    if region is None:
+        if n != 2:
+            raise ValueError(
+                f"region=None is invalid for an order-{n} plant: give region=(lo, hi), arrays of {n} numbers (derived only for n = 2)"
+            )
+        return None
+    try:
+        lo, hi = (np.asarray(r, float) for r in region)
+    except (TypeError, ValueError):
+        raise ValueError(f"region={region!r} is invalid: give (lo, hi), two arrays of {n} numbers") from None
+    if lo.shape != (n,) or hi.shape != (n,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+        raise ValueError(f"region={region!r} is invalid: give (lo, hi), two arrays of {n} finite numbers with lo < hi")
+    return lo, hi
+
+
+def _region_n2(sc: Scenario, S: float):
+    """docs/design.md section 8: |s| <= S for all t and x1' = (s - c1 x1)/c2 give |x1| <= B1 =
+    max(|x1(0)|, S/c1) and |x2| <= (S + c1 B1)/c2 (rounded up)."""
+    c1, c2 = sc.c
+    b1 = np.nextafter(max(abs(sc.x0[0]), np.nextafter(S / c1, np.inf)), np.inf)
+    b2 = np.nextafter(np.nextafter(S + np.nextafter(c1 * b1, np.inf), np.inf) / c2, np.inf)
+    return np.array([-b1, -b2]), np.array([b1, b2])
+
+
+def certify(
+    scenario: Scenario,
+    *,
+    dt: float,
+    spread: float = 1.0,
+    region=None,
+    min_width: float = 1e-3,
+    max_cells: int = 2_000_000,
+    cell_width: float = 0.02,
+) -> Certificate:
+    """Certify the sampled loop (period ``dt``; 0: the continuous-time theorem) for every true
+    parameter in the sets scaled by ``spread`` (docs/design.md section 8).
+
+    ``region``: the box (lo, hi) of states the lemmas are proven on; derived for n = 2 (and
+    ``region_proven=True`` when the derivation closes), required for n >= 3. ``cell_width``: the
+    first width of the y-cells; ``min_width``: the narrowest cell before a lemma is given up
+    (then a witness is searched); ``max_cells``: the budget of cell evaluations.
+    """
+    user_region = _check(scenario, dt, spread, region, min_width, max_cells, cell_width)
+    check_positive_sets(scenario, spread)
+    t_start = time.perf_counter()
+    with jax.enable_x64(True):
+        cert = _certify(scenario, float(dt), float(spread), user_region, float(min_width), max_cells, float(cell_width))
+    cert.seconds = time.perf_counter() - t_start
+    return cert
+
+
+def _certify(sc: Scenario, dt, spread, user_region, min_width, max_cells, width0) -> Certificate:
+    sts = _Setup(sc, dt, spread)
+    s0 = abs(sum(ci * xi for ci, xi in zip(sc.c, sc.x0)))
+    eps = sts.eps_max
+    S_reg = max(s0, eps)
+    adaptive = sc.actuator == "backlash" and sc.theta_rule == "adaptive"
+    d_min, d_max = backlash_gap(sc) if sc.actuator == "backlash" else (0.0, 0.0)
+    c_r_max = float(sc.act["c_r"].hi) if sc.actuator == "backlash" else 0.0
+    vdn_hi = None
+    budget, evaluated, reason = max_cells, 0, ""
+    for _ in range(REGION_ROUNDS):
+        region = user_region if user_region is not None else _region_n2(sc, S_reg)
+        # sup of the gains over the region (every y lies in some first cell): bounds of the adaptive v
+        first = _initial_cells(sts, region, width0)
+        K_r_max, K_l_max = _gain_sup(sts, first, region)
+        vup_hi = max(sc.theta[0] * K_r_max, d_max, c_r_max) * (1 + GAIN_RTOL)
+        base = max(sc.theta[1] * K_l_max, d_max) * (1 + GAIN_RTOL)
+        if vdn_hi is None:
+            vdn_hi = 2.0 * base if (adaptive and dt > 0) else base
+        acc, n_eval, undecided, witness, cells, down = _bnb(sts, region, vup_hi, vdn_hi, width0, min_width, budget)
+        evaluated += n_eval
+        budget -= n_eval
+        lam1, lam2 = max(eps, acc["lam1"]), max(eps, acc["lam2"])
+        complete = witness is None and undecided == 0
+        redo = False
+        if complete and adaptive and dt > 0:  # the left branch of (4.5) drifts during a DOWN streak
+            s_floor = min(0.0, *(float(d[2].min()) for d in down)) if down else 0.0
+            need = _streak_bound(sts, down, max(S_reg, lam1) - s_floor, base, d_max - d_min)
+            if need > vdn_hi:
+                if not math.isfinite(need):
+                    complete, reason = False, "the adaptive left-branch command (4.5) is not bounded by the proven DOWN decrease"
+                else:
+                    vdn_hi, redo = need * 1.1, True
+        if complete and user_region is None:
+            S_new = max(s0, lam1, lam2)
+            if S_new > S_reg:
+                S_reg, redo = S_new * 1.02, True
+        if not (complete and redo) or budget <= 0:
+            break
+    else:
+        complete, reason = False, f"the region iteration did not close in {REGION_ROUNDS} rounds"
+    if complete and redo:
+        complete, reason = False, "the budget ran out before the region iteration closed"
+    status = "refuted" if witness is not None else "certified" if complete else "undecided"
+    if status == "undecided" and not reason:
+        reason = f"{undecided} cells unproven at the minimum width or when the budget ran out"
+    if status == "refuted":
+        reason = f"a {witness['case']} lemma is false at a real point (witness)"
+    return Certificate(
+        status=status,
+        lam1=lam1 if status == "certified" else math.inf,
+        lam2=lam2 if status == "certified" else math.inf,
+        eps1_max=eps,
+        eps2_max=eps,
+        eta_up=acc["eta_up"],
+        eta_down=acc["eta_down"],
+        region=(np.asarray(region[0]), np.asarray(region[1])),
+        region_proven=user_region is None and status == "certified",
+        cells=evaluated,
+        undecided_cells=undecided,
+        witness=witness,
+        seconds=0.0,
+        dt=dt,
+        spread=spread,
+        reason=reason,
+        cell_boxes=cells,
+    )
+
+
+def _gain_sup(sts: _Setup, cells: dict, region) -> tuple[float, float]:
+    """Upper bounds of K_r, K_l over every y of the region: the largest K on the cells' outer boxes."""
+    sc = sts.sc
+    ce = sts.ctrl_ends
+
+    @jax.jit
+    def gains(ylo, yhi, cls):
+        g = jax.vmap(lambda a, b, k: law_gains((ce.lo(a, k, _dn), ce.hi(b, k, _up)), sc, rounding="outward"))(ylo, yhi, cls)
+        return jnp.max(g.K_r), jnp.max(g.K_l)
+
+    K_r, K_l = (float(v) for v in gains(cells["ylo"][::3], cells["yhi"][::3], cells["cls"][::3]))
+    return K_r, K_l
+
+
+def certified_spread(scenario: Scenario, *, dt: float, tol: float = 0.01, hi: float = 4.0, **options) -> float:
+    """The largest spread (to ``tol``) whose enlarged parameter sets still certify: the certified
+    robustness margin (bisection; 0.0 if even the smallest spread tried does not certify).
+    ``options`` go to :func:`certify` (min_width, max_cells, ...)."""
+    if not (isinstance(tol, (int, float)) and 0 < tol < 1):
+        raise ValueError(f"tol={tol!r} is invalid: give a number in (0, 1)")
+
+    def ok(s):
+        try:
+            return certify(scenario, dt=dt, spread=s, **options).status == "certified"
+        except ValueError as err:
+            if "spread" in str(err) or "rho" in str(err):  # the enlarged sets leave the model (slopes <= 0)
+                return False
+            raise
+
+    lo, up = 0.0, hi
+    if ok(1.0):
+        lo = 1.0
+    else:
+        up = 1.0
+    while up - lo > tol:
+        mid = 0.5 * (lo + up)
+        if ok(mid):
+            lo = mid
+        else:
+            up = mid
+    return lo
