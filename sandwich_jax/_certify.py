@@ -30,6 +30,7 @@ import functools
 import itertools
 import math
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -161,53 +162,74 @@ def _sdot(sc: Scenario):
 # ------------------------------------------------------------------ the static numbers of one certificate
 
 
-class _Ends:
+class _Ends(NamedTuple):
     """The ends of the box of states consistent with y per channel (3.1)-(3.5), for breakpoints in
-    [b_lo, b_hi] (a set, or the controller's b^ +- rho):
+    a box (a true set, or the controller's b^ +- rho):
 
         y > 0: x = y/m_r + b_r;   y < 0: x = y/m_l - b_l;   y = 0: x in [-b_l, b_r].
 
     ``lo(y, cls, r)`` / ``hi(y, cls, r)`` evaluate an end rounded by r (_dn or _up): both are
     increasing in y on each class, so a cell [ylo, yhi] has the outer box [lo(ylo), hi(yhi)] and
-    the inner box [lo(yhi), hi(ylo)] (docs/design.md section 8).
+    the inner box [lo(yhi), hi(ylo)] (docs/design.md section 8). The offsets are enclosed in
+    float64: row 0 below, row 1 above the real number.
     """
 
-    def __init__(self, sc: Scenario, br, bl):
-        self.m_r, self.m_l = np.asarray(sc.m_r), np.asarray(sc.m_l)
-        (br_lo, br_hi), (bl_lo, bl_hi) = br, bl
-        # offsets enclosed in float64 (they are sums of the scenario's numbers)
-        self.lo_pos, self.lo_neg, self.hi_pos, self.hi_neg = (_enclose(v) for v in (br_lo, -bl_hi, br_hi, -bl_lo))
+    m_r: np.ndarray
+    m_l: np.ndarray
+    lo_pos: np.ndarray  # b_r^min
+    lo_neg: np.ndarray  # -b_l^max (also the y = 0 lower end)
+    hi_pos: np.ndarray  # b_r^max (also the y = 0 upper end)
+    hi_neg: np.ndarray  # -b_l^min
 
     def lo(self, y, cls, r):
         i = 0 if r is _dn else 1
         pos, neg = r(r(y / self.m_r) + self.lo_pos[i]), r(r(y / self.m_l) + self.lo_neg[i])
-        return jnp.where(cls > 0, pos, jnp.where(cls < 0, neg, self.lo_neg[i]))  # y = 0: -b_l^max
+        return jnp.where(cls > 0, pos, jnp.where(cls < 0, neg, self.lo_neg[i]))
 
     def hi(self, y, cls, r):
         i = 0 if r is _dn else 1
         pos, neg = r(r(y / self.m_r) + self.hi_pos[i]), r(r(y / self.m_l) + self.hi_neg[i])
-        return jnp.where(cls > 0, pos, jnp.where(cls < 0, neg, self.hi_pos[i]))  # y = 0: b_r^max
+        return jnp.where(cls > 0, pos, jnp.where(cls < 0, neg, self.hi_pos[i]))
+
+
+def _ends(sc: Scenario, br, bl) -> _Ends:
+    (br_lo, br_hi), (bl_lo, bl_hi) = br, bl
+    enc = lambda v: np.stack(_enclose(v))
+    return _Ends(
+        np.asarray(sc.m_r, float), np.asarray(sc.m_l, float), enc(br_lo), enc(-np.asarray(bl_hi)), enc(br_hi), enc(-np.asarray(bl_lo))
+    )
+
+
+class _Sets(NamedTuple):
+    """Float64 boxes (outward) of the TRUE sets, scaled by spread: kernel arguments, so a new
+    spread needs no new compilation."""
+
+    p_lo: np.ndarray
+    p_hi: np.ndarray
+    act: dict  # name -> (lo, hi)
+    b_r: tuple
+    b_l: tuple
+    ends: _Ends
+
+
+def _true_sets(sc: Scenario, spread: float) -> _Sets:
+    out = lambda u: (
+        np.nextafter(np.asarray(u.scaled(spread).lo, float), -np.inf),
+        np.nextafter(np.asarray(u.scaled(spread).hi, float), np.inf),
+    )
+    p = [out(u) for u in sc.plant.param_sets.values()]
+    br, bl = out(sc.b_r), out(sc.b_l)
+    return _Sets(
+        np.array([a for a, _ in p]), np.array([b for _, b in p]), {k: out(u) for k, u in sc.act.items()}, br, bl, _ends(sc, br, bl)
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class _Setup:
+    """The static part of a certificate (hashable: the compiled kernels close over it)."""
+
     sc: Scenario
     dt: float
-    spread: float
-
-    @functools.cached_property
-    def true_sets(self):
-        """Float64 boxes (outward) of the TRUE sets, scaled by spread: P, actuator, breakpoints."""
-        sc, s = self.sc, self.spread
-        out = lambda u: (np.nextafter(np.asarray(u.scaled(s).lo, float), -np.inf), np.nextafter(np.asarray(u.scaled(s).hi, float), np.inf))
-        p = [out(u) for u in sc.plant.param_sets.values()]
-        p_lo, p_hi = np.array([a for a, _ in p]), np.array([b for _, b in p])
-        return p_lo, p_hi, {k: out(u) for k, u in sc.act.items()}, out(sc.b_r), out(sc.b_l)
-
-    @functools.cached_property
-    def true_ends(self) -> _Ends:
-        _, _, _, br, bl = self.true_sets
-        return _Ends(self.sc, br, bl)
 
     @functools.cached_property
     def ctrl_ends(self) -> _Ends:
@@ -215,7 +237,7 @@ class _Setup:
         sc = self.sc
         br = (np.asarray(sc.b_r.nominal) - sc.b_r.radius, np.asarray(sc.b_r.nominal) + sc.b_r.radius)
         bl = (np.asarray(sc.b_l.nominal) - sc.b_l.radius, np.asarray(sc.b_l.nominal) + sc.b_l.radius)
-        return _Ends(sc, br, bl)
+        return _ends(sc, br, bl)
 
     @functools.cached_property
     def eps_max(self) -> float:
@@ -228,12 +250,12 @@ class _Setup:
 # ------------------------------------------------------------------ one cell: the lemma of its case
 
 
-def _input_set(sts: _Setup, case, va, vb):
+def _input_set(sts: _Setup, sets: _Sets, case, va, vb):
     """[u_lo, u_hi]: every actuator output for a held command v in [va, vb] and every true actuator
     parameter, whatever the history (docs/design.md section 8): backlash (2.4) nu (v - c_r) <= u <=
     nu (v - c_l); dead zone (2.3) u = max(0, mu_r (v - beta_r)) for v >= 0, min(0, mu_l (v + beta_l))
     for v <= 0."""
-    _, _, act, _, _ = sts.true_sets
+    act = sets.act
     if sts.sc.actuator == "backlash":
         (nu_lo, nu_hi), (_cr_lo, cr_hi), (cl_lo, _cl_hi) = act["nu"], act["c_r"], act["c_l"]
         lo = _scaled_times(_dn(va - cr_hi), _dn(va - cr_hi), nu_lo, nu_hi)[0]
@@ -251,14 +273,14 @@ def _input_set(sts: _Setup, case, va, vb):
     )
 
 
-def enclosure(sts: _Setup, x_lo, x_hi, u_lo, u_hi):
+def enclosure(sts: _Setup, sets: _Sets, x_lo, x_hi, u_lo, u_hi):
     """The one-period a-priori enclosure R (docs/design.md section 8): ``(R, found)``.
 
     R_{j+1} = X0 + [0, Ts] F(R_j, P, U), from an inflated first guess; once R_{j+1} is inside R_j,
     every trajectory from X0 with u in U and p in P stays in R_{j+1} over the period.
     """
     dt = sts.dt
-    p_lo, p_hi = sts.true_sets[:2]
+    p_lo, p_hi = sets.p_lo, sets.p_hi
     f_inc = inclusion(_rhs(sts.sc), rounding="outward")
     P, U = Interval(jnp.asarray(p_lo), jnp.asarray(p_hi)), Interval(u_lo, u_hi)
 
@@ -285,11 +307,11 @@ def enclosure(sts: _Setup, x_lo, x_hi, u_lo, u_hi):
     return (f_lo, f_hi), done
 
 
-def _cell(sts: _Setup, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg_hi, vup_hi, vdn_hi):
+def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg_hi, vup_hi, vdn_hi):
     """One cell (y-box x piece [t0, t1] of the command range) under one case: its lemma and bounds."""
     sc, dt = sts.sc, sts.dt
     c = np.asarray(sc.c)
-    ce, te = sts.ctrl_ends, sts.true_ends
+    ce, te = sts.ctrl_ends, sets.ends
     # the controller's boxes: outer hull and inner intersection of Q(y) over the cell
     q_out = (ce.lo(ylo, cls, _dn), ce.hi(yhi, cls, _up))
     q_in = (ce.lo(yhi, cls, _up), ce.hi(ylo, cls, _dn))
@@ -320,14 +342,14 @@ def _cell(sts: _Setup, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg_hi, vup_hi, 
         b = jnp.where(t1 >= 1, mag_hi, _up(_up(mag_lo + t1 * d)))
     va = jnp.where(case == UP, a, jnp.where(case == DOWN, -b, 0.0))
     vb = jnp.where(case == UP, b, jnp.where(case == DOWN, -a, 0.0))
-    u_lo, u_hi = _input_set(sts, case, va, vb)
-    p_lo, p_hi = sts.true_sets[:2]
+    u_lo, u_hi = _input_set(sts, sets, case, va, vb)
+    p_lo, p_hi = sets.p_lo, sets.p_hi
     P = Interval(jnp.asarray(p_lo), jnp.asarray(p_hi))
     if dt == 0:
         (r_lo, r_hi), found = (x_lo, x_hi), jnp.ones((), bool)
         g_pos = inclusion(flat_params(sc.plant, sc.plant.g), rounding="outward")(Interval(r_lo, r_hi), P).lo > 0
     else:
-        (r_lo, r_hi), found = enclosure(sts, x_lo, x_hi, u_lo, u_hi)
+        (r_lo, r_hi), found = enclosure(sts, sets, x_lo, x_hi, u_lo, u_hi)
         g_pos = jnp.ones((), bool)
     S = inclusion(_sdot(sc), rounding="outward")(Interval(r_lo, r_hi), P, Interval(u_lo, u_hi))
     margin = sc.eta if dt == 0 else 0.0  # dt = 0: the reaching condition of Theorems 3/4 itself
@@ -361,7 +383,7 @@ def _cell(sts: _Setup, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg_hi, vup_hi, 
 @functools.lru_cache(maxsize=16)
 def _batch_kernel(sts: _Setup):
     cell = functools.partial(_cell, sts)
-    return jax.jit(jax.vmap(cell, in_axes=(0, 0, 0, 0, 0, 0, None, None, None, None)))
+    return jax.jit(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, None, None, None, None)))
 
 
 # ------------------------------------------------------------------ witnesses: real points, true values
@@ -388,10 +410,10 @@ def _witness_kernel(sts: _Setup):
     return jax.jit(jax.vmap(functools.partial(_point_sdot, sts)))
 
 
-def _witness_points(sts: _Setup, ylo, yhi, cls, case, region):
+def _witness_points(sts: _Setup, spread: float, ylo, yhi, cls, case, region):
     """Candidate real points of a cell: y at 3 levels per channel, breakpoints, plant and actuator
     parameters at the corners of their TRUE sets; x consistent with y (2.2) and inside the region."""
-    sc, spread = sts.sc, sts.spread
+    sc = sts.sc
     n = sc.order
     levels = []
     for i in range(n):
@@ -431,13 +453,13 @@ def _witness_points(sts: _Setup, ylo, yhi, cls, case, region):
     return yx[grid[:, 0], :n], yx[grid[:, 0], n:], p_corners[grid[:, 1]], a_corners[grid[:, 2]]
 
 
-def _find_witness(sts: _Setup, items: dict, order, region) -> dict | None:
+def _find_witness(sts: _Setup, spread: float, items: dict, order, region) -> dict | None:
     """A real point among the failed cells where the lemma's sign is wrong (the most violated one)."""
     sc = sts.sc
     margin = sc.eta if sts.dt == 0 else 0.0
     pts, owner = [], []
     for j in order:
-        got = _witness_points(sts, items["ylo"][j], items["yhi"][j], items["cls"][j], int(items["case"][j]), region)
+        got = _witness_points(sts, spread, items["ylo"][j], items["yhi"][j], items["cls"][j], int(items["case"][j]), region)
         if got is not None:
             pts.append(got)
             owner.append(np.full(len(got[0]), j))
@@ -463,10 +485,10 @@ def _find_witness(sts: _Setup, items: dict, order, region) -> dict | None:
 # ------------------------------------------------------------------ branch and bound over the cells
 
 
-def _initial_cells(sts: _Setup, region, width: float) -> dict:
+def _initial_cells(sts: _Setup, sets: _Sets, region, width: float) -> dict:
     """Cells covering phi(region) (2.2): per channel y < 0, y = 0 and y > 0 never share a cell."""
     sc = sts.sc
-    _, _, _, (br_lo, _), (bl_lo, _) = sts.true_sets
+    (br_lo, _), (bl_lo, _) = sets.b_r, sets.b_l
     per_channel = []
     for i in range(sc.order):
         y_min = min(0.0, sc.m_l[i] * (region[0][i] + bl_lo[i]))
@@ -522,11 +544,11 @@ def _split(sts: _Setup, items: dict, mag_width, split_y, score, min_width: float
     return out, _take(items, ~splittable)
 
 
-def _bnb(sts: _Setup, region, vup_hi, vdn_hi, width0, min_width, max_cells):
+def _bnb(sts: _Setup, sets: _Sets, spread: float, region, vup_hi, vdn_hi, width0, min_width, max_cells):
     """Branch and bound until every cell is proven, a witness is found, or the budget runs out."""
     kernel = _batch_kernel(sts)
     drift = sts.dt > 0 and sts.sc.actuator == "backlash" and sts.sc.theta_rule == "adaptive"
-    queue = _initial_cells(sts, region, width0)
+    queue = _initial_cells(sts, sets, region, width0)
     reg = (jnp.asarray(region[0]), jnp.asarray(region[1]))
     acc = {"lam1": -np.inf, "lam2": -np.inf, "eta_up": np.inf, "eta_down": np.inf}
     proven, stuck, down = [], [], []
@@ -535,7 +557,7 @@ def _bnb(sts: _Setup, region, vup_hi, vdn_hi, width0, min_width, max_cells):
         m = min(len(queue["case"]), BATCH, max_cells - evaluated)
         batch, queue = _take(queue, slice(0, m)), _take(queue, slice(m, None))
         pad = {k: np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for k, v in batch.items()}
-        out = kernel(pad["ylo"], pad["yhi"], pad["cls"], pad["case"], pad["t0"], pad["t1"], *reg, vup_hi, vdn_hi)
+        out = kernel(sets, pad["ylo"], pad["yhi"], pad["cls"], pad["case"], pad["t0"], pad["t1"], *reg, vup_hi, vdn_hi)
         out = {k: np.asarray(v)[:m] for k, v in out.items()}
         evaluated += m
         ok, failed = out["status"] == 1, out["status"] == 2
@@ -559,7 +581,7 @@ def _bnb(sts: _Setup, region, vup_hi, vdn_hi, width0, min_width, max_cells):
             if sign.any():
                 wrong = np.where(batch["case"][failed] == UP, out["S_lo"][failed], -out["S_hi"][failed])
                 order = [j for j in np.argsort(wrong) if sign[j]][:WITNESS_ITEMS]
-                witness = _find_witness(sts, bad, order, region)
+                witness = _find_witness(sts, spread, bad, order, region)
         again = failed | refine
         if again.any():
             more = _take(batch, again)
@@ -675,7 +697,7 @@ def certify(
 
 
 def _certify(sc: Scenario, dt, spread, user_region, min_width, max_cells, width0) -> Certificate:
-    sts = _Setup(sc, dt, spread)
+    sts, sets = _Setup(sc, dt), _true_sets(sc, spread)
     s0 = abs(sum(ci * xi for ci, xi in zip(sc.c, sc.x0)))
     eps = sts.eps_max
     S_reg = max(s0, eps)
@@ -687,13 +709,12 @@ def _certify(sc: Scenario, dt, spread, user_region, min_width, max_cells, width0
     for _ in range(REGION_ROUNDS):
         region = user_region if user_region is not None else _region_n2(sc, S_reg)
         # sup of the gains over the region (every y lies in some first cell): bounds of the adaptive v
-        first = _initial_cells(sts, region, width0)
-        K_r_max, K_l_max = _gain_sup(sts, first, region)
+        K_r_max, K_l_max = _gain_sup(sts, _initial_cells(sts, sets, region, width0))
         vup_hi = max(sc.theta[0] * K_r_max, d_max, c_r_max) * (1 + GAIN_RTOL)
         base = max(sc.theta[1] * K_l_max, d_max) * (1 + GAIN_RTOL)
         if vdn_hi is None:
             vdn_hi = 2.0 * base if (adaptive and dt > 0) else base
-        acc, n_eval, undecided, witness, cells, down = _bnb(sts, region, vup_hi, vdn_hi, width0, min_width, budget)
+        acc, n_eval, undecided, witness, cells, down = _bnb(sts, sets, spread, region, vup_hi, vdn_hi, width0, min_width, budget)
         evaluated += n_eval
         budget -= n_eval
         lam1, lam2 = max(eps, acc["lam1"]), max(eps, acc["lam2"])
@@ -743,18 +764,22 @@ def _certify(sc: Scenario, dt, spread, user_region, min_width, max_cells, width0
     )
 
 
-def _gain_sup(sts: _Setup, cells: dict, region) -> tuple[float, float]:
-    """Upper bounds of K_r, K_l over every y of the region: the largest K on the cells' outer boxes."""
-    sc = sts.sc
+@functools.lru_cache(maxsize=16)
+def _gain_kernel(sts: _Setup):
     ce = sts.ctrl_ends
 
-    @jax.jit
     def gains(ylo, yhi, cls):
-        g = jax.vmap(lambda a, b, k: law_gains((ce.lo(a, k, _dn), ce.hi(b, k, _up)), sc, rounding="outward"))(ylo, yhi, cls)
+        g = jax.vmap(lambda a, b, k: law_gains((ce.lo(a, k, _dn), ce.hi(b, k, _up)), sts.sc, rounding="outward"))(ylo, yhi, cls)
         return jnp.max(g.K_r), jnp.max(g.K_l)
 
-    K_r, K_l = (float(v) for v in gains(cells["ylo"][::3], cells["yhi"][::3], cells["cls"][::3]))
-    return K_r, K_l
+    return jax.jit(gains)
+
+
+def _gain_sup(sts: _Setup, cells: dict) -> tuple[float, float]:
+    """Upper bounds of K_r, K_l over every y of the region: the largest K on the cells' outer boxes."""
+    one = cells["case"] == UP  # each y-cell once
+    K_r, K_l = _gain_kernel(sts)(cells["ylo"][one], cells["yhi"][one], cells["cls"][one])
+    return float(K_r), float(K_l)
 
 
 def certified_spread(scenario: Scenario, *, dt: float, tol: float = 0.01, hi: float = 4.0, **options) -> float:
