@@ -15,6 +15,7 @@ _request_cpu_devices()
 __version__ = "0.1.0"
 
 from ._bounds import Bounds as Bounds, plant_bounds as plant_bounds  # noqa: E402
+from ._certify import Certificate as Certificate, certified_spread as certified_spread, certify as certify  # noqa: E402
 from ._controllers import NAIVE_SMC as NAIVE_SMC, PD as PD, THEOREM3 as THEOREM3, THEOREM4 as THEOREM4, Controller as Controller  # noqa: E402
 from ._interval import Interval as Interval, inclusion as inclusion  # noqa: E402
 from ._laws import (  # noqa: E402

@@ -63,7 +63,10 @@ class Certificate:
     a lemma's sign is wrong) or "undecided". ``eta_up``/``eta_down``: the smallest proven s' on UP
     cells and -s' on DOWN cells. ``region_proven``: the region was derived (n = 2), not given.
     ``cells``: cell evaluations; ``undecided_cells``: cells left unproven. ``cell_boxes``: the
-    final cells (y_lo, y_hi, case, status) for figures.
+    final cells, {"proven": ..., "undecided": ...}, each a dict of arrays: ``ylo``, ``yhi``,
+    ``cls`` (sign class of y per channel), ``case`` (1 UP, 0 ZERO, -1 DOWN), the command piece
+    ``t0``, ``t1``; proven cells also ``v_lo``, ``v_hi`` (|v| range of the piece) and their
+    ``lam1``, ``lam2`` bounds on s after one period.
     """
 
     status: str
@@ -571,7 +574,8 @@ def _bnb(sts: _Setup, sets: _Sets, spread: float, region, vup_hi, vdn_hi, width0
             if dn_ok.any():
                 acc["eta_down"] = min(acc["eta_down"], float((-out["S_hi"][dn_ok]).min()))
                 down.append((out["mag_hi"][dn_ok], -out["S_hi"][dn_ok], out["s_lo"][dn_ok]))
-            proven.append(_take(batch, ok_final))
+            extra = {"v_lo": out["mag_lo"], "v_hi": out["mag_hi"], "lam1": out["lam1"], "lam2": out["lam2"]}
+            proven.append(_take({**batch, **extra}, ok_final))
         # DOWN pieces of the adaptive rule are cut to U_PIECE even when proven: the streak bound
         # (_streak_bound) needs the decrease as a function of |v|
         refine = ok & ~ok_final
