@@ -50,7 +50,7 @@ CASE_TOL = 1e-5  # a cell may take a case if its s_min/s_max is within this of t
 U_PIECE = 5.0  # initial width of the pieces of the held command (docs/design.md section 8)
 ENCLOSURE_ROUNDS = 6  # rounds of the a-priori enclosure iteration before a cell is given up
 REGION_ROUNDS = 4  # rounds of the n = 2 region iteration X -> Lam -> X
-BATCH = 8192  # cells per vmapped evaluation
+BATCH = 2048  # cells per vmapped evaluation (larger batches compiled slower on the CPU, no faster to run)
 WITNESS_ITEMS = 32  # failed cells searched for a witness per round
 
 
@@ -141,12 +141,10 @@ def _dot_c(c, x, r):
     return total
 
 
-def _scaled_times(lo, hi, a_lo, a_hi):
-    """[min, max] of a * z over a in [a_lo, a_hi], z in [lo, hi], rounded outward."""
-    p = (a_lo * lo, a_lo * hi, a_hi * lo, a_hi * hi)
-    return _dn(jnp.minimum(jnp.minimum(p[0], p[1]), jnp.minimum(p[2], p[3]))), _up(
-        jnp.maximum(jnp.maximum(p[0], p[1]), jnp.maximum(p[2], p[3]))
-    )
+def _times_range(z, a_lo, a_hi):
+    """[min, max] of a * z over a in [a_lo, a_hi] for an exact z, rounded outward."""
+    p, q = a_lo * z, a_hi * z
+    return _dn(jnp.minimum(p, q)), _up(jnp.maximum(p, q))
 
 
 def _rhs(sc: Scenario):
@@ -261,15 +259,15 @@ def _input_set(sts: _Setup, sets: _Sets, case, va, vb):
     act = sets.act
     if sts.sc.actuator == "backlash":
         (nu_lo, nu_hi), (_cr_lo, cr_hi), (cl_lo, _cl_hi) = act["nu"], act["c_r"], act["c_l"]
-        lo = _scaled_times(_dn(va - cr_hi), _dn(va - cr_hi), nu_lo, nu_hi)[0]
-        hi = _scaled_times(_up(vb - cl_lo), _up(vb - cl_lo), nu_lo, nu_hi)[1]
+        lo = _times_range(_dn(va - cr_hi), nu_lo, nu_hi)[0]
+        hi = _times_range(_up(vb - cl_lo), nu_lo, nu_hi)[1]
         return lo, hi
     (mr_lo, mr_hi), (ml_lo, ml_hi) = act["mu_r"], act["mu_l"]
     (br_lo, br_hi), (bl_lo, bl_hi) = act["beta_r"], act["beta_l"]
-    up_lo = jnp.maximum(0.0, _scaled_times(_dn(va - br_hi), _dn(va - br_hi), mr_lo, mr_hi)[0])
-    up_hi = jnp.maximum(0.0, _scaled_times(_up(vb - br_lo), _up(vb - br_lo), mr_lo, mr_hi)[1])
-    dn_lo = jnp.minimum(0.0, _scaled_times(_dn(va + bl_lo), _dn(va + bl_lo), ml_lo, ml_hi)[0])
-    dn_hi = jnp.minimum(0.0, _scaled_times(_up(vb + bl_hi), _up(vb + bl_hi), ml_lo, ml_hi)[1])
+    up_lo = jnp.maximum(0.0, _times_range(_dn(va - br_hi), mr_lo, mr_hi)[0])
+    up_hi = jnp.maximum(0.0, _times_range(_up(vb - br_lo), mr_lo, mr_hi)[1])
+    dn_lo = jnp.minimum(0.0, _times_range(_dn(va + bl_lo), ml_lo, ml_hi)[0])
+    dn_hi = jnp.minimum(0.0, _times_range(_up(vb + bl_hi), ml_lo, ml_hi)[1])
     zero = jnp.zeros_like(va)
     return jnp.where(case == UP, up_lo, jnp.where(case == DOWN, dn_lo, zero)), jnp.where(
         case == UP, up_hi, jnp.where(case == DOWN, dn_hi, zero)

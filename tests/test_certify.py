@@ -125,15 +125,17 @@ def test_enclosure_contains_rk4_trajectories_from_random_points_of_its_cell():
 
         def traj(x, uu, pp):
             f = lambda z: sc.plant.xdot(z, uu, pp)
-            h, xs = dt / 20, [x]
-            for _ in range(20):
-                k1 = f(x)
-                k2 = f(x + 0.5 * h * k1)
-                k3 = f(x + 0.5 * h * k2)
-                k4 = f(x + h * k3)
-                x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
-                xs.append(x)
-            return jnp.stack(xs)
+            h = dt / 20
+
+            def stage(z, _):
+                k1 = f(z)
+                k2 = f(z + 0.5 * h * k1)
+                k3 = f(z + 0.5 * h * k2)
+                k4 = f(z + h * k3)
+                z = z + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+                return z, z
+
+            return jnp.concatenate([x[None], jax.lax.scan(stage, x, None, length=20)[1]])
 
         xs = np.asarray(jax.jit(jax.vmap(traj))(jnp.asarray(x0), jnp.asarray(u), p))
     assert found.mean() > 0.9

@@ -1,0 +1,221 @@
+#!/usr/bin/env python
+"""Certificate of the sampled Section 5 loop for EVERY parameter in the set (docs/design.md section 8).
+
+For each actuator: sj.certify at the control period --dt (status, the certified layer [-Lam2, Lam1]
+against eps^max, the certified sampling allowance Lam - eps^max, the proven reaching margins
+eta_up/eta_down, cells, time), the certified layer against the control period over --dt-sweep, and
+the certified robustness margin (sj.certified_spread) beside the Monte Carlo's first violating
+spread (results/sweeps/sweeps.json) and the worst-case search's (results/worstcase/summary.json).
+Writes results/certificate/: summary.json, cells_<actuator>.png (the measurement plane, every cell
+coloured by case and by proven / undecided), lam_vs_dt.png.
+
+    python experiments/certify.py                          # both actuators, dt = 1e-3
+    python experiments/certify.py --actuator backlash --dt 2e-3 --no-spread
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SWEEP_DT = (0.0, 5e-4, 1e-3, 2e-3, 5e-3)
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--actuator", choices=("backlash", "deadzone", "both"), default="both")
+    ap.add_argument("--dt", type=float, default=1e-3, help="control period in s (0: the continuous-time theorem; default 1e-3)")
+    ap.add_argument("--dt-sweep", type=float, nargs="*", default=list(SWEEP_DT), help="periods for the Lam-vs-dt figure (none: skip)")
+    ap.add_argument("--max-cells", type=int, default=2_000_000, help="cell budget of the main certificate (default 2e6)")
+    ap.add_argument("--sweep-cells", type=int, default=300_000, help="cell budget per period of the sweep and per spread (default 3e5)")
+    ap.add_argument("--spread-tol", type=float, default=0.05, help="bisection tolerance of the certified spread (default 0.05)")
+    ap.add_argument("--no-spread", action="store_true", help="skip the certified spread (bisection)")
+    ap.add_argument("--out", type=Path, default=ROOT / "results" / "certificate", help="output folder (default results/certificate/)")
+    args = ap.parse_args(argv)
+    bad = None
+    if not args.dt >= 0:
+        bad = f"--dt={args.dt} is invalid: give a period >= 0"
+    elif any(not d >= 0 for d in args.dt_sweep):
+        bad = f"--dt-sweep={args.dt_sweep} is invalid: give periods >= 0"
+    elif args.max_cells < 1 or args.sweep_cells < 1:
+        bad = "--max-cells and --sweep-cells must be >= 1"
+    elif not 0 < args.spread_tol < 1:
+        bad = f"--spread-tol={args.spread_tol} is invalid: give a number in (0, 1)"
+    if bad:
+        print(f"certify.py: error: {bad}", file=sys.stderr)
+        return None
+    return args
+
+
+def _first_violations(actuator: str) -> tuple[float | None, float | None, str]:
+    """The Monte Carlo's first spread with a violation and the worst-case search's, from the committed results."""
+    import json
+
+    mc = ws = None
+    note = ""
+    sweeps = ROOT / "results" / "sweeps" / "sweeps.json"
+    if sweeps.exists():
+        rows = [r for r in json.loads(sweeps.read_text())["spread"] if r["actuator"] == actuator and r["violated"] > 0]
+        mc = min((r["value"] for r in rows), default=None)
+        note += f"Monte Carlo: {rows[0]['n']} draws per spread" if rows else ""
+    worst = ROOT / "results" / "worstcase" / "summary.json"
+    if worst.exists():
+        rows = [r for r in json.loads(worst.read_text()) if r["case"].startswith(f"{actuator}_width_spread")]
+        bad = [float(r["case"].rsplit("spread", 1)[1]) for r in rows if r["search_best"] > 1.0]
+        ws = min(bad, default=None)
+        searched = sorted(float(r["case"].rsplit("spread", 1)[1]) for r in rows)
+        note += f"; worst-case search at spreads {searched}"
+    return mc, ws, note
+
+
+def _cells_figure(cert, actuator: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.collections import PolyCollection
+
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5), sharex=True, sharey=True)
+    case_colour = {1: "tab:blue", 0: "0.75", -1: "tab:red"}
+
+    def polys(cells, pad):
+        lo, hi = cells["ylo"].copy(), cells["yhi"].copy()
+        thin = (hi - lo) < pad  # the y = 0 cells are points along that channel: draw them as thin strips
+        lo, hi = np.where(thin, lo - pad / 2, lo), np.where(thin, hi + pad / 2, hi)
+        return [[(a, b), (c, b), (c, d), (a, d)] for a, b, c, d in zip(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1])]
+
+    groups = [(k, cert.cell_boxes.get(k)) for k in ("proven", "undecided")]
+    for kind, cells in groups:
+        if cells is None:
+            continue
+        uniq = np.unique(np.column_stack([cells["ylo"], cells["yhi"], cells["case"]]), axis=0)
+        cells = {"ylo": uniq[:, :2], "yhi": uniq[:, 2:4], "case": uniq[:, 4].astype(int)}
+        for case, colour in case_colour.items():
+            sel = cells["case"] == case
+            if sel.any():
+                sub = {k: v[sel] for k, v in cells.items()}
+                axes[0].add_collection(PolyCollection(polys(sub, 0.004), facecolors=colour, edgecolors="none", alpha=0.35))
+        status_colour = "tab:green" if kind == "proven" else "tab:orange"
+        axes[1].add_collection(PolyCollection(polys(cells, 0.004), facecolors=status_colour, edgecolors="none", alpha=0.5))
+    if cert.witness is not None:
+        for ax in axes:
+            ax.plot(*cert.witness["y"], "k*", ms=14, label=f"witness ({cert.witness['case']}, refuted)")
+    for ax in axes:
+        ax.autoscale()
+        ax.set_xlabel("y1: measured angle (sensor dead zone (2.2)) [rad]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("y2: measured angular velocity (2.2) [rad/s]")
+    for case, colour in case_colour.items():
+        axes[0].plot([], [], "s", color=colour, alpha=0.6, label={1: "UP: s_max < 0", 0: "ZERO", -1: "DOWN: s_min > 0"}[case])
+    axes[1].plot([], [], "s", color="tab:green", label="proven")
+    axes[1].plot([], [], "s", color="tab:orange", label="undecided")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[1].legend(loc="upper right", fontsize=8)
+    axes[0].set_title("cells by case of the law (3.15)/(4.4)")
+    axes[1].set_title(f"cells by status: {cert.status}, {cert.cells} evaluations")
+    fig.suptitle(f"{actuator}: certificate of the sampled loop, dt = {cert.dt:g} s (docs/design.md section 8)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _lam_figure(sweep: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    for (actuator, rows), marker in zip(sweep.items(), ("o", "s")):
+        ok = [r for r in rows if r["status"] == "certified"]
+        no = [r for r in rows if r["status"] != "certified"]
+        ax.plot([r["dt"] * 1e3 for r in ok], [r["lam1"] for r in ok], marker + "-", label=f"{actuator}: Lam1 (certified)")
+        ax.plot([r["dt"] * 1e3 for r in ok], [r["lam2"] for r in ok], marker + "--", label=f"{actuator}: Lam2 (certified)")
+        if no:
+            top = max([r["eps1_max"] for r in rows] + [r["lam2"] or 0 for r in ok]) * 1.1
+            ax.plot(
+                [r["dt"] * 1e3 for r in no],
+                [top] * len(no),
+                "x",
+                ms=10,
+                label=f"{actuator}: not certified ({', '.join(r['status'] for r in no)})",
+            )
+        eps = rows[0]["eps1_max"]
+    ax.axhline(eps, color="k", lw=0.8, label="eps^max, the layer of Theorems 3/4 ((3.9)-(3.11))")
+    ax.set_xlabel("control period dt [ms] (0: the continuous-time theorem)")
+    ax.set_ylabel("certified bound on s after reaching [-]")
+    ax.set_title("Certified layer [-Lam2, Lam1] of the sampled loop against dt")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    args = _parse(argv)
+    if args is None:
+        return 2
+    import sandwich_jax as sj
+    from sandwich_jax._io import atomic_write_json
+
+    actuators = ("backlash", "deadzone") if args.actuator == "both" else (args.actuator,)
+    args.out.mkdir(parents=True, exist_ok=True)
+    out = {
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "processor": platform.processor()},
+        "dt": args.dt,
+        "cases": {},
+        "sweep_dt": {},
+    }
+    header = f"{'actuator':9s} {'status':10s} {'Lam1':>7s} {'Lam2':>7s} {'eps^max':>7s} {'allow.':>7s} {'eta_up':>9s} {'eta_down':>9s} {'cells':>9s} {'time':>7s}"
+    print(header)
+    for act in actuators:
+        sc = sj.paper_scenario(act)
+        cert = sj.certify(sc, dt=args.dt, max_cells=args.max_cells)
+        fmt = lambda v: f"{v:7.4f}" if v is not None and v < 1e300 else "      -"
+        allow = max(cert.allowance) if cert.status == "certified" else None
+        print(
+            f"{act:9s} {cert.status:10s} {fmt(cert.lam1)} {fmt(cert.lam2)} {fmt(cert.eps1_max)} {fmt(allow)} "
+            f"{cert.eta_up:9.2e} {cert.eta_down:9.2e} {cert.cells:9d} {cert.seconds:6.1f}s",
+            flush=True,
+        )
+        _cells_figure(cert, act, args.out / f"cells_{act}.png")
+        entry = {"scenario": sc.describe(), "certificate": cert.summary(), "figure": f"cells_{act}.png"}
+        if not args.no_spread:
+            t0 = time.perf_counter()
+            margin = sj.certified_spread(sc, dt=args.dt, tol=args.spread_tol, hi=2.0, max_cells=args.sweep_cells)
+            mc, ws, note = _first_violations(act)
+            entry["spread"] = {
+                "certified_spread": margin,
+                "tol": args.spread_tol,
+                "seconds": time.perf_counter() - t0,
+                "monte_carlo_first_violation": mc,
+                "worst_case_search_first_violation": ws,
+                "note": note,
+            }
+            print(
+                f"{act:9s} certified spread {margin:.3f} (tol {args.spread_tol})   Monte Carlo first violation {mc}   worst-case search {ws}",
+                flush=True,
+            )
+        out["cases"][act] = entry
+        rows = []
+        for dt in args.dt_sweep:
+            c = cert if dt == args.dt else sj.certify(sc, dt=dt, max_cells=args.sweep_cells)
+            s = c.summary()
+            rows.append({k: s[k] for k in ("dt", "status", "lam1", "lam2", "eps1_max", "eta_up", "eta_down", "cells", "seconds", "reason")})
+            print(f"{act:9s} dt={dt:<8g} {c.status:10s} Lam1={s['lam1']} Lam2={s['lam2']} cells={c.cells} {c.seconds:.1f}s", flush=True)
+        out["sweep_dt"][act] = rows
+    if args.dt_sweep:
+        _lam_figure(out["sweep_dt"], args.out / "lam_vs_dt.png")
+    atomic_write_json(args.out / "summary.json", out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
