@@ -11,6 +11,8 @@ coloured by case and by proven / undecided), lam_vs_dt.png.
 
     python experiments/certify.py                          # both actuators, dt = 1e-3
     python experiments/certify.py --actuator backlash --dt 2e-3 --no-spread
+
+Also certifies the backlash law with the gain as printed in (4.4b) (theta = 1.1) at --dt.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SWEEP_DT = (0.0, 5e-4, 1e-3, 2e-3, 5e-3)
+SWEEP_DT = (0.0, 1e-3, 2e-3, 5e-3)
 
 
 def _parse(argv):
@@ -32,7 +34,8 @@ def _parse(argv):
     ap.add_argument("--dt", type=float, default=1e-3, help="control period in s (0: the continuous-time theorem; default 1e-3)")
     ap.add_argument("--dt-sweep", type=float, nargs="*", default=list(SWEEP_DT), help="periods for the Lam-vs-dt figure (none: skip)")
     ap.add_argument("--max-cells", type=int, default=2_000_000, help="cell budget of the main certificate (default 2e6)")
-    ap.add_argument("--sweep-cells", type=int, default=300_000, help="cell budget per period of the sweep and per spread (default 3e5)")
+    ap.add_argument("--sweep-cells", type=int, default=800_000, help="cell budget per period of the sweep (default 8e5)")
+    ap.add_argument("--spread-cells", type=int, default=300_000, help="cell budget per spread of the bisection (default 3e5)")
     ap.add_argument("--spread-tol", type=float, default=0.05, help="bisection tolerance of the certified spread (default 0.05)")
     ap.add_argument("--no-spread", action="store_true", help="skip the certified spread (bisection)")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "certificate", help="output folder (default results/certificate/)")
@@ -42,8 +45,8 @@ def _parse(argv):
         bad = f"--dt={args.dt} is invalid: give a period >= 0"
     elif any(not d >= 0 for d in args.dt_sweep):
         bad = f"--dt-sweep={args.dt_sweep} is invalid: give periods >= 0"
-    elif args.max_cells < 1 or args.sweep_cells < 1:
-        bad = "--max-cells and --sweep-cells must be >= 1"
+    elif min(args.max_cells, args.sweep_cells, args.spread_cells) < 1:
+        bad = "--max-cells, --sweep-cells and --spread-cells must be >= 1"
     elif not 0 < args.spread_tol < 1:
         bad = f"--spread-tol={args.spread_tol} is invalid: give a number in (0, 1)"
     if bad:
@@ -132,19 +135,16 @@ def _lam_figure(sweep: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    for (actuator, rows), marker in zip(sweep.items(), ("o", "s")):
+    top = 1.1 * max(max(r["eps1_max"], r["lam1"] or 0, r["lam2"] or 0) for rows in sweep.values() for r in rows)
+    for j, ((actuator, rows), marker) in enumerate(zip(sweep.items(), ("o", "s"))):
         ok = [r for r in rows if r["status"] == "certified"]
         no = [r for r in rows if r["status"] != "certified"]
         ax.plot([r["dt"] * 1e3 for r in ok], [r["lam1"] for r in ok], marker + "-", label=f"{actuator}: Lam1 (certified)")
         ax.plot([r["dt"] * 1e3 for r in ok], [r["lam2"] for r in ok], marker + "--", label=f"{actuator}: Lam2 (certified)")
         if no:
-            top = max([r["eps1_max"] for r in rows] + [r["lam2"] or 0 for r in ok]) * 1.1
+            statuses = ", ".join(r["status"] for r in no)
             ax.plot(
-                [r["dt"] * 1e3 for r in no],
-                [top] * len(no),
-                "x",
-                ms=10,
-                label=f"{actuator}: not certified ({', '.join(r['status'] for r in no)})",
+                [r["dt"] * 1e3 for r in no], [top * (1 + 0.03 * j)] * len(no), "x", ms=10, label=f"{actuator}: not certified ({statuses})"
             )
         eps = rows[0]["eps1_max"]
     ax.axhline(eps, color="k", lw=0.8, label="eps^max, the layer of Theorems 3/4 ((3.9)-(3.11))")
@@ -189,7 +189,7 @@ def main(argv=None) -> int:
         entry = {"scenario": sc.describe(), "certificate": cert.summary(), "figure": f"cells_{act}.png"}
         if not args.no_spread:
             t0 = time.perf_counter()
-            margin = sj.certified_spread(sc, dt=args.dt, tol=args.spread_tol, hi=2.0, max_cells=args.sweep_cells)
+            margin = sj.certified_spread(sc, dt=args.dt, tol=args.spread_tol, hi=2.0, max_cells=args.spread_cells)
             mc, ws, note = _first_violations(act)
             entry["spread"] = {
                 "certified_spread": margin,
@@ -211,6 +211,11 @@ def main(argv=None) -> int:
             rows.append({k: s[k] for k in ("dt", "status", "lam1", "lam2", "eps1_max", "eta_up", "eta_down", "cells", "seconds", "reason")})
             print(f"{act:9s} dt={dt:<8g} {c.status:10s} Lam1={s['lam1']} Lam2={s['lam2']} cells={c.cells} {c.seconds:.1f}s", flush=True)
         out["sweep_dt"][act] = rows
+    if "backlash" in actuators:  # the gain as printed in (4.4b), with the paper's theta = 1.1
+        sc = sj.paper_scenario("backlash", gain="as_printed")
+        cert = sj.certify(sc, dt=args.dt, max_cells=args.max_cells)
+        out["printed_gain_backlash"] = cert.summary()
+        print(f"backlash, gain as printed (4.4b): {cert.status} ({cert.reason}); witness {cert.witness}", flush=True)
     if args.dt_sweep:
         _lam_figure(out["sweep_dt"], args.out / "lam_vs_dt.png")
     atomic_write_json(args.out / "summary.json", out)
