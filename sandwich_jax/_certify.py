@@ -85,6 +85,7 @@ class Certificate:
     dt: float = 0.0
     spread: float = 1.0
     reason: str = ""
+    v_bounds: tuple = (math.nan, math.nan)  # the largest |v| proven for on UP and on DOWN cells (adaptive rule)
     cell_boxes: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
@@ -113,6 +114,7 @@ class Certificate:
             "dt": float(self.dt),
             "spread": float(self.spread),
             "reason": self.reason,
+            "v_bounds": [num(v) for v in self.v_bounds],
         }
 
 
@@ -762,6 +764,7 @@ def _certify(sc: Scenario, dt, spread, user_region, min_width, max_cells, width0
         dt=dt,
         spread=spread,
         reason=reason,
+        v_bounds=(float(vup_hi), float(vdn_hi)),
         cell_boxes=cells,
     )
 

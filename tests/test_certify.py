@@ -276,6 +276,33 @@ def test_gains_inner_box_below_outer_box_and_the_law_at_every_y(act):
     assert np.all(k_in[ok] <= k_y[ok])
 
 
+@pytest.mark.parametrize("act", ["backlash", "deadzone"])
+def test_input_set_contains_every_actuator_output_and_is_isotone(act):
+    """[u_lo, u_hi] for v in [va, vb]: every true actuator output, whatever the backlash history."""
+    sc = sj.paper_scenario(act)
+    rng = np.random.default_rng(10)
+    m = 4000
+    case = rng.choice([-1, 0, 1], m)
+    mag_a = rng.uniform(0, 40, m)
+    mag_b = mag_a + rng.uniform(0, 10, m)
+    va, vb = np.where(case == 1, mag_a, np.where(case == -1, -mag_b, 0.0)), np.where(case == 1, mag_b, np.where(case == -1, -mag_a, 0.0))
+    shrink = rng.random((2, m))
+    va_in, vb_in = va + shrink[0] * (vb - va) / 2, vb - shrink[1] * (vb - va) / 2
+    v = va_in + rng.random(m) * (vb_in - va_in)
+    at = _true_sample(rng, sc.act, (m,))
+    if act == "backlash":
+        u = np.asarray(sj.backlash(rng.uniform(-60, 60, m), v, at["nu"], at["c_r"], at["c_l"]))
+    else:
+        u = np.asarray(sj.dead_zone(v, at["mu_r"], at["mu_l"], at["beta_r"], at["beta_l"]))
+    with jax.enable_x64(True):
+        sts, sets = C._Setup(sc, 1e-3), C._true_sets(sc, 1.0)
+        f = jax.jit(jax.vmap(lambda c, a, b: C._input_set(sts, sets, c, a, b)))
+        outer = [np.asarray(z) for z in f(case, va, vb)]
+        inner = [np.asarray(z) for z in f(case, va_in, vb_in)]
+    assert np.all(outer[0] <= inner[0]) and np.all(inner[1] <= outer[1])
+    assert np.all(inner[0] <= u + 1e-12) and np.all(u <= inner[1] + 1e-12)
+
+
 # ------------------------------------------------------------------ the theorem itself (dt = 0)
 
 
