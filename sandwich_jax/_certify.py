@@ -52,6 +52,9 @@ ENCLOSURE_ROUNDS = 6  # rounds of the a-priori enclosure iteration before a cell
 REGION_ROUNDS = 4  # rounds of the n = 2 region iteration X -> Lam -> X
 BATCH = 2048  # cells per vmapped evaluation (larger batches compiled slower on the CPU, no faster to run)
 WITNESS_ITEMS = 32  # failed cells searched for a witness per round
+# The kernels are compiled without XLA's backend optimisations: on the 2-core CPU this compiled 3x
+# faster (6 s against 19 s under load) and ran 2x slower (0.026 s per batch), the same results.
+_JIT = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
 
 @dataclasses.dataclass
@@ -386,7 +389,7 @@ def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg
 @functools.lru_cache(maxsize=16)
 def _batch_kernel(sts: _Setup):
     cell = functools.partial(_cell, sts)
-    return jax.jit(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, None, None, None, None)))
+    return _JIT(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, None, None, None, None)))
 
 
 # ------------------------------------------------------------------ witnesses: real points, true values
@@ -410,7 +413,7 @@ def _point_sdot(sts: _Setup, y, x, pv, a1, a2, case):
 
 @functools.lru_cache(maxsize=16)
 def _witness_kernel(sts: _Setup):
-    return jax.jit(jax.vmap(functools.partial(_point_sdot, sts)))
+    return _JIT(jax.vmap(functools.partial(_point_sdot, sts)))
 
 
 def _witness_points(sts: _Setup, spread: float, ylo, yhi, cls, case, region):
@@ -777,7 +780,7 @@ def _gain_kernel(sts: _Setup):
         g = jax.vmap(lambda a, b, k: law_gains((ce.lo(a, k, _dn), ce.hi(b, k, _up)), sts.sc, rounding="outward"))(ylo, yhi, cls)
         return jnp.max(g.K_r), jnp.max(g.K_l)
 
-    return jax.jit(gains)
+    return _JIT(gains)
 
 
 def _gain_sup(sts: _Setup, cells: dict) -> tuple[float, float]:

@@ -352,7 +352,7 @@ def test_derived_gain_at_theta_one_is_certified_on_the_derived_region():
     assert cert.status == "certified" and cert.region_proven
 
 
-def test_the_adaptive_law_certifies_with_the_law_v_it_certifies():
+def test_law_v_never_commands_less_than_theta_K_whatever_the_observer_state():
     """The certificate's command bounds hold for the law's own law_v: v >= theta1 K_r(Q(y)) on UP
     samples, whatever the observer state (adaptive theta (4.5) only raises v)."""
     sc = sj.paper_scenario("backlash")
