@@ -12,7 +12,7 @@ this and that there is no import cycle). The data path reads down the list:
 2. control     _laws (Theorems 3 and 4, split into gains and v), _controllers (the Controller family)
 3. scenario    _scenario (plant + sensors + actuator + controller, validated)
 4. closed loop _config (SimConfig, Recording), _limitcycle, _engine (one draw: step, scan, Metrics)
-5. analysis    _envelope, _report (per-draw arrays, frozen Report, summary)
+5. analysis    _envelope, _report (per-draw arrays, frozen Report, summary), _certify (the certificate)
 6. drivers     _devices, _io, _montecarlo (draws -> sharded chunks -> Report, replay), search, sweeps
 7. outputs     results (files), plotting (figures), rerun_log (Rerun)
 """
@@ -30,12 +30,13 @@ TIERS = (
     ("_laws", "_controllers"),
     ("_scenario",),
     ("_config", "_limitcycle", "_engine"),
-    ("_envelope", "_report"),
+    ("_envelope", "_report", "_certify"),
     ("_devices", "_io", "_montecarlo", "search", "sweeps"),
     ("results", "plotting", "rerun_log"),
 )
 
 from ._bounds import Bounds as Bounds, plant_bounds as plant_bounds
+from ._certify import Certificate as Certificate, certified_spread as certified_spread, certify as certify
 from ._config import Recording as Recording, SimConfig as SimConfig
 from ._controllers import NAIVE_SMC as NAIVE_SMC, PD as PD, THEOREM3 as THEOREM3, THEOREM4 as THEOREM4, Controller as Controller
 from ._devices import draw_devices as draw_devices
