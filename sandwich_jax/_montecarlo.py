@@ -295,6 +295,7 @@ def run_montecarlo(
     chunk_size: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     checkpoint_dir: str | os.PathLike | None = None,
+    certificate=None,
 ) -> Report:
     """Simulate ``n`` draws of the true parameters inside the uncertainty sets (scaled by ``spread``).
 
@@ -315,6 +316,10 @@ def run_montecarlo(
       checkpoint_dir: if given, each finished chunk is saved there atomically and a rerun with the
         same settings resumes from the saved chunks (an interrupted run loses only the chunk in
         flight).
+      certificate: an ``sj.certify(scenario, dt=dt, spread=...)`` result for THIS scenario, the
+        same dt and a spread at least this run's: the Report then holds it and counts the draws
+        wider than the certified layer (``counts()["wider_than_certified"]``, always 0 unless the
+        certificate or the engine is wrong).
 
     Returns a frozen :class:`Report` with per-draw arrays of shape (n,), the true parameters,
     envelopes, traces, and ``summary()``.
@@ -325,6 +330,7 @@ def run_montecarlo(
     s = plan_montecarlo(
         scenario, n, config=config, recording=recording, seed=seed, spread=spread, sampling=sampling, chunk_size=chunk_size, devices=devs
     )
+    _check_certificate(certificate, config, s.spread)
     wall0 = time.perf_counter()
     ckpt = Checkpoint(checkpoint_dir, s.fingerprint(scenario)) if checkpoint_dir is not None else None
     timing = {"compile_s": 0.0, "simulate_s": 0.0, "chunks": -(-s.n // s.chunk_size), "chunks_resumed": 0, "draws_simulated": 0}
@@ -363,7 +369,21 @@ def run_montecarlo(
         traces=trace,
         timing=timing,
         devices=tuple(f"{d.platform}:{d.id}" for d in devs),
+        certificate=None if certificate is None else certificate.summary(),
     )
+
+
+def _check_certificate(certificate, config: SimConfig, spread: float) -> None:
+    if certificate is None:
+        return
+    if not hasattr(certificate, "summary") or not hasattr(certificate, "lam1"):
+        raise ValueError(f"certificate={certificate!r} is invalid: give the result of sj.certify(scenario, dt=...)")
+    if certificate.dt != config.dt:
+        raise ValueError(f"certificate for dt={certificate.dt:g} is invalid for this run's dt={config.dt:g}: certify with the same dt")
+    if certificate.spread < spread:
+        raise ValueError(
+            f"certificate for spread={certificate.spread:g} does not cover this run's spread={spread:g}: certify at a spread >= the run's"
+        )
 
 
 class Checkpoint:

@@ -155,6 +155,20 @@ class Report:
     traces: Traces | None = None
     timing: dict = dataclasses.field(default_factory=dict)
     devices: tuple = ()
+    certificate: dict | None = None  # Certificate.summary() of the same scenario and dt, if one was given
+
+    def wider_than_certified(self) -> np.ndarray:
+        """Per draw: a certified layer [-lam2, lam1] exceeded by a finite draw that reached the layer
+        and stayed inside the certified region. Always all False unless the certificate or the
+        engine is wrong: the certificate is a proof for every parameter in its set."""
+        cert = self.certificate
+        if not cert or cert["status"] != "certified":
+            return np.zeros(self.n, bool)
+        lo, hi = (np.asarray(b, float) for b in cert["region"])
+        inside = np.all(self.x_max <= np.minimum(-lo, hi), axis=1)
+        with np.errstate(invalid="ignore"):
+            wider = (self.width_upper > cert["lam1"]) | (self.width_lower > cert["lam2"])
+        return wider & inside & self.reached & ~self.nonfinite
 
     @property
     def n(self) -> int:
@@ -216,6 +230,7 @@ class Report:
             "g_assumption_failed": int((self.g_fail_steps > 0).sum()),
             "limit_cycles": int(self.limit_cycle.sum()),
             "failed_any": int(self.failed.sum()),
+            "wider_than_certified": int(self.wider_than_certified().sum()),
         }
 
     def summary(self) -> dict:
@@ -247,6 +262,7 @@ class Report:
             "u_mean_abs": _quantiles(self.u_mean_abs.astype(float)),
             "x_max": [_quantiles(self.x_max[:, i].astype(float)) for i in range(self.x_max.shape[1])],
             "worst": self.worst(5),
+            "certificate": self.certificate,
             "timing": timing,
             "environment": {
                 "sandwich_jax": __version__,

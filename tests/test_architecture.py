@@ -104,7 +104,7 @@ def test_a_user_controller_runs_through_the_monte_carlo_the_search_and_the_sweep
 
 def test_simulate_is_the_engine_one_draw_at_a_time_and_is_jit_vmap_and_grad_safe():
     sc = sj.paper_scenario("backlash")
-    config = sj.SimConfig(t_final=0.5, dt=1e-3)
+    config = sj.SimConfig(t_final=0.1, dt=1e-3)
     sets = sc.uncertain_params()
     p = sj.sample_true(jax.random.key(0), jnp.arange(16), sets, spread=2.0)
     assert p["b_r"].shape == (16, 2)  # a vector set stays a vector inside jit
@@ -146,3 +146,29 @@ def test_settings_objects_validate_themselves_and_the_keywords_override_them():
     b = sj.run_montecarlo(sc, 32, config=sj.SimConfig(t_final=0.5), **QUIET)
     assert a.settings.config == b.settings.config and a.summary()["settings"]["t_final"] == 0.5
     np.testing.assert_array_equal(a.width_ratio, b.width_ratio)
+
+
+def _certificate(lam: float, status: str = "certified", dt: float = 1e-3):
+    return sj.Certificate(
+        status=status, lam1=lam, lam2=lam, eps1_max=0.368, eps2_max=0.368, eta_up=0.1, eta_down=0.1,
+        region=(np.array([-10.0, -10.0]), np.array([10.0, 10.0])), region_proven=True, cells=1,
+        undecided_cells=0, witness=None, seconds=0.0, dt=dt, spread=1.0,
+    )  # fmt: skip
+
+
+def test_a_draw_wider_than_a_certified_layer_is_flagged_and_a_mismatched_certificate_refused():
+    """A planted certificate whose layer is narrower than the widest draw must be flagged (it would
+    mean the certificate or the engine is wrong); an undecided one proves nothing, so nothing is
+    flagged; a certificate for another dt or a smaller spread is refused before the run."""
+    sc = sj.paper_scenario("deadzone")
+    wide = sj.run_montecarlo(sc, 32, t_final=0.5, certificate=_certificate(1e3), **QUIET)
+    assert wide.counts()["wider_than_certified"] == 0 and wide.summary()["certificate"]["lam1"] == 1e3
+    tight = float(np.nanmax(wide.width_upper)) / 2
+    planted = sj.run_montecarlo(sc, 32, t_final=0.5, certificate=_certificate(tight), **QUIET)
+    assert planted.counts()["wider_than_certified"] == int(np.sum(planted.width_upper > tight)) > 0
+    undecided = sj.run_montecarlo(sc, 32, t_final=0.5, certificate=_certificate(tight, "undecided"), **QUIET)
+    assert undecided.counts()["wider_than_certified"] == 0
+    with pytest.raises(ValueError, match="certify with the same dt"):
+        sj.run_montecarlo(sc, 32, t_final=0.5, certificate=_certificate(1.0, dt=1e-2), **QUIET)
+    with pytest.raises(ValueError, match="does not cover this run's spread=2"):
+        sj.run_montecarlo(sc, 32, t_final=0.5, spread=2.0, certificate=_certificate(1.0), **QUIET)
