@@ -88,7 +88,7 @@ class Certificate:
     dt: float = 0.0
     spread: float = 1.0
     reason: str = ""
-    v_bounds: tuple = (math.nan, math.nan)  # the largest |v| proven for on UP and on DOWN cells (adaptive rule)
+    v_bounds: tuple = (math.nan, math.nan)  # largest |v| on UP / DOWN cells: theta K over the region, or the observer's bound (4.5)
     cell_boxes: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
