@@ -428,3 +428,14 @@ def test_bad_scenario_type_and_controller_are_refused():
         sj.certify(sj.make_scenario(sj.jerk_duffing(), "backlash", c=(1.0, 2.0, 1.0), x0=(0.5, 0.0, 0.0), eta=0.05), dt=1e-3)
     with pytest.raises(ValueError, match="tol="):
         sj.certified_spread(sj.paper_scenario("backlash"), dt=1e-3, tol=0.0)
+
+
+def test_certified_spread_brackets_the_largest_certified_spread():
+    sc = sj.paper_scenario("deadzone")
+    opts = {"region": ([-0.3, -0.2], [0.3, 0.2]), "max_cells": 30_000}
+    tol, hi = 0.25, 2.0
+    margin = sj.certified_spread(sc, dt=0.0, tol=tol, hi=hi, **opts)
+    assert margin > 0
+    assert sj.certify(sc, dt=0.0, spread=margin, **opts).status == "certified"
+    if margin + tol < hi:  # the bisection's upper end did not certify
+        assert sj.certify(sc, dt=0.0, spread=margin + tol, **opts).status != "certified"
