@@ -1,8 +1,10 @@
-"""Command-line options shared by the experiment scripts that run many Monte Carlos."""
+"""Command-line options shared by the experiment scripts: the run options of those that run many
+Monte Carlos, and the multi-process and job-array options of all of them."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -22,3 +24,81 @@ def run_options_error(args, prog: str) -> int | None:
         print(f"{prog}: error: --n must be >= 1, --t-final > 0 and --seed in 0..2**32-1", file=sys.stderr)
         return 2
     return None
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, k = (int(part) for part in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard must be I/N (task I of N job-array tasks, e.g. 0/4), got {text!r}") from None
+    if not 0 <= i < k:
+        raise argparse.ArgumentTypeError(f"--shard={text} is invalid: give I/N with 0 <= I < N, e.g. 0/4 .. 3/4")
+    return i, k
+
+
+def add_cluster_options(ap: argparse.ArgumentParser, shard: bool = False) -> None:
+    """The options of every experiment script for more than one process (docs/design.md section 9)
+    and, with ``shard``, for one task of a job array."""
+    g = ap.add_argument_group("more than one process (README, 'More than one machine')")
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="join a multi-process run whose process 0 listens at HOST:PORT")
+    g.add_argument("--num-processes", type=int, metavar="N", help="number of processes of the run (with --coordinator)")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1 (with --coordinator); process 0 writes the files")
+    g.add_argument("--no-cluster-detect", action="store_true", help="run as one process even inside a Slurm step (srun)")
+    g.add_argument(
+        "--cluster-timeout",
+        type=int,
+        metavar="S",
+        help="seconds to wait for the other processes to join, or for a silent one before stopping (default: sandwich_jax.cluster.DEFAULT_TIMEOUT_S)",
+    )
+    if shard:
+        g.add_argument(
+            "--shard",
+            type=_shard,
+            metavar="I/N",
+            help="job-array task I of N: run chunks I, I+N, ... into OUT as resumable partial results; combine with experiments/merge.py",
+        )
+
+
+def start_cluster(args, prog: str) -> int | None:
+    """Join the multi-process run the options ask for (or a detected Slurm step), before any JAX
+    computation. Returns 2 after a one-line message for bad options, 1 if the run cannot be
+    joined, else None."""
+    from sandwich_jax import cluster
+
+    try:
+        joined = cluster.initialize(
+            args.coordinator, args.num_processes, args.process_id, detect=not args.no_cluster_detect, timeout_s=args.cluster_timeout
+        )
+    except ValueError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:  # JaxRuntimeError: the coordinator did not answer within the timeout
+        first = str(e).strip().splitlines()[0]
+        print(f"{prog}: error: could not join the run at {args.coordinator or 'the Slurm step'} ({first})", file=sys.stderr)
+        return 1
+    if joined:
+        sys.excepthook = _stop_without_barrier(prog)
+    return None
+
+
+def _stop_without_barrier(prog: str):
+    """An uncaught error in a multi-process run ends this process at once with a one-line message
+    for a lost peer, instead of waiting out jax.distributed's shutdown barrier (which aborts after
+    the heartbeat timeout) while the other processes wait for this one."""
+    import jax
+
+    def hook(kind, value, tb):
+        if issubclass(kind, jax.errors.JaxRuntimeError):
+            first = str(value).strip().splitlines()[0]
+            print(
+                f"{prog}: error: process {jax.process_index()} of {jax.process_count()} lost the others ({first}): "
+                "a process died or was stopped; rerun the same command in every process to resume from the saved chunks",
+                file=sys.stderr,
+            )
+        else:
+            sys.__excepthook__(kind, value, tb)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(1)
+
+    return hook

@@ -21,6 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _args import add_cluster_options, start_cluster
+
 ACTUATORS = ("backlash", "deadzone")
 
 
@@ -133,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--rerun-save", type=Path, metavar="PATH", help="write the Rerun recording to PATH (.rrd; with both actuators PATH_<actuator>.rrd)"
     )
     viewer.add_argument("--rerun-connect", metavar="URL", help="stream to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    add_cluster_options(p, shard=True)
     return p
 
 
@@ -194,6 +197,8 @@ def main(argv=None) -> int:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
+    if (code := start_cluster(args, "montecarlo.py")) is not None:
+        return code
     import sandwich_jax as sj
     from sandwich_jax.results import write_results
 
@@ -215,11 +220,15 @@ def main(argv=None) -> int:
                 chunk_size=chunk,
                 devices=args.devices,
             )
-            sj.plan_montecarlo(sc, args.n, **kw)
+            s = sj.plan_montecarlo(sc, args.n, **kw)
+            if args.shard:
+                sj.check_shard(s, args.shard)
             jobs.append((act, sc, kw))
     except ValueError as e:
         return _fail(str(e))
-    for act in actuators:
+    # More than one process: process 0 alone writes files and prints (docs/design.md section 9).
+    writer = sj.cluster.is_writer()
+    for act in actuators if writer else ():
         if problem := _unwritable(args.out / act):
             return _fail(problem)
 
@@ -228,11 +237,18 @@ def main(argv=None) -> int:
     for act, sc, kw in jobs:
         t0 = time.perf_counter()
         folder = args.out / act
+        progress = _Progress(act) if writer else None
         try:
-            report = sj.run_montecarlo(sc, args.n, progress=_Progress(act), checkpoint_dir=folder / "partial", **kw)
+            if args.shard:  # one job-array task: resumable chunks in OUT/<actuator>/ for experiments/merge.py
+                sj.run_shard(sc, args.n, args.shard, folder, progress=progress, **kw)
+                continue
+            report = sj.run_montecarlo(sc, args.n, progress=progress, checkpoint_dir=folder / "partial", **kw)
         except KeyboardInterrupt:
-            print(f"\ninterrupted: finished chunks are kept in {folder / 'partial'}; rerun the same command to resume", file=sys.stderr)
+            kept = folder if args.shard else folder / "partial"
+            print(f"\ninterrupted: finished chunks are kept in {kept}; rerun the same command to resume", file=sys.stderr)
             return 130
+        if not writer:
+            continue
         figures = []
         if not args.no_figures:
             from sandwich_jax.plotting import save_figures
@@ -257,7 +273,12 @@ def main(argv=None) -> int:
         (folder / "partial").rmdir()
         summary = report.summary()
         rows.append((act, summary, time.perf_counter() - t0))
-    print_table(rows, time.perf_counter() - t_all, args.out)
+    if args.shard and writer:
+        print(
+            f"shard {args.shard[0]}/{args.shard[1]} done in {time.perf_counter() - t_all:.1f} s: {args.out}; merge all shards with experiments/merge.py"
+        )
+    elif writer:
+        print_table(rows, time.perf_counter() - t_all, args.out)
     return 0
 
 

@@ -13,7 +13,8 @@ this and that there is no import cycle). The data path reads down the list:
 3. scenario    _scenario (plant + sensors + actuator + controller, validated)
 4. closed loop _config (SimConfig, Recording), _limitcycle, _engine (one draw: step, scan, Metrics)
 5. analysis    _envelope, _report (per-draw arrays, frozen Report, summary)
-6. drivers     _devices, _io, _montecarlo (draws -> sharded chunks -> Report, replay), search, sweeps
+6. drivers     _devices, _io, _montecarlo (draws -> sharded chunks -> Report, replay), _shards (job
+               arrays: shard runs and their merge), cluster (jax.distributed), search, sweeps
 7. outputs     results (files), plotting (figures), rerun_log (Rerun)
 """
 
@@ -31,10 +32,11 @@ TIERS = (
     ("_scenario",),
     ("_config", "_limitcycle", "_engine"),
     ("_envelope", "_report"),
-    ("_devices", "_io", "_montecarlo", "search", "sweeps"),
+    ("_devices", "_io", "_montecarlo", "_shards", "cluster", "search", "sweeps"),
     ("results", "plotting", "rerun_log"),
 )
 
+from . import cluster as cluster
 from ._bounds import Bounds as Bounds, plant_bounds as plant_bounds
 from ._config import Recording as Recording, SimConfig as SimConfig
 from ._controllers import NAIVE_SMC as NAIVE_SMC, PD as PD, THEOREM3 as THEOREM3, THEOREM4 as THEOREM4, Controller as Controller
@@ -70,4 +72,5 @@ from ._nonlinearities import (
 from ._plant import Plant as Plant, jerk_duffing as jerk_duffing, robot_arm as robot_arm
 from ._report import Report as Report, Traces as Traces, clopper_pearson_upper as clopper_pearson_upper
 from ._scenario import Scenario as Scenario, make_scenario as make_scenario, paper_scenario as paper_scenario
+from ._shards import check_shard as check_shard, merge_shards as merge_shards, run_shard as run_shard
 from ._uncertain import Uncertain as Uncertain, flat_names as flat_names, sample_true as sample_true

@@ -1,8 +1,9 @@
-"""The Monte Carlo driver: draws in chunks, each chunk sharded over the local devices, per-draw
-results assembled on the host into a frozen :class:`Report`.
+"""The Monte Carlo driver: draws in chunks, each chunk sharded over the devices (of every process
+under ``jax.distributed``), per-draw results assembled on the host into a frozen :class:`Report`.
 
 Draw i's true parameters come from ``fold_in(key(seed), i)``, and every draw is simulated
-independently, so per-draw results do not depend on the chunk size or the number of devices.
+independently, so per-draw results do not depend on the chunk size, the number of devices or of
+processes, or how the chunks are split between job-array tasks (docs/design.md section 9).
 
 Data path: settings (:func:`plan_montecarlo`) -> draws (``sample_true``, inside the compiled chunk)
 -> closed-loop scan (``_engine``) -> per-draw arrays and envelope statistics per chunk (saved as a
@@ -14,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import io
 import json
 import os
 import time
@@ -28,7 +30,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from . import _envelope
 from ._config import Recording, SimConfig, check_int, check_positive, with_overrides
-from ._devices import DRAWS, draw_devices, draw_mesh
+from ._devices import DRAWS, draw_devices, draw_mesh, gather, gathered, is_writer, share_from_writer, to_global
 from ._engine import run_loop
 from ._io import atomic_savez
 from ._report import PER_DRAW, Report, Traces, per_draw_arrays
@@ -141,7 +143,7 @@ def _chunk_fn(sc: Scenario, cfg: SimConfig, record: str | None, every: int, samp
         return p, metrics, rec
 
     sharded = jax.shard_map(chunk, mesh=mesh, in_specs=(P(), P(), P(DRAWS)), out_specs=P(DRAWS), check_vma=False)
-    return jax.jit(sharded), NamedSharding(mesh, P(DRAWS))
+    return jax.jit(sharded, out_shardings=gathered(mesh)), NamedSharding(mesh, P(DRAWS))
 
 
 @functools.lru_cache(maxsize=32)
@@ -150,11 +152,7 @@ def _explicit_fn(sc: Scenario, cfg: SimConfig, record: str | None, every: int, d
     mesh = draw_mesh(list(devices))
     run = lambda p, x0: jax.vmap(lambda q, x: run_loop(sc, cfg, q, x, record, every))(p, x0)
     sharded = jax.shard_map(run, mesh=mesh, in_specs=P(DRAWS), out_specs=P(DRAWS), check_vma=False)
-    return jax.jit(sharded), NamedSharding(mesh, P(DRAWS))
-
-
-def _to_numpy(tree):
-    return jax.tree.map(np.asarray, tree)
+    return jax.jit(sharded, out_shardings=gathered(mesh)), NamedSharding(mesh, P(DRAWS))
 
 
 def _simulate_explicit(sc: Scenario, config: SimConfig, params: dict, x0, record, every, devices):
@@ -168,8 +166,8 @@ def _simulate_explicit(sc: Scenario, config: SimConfig, params: dict, x0, record
     m = -(-k // (LANES * len(devs))) * LANES * len(devs)
     pad = lambda a: np.concatenate([a, np.repeat(a[:1], m - k, axis=0)]) if m > k else a
     fn, sharding = _explicit_fn(sc, config, record, every, devs)
-    p = jax.device_put({name: jnp.asarray(pad(np.asarray(v)), dtype) for name, v in params.items()}, sharding)
-    metrics, rec = _to_numpy(fn(p, jax.device_put(jnp.asarray(pad(x0), dtype), sharding)))
+    p = {name: to_global(sharding, pad(np.asarray(v, dtype))) for name, v in params.items()}
+    metrics, rec = gather(fn(p, to_global(sharding, pad(x0).astype(dtype))))
     cut = lambda tree: jax.tree.map(lambda a: a[:k], tree)
     return cut(metrics), None if rec is None else cut(rec)
 
@@ -212,7 +210,7 @@ class ChunkResult(NamedTuple):
 
 
 def _chunk_result(sc: Scenario, s: MonteCarloSettings, out, m: int) -> ChunkResult:
-    p, metrics, rec = _to_numpy(out)
+    p, metrics, rec = gather(out)
     first = lambda tree: jax.tree.map(lambda a: a[:m], tree)
     draws = per_draw_arrays(first(metrics), s.config.n_steps, s.config.dt)
     params = flatten(sc.uncertain_params(), first(p))
@@ -220,25 +218,24 @@ def _chunk_result(sc: Scenario, s: MonteCarloSettings, out, m: int) -> ChunkResu
     return ChunkResult(draws, params, env)
 
 
-def _chunks(sc: Scenario, s: MonteCarloSettings, devices: tuple, ckpt, timing: dict) -> Iterator[tuple[int, ChunkResult]]:
-    """Every chunk's (start, result), saved ones from the checkpoint first, the others simulated,
-    the next chunk running on the devices while the host takes in the last one."""
-    starts = list(range(0, s.n, s.chunk_size))
-    todo = []
-    for start in starts:
-        saved = ckpt.load(start) if ckpt else None
-        if saved is None:
-            todo.append(start)
-        else:
-            timing["chunks_resumed"] += 1
-            yield start, saved
+def _chunks(
+    sc: Scenario, s: MonteCarloSettings, devices: tuple, ckpt, timing: dict, starts: list[int]
+) -> Iterator[tuple[int, ChunkResult]]:
+    """The (start, result) of the chunks that begin at ``starts``, saved ones from the checkpoint
+    first, the others simulated, the next chunk running on the devices while the host takes in the
+    last one."""
+    saved = ckpt.load_all(starts) if ckpt else {}
+    for start, result in saved.items():
+        timing["chunks_resumed"] += 1
+        yield start, result
+    todo = [start for start in starts if start not in saved]
     if not todo:
         return
     points = s.recording.envelope_points
     fn, sharding = _chunk_fn(sc, s.config, "envelope" if points else None, _record_every(s.config, points), s.sampling, devices)
     seed = jnp.asarray(s.seed, jnp.uint32)
     spread = jnp.asarray(s.spread, jnp.dtype(s.config.dtype))
-    indices = lambda start: jax.device_put(jnp.arange(start, start + s.chunk_size, dtype=jnp.int32), sharding)
+    indices = lambda start: to_global(sharding, np.arange(start, start + s.chunk_size, dtype=np.int32))
     t0 = time.perf_counter()
     compiled = fn.lower(seed, spread, indices(0)).compile()  # once, outside the timed loop
     timing["compile_s"] = time.perf_counter() - t0
@@ -254,6 +251,12 @@ def _chunks(sc: Scenario, s: MonteCarloSettings, devices: tuple, ckpt, timing: d
         timing["simulate_s"] = time.perf_counter() - t0
         timing["draws_simulated"] += len(result.draws["reached"])
         yield start, result
+
+
+def chunk_starts(s: MonteCarloSettings, shard: tuple[int, int] = (0, 1)) -> list[int]:
+    """The first draw of every chunk of job-array task ``shard = (i, k)``: chunks i, i + k, ..."""
+    i, k = shard
+    return list(range(0, s.n, s.chunk_size))[i::k]
 
 
 def _select_traced(draws: dict, params: dict, s: MonteCarloSettings, sc: Scenario):
@@ -319,21 +322,73 @@ def run_montecarlo(
     Returns a frozen :class:`Report` with per-draw arrays of shape (n,), the true parameters,
     envelopes, traces, and ``summary()``.
     """
-    config = with_overrides(config or SimConfig(), t_final=t_final, dt=dt, substeps=substeps, dtype=dtype)
-    recording = with_overrides(recording or Recording(), envelope_points=envelope_points, traces=traces, worst=worst)
-    devs = tuple(draw_devices(devices))
-    s = plan_montecarlo(
-        scenario, n, config=config, recording=recording, seed=seed, spread=spread, sampling=sampling, chunk_size=chunk_size, devices=devs
+    s, devs = _plan(
+        scenario,
+        n,
+        devices,
+        config=config,
+        recording=recording,
+        seed=seed,
+        spread=spread,
+        sampling=sampling,
+        chunk_size=chunk_size,
+        t_final=t_final,
+        dt=dt,
+        substeps=substeps,
+        dtype=dtype,
+        envelope_points=envelope_points,
+        traces=traces,
+        worst=worst,
     )
     wall0 = time.perf_counter()
     ckpt = Checkpoint(checkpoint_dir, s.fingerprint(scenario)) if checkpoint_dir is not None else None
-    timing = {"compile_s": 0.0, "simulate_s": 0.0, "chunks": -(-s.n // s.chunk_size), "chunks_resumed": 0, "draws_simulated": 0}
-    by_start, done = {}, 0
-    for start, result in _chunks(scenario, s, devs, ckpt, timing):
+    timing = new_timing(s)
+    by_start = _collect(scenario, s, devs, ckpt, timing, chunk_starts(s), progress)
+    return assemble_report(scenario, s, by_start, devs, timing, wall0)
+
+
+def _plan(
+    scenario,
+    n,
+    devices=None,
+    *,
+    config=None,
+    recording=None,
+    t_final=None,
+    dt=None,
+    substeps=None,
+    dtype=None,
+    envelope_points=None,
+    traces=None,
+    worst=None,
+    **kw,
+):
+    """The keyword forms of :func:`run_montecarlo` resolved: (settings, devices)."""
+    config = with_overrides(config or SimConfig(), t_final=t_final, dt=dt, substeps=substeps, dtype=dtype)
+    recording = with_overrides(recording or Recording(), envelope_points=envelope_points, traces=traces, worst=worst)
+    devs = tuple(draw_devices(devices))
+    return plan_montecarlo(scenario, n, config=config, recording=recording, devices=devs, **kw), devs
+
+
+def new_timing(s: MonteCarloSettings) -> dict:
+    return {"compile_s": 0.0, "simulate_s": 0.0, "chunks": -(-s.n // s.chunk_size), "chunks_resumed": 0, "draws_simulated": 0}
+
+
+def _collect(sc, s, devs, ckpt, timing, starts, progress) -> dict[int, ChunkResult]:
+    """Every chunk of ``starts``, by start, reporting progress in draws."""
+    by_start, done, total = {}, 0, sum(min(s.chunk_size, s.n - start) for start in starts)
+    for start, result in _chunks(sc, s, devs, ckpt, timing, starts):
         by_start[start] = result
         done += len(result.draws["reached"])
         if progress:
-            progress(done, s.n)
+            progress(done, total)
+    return by_start
+
+
+def assemble_report(scenario: Scenario, s: MonteCarloSettings, by_start: dict, devs: tuple, timing: dict, wall0: float) -> Report:
+    """The frozen Report of all chunks {start: ChunkResult} of a run (from one process, many, or
+    merged job-array shards): per-draw arrays in draw order, merged envelopes, traced draws."""
+    config, recording = s.config, s.recording
     results = [by_start[start] for start in sorted(by_start)]  # draw order
     draws = {k: np.concatenate([r.draws[k] for r in results]) for k in PER_DRAW}
     params = {k: np.concatenate([r.params[k] for r in results]) for k in results[0].params}
@@ -368,12 +423,16 @@ def run_montecarlo(
 
 class Checkpoint:
     """Per-chunk results on disk, keyed by the settings fingerprint (for interrupted runs). One file
-    per chunk, its arrays named ``draws/<name>``, ``params/<flat name>``, ``envelope/<signal>/<stat>``."""
+    per chunk, its arrays named ``draws/<name>``, ``params/<flat name>``, ``envelope/<signal>/<stat>``.
+    Under jax.distributed process 0 alone reads and writes the folder and hands the saved chunks
+    to the other processes (docs/design.md section 9)."""
 
     GROUPS = ("draws", "params", "envelope")
 
-    def __init__(self, folder, fingerprint: str):
+    def __init__(self, folder, fingerprint: str, *, create: bool = True):
         self.folder = Path(folder)
+        if not (create and is_writer()):  # create=False: read the chunks, touch nothing
+            return
         self.folder.mkdir(parents=True, exist_ok=True)
         stamp = self.folder / "fingerprint.txt"
         if stamp.exists() and stamp.read_text().strip() != fingerprint:
@@ -381,19 +440,23 @@ class Checkpoint:
                 old.unlink()
         stamp.write_text(fingerprint)
 
-    def _path(self, start: int) -> Path:
+    def path(self, start: int) -> Path:
         return self.folder / f"chunk_{start:010d}.npz"
 
     def save(self, start: int, result: ChunkResult) -> None:
-        arrays = {f"{group}/{k}": v for group, part in zip(self.GROUPS, result) for k, v in (part or {}).items()}
-        atomic_savez(self._path(start), arrays, compress=False)
+        if is_writer():
+            arrays = {f"{group}/{k}": v for group, part in zip(self.GROUPS, result) for k, v in (part or {}).items()}
+            atomic_savez(self.path(start), arrays, compress=False)
 
-    def load(self, start: int) -> ChunkResult | None:
-        path = self._path(start)
-        if not path.exists():
-            return None
+    def load_all(self, starts) -> dict[int, ChunkResult]:
+        """The saved chunks among ``starts``, by start, in every process."""
+        paths = [self.path(start) for start in starts]
+        blobs = share_from_writer([p.read_bytes() if is_writer() and p.exists() else b"" for p in paths])
+        return {start: self._parse(blob) for start, blob in zip(starts, blobs) if blob}
+
+    def _parse(self, blob: bytes) -> ChunkResult:
         parts = {group: {} for group in self.GROUPS}
-        with np.load(path) as z:
+        with np.load(io.BytesIO(blob)) as z:
             for key in z.files:
                 group, name = key.split("/", 1)
                 parts[group][name] = z[key]

@@ -1,0 +1,69 @@
+#!/usr/bin/env python
+"""Merge the job-array tasks of a Monte Carlo (montecarlo.py --shard I/N) into the files one run
+with the same settings writes: OUT/<actuator>/summary.json, draws.npz, report.md and the figures.
+
+Each SHARD_DIR is the --out folder of one task. Shards of other settings, seeds or code, and a
+missing, repeated or unfinished shard are refused with a message naming it (exit 2), before
+anything is written. Example (a Slurm array of 4 tasks, see the README):
+
+    python experiments/merge.py --out results results/shards/0 results/shards/1 results/shards/2 results/shards/3
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+from montecarlo import print_table
+
+
+def _fail(message: str) -> int:
+    print(f"merge.py: error: {message}", file=sys.stderr)
+    return 2
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True, help="where the merged results go: OUT/<actuator>/")
+    ap.add_argument("shards", nargs="+", type=Path, metavar="SHARD_DIR", help="the --out folder of every task")
+    ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    args = ap.parse_args(argv)
+    groups = defaultdict(list)  # actuator -> its shard folders, in the order given
+    for shard_dir in args.shards:
+        names = sorted(p.parent.name for p in shard_dir.glob("*/shard.json"))
+        if not names:
+            return _fail(f"{shard_dir} holds no shard (no <actuator>/shard.json): give the --out folders of montecarlo.py --shard runs")
+        for name in names:
+            groups[name].append(shard_dir / name)
+    for name, folders in groups.items():
+        if len(folders) != len(args.shards):
+            lacking = [str(d) for d in args.shards if d / name not in folders]
+            return _fail(f"{', '.join(lacking)} holds no {name} shard while {folders[0].parent} does: give tasks of the same run")
+
+    import sandwich_jax as sj
+    from sandwich_jax.results import write_results
+
+    t0 = time.perf_counter()
+    try:  # every shard is checked before anything is written
+        reports = {name: sj.merge_shards(folders) for name, folders in groups.items()}
+    except ValueError as e:
+        return _fail(str(e))
+    rows = []
+    for name, report in reports.items():
+        folder = args.out / name
+        figures = []
+        if not args.no_figures:
+            from sandwich_jax.plotting import save_figures
+
+            figures = [p.name for p in save_figures(report, folder)]
+        write_results(report, folder, figures)
+        rows.append((name, report.summary(), report.timing["wall_s"]))
+    print_table(rows, time.perf_counter() - t0, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

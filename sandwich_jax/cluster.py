@@ -1,0 +1,73 @@
+"""More than one process: multi-controller JAX (docs/design.md section 9).
+
+Every process runs the same program; :func:`initialize` connects them through
+``jax.distributed.initialize`` before any JAX computation. The Monte Carlo, the sweeps and the
+worst-case search then run unchanged: the draw axis spans the devices of every process, per-draw
+results reach every process, and only process 0 (:func:`is_writer`) writes files. On a CPU the
+collectives are gloo, so two processes on 127.0.0.1 work on one machine.
+
+Slurm: under ``srun`` with several tasks JAX reads the job's variables itself; a partial set of
+``SLURM_*`` variables (an ``salloc`` shell, a one-task step) is not taken for a cluster, and
+``detect=False`` turns detection off altogether.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+
+from ._devices import is_writer as is_writer
+
+SLURM = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID")
+DEFAULT_TIMEOUT_S = 120
+
+
+def under_slurm_step() -> bool:
+    """True inside an ``srun`` step of more than one task (every variable JAX's detection reads)."""
+    return all(v in os.environ for v in SLURM) and os.environ["SLURM_NTASKS"].isdigit() and int(os.environ["SLURM_NTASKS"]) > 1
+
+
+def check_coordinator(coordinator: str) -> None:
+    host, _, port = coordinator.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"coordinator={coordinator!r} is invalid: give HOST:PORT, e.g. 127.0.0.1:12355 or node001:12355")
+
+
+def initialize(
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    *,
+    detect: bool = True,
+    timeout_s: int | None = None,
+) -> bool:
+    """Join a multi-process run; True if one was joined, False to run as a single process.
+
+    Explicit: ``coordinator`` "HOST:PORT" (process 0 listens there), ``num_processes`` N and this
+    process's ``process_id`` in 0..N-1, all three or none. Without them, a Slurm step of several
+    tasks is detected unless ``detect`` is False. ``timeout_s``: how long a process waits for the
+    others to join, and how long a silent process is waited for before the run stops with an
+    error (the heartbeat timeout); None: DEFAULT_TIMEOUT_S. Must be called before any JAX
+    computation."""
+    given = [coordinator is not None, num_processes is not None, process_id is not None]
+    if any(given) and not all(given):
+        raise ValueError("coordinator, num_processes and process_id go together: give all three (or none, to detect Slurm)")
+    timeout_s = DEFAULT_TIMEOUT_S if timeout_s is None else timeout_s
+    if not (isinstance(timeout_s, int) and timeout_s >= 1):
+        raise ValueError(f"timeout_s={timeout_s!r} is invalid: give whole seconds >= 1")
+    timeouts = dict(initialization_timeout=timeout_s, heartbeat_timeout_seconds=timeout_s)
+    if all(given):
+        check_coordinator(coordinator)
+        if not (isinstance(num_processes, int) and num_processes >= 1):
+            raise ValueError(f"num_processes={num_processes!r} is invalid: give an integer >= 1")
+        if not (isinstance(process_id, int) and 0 <= process_id < num_processes):
+            raise ValueError(f"process_id={process_id!r} is invalid: use 0..{num_processes - 1} for {num_processes} processes")
+        if num_processes == 1:
+            return False
+        jax.distributed.initialize(coordinator, num_processes, process_id, cluster_detection_method="deactivate", **timeouts)
+        return True
+    if detect and under_slurm_step():
+        jax.distributed.initialize(cluster_detection_method="slurm", **timeouts)
+        return True
+    return False

@@ -1,0 +1,195 @@
+"""More than one process and job arrays (docs/design.md section 9): the same per-draw results
+whatever the split, process 0 alone writing, merged shards equal to one run, refusals, and a dead
+process stopping the others instead of hanging them."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import sandwich_jax as sj
+from sandwich_jax import cluster
+from sandwich_jax._devices import _cpu_is_the_backend
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = ROOT / "experiments" / "montecarlo.py"
+sys.path.insert(0, str(ROOT / "experiments"))
+import merge  # noqa: E402
+import montecarlo  # noqa: E402
+
+SMALL = ["--actuator", "deadzone", "--n", "300", "--t-final", "0.5", "--chunk-size", "64", "--traces", "0", "--no-figures"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _launch(per_process: list[list], timeout: float) -> list[subprocess.Popen]:
+    """Start one montecarlo.py per argument list, one CPU device each, killed after ``timeout``."""
+    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "1", "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(CLI), *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT
+        )
+        for args in per_process
+    ]
+    watchdog = threading.Timer(timeout, lambda: [p.kill() for p in procs])
+    watchdog.daemon = True
+    watchdog.start()
+    return procs
+
+
+def _cluster_args(port: int, i: int, out: Path) -> list:
+    return ["--coordinator", f"127.0.0.1:{port}", "--num-processes", 2, "--process-id", i, "--cluster-timeout", 20, "--out", out]
+
+
+def _draws(folder: Path) -> dict:
+    with np.load(folder / "draws.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def _as_written(report) -> dict:
+    """The per-draw arrays as write_results stores them."""
+    out = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in report.arrays().items()}
+    return {**out, **{f"param_{k}": v for k, v in report.params.items()}}
+
+
+def _assert_identical(a: dict, b: dict):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_two_processes_give_the_per_draw_results_of_one_and_only_process_0_writes(tmp_path):
+    """Two processes on 127.0.0.1 (gloo), one device each, resuming two chunks that process 0 finds
+    saved: per-draw arrays bit-identical to one process with two devices and to the default run."""
+    sc = sj.paper_scenario("deadzone")
+    kw = dict(t_final=0.5, chunk_size=64, traces=0, worst=0)  # traces do not enter the chunks, nor their fingerprint
+    partial = tmp_path / "p0" / "deadzone" / "partial"
+    default = sj.run_montecarlo(sc, 300, checkpoint_dir=partial, **kw)  # an earlier, interrupted run of the same job
+    for chunk in sorted(partial.glob("chunk_*.npz"))[2:]:
+        chunk.unlink()
+    port = _free_port()
+    procs = _launch([[*SMALL, *_cluster_args(port, i, tmp_path / f"p{i}")] for i in (0, 1)], timeout=240)
+    outs = [p.communicate() for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert not (tmp_path / "p1").exists()  # process 1 wrote nothing
+    assert "violations" in outs[0][0] and "violations" not in outs[1][0]  # and printed no table
+    folder = tmp_path / "p0" / "deadzone"
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["environment"]["device_count"] == 2 and summary["timing"]["chunks_resumed"] == 2
+    assert not partial.exists()
+    merged = _draws(folder)
+    _assert_identical(merged, _as_written(default))
+    if len(jax.local_devices()) != 2:  # the default run above had another device count
+        _assert_identical(merged, _as_written(sj.run_montecarlo(sc, 300, devices=2, **kw)))
+
+
+@pytest.mark.parametrize("victim", [1, 0])
+def test_a_process_that_dies_mid_run_stops_the_other_with_a_clear_message(tmp_path, victim):
+    long = ["--actuator", "deadzone", "--n", 8192, "--t-final", 2.0, "--chunk-size", 128, "--traces", 0, "--no-figures"]
+    port = _free_port()
+    procs = _launch([[*long, *_cluster_args(port, i, tmp_path / f"p{i}")] for i in (0, 1)], timeout=180)
+    for line in procs[0].stderr:  # process 0's progress: the first chunk is done
+        if "draws" in line:
+            break
+    procs[victim].kill()
+    t0 = time.monotonic()
+    survivor = procs[1 - victim]
+    _, err = survivor.communicate(timeout=120)
+    procs[victim].wait()
+    assert survivor.returncode == 1, err
+    assert time.monotonic() - t0 < 25  # within the 20 s timeout given, not a hang
+    assert f"process {1 - victim} of 2 lost the others" in err and "rerun the same command" in err, err
+
+
+def _run(argv):
+    code = montecarlo.main([str(a) for a in argv])
+    assert code == 0
+
+
+def test_three_shards_merged_equal_one_run_file_by_file(tmp_path, capsys):
+    common = ["--actuator", "deadzone", "--n", 300, "--t-final", 0.5, "--chunk-size", 96, "--traces", 2, "--no-figures"]
+    _run([*common, "--out", tmp_path / "one"])
+    shards = [tmp_path / f"shard{i}" for i in range(3)]
+    for i, folder in enumerate(shards):
+        _run([*common, "--shard", f"{i}/3", "--out", folder])
+    assert [len(list((f / "deadzone").glob("chunk_*.npz"))) for f in shards] == [2, 1, 1]  # chunks 0, 3 | 1 | 2
+    assert not (shards[0] / "deadzone" / "summary.json").exists()
+    assert merge.main(["--out", str(tmp_path / "merged"), *map(str, reversed(shards)), "--no-figures"]) == 0
+    one, merged = tmp_path / "one" / "deadzone", tmp_path / "merged" / "deadzone"
+    assert sorted(p.name for p in merged.iterdir()) == sorted(p.name for p in one.iterdir())
+    _assert_identical(_draws(one), _draws(merged))
+    a, b = (json.loads((f / "summary.json").read_text()) for f in (one, merged))
+    for s in (a, b):
+        del s["timing"], s["environment"]
+    assert a == b  # counts, Clopper-Pearson bounds, quantiles, worst draws, settings
+    run_section = lambda f: (f / "report.md").read_text().split("## Run")[0]
+    assert run_section(one) == run_section(merged)
+
+    capsys.readouterr()
+    assert merge.main(["--out", str(tmp_path / "x"), str(shards[0]), str(shards[2])]) == 2
+    assert "shard 1/3 missing" in capsys.readouterr().err
+    _run([*common, "--shard", "1/3", "--seed", "1", "--out", tmp_path / "seed1"])
+    capsys.readouterr()
+    assert merge.main(["--out", str(tmp_path / "x"), str(shards[0]), str(tmp_path / "seed1"), str(shards[2])]) == 2
+    err = capsys.readouterr().err
+    assert "seed1/deadzone is not a shard of the same run" in err and "seed 1 vs 0" in err, err
+    (shards[2] / "deadzone" / "chunk_0000000192.npz").unlink()  # a task that was interrupted
+    assert merge.main(["--out", str(tmp_path / "x"), *map(str, shards)]) == 2
+    assert "shard 2/3 in" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "HOST:PORT"),
+        (["--num-processes", "2"], "give all three"),
+        (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], "use 0..1"),
+        (["--coordinator", "h:1", "--num-processes", "0", "--process-id", "0"], "num_processes=0 is invalid"),
+        (["--cluster-timeout", "0"], "timeout_s=0 is invalid"),
+        (["--shard", "3/3"], "0 <= I < N"),
+        (["--shard", "1-3"], "must be I/N"),
+        (["--shard", "0/6"], "the run has 5 chunk(s)"),
+    ],
+)
+def test_bad_cluster_and_shard_options_exit_2_with_one_line(tmp_path, capsys, args, message):
+    try:
+        code = montecarlo.main([*SMALL, "--out", str(tmp_path), *args])
+    except SystemExit as e:  # argparse
+        code = e.code
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and message in err, err
+    assert not any(tmp_path.iterdir())
+
+
+def test_slurm_is_detected_only_in_a_step_of_several_tasks_and_can_be_turned_off(monkeypatch):
+    step = dict(SLURM_JOB_ID="7", SLURM_STEP_NODELIST="node[001-002]", SLURM_NTASKS="2", SLURM_PROCID="0", SLURM_LOCALID="0")
+    for name in step:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("SLURM_JOB_ID", "7")  # an salloc shell: not a multi-process run
+    assert not cluster.under_slurm_step() and cluster.initialize() is False
+    for name, value in step.items():
+        monkeypatch.setenv(name, value)
+    assert cluster.under_slurm_step()
+    assert cluster.initialize(detect=False) is False  # --no-cluster-detect
+    monkeypatch.setenv("SLURM_NTASKS", "1")
+    assert not cluster.under_slurm_step()
+
+
+def test_the_cpu_is_split_into_devices_only_when_jax_computes_on_it(monkeypatch):
+    monkeypatch.setenv("JAX_PLATFORMS", "cuda")
+    assert not _cpu_is_the_backend()
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    assert _cpu_is_the_backend()
