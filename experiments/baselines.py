@@ -14,7 +14,7 @@ import sys
 import time
 
 import numpy as np
-from _args import add_run_options, run_options_error
+from _args import add_cluster_options, add_run_options, run_options_error, start_cluster
 
 CONTROLLERS = {
     "paper": {},  # Theorem 3 (dead zone) / Theorem 4 (backlash)
@@ -27,8 +27,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--actuator", choices=("backlash", "deadzone", "both"), default="both")
     add_run_options(ap, "baselines")
+    add_cluster_options(ap)
     args = ap.parse_args(argv)
-    if (code := run_options_error(args, "baselines.py")) is not None:
+    if (code := run_options_error(args, "baselines.py") or start_cluster(args, "baselines.py")) is not None:
         return code
 
     import matplotlib.pyplot as plt
@@ -38,6 +39,7 @@ def main(argv=None) -> int:
 
     actuators = ("backlash", "deadzone") if args.actuator == "both" else (args.actuator,)
     rows, traces = [], {}
+    writer = sj.cluster.is_writer()  # more than one process: process 0 alone writes and prints
     for act in actuators:
         for ctrl, extra in CONTROLLERS.items():
             t0 = time.perf_counter()
@@ -67,10 +69,13 @@ def main(argv=None) -> int:
             )
             metrics, rec, t = sj.replay(r, 0)
             traces[(act, ctrl)] = (t, rec)
-            print(
-                f"{act:9s} {ctrl:10s} violations {c['violated']:5d}/{c['draws']}  limit cycles {c['limit_cycles']:4d}  forbidden draws {c['forbidden_draws']:5d}",
-                flush=True,
-            )
+            if writer:
+                print(
+                    f"{act:9s} {ctrl:10s} violations {c['violated']:5d}/{c['draws']}  limit cycles {c['limit_cycles']:4d}  forbidden draws {c['forbidden_draws']:5d}",
+                    flush=True,
+                )
+    if not writer:
+        return 0
     sj.atomic_write_json(args.out / "baselines.json", rows)
     head = "| actuator | controller | violations | width/eps median | width/eps max | limit cycles | x1 range, last quarter (median, rad) | forbidden draws | forbidden share of samples (median) | mean abs(u) (median) | max abs(v) (median) |"
     md = [head, "|---" * 11 + "|"]

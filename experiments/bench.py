@@ -12,7 +12,6 @@ reference (tests/reference.py, float64, vectorised over draws) runs the same clo
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import resource
@@ -20,6 +19,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from _args import add_cluster_options, start_cluster
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the NumPy reference lives with the tests
@@ -93,14 +94,19 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=3, help="timed repetitions per engine row; the median is reported")
     ap.add_argument("--million", action="store_true", help="also run 1,000,000 draws chunked and report the peak memory")
     ap.add_argument("--json", type=Path, help="also write the table as JSON")
+    add_cluster_options(ap)
     args = ap.parse_args(argv)
+    if (code := start_cluster(args, "bench.py")) is not None:
+        return code
 
     import jax
 
     import sandwich_jax as sj
 
     sc = sj.paper_scenario("backlash")
-    n_dev = len(jax.local_devices())
+    devices = sj.draw_devices()
+    n_dev = len(devices)
+    kinds = sorted({d.device_kind for d in devices})  # the engine assumes no CPU: say what it ran on
     rows = [
         _reference_row(sc, args.n, 1.0),
         _engine_row("engine, 1 device", sc, args.n, args.t_final, args.reps, devices=1),
@@ -110,14 +116,27 @@ def main(argv=None) -> int:
     with jax.enable_x64(True):
         rows.append(_engine_row(f"engine, all {n_dev} devices, float64", sc, args.n, args.t_final, max(1, args.reps - 2), dtype="float64"))
     base = rows[0]["rate"]
-    print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; jax {jax.__version__}; {n_dev} XLA CPU device(s)")
+    writer = sj.cluster.is_writer()  # more than one process: process 0 alone prints and writes
+    if not writer:
+        return 0
+    print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; jax {jax.__version__}")
+    print(f"platform: {devices[0].platform} ({', '.join(kinds)}), {n_dev} device(s) in {jax.process_count()} process(es)")
     print(f"Section 5 backlash scenario, dt = 1e-3 s, engine rows {args.n} draws x {int(args.t_final / 1e-3)} steps, median of {args.reps}")
     head = f"{'configuration':48s} {'draw-steps/s':>13s} {'x NumPy':>8s} {'compile s':>9s}"
     print(head)
     print("-" * len(head))
     for r in rows:
         print(f"{r['label']:48s} {r['rate']:13.3g} {r['rate'] / base:8.1f} {r['compile_s']:9.2f}")
-    result = {"machine": _cpu_model(), "cores": os.cpu_count(), "jax": jax.__version__, "devices": n_dev, "rows": rows}
+    result = {
+        "machine": _cpu_model(),
+        "cores": os.cpu_count(),
+        "jax": jax.__version__,
+        "platform": devices[0].platform,
+        "device_kinds": kinds,
+        "processes": jax.process_count(),
+        "devices": n_dev,
+        "rows": rows,
+    }
     print(f"peak resident memory of this benchmark process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     if args.million:
         m = _million(1_000_000)
@@ -127,7 +146,7 @@ def main(argv=None) -> int:
             f"peak resident memory {m['peak_rss_mb']:.0f} MB, {m['violated']} violations"
         )
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        sj.atomic_write_json(args.json, result)
     return 0
 
 

@@ -14,7 +14,7 @@ import argparse
 import sys
 import time
 
-from _args import add_run_options, run_options_error
+from _args import add_cluster_options, add_run_options, run_options_error, start_cluster
 
 NOTES = {"spread": ", rho = 0.15, dt = 1e-3 s", "rho": ", spread = 1, dt = 1e-3 s", "dt": ", rho = 0.15, spread = 1"}
 
@@ -23,8 +23,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--what", choices=("spread", "rho", "dt", "all"), default="all")
     add_run_options(ap, "sweeps")
+    add_cluster_options(ap)
     args = ap.parse_args(argv)
-    if (code := run_options_error(args, "sweep.py")) is not None:
+    if (code := run_options_error(args, "sweep.py") or start_cluster(args, "sweep.py")) is not None:
         return code
 
     import sandwich_jax as sj
@@ -33,16 +34,20 @@ def main(argv=None) -> int:
 
     whats = ("spread", "rho", "dt") if args.what == "all" else (args.what,)
     table = {}
+    writer = sj.cluster.is_writer()  # more than one process: process 0 alone writes and prints
     for what in whats:
         t0 = time.perf_counter()
         show = lambda r, what=what: print(
             f"  {r['actuator']:9s} {what}={r['value']:<8g} violations {r['violated']:5d}/{r['n']}  width/eps median {r['width_ratio_q50'] or float('nan'):.3f} max {r['width_ratio_max'] or float('nan'):.3f}",
             flush=True,
         )
-        rows = run_sweep(what, n=args.n, seed=args.seed, t_final=args.t_final, progress=show)
-        figure_sweep(rows, what, args.out / f"sweep_{what}.png", NOTES[what])
+        rows = run_sweep(what, n=args.n, seed=args.seed, t_final=args.t_final, progress=show if writer else None)
         table[what] = rows
-        print(f"{what}: {len(rows)} points in {time.perf_counter() - t0:.0f} s", flush=True)
+        if writer:
+            figure_sweep(rows, what, args.out / f"sweep_{what}.png", NOTES[what])
+            print(f"{what}: {len(rows)} points in {time.perf_counter() - t0:.0f} s", flush=True)
+    if not writer:
+        return 0
     sj.atomic_write_json(args.out / "sweeps.json", table)
     md = []
     for what, rows in table.items():

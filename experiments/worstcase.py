@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+from _args import add_cluster_options, start_cluster
+
 ROOT = Path(__file__).resolve().parents[1]
 X0_BOX = ((-1.0, -1.0), (1.0, 1.0))  # rad, rad/s: initial states for the reaching-time search
 
@@ -32,10 +34,13 @@ def main(argv=None) -> int:
     ap.add_argument("--dt", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "worstcase")
+    add_cluster_options(ap)
     args = ap.parse_args(argv)
     if args.budget < args.popsize or args.popsize < 4 or min(args.spread) <= 0 or args.dt <= 0 or args.t_final < args.dt:
         print("worstcase.py: error: need popsize >= 4, budget >= popsize, spreads > 0 and 0 < dt <= t_final", file=sys.stderr)
         return 2
+    if (code := start_cluster(args, "worstcase.py")) is not None:
+        return code
 
     import sandwich_jax as sj
     from sandwich_jax.plotting import figure_search
@@ -45,6 +50,7 @@ def main(argv=None) -> int:
     cases = [(act, sp, "width", None) for act in actuators for sp in args.spread]
     cases += [(act, 1.0, "reach_time", X0_BOX) for act in actuators]
     rows, out = [], []
+    writer = sj.cluster.is_writer()  # more than one process: process 0 alone writes and prints
     for act, spread, objective, box in cases:
         sc = sj.paper_scenario(act)
         t0 = time.perf_counter()
@@ -63,13 +69,19 @@ def main(argv=None) -> int:
         _, trace, t = res.replay()
         name = f"{act}_{objective}_spread{spread:g}"
         label = "width/eps" if objective == "width" else "reaching time [s]"
-        figure_search(res, trace, t, args.out / f"{name}.png", f"{act}: worst {label} at spread {spread:g}, {res.evaluations} simulations")
+        if writer:
+            figure_search(
+                res, trace, t, args.out / f"{name}.png", f"{act}: worst {label} at spread {spread:g}, {res.evaluations} simulations"
+            )
         rows.append((act, spread, objective, res.best_value, res.random_best_value, res.evaluations, elapsed))
         out.append({"case": name, **res.summary(), "seconds": elapsed, "figure": f"{name}.png"})
-        print(
-            f"{name:36s} search {res.best_value:8.4f}  uniform {res.random_best_value:8.4f}  ({res.evaluations} each, {elapsed:.1f} s)",
-            flush=True,
-        )
+        if writer:
+            print(
+                f"{name:36s} search {res.best_value:8.4f}  uniform {res.random_best_value:8.4f}  ({res.evaluations} each, {elapsed:.1f} s)",
+                flush=True,
+            )
+    if not writer:
+        return 0
     sj.atomic_write_json(args.out / "summary.json", out)
     md = ["| actuator | spread | objective | CMA-ES best | uniform best (same budget) | simulations |", "|---|---|---|---|---|---|"]
     md += [f"| {a} | {sp:g} | {o} | {b:.4f} | {r:.4f} | {n} |" for a, sp, o, b, r, n, _ in rows]

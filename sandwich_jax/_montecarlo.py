@@ -311,13 +311,14 @@ def run_montecarlo(
         names override it. Default: envelopes on 250 points, the nominal and 3 worst draws traced.
       spread: 1.0 draws inside the design sets, > 1 further out (stress test).
       sampling: "uniform" inside the box, or "vertices" (random corners).
-      devices: None (all local devices; on a CPU one per core), an int (the first k) or a list.
+      devices: None (every device of every process; on a CPU one per core), an int (the first k
+        of each process) or a list.
       chunk_size: draws per compiled call (default: balanced chunks of at most 16384), rounded up
         to a multiple of 16 x the device count.
       progress: called as ``progress(draws_done, n)`` after each chunk.
       checkpoint_dir: if given, each finished chunk is saved there atomically and a rerun with the
         same settings resumes from the saved chunks (an interrupted run loses only the chunk in
-        flight).
+        flight). Under jax.distributed, process 0 alone reads and writes it.
 
     Returns a frozen :class:`Report` with per-draw arrays of shape (n,), the true parameters,
     envelopes, traces, and ``summary()``.

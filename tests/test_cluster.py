@@ -25,7 +25,8 @@ sys.path.insert(0, str(ROOT / "experiments"))
 import merge  # noqa: E402
 import montecarlo  # noqa: E402
 
-SMALL = ["--actuator", "deadzone", "--n", "300", "--t-final", "0.5", "--chunk-size", "64", "--traces", "0", "--no-figures"]
+SETTINGS = ["--actuator", "deadzone", "--t-final", "0.5", "--chunk-size", "96", "--traces", "0", "--no-figures"]
+SMALL = ["--n", "300", *SETTINGS]
 
 
 def _free_port() -> int:
@@ -34,9 +35,21 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _launch(per_process: list[list], timeout: float) -> list[subprocess.Popen]:
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    """A JAX persistent compilation cache shared by the processes of this module's runs (the same
+    settings compile to the same program, so later launches skip most of the compilation)."""
+    return tmp_path_factory.mktemp("jax_cache")
+
+
+def _launch(per_process: list[list], timeout: float, cache: Path) -> list[subprocess.Popen]:
     """Start one montecarlo.py per argument list, one CPU device each, killed after ``timeout``."""
-    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "1", "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    env = {
+        **os.environ,
+        "JAX_NUM_CPU_DEVICES": "1",
+        "JAX_COMPILATION_CACHE_DIR": str(cache),
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+    }
     procs = [
         subprocess.Popen(
             [sys.executable, str(CLI), *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT
@@ -70,17 +83,17 @@ def _assert_identical(a: dict, b: dict):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
-def test_two_processes_give_the_per_draw_results_of_one_and_only_process_0_writes(tmp_path):
+def test_two_processes_give_the_per_draw_results_of_one_and_only_process_0_writes(tmp_path, compile_cache):
     """Two processes on 127.0.0.1 (gloo), one device each, resuming two chunks that process 0 finds
     saved: per-draw arrays bit-identical to one process with two devices and to the default run."""
     sc = sj.paper_scenario("deadzone")
-    kw = dict(t_final=0.5, chunk_size=64, traces=0, worst=0)  # traces do not enter the chunks, nor their fingerprint
+    kw = dict(t_final=0.5, chunk_size=96, traces=0, worst=0)  # traces do not enter the chunks, nor their fingerprint
     partial = tmp_path / "p0" / "deadzone" / "partial"
     default = sj.run_montecarlo(sc, 300, checkpoint_dir=partial, **kw)  # an earlier, interrupted run of the same job
     for chunk in sorted(partial.glob("chunk_*.npz"))[2:]:
         chunk.unlink()
     port = _free_port()
-    procs = _launch([[*SMALL, *_cluster_args(port, i, tmp_path / f"p{i}")] for i in (0, 1)], timeout=240)
+    procs = _launch([[*SMALL, *_cluster_args(port, i, tmp_path / f"p{i}")] for i in (0, 1)], timeout=240, cache=compile_cache)
     outs = [p.communicate() for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert not (tmp_path / "p1").exists()  # process 1 wrote nothing
@@ -89,17 +102,17 @@ def test_two_processes_give_the_per_draw_results_of_one_and_only_process_0_write
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["environment"]["device_count"] == 2 and summary["timing"]["chunks_resumed"] == 2
     assert not partial.exists()
-    merged = _draws(folder)
-    _assert_identical(merged, _as_written(default))
+    two = _draws(folder)
+    _assert_identical(two, _as_written(default))
     if len(jax.local_devices()) != 2:  # the default run above had another device count
-        _assert_identical(merged, _as_written(sj.run_montecarlo(sc, 300, devices=2, **kw)))
+        _assert_identical(two, _as_written(sj.run_montecarlo(sc, 300, devices=2, **kw)))
 
 
-@pytest.mark.parametrize("victim", [1, 0])
-def test_a_process_that_dies_mid_run_stops_the_other_with_a_clear_message(tmp_path, victim):
-    long = ["--actuator", "deadzone", "--n", 8192, "--t-final", 2.0, "--chunk-size", 128, "--traces", 0, "--no-figures"]
+@pytest.mark.parametrize("victim", [1, pytest.param(0, marks=pytest.mark.slow)])  # 0: the coordinator dies
+def test_a_process_that_dies_mid_run_stops_the_other_with_a_clear_message(tmp_path, compile_cache, victim):
+    long = ["--n", 30000, *SETTINGS]  # 313 chunks
     port = _free_port()
-    procs = _launch([[*long, *_cluster_args(port, i, tmp_path / f"p{i}")] for i in (0, 1)], timeout=180)
+    procs = _launch([[*long, *_cluster_args(port, i, tmp_path / f"p{i}")] for i in (0, 1)], timeout=180, cache=compile_cache)
     for line in procs[0].stderr:  # process 0's progress: the first chunk is done
         if "draws" in line:
             break
@@ -145,6 +158,13 @@ def test_three_shards_merged_equal_one_run_file_by_file(tmp_path, capsys):
     assert merge.main(["--out", str(tmp_path / "x"), str(shards[0]), str(tmp_path / "seed1"), str(shards[2])]) == 2
     err = capsys.readouterr().err
     assert "seed1/deadzone is not a shard of the same run" in err and "seed 1 vs 0" in err, err
+    manifest = shards[1] / "deadzone" / "shard.json"
+    original = manifest.read_text()
+    manifest.write_text(original.replace(json.loads(original)["code"], "0" * 16))  # as if run by other code
+    assert merge.main(["--out", str(tmp_path / "x"), *map(str, shards)]) == 2
+    err = capsys.readouterr().err
+    assert "shard1/deadzone is not a shard of the same run" in err and "other sandwich_jax code" in err, err
+    manifest.write_text(original)
     (shards[2] / "deadzone" / "chunk_0000000192.npz").unlink()  # a task that was interrupted
     assert merge.main(["--out", str(tmp_path / "x"), *map(str, shards)]) == 2
     assert "shard 2/3 in" in capsys.readouterr().err
@@ -161,7 +181,7 @@ def test_three_shards_merged_equal_one_run_file_by_file(tmp_path, capsys):
         (["--cluster-timeout", "0"], "timeout_s=0 is invalid"),
         (["--shard", "3/3"], "0 <= I < N"),
         (["--shard", "1-3"], "must be I/N"),
-        (["--shard", "0/6"], "the run has 5 chunk(s)"),
+        (["--shard", "0/6"], "the run has 4 chunk(s)"),
     ],
 )
 def test_bad_cluster_and_shard_options_exit_2_with_one_line(tmp_path, capsys, args, message):
@@ -172,6 +192,17 @@ def test_bad_cluster_and_shard_options_exit_2_with_one_line(tmp_path, capsys, ar
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and message in err, err
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("script", ["sweep", "worstcase", "baselines", "bench"])
+def test_every_experiment_script_takes_the_cluster_options(tmp_path, capsys, script):
+    module = __import__(script)
+    code = module.main(["--out" if script != "bench" else "--json", str(tmp_path / "x"), "--coordinator", "h:1", "--num-processes", "2"])
+    err = capsys.readouterr().err.strip()
+    assert (
+        code == 2
+        and err == f"{script}.py: error: coordinator, num_processes and process_id go together: give all three (or none, to detect Slurm)"
+    )
 
 
 def test_slurm_is_detected_only_in_a_step_of_several_tasks_and_can_be_turned_off(monkeypatch):
