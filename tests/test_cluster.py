@@ -219,6 +219,32 @@ def test_slurm_is_detected_only_in_a_step_of_several_tasks_and_can_be_turned_off
     assert not cluster.under_slurm_step()
 
 
+def test_a_slurm_step_of_two_tasks_joins_one_run_without_flags():
+    """Two processes with the variables srun sets (node list localhost): JAX's own Slurm detection
+    connects them; the coordinator port derives from the job id, so pick a free one."""
+    for port in range(65535, 61439, -1):
+        try:
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", port))
+            break
+        except OSError:
+            continue
+    code = "import jax, sandwich_jax as sj; ok = sj.cluster.initialize(timeout_s=30); print(ok, jax.process_count(), len(jax.devices()))"
+    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "1", "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    step = dict(SLURM_JOB_ID=str(port - 61440), SLURM_STEP_NODELIST="localhost", SLURM_NTASKS="2")
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code],
+            env={**env, **step, "SLURM_PROCID": str(i), "SLURM_LOCALID": str(i)},
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for i in (0, 1)
+    ]
+    outs = [p.communicate(timeout=90)[0] for p in procs]
+    assert all(out.strip().splitlines()[-1] == "True 2 2" for out in outs), outs
+
+
 def test_the_cpu_is_split_into_devices_only_when_jax_computes_on_it(monkeypatch):
     monkeypatch.setenv("JAX_PLATFORMS", "cuda")
     assert not _cpu_is_the_backend()
