@@ -441,17 +441,17 @@ class Checkpoint:
                 old.unlink()
         stamp.write_text(fingerprint)
 
-    def path(self, start: int) -> Path:
+    def _path(self, start: int) -> Path:
         return self.folder / f"chunk_{start:010d}.npz"
 
     def save(self, start: int, result: ChunkResult) -> None:
         if is_writer():
             arrays = {f"{group}/{k}": v for group, part in zip(self.GROUPS, result) for k, v in (part or {}).items()}
-            atomic_savez(self.path(start), arrays, compress=False)
+            atomic_savez(self._path(start), arrays, compress=False)
 
     def load_all(self, starts) -> dict[int, ChunkResult]:
         """The saved chunks among ``starts``, by start, in every process."""
-        paths = [self.path(start) for start in starts]
+        paths = [self._path(start) for start in starts]
         blobs = share_from_writer([p.read_bytes() if is_writer() and p.exists() else b"" for p in paths])
         return {start: self._parse(blob) for start, blob in zip(starts, blobs) if blob}
 

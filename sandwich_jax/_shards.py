@@ -5,7 +5,8 @@ with the same settings gives, per-draw arrays, envelopes and traced draws includ
 A shard folder is a Checkpoint (``fingerprint.txt``, ``chunk_<start>.npz``) plus ``shard.json``:
 which shard of how many, the settings fingerprint, a hash of the package's source code, the
 settings and scenario as the summary writes them, the chunk starts, whether the shard is complete,
-its timing, and the pickled (scenario, settings) the merge rebuilds the Report from.
+its timing, and the pickled (scenario, settings) the merge rebuilds the Report from (so merge only
+folders you trust, as with any pickle).
 """
 
 from __future__ import annotations
@@ -107,7 +108,7 @@ def merge_shards(folders, *, devices=None) -> Report:
     """The Report of one run from the k folders of its job-array tasks (any order). Refuses, naming
     the folder, shards of other settings, seeds, scenario or code, a missing, repeated or unfinished
     shard. Counts, Clopper-Pearson bounds, per-draw arrays, envelopes and traced draws are those of
-    one run with the same settings (chunk size included); only the timing differs."""
+    one run with the same settings (chunk size included); only the timing and the devices differ."""
     wall0 = time.perf_counter()
     folders = [Path(f) for f in folders]
     if not folders:
