@@ -39,6 +39,8 @@ def _shard(text: str) -> tuple[int, int]:
 def add_cluster_options(ap: argparse.ArgumentParser, shard: bool = False) -> None:
     """The options of every experiment script for more than one process (docs/design.md section 9)
     and, with ``shard``, for one task of a job array."""
+    from sandwich_jax.cluster import DEFAULT_TIMEOUT_S
+
     g = ap.add_argument_group("more than one process (README, 'More than one machine')")
     g.add_argument("--coordinator", metavar="HOST:PORT", help="join a multi-process run whose process 0 listens at HOST:PORT")
     g.add_argument("--num-processes", type=int, metavar="N", help="number of processes of the run (with --coordinator)")
@@ -48,7 +50,7 @@ def add_cluster_options(ap: argparse.ArgumentParser, shard: bool = False) -> Non
         "--cluster-timeout",
         type=int,
         metavar="S",
-        help="seconds to wait for the other processes to join, or for a silent one before stopping (default: sandwich_jax.cluster.DEFAULT_TIMEOUT_S)",
+        help=f"seconds to wait for the other processes to join, or for a silent one before stopping (default {DEFAULT_TIMEOUT_S})",
     )
     if shard:
         g.add_argument(
