@@ -11,17 +11,42 @@ report.md and figures (PNG). Example:
 
     python experiments/montecarlo.py --n 10000
     python experiments/montecarlo.py --n 2000 --actuator backlash --spread 3 --out /tmp/stress
+
+Every setting, the output folder, the Rerun sink and the projected memory, disk and time are
+checked before anything is compiled: a bad one stops the run with one line and exit code 2.
+Ctrl-C stops it with exit code 130 and keeps every finished chunk; the same command resumes.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import os
+import shutil
+import socket
 import sys
 import tempfile
+import threading
 import time
+import urllib.parse
 from pathlib import Path
 
 ACTUATORS = ("backlash", "deadzone")
+MAX_DRAWS = 2**31 - 2**20  # draw indices are int32 (a padded chunk must still fit)
+MAX_STEPS = 2**31 - 1  # the step counter of the scan is int32
+MAX_TRACES = 256  # each traced draw is recorded in full
+ENVELOPE_POINTS, WORST = 250, 3
+LONG_RUN_S = 60.0  # warn with an estimate beyond this
+REFUSE_RUN_S = 3600.0  # refuse without --yes beyond this
+# Projection constants, measured on the project's 2-core machine (README, Reliability): draw-steps/s
+# per device, resident bytes per draw (results on the host) and per draw of a chunk (its recorded
+# envelope signals and their reduction), checkpoint bytes per draw, and the fixed part.
+RATE_PER_DEVICE = {"float32": 3.0e7, "float64": 1.5e7}
+HOST_BYTES_PER_DRAW = {"float32": 400, "float64": 700}
+CHUNK_BYTES_PER_DRAW = {"float32": 20_000, "float64": 30_000}
+CHECKPOINT_BYTES_PER_DRAW = {"float32": 160, "float64": 300}
+BASE_BYTES = 700e6
 
 
 class _Parser(argparse.ArgumentParser):
@@ -29,16 +54,28 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def _positive(kind, name):
+class UsageError(Exception):
+    """A bad input: one line on stderr, exit code 2."""
+
+
+def _number(kind, name, minimum=None, exclusive=True):
+    """A finite number (an int may be written 1e6 or 10_000) above ``minimum``."""
+    what = "an integer" if kind is int else "a number"
+    bound = "" if minimum is None else f" {'>' if exclusive else '>='} {minimum:g}"
+
     def parse(text):
         try:
-            value = kind(text)
+            value = float(text.replace("_", ""))
         except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{name} must be a {'positive integer' if kind is int else 'positive number'}, got {text!r}"
-            ) from None
-        if not value > 0 or value == float("inf"):
-            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text}")
+            raise argparse.ArgumentTypeError(f"{name} must be {what}{bound}, got {text!r}") from None
+        if kind is int:
+            if not value.is_integer():
+                raise argparse.ArgumentTypeError(f"{name} must be {what}{bound}, got {text!r}")
+            value = int(value)
+        elif value != value or value in (float("inf"), float("-inf")):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number{bound}, got {text}")
+        if minimum is not None and (value <= minimum if exclusive else value < minimum):
+            raise argparse.ArgumentTypeError(f"{name} must be{bound}, got {text}")
         return value
 
     return parse
@@ -62,7 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n\n")[0] + "\n\n" + __doc__.split("\n\n")[1],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--n", type=_positive(int, "--n"), default=10000, help="number of parameter draws per actuator (default 10000)")
+    p.add_argument(
+        "--n", type=_number(int, "--n", 0), default=10000, help="number of parameter draws per actuator, e.g. 10000 or 1e6 (default 10000)"
+    )
     p.add_argument(
         "--actuator", choices=(*ACTUATORS, "both"), default="both", help="backlash (Theorem 4), deadzone (Theorem 3) or both (default)"
     )
@@ -74,19 +113,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--spread",
-        type=_positive(float, "--spread"),
+        type=_number(float, "--spread", 0),
         default=1.0,
         help="draw true parameters spread x further from nominal than the design set (1 = inside; >1 = stress test)",
     )
     p.add_argument(
         "--sampling", choices=("uniform", "vertices"), default="uniform", help="uniform inside the box, or random vertices (corners) of it"
     )
-    p.add_argument("--t-final", type=_positive(float, "--t-final"), default=10.0, help="simulated time in s (default 10)")
+    p.add_argument("--t-final", type=_number(float, "--t-final", 0), default=10.0, help="simulated time in s (default 10)")
     p.add_argument(
-        "--dt", type=_positive(float, "--dt"), default=1e-3, help="control period in s: sensors read, v computed and held (default 1e-3)"
+        "--dt",
+        type=_number(float, "--dt", 0),
+        default=1e-3,
+        help="control period in s: sensors read, v computed and held; it must divide --t-final (default 1e-3)",
     )
-    p.add_argument("--substeps", type=_positive(int, "--substeps"), default=1, help="RK4 steps per control period (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="random seed: fixes every draw (default 0)")
+    p.add_argument("--substeps", type=_number(int, "--substeps", 0), default=1, help="RK4 steps per control period (default 1)")
+    p.add_argument("--seed", type=_number(int, "--seed", 0, exclusive=False), default=0, help="random seed: fixes every draw (default 0)")
     p.add_argument("--x64", action="store_true", help="simulate in float64 (2-3x slower)")
     p.add_argument(
         "--theta-rule",
@@ -102,32 +144,38 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--theta",
-        type=float,
+        type=_number(float, "--theta"),
         nargs=2,
         metavar=("T1", "T2"),
         default=(1.1, 1.1),
         help="theta1 theta2 (the minimum of the adaptive rule); default 1.1 1.1",
     )
     p.add_argument(
-        "--traces", type=int, default=8, help="random draws traced in full for the figures, besides the nominal and worst 3 (default 8)"
+        "--traces",
+        type=_number(int, "--traces", 0, exclusive=False),
+        default=8,
+        help=f"random draws traced in full for the figures, besides the nominal and worst 3 (default 8, at most {MAX_TRACES})",
     )
     p.add_argument(
         "--devices",
-        type=_positive(int, "--devices"),
+        type=_number(int, "--devices", 0),
         default=None,
         help="devices to shard the draws over (default: all; on a CPU one per core)",
     )
     p.add_argument(
         "--chunk-size",
-        type=_positive(int, "--chunk-size"),
+        type=_number(int, "--chunk-size", 0),
         default=None,
-        help="draws per compiled call (default: balanced chunks of at most 4096)",
+        help="draws per compiled call (default: balanced chunks of at most 4096; at most --n)",
     )
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder; results go to OUT/<actuator>/ (default results/)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--yes", action="store_true", help="run even when the projected time, memory or disk is over the limits")
     viewer = p.add_mutually_exclusive_group()
     viewer.add_argument(
-        "--rerun", action="store_true", help="open the Rerun viewer on the run (with no display: save OUT/<actuator>/run.rrd instead)"
+        "--rerun",
+        action="store_true",
+        help="open the Rerun viewer on the run (with no reachable display: save OUT/<actuator>/run.rrd instead)",
     )
     viewer.add_argument(
         "--rerun-save", type=Path, metavar="PATH", help="write the Rerun recording to PATH (.rrd; with both actuators PATH_<actuator>.rrd)"
@@ -136,73 +184,275 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _rerun_sink(args, act: str, folder: Path) -> dict | None:
-    """Where this actuator's recording goes, or None when Rerun was not asked for."""
-    if args.rerun_save is not None:
-        path = args.rerun_save
-        if args.actuator == "both":
-            path = path.with_name(f"{path.stem}_{act}{path.suffix or '.rrd'}")
-        return {"save": path}
-    if args.rerun_connect:
-        return {"connect": args.rerun_connect}
-    if args.rerun:
-        from sandwich_jax.rerun_log import has_display
-
-        return {"spawn": True} if has_display() else {"save": folder / "run.rrd", "fallback": True}
-    return None
+# ---- checks that need no JAX ------------------------------------------------------------------
 
 
-def _unwritable(folder: Path) -> str | None:
-    """Why ``folder`` cannot take the results, or None."""
+def check_horizon(t_final: float, dt: float, substeps: int) -> int:
+    """The number of control steps; dt must divide t_final and the steps fit the int32 counter."""
+    if dt > t_final:
+        raise UsageError(f"--dt={dt:g} is invalid: the control period must not exceed --t-final={t_final:g}")
+    steps = t_final / dt
+    n_steps = round(steps)
+    if abs(n_steps - steps) > 1e-9 * max(1.0, steps):
+        fits = n_steps * dt if n_steps * dt <= t_final else (n_steps - 1) * dt
+        raise UsageError(
+            f"--dt={dt:g} does not divide --t-final={t_final:g} ({steps:.4g} periods): use --t-final {fits:g} "
+            f"or {fits + dt:g}, or --dt {t_final / -(-t_final // dt):g}"
+        )
+    if n_steps * substeps > MAX_STEPS:
+        raise UsageError(
+            f"--t-final={t_final:g} / --dt={dt:g} x --substeps={substeps} is {n_steps * substeps:.3g} integration steps: "
+            f"at most {MAX_STEPS} (the step counter is int32); shorten --t-final or lengthen --dt"
+        )
+    return n_steps
+
+
+def check_arguments(args) -> None:
+    """Everything that needs no JAX, so that these errors come in a fraction of a second."""
+    if args.n > MAX_DRAWS:
+        raise UsageError(f"--n={args.n} is too large: at most {MAX_DRAWS} draws per actuator (draw indices are int32)")
+    if args.traces > MAX_TRACES:
+        raise UsageError(f"--traces={args.traces} is too many: at most {MAX_TRACES} (each traced draw is recorded in full)")
+    if args.seed > 2**32 - 1:
+        raise UsageError(f"--seed={args.seed} is invalid: use 0..{2**32 - 1}")
+    args.n_steps = check_horizon(args.t_final, args.dt, args.substeps)
+    if args.rerun_save is not None and args.rerun_save.suffix not in ("", ".rrd"):
+        raise UsageError(f"--rerun-save {args.rerun_save} is invalid: a Rerun recording is an .rrd file (e.g. run.rrd)")
+    if args.rerun_connect is not None:
+        parse_viewer_url(args.rerun_connect)
+
+
+def parse_viewer_url(url: str) -> tuple[str, int]:
+    """(host, port) of a Rerun viewer URL such as rerun+http://127.0.0.1:9876/proxy."""
+    bad = f"--rerun-connect {url!r} is invalid: use rerun+http://HOST:PORT/proxy, e.g. rerun+http://127.0.0.1:9876/proxy"
+    try:
+        parts = urllib.parse.urlsplit(url)
+        port = parts.port
+    except ValueError:
+        raise UsageError(bad) from None
+    if parts.scheme not in ("rerun+http", "rerun+https", "rerun") or not parts.hostname or port is None or parts.path != "/proxy":
+        raise UsageError(bad)
+    return parts.hostname, port
+
+
+def _reachable(host: str, port: int, timeout: float = 2.0) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def display_problem() -> str | None:
+    """Why no viewer window can open here (no display, a stale one, no viewer program), or None."""
+    wayland, x11 = os.environ.get("WAYLAND_DISPLAY"), os.environ.get("DISPLAY")
+    if not (wayland or x11):
+        return "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
+    if shutil.which("rerun") is None and not (Path(sys.executable).parent / "rerun").exists():
+        return "the rerun viewer program is not installed"
+    if wayland:
+        sock = Path(wayland if wayland.startswith("/") else Path(os.environ.get("XDG_RUNTIME_DIR", "/run/user/0")) / wayland)
+        if sock.exists():
+            return None
+    if x11:
+        host, _, rest = x11.rpartition(":")
+        number = rest.split(".")[0]
+        if number.isdigit():
+            if host in ("", "unix"):
+                path = f"/tmp/.X11-unix/X{number}"
+                try:
+                    with socket.socket(socket.AF_UNIX) as s:
+                        s.settimeout(2.0)
+                        s.connect(path)
+                        return None
+                except OSError:
+                    pass
+            elif _reachable(host, 6000 + int(number)):
+                return None
+    return f"the display {x11 or wayland!r} does not answer (a stale DISPLAY?)"
+
+
+def _writable(folder: Path, what: str) -> None:
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-test-"):
-            return None
+            pass
     except OSError as e:
-        return f"--out {folder.parent} is not writable ({e.strerror or e}): choose a folder you can write to"
+        raise UsageError(f"{what} {folder} is not writable ({e.strerror or e}): choose a folder you can write to") from None
 
 
-def _fail(message: str):
-    print(f"montecarlo.py: error: {message}", file=sys.stderr)
-    return 2
+def _memory_available() -> float | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
-class _Progress:
-    """A one-line progress bar over chunks on stderr."""
+def _fmt_bytes(b: float) -> str:
+    return f"{b / 1e9:.3g} GB" if b >= 1e9 else f"{b / 1e6:.3g} MB"
 
-    def __init__(self, label: str):
-        self.label, self.t0, self.tty = label, time.perf_counter(), sys.stderr.isatty()
+
+def _fmt_time(s: float) -> str:
+    return f"{s / 3600:.3g} h" if s >= 3600 else f"{s / 60:.3g} min" if s >= 60 else f"{s:.2g} s"
+
+
+def projection(n: int, chunk: int, n_steps: int, substeps: int, dtype: str, ndev: int, runs: int) -> dict:
+    """Projected peak memory, checkpoint disk and time of ``runs`` actuators (README, Reliability)."""
+    rate = RATE_PER_DEVICE[dtype] * ndev / (1 + 0.6 * (substeps - 1))  # an RK4 substep costs about 60% of a step
+    return {
+        "memory": BASE_BYTES + n * HOST_BYTES_PER_DRAW[dtype] + chunk * CHUNK_BYTES_PER_DRAW[dtype],
+        "disk": 2 * n * CHECKPOINT_BYTES_PER_DRAW[dtype],  # the chunks and draws.npz of one actuator at a time
+        "time": runs * (n * n_steps / rate + 5.0),  # plus compilation, traces and figures
+    }
+
+
+def check_resources(proj: dict, args, out: Path) -> list[str]:
+    """Refuse (UsageError) what would not fit or take over an hour, unless --yes; the warnings to print."""
+    problems, warnings = [], []
+    avail = _memory_available()
+    if avail is not None and proj["memory"] > 0.8 * avail:
+        problems.append(
+            f"needs about {_fmt_bytes(proj['memory'])} of memory and {_fmt_bytes(avail)} is available: lower --n or --chunk-size"
+        )
+    free = shutil.disk_usage(out if out.exists() else next(p for p in out.resolve().parents if p.exists())).free
+    if proj["disk"] > 0.9 * free:
+        problems.append(f"needs about {_fmt_bytes(proj['disk'])} of disk under {out} and {_fmt_bytes(free)} is free: lower --n")
+    if proj["time"] > REFUSE_RUN_S:
+        problems.append(f"would take about {_fmt_time(proj['time'])} (estimate): lower --n or --t-final")
+    elif proj["time"] > LONG_RUN_S:
+        warnings.append(f"this run will take about {_fmt_time(proj['time'])} (estimate; the progress line refines it)")
+    if problems and not args.yes:
+        raise UsageError(f"--n={args.n} {'; '.join(problems)}; or pass --yes to run it anyway")
+    return warnings + [f"going ahead (--yes): {p}" for p in problems]
+
+
+# ---- output -----------------------------------------------------------------------------------
+
+
+def _err(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+class Progress:
+    """Progress over chunks on stderr with the time left: the first chunk calibrates it (before
+    that, the projection's estimate). On a terminal one line redrawn; otherwise a line every 5 s."""
+
+    def __init__(self, label: str, projected_s: float):
+        self.label, self.projected_s, self.tty = label, projected_s, sys.stderr.isatty()
+        self.first: tuple[float, int] | None = None
+        self.last_line = 0.0
+        self.open = False
 
     def __call__(self, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if self.first is None:
+            self.first = (now, done)
+            left = f"about {_fmt_time(self.projected_s * (total - done) / total)} left (estimate)" if done < total else "done"
+        else:
+            t0, d0 = self.first
+            rate = (done - d0) / max(now - t0, 1e-9)
+            left = f"about {_fmt_time((total - done) / rate)} left" if done < total and rate > 0 else "done"
+        if not self.tty and done < total and now - self.last_line < 5.0 and self.last_line:
+            return
+        self.last_line = now
         frac = done / total
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        line = f"{self.label:9s} [{bar}] {done}/{total} draws  {time.perf_counter() - self.t0:5.1f} s"
-        print(("\r" + line) if self.tty else line, end="" if self.tty and done < total else "\n", file=sys.stderr, flush=True)
+        line = f"{self.label:9s} [{bar}] {done}/{total} draws, {left}"
+        self.open = self.tty and done < total
+        print(("\r" + line.ljust(90)) if self.tty else line, end="" if self.open else "\n", file=sys.stderr, flush=True)
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.traces < 0:
-        return _fail(f"--traces must be >= 0, got {args.traces}")
-    if args.dt > args.t_final:
-        return _fail(f"--dt={args.dt} is invalid: the control period must not exceed --t-final={args.t_final}")
-    if args.seed < 0:
-        return _fail(f"--seed must be >= 0, got {args.seed}")
-    actuators = ACTUATORS if args.actuator == "both" else (args.actuator,)
+def print_table(rows, total_s: float, setup_s: float, folders) -> None:
+    head = (
+        f"{'actuator':9s} {'draws':>7s} {'violations':>13s} {'CP95 bound':>10s} {'worst w/eps':>11s} {'forbidden':>9s} "
+        f"{'diverged':>8s} {'not reached':>11s} {'any failure':>11s} {'CP95':>8s} {'draw-steps/s':>12s} {'time':>8s}"
+    )
+    print(head)
+    print("-" * len(head))
+    for act, s, t in rows:
+        c = s["counts"]
+        rate = s["timing"].get("draw_steps_per_s")
+        worst = s["width_ratio"].get("max")
+        violations = f"{c['violated']}/{c['finite_reached']}"
+        print(
+            f"{act:9s} {c['draws']:7d} {violations:>13s} {s['violation_probability_upper95']:10.2e} "
+            f"{'n/a' if worst is None else f'{worst:.4f}':>11s} {c['forbidden_draws']:9d} {c['nonfinite']:8d} {c['not_reached']:11d} "
+            f"{c['failed_any']:11d} {s['failure_probability_upper95']:8.2e} {(rate or 0):12.3g} {t:>8s}"
+        )
+    print("violations: k/m, k of the m draws that reached the layer and stayed finite left [-eps2_max, eps1_max]; forbidden:")
+    print("draws that entered the forbidden region; diverged: NaN, inf or |x| > 1e6; any failure: any of these or the layer never")
+    print("reached; CP95: exact 95% upper bounds on the probabilities of a violation and of any failure")
+    print(f"total {total_s:.1f} s (setup {setup_s:.1f} s); results in {', '.join(str(f) for f in folders)}")
 
-    import jax
 
-    if args.x64:
-        jax.config.update("jax_enable_x64", True)
-    import sandwich_jax as sj
+# ---- the run ----------------------------------------------------------------------------------
+
+
+def _fingerprint(settings_fp: str, args) -> str:
+    """What the files of one actuator depend on: the simulation settings and what is recorded."""
+    blob = json.dumps([settings_fp, args.traces, WORST, ENVELOPE_POINTS, not args.no_figures])
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def finished_earlier(folder: Path, fingerprint: str) -> dict | None:
+    """The summary of a complete earlier run with the same fingerprint in ``folder``, or None."""
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    complete = all((folder / f).exists() for f in summary.get("files", ["-"]))
+    return summary if summary.get("cli", {}).get("fingerprint") == fingerprint and complete else None
+
+
+def open_sinks(args, jobs, sj) -> dict:
+    """One Rerun recording per actuator to run, opened now so that a bad sink fails before any work."""
+    if not (args.rerun or args.rerun_save or args.rerun_connect):
+        return {}
+    from sandwich_jax.rerun_log import open_recording
+
+    sinks = {}
+    for job in jobs:
+        act, sc, folder = job["act"], job["sc"], job["folder"]
+        if args.rerun_save is not None:
+            path = args.rerun_save if args.rerun_save.suffix else args.rerun_save.with_suffix(".rrd")
+            if args.actuator == "both":
+                path = path.with_name(f"{path.stem}_{act}.rrd")
+            if path.is_dir():
+                raise UsageError(f"--rerun-save {path} is a folder: give a file name such as {path / 'run.rrd'}")
+            _writable(path.parent, "--rerun-save folder")
+            sink, note = {"save": path}, f"Rerun recording: {path} (open it with: rerun {path})"
+        elif args.rerun_connect:
+            host, port = parse_viewer_url(args.rerun_connect)
+            if not _reachable(host, port):
+                raise UsageError(
+                    f"--rerun-connect {args.rerun_connect}: no Rerun viewer answers at {host}:{port}; start one with `rerun`, or use --rerun-save"
+                )
+            sink, note = {"connect": args.rerun_connect}, None
+        elif problem := display_problem():
+            path = folder / "run.rrd"
+            sink, note = {"save": path}, f"{problem}: saved {path} instead; open it with: rerun {path}"
+        else:
+            sink, note = {"spawn": True}, None
+        try:
+            rec = open_recording(sc, seed=args.seed, **sink)
+        except Exception as e:  # rerun raises RuntimeError on a file it cannot create or a viewer it cannot start
+            raise UsageError(f"Rerun sink {next(iter(sink.values()))}: {e}") from None
+        sinks[act] = (rec, note, sink)
+    return sinks
+
+
+def plan(args, sj) -> tuple[list, list]:
+    """Validate every setting with the library's own checks; return (jobs, reused rows)."""
     from sandwich_jax._devices import draw_devices
     from sandwich_jax._montecarlo import validate_settings
-    from sandwich_jax.results import write_results
 
-    # Balanced chunks of at most 4096 draws by default, so that the progress bar moves.
-    chunk = args.chunk_size or -(-args.n // -(-args.n // 4096))
-    jobs = []
-    try:  # every setting is validated before the first simulation
+    actuators = ACTUATORS if args.actuator == "both" else (args.actuator,)
+    try:
+        ndev = len(draw_devices(args.devices))
+        jobs = []
         for act in actuators:
             overrides = dict(theta=tuple(args.theta), gain=args.gain)
             if args.theta_rule and act == "backlash":
@@ -217,74 +467,143 @@ def main(argv=None) -> int:
                 substeps=args.substeps,
                 traces=args.traces,
             )
-            n_dev = len(draw_devices(args.devices))
-            validate_settings(sc, args.n, chunk_size=chunk, envelope_points=250, worst=3, ndev=n_dev, dtype=None, **kw)
-            jobs.append((act, sc, kw))
-    except ValueError as e:
-        return _fail(str(e))
-    for act in actuators:
-        if problem := _unwritable(args.out / act):
-            return _fail(problem)
-
-    rows = []
-    t_all = time.perf_counter()
-    for act, sc, kw in jobs:
-        t0 = time.perf_counter()
-        folder = args.out / act
-        try:
-            report = sj.run_montecarlo(
-                sc, args.n, devices=args.devices, chunk_size=chunk, progress=_Progress(act), checkpoint_dir=folder / "partial", **kw
+            s = validate_settings(
+                sc, args.n, chunk_size=args.chunk, envelope_points=ENVELOPE_POINTS, worst=WORST, ndev=ndev, dtype=None, **kw
             )
-        except KeyboardInterrupt:
-            print(f"\ninterrupted: finished chunks are kept in {folder / 'partial'}; rerun the same command to resume", file=sys.stderr)
-            return 130
-        figures = []
-        if not args.no_figures:
-            from sandwich_jax.plotting import save_figures
+            folder = (args.out / act).resolve()
+            jobs.append(dict(act=act, sc=sc, kw=kw, folder=folder, fp=_fingerprint(s.fingerprint(sc), args), dtype=s.dtype, ndev=ndev))
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    todo, reused = [], []
+    for job in jobs:
+        if (summary := finished_earlier(job["folder"], job["fp"])) is not None:
+            reused.append((job, summary))
+        else:
+            todo.append(job)
+    return todo, reused
 
-            figures = [p.name for p in save_figures(report, folder)]
-        written = write_results(report, folder, figures)
-        sink = _rerun_sink(args, act, folder)
-        if sink is not None:
-            from sandwich_jax.rerun_log import log_report, open_recording
 
-            fallback = sink.pop("fallback", False)
-            rec = open_recording(report, **sink)
-            log_report(report, rec, written["report"].read_text())
+class Stage:
+    """What the run is doing now, for the line an interruption prints."""
+
+    def __init__(self):
+        self.text, self.partial = "starting", None
+
+
+def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
+    """Simulate one actuator and write its folder; return (summary, stage durations)."""
+    from sandwich_jax.results import claim_folder, remove_stale, render_markdown, write_run
+
+    act, folder = job["act"], job["folder"]
+    partial = folder / "partial"
+    keep = ("run.rrd",) if sink and sink[2].get("save") == folder / "run.rrd" else ()
+    claim_folder(folder, keep)  # the earlier run's results go before this run writes anything
+    partial.mkdir(parents=True, exist_ok=True)
+    remove_stale(partial, [])  # temporary files of a write that was interrupted
+    stage.text, stage.partial = f"{act}: simulation", partial
+    report = sj.run_montecarlo(
+        job["sc"],
+        args.n,
+        devices=args.devices,
+        chunk_size=args.chunk,
+        progress=Progress(act, projected_s),
+        checkpoint_dir=partial,
+        **job["kw"],
+    )
+    t = report.timing
+    times = {"compile": t["compile_s"], "simulate": t["simulate_s"], "traces": t["traces_s"]}
+    if sink is not None:
+        stage.text = f"{act}: Rerun recording"
+        t0 = time.perf_counter()
+        from sandwich_jax.rerun_log import log_report
+
+        rec, note, _ = sink
+        try:
+            log_report(report, rec, render_markdown(report, report.summary(), []))
             rec.flush()
             rec.disconnect()
-            if fallback:
-                print(f"no display for the Rerun viewer: saved {sink['save']}; open it with: rerun {sink['save']}", file=sys.stderr)
-            elif "save" in sink:
-                print(f"Rerun recording: {sink['save']} (open it with: rerun {sink['save']})", file=sys.stderr)
-        for old in (folder / "partial").glob("*"):
-            old.unlink()
-        (folder / "partial").rmdir()
-        summary = report.summary()
-        rows.append((act, summary, time.perf_counter() - t0))
-    print_table(rows, time.perf_counter() - t_all, args.out)
+            if note:
+                _err(note)
+        except Exception as e:  # a viewer that went away must not cost the results
+            _err(f"{act}: the Rerun recording failed ({type(e).__name__}: {e}); the results are written anyway")
+        times["rerun"] = time.perf_counter() - t0
+    stage.text = f"{act}: writing results"
+    t0 = time.perf_counter()
+    extra = {"cli": {"fingerprint": job["fp"], "argv": sys.argv[1:], "chunks_resumed": t["chunks_resumed"]}}
+    written = write_run(report, folder, figures=not args.no_figures, keep=keep, extra=extra)
+    times["files" if args.no_figures else "figures and files"] = time.perf_counter() - t0
+    shutil.rmtree(partial)  # the summary is written: the chunks are no longer needed to resume
+    stage.partial = None
+    resumed = f" ({t['chunks_resumed']} of {t['chunks']} chunks resumed)" if t["chunks_resumed"] else ""
+    _err(f"{act}: " + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()) + f"{resumed} -> {folder}")
+    return json.loads(written["summary"].read_text()), sum(times.values())
+
+
+def main(argv=None) -> int:
+    t_start = time.perf_counter()
+    stage = Stage()
+    try:
+        args = build_parser().parse_args(argv)
+        check_arguments(args)
+        if args.chunk_size is not None and args.chunk_size > args.n:
+            _err(f"montecarlo.py: note: --chunk-size={args.chunk_size} is more than --n={args.n}: using chunks of {args.n}")
+        # Balanced chunks of at most 4096 draws by default, so that the progress bar moves.
+        args.chunk = min(args.chunk_size, args.n) if args.chunk_size else -(-args.n // -(-args.n // 4096))
+        for act in ACTUATORS if args.actuator == "both" else (args.actuator,):
+            _writable(args.out / act, "--out")
+        import jax
+
+        if args.x64:
+            jax.config.update("jax_enable_x64", True)
+        import sandwich_jax as sj
+
+        todo, reused = plan(args, sj)
+        if todo:
+            j = todo[0]
+            proj = projection(args.n, args.chunk, args.n_steps, args.substeps, j["dtype"], j["ndev"], len(todo))
+            for line in check_resources(proj, args, args.out):
+                _err(f"montecarlo.py: {line}")
+        sinks = open_sinks(args, todo, sj)
+    except UsageError as e:
+        _err(f"montecarlo.py: error: {e}")
+        return 2
+    except KeyboardInterrupt:
+        _err("\ninterrupted before any simulation: nothing was written")
+        return 130
+    setup_s = time.perf_counter() - t_start
+    rows = {}
+    for job, summary in reused:
+        _err(f"{job['act']}: finished earlier with the same settings, not simulated again -> {job['folder']}")
+        rows[job["act"]] = (summary, "reused")
+    failure: list = []
+
+    def work():
+        try:
+            for job in todo:
+                summary, seconds = run_job(job, args, sj, sinks.get(job["act"]), stage, proj["time"] / len(todo))
+                rows[job["act"]] = (summary, f"{seconds:.1f}s")
+        except BaseException as e:  # handed to the main thread
+            failure.append(e)
+
+    worker = threading.Thread(target=work, name="montecarlo", daemon=True)
+    worker.start()
+    try:
+        while worker.is_alive():  # the main thread waits here, so Ctrl-C is seen at once at any stage
+            worker.join(0.1)
+    except KeyboardInterrupt:
+        kept = len(list(stage.partial.glob("chunk_*.npz"))) if stage.partial is not None and stage.partial.exists() else 0
+        where = f"; {kept} finished chunks kept in {stage.partial}" if stage.partial is not None else ""
+        _err(f"\ninterrupted during {stage.text}{where}; rerun the same command to resume")
+        return 130
+    if failure:
+        raise failure[0]
+    order = [a for a in ACTUATORS if a in rows]
+    print_table([(a, *rows[a]) for a in order], time.perf_counter() - t_start, setup_s, [args.out.resolve() / a for a in order])
     return 0
 
 
-def print_table(rows, total_s: float, out: Path) -> None:
-    head = (
-        f"{'actuator':9s} {'draws':>7s} {'violations':>10s} {'CP95 bound':>10s} {'worst w/eps':>11s} {'forbidden':>9s} "
-        f"{'nonfinite':>9s} {'any failure':>11s} {'CP95':>8s} {'draw-steps/s':>12s} {'time':>7s}"
-    )
-    print(head)
-    print("-" * len(head))
-    for act, s, t in rows:
-        c = s["counts"]
-        rate = s["timing"].get("draw_steps_per_s")
-        print(
-            f"{act:9s} {c['draws']:7d} {c['violated']:10d} {s['violation_probability_upper95']:10.2e} "
-            f"{s['width_ratio'].get('max', float('nan')):11.4f} {c['forbidden_steps']:9d} {c['nonfinite']:9d} "
-            f"{c['failed_any']:11d} {s['failure_probability_upper95']:8.2e} {(rate or 0):12.3g} {t:6.1f}s"
-        )
-    print("violations: draws whose s left [-eps2_max, eps1_max] after reaching the layer; any failure: a violation, the layer never")
-    print("reached, the forbidden region entered, or a NaN/divergence; CP95: exact 95% upper bounds on their probabilities")
-    print(f"total {total_s:.1f} s; results in {out}/<actuator>/ (summary.json, draws.npz, report.md, figures)")
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)  # also ends a worker thread still inside a simulation after Ctrl-C

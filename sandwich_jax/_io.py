@@ -16,7 +16,8 @@ def _umask() -> int:
     return mask
 
 
-def _atomic(path, write) -> Path:
+def atomic_write_with(path, write) -> Path:
+    """``write(f)`` into a temporary file next to ``path``, then renamed over it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -34,7 +35,7 @@ def _atomic(path, write) -> Path:
 
 
 def atomic_write_text(path, text: str) -> Path:
-    return _atomic(path, lambda f: f.write(text.encode()))
+    return atomic_write_with(path, lambda f: f.write(text.encode()))
 
 
 def atomic_write_json(path, obj) -> Path:
@@ -43,4 +44,16 @@ def atomic_write_json(path, obj) -> Path:
 
 def atomic_savez(path, arrays: dict, compress: bool = True) -> Path:
     save = np.savez_compressed if compress else np.savez
-    return _atomic(path, lambda f: save(f, **arrays))
+    return atomic_write_with(path, lambda f: save(f, **arrays))
+
+
+def remove_stale(folder, names) -> list[str]:
+    """Delete ``names`` (files in ``folder``) and the temporary files an interrupted atomic write
+    left behind; return what was deleted."""
+    folder = Path(folder)
+    removed = []
+    for path in [*(folder / n for n in names), *folder.glob(".*.tmp")]:
+        if path.is_file() or path.is_symlink():
+            path.unlink()
+            removed.append(path.name)
+    return removed

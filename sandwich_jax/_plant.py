@@ -26,6 +26,8 @@ class Plant:
       bound: optional hand-written bound ``(lo, hi, p_lo, p_hi) -> (h_M, g_m, g_M)`` over the box
         [lo, hi] x P, used instead of the interval inclusion of h and g (it must be sound).
       name: used in reports and file names.
+      state_names, state_units: one per state, used by every figure, table and Rerun entity
+        (default x1..xn, no unit); input_unit: the unit of v and u (default none).
     """
 
     order: int
@@ -34,6 +36,9 @@ class Plant:
     params: Mapping[str, Uncertain]
     bound: Callable | None = None
     name: str = "plant"
+    state_names: tuple = ()
+    state_units: tuple = ()
+    input_unit: str = ""
 
     def __post_init__(self):
         if not isinstance(self.order, int) or self.order < 1:
@@ -46,6 +51,21 @@ class Plant:
                 raise ValueError(f"params[{key!r}]={unc!r} is invalid: each plant parameter is a scalar sj.Uncertain")
         # A tuple of items keeps the dataclass hashable (a static jit argument).
         object.__setattr__(self, "params", tuple(params.items()))
+        n = self.order
+        for field, default in (("state_names", tuple(f"x{i + 1}" for i in range(n))), ("state_units", ("",) * n)):
+            value = tuple(getattr(self, field)) or default
+            if len(value) != n or not all(isinstance(v, str) for v in value):
+                raise ValueError(f"{field}={getattr(self, field)!r} is invalid: give {n} strings, one per state of the order-{n} plant")
+            object.__setattr__(self, field, value)
+        if len(set(self.state_names)) != n:
+            raise ValueError(f"state_names={self.state_names!r} is invalid: the names must differ")
+
+    def state_label(self, i: int) -> str:
+        """``name [unit]`` of state i (0-based), e.g. "angle x1 [rad]"; the symbol x_i is kept."""
+        name, unit = self.state_names[i], self.state_units[i]
+        symbol = f"x{i + 1}"
+        text = name if name == symbol else f"{name} {symbol}"
+        return f"{text} [{unit}]" if unit else text
 
     @property
     def param_sets(self) -> dict[str, Uncertain]:
@@ -76,7 +96,16 @@ def robot_arm(T: float = 1.0, m: float = 1.0, a: float = 3.5, grav: float = 9.81
     a3 = m grav a, each uncertain by ``rho`` (15% in the paper); g = 1.
     """
     params = {"a1": Uncertain(1.0 / T, rho), "a2": Uncertain(m * a, rho), "a3": Uncertain(m * grav * a, rho)}
-    return Plant(order=2, h=_robot_h, g=_unit_gain, params=params, name="robot_arm")
+    return Plant(
+        order=2,
+        h=_robot_h,
+        g=_unit_gain,
+        params=params,
+        name="robot_arm",
+        state_names=("angle", "velocity"),
+        state_units=("rad", "rad/s"),
+        input_unit="rad/s^2",
+    )
 
 
 def _jerk_h(x, p):

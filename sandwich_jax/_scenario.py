@@ -8,8 +8,10 @@ its numbers are compile-time constants of the simulation.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Mapping
 
+import jax.numpy as jnp
 import numpy as np
 
 from ._bounds import plant_bounds
@@ -73,6 +75,8 @@ class Scenario:
             "name": self.name,
             "plant": self.plant.name,
             "order": self.order,
+            "state_names": list(self.plant.state_names),
+            "state_units": list(self.plant.state_units),
             "actuator": self.actuator,
             "controller": self.controller.name,
             "uncertain": unc,
@@ -131,6 +135,7 @@ def validate(sc: Scenario) -> None:
     names = tuple(k for k, _ in sc.actuator_params)
     if names != ACTUATOR_PARAM_NAMES[sc.actuator]:
         raise ValueError(f"actuator parameters {names} are invalid for {sc.actuator!r}: give {ACTUATOR_PARAM_NAMES[sc.actuator]}")
+    check_plant(sc)
     check_positive_sets(sc, spread=1.0)
     _check_g_m(sc)
 
@@ -153,6 +158,57 @@ def check_positive_sets(sc: Scenario, spread: float) -> None:
         raise ValueError(
             f"c_l^max = {float(act['c_l'].hi):g} >= c_r^min = {float(act['c_r'].lo):g}{where}: "
             "the backlash needs c_l < c_r for every value in the sets"
+        )
+
+
+class _Recorded(dict):
+    """Nominal parameters that note which names h and g read, and name the valid ones on a typo."""
+
+    def __init__(self, values: dict, fn: str, plant: str):
+        super().__init__(values)
+        self.used, self.fn, self.plant = set(), fn, plant
+
+    def __getitem__(self, key):
+        if key not in self:
+            raise ValueError(
+                f"plant {self.plant!r}: {self.fn} reads p[{key!r}], which is not in params: valid names are {', '.join(self) or 'none'}"
+            )
+        self.used.add(key)
+        return super().__getitem__(key)
+
+    def get(self, key, default=None):
+        return self[key] if key in self else default
+
+
+def check_plant(sc: Scenario) -> None:
+    """h and g at x0 with nominal parameters: a finite scalar each, g > 0, every name read is a
+    parameter; warn about parameters never read and about sets of zero width."""
+    plant = sc.plant
+    nominal = {k: jnp.asarray(u.nominal, jnp.float32) for k, u in plant.param_sets.items()}
+    x0 = jnp.asarray(sc.x0, jnp.float32)
+    used = set()
+    values = {}
+    for fn_name in ("h", "g"):
+        p = _Recorded(nominal, fn_name, plant.name)
+        out = getattr(plant, fn_name)(x0, p)
+        used |= p.used
+        shape = jnp.shape(out)
+        if shape != ():
+            raise ValueError(
+                f"plant {plant.name!r}: {fn_name}(x, p) returned shape {shape}: it must return a scalar (x_n' = h + g u), e.g. index the last entry"
+            )
+        values[fn_name] = float(out)
+        if not np.isfinite(values[fn_name]):
+            raise ValueError(f"plant {plant.name!r}: {fn_name}(x0, nominal p) = {values[fn_name]}: it must be finite at x0 = {sc.x0}")
+    if not values["g"] > 0:
+        raise ValueError(f"plant {plant.name!r}: g(x0, nominal p) = {values['g']:g} <= 0 at x0 = {sc.x0}: Assumption 2.1 needs g > 0")
+    unused = sorted(set(nominal) - used)
+    if unused:
+        warnings.warn(f"plant {plant.name!r}: params {unused} are never read by h or g: they are drawn but change nothing", stacklevel=4)
+    fixed = [k for k, u in sc.uncertain_params().items() if not np.all(u.radius > 0)]
+    if fixed:
+        warnings.warn(
+            f"{fixed} have zero width (rho = 0 or nominal = 0): they are not uncertain, every draw uses the nominal", stacklevel=4
         )
 
 
@@ -233,6 +289,13 @@ _SECTION5_ACTUATOR = {
 SECTION5 = {"c": (0.1, 1.5), "x0": (0.5, 0.0), "eta": 0.01, "theta": (1.1, 1.1)}
 
 _OVERRIDES = ("theta", "theta_rule", "gain", "x0", "eta", "c", "controller", "baseline_gains", "name")
+
+
+def is_paper_scenario(sc: Scenario) -> bool:
+    """The robot of Section 5 with the paper's surface, initial state and eta (its Figs. 4-6)."""
+    return sc.plant.name == "robot_arm" and all(
+        np.array_equal(np.atleast_1d(getattr(sc, k)), np.atleast_1d(v)) for k, v in SECTION5.items() if k != "theta"
+    )
 
 
 def paper_scenario(actuator: str, rho: float = 0.15, **overrides) -> Scenario:

@@ -1,7 +1,9 @@
 """Figures of a Monte Carlo report (matplotlib; the core never imports this module).
 
-Units: x1 in rad, x2 in rad/s, s in rad/s (s = c1 x1 + c2 x2 with c1 in 1/s), v and u in the
-plant's input units (rad/s^2 for the robot of Section 5, whose input enters x2' directly).
+States are labelled with the plant's ``state_names`` and ``state_units``; s = c.x carries the unit
+of x_n, v and u the plant's ``input_unit``. Traced draws that diverged (NaN, inf or |x| > 1e6)
+are not drawn, and every figure says how many were left out, so a diverging run still gets all
+of its figures.
 """
 
 from __future__ import annotations
@@ -14,17 +16,24 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ._io import atomic_write_with  # noqa: E402
 from ._report import Report  # noqa: E402
-
-
-def state_unit(i: int) -> str:
-    """Unit of x_(i+1) (and of the input, i = n) for a plant whose x1 is an angle in rad."""
-    return "rad" if i == 0 else "rad/s" if i == 1 else f"rad/s$^{i}$"
-
+from .results import diverged_note, drawable  # noqa: E402
 
 NOMINAL_COLOR = "black"
 WORST_COLOR = "tab:red"
 RANDOM_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+
+
+def _unit(unit: str) -> str:
+    return f" [{unit}]" if unit else ""
+
+
+def is_paper_run(report: Report) -> bool:
+    """The Section 5 scenario, whose figures are the paper's Figs. 4-6."""
+    from ._scenario import is_paper_scenario
+
+    return is_paper_scenario(report.scenario)
 
 
 def _title(report: Report) -> str:
@@ -33,6 +42,11 @@ def _title(report: Report) -> str:
         f"{report.scenario.name}: {report.n} draws, rho={next(iter(report.scenario.uncertain_params().values())).rho:g}, "
         f"spread={s.spread:g}, {s.sampling}, dt={s.dt:g} s"
     )
+
+
+def _note(fig, report: Report) -> None:
+    if note := diverged_note(report):
+        fig.text(0.01, 0.005, note, color=WORST_COLOR, fontsize=8, ha="left", va="bottom")
 
 
 def _trace_style(label: str, j: int):
@@ -49,35 +63,51 @@ def _band(ax, t, band, idx=None, label="Monte Carlo"):
     ax.fill_between(t, pick(band["q05"]), pick(band["q95"]), color="tab:blue", alpha=0.35, lw=0, label=f"{label} 5-95%")
 
 
+def _empty(ax, text: str) -> None:
+    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", fontsize=9, color=WORST_COLOR)
+
+
 def figure_paper(report: Report, path) -> Path:
-    """Figs. 4, 5, 6 of the paper (x1, x2, v against time) for the nominal draw, inside the envelope."""
-    tr, env = report.traces, report.envelope
+    """x1, x2 and v against time for the nominal draw, inside the envelope (Figs. 4, 5, 6 of the
+    paper on its own scenario)."""
+    tr, env, plant = report.traces, report.envelope, report.scenario.plant
     n = report.scenario.order
-    panels = [("x", i, f"$x_{i + 1}$ [{state_unit(i)}]", f"Fig. {4 + i}" if i < 2 else "") for i in range(min(n, 2))]
-    panels.append(("v", None, f"$v$ [{state_unit(n)}]", "Fig. 6"))
+    paper = is_paper_run(report)
+    panels = [("x", i, plant.state_label(i), f"Fig. {4 + i}" if paper and i < 2 else "") for i in range(min(n, 2))]
+    panels.append(("v", None, f"v{_unit(plant.input_unit)}", "Fig. 6" if paper else ""))
+    nominal_ok = bool(drawable(report)[0])
     fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.6 * len(panels)), sharex=True)
     for ax, (name, idx, ylabel, paper_fig) in zip(axes, panels):
         if env is not None:
             _band(ax, env.t, env.bands[name], idx)
-        nominal = tr.signals[name][0] if idx is None else tr.signals[name][0][:, idx]
-        ax.plot(tr.t, nominal, color=NOMINAL_COLOR, lw=1.0, label="nominal draw")
+        if nominal_ok:
+            nominal = tr.signals[name][0] if idx is None else tr.signals[name][0][:, idx]
+            ax.plot(tr.t, nominal, color=NOMINAL_COLOR, lw=1.0, label="nominal draw")
+        if env is None and not nominal_ok:
+            _empty(ax, "every draw diverged: nothing to draw")
         ax.set_ylabel(ylabel)
         what = ylabel.split(" [")[0] + (" (controller output, actuator input)" if name == "v" else "")
-        ax.set_title(f"{paper_fig}: {what} against time" if paper_fig else what, fontsize=10, loc="left")
+        ax.set_title(f"{paper_fig}: {what} against time" if paper_fig else f"{what} against time", fontsize=10, loc="left")
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right", fontsize=8)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(f"Theorem {'4' if report.scenario.actuator == 'backlash' else '3'}, {_title(report)}", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    _note(fig, report)
     return save_figure(fig, path)
 
 
 def figure_sliding_band(report: Report, path, max_panels: int = 4) -> Path:
-    """s(t) against its band [-eps2(t), eps1(t)] (3.9)-(3.11) for the nominal, worst and random draws."""
+    """s(t) against its band [-eps2(t), eps1(t)] (3.9)-(3.11) for the nominal, worst and random
+    draws that stayed finite."""
     tr = report.traces
-    order = [0] + [j for j, lab in enumerate(tr.labels) if lab.startswith("worst")][:1]
-    order += [j for j, lab in enumerate(tr.labels) if lab.startswith("random")][: max_panels - len(order)]
-    fig, axes = plt.subplots(len(order), 1, figsize=(8, 2.4 * len(order)), sharex=True, squeeze=False)
+    ok = drawable(report)
+    finite = [j for j in range(len(tr.labels)) if ok[j]]
+    order = [j for j in finite if tr.labels[j] == "nominal"] + [j for j in finite if tr.labels[j].startswith("worst")][:1]
+    order += [j for j in finite if tr.labels[j].startswith("random")][: max(0, max_panels - len(order))]
+    s_unit = _unit(report.scenario.plant.state_units[-1])
+    fig, axes = plt.subplots(max(1, len(order)), 1, figsize=(8, 2.4 * max(1, len(order))), sharex=True, squeeze=False)
     for ax, j in zip(axes[:, 0], order):
         s, e1, e2 = tr.signals["s"][j], tr.signals["eps1"][j], tr.signals["eps2"][j]
         ax.fill_between(tr.t, -e2, e1, step="post", color="0.85", lw=0, label=r"band $[-\epsilon_2(t), \epsilon_1(t)]$ of Lemma 2")
@@ -87,15 +117,19 @@ def figure_sliding_band(report: Report, path, max_panels: int = 4) -> Path:
         ax.plot(tr.t, s, lw=0.8, **{k: v for k, v in _trace_style(tr.labels[j], j).items() if k != "lw"})
         ratio = max(tr.metrics["width_upper"][j] / e1m, tr.metrics["width_lower"][j] / e2m)
         ax.set_title(f"{tr.labels[j]}: width/eps = {ratio:.3f}", fontsize=9, loc="left")
-        ax.set_ylabel("s [rad/s]")
+        ax.set_ylabel(f"s{s_unit}")
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(loc="upper right", fontsize=8)
+    if order:
+        axes[0, 0].legend(loc="upper right", fontsize=8)
+    else:
+        _empty(axes[0, 0], "every traced draw diverged: nothing to draw")
     axes[-1, 0].set_xlabel("t [s]")
     fig.suptitle(
         f"Sliding variable s = c.x (2.5) against the layer (3.9)-(3.11); the band is wide while a sensor reads 0\n{_title(report)}",
         fontsize=9,
     )
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    _note(fig, report)
     return save_figure(fig, path)
 
 
@@ -106,16 +140,18 @@ def figure_width_histogram(report: Report, path) -> Path:
     hi = max(1.1, float(ratio.max(initial=1.0)) * 1.05)
     ax.hist(ratio, bins=np.linspace(0, hi, 80), color="tab:blue", alpha=0.8)
     ax.axvline(1.0, color="tab:red", lw=1.5, label="bound: width = eps (Theorems 3, 4)")
-    ax.set_yscale("log")
-    ax.set_ylim(bottom=0.8)
     if ratio.size:
+        ax.set_yscale("log")
+        ax.set_ylim(bottom=0.8)
         ax.axvline(ratio.max(), color="0.3", ls=":", lw=1, label=f"largest: {ratio.max():.3f}")
+    else:
+        _empty(ax, "no draw reached the layer and stayed finite: no width to show")
     ax.set_xlabel(r"max$(w_{up}/\epsilon_1^{max},\ w_{low}/\epsilon_2^{max})$ per draw")
     ax.set_ylabel("draws")
     counts = report.counts()
     ax.set_title(
-        f"{_title(report)}\nviolations: {counts['violated']} of {report.n}; not reached {counts['not_reached']}; "
-        f"nonfinite {counts['nonfinite']}",
+        f"{_title(report)}\nviolations: {counts['violated']} of {ratio.size} finite reached draws; not reached {counts['not_reached']}; "
+        f"diverged {counts['nonfinite']} of {report.n}",
         fontsize=9,
     )
     ax.legend(fontsize=8)
@@ -125,14 +161,16 @@ def figure_width_histogram(report: Report, path) -> Path:
 
 
 def figure_phase_portrait(report: Report, path) -> Path:
-    """(x1, x2) of the traced draws with the sliding line s = 0, the layer and the sensor dead zones."""
+    """(x1, x2) of the finite traced draws with the sliding line s = 0, the layer and the sensor
+    dead zones."""
     tr, sc = report.traces, report.scenario
+    ok = drawable(report)
     fig, ax = plt.subplots(figsize=(6.5, 5))
-    x_all = tr.signals["x"]
-    lim1 = np.abs(x_all[..., 0]).max() * 1.1
-    lim2 = np.abs(x_all[..., 1]).max() * 1.3
+    x_all = tr.signals["x"][ok]
+    lim1 = max(float(np.abs(x_all[..., 0]).max(initial=0.0)) * 1.1, 2 * abs(sc.x0[0]), 1e-3)
+    lim2 = max(float(np.abs(x_all[..., 1]).max(initial=0.0)) * 1.3, 1e-3)
     c1, c2 = sc.c[0], sc.c[1]
-    eps = float(np.max(report.eps1_max))
+    eps = float(np.max(report.eps1_max, where=np.isfinite(report.eps1_max), initial=0.0))
     lim2 = max(lim2, 1.15 * (eps + c1 * lim1) / c2)
     bl, br = np.asarray(sc.b_l.hi), np.asarray(sc.b_r.hi)
     ax.axhspan(-bl[1], br[1], color="0.92", label="sensor dead zones (largest)")
@@ -141,41 +179,52 @@ def figure_phase_portrait(report: Report, path) -> Path:
     ax.plot(x1, -c1 / c2 * x1, color="0.3", lw=1, label="s = 0")
     ax.plot(x1, (eps - c1 * x1) / c2, color="0.3", lw=0.8, ls="--", label=r"$s = \pm\epsilon^{max}$")
     ax.plot(x1, (-eps - c1 * x1) / c2, color="0.3", lw=0.8, ls="--")
+    shown = 0
     for j, lab in enumerate(tr.labels):
-        ax.plot(x_all[j, :, 0], x_all[j, :, 1], label=lab if j < 6 else None, **_trace_style(lab, j))
+        if ok[j]:
+            x = tr.signals["x"][j]
+            ax.plot(x[:, 0], x[:, 1], label=lab if shown < 6 else None, **_trace_style(lab, j))
+            shown += 1
+    if not shown:
+        _empty(ax, "every traced draw diverged: no trajectory to draw")
     ax.plot([sc.x0[0]], [sc.x0[1]], "ko", ms=4)
     ax.set_xlim(-lim1, lim1)
     ax.set_ylim(-lim2, lim2)
-    ax.set_xlabel("$x_1$ [rad]")
-    ax.set_ylabel("$x_2$ [rad/s]")
+    ax.set_xlabel(sc.plant.state_label(0))
+    ax.set_ylabel(sc.plant.state_label(1))
     ax.set_title(f"Phase portrait; {_title(report)}", fontsize=9)
     ax.legend(fontsize=7, loc="lower left")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    _note(fig, report)
     return save_figure(fig, path)
 
 
-FIGURES = {  # name: (figure function, needs traces)
-    "fig_4_5_6_nominal_envelope.png": (figure_paper, True),
-    "sliding_band.png": (figure_sliding_band, True),
-    "width_ratio_histogram.png": (figure_width_histogram, False),
-    "phase_portrait.png": (figure_phase_portrait, True),
-}
+def figure_names(report: Report) -> dict:
+    """{file name: (figure function, needs traces)}; the nominal figure is named after the paper's
+    Figs. 4-6 only on the paper's scenario, and the phase portrait needs a second state."""
+    names = {
+        ("fig_4_5_6_nominal_envelope.png" if is_paper_run(report) else "nominal_envelope.png"): (figure_paper, True),
+        "sliding_band.png": (figure_sliding_band, True),
+        "width_ratio_histogram.png": (figure_width_histogram, False),
+    }
+    if report.scenario.order >= 2:
+        names["phase_portrait.png"] = (figure_phase_portrait, True)
+    return names
 
 
 def save_figures(report: Report, folder) -> list[Path]:
     """Every figure the report has data for, as PNG files in ``folder`` (written atomically)."""
-    return [fn(report, Path(folder) / name) for name, (fn, traced) in FIGURES.items() if report.traces is not None or not traced]
+    return [
+        fn(report, Path(folder) / name) for name, (fn, traced) in figure_names(report).items() if report.traces is not None or not traced
+    ]
 
 
 def save_figure(fig, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    try:
+        return atomic_write_with(path, lambda f: fig.savefig(f, dpi=110, format="png"))
+    finally:
+        plt.close(fig)
 
 
 def figure_search(result, trace: dict, t: np.ndarray, path, title: str) -> Path:

@@ -2,7 +2,8 @@
 
 Entity tree, on the timeline ``time`` (seconds since t = 0), under ``/<scenario name>``:
 
-    traces/x1 .. traces/xn   one entity per state, one series per traced draw
+    traces/x1 .. traces/xn   one entity per state, one series per traced draw, named after the
+                             plant's state names and units (e.g. "angle x1 [rad]")
     traces/s                 the sliding variable (2.5), one series per traced draw
     traces/eps1, traces/minus_eps2   its band (3.9)-(3.11), per traced draw
     traces/v, traces/u       the command and the actuator output
@@ -10,8 +11,10 @@ Entity tree, on the timeline ``time`` (seconds since t = 0), under ``/<scenario 
     phase/trajectories       (x1, x2) of the traced draws (x2 drawn upwards)
     phase/now                a marker per traced draw that follows the time cursor
     summary                  the run's report (markdown)
+    notes                    what was left out (traced draws that diverged), if anything
 
-Whole series go in with ``send_columns`` (one call per entity), never per sample.
+Whole series go in with ``send_columns`` (one call per entity), never per sample. Traced draws
+that diverged are not logged (their NaN/inf would wreck the plots' scales); ``notes`` says so.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ._report import Report
+from .results import diverged_note, drawable
 
 NOMINAL = (240, 240, 240)
 WORST = (230, 40, 40)
@@ -55,15 +59,15 @@ def _series(rec, path, t, values_t_by_k, names, colors, widths):
     rec.send_columns(path, indexes=[_time(t)], columns=rr.Scalars.columns(scalars=np.ascontiguousarray(values_t_by_k, dtype=np.float64)))
 
 
-def entity_root(report: Report) -> str:
-    return "/" + (report.scenario.name or report.scenario.actuator)
+def entity_root(scenario) -> str:
+    return "/" + (scenario.name or scenario.actuator)
 
 
-def blueprint(report: Report) -> rrb.Blueprint:
+def blueprint(scenario) -> rrb.Blueprint:
     """Time series of x, s with its band, v and u; the phase portrait; the summary."""
-    root = entity_root(report)
-    n = report.scenario.order
-    x_views = [rrb.TimeSeriesView(name=f"x{i + 1}", origin=f"{root}/traces/x{i + 1}") for i in range(n)]
+    root = entity_root(scenario)
+    plant = scenario.plant
+    x_views = [rrb.TimeSeriesView(name=plant.state_label(i), origin=f"{root}/traces/x{i + 1}") for i in range(plant.order)]
     s_view = rrb.TimeSeriesView(
         name="s and its band [-eps2, eps1]",
         origin=f"{root}/traces",
@@ -89,21 +93,26 @@ def blueprint(report: Report) -> rrb.Blueprint:
 
 def log_report(report: Report, rec: rr.RecordingStream, summary_markdown: str | None = None) -> None:
     """Log the traces, envelopes, phase portrait and summary of ``report`` to the recording ``rec``."""
-    root = entity_root(report)
+    root = entity_root(report.scenario)
+    plant = report.scenario.plant
     tr, env = report.traces, report.envelope
-    if tr is not None:
-        names = list(tr.labels)
+    if tr is not None and (ok := drawable(report)).any():
+        names = [lab for lab, good in zip(tr.labels, ok) if good]
         colors, widths = _colors_widths(names)
-        x = tr.signals["x"]  # (k, T, n)
+        sig = {k: np.asarray(v)[ok] for k, v in tr.signals.items()}
+        x = sig["x"]  # (k, T, n)
         for i in range(x.shape[2]):
-            _series(rec, f"{root}/traces/x{i + 1}", tr.t, x[:, :, i].T, names, colors, widths)
+            label = plant.state_label(i)
+            _series(rec, f"{root}/traces/x{i + 1}", tr.t, x[:, :, i].T, [f"{label}: {n}" for n in names], colors, widths)
         for name in ("s", "v", "u"):
-            _series(rec, f"{root}/traces/{name}", tr.t, tr.signals[name].T, names, colors, widths)
+            _series(rec, f"{root}/traces/{name}", tr.t, sig[name].T, names, colors, widths)
         faint = [tuple(int(0.6 * ch) for ch in c) for c in colors]
         thin = [0.7] * len(names)
-        _series(rec, f"{root}/traces/eps1", tr.t, tr.signals["eps1"].T, [f"eps1: {n}" for n in names], faint, thin)
-        _series(rec, f"{root}/traces/minus_eps2", tr.t, -tr.signals["eps2"].T, [f"-eps2: {n}" for n in names], faint, thin)
-        _phase(rec, root, tr, colors)
+        _series(rec, f"{root}/traces/eps1", tr.t, sig["eps1"].T, [f"eps1: {n}" for n in names], faint, thin)
+        _series(rec, f"{root}/traces/minus_eps2", tr.t, -sig["eps2"].T, [f"-eps2: {n}" for n in names], faint, thin)
+        _phase(rec, root, tr.t, x, names, colors)
+    if note := diverged_note(report):
+        rec.log(f"{root}/notes", rr.TextLog(note, level=rr.TextLogLevel.WARN), static=True)
     if env is not None:
         for name, band in env.bands.items():
             stats = np.stack([band[s] for s in ENVELOPE_SERIES], axis=-1)  # (T, [n,] 5)
@@ -115,21 +124,22 @@ def log_report(report: Report, rec: rr.RecordingStream, summary_markdown: str | 
     rec.log(f"{root}/summary", rr.TextDocument(summary_markdown or _summary_text(report), media_type=rr.MediaType.MARKDOWN), static=True)
 
 
-def _phase(rec, root, tr, colors):
-    x = tr.signals["x"]
+def _phase(rec, root, t, x, labels, colors):
+    if x.shape[2] < 2:  # a first-order plant has no phase plane
+        return
     strips = [np.stack([x[j, :, 0], -x[j, :, 1]], axis=1) for j in range(x.shape[0])]  # y axis points down
     rec.log(
         f"{root}/phase/trajectories",
-        rr.LineStrips2D(strips, colors=colors, labels=list(tr.labels), radii=rr.Radius.ui_points(1.0)),
+        rr.LineStrips2D(strips, colors=colors, labels=list(labels), radii=rr.Radius.ui_points(1.0)),
         static=True,
     )
-    idx = np.arange(0, tr.t.size, CURSOR_EVERY)
+    idx = np.arange(0, t.size, CURSOR_EVERY)
     k = x.shape[0]
     pos = np.stack([x[:, idx, 0], -x[:, idx, 1]], axis=-1).transpose(1, 0, 2).reshape(-1, 2)  # (T' * k, 2)
     cols = np.tile(np.asarray(colors, np.uint8), (idx.size, 1))
     rec.send_columns(
         f"{root}/phase/now",
-        indexes=[_time(tr.t[idx])],
+        indexes=[_time(t[idx])],
         columns=[*rr.Points2D.columns(positions=pos, colors=cols).partition([k] * idx.size)],
     )
     rec.log(f"{root}/phase/now", rr.Points2D.from_fields(radii=rr.Radius.ui_points(5.0)), static=True)
@@ -146,17 +156,19 @@ def has_display() -> bool:
 
 
 def open_recording(
-    report: Report,
+    scenario,
     *,
+    seed: int = 0,
     spawn: bool = False,
     save: str | os.PathLike | None = None,
     connect: str | None = None,
     application_id: str = "sandwich_jax",
 ) -> rr.RecordingStream:
-    """A recording for ``report`` with its blueprint, sent to one sink: a spawned viewer, a file,
-    or a running viewer at ``connect`` (e.g. ``rerun+http://127.0.0.1:9876/proxy``)."""
-    rec = rr.RecordingStream(application_id, recording_id=f"{application_id}-{report.scenario.name}-seed{report.settings.seed}")
-    bp = blueprint(report)
+    """A recording for a run of ``scenario`` with its blueprint, sent to one sink: a spawned
+    viewer, a file, or a running viewer at ``connect`` (e.g. ``rerun+http://127.0.0.1:9876/proxy``).
+    Needs no results yet, so a sink can be opened (and fail) before the simulation."""
+    rec = rr.RecordingStream(application_id, recording_id=f"{application_id}-{scenario.name}-seed{seed}")
+    bp = blueprint(scenario)
     if save is not None:
         Path(save).parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(save), default_blueprint=bp)
@@ -171,7 +183,7 @@ def open_recording(
 
 def send_report(report: Report, **sink) -> rr.RecordingStream:
     """Open a recording (see :func:`open_recording`), log ``report`` to it, flush it."""
-    rec = open_recording(report, **sink)
+    rec = open_recording(report.scenario, seed=report.settings.seed, **sink)
     log_report(report, rec)
     rec.flush()
     return rec

@@ -1,17 +1,58 @@
-"""Write a Monte Carlo report to a folder: summary.json, draws.npz, report.md (atomically)."""
+"""Write a Monte Carlo report to a folder: summary.json, draws.npz, report.md, figures (atomically).
+
+A run owns its folder (:func:`write_run`): the previous run's summary.json goes first, then every
+other file that run wrote; the new files follow and summary.json comes last, listing them. So a
+folder with a summary.json holds one complete run, and a folder without one holds no stale
+results next to new ones.
+"""
 
 from __future__ import annotations
 
+import json
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_savez, atomic_write_json, atomic_write_text
+from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stale
 from ._report import Report
+
+SUMMARY = "summary.json"
+# Every name a run writes, this version or an earlier one (removed when a new run takes the folder).
+RUN_FILES = (
+    "draws.npz",
+    "report.md",
+    "run.rrd",
+    "fig_4_5_6_nominal_envelope.png",
+    "nominal_envelope.png",
+    "sliding_band.png",
+    "width_ratio_histogram.png",
+    "phase_portrait.png",
+)
 
 
 def _fmt(x, digits=4):
     return "n/a" if x is None else f"{x:.{digits}g}"
+
+
+def drawable(report: Report) -> np.ndarray:
+    """(k,) bool: the traced draws whose signals are finite (the others diverged)."""
+    tr = report.traces
+    ok = ~np.asarray(tr.metrics["nonfinite"], bool)
+    for v in tr.signals.values():
+        ok &= np.isfinite(np.asarray(v, float)).reshape(v.shape[0], -1).all(axis=1)
+    return ok
+
+
+def diverged_note(report: Report) -> str:
+    """ "k of m traced draws diverged, not drawn" (empty when every traced draw is finite)."""
+    if report.traces is None:
+        return ""
+    ok = drawable(report)
+    if ok.all():
+        return ""
+    labels = [lab for lab, good in zip(report.traces.labels, ok) if not good]
+    return f"{len(labels)} of {ok.size} traced draws diverged, not drawn ({', '.join(labels[:3])}{', ...' if len(labels) > 3 else ''})"
 
 
 def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
@@ -30,11 +71,11 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
         "| quantity | value |",
         "|---|---|",
         f"| draws that reached the layer | {c['reached']} of {c['draws']} |",
-        f"| draws whose width exceeded eps1/eps2 (violations) | {c['violated']} (upper {c['violated_upper']}, lower {c['violated_lower']}) |",
+        f"| violations among the {int((report.reached & ~report.nonfinite).sum())} draws that reached the layer and stayed finite | {c['violated']} (upper {c['violated_upper']}, lower {c['violated_lower']}) |",
         f"| violations beyond the sampling allowance | {c['violated_beyond_sampling_allowance']} |",
         f"| 95% upper bound on the violation probability (Clopper-Pearson) | {_fmt(summary['violation_probability_upper95'], 3)} |",
         f"| draws that entered the forbidden region / samples | {c['forbidden_draws']} / {c['forbidden_steps']} |",
-        f"| failed draws (NaN, inf, divergence) | {c['nonfinite']} |",
+        f"| diverged draws (NaN, inf, or abs(x) > 1e6) | {c['nonfinite']} of {c['draws']} |",
         f"| draws with a limit cycle at the end of the run | {c['limit_cycles']} |",
         f"| 95% upper bound on the probability of any failure | {_fmt(summary['failure_probability_upper95'], 3)} |",
         f"| width/eps: median, 99%, max | {_fmt(wr.get('q50'))}, {_fmt(wr.get('q99'))}, {_fmt(wr.get('max'))} |",
@@ -42,6 +83,10 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
         f"| sampling allowance max &#124;s_k - s_(k-1)&#124;: median, max | {_fmt(summary['sampling_allowance_ds_max'].get('q50'))}, {_fmt(summary['sampling_allowance_ds_max'].get('max'))} |",
         f"| reaching time [s]: median, max | {_fmt(summary['t_reach_s'].get('q50'))}, {_fmt(summary['t_reach_s'].get('max'))} |",
         f"| share of samples with v != 0: median | {_fmt(summary['active_fraction'].get('q50'))} |",
+        *(
+            f"| largest abs({report.scenario.plant.state_label(i)}) over the run: median, max | {_fmt(q.get('q50'))}, {_fmt(q.get('max'))} |"
+            for i, q in enumerate(summary["x_max"])
+        ),
         "",
         "width/eps is max(width_upper/eps1_max, width_lower/eps2_max) per draw: the theorems claim it stays <= 1.",
         "",
@@ -55,9 +100,14 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
         lines.append(
             f"| {w['draw']} | {w['width_ratio']:.4f} | {w['width_upper']:.4g} | {w['width_lower']:.4g} | {w['eps1_max']:.4g} | {w['ds_max']:.3g} | {params} |"
         )
+    if not summary["worst"]:
+        lines.append("| - | no draw reached the layer and stayed finite | | | | | |")
     lines += ["", "Reproduce one draw alone: `report.replay(draw)`, or rerun with the same seed and settings.", ""]
     if figures:
-        lines += ["## Figures", ""] + [f"![{name}]({name})" for name in figures] + [""]
+        lines += ["## Figures", ""]
+        if note := diverged_note(report):
+            lines += [f"{note}.", ""]
+        lines += [f"![{name}]({name})" for name in figures] + [""]
     t = summary["timing"]
     lines += [
         "## Run",
@@ -69,15 +119,64 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
     return "\n".join(lines)
 
 
-def write_results(report: Report, folder, figures: list[str] = ()) -> dict:
-    """summary.json, draws.npz and report.md. draws.npz holds the per-draw results (float32) and
-    the true parameters in the run's own dtype, so that any draw can be replayed exactly."""
-    folder = Path(folder)
-    summary = report.summary()
+def _draw_arrays(report: Report) -> dict:
+    """Per-draw results (float32) and the true parameters in the run's own dtype, so that any draw
+    can be replayed exactly."""
     draws = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in report.arrays().items()}
     draws.update({f"param_{k}": v for k, v in report.params.items()})
+    return draws
+
+
+def claim_folder(folder, keep=()) -> list[str]:
+    """Take ``folder`` for a new run: the old summary.json first (a folder without one holds no
+    complete run), then every file the earlier run listed or a run may write, except ``keep``."""
+    folder = Path(folder)
+    listed: list[str] = []
+    try:
+        listed = [f for f in json.loads((folder / SUMMARY).read_text()).get("files", []) if "/" not in f and f != SUMMARY]
+    except (OSError, ValueError, AttributeError):
+        pass
+    removed = remove_stale(folder, [SUMMARY])
+    return removed + remove_stale(folder, [n for n in dict.fromkeys([*listed, *RUN_FILES]) if n not in keep])
+
+
+def write_run(report: Report, folder, *, figures: bool = True, keep=(), extra: dict | None = None) -> dict:
+    """Write one run to ``folder``, which it owns: stale files of an earlier run are removed
+    first, then draws.npz, the figures, report.md, and last summary.json listing every file
+    (``keep``: files this run already wrote there itself, e.g. its Rerun recording; ``extra``:
+    more summary entries). A figure that fails is reported and skipped, never the results.
+    Returns {"summary", "draws", "report", "figures": [paths], "removed": [names]}."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    removed = claim_folder(folder, keep)
+    summary = report.summary()
+    summary["counts"]["finite_reached"] = int((report.reached & ~report.nonfinite).sum())
+    draws = atomic_savez(folder / "draws.npz", _draw_arrays(report))
+    paths, errors = [], {}
+    if figures:
+        from .plotting import figure_names
+
+        for name, (fn, traced) in figure_names(report).items():
+            if traced and report.traces is None:
+                continue
+            try:
+                paths.append(fn(report, folder / name))
+            except Exception as e:  # a figure must never cost the results
+                errors[name] = f"{type(e).__name__}: {e}"
+                warnings.warn(f"figure {name} failed and was skipped: {errors[name]}", stacklevel=2)
+    md = atomic_write_text(folder / "report.md", render_markdown(report, summary, [p.name for p in paths]))
+    files = [draws.name, *(p.name for p in paths), md.name, *(k for k in keep if (folder / k).exists()), SUMMARY]
+    summary.update(extra or {})
+    summary["files"] = files
+    if errors:
+        summary["figure_errors"] = errors
+    note = diverged_note(report)
+    if note:
+        summary["traces_diverged"] = note
     return {
-        "summary": atomic_write_json(folder / "summary.json", summary),
-        "draws": atomic_savez(folder / "draws.npz", draws),
-        "report": atomic_write_text(folder / "report.md", render_markdown(report, summary, list(figures))),
+        "draws": draws,
+        "figures": paths,
+        "report": md,
+        "summary": atomic_write_json(folder / SUMMARY, summary),
+        "removed": removed,
     }

@@ -73,7 +73,7 @@ def test_help_explains_the_options():
         (["--n", "ten"], "--n must be a positive integer"),
         (["--dt", "0"], "--dt must be > 0"),
         (["--dt=-1e-3"], "--dt must be > 0"),
-        (["--dt", "20"], "--dt=20.0 is invalid: the control period must not exceed --t-final"),
+        (["--dt", "20"], "--dt=20 is invalid: the control period must not exceed --t-final"),
         (["--rho", "1.0"], "--rho=1.0 is invalid"),
         (["--rho", "1.5"], "--rho=1.5 is invalid"),
         (["--spread", "7"], "makes nu^min"),

@@ -39,7 +39,7 @@ def _read(path):
 def test_a_logged_report_reads_back_with_its_entities_values_and_blueprint(report, tmp_path):
     path = tmp_path / "run.rrd"
     rec = rr.RecordingStream("test")
-    rec.save(path, default_blueprint=rerun_log.blueprint(report))
+    rec.save(path, default_blueprint=rerun_log.blueprint(report.scenario))
     rerun_log.log_report(report, rec)
     rec.flush()
     rec.disconnect()
