@@ -216,6 +216,8 @@ def check_arguments(args) -> None:
     if args.seed > 2**32 - 1:
         raise UsageError(f"--seed={args.seed} is invalid: use 0..{2**32 - 1}")
     args.n_steps = check_horizon(args.t_final, args.dt, args.substeps)
+    if args.rerun_save is not None and args.rerun_save.is_dir():
+        raise UsageError(f"--rerun-save {args.rerun_save} is a folder: give a file name such as {args.rerun_save / 'run.rrd'}")
     if args.rerun_save is not None and args.rerun_save.suffix not in ("", ".rrd"):
         raise UsageError(f"--rerun-save {args.rerun_save} is invalid: a Rerun recording is an .rrd file (e.g. run.rrd)")
     if args.rerun_connect is not None:
@@ -332,6 +334,11 @@ def check_resources(proj: dict, args, out: Path) -> list[str]:
 # ---- output -----------------------------------------------------------------------------------
 
 
+def _newline() -> str:
+    """A newline that ends a progress line redrawn on a terminal (none in a log)."""
+    return "\n" if sys.stderr.isatty() else ""
+
+
 def _err(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
@@ -420,8 +427,6 @@ def open_sinks(args, jobs, sj) -> dict:
             path = args.rerun_save if args.rerun_save.suffix else args.rerun_save.with_suffix(".rrd")
             if args.actuator == "both":
                 path = path.with_name(f"{path.stem}_{act}.rrd")
-            if path.is_dir():
-                raise UsageError(f"--rerun-save {path} is a folder: give a file name such as {path / 'run.rrd'}")
             _writable(path.parent, "--rerun-save folder")
             sink, note = {"save": path}, f"Rerun recording: {path} (open it with: rerun {path})"
         elif args.rerun_connect:
@@ -535,7 +540,7 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
     shutil.rmtree(partial)  # the summary is written: the chunks are no longer needed to resume
     stage.partial = None
     resumed = f" ({t['chunks_resumed']} of {t['chunks']} chunks resumed)" if t["chunks_resumed"] else ""
-    _err(f"{act}: " + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()) + f"{resumed} -> {folder}")
+    _err(f"{act}: " + ", ".join(f"{k} {v:.2g} s" for k, v in times.items()) + f"{resumed} -> {folder}")
     return json.loads(written["summary"].read_text()), sum(times.values())
 
 
@@ -568,7 +573,7 @@ def main(argv=None) -> int:
         _err(f"montecarlo.py: error: {e}")
         return 2
     except KeyboardInterrupt:
-        _err("\ninterrupted before any simulation: nothing was written")
+        _err(f"{_newline()}interrupted before any simulation: nothing was written")
         return 130
     setup_s = time.perf_counter() - t_start
     rows = {}
@@ -593,7 +598,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         kept = len(list(stage.partial.glob("chunk_*.npz"))) if stage.partial is not None and stage.partial.exists() else 0
         where = f"; {kept} finished chunks kept in {stage.partial}" if stage.partial is not None else ""
-        _err(f"\ninterrupted during {stage.text}{where}; rerun the same command to resume")
+        _err(f"{_newline()}interrupted during {stage.text}{where}; rerun the same command to resume")
         return 130
     if failure:
         raise failure[0]

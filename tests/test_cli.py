@@ -1,19 +1,15 @@
-"""experiments/montecarlo.py: the files it promises, and one-line errors (exit 2) for bad input."""
+"""experiments/montecarlo.py: the files it promises, a diverging run, Ctrl-C and resume (the bad
+inputs are in test_reliability.py)."""
 
 import json
+import re
+import signal
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-CLI = ROOT / "experiments" / "montecarlo.py"
-
-
-def run_cli(*args, timeout=300):
-    return subprocess.run([sys.executable, str(CLI), *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+from cli_helpers import ROOT, cli_command, cli_env, run_cli
 
 
 def test_a_small_run_writes_every_promised_file(tmp_path):
@@ -34,13 +30,17 @@ def test_a_small_run_writes_every_promised_file(tmp_path):
         assert expected <= names, expected - names
         assert "partial" not in names  # the resume chunks are gone once the results are written
         summary = json.loads((folder / "summary.json").read_text())
+        assert sorted(summary["files"]) == sorted(names)  # the folder holds this run's files, all listed
         assert summary["settings"]["n"] == 64 and summary["settings"]["seed"] == 3 and summary["scenario"]["actuator"] == act
         with np.load(folder / "draws.npz") as z:
             assert z["width_ratio"].shape == (64,) and z["param_a1"].shape == (64,)
         assert "Worst draws" in (folder / "report.md").read_text()
         assert (folder / "phase_portrait.png").stat().st_size > 10_000
-        assert act in res.stdout
-    assert "violations" in res.stdout and "CP95" in res.stdout
+        assert act in res.stdout and str(folder.resolve()) in res.stdout
+        assert re.search(
+            rf"^{act}: compile [\d.]+ s, simulate [\d.e-]+ s, traces [\d.]+ s, figures and files [\d.]+ s -> ", res.stderr, re.M
+        )
+    assert "violations" in res.stdout and "CP95" in res.stdout and "forbidden" in res.stdout
 
 
 def test_help_explains_the_options():
@@ -62,42 +62,65 @@ def test_help_explains_the_options():
         "--traces",
         "--devices",
         "--out",
+        "--yes",
+        "--rerun-connect",
     ):
         assert flag in res.stdout
 
 
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["--n", "0"], "--n must be > 0"),
-        (["--n", "ten"], "--n must be a positive integer"),
-        (["--dt", "0"], "--dt must be > 0"),
-        (["--dt=-1e-3"], "--dt must be > 0"),
-        (["--dt", "20"], "--dt=20 is invalid: the control period must not exceed --t-final"),
-        (["--rho", "1.0"], "--rho=1.0 is invalid"),
-        (["--rho", "1.5"], "--rho=1.5 is invalid"),
-        (["--spread", "7"], "makes nu^min"),
-        (["--theta", "0.5", "1.0"], "theta=(0.5, 1.0) is invalid"),
-        (["--actuator", "hysteresis"], "invalid choice: 'hysteresis'"),
-    ],
-)
-def test_bad_arguments_exit_2_with_one_line_before_any_simulation(tmp_path, args, message):
-    out = tmp_path / "out"
-    res = run_cli(*args, "--out", out)
-    assert res.returncode == 2
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0], res.stderr
-    assert "Traceback" not in res.stderr and res.stdout == ""
-    assert not any(out.rglob("*.json")) and not any(out.rglob("*.npz"))
+def test_a_chunk_larger_than_n_is_clamped_and_a_diverging_run_writes_complete_results(tmp_path):
+    """theta = 1000 makes every draw diverge: the run still writes every file, and says so."""
+    args = ["--chunk-size", "1e9", "--n", 64, "--theta", 1000, 1000, "--t-final", 0.3, "--traces", 2, "--actuator", "backlash"]
+    res = run_cli(*args, "--out", tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert "--chunk-size=1000000000 is more than --n=64: using chunks of 64" in res.stderr and "Traceback" not in res.stderr
+    folder = tmp_path / "backlash"
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["settings"]["chunk_size"] == 64 and summary["counts"]["nonfinite"] == 64
+    assert summary["traces_diverged"].startswith("6 of 6 traced draws diverged, not drawn")
+    for name in summary["files"]:
+        assert (folder / name).stat().st_size > 0, name
+    assert {"draws.npz", "report.md", "phase_portrait.png", "sliding_band.png"} <= set(summary["files"])
+    assert "6 of 6 traced draws diverged" in (folder / "report.md").read_text()
+    row = next(line for line in res.stdout.splitlines() if line.startswith("backlash"))
+    assert row.split()[1:3] == ["64", "0/0"] and row.split()[6] == "64"  # no finite reached draw, 64 diverged
 
 
-def test_an_unwritable_out_folder_exits_2(tmp_path):
-    blocker = tmp_path / "a_file"
-    blocker.write_text("not a folder")
-    res = run_cli("--n", 10, "--out", blocker / "results")
-    assert res.returncode == 2
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and "is not writable" in lines[0] and "Traceback" not in res.stderr
+def _interrupt(args, pattern: str):
+    """Start the CLI, send SIGINT once a stderr line matches ``pattern``: (exit code, stderr lines)."""
+    proc = subprocess.Popen(cli_command(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=cli_env())
+    lines = []
+    for line in proc.stderr:
+        lines.append(line.rstrip("\n"))
+        if re.search(pattern, line):
+            proc.send_signal(signal.SIGINT)
+            break
+    _, rest = proc.communicate(timeout=300)
+    return proc.returncode, lines + rest.splitlines()
+
+
+def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_numbers(tmp_path):
+    """Interrupted in the first actuator's simulation, then between the actuators: each time exit
+    130 with one line; the third run reuses the finished actuator, and its numbers match an
+    uninterrupted run draw for draw."""
+    import sandwich_jax as sj
+
+    args = ["--n", 2048, "--chunk-size", 256, "--t-final", 4, "--traces", 1, "--no-figures", "--out", tmp_path]
+    for pattern in (r"^backlash +\[.*\] (?!2048/)\d+/2048 draws", r"^backlash: compile"):
+        code, lines = _interrupt(args, pattern)
+        assert code == 130, lines
+        assert lines[-1].startswith("interrupted during ") and "rerun the same command to resume" in lines[-1], lines
+        assert not any("Traceback" in line for line in lines)
+    backlash = tmp_path / "backlash" / "summary.json"
+    before = backlash.stat().st_mtime_ns
+    res = run_cli(*args)
+    assert res.returncode == 0, res.stderr
+    assert "backlash: finished earlier with the same settings, not simulated again" in res.stderr
+    assert backlash.stat().st_mtime_ns == before and not (tmp_path / "deadzone" / "partial").exists()
+    ref = sj.run_montecarlo(sj.paper_scenario("backlash"), 2048, t_final=4.0, chunk_size=256, traces=0, worst=0)
+    with np.load(tmp_path / "backlash" / "draws.npz") as z:
+        for name, arr in ref.arrays().items():
+            np.testing.assert_array_equal(z[name], arr.astype(np.float32) if arr.dtype.kind == "f" else arr, err_msg=name)
 
 
 @pytest.mark.parametrize(

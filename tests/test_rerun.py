@@ -1,20 +1,20 @@
 """Rerun logging: the recording read back from an .rrd, the CLI flags, the no-display fallback."""
 
-import os
+import importlib.util
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import CLI, ROOT, cli_env, run_cli
 
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
 import sandwich_jax as sj  # noqa: E402
 from sandwich_jax import rerun_log  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -72,10 +72,7 @@ def test_a_logged_report_reads_back_with_its_entities_values_and_blueprint(repor
 
 
 def _cli(*args, env=None):
-    return subprocess.run(
-        [sys.executable, str(ROOT / "experiments" / "montecarlo.py"), "--n", "64", "--t-final", "0.3", "--traces", "2", "--no-figures", *map(str, args)],
-        capture_output=True, text=True, timeout=300, env=env, cwd=ROOT,
-    )  # fmt: skip
+    return run_cli("--n", "64", "--t-final", "0.5", "--traces", "2", "--no-figures", *args, env=env)  # the programs of test_cli.py
 
 
 def test_cli_rerun_save_writes_a_file_that_rerun_verifies(tmp_path):
@@ -88,14 +85,27 @@ def test_cli_rerun_save_writes_a_file_that_rerun_verifies(tmp_path):
     assert "/deadzone/traces/s" in rows
 
 
-def test_cli_rerun_without_a_display_falls_back_to_a_file(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+def test_cli_rerun_with_a_stale_display_falls_back_to_a_file(tmp_path):
+    env = cli_env(drop=("WAYLAND_DISPLAY",), DISPLAY=":987")  # no X server answers there
     res = _cli("--actuator", "backlash", "--out", tmp_path, "--rerun", env=env)
     assert res.returncode == 0, res.stderr
     path = tmp_path / "backlash" / "run.rrd"
-    assert path.exists() and f"rerun {path}" in res.stderr
+    assert path.exists() and f"the display ':987' does not answer (a stale DISPLAY?): saved {path} instead" in res.stderr
+    assert "Traceback" not in res.stderr
     _, rows, _, _ = _read(path)
-    assert rows["/backlash/traces/s"] == 300  # nothing lost: every sample of t_final / dt
+    assert rows["/backlash/traces/s"] == 500  # nothing lost: every sample of t_final / dt
+    assert "run.rrd" in json.loads((tmp_path / "backlash" / "summary.json").read_text())["files"]
+
+
+def test_display_problem_names_a_missing_display(monkeypatch):
+    spec = importlib.util.spec_from_file_location("montecarlo_cli", CLI)
+    mc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mc)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert mc.display_problem() == "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
+    monkeypatch.setenv("DISPLAY", "localhost:987.0")  # TCP port 6987: nothing listens
+    assert "does not answer" in mc.display_problem()
 
 
 def test_rerun_is_not_imported_without_the_flags(tmp_path):
@@ -105,5 +115,5 @@ def test_rerun_is_not_imported_without_the_flags(tmp_path):
         "try:\n    runpy.run_path('experiments/montecarlo.py', run_name='__main__')\nexcept SystemExit:\n    pass\n"
         "assert 'rerun' not in sys.modules, 'rerun was imported'\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT, env=cli_env())
     assert res.returncode == 0, res.stderr

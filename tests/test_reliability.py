@@ -1,0 +1,177 @@
+"""Reliability of the main job: every bad input is refused with one line and exit code 2 before any
+simulation; the README's table of bad inputs is this file's table."""
+
+import importlib.util
+import re
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import sandwich_jax as sj
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = ROOT / "experiments" / "montecarlo.py"
+_spec = importlib.util.spec_from_file_location("montecarlo_cli", CLI)
+mc = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(mc)
+
+# (command-line arguments, what the one-line message must say). {tmp} is a fresh folder and
+# {file} a plain file in it. Every row exits 2 before any simulation.
+EXIT_2 = [
+    ("--n 0", "--n must be > 0, got 0"),
+    ("--n ten", "--n must be an integer > 0, got 'ten'"),
+    ("--n 1.5", "--n must be an integer > 0, got '1.5'"),
+    ("--n=-5", "--n must be > 0, got -5"),
+    ("--n 1e12", "--n=1000000000000 is too large: at most"),
+    ("--dt 0", "--dt must be > 0, got 0"),
+    ("--dt=-1e-3", "--dt must be > 0, got -1e-3"),
+    ("--dt 20", "--dt=20 is invalid: the control period must not exceed --t-final=10"),
+    ("--dt 0.3 --t-final 1", "--dt=0.3 does not divide --t-final=1 (3.333 periods): use --t-final 0.9 or 1.2, or --dt 0.25"),
+    ("--t-final 1e9", "is 1e+12 integration steps: at most 2147483647"),
+    ("--dt 1e-9", "is 1e+10 integration steps: at most 2147483647"),
+    ("--t-final nan", "--t-final must be a finite number > 0, got nan"),
+    ("--t-final inf", "--t-final must be a finite number > 0, got inf"),
+    ("--substeps 0", "--substeps must be > 0, got 0"),
+    ("--substeps 1e7", "x --substeps=10000000 is 1e+11 integration steps"),
+    ("--rho 1.0", "--rho=1.0 is invalid: the relative uncertainty must be in [0, 1)"),
+    ("--rho 1.5", "--rho=1.5 is invalid"),
+    ("--rho=-0.1", "--rho=-0.1 is invalid"),
+    ("--rho abc", "--rho must be a number in [0, 1), got 'abc'"),
+    ("--spread 0", "--spread must be > 0, got 0"),
+    ("--spread inf", "--spread must be a finite number > 0, got inf"),
+    ("--spread 7", "rho*spread=1.05 makes nu^min = -0.05 <= 0 at spread=7.0"),
+    ("--rho 0.9 --spread 1.2", "makes nu^min"),
+    ("--theta 0.5 1.0", "theta=(0.5, 1.0) is invalid: (4.5) needs theta1 >= 1"),
+    ("--theta nan 1.1", "--theta must be a finite number, got nan"),
+    ("--theta 1.1", "argument --theta: expected 2 arguments"),
+    ("--actuator deadzone --theta 1.0 1.2", "theta=(1.0, 1.2) is invalid: Theorem 3 needs theta1 > 1"),
+    ("--actuator hysteresis", "invalid choice: 'hysteresis'"),
+    ("--sampling sobol", "invalid choice: 'sobol'"),
+    ("--theta-rule fixed", "invalid choice: 'fixed'"),
+    ("--gain printed", "invalid choice: 'printed'"),
+    ("--seed -1", "--seed must be >= 0, got -1"),
+    ("--seed 4294967296", "--seed=4294967296 is invalid: use 0..4294967295"),
+    ("--traces -1", "--traces must be >= 0, got -1"),
+    ("--traces 1000", "--traces=1000 is too many: at most 256"),
+    ("--devices 0", "--devices must be > 0, got 0"),
+    ("--devices 99", "devices=99 is invalid: this process has"),
+    ("--chunk-size 0", "--chunk-size must be > 0, got 0"),
+    ("--n 2000000 --chunk-size 2000000", "--n=2000000 needs about 41.5 GB of memory"),
+    ("--n 1e7 --t-final 100", "would take about"),
+    ("--out {file}/results", "--out {file}/results/backlash is not writable"),
+    ("--rerun-save {tmp}", "is a folder: give a file name such as"),
+    ("--rerun-save {file}/run.rrd", "--rerun-save folder {file} is not writable"),
+    ("--rerun-save run.txt", "--rerun-save run.txt is invalid: a Rerun recording is an .rrd file"),
+    ("--rerun-connect http://127.0.0.1:9876", "--rerun-connect 'http://127.0.0.1:9876' is invalid: use rerun+http://HOST:PORT/proxy"),
+    ("--rerun-connect rerun+http://127.0.0.1:port/proxy", "is invalid: use rerun+http://HOST:PORT/proxy"),
+    ("--rerun-connect rerun+http://127.0.0.1:1/proxy", "no Rerun viewer answers at 127.0.0.1:1"),
+    ("--rerun --rerun-save run.rrd", "argument --rerun-save: not allowed with argument --rerun"),
+    ("--frobnicate", "unrecognized arguments: --frobnicate"),
+]
+# Rows run in a subprocess: they switch JAX to float64, which must not leak into this process.
+SUBPROCESS_ONLY = {"--x64 --n 1e8": "--n=100000000 needs about"}
+# Inputs that are not refused, and the test that checks what they get.
+OTHER = {
+    "--chunk-size 1e9 --n 64": "test_a_chunk_larger_than_n_is_clamped_and_a_diverging_run_writes_complete_results",
+    "--theta 1000 1000": "test_a_chunk_larger_than_n_is_clamped_and_a_diverging_run_writes_complete_results",
+    "--n 1e6": "test_a_long_run_is_announced_and_yes_overrides_a_refusal",
+    "--n 1e7 --t-final 100 --yes": "test_a_long_run_is_announced_and_yes_overrides_a_refusal",
+    "Ctrl-C during a simulation": "test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_numbers",
+    "Ctrl-C between the two actuators": "test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_numbers",
+    "the same command again": "test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_numbers",
+    "--rerun with no display": "test_display_problem_names_a_missing_display",
+    "--rerun with a stale DISPLAY": "test_cli_rerun_with_a_stale_display_falls_back_to_a_file",
+    "an earlier run's files in --out": "test_a_run_owns_its_folder",
+}
+
+
+def _expand(text: str, tmp: Path) -> str:
+    return text.format(tmp=tmp, file=tmp / "a_file")
+
+
+@pytest.fixture
+def tmp(tmp_path):
+    (tmp_path / "a_file").write_text("not a folder")
+    return tmp_path
+
+
+def _no_simulation(*args, **kwargs):
+    raise AssertionError("a simulation started")
+
+
+def run_main(argv, capsys, monkeypatch):
+    """The CLI's main() in this process (JAX already imported), with the simulation forbidden."""
+    monkeypatch.setattr(sj, "run_montecarlo", _no_simulation)
+    try:
+        code = mc.main(argv)
+    except SystemExit as e:  # argparse
+        code = e.code
+    return code, capsys.readouterr()
+
+
+@pytest.mark.parametrize("args, message", EXIT_2, ids=[a for a, _ in EXIT_2])
+def test_each_bad_input_exits_2_with_one_line_before_any_simulation(tmp, capsys, monkeypatch, args, message):
+    argv = shlex.split(_expand(args, tmp))
+    if "--out" not in argv:
+        argv += ["--out", str(tmp / "out")]
+    code, io = run_main(argv, capsys, monkeypatch)
+    lines = io.err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, io.err
+    assert _expand(message, tmp) in lines[0] and "error" in lines[0], lines[0]
+    assert io.out == ""
+    assert not any((tmp / "out").rglob("*.npz")) and not any((tmp / "out").rglob("summary.json"))
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ("--n ten", "--n must be an integer"),  # the parser
+        ("--dt 0.3 --t-final 1", "does not divide"),  # before JAX is imported
+        ("--spread 7", "makes nu^min"),  # the scenario, with JAX
+        *SUBPROCESS_ONLY.items(),  # the projected memory, in float64
+        ("--rerun-connect rerun+http://127.0.0.1:1/proxy", "no Rerun viewer answers"),  # the Rerun sink
+    ],
+)
+def test_a_bad_input_is_refused_in_seconds_without_a_traceback(tmp, args, message):
+    """At the default n = 10000 and t_final = 10 the simulation alone would take far longer than
+    the limit here, so the message comes before compilation."""
+    t0 = time.perf_counter()
+    res = subprocess.run(
+        [sys.executable, str(CLI), *shlex.split(args), "--out", str(tmp / "out")], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
+    elapsed = time.perf_counter() - t0
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1 and message in lines[0], res.stderr
+    assert "Traceback" not in res.stderr and res.stdout == ""
+    assert elapsed < 15, f"took {elapsed:.1f} s"
+    assert not (tmp / "out").exists() or not any((tmp / "out").rglob("partial"))
+
+
+def test_check_horizon_accepts_periods_that_divide_the_horizon():
+    assert mc.check_horizon(10.0, 1e-3, 1) == 10000
+    assert mc.check_horizon(1.0, 0.1, 1) == 10  # 1.0 / 0.1 = 9.999999999999998 in floats
+    assert mc.check_horizon(0.3, 0.1, 4) == 3
+
+
+def _readme_rows() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Reliability", 1)[1].split("\n## ", 1)[0]
+    return [m.group(1) for m in re.finditer(r"^\| `([^`]+)`", section, re.M)]
+
+
+def test_the_readme_table_lists_exactly_the_inputs_tested_here():
+    readme = _readme_rows()
+    tested = [a for a, _ in EXIT_2] + list(SUBPROCESS_ONLY) + list(OTHER)
+    assert len(readme) >= 40
+    assert sorted(readme) == sorted(tested), set(readme) ^ set(tested)
+    names = {name for name in OTHER.values()}
+    here = set(globals()) | _names_in("test_cli.py") | _names_in("test_rerun.py")
+    assert names <= here, names - here
+
+
+def _names_in(module: str) -> set:
+    return set(re.findall(r"^def (test_\w+)", (ROOT / "tests" / module).read_text(), re.M))
