@@ -2,6 +2,7 @@
 simulation; the README's table of bad inputs is this file's table."""
 
 import importlib.util
+import json
 import re
 import shlex
 import subprocess
@@ -175,3 +176,107 @@ def test_the_readme_table_lists_exactly_the_inputs_tested_here():
 
 def _names_in(module: str) -> set:
     return set(re.findall(r"^def (test_\w+)", (ROOT / "tests" / module).read_text(), re.M))
+
+
+# ---- what a run writes -------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def diverged():
+    """theta = 1000: every draw diverges within 0.3 s, the nominal one included."""
+    return sj.run_montecarlo(sj.paper_scenario("backlash", theta=(1e3, 1e3)), 64, t_final=0.3, traces=2)
+
+
+def test_a_diverging_report_gets_every_file_figure_and_rerun_note(diverged, tmp_path):
+    from rerun.chunk import RrdReader
+
+    from sandwich_jax import rerun_log
+    from sandwich_jax.results import write_run
+
+    assert diverged.counts()["nonfinite"] == 64
+    out = write_run(diverged, tmp_path)
+    assert [p.name for p in out["figures"]] == [
+        "fig_4_5_6_nominal_envelope.png",
+        "sliding_band.png",
+        "width_ratio_histogram.png",
+        "phase_portrait.png",
+    ]
+    assert all(p.stat().st_size > 10_000 for p in out["figures"])
+    summary = json.loads(out["summary"].read_text())
+    assert summary["traces_diverged"].startswith("6 of 6 traced draws diverged, not drawn (nominal, worst #1")
+    assert "figure_errors" not in summary
+    assert "violations among the 0 draws that reached the layer and stayed finite | 0" in out["report"].read_text()
+    rec = rerun_log.send_report(diverged, save=tmp_path / "run.rrd")
+    rec.disconnect()
+    paths = {ch.entity_path for ch in RrdReader(tmp_path / "run.rrd").stream()}
+    assert "/backlash/notes" in paths and "/backlash/summary" in paths
+    assert not any(p.startswith("/backlash/traces") for p in paths)  # no NaN series: nothing to draw
+
+
+def _figures(report, monkeypatch):
+    """{file name: matplotlib figure} of the report, kept open."""
+    from sandwich_jax import plotting
+
+    figs = {}
+    monkeypatch.setattr(plotting, "save_figure", lambda fig, path: figs.setdefault(Path(path).name, fig))
+    plotting.save_figures(report, "unused")
+    return figs
+
+
+def test_figures_use_the_plants_state_names_and_the_papers_numbers_only_on_its_scenario(diverged, monkeypatch):
+    import dataclasses
+
+    figs = _figures(diverged, monkeypatch)
+    assert figs["phase_portrait.png"].axes[0].get_xlabel() == "angle x1 [rad]"
+    assert figs["fig_4_5_6_nominal_envelope.png"].axes[0].get_title(loc="left").startswith("Fig. 4: angle x1")
+    robot = sj.robot_arm()
+    plant = sj.Plant(2, robot.h, robot.g, robot.param_sets, name="cart", state_names=("pos", "vel"), state_units=("m", "m/s"))
+    mine = sj.make_scenario(plant, "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, theta=(1e3, 1e3))
+    figs = _figures(dataclasses.replace(diverged, scenario=mine), monkeypatch)
+    assert set(figs) == {"nominal_envelope.png", "sliding_band.png", "width_ratio_histogram.png", "phase_portrait.png"}
+    titles = [ax.get_title(loc=loc) for fig in figs.values() for ax in fig.axes for loc in ("left", "center")]
+    assert not any("Fig." in t for t in titles)
+    assert figs["phase_portrait.png"].axes[0].get_ylabel() == "vel x2 [m/s]"
+    assert figs["sliding_band.png"].axes[0].texts[0].get_text().startswith("every traced draw diverged")
+
+
+def test_a_run_owns_its_folder(diverged, tmp_path, monkeypatch):
+    """An earlier run's files go (its summary first), a user's own file stays, the new summary
+    lists exactly the run's files; a write that fails half-way leaves no summary behind."""
+    from sandwich_jax import results
+
+    (tmp_path / "summary.json").write_text(json.dumps({"files": ["draws.npz", "old_extra.png", "summary.json"]}))
+    for name in ("old_extra.png", "phase_portrait.png", "report.md", ".draws.npz.x1y2.tmp", "notes.txt"):
+        (tmp_path / name).write_text("from an earlier run")
+    out = results.write_run(diverged, tmp_path, figures=False)
+    names = {p.name for p in tmp_path.iterdir()}
+    summary = json.loads(out["summary"].read_text())
+    assert names == set(summary["files"]) | {"notes.txt"} and set(summary["files"]) == {"draws.npz", "report.md", "summary.json"}
+    assert {"summary.json", "old_extra.png", "phase_portrait.png", ".draws.npz.x1y2.tmp"} <= set(out["removed"])
+    assert out["summary"].stat().st_mtime_ns >= max((tmp_path / f).stat().st_mtime_ns for f in summary["files"])
+
+    def broken(*args):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(results, "render_markdown", broken)
+    with pytest.raises(OSError, match="disk full"):
+        results.write_run(diverged, tmp_path, figures=False)
+    assert not (tmp_path / "summary.json").exists()  # no summary vouches for a mix of two runs
+
+
+# ---- projected cost ----------------------------------------------------------------------------
+
+
+def test_a_long_run_is_announced_and_yes_overrides_a_refusal(tmp, capsys, monkeypatch):
+    """--n 1e6 runs with an estimate; --n 1e7 --t-final 100 is refused, and with --yes it runs."""
+    cases = {
+        "--n 1e6": "montecarlo.py: this run will take about",
+        "--n 1e7 --t-final 100 --yes": "montecarlo.py: going ahead (--yes): would take",
+    }
+    for args, line in cases.items():
+        with pytest.raises(AssertionError, match="a simulation started"):  # it went ahead to the simulation
+            run_main([*shlex.split(args), "--out", str(tmp / "out"), "--no-figures"], capsys, monkeypatch)
+        assert line in capsys.readouterr().err
+    proj = mc.projection(10**6, 4096, 10_000, 1, "float32", 2, 2)
+    assert 100 < proj["time"] < 1000 and proj["memory"] < 2e9
+    assert mc.projection(10**8, 4096, 10_000, 1, "float64", 2, 1)["disk"] > 2e10  # the 22 GB of checkpoints the issue saw

@@ -79,6 +79,13 @@ def test_paper_scenario_holds_the_section5_numbers():
 
 
 ROBOT = dict(c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
+ROBOT_H, ROBOT_G = sj.robot_arm().h, sj.robot_arm().g
+
+
+def _user(h=ROBOT_H, g=ROBOT_G, params=None, rho=0.15):
+    """The robot's numbers as a user's plant with other h, g or params."""
+    plant = sj.Plant(2, h, g, params or sj.robot_arm(rho=rho).param_sets, name="user")
+    return sj.make_scenario(plant, "deadzone", **ROBOT)
 
 
 @pytest.mark.parametrize(
@@ -105,8 +112,51 @@ ROBOT = dict(c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
         (lambda: sj.paper_scenario("hysteresis"), r"actuator='hysteresis' is invalid: use one of"),
         (lambda: sj.paper_scenario("backlash", mu=1.0), r"unknown override 'mu': valid overrides are"),
         (lambda: sj.Plant(0, lambda x, p: x[0], lambda x, p: 1.0, {}), r"order=0 is invalid"),
+        (
+            lambda: _user(h=lambda x, p: -p["a11"] * x[1]),
+            r"plant 'user': h reads p\['a11'\], which is not in params: valid names are a1, a2, a3",
+        ),
+        (
+            lambda: _user(g=lambda x, p: p.get("gain", 1.0) * p["b"]),
+            r"g reads p\['b'\], which is not in params: valid names are a1, a2, a3",
+        ),
+        (lambda: _user(h=lambda x, p: -p["a1"] * x), r"h\(x, p\) returned shape \(2,\): it must return a scalar"),
+        (lambda: _user(g=lambda x, p: jnp.ones(1)), r"g\(x, p\) returned shape \(1,\): it must return a scalar"),
+        (lambda: _user(h=lambda x, p: jnp.log(x[1]) * p["a1"]), r"h\(x0, nominal p\) = -inf: it must be finite at x0"),
+        (
+            lambda: _user(g=lambda x, p: jnp.cos(x[0]) - 1.0),
+            r"g\(x0, nominal p\) = -0.122417 <= 0 at x0 = \(0.5, 0.0\): Assumption 2.1 needs g > 0",
+        ),
+        (lambda: _user(g=lambda x, p: 0.3 - x[0] ** 2 * p["a1"], rho=0.9), r"g_m = .* <= 0 over Q x P at x0"),
+        (lambda: sj.Plant(2, ROBOT_H, ROBOT_G, {}, state_names=("angle",)), r"state_names=\('angle',\) is invalid: give 2 strings"),
+        (lambda: sj.Plant(2, ROBOT_H, ROBOT_G, {}, state_units=("m", 1)), r"state_units=\('m', 1\) is invalid: give 2 strings"),
+        (lambda: sj.Plant(2, ROBOT_H, ROBOT_G, {}, state_names=("q", "q")), r"state_names=\('q', 'q'\) is invalid: the names must differ"),
     ],
 )
 def test_invalid_settings_raise_a_value_error_naming_the_value(make, message):
     with pytest.raises(ValueError, match=message):
         make()
+
+
+def test_a_parameter_never_read_and_a_set_of_zero_width_are_allowed_but_reported():
+    params = {**sj.robot_arm().param_sets, "spare": sj.Uncertain(2.0, 0.1), "a3": sj.Uncertain(3.5 * 9.81, 0.0)}
+    with pytest.warns(UserWarning) as seen:
+        sc = _user(params=params)
+    messages = [str(w.message) for w in seen]
+    assert any("params ['spare'] are never read by h or g" in m for m in messages), messages
+    assert any("['a3'] have zero width" in m for m in messages), messages
+    assert sc.plant.param_sets["a3"].rho == 0.0
+
+
+def test_plants_carry_state_names_and_units():
+    robot = sj.robot_arm()
+    assert robot.state_names == ("angle", "velocity") and robot.state_units == ("rad", "rad/s")
+    assert [robot.state_label(i) for i in range(2)] == ["angle x1 [rad]", "velocity x2 [rad/s]"]
+    jerk = sj.jerk_duffing()
+    assert jerk.state_names == ("x1", "x2", "x3") and [jerk.state_label(i) for i in range(3)] == ["x1", "x2", "x3"]
+    sc = sj.paper_scenario("backlash")
+    assert sc.describe()["state_names"] == ["angle", "velocity"]
+    from sandwich_jax._scenario import is_paper_scenario
+
+    assert is_paper_scenario(sc) and not is_paper_scenario(sj.paper_scenario("backlash", x0=(1.0, 0.0)))
+    assert not is_paper_scenario(_user())
