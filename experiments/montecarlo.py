@@ -23,6 +23,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import shutil
 import socket
 import sys
@@ -51,6 +52,7 @@ BASE_BYTES = 700e6
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit code 2, no usage dump
+        message = re.sub(r"^argument (\S+): (?=\1)", "", message)  # "argument --n: --n must be ..." says --n once
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
@@ -488,13 +490,6 @@ def plan(args, sj) -> tuple[list, list]:
     return todo, reused
 
 
-class Stage:
-    """What the run is doing now, for the line an interruption prints."""
-
-    def __init__(self):
-        self.text, self.partial = "starting", None
-
-
 def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
     """Simulate one actuator and write its folder; return (summary, stage durations)."""
     from sandwich_jax.results import claim_folder, remove_stale, render_markdown, write_run
@@ -544,37 +539,58 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
     return json.loads(written["summary"].read_text()), sum(times.values())
 
 
+class Stage:
+    """What the run is doing now, for the line an interruption prints."""
+
+    def __init__(self):
+        self.text, self.partial = "", None
+
+    def interrupted(self) -> str:
+        if not self.text:
+            return "interrupted before any simulation: nothing was simulated"
+        kept = len(list(self.partial.glob("chunk_*.npz"))) if self.partial is not None and self.partial.exists() else 0
+        where = f"; {kept} finished chunks kept in {self.partial}" if self.partial is not None else ""
+        return f"interrupted during {self.text}{where}; rerun the same command to resume"
+
+
 def main(argv=None) -> int:
-    t_start = time.perf_counter()
+    """Exit code 0, 2 (a bad input, one line) or 130 (Ctrl-C at any moment, one line)."""
     stage = Stage()
     try:
-        args = build_parser().parse_args(argv)
-        check_arguments(args)
-        if args.chunk_size is not None and args.chunk_size > args.n:
-            _err(f"montecarlo.py: note: --chunk-size={args.chunk_size} is more than --n={args.n}: using chunks of {args.n}")
-        # Balanced chunks of at most 4096 draws by default, so that the progress bar moves.
-        args.chunk = min(args.chunk_size, args.n) if args.chunk_size else -(-args.n // -(-args.n // 4096))
-        for act in ACTUATORS if args.actuator == "both" else (args.actuator,):
-            _writable(args.out / act, "--out")
-        import jax
-
-        if args.x64:
-            jax.config.update("jax_enable_x64", True)
-        import sandwich_jax as sj
-
-        todo, reused = plan(args, sj)
-        if todo:
-            j = todo[0]
-            proj = projection(args.n, args.chunk, args.n_steps, args.substeps, j["dtype"], j["ndev"], len(todo))
-            for line in check_resources(proj, args, args.out):
-                _err(f"montecarlo.py: {line}")
-        sinks = open_sinks(args, todo, sj)
+        return _main(argv, stage)
     except UsageError as e:
         _err(f"montecarlo.py: error: {e}")
         return 2
     except KeyboardInterrupt:
-        _err(f"{_newline()}interrupted before any simulation: nothing was written")
+        _err(_newline() + stage.interrupted())
         return 130
+
+
+def _main(argv, stage: Stage) -> int:
+    t_start = time.perf_counter()
+    args = build_parser().parse_args(argv)
+    check_arguments(args)
+    if args.chunk_size is not None and args.chunk_size > args.n:
+        _err(f"montecarlo.py: note: --chunk-size={args.chunk_size} is more than --n={args.n}: using chunks of {args.n}")
+    # Balanced chunks of at most 4096 draws by default, so that the progress bar moves.
+    args.chunk = min(args.chunk_size, args.n) if args.chunk_size else -(-args.n // -(-args.n // 4096))
+    for act in ACTUATORS if args.actuator == "both" else (args.actuator,):
+        _writable(args.out / act, "--out")
+    import jax
+
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
+    import sandwich_jax as sj
+
+    todo, reused = plan(args, sj)
+    projected_s = 0.0
+    if todo:
+        j = todo[0]
+        proj = projection(args.n, args.chunk, args.n_steps, args.substeps, j["dtype"], j["ndev"], len(todo))
+        projected_s = proj["time"] / len(todo)
+        for line in check_resources(proj, args, args.out):
+            _err(f"montecarlo.py: {line}")
+    sinks = open_sinks(args, todo, sj)
     setup_s = time.perf_counter() - t_start
     rows = {}
     for job, summary in reused:
@@ -585,21 +601,16 @@ def main(argv=None) -> int:
     def work():
         try:
             for job in todo:
-                summary, seconds = run_job(job, args, sj, sinks.get(job["act"]), stage, proj["time"] / len(todo))
+                summary, seconds = run_job(job, args, sj, sinks.get(job["act"]), stage, projected_s)
                 rows[job["act"]] = (summary, f"{seconds:.1f}s")
         except BaseException as e:  # handed to the main thread
             failure.append(e)
 
+    stage.text = "the simulation's start"
     worker = threading.Thread(target=work, name="montecarlo", daemon=True)
     worker.start()
-    try:
-        while worker.is_alive():  # the main thread waits here, so Ctrl-C is seen at once at any stage
-            worker.join(0.1)
-    except KeyboardInterrupt:
-        kept = len(list(stage.partial.glob("chunk_*.npz"))) if stage.partial is not None and stage.partial.exists() else 0
-        where = f"; {kept} finished chunks kept in {stage.partial}" if stage.partial is not None else ""
-        _err(f"{_newline()}interrupted during {stage.text}{where}; rerun the same command to resume")
-        return 130
+    while worker.is_alive():  # the main thread waits here, so Ctrl-C is seen at once at any stage
+        worker.join(0.1)
     if failure:
         raise failure[0]
     order = [a for a in ACTUATORS if a in rows]

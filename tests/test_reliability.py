@@ -161,7 +161,8 @@ def test_check_horizon_accepts_periods_that_divide_the_horizon():
 def _readme_rows() -> list[str]:
     text = (ROOT / "README.md").read_text()
     section = text.split("## Reliability", 1)[1].split("\n## ", 1)[0]
-    return [m.group(1) for m in re.finditer(r"^\| `([^`]+)`", section, re.M)]
+    rows = [m.group(1) for m in re.finditer(r"^\| `([^`]+)`", section, re.M)]
+    return [row.replace("DIR", "{tmp}").replace("FILE", "{file}") for row in rows]
 
 
 def test_the_readme_table_lists_exactly_the_inputs_tested_here():
