@@ -452,13 +452,12 @@ def open_sinks(args, jobs, sj) -> dict:
 
 
 def plan(args, sj) -> tuple[list, list]:
-    """Validate every setting with the library's own checks; return (jobs, reused rows)."""
-    from sandwich_jax._devices import draw_devices
-    from sandwich_jax._montecarlo import validate_settings
-
+    """Validate every setting with the library's own checks; return (jobs to run, finished ones)."""
     actuators = ACTUATORS if args.actuator == "both" else (args.actuator,)
     try:
-        ndev = len(draw_devices(args.devices))
+        ndev = len(sj.draw_devices(args.devices))
+        config = sj.SimConfig(t_final=args.t_final, dt=args.dt, substeps=args.substeps)
+        recording = sj.Recording(envelope_points=ENVELOPE_POINTS, traces=args.traces, worst=WORST)
         jobs = []
         for act in actuators:
             overrides = dict(theta=tuple(args.theta), gain=args.gain)
@@ -466,19 +465,17 @@ def plan(args, sj) -> tuple[list, list]:
                 overrides["theta_rule"] = args.theta_rule
             sc = sj.paper_scenario(act, rho=args.rho, **overrides)
             kw = dict(
+                config=config,
+                recording=recording,
                 seed=args.seed,
-                t_final=args.t_final,
-                dt=args.dt,
                 spread=args.spread,
                 sampling=args.sampling,
-                substeps=args.substeps,
-                traces=args.traces,
+                chunk_size=args.chunk,
+                devices=args.devices,
             )
-            s = validate_settings(
-                sc, args.n, chunk_size=args.chunk, envelope_points=ENVELOPE_POINTS, worst=WORST, ndev=ndev, dtype=None, **kw
-            )
+            s = sj.plan_montecarlo(sc, args.n, **kw)
             folder = (args.out / act).resolve()
-            jobs.append(dict(act=act, sc=sc, kw=kw, folder=folder, fp=_fingerprint(s.fingerprint(sc), args), dtype=s.dtype, ndev=ndev))
+            jobs.append(dict(act=act, sc=sc, kw=kw, folder=folder, fp=_fingerprint(s.fingerprint(sc), args), dtype=config.dtype, ndev=ndev))
     except ValueError as e:
         raise UsageError(str(e)) from None
     todo, reused = [], []
@@ -501,15 +498,7 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
     partial.mkdir(parents=True, exist_ok=True)
     remove_stale(partial, [])  # temporary files of a write that was interrupted
     stage.text, stage.partial = f"{act}: simulation", partial
-    report = sj.run_montecarlo(
-        job["sc"],
-        args.n,
-        devices=args.devices,
-        chunk_size=args.chunk,
-        progress=Progress(act, projected_s),
-        checkpoint_dir=partial,
-        **job["kw"],
-    )
+    report = sj.run_montecarlo(job["sc"], args.n, progress=Progress(act, projected_s), checkpoint_dir=partial, **job["kw"])
     t = report.timing
     times = {"compile": t["compile_s"], "simulate": t["simulate_s"], "traces": t["traces_s"]}
     if sink is not None:
@@ -530,7 +519,12 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
     stage.text = f"{act}: writing results"
     t0 = time.perf_counter()
     extra = {"cli": {"fingerprint": job["fp"], "argv": sys.argv[1:], "chunks_resumed": t["chunks_resumed"]}}
-    written = write_run(report, folder, figures=not args.no_figures, keep=keep, extra=extra)
+    figures = {}
+    if not args.no_figures:
+        from sandwich_jax.plotting import figures_for
+
+        figures = figures_for(report)
+    written = write_run(report, folder, figures=figures, keep=keep, extra=extra)
     times["files" if args.no_figures else "figures and files"] = time.perf_counter() - t0
     shutil.rmtree(partial)  # the summary is written: the chunks are no longer needed to resume
     stage.partial = None

@@ -40,7 +40,7 @@ def _title(report: Report) -> str:
     s = report.settings
     return (
         f"{report.scenario.name}: {report.n} draws, rho={next(iter(report.scenario.uncertain_params().values())).rho:g}, "
-        f"spread={s.spread:g}, {s.sampling}, dt={s.dt:g} s"
+        f"spread={s.spread:g}, {s.sampling}, dt={s.config.dt:g} s"
     )
 
 
@@ -111,11 +111,11 @@ def figure_sliding_band(report: Report, path, max_panels: int = 4) -> Path:
     for ax, j in zip(axes[:, 0], order):
         s, e1, e2 = tr.signals["s"][j], tr.signals["eps1"][j], tr.signals["eps2"][j]
         ax.fill_between(tr.t, -e2, e1, step="post", color="0.85", lw=0, label=r"band $[-\epsilon_2(t), \epsilon_1(t)]$ of Lemma 2")
-        e1m, e2m = tr.metrics["eps1_max"][j], tr.metrics["eps2_max"][j]
+        e1m, e2m = tr.per_draw["eps1_max"][j], tr.per_draw["eps2_max"][j]
         ax.axhline(e1m, color="0.4", ls="--", lw=0.8, label=r"$\epsilon_1^{max}$, $-\epsilon_2^{max}$")
         ax.axhline(-e2m, color="0.4", ls="--", lw=0.8)
         ax.plot(tr.t, s, lw=0.8, **{k: v for k, v in _trace_style(tr.labels[j], j).items() if k != "lw"})
-        ratio = max(tr.metrics["width_upper"][j] / e1m, tr.metrics["width_lower"][j] / e2m)
+        ratio = max(tr.per_draw["width_upper"][j] / e1m, tr.per_draw["width_lower"][j] / e2m)
         ax.set_title(f"{tr.labels[j]}: width/eps = {ratio:.3f}", fontsize=9, loc="left")
         ax.set_ylabel(f"s{s_unit}")
         ax.grid(alpha=0.3)
@@ -200,24 +200,23 @@ def figure_phase_portrait(report: Report, path) -> Path:
     return save_figure(fig, path)
 
 
-def figure_names(report: Report) -> dict:
-    """{file name: (figure function, needs traces)}; the nominal figure is named after the paper's
-    Figs. 4-6 only on the paper's scenario, and the phase portrait needs a second state."""
-    names = {
-        ("fig_4_5_6_nominal_envelope.png" if is_paper_run(report) else "nominal_envelope.png"): (figure_paper, True),
-        "sliding_band.png": (figure_sliding_band, True),
-        "width_ratio_histogram.png": (figure_width_histogram, False),
-    }
-    if report.scenario.order >= 2:
-        names["phase_portrait.png"] = (figure_phase_portrait, True)
+def figures_for(report: Report) -> dict:
+    """{file name: figure function} of every figure the report has data for. The nominal figure is
+    named after the paper's Figs. 4-6 only on the paper's scenario; the phase portrait needs a
+    second state; the traced figures need traces."""
+    traced = report.traces is not None
+    names = {"fig_4_5_6_nominal_envelope.png" if is_paper_run(report) else "nominal_envelope.png": figure_paper} if traced else {}
+    if traced:
+        names["sliding_band.png"] = figure_sliding_band
+    names["width_ratio_histogram.png"] = figure_width_histogram
+    if traced and report.scenario.order >= 2:
+        names["phase_portrait.png"] = figure_phase_portrait
     return names
 
 
 def save_figures(report: Report, folder) -> list[Path]:
     """Every figure the report has data for, as PNG files in ``folder`` (written atomically)."""
-    return [
-        fn(report, Path(folder) / name) for name, (fn, traced) in figure_names(report).items() if report.traces is not None or not traced
-    ]
+    return [fn(report, Path(folder) / name) for name, fn in figures_for(report).items()]
 
 
 def save_figure(fig, path) -> Path:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,7 @@ def _fmt(x, digits=4):
 def drawable(report: Report) -> np.ndarray:
     """(k,) bool: the traced draws whose signals are finite (the others diverged)."""
     tr = report.traces
-    ok = ~np.asarray(tr.metrics["nonfinite"], bool)
+    ok = ~np.asarray(tr.per_draw["nonfinite"], bool)
     for v in tr.signals.values():
         ok &= np.isfinite(np.asarray(v, float)).reshape(v.shape[0], -1).all(axis=1)
     return ok
@@ -102,7 +103,7 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
         )
     if not summary["worst"]:
         lines.append("| - | no draw reached the layer and stayed finite | | | | | |")
-    lines += ["", "Reproduce one draw alone: `report.replay(draw)`, or rerun with the same seed and settings.", ""]
+    lines += ["", "Reproduce one draw alone: `sj.replay(report, draw)`, or rerun with the same seed and settings.", ""]
     if figures:
         lines += ["## Figures", ""]
         if note := diverged_note(report):
@@ -140,11 +141,13 @@ def claim_folder(folder, keep=()) -> list[str]:
     return removed + remove_stale(folder, [n for n in dict.fromkeys([*listed, *RUN_FILES]) if n not in keep])
 
 
-def write_run(report: Report, folder, *, figures: bool = True, keep=(), extra: dict | None = None) -> dict:
+def write_run(report: Report, folder, *, figures: Mapping | None = None, keep=(), extra: dict | None = None) -> dict:
     """Write one run to ``folder``, which it owns: stale files of an earlier run are removed
-    first, then draws.npz, the figures, report.md, and last summary.json listing every file
-    (``keep``: files this run already wrote there itself, e.g. its Rerun recording; ``extra``:
-    more summary entries). A figure that fails is reported and skipped, never the results.
+    first, then draws.npz, the figures, report.md, and last summary.json listing every file.
+
+    ``figures``: {file name: fn(report, path)}, e.g. ``sandwich_jax.plotting.figures_for(report)``;
+    a figure that fails is reported and skipped, never the results. ``keep``: files this run
+    already wrote there itself (its Rerun recording); ``extra``: more summary entries.
     Returns {"summary", "draws", "report", "figures": [paths], "removed": [names]}."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -153,17 +156,12 @@ def write_run(report: Report, folder, *, figures: bool = True, keep=(), extra: d
     summary["counts"]["finite_reached"] = int((report.reached & ~report.nonfinite).sum())
     draws = atomic_savez(folder / "draws.npz", _draw_arrays(report))
     paths, errors = [], {}
-    if figures:
-        from .plotting import figure_names
-
-        for name, (fn, traced) in figure_names(report).items():
-            if traced and report.traces is None:
-                continue
-            try:
-                paths.append(fn(report, folder / name))
-            except Exception as e:  # a figure must never cost the results
-                errors[name] = f"{type(e).__name__}: {e}"
-                warnings.warn(f"figure {name} failed and was skipped: {errors[name]}", stacklevel=2)
+    for name, fn in (figures or {}).items():
+        try:
+            paths.append(fn(report, folder / name))
+        except Exception as e:  # a figure must never cost the results
+            errors[name] = f"{type(e).__name__}: {e}"
+            warnings.warn(f"figure {name} failed and was skipped: {errors[name]}", stacklevel=2)
     md = atomic_write_text(folder / "report.md", render_markdown(report, summary, [p.name for p in paths]))
     files = [draws.name, *(p.name for p in paths), md.name, *(k for k in keep if (folder / k).exists()), SUMMARY]
     summary.update(extra or {})

@@ -192,10 +192,11 @@ def test_a_diverging_report_gets_every_file_figure_and_rerun_note(diverged, tmp_
     from rerun.chunk import RrdReader
 
     from sandwich_jax import rerun_log
+    from sandwich_jax.plotting import figures_for
     from sandwich_jax.results import write_run
 
     assert diverged.counts()["nonfinite"] == 64
-    out = write_run(diverged, tmp_path)
+    out = write_run(diverged, tmp_path, figures=figures_for(diverged))
     assert [p.name for p in out["figures"]] == [
         "fig_4_5_6_nominal_envelope.png",
         "sliding_band.png",
@@ -249,7 +250,7 @@ def test_a_run_owns_its_folder(diverged, tmp_path, monkeypatch):
     (tmp_path / "summary.json").write_text(json.dumps({"files": ["draws.npz", "old_extra.png", "summary.json"]}))
     for name in ("old_extra.png", "phase_portrait.png", "report.md", ".draws.npz.x1y2.tmp", "notes.txt"):
         (tmp_path / name).write_text("from an earlier run")
-    out = results.write_run(diverged, tmp_path, figures=False)
+    out = results.write_run(diverged, tmp_path)
     names = {p.name for p in tmp_path.iterdir()}
     summary = json.loads(out["summary"].read_text())
     assert names == set(summary["files"]) | {"notes.txt"} and set(summary["files"]) == {"draws.npz", "report.md", "summary.json"}
@@ -261,7 +262,7 @@ def test_a_run_owns_its_folder(diverged, tmp_path, monkeypatch):
 
     monkeypatch.setattr(results, "render_markdown", broken)
     with pytest.raises(OSError, match="disk full"):
-        results.write_run(diverged, tmp_path, figures=False)
+        results.write_run(diverged, tmp_path)
     assert not (tmp_path / "summary.json").exists()  # no summary vouches for a mix of two runs
 
 
