@@ -1,4 +1,5 @@
-"""Write a Monte Carlo report to a folder: summary.json, draws.npz, report.md, figures (atomically).
+"""Write a Monte Carlo report to a folder: summary.json, draws.npz, report.md, figures (atomically);
+read a finished run back (:func:`load_report`).
 
 A run owns its folder (:func:`write_run`): the previous run's summary.json goes first, then every
 other file that run wrote; the new files follow and summary.json comes last, listing them. So a
@@ -8,6 +9,7 @@ results next to new ones.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import warnings
 from collections.abc import Mapping
@@ -15,8 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
+from ._config import Recording, SimConfig
+from ._controllers import NAIVE_SMC, PD, THEOREM3, THEOREM4, Controller
+from ._envelope import Envelope
 from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stale
-from ._report import Report
+from ._montecarlo import MonteCarloSettings, trace_draws
+from ._plant import Plant, jerk_duffing, robot_arm
+from ._report import PER_DRAW, Report, Traces
+from ._scenario import ACTUATOR_PARAM_NAMES, Scenario, validate
+from ._uncertain import Uncertain, flat_names, flat_nominal_radius, structure
 
 SUMMARY = "summary.json"
 # Every name a run writes, this version or an earlier one (removed when a new run takes the folder).
@@ -103,7 +112,12 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
         )
     if not summary["worst"]:
         lines.append("| - | no draw reached the layer and stayed finite | | | | | |")
-    lines += ["", "Reproduce one draw alone: `sj.replay(report, draw)`, or rerun with the same seed and settings.", ""]
+    lines += [
+        "",
+        "Reproduce one draw alone: `sj.replay(report, draw)` with `report = sandwich_jax.results.load_report(folder)` (this run, "
+        "loaded back from its files), or rerun with the same seed and settings.",
+        "",
+    ]
     if figures:
         lines += ["## Figures", ""]
         if note := diverged_note(report):
@@ -122,9 +136,15 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
 
 def _draw_arrays(report: Report) -> dict:
     """Per-draw results (float32) and the true parameters in the run's own dtype, so that any draw
-    can be replayed exactly."""
+    can be replayed exactly; the envelope and which draws were traced, so that
+    :func:`load_report` rebuilds the figures."""
     draws = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in report.arrays().items()}
     draws.update({f"param_{k}": v for k, v in report.params.items()})
+    if (env := report.envelope) is not None:
+        draws.update({"envelope/t": env.t, "envelope/draws": np.asarray(env.draws)})
+        draws.update({f"envelope/{name}/{stat}": v for name, band in env.bands.items() for stat, v in band.items()})
+    if (tr := report.traces) is not None:
+        draws.update({"traced/indices": tr.indices, "traced/labels": np.asarray(tr.labels, dtype=str)})
     return draws
 
 
@@ -178,3 +198,103 @@ def write_run(report: Report, folder, *, figures: Mapping | None = None, keep=()
         "summary": atomic_write_json(folder / SUMMARY, summary),
         "removed": removed,
     }
+
+
+BUILT_IN_PLANTS = {"robot_arm": robot_arm, "jerk_duffing": jerk_duffing}
+BUILT_IN_CONTROLLERS = {c.name: c for c in (THEOREM3, THEOREM4, PD, NAIVE_SMC)}
+
+
+def _rebuild_scenario(d: dict, plant: Plant | None, controller: Controller | None) -> Scenario:
+    """The scenario of a summary's ``scenario`` entry; a user's plant or controller must be given
+    (their functions are not in the files)."""
+    unc = {k: Uncertain(v["nominal"], v["rho"]) for k, v in d["uncertain"].items()}
+    base = plant or (BUILT_IN_PLANTS[d["plant"]]() if d["plant"] in BUILT_IN_PLANTS else None)
+    if base is None:
+        raise ValueError(f"plant {d['plant']!r} is not built in ({', '.join(BUILT_IN_PLANTS)}): pass plant=, the sj.Plant the run used")
+    names = [k for k, _ in base.params]
+    if missing := [k for k in names if k not in unc]:
+        raise ValueError(f"plant {base.name!r} has params {missing} that the run did not draw: pass the sj.Plant the run used")
+    ctrl = controller or BUILT_IN_CONTROLLERS.get(d["controller"])
+    if ctrl is None:
+        raise ValueError(f"controller {d['controller']!r} is not built in: pass controller=, the sj.Controller the run used")
+    sc = Scenario(
+        plant=dataclasses.replace(base, params={k: unc[k] for k in names}),
+        actuator=d["actuator"],
+        actuator_params=tuple((k, unc[k]) for k in ACTUATOR_PARAM_NAMES[d["actuator"]]),
+        m_r=tuple(d["m_r"]),
+        m_l=tuple(d["m_l"]),
+        b_r=unc["b_r"],
+        b_l=unc["b_l"],
+        c=tuple(d["c"]),
+        eta=d["eta"],
+        theta=tuple(d["theta"]),
+        theta_rule=d["theta_rule"],
+        gain=d["gain"],
+        x0=tuple(d["x0"]),
+        controller=ctrl,
+        baseline_gains=tuple(d["baseline_gains"]),
+        name=d["name"],
+    )
+    validate(sc)
+    if (got := json.loads(json.dumps(sc.describe()))) != d:  # as JSON: tuples are lists there
+        diff = sorted(k for k in d if got.get(k) != d[k])
+        raise ValueError(f"the plant or controller given does not rebuild the run's scenario: {diff} differ")
+    return sc
+
+
+def load_report(folder, *, plant: Plant | None = None, controller: Controller | None = None, traces: bool = True) -> Report:
+    """The :class:`Report` of a finished run, rebuilt from its summary.json and draws.npz, so that
+    ``sj.replay(report, i)``, ``summary()`` and the figures work on it.
+
+    Per-draw results come back as written (float32), the true parameters exactly (the run's
+    dtype), the envelope exactly; the traced draws are re-simulated (``traces=False`` skips
+    that). A user's own plant or controller must be passed (their functions are not in the files).
+    """
+    folder = Path(folder)
+    try:
+        summary = json.loads((folder / SUMMARY).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{folder} holds no finished run: {SUMMARY} is missing (an interrupted run? run it again to finish)") from None
+    sc = _rebuild_scenario(summary["scenario"], plant, controller)
+    st = summary["settings"]
+    config = SimConfig(t_final=st["t_final"], dt=st["dt"], substeps=st["substeps"], dtype=st["dtype"])
+    recording = Recording(envelope_points=st["envelope_points"], traces=st["traces"], worst=st["worst"])
+    settings = MonteCarloSettings(
+        n=st["n"],
+        seed=st["seed"],
+        spread=st["spread"],
+        sampling=st["sampling"],
+        chunk_size=st["chunk_size"],
+        config=config,
+        recording=recording,
+    )
+    with np.load(folder / "draws.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    params = {k[len("param_") :]: v for k, v in arrays.items() if k.startswith("param_")}
+    envelope = None
+    if "envelope/t" in arrays:
+        bands: dict = {}
+        for key, v in arrays.items():
+            if key.startswith("envelope/") and key.count("/") == 2:
+                _, name, stat = key.split("/")
+                bands.setdefault(name, {})[stat] = v
+        envelope = Envelope(t=arrays["envelope/t"], bands=bands, draws=int(arrays["envelope/draws"]))
+    trace = None
+    if traces and "traced/indices" in arrays:
+        indices = arrays["traced/indices"]
+        sets = sc.uncertain_params()
+        nominal = dict(zip(flat_names(sets), flat_nominal_radius(sets)[0]))
+        sel = {k: np.concatenate([[nominal[k]], params[k][indices[1:]]]) for k in params}
+        per_draw, signals, t = trace_draws(sc, config, structure(sets, sel))
+        labels = tuple(str(x) for x in arrays["traced/labels"])
+        trace = Traces(t=t, labels=labels, indices=indices, params=sel, signals=signals, per_draw=per_draw)
+    return Report(
+        scenario=sc,
+        settings=settings,
+        **{k: arrays[k] for k in PER_DRAW},
+        params=params,
+        envelope=envelope,
+        traces=trace,
+        timing=summary.get("timing", {}),
+        devices=tuple(summary.get("environment", {}).get("devices", ())),
+    )

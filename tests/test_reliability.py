@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import sandwich_jax as sj
@@ -184,8 +185,9 @@ def _names_in(module: str) -> set:
 
 @pytest.fixture(scope="module")
 def diverged():
-    """theta = 1000: every draw diverges within 0.3 s, the nominal one included."""
-    return sj.run_montecarlo(sj.paper_scenario("backlash", theta=(1e3, 1e3)), 64, t_final=0.3, traces=2)
+    """theta = 150: a quarter of the draws diverge within 0.3 s (the 3 worst traced ones), the
+    nominal one does not."""
+    return sj.run_montecarlo(sj.paper_scenario("backlash", theta=(150.0, 150.0)), 64, t_final=0.3, traces=2)
 
 
 def test_a_diverging_report_gets_every_file_figure_and_rerun_note(diverged, tmp_path):
@@ -195,7 +197,7 @@ def test_a_diverging_report_gets_every_file_figure_and_rerun_note(diverged, tmp_
     from sandwich_jax.plotting import figures_for
     from sandwich_jax.results import write_run
 
-    assert diverged.counts()["nonfinite"] == 64
+    assert 0 < diverged.counts()["nonfinite"] < 64 and diverged.envelope is not None
     out = write_run(diverged, tmp_path, figures=figures_for(diverged))
     assert [p.name for p in out["figures"]] == [
         "fig_4_5_6_nominal_envelope.png",
@@ -205,14 +207,21 @@ def test_a_diverging_report_gets_every_file_figure_and_rerun_note(diverged, tmp_
     ]
     assert all(p.stat().st_size > 10_000 for p in out["figures"])
     summary = json.loads(out["summary"].read_text())
-    assert summary["traces_diverged"].startswith("6 of 6 traced draws diverged, not drawn (nominal, worst #1")
+    k = int(diverged.traces.per_draw["nonfinite"].sum())
+    assert 0 < k < 6 and summary["traces_diverged"].startswith(f"{k} of 6 traced draws diverged, not drawn (worst #1")
     assert "figure_errors" not in summary
-    assert "violations among the 0 draws that reached the layer and stayed finite | 0" in out["report"].read_text()
+    finite = int((diverged.reached & ~diverged.nonfinite).sum())
+    assert f"violations among the {finite} draws that reached the layer and stayed finite" in out["report"].read_text()
     rec = rerun_log.send_report(diverged, save=tmp_path / "run.rrd")
     rec.disconnect()
-    paths = {ch.entity_path for ch in RrdReader(tmp_path / "run.rrd").stream()}
-    assert "/backlash/notes" in paths and "/backlash/summary" in paths
-    assert not any(p.startswith("/backlash/traces") for p in paths)  # no NaN series: nothing to draw
+    values = {}
+    for ch in RrdReader(tmp_path / "run.rrd").stream():
+        batch = ch.to_record_batch()
+        if not ch.is_static and "Scalars:scalars" in batch.schema.names:
+            values.setdefault(ch.entity_path, []).extend(batch.column("Scalars:scalars").to_pylist())
+    assert "/backlash/notes" in {ch.entity_path for ch in RrdReader(tmp_path / "run.rrd").stream()}
+    s = np.array(values["/backlash/traces/s"])
+    assert s.shape[1] == 6 - k and np.isfinite(s).all()  # the finite traced draws only, no NaN series
 
 
 def _figures(report, monkeypatch):
@@ -233,13 +242,14 @@ def test_figures_use_the_plants_state_names_and_the_papers_numbers_only_on_its_s
     assert figs["fig_4_5_6_nominal_envelope.png"].axes[0].get_title(loc="left").startswith("Fig. 4: angle x1")
     robot = sj.robot_arm()
     plant = sj.Plant(2, robot.h, robot.g, robot.param_sets, name="cart", state_names=("pos", "vel"), state_units=("m", "m/s"))
-    mine = sj.make_scenario(plant, "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, theta=(1e3, 1e3))
+    mine = sj.make_scenario(plant, "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, theta=(150.0, 150.0))
     figs = _figures(dataclasses.replace(diverged, scenario=mine), monkeypatch)
     assert set(figs) == {"nominal_envelope.png", "sliding_band.png", "width_ratio_histogram.png", "phase_portrait.png"}
     titles = [ax.get_title(loc=loc) for fig in figs.values() for ax in fig.axes for loc in ("left", "center")]
     assert not any("Fig." in t for t in titles)
     assert figs["phase_portrait.png"].axes[0].get_ylabel() == "vel x2 [m/s]"
-    assert figs["sliding_band.png"].axes[0].texts[0].get_text().startswith("every traced draw diverged")
+    note = f"{int(diverged.traces.per_draw['nonfinite'].sum())} of 6 traced draws diverged, not drawn"
+    assert all(any(note in t.get_text() for t in figs[name].texts) for name in ("sliding_band.png", "phase_portrait.png"))
 
 
 def test_a_run_owns_its_folder(diverged, tmp_path, monkeypatch):
@@ -282,3 +292,49 @@ def test_a_long_run_is_announced_and_yes_overrides_a_refusal(tmp, capsys, monkey
     proj = mc.projection(10**6, 4096, 10_000, 1, "float32", 2, 2)
     assert 100 < proj["time"] < 1000 and proj["memory"] < 2e9
     assert mc.projection(10**8, 4096, 10_000, 1, "float64", 2, 1)["disk"] > 2e10  # the 22 GB of checkpoints the issue saw
+
+
+# ---- a finished run loaded back --------------------------------------------------------------
+
+
+def test_load_report_round_trips_every_per_draw_array_and_replays(diverged, tmp_path):
+    from sandwich_jax._report import PER_DRAW
+    from sandwich_jax.plotting import figures_for, save_figures
+    from sandwich_jax.results import load_report, write_run
+
+    write_run(diverged, tmp_path, figures=figures_for(diverged))
+    loaded = load_report(tmp_path)
+    assert loaded.scenario == diverged.scenario and loaded.settings == diverged.settings
+    for name in PER_DRAW:  # as written: floats in float32, the rest exactly
+        want = getattr(diverged, name)
+        np.testing.assert_array_equal(getattr(loaded, name), want.astype(np.float32) if want.dtype.kind == "f" else want, err_msg=name)
+    assert loaded.params.keys() == diverged.params.keys()
+    for name, v in diverged.params.items():  # exactly, in the run's dtype: any draw replays as in the run
+        assert loaded.params[name].dtype == v.dtype and np.array_equal(loaded.params[name], v), name
+    for name, band in diverged.envelope.bands.items():
+        for stat, v in band.items():
+            np.testing.assert_array_equal(loaded.envelope.bands[name][stat], v)
+    assert loaded.traces.labels == diverged.traces.labels and np.array_equal(loaded.traces.indices, diverged.traces.indices)
+    np.testing.assert_array_equal(loaded.traces.signals["s"], diverged.traces.signals["s"])
+    assert loaded.counts() == diverged.counts()
+    again, mine = sj.replay(loaded, 7), sj.replay(diverged, 7)
+    for name in PER_DRAW:
+        np.testing.assert_array_equal(again[0][name], mine[0][name], err_msg=name)
+    assert len(save_figures(loaded, tmp_path / "figures")) == 4
+
+
+def test_load_report_needs_a_users_plant_and_names_a_missing_run(diverged, tmp_path):
+    import dataclasses
+
+    from sandwich_jax.results import load_report, write_run
+
+    robot = sj.robot_arm()
+    plant = sj.Plant(2, robot.h, robot.g, robot.param_sets, name="cart", state_names=("pos", "vel"), state_units=("m", "m/s"))
+    mine = sj.make_scenario(plant, "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, theta=(150.0, 150.0))
+    write_run(dataclasses.replace(diverged, scenario=mine, traces=None), tmp_path)
+    with pytest.raises(ValueError, match=r"plant 'cart' is not built in \(robot_arm, jerk_duffing\): pass plant="):
+        load_report(tmp_path)
+    loaded = load_report(tmp_path, plant=plant)
+    assert loaded.scenario == mine and loaded.scenario.plant.state_names == ("pos", "vel")
+    with pytest.raises(ValueError, match=r"holds no finished run: summary.json is missing"):
+        load_report(tmp_path / "nothing")
