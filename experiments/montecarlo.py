@@ -305,7 +305,8 @@ def _fmt_time(s: float) -> str:
 
 def projection(n: int, chunk: int, n_steps: int, substeps: int, dtype: str, ndev: int, runs: int) -> dict:
     """Projected peak memory, checkpoint disk and time of ``runs`` actuators (README, Reliability)."""
-    rate = RATE_PER_DEVICE[dtype] * ndev / (1 + 0.6 * (substeps - 1))  # an RK4 substep costs about 60% of a step
+    # Each extra RK4 substep costs about 1.2 steps (measured: 4 substeps ran 4.6x slower than 1).
+    rate = RATE_PER_DEVICE[dtype] * ndev / (1 + 1.2 * (substeps - 1))
     return {
         "memory": BASE_BYTES + n * HOST_BYTES_PER_DRAW[dtype] + chunk * CHUNK_BYTES_PER_DRAW[dtype],
         "disk": 2 * n * CHECKPOINT_BYTES_PER_DRAW[dtype],  # the chunks and draws.npz of one actuator at a time

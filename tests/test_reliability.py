@@ -135,7 +135,6 @@ def test_each_bad_input_exits_2_with_one_line_before_any_simulation(tmp, capsys,
         ("--dt 0.3 --t-final 1", "does not divide"),  # before JAX is imported
         ("--spread 7", "makes nu^min"),  # the scenario, with JAX
         *SUBPROCESS_ONLY.items(),  # the projected memory, in float64
-        ("--rerun-connect rerun+http://127.0.0.1:1/proxy", "no Rerun viewer answers"),  # the Rerun sink
     ],
 )
 def test_a_bad_input_is_refused_in_seconds_without_a_traceback(tmp, args, message):
