@@ -378,7 +378,7 @@ class Progress:
 def print_table(rows, total_s: float, setup_s: float, folders) -> None:
     head = (
         f"{'actuator':9s} {'draws':>7s} {'violations':>13s} {'CP95 bound':>10s} {'worst w/eps':>11s} {'forbidden':>9s} "
-        f"{'diverged':>8s} {'not reached':>11s} {'any failure':>11s} {'CP95':>8s} {'draw-steps/s':>12s} {'time':>8s}"
+        f"{'diverged':>8s} {'g_m<=0':>6s} {'not reached':>11s} {'any failure':>11s} {'CP95':>8s} {'draw-steps/s':>12s} {'time':>8s}"
     )
     print(head)
     print("-" * len(head))
@@ -389,12 +389,14 @@ def print_table(rows, total_s: float, setup_s: float, folders) -> None:
         violations = f"{c['violated']}/{c['finite_reached']}"
         print(
             f"{act:9s} {c['draws']:7d} {violations:>13s} {s['violation_probability_upper95']:10.2e} "
-            f"{'n/a' if worst is None else f'{worst:.4f}':>11s} {c['forbidden_draws']:9d} {c['nonfinite']:8d} {c['not_reached']:11d} "
+            f"{'n/a' if worst is None else f'{worst:.4f}':>11s} {c['forbidden_draws']:9d} {c['nonfinite']:8d} "
+            f"{c.get('g_assumption_failed', 0):6d} {c['not_reached']:11d} "
             f"{c['failed_any']:11d} {s['failure_probability_upper95']:8.2e} {(rate or 0):12.3g} {t:>8s}"
         )
     print("violations: k/m, k of the m draws that reached the layer and stayed finite left [-eps2_max, eps1_max]; forbidden:")
-    print("draws that entered the forbidden region; diverged: NaN, inf or |x| > 1e6; any failure: any of these or the layer never")
-    print("reached; CP95: exact 95% upper bounds on the probabilities of a violation and of any failure")
+    print("draws that entered the forbidden region; diverged: NaN, inf or |x| > 1e6; g_m<=0: draws where Assumption 2.1 failed")
+    print("(g_m <= 0 over Q x P at some sample); any failure: any of these or the layer never reached; CP95: exact 95% upper")
+    print("bounds on the probabilities of a violation and of any failure")
     print(f"total {total_s:.1f} s (setup {setup_s:.1f} s); results in {', '.join(str(f) for f in folders)}")
 
 

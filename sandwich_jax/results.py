@@ -86,6 +86,7 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
         f"| 95% upper bound on the violation probability (Clopper-Pearson) | {_fmt(summary['violation_probability_upper95'], 3)} |",
         f"| draws that entered the forbidden region / samples | {c['forbidden_draws']} / {c['forbidden_steps']} |",
         f"| diverged draws (NaN, inf, or abs(x) > 1e6) | {c['nonfinite']} of {c['draws']} |",
+        f"| draws where Assumption 2.1 failed (g_m <= 0 over Q x P at some sample) | {c['g_assumption_failed']} |",
         f"| draws with a limit cycle at the end of the run | {c['limit_cycles']} |",
         f"| 95% upper bound on the probability of any failure | {_fmt(summary['failure_probability_upper95'], 3)} |",
         f"| width/eps: median, 99%, max | {_fmt(wr.get('q50'))}, {_fmt(wr.get('q99'))}, {_fmt(wr.get('max'))} |",

@@ -84,6 +84,7 @@ def test_a_chunk_larger_than_n_is_clamped_and_a_diverging_run_writes_complete_re
     assert "6 of 6 traced draws diverged" in (folder / "report.md").read_text()
     row = next(line for line in res.stdout.splitlines() if line.startswith("backlash"))
     assert row.split()[1:3] == ["64", "0/0"] and row.split()[6] == "64"  # no finite reached draw, 64 diverged
+    assert "g_m<=0" in res.stdout
 
 
 def _interrupt(args, pattern: str):
