@@ -167,7 +167,7 @@ def figure_phase_portrait(report: Report, path) -> Path:
     ok = drawable(report)
     fig, ax = plt.subplots(figsize=(6.5, 5))
     x_all = tr.signals["x"][ok]
-    lim1 = max(float(np.abs(x_all[..., 0]).max(initial=0.0)) * 1.1, 2 * abs(sc.x0[0]), 1e-3)
+    lim1 = float(np.abs(x_all[..., 0]).max()) * 1.1 if x_all.size else max(2 * abs(sc.x0[0]), 1e-3)  # nothing drawn: around x0
     lim2 = max(float(np.abs(x_all[..., 1]).max(initial=0.0)) * 1.3, 1e-3)
     c1, c2 = sc.c[0], sc.c[1]
     eps = float(np.max(report.eps1_max, where=np.isfinite(report.eps1_max), initial=0.0))
