@@ -298,4 +298,5 @@ def load_report(folder, *, plant: Plant | None = None, controller: Controller | 
         traces=trace,
         timing=summary.get("timing", {}),
         devices=tuple(summary.get("environment", {}).get("devices", ())),
+        certificate=summary.get("certificate"),
     )
