@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     if (code := run_options_error(args, "baselines.py") or start_cluster(args, "baselines.py")) is not None:
         return code
 
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     import sandwich_jax as sj
     from sandwich_jax.plotting import save_figure
@@ -88,7 +88,8 @@ def main(argv=None) -> int:
         )
     sj.atomic_write_text(args.out / "baselines.md", "\n".join(md) + "\n")
 
-    fig, axes = plt.subplots(3, len(actuators), figsize=(5.5 * len(actuators), 7), sharex=True, squeeze=False)
+    fig = Figure(figsize=(5.5 * len(actuators), 7))
+    axes = fig.subplots(3, len(actuators), sharex=True, squeeze=False)
     for j, act in enumerate(actuators):
         for ctrl in CONTROLLERS:
             t, rec = traces[(act, ctrl)]

@@ -80,11 +80,14 @@ def _cells_figure(cert, actuator: str, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
     from matplotlib.collections import PolyCollection
+    from matplotlib.figure import Figure
 
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5), sharex=True, sharey=True)
+    from sandwich_jax.plotting import save_figure
+
+    fig = Figure(figsize=(13, 5.5))
+    axes = fig.subplots(1, 2, sharex=True, sharey=True)
     case_colour = {1: "tab:blue", 0: "0.75", -1: "tab:red"}
 
     def polys(cells, pad):
@@ -124,17 +127,19 @@ def _cells_figure(cert, actuator: str, path: Path) -> None:
     axes[1].set_title(f"cells by status: {cert.status}, {cert.cells} evaluations")
     fig.suptitle(f"{actuator}: certificate of the sampled loop, dt = {cert.dt:g} s (docs/design.md section 8)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _lam_figure(sweep: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    from sandwich_jax.plotting import save_figure
+
+    fig = Figure(figsize=(7.5, 4.8))
+    ax = fig.subplots()
     top = 1.1 * max(max(r["eps1_max"], r["lam1"] or 0, r["lam2"] or 0) for rows in sweep.values() for r in rows)
     for j, ((actuator, rows), marker) in enumerate(zip(sweep.items(), ("o", "s"))):
         ok = [r for r in rows if r["status"] == "certified"]
@@ -154,8 +159,7 @@ def _lam_figure(sweep: dict, path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv=None) -> int:

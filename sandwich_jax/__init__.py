@@ -75,3 +75,4 @@ from ._report import Report as Report, Traces as Traces, clopper_pearson_upper a
 from ._scenario import Scenario as Scenario, make_scenario as make_scenario, paper_scenario as paper_scenario
 from ._shards import check_shard as check_shard, merge_shards as merge_shards, run_shard as run_shard
 from ._uncertain import Uncertain as Uncertain, flat_names as flat_names, sample_true as sample_true
+from .results import load_report as load_report

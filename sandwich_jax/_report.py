@@ -251,6 +251,8 @@ class Report:
             "violation_probability_upper95": clopper_pearson_upper(counts["violated"], self.n),
             "failure_probability_upper95": clopper_pearson_upper(counts["failed_any"], self.n),
             "width_ratio": _quantiles(self.width_ratio),
+            "width_upper": _quantiles(self.width_upper.astype(float)),
+            "width_lower": _quantiles(self.width_lower.astype(float)),
             "width_upper_over_eps1": _quantiles(np.where(ok, self.width_upper / self.eps1_max, np.nan)),
             "width_lower_over_eps2": _quantiles(np.where(ok, self.width_lower / self.eps2_max, np.nan)),
             "eps1_max": _quantiles(self.eps1_max.astype(float)),

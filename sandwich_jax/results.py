@@ -1,17 +1,68 @@
-"""Write a Monte Carlo report to a folder: summary.json, draws.npz, report.md (atomically)."""
+"""Write a Monte Carlo report to a folder: summary.json, draws.npz, report.md, figures (atomically);
+read a finished run back (:func:`load_report`).
+
+A run owns its folder (:func:`write_run`): the previous run's summary.json goes first, then every
+other file that run wrote; the new files follow and summary.json comes last, listing them. So a
+folder with a summary.json holds one complete run, and a folder without one holds no stale
+results next to new ones.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import warnings
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_savez, atomic_write_json, atomic_write_text
-from ._report import Report
+from ._config import Recording, SimConfig
+from ._controllers import NAIVE_SMC, PD, THEOREM3, THEOREM4, Controller
+from ._envelope import Envelope
+from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stale
+from ._montecarlo import MonteCarloSettings, trace_draws
+from ._plant import Plant, jerk_duffing, robot_arm
+from ._report import PER_DRAW, Report, Traces
+from ._scenario import ACTUATOR_PARAM_NAMES, Scenario, validate
+from ._uncertain import Uncertain, flat_names, flat_nominal_radius, structure
+
+SUMMARY = "summary.json"
+# Every name a run writes, this version or an earlier one (removed when a new run takes the folder).
+RUN_FILES = (
+    "draws.npz",
+    "report.md",
+    "run.rrd",
+    "fig_4_5_6_nominal_envelope.png",
+    "nominal_envelope.png",
+    "sliding_band.png",
+    "width_ratio_histogram.png",
+    "phase_portrait.png",
+)
 
 
 def _fmt(x, digits=4):
     return "n/a" if x is None else f"{x:.{digits}g}"
+
+
+def drawable(report: Report) -> np.ndarray:
+    """(k,) bool: the traced draws whose signals are finite (the others diverged)."""
+    tr = report.traces
+    ok = ~np.asarray(tr.per_draw["nonfinite"], bool)
+    for v in tr.signals.values():
+        ok &= np.isfinite(np.asarray(v, float)).reshape(v.shape[0], -1).all(axis=1)
+    return ok
+
+
+def diverged_note(report: Report) -> str:
+    """ "k of m traced draws diverged, not drawn" (empty when every traced draw is finite)."""
+    if report.traces is None:
+        return ""
+    ok = drawable(report)
+    if ok.all():
+        return ""
+    labels = [lab for lab, good in zip(report.traces.labels, ok) if not good]
+    return f"{len(labels)} of {ok.size} traced draws diverged, not drawn ({', '.join(labels[:3])}{', ...' if len(labels) > 3 else ''})"
 
 
 def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
@@ -30,11 +81,12 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
         "| quantity | value |",
         "|---|---|",
         f"| draws that reached the layer | {c['reached']} of {c['draws']} |",
-        f"| draws whose width exceeded eps1/eps2 (violations) | {c['violated']} (upper {c['violated_upper']}, lower {c['violated_lower']}) |",
+        f"| violations among the {int((report.reached & ~report.nonfinite).sum())} draws that reached the layer and stayed finite | {c['violated']} (upper {c['violated_upper']}, lower {c['violated_lower']}) |",
         f"| violations beyond the sampling allowance | {c['violated_beyond_sampling_allowance']} |",
         f"| 95% upper bound on the violation probability (Clopper-Pearson) | {_fmt(summary['violation_probability_upper95'], 3)} |",
         f"| draws that entered the forbidden region / samples | {c['forbidden_draws']} / {c['forbidden_steps']} |",
-        f"| failed draws (NaN, inf, divergence) | {c['nonfinite']} |",
+        f"| diverged draws (NaN, inf, or abs(x) > 1e6) | {c['nonfinite']} of {c['draws']} |",
+        f"| draws where Assumption 2.1 failed (g_m <= 0 over Q x P at some sample) | {c['g_assumption_failed']} |",
         f"| draws with a limit cycle at the end of the run | {c['limit_cycles']} |",
         f"| 95% upper bound on the probability of any failure | {_fmt(summary['failure_probability_upper95'], 3)} |",
         f"| width/eps: median, 99%, max | {_fmt(wr.get('q50'))}, {_fmt(wr.get('q99'))}, {_fmt(wr.get('max'))} |",
@@ -42,6 +94,10 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
         f"| sampling allowance max &#124;s_k - s_(k-1)&#124;: median, max | {_fmt(summary['sampling_allowance_ds_max'].get('q50'))}, {_fmt(summary['sampling_allowance_ds_max'].get('max'))} |",
         f"| reaching time [s]: median, max | {_fmt(summary['t_reach_s'].get('q50'))}, {_fmt(summary['t_reach_s'].get('max'))} |",
         f"| share of samples with v != 0: median | {_fmt(summary['active_fraction'].get('q50'))} |",
+        *(
+            f"| largest abs({report.scenario.plant.state_label(i)}) over the run: median, max | {_fmt(q.get('q50'))}, {_fmt(q.get('max'))} |"
+            for i, q in enumerate(summary["x_max"])
+        ),
         "",
         "width/eps is max(width_upper/eps1_max, width_lower/eps2_max) per draw: the theorems claim it stays <= 1.",
         "",
@@ -55,9 +111,19 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
         lines.append(
             f"| {w['draw']} | {w['width_ratio']:.4f} | {w['width_upper']:.4g} | {w['width_lower']:.4g} | {w['eps1_max']:.4g} | {w['ds_max']:.3g} | {params} |"
         )
-    lines += ["", "Reproduce one draw alone: `sj.replay(report, draw)`, or rerun with the same seed and settings.", ""]
+    if not summary["worst"]:
+        lines.append("| - | no draw reached the layer and stayed finite | | | | | |")
+    lines += [
+        "",
+        "Reproduce one draw alone: `sj.replay(report, draw)` with `report = sandwich_jax.results.load_report(folder)` (this run, "
+        "loaded back from its files), or rerun with the same seed and settings.",
+        "",
+    ]
     if figures:
-        lines += ["## Figures", ""] + [f"![{name}]({name})" for name in figures] + [""]
+        lines += ["## Figures", ""]
+        if note := diverged_note(report):
+            lines += [f"{note}.", ""]
+        lines += [f"![{name}]({name})" for name in figures] + [""]
     t = summary["timing"]
     lines += [
         "## Run",
@@ -69,15 +135,168 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
     return "\n".join(lines)
 
 
-def write_results(report: Report, folder, figures: list[str] = ()) -> dict:
-    """summary.json, draws.npz and report.md. draws.npz holds the per-draw results (float32) and
-    the true parameters in the run's own dtype, so that any draw can be replayed exactly."""
-    folder = Path(folder)
-    summary = report.summary()
+def _draw_arrays(report: Report) -> dict:
+    """Per-draw results (float32) and the true parameters in the run's own dtype, so that any draw
+    can be replayed exactly; the envelope and which draws were traced, so that
+    :func:`load_report` rebuilds the figures."""
     draws = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in report.arrays().items()}
     draws.update({f"param_{k}": v for k, v in report.params.items()})
+    if (env := report.envelope) is not None:
+        draws.update({"envelope/t": env.t, "envelope/draws": np.asarray(env.draws)})
+        draws.update({f"envelope/{name}/{stat}": v for name, band in env.bands.items() for stat, v in band.items()})
+    if (tr := report.traces) is not None:
+        draws.update({"traced/indices": tr.indices, "traced/labels": np.asarray(tr.labels, dtype=str)})
+    return draws
+
+
+def claim_folder(folder, keep=()) -> list[str]:
+    """Take ``folder`` for a new run: the old summary.json first (a folder without one holds no
+    complete run), then every file the earlier run listed or a run may write, except ``keep``."""
+    folder = Path(folder)
+    listed: list[str] = []
+    try:
+        listed = [f for f in json.loads((folder / SUMMARY).read_text()).get("files", []) if "/" not in f and f != SUMMARY]
+    except (OSError, ValueError, AttributeError):
+        pass
+    removed = remove_stale(folder, [SUMMARY])
+    return removed + remove_stale(folder, [n for n in dict.fromkeys([*listed, *RUN_FILES]) if n not in keep])
+
+
+def write_run(report: Report, folder, *, figures: Mapping | None = None, keep=(), extra: dict | None = None) -> dict:
+    """Write one run to ``folder``, which it owns: stale files of an earlier run are removed
+    first, then draws.npz, the figures, report.md, and last summary.json listing every file.
+
+    ``figures``: {file name: fn(report, path)}, e.g. ``sandwich_jax.plotting.figures_for(report)``;
+    a figure that fails is reported and skipped, never the results. ``keep``: files this run
+    already wrote there itself (its Rerun recording); ``extra``: more summary entries.
+    Returns {"summary", "draws", "report", "figures": [paths], "removed": [names]}."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    removed = claim_folder(folder, keep)
+    summary = report.summary()
+    summary["counts"]["finite_reached"] = int((report.reached & ~report.nonfinite).sum())
+    draws = atomic_savez(folder / "draws.npz", _draw_arrays(report))
+    paths, errors = [], {}
+    for name, fn in (figures or {}).items():
+        try:
+            paths.append(fn(report, folder / name))
+        except Exception as e:  # a figure must never cost the results
+            errors[name] = f"{type(e).__name__}: {e}"
+            warnings.warn(f"figure {name} failed and was skipped: {errors[name]}", stacklevel=2)
+    md = atomic_write_text(folder / "report.md", render_markdown(report, summary, [p.name for p in paths]))
+    files = [draws.name, *(p.name for p in paths), md.name, *(k for k in keep if (folder / k).exists()), SUMMARY]
+    summary.update(extra or {})
+    summary["files"] = files
+    if errors:
+        summary["figure_errors"] = errors
+    note = diverged_note(report)
+    if note:
+        summary["traces_diverged"] = note
     return {
-        "summary": atomic_write_json(folder / "summary.json", summary),
-        "draws": atomic_savez(folder / "draws.npz", draws),
-        "report": atomic_write_text(folder / "report.md", render_markdown(report, summary, list(figures))),
+        "draws": draws,
+        "figures": paths,
+        "report": md,
+        "summary": atomic_write_json(folder / SUMMARY, summary),
+        "removed": removed,
     }
+
+
+BUILT_IN_PLANTS = {"robot_arm": robot_arm, "jerk_duffing": jerk_duffing}
+BUILT_IN_CONTROLLERS = {c.name: c for c in (THEOREM3, THEOREM4, PD, NAIVE_SMC)}
+
+
+def _rebuild_scenario(d: dict, plant: Plant | None, controller: Controller | None) -> Scenario:
+    """The scenario of a summary's ``scenario`` entry; a user's plant or controller must be given
+    (their functions are not in the files)."""
+    unc = {k: Uncertain(v["nominal"], v["rho"]) for k, v in d["uncertain"].items()}
+    base = plant or (BUILT_IN_PLANTS[d["plant"]]() if d["plant"] in BUILT_IN_PLANTS else None)
+    if base is None:
+        raise ValueError(f"plant {d['plant']!r} is not built in ({', '.join(BUILT_IN_PLANTS)}): pass plant=, the sj.Plant the run used")
+    names = [k for k, _ in base.params]
+    if missing := [k for k in names if k not in unc]:
+        raise ValueError(f"plant {base.name!r} has params {missing} that the run did not draw: pass the sj.Plant the run used")
+    ctrl = controller or BUILT_IN_CONTROLLERS.get(d["controller"])
+    if ctrl is None:
+        raise ValueError(f"controller {d['controller']!r} is not built in: pass controller=, the sj.Controller the run used")
+    sc = Scenario(
+        plant=dataclasses.replace(base, params={k: unc[k] for k in names}),
+        actuator=d["actuator"],
+        actuator_params=tuple((k, unc[k]) for k in ACTUATOR_PARAM_NAMES[d["actuator"]]),
+        m_r=tuple(d["m_r"]),
+        m_l=tuple(d["m_l"]),
+        b_r=unc["b_r"],
+        b_l=unc["b_l"],
+        c=tuple(d["c"]),
+        eta=d["eta"],
+        theta=tuple(d["theta"]),
+        theta_rule=d["theta_rule"],
+        gain=d["gain"],
+        x0=tuple(d["x0"]),
+        controller=ctrl,
+        baseline_gains=tuple(d["baseline_gains"]),
+        name=d["name"],
+    )
+    validate(sc)
+    if (got := json.loads(json.dumps(sc.describe()))) != d:  # as JSON: tuples are lists there
+        diff = sorted(k for k in d if got.get(k) != d[k])
+        raise ValueError(f"the plant or controller given does not rebuild the run's scenario: {diff} differ")
+    return sc
+
+
+def load_report(folder, *, plant: Plant | None = None, controller: Controller | None = None, traces: bool = True) -> Report:
+    """The :class:`Report` of a finished run, rebuilt from its summary.json and draws.npz, so that
+    ``sj.replay(report, i)``, ``summary()`` and the figures work on it.
+
+    Per-draw results come back as written (float32), the true parameters exactly (the run's
+    dtype), the envelope exactly; the traced draws are re-simulated (``traces=False`` skips
+    that). A user's own plant or controller must be passed (their functions are not in the files).
+    """
+    folder = Path(folder)
+    try:
+        summary = json.loads((folder / SUMMARY).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{folder} holds no finished run: {SUMMARY} is missing (an interrupted run? run it again to finish)") from None
+    sc = _rebuild_scenario(summary["scenario"], plant, controller)
+    st = summary["settings"]
+    config = SimConfig(t_final=st["t_final"], dt=st["dt"], substeps=st["substeps"], dtype=st["dtype"])
+    recording = Recording(envelope_points=st["envelope_points"], traces=st["traces"], worst=st["worst"])
+    settings = MonteCarloSettings(
+        n=st["n"],
+        seed=st["seed"],
+        spread=st["spread"],
+        sampling=st["sampling"],
+        chunk_size=st["chunk_size"],
+        config=config,
+        recording=recording,
+    )
+    with np.load(folder / "draws.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    params = {k[len("param_") :]: v for k, v in arrays.items() if k.startswith("param_")}
+    envelope = None
+    if "envelope/t" in arrays:
+        bands: dict = {}
+        for key, v in arrays.items():
+            if key.startswith("envelope/") and key.count("/") == 2:
+                _, name, stat = key.split("/")
+                bands.setdefault(name, {})[stat] = v
+        envelope = Envelope(t=arrays["envelope/t"], bands=bands, draws=int(arrays["envelope/draws"]))
+    trace = None
+    if traces and "traced/indices" in arrays:
+        indices = arrays["traced/indices"]
+        sets = sc.uncertain_params()
+        nominal = dict(zip(flat_names(sets), flat_nominal_radius(sets)[0]))
+        sel = {k: np.concatenate([[nominal[k]], params[k][indices[1:]]]) for k in params}
+        per_draw, signals, t = trace_draws(sc, config, structure(sets, sel))
+        labels = tuple(str(x) for x in arrays["traced/labels"])
+        trace = Traces(t=t, labels=labels, indices=indices, params=sel, signals=signals, per_draw=per_draw)
+    return Report(
+        scenario=sc,
+        settings=settings,
+        **{k: arrays[k] for k in PER_DRAW},
+        params=params,
+        envelope=envelope,
+        traces=trace,
+        timing=summary.get("timing", {}),
+        devices=tuple(summary.get("environment", {}).get("devices", ())),
+        certificate=summary.get("certificate"),
+    )
