@@ -12,6 +12,7 @@ anything is written. Example (a Slurm array of 4 tasks, see the README):
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections import defaultdict
@@ -44,7 +45,7 @@ def main(argv=None) -> int:
             return _fail(f"{', '.join(lacking)} holds no {name} shard while {folders[0].parent} does: give tasks of the same run")
 
     import sandwich_jax as sj
-    from sandwich_jax.results import write_results
+    from sandwich_jax.results import write_run
 
     t0 = time.perf_counter()
     try:  # every shard is checked before anything is written
@@ -53,15 +54,14 @@ def main(argv=None) -> int:
         return _fail(str(e))
     rows = []
     for name, report in reports.items():
-        folder = args.out / name
-        figures = []
+        figures = {}
         if not args.no_figures:
-            from sandwich_jax.plotting import save_figures
+            from sandwich_jax.plotting import figures_for
 
-            figures = [p.name for p in save_figures(report, folder)]
-        write_results(report, folder, figures)
-        rows.append((name, report.summary(), report.timing["wall_s"]))
-    print_table(rows, time.perf_counter() - t0, args.out)
+            figures = figures_for(report)
+        written = write_run(report, args.out / name, figures=figures)
+        rows.append((name, json.loads(written["summary"].read_text()), f"{report.timing['wall_s']:.1f}s"))
+    print_table(rows, time.perf_counter() - t0, 0.0, [(args.out / name).resolve() for name in reports])
     return 0
 
 

@@ -502,8 +502,9 @@ def plan(args, sj) -> tuple[list, list]:
     except ValueError as e:
         raise UsageError(str(e)) from None
     todo, reused = [], []
+    alone = sj.cluster.process_count() == 1  # with several processes all must take the same decision: no reuse
     for job in jobs:
-        if (summary := finished_earlier(job["folder"], job["fp"])) is not None:
+        if alone and (summary := finished_earlier(job["folder"], job["fp"])) is not None:
             reused.append((job, summary))
         else:
             todo.append(job)
@@ -528,8 +529,9 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
             job["sc"], args.n, args.shard, folder, progress=Progress(act, projected_s) if sj.cluster.is_writer() else None, **job["kw"]
         )
         return None, 0.0
-    if not sj.cluster.is_writer():  # more than one process: process 0 alone writes files and prints
-        sj.run_montecarlo(job["sc"], args.n, certificate=certificate, **job["kw"])
+    if not sj.cluster.is_writer():  # more than one process: process 0 alone writes files and prints,
+        # and owns the checkpoints; it shares the saved chunks with the others (docs/design.md section 9)
+        sj.run_montecarlo(job["sc"], args.n, checkpoint_dir=job["folder"] / "partial", certificate=certificate, **job["kw"])
         return None, 0.0
     partial = folder / "partial"
     keep = ("run.rrd",) if sink and sink[2].get("save") == folder / "run.rrd" else ()
@@ -617,11 +619,10 @@ def _main(argv, stage: Stage) -> int:
         return code
     import sandwich_jax as sj
 
+    todo, reused = plan(args, sj)
     writer = sj.cluster.is_writer()
     for act in (ACTUATORS if args.actuator == "both" else (args.actuator,)) if writer else ():
         _writable(args.out / act, "--out")
-
-    todo, reused = plan(args, sj)
     projected_s = 0.0
     if todo:
         j = todo[0]

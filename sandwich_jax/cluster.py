@@ -19,6 +19,12 @@ import jax
 
 from ._devices import is_writer as is_writer
 
+
+def process_count() -> int:
+    """How many processes run this program (1 unless jax.distributed is initialised)."""
+    return jax.process_count()
+
+
 SLURM = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID")
 DEFAULT_TIMEOUT_S = 120
 

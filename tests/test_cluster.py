@@ -67,8 +67,9 @@ def _cluster_args(port: int, i: int, out: Path) -> list:
 
 
 def _draws(folder: Path) -> dict:
+    """The per-draw arrays and parameters of a run's draws.npz (not its envelope or traced-draw keys)."""
     with np.load(folder / "draws.npz") as z:
-        return {k: z[k] for k in z.files}
+        return {k: z[k] for k in z.files if "/" not in k}
 
 
 def _as_written(report) -> dict:
@@ -146,6 +147,7 @@ def test_three_shards_merged_equal_one_run_file_by_file(tmp_path, capsys):
     a, b = (json.loads((f / "summary.json").read_text()) for f in (one, merged))
     for s in (a, b):
         del s["timing"], s["environment"]
+        s.pop("cli", None)  # how the CLI was called (argv, its reuse fingerprint): not a result
     assert a == b  # counts, Clopper-Pearson bounds, quantiles, worst draws, settings
     run_section = lambda f: (f / "report.md").read_text().split("## Run")[0]
     assert run_section(one) == run_section(merged)
