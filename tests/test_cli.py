@@ -68,6 +68,7 @@ def test_help_explains_the_options():
         assert flag in res.stdout
 
 
+@pytest.mark.slow  # twins: test_reliability's chunk row and its diverging report with every file, in-process
 def test_a_chunk_larger_than_n_is_clamped_and_a_diverging_run_writes_complete_results(tmp_path):
     """theta = 1000 makes every draw diverge: the run still writes every file, and says so."""
     args = ["--chunk-size", "1e9", "--n", 64, "--theta", 1000, 1000, "--t-final", 0.3, "--traces", 2, "--actuator", "backlash"]
@@ -133,10 +134,11 @@ def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_number
             ["summary.json", "worstcase.md", "deadzone_width_spread1.png"],
         ),
         ("sweep.py", ["--what", "spread", "--n", "16", "--t-final", "0.3"], ["sweeps.json", "sweeps.md", "sweep_spread.png"]),
-        (
+        pytest.param(  # slow twin: the baselines run through the library in test_search_sweeps_baselines.py
             "baselines.py",
             ["--actuator", "deadzone", "--n", "16", "--t-final", "0.3"],
             ["baselines.json", "baselines.md", "nominal_trajectories.png"],
+            marks=pytest.mark.slow,
         ),
     ],
 )

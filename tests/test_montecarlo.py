@@ -65,7 +65,14 @@ REFERENCE_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", sorted(REFERENCE_CASES))
+# The default run keeps one case per actuator, theta rule and gain and one from outside the layer;
+# the other cases are their slow twins.
+SLOW_REFERENCE_CASES = {"backlash, vertices", "deadzone, vertices", "deadzone, spread 3", "backlash, x0 outside the layer"}
+
+
+@pytest.mark.parametrize(
+    "case", [pytest.param(c, marks=pytest.mark.slow) if c in SLOW_REFERENCE_CASES else c for c in sorted(REFERENCE_CASES)]
+)
 def test_jax_engine_matches_the_numpy_reference(case):
     """Same draws, float64: every metric the reference computes agrees to 1e-9 (an independent
     implementation of the whole loop: sensors, box, bounds, law, actuator, RK4, metrics)."""
@@ -120,6 +127,7 @@ def test_same_seed_same_results_whatever_the_chunk_size_and_device_count():
     assert not np.array_equal(other["param_a1"], base["param_a1"])
 
 
+@pytest.mark.slow  # twin of test_same_seed_same_results_whatever_the_chunk_size_and_device_count (1 vs 2 devices in-process)
 def test_one_cpu_device_in_a_fresh_process_gives_identical_per_draw_results(tmp_path):
     """A process that only ever had one CPU device (JAX_NUM_CPU_DEVICES=1) against this one."""
     script = (

@@ -108,9 +108,23 @@ def test_display_problem_names_a_missing_display(monkeypatch):
     assert "does not answer" in mc.display_problem()
 
 
+def test_only_rerun_log_imports_rerun_and_the_cli_imports_it_only_for_a_rerun_flag():
+    """The fast twin of the next test: a static check of every import of rerun."""
+    import ast
+
+    for path in [*sorted((ROOT / "sandwich_jax").glob("*.py")), ROOT / "experiments" / "montecarlo.py"]:
+        tree = ast.parse(path.read_text())
+        top = [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
+        names = [a.name for n in top for a in n.names] + [n.module or "" for n in top if isinstance(n, ast.ImportFrom)]
+        if path.name != "rerun_log.py":
+            assert not any(m.split(".")[0] == "rerun" or m.endswith("rerun_log") for m in names), f"{path} imports rerun at the top"
+
+
+@pytest.mark.slow
 def test_rerun_is_not_imported_without_the_flags(tmp_path):
     code = (
         "import sys, runpy\n"
+        "sys.path.insert(0, 'experiments')\n"  # as running the script does: its folder first
         f"sys.argv = ['montecarlo.py', '--n', '32', '--t-final', '0.1', '--traces', '0', '--no-figures', '--out', {str(tmp_path)!r}]\n"
         "try:\n    runpy.run_path('experiments/montecarlo.py', run_name='__main__')\nexcept SystemExit:\n    pass\n"
         "assert 'rerun' not in sys.modules, 'rerun was imported'\n"
