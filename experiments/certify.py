@@ -167,7 +167,6 @@ def main(argv=None) -> int:
     if args is None:
         return 2
     import sandwich_jax as sj
-    from sandwich_jax._io import atomic_write_json
 
     actuators = ("backlash", "deadzone") if args.actuator == "both" else (args.actuator,)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -222,7 +221,7 @@ def main(argv=None) -> int:
         print(f"backlash, gain as printed (4.4b): {cert.status} ({cert.reason}); witness {cert.witness}", flush=True)
     if args.dt_sweep:
         _lam_figure(out["sweep_dt"], args.out / "lam_vs_dt.png")
-    atomic_write_json(args.out / "summary.json", out)
+    sj.atomic_write_json(args.out / "summary.json", out)
     return 0
 
 
