@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import jax.numpy as jnp
 
-from ._bounds import Bounds, directed, plant_bounds
+from ._bounds import directed, plant_bounds
 from ._measurement import sliding_bounds, state_box
 
 if TYPE_CHECKING:
@@ -34,11 +34,10 @@ class EngagementInterval(NamedTuple):
 
 
 class Gains(NamedTuple):
-    """What ``law_gains`` computes from a box: the gains of both branches and the bounds behind them."""
+    """What ``law_gains`` computes from a box: the gains K_r, K_l of both branches."""
 
     K_r: jnp.ndarray
     K_l: jnp.ndarray
-    bounds: Bounds
 
 
 def measured_box(sc: Scenario, y):
@@ -98,7 +97,7 @@ def law_gains(box, sc: Scenario, rounding: str | None = None) -> Gains:
     down = lambda x: directed(x, rounding, up=False)
     K_r = up(up(up(sc.eta + b.rho_M) + up(b.g_M * A_r)) / down(g_m * D_r))
     K_l = up(up(up(sc.eta + b.rho_M) + up(b.g_M * A_l)) / down(g_m * D_l))
-    return Gains(K_r, K_l, b)
+    return Gains(K_r, K_l)
 
 
 def law_v(s_min, s_max, gains: Gains, state, sc: Scenario):

@@ -151,10 +151,6 @@ def _summary_text(report: Report) -> str:
     return render_markdown(report, report.summary(), [])
 
 
-def has_display() -> bool:
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
 def open_recording(
     scenario,
     *,

@@ -5,8 +5,13 @@ draws new random examples (and more of them) on every run.
 """
 
 import os
+import sys
+from pathlib import Path
 
 from hypothesis import HealthCheck, settings
+
+# The experiment scripts import their sibling helpers (_args, montecarlo) as running them does.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 import sandwich_jax  # noqa: F401  (device setup before any JAX computation)
 

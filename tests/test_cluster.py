@@ -21,7 +21,6 @@ from sandwich_jax._devices import _cpu_is_the_backend
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = ROOT / "experiments" / "montecarlo.py"
-sys.path.insert(0, str(ROOT / "experiments"))
 import merge  # noqa: E402
 import montecarlo  # noqa: E402
 
