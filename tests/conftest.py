@@ -1,11 +1,19 @@
 """Shared test setup. sandwich_jax is imported first so the CPU is split into one device per core.
 
+Compiled programs are shared between tests: the first process (the xdist controller) makes one
+XLA compilation cache for the session, which every worker and every CLI subprocess inherits through
+JAX_COMPILATION_CACHE_DIR, so a program that two tests (or two scripts) compile alike is compiled
+once. The cache holds executables only, so a hit runs the same program as a fresh compile. It is
+removed at the end; a JAX_COMPILATION_CACHE_DIR set by the caller is used and kept.
+
 Hypothesis runs derandomized by default, so a CI run is reproducible; HYPOTHESIS_PROFILE=explore
 draws new random examples (and more of them) on every run.
 """
 
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 from hypothesis import HealthCheck, settings
@@ -13,8 +21,20 @@ from hypothesis import HealthCheck, settings
 # The experiment scripts import their sibling helpers (_args, montecarlo) as running them does.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="sandwich_jax_tests_xla_")
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
+else:
+    _OWN_CACHE = None
+
 import sandwich_jax  # noqa: F401  (device setup before any JAX computation)
 
 settings.register_profile("default", max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("explore", max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE and not hasattr(config, "workerinput"):  # the process that made the cache removes it
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)

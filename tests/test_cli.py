@@ -1,20 +1,27 @@
 """experiments/montecarlo.py: the files it promises, a diverging run, Ctrl-C and resume (the bad
-inputs are in test_reliability.py)."""
+inputs are in test_reliability.py).
 
+Every run here uses the settings of SMALL (t_final 0.5 s, chunks of 64 draws), which test_rerun.py
+and test_montecarlo.py use too: they all run the same compiled programs (conftest.py).
+"""
+
+import importlib
 import json
 import re
 import signal
 import subprocess
-import sys
 
+import montecarlo
 import numpy as np
 import pytest
-from cli_helpers import ROOT, cli_command, cli_env, run_cli
+from cli_helpers import ROOT, cli_command, cli_env, run_cli, run_main
+
+SMALL = ["--t-final", 0.5, "--chunk-size", 64]
 
 
-def test_a_small_run_writes_every_promised_file(tmp_path):
-    res = run_cli("--n", 64, "--t-final", 0.5, "--traces", 2, "--seed", 3, "--out", tmp_path)
-    assert res.returncode == 0, res.stderr
+def test_a_small_run_writes_every_promised_file(tmp_path, capsys):
+    code, stdout, stderr = run_main(montecarlo.main, "--n", 64, *SMALL, "--traces", 2, "--seed", 3, "--out", tmp_path, capsys=capsys)
+    assert code == 0, stderr
     for act in ("backlash", "deadzone"):
         folder = tmp_path / act
         names = {p.name for p in folder.iterdir()}
@@ -36,11 +43,9 @@ def test_a_small_run_writes_every_promised_file(tmp_path):
             assert z["width_ratio"].shape == (64,) and z["param_a1"].shape == (64,)
         assert "Worst draws" in (folder / "report.md").read_text()
         assert (folder / "phase_portrait.png").stat().st_size > 10_000
-        assert act in res.stdout and str(folder.resolve()) in res.stdout
-        assert re.search(
-            rf"^{act}: compile [\d.]+ s, simulate [\d.e-]+ s, traces [\d.]+ s, figures and files [\d.]+ s -> ", res.stderr, re.M
-        )
-    assert "violations" in res.stdout and "CP95" in res.stdout and "forbidden" in res.stdout
+        assert act in stdout and str(folder.resolve()) in stdout
+        assert re.search(rf"^{act}: compile [\d.]+ s, simulate [\d.e-]+ s, traces [\d.]+ s, figures and files [\d.]+ s -> ", stderr, re.M)
+    assert "violations" in stdout and "CP95" in stdout and "forbidden" in stdout
 
 
 def test_help_explains_the_options():
@@ -107,8 +112,9 @@ def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_number
     uninterrupted run draw for draw."""
     import sandwich_jax as sj
 
-    args = ["--n", 2048, "--chunk-size", 256, "--t-final", 4, "--traces", 1, "--no-figures", "--out", tmp_path]
-    for pattern in (r"^backlash +\[.*\] (?!2048/)\d+/2048 draws", r"^backlash: compile"):
+    n = 4096  # 64 chunks: the first one's progress line comes long before the last chunk
+    args = ["--n", n, *SMALL, "--traces", 1, "--no-figures", "--out", tmp_path]
+    for pattern in (rf"^backlash +\[.*\] (?!{n}/)\d+/{n} draws", r"^backlash: compile"):
         code, lines = _interrupt(args, pattern)
         assert code == 130, lines
         assert lines[-1].startswith("interrupted during ") and "rerun the same command to resume" in lines[-1], lines
@@ -119,7 +125,7 @@ def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_number
     assert res.returncode == 0, res.stderr
     assert "backlash: finished earlier with the same settings, not simulated again" in res.stderr
     assert backlash.stat().st_mtime_ns == before and not (tmp_path / "deadzone" / "partial").exists()
-    ref = sj.run_montecarlo(sj.paper_scenario("backlash"), 2048, t_final=4.0, chunk_size=256, traces=0, worst=0)
+    ref = sj.run_montecarlo(sj.paper_scenario("backlash"), n, t_final=0.5, chunk_size=64, traces=0, worst=0)
     with np.load(tmp_path / "backlash" / "draws.npz") as z:
         for name, arr in ref.arrays().items():
             np.testing.assert_array_equal(z[name], arr.astype(np.float32) if arr.dtype.kind == "f" else arr, err_msg=name)
@@ -142,14 +148,8 @@ def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_number
         ),
     ],
 )
-def test_the_experiment_scripts_write_their_results(tmp_path, script, args, files):
-    res = subprocess.run(
-        [sys.executable, str(ROOT / "experiments" / script), *args, "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=ROOT,
-    )
-    assert res.returncode == 0, res.stderr
+def test_the_experiment_scripts_write_their_results(tmp_path, capsys, script, args, files):
+    code, _, stderr = run_main(importlib.import_module(script.removesuffix(".py")).main, *args, "--out", tmp_path, capsys=capsys)
+    assert code == 0, stderr
     for name in files:
         assert (tmp_path / name).stat().st_size > 0, name

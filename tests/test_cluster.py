@@ -24,8 +24,9 @@ CLI = ROOT / "experiments" / "montecarlo.py"
 import merge  # noqa: E402
 import montecarlo  # noqa: E402
 
-SETTINGS = ["--actuator", "deadzone", "--t-final", "0.5", "--chunk-size", "96", "--traces", "0", "--no-figures"]
-SMALL = ["--n", "300", *SETTINGS]
+# The settings (and so the compiled programs) of test_cli.py: t_final 0.5 s, chunks of 64 draws.
+SETTINGS = ["--actuator", "deadzone", "--t-final", "0.5", "--chunk-size", "64", "--traces", "0", "--no-figures"]
+SMALL = ["--n", "256", *SETTINGS]
 
 
 def _free_port() -> int:
@@ -34,19 +35,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def compile_cache(tmp_path_factory):
-    """A JAX persistent compilation cache shared by the processes of this module's runs (the same
-    settings compile to the same program, so later launches skip most of the compilation)."""
-    return tmp_path_factory.mktemp("jax_cache")
-
-
-def _launch(per_process: list[list], timeout: float, cache: Path) -> list[subprocess.Popen]:
-    """Start one montecarlo.py per argument list, one CPU device each, killed after ``timeout``."""
+def _launch(per_process: list[list], timeout: float) -> list[subprocess.Popen]:
+    """Start one montecarlo.py per argument list, one CPU device each, killed after ``timeout``
+    (they share the session's compilation cache, conftest.py)."""
     env = {
         **os.environ,
         "JAX_NUM_CPU_DEVICES": "1",
-        "JAX_COMPILATION_CACHE_DIR": str(cache),
         "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
     }
     procs = [
@@ -83,17 +77,17 @@ def _assert_identical(a: dict, b: dict):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
-def test_two_processes_give_the_per_draw_results_of_one_and_only_process_0_writes(tmp_path, compile_cache):
+def test_two_processes_give_the_per_draw_results_of_one_and_only_process_0_writes(tmp_path):
     """Two processes on 127.0.0.1 (gloo), one device each, resuming two chunks that process 0 finds
     saved: per-draw arrays bit-identical to one process with two devices and to the default run."""
     sc = sj.paper_scenario("deadzone")
-    kw = dict(t_final=0.5, chunk_size=96, traces=0, worst=0)  # traces do not enter the chunks, nor their fingerprint
+    kw = dict(t_final=0.5, chunk_size=64, traces=0, worst=0)  # traces do not enter the chunks, nor their fingerprint
     partial = tmp_path / "p0" / "deadzone" / "partial"
-    default = sj.run_montecarlo(sc, 300, checkpoint_dir=partial, **kw)  # an earlier, interrupted run of the same job
+    default = sj.run_montecarlo(sc, 256, checkpoint_dir=partial, **kw)  # an earlier, interrupted run of the same job
     for chunk in sorted(partial.glob("chunk_*.npz"))[2:]:
         chunk.unlink()
     port = _free_port()
-    procs = _launch([[*SMALL, *_cluster_args(port, i, tmp_path / f"p{i}")] for i in (0, 1)], timeout=240, cache=compile_cache)
+    procs = _launch([[*SMALL, *_cluster_args(port, i, tmp_path / f"p{i}")] for i in (0, 1)], timeout=240)
     outs = [p.communicate() for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert not (tmp_path / "p1").exists()  # process 1 wrote nothing
@@ -105,14 +99,14 @@ def test_two_processes_give_the_per_draw_results_of_one_and_only_process_0_write
     two = _draws(folder)
     _assert_identical(two, _as_written(default))
     if len(jax.local_devices()) != 2:  # the default run above had another device count
-        _assert_identical(two, _as_written(sj.run_montecarlo(sc, 300, devices=2, **kw)))
+        _assert_identical(two, _as_written(sj.run_montecarlo(sc, 256, devices=2, **kw)))
 
 
 @pytest.mark.parametrize("victim", [1, pytest.param(0, marks=pytest.mark.slow)])  # 0: the coordinator dies
-def test_a_process_that_dies_mid_run_stops_the_other_with_a_clear_message(tmp_path, compile_cache, victim):
-    long = ["--n", 30000, *SETTINGS]  # 313 chunks
+def test_a_process_that_dies_mid_run_stops_the_other_with_a_clear_message(tmp_path, victim):
+    long = ["--n", 30000, *SETTINGS]  # 469 chunks
     port = _free_port()
-    procs = _launch([[*long, *_cluster_args(port, i, tmp_path / f"p{i}")] for i in (0, 1)], timeout=180, cache=compile_cache)
+    procs = _launch([[*long, *_cluster_args(port, i, tmp_path / f"p{i}")] for i in (0, 1)], timeout=180)
     for line in procs[0].stderr:  # process 0's progress: the first chunk is done
         if "draws" in line:
             break
@@ -132,7 +126,7 @@ def _run(argv):
 
 
 def test_three_shards_merged_equal_one_run_file_by_file(tmp_path, capsys):
-    common = ["--actuator", "deadzone", "--n", 300, "--t-final", 0.5, "--chunk-size", 96, "--traces", 2, "--no-figures"]
+    common = ["--actuator", "deadzone", "--n", 256, "--t-final", 0.5, "--chunk-size", 64, "--traces", 2, "--no-figures"]
     _run([*common, "--out", tmp_path / "one"])
     shards = [tmp_path / f"shard{i}" for i in range(3)]
     for i, folder in enumerate(shards):
@@ -166,7 +160,7 @@ def test_three_shards_merged_equal_one_run_file_by_file(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "shard1/deadzone is not a shard of the same run" in err and "other sandwich_jax code" in err, err
     manifest.write_text(original)
-    (shards[2] / "deadzone" / "chunk_0000000192.npz").unlink()  # a task that was interrupted
+    (shards[2] / "deadzone" / "chunk_0000000128.npz").unlink()  # a task that was interrupted
     assert merge.main(["--out", str(tmp_path / "x"), *map(str, shards)]) == 2
     assert "shard 2/3 in" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()

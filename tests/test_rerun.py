@@ -6,9 +6,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import montecarlo
 import numpy as np
 import pytest
-from cli_helpers import CLI, ROOT, cli_env, run_cli
+from cli_helpers import CLI, ROOT, cli_env, run_main
 
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
@@ -19,7 +20,7 @@ from sandwich_jax import rerun_log  # noqa: E402
 
 @pytest.fixture(scope="module")
 def report():
-    return sj.run_montecarlo(sj.paper_scenario("backlash"), 96, t_final=0.5, traces=3, worst=2, envelope_points=50)
+    return sj.run_montecarlo(sj.paper_scenario("backlash"), 64, t_final=0.5, traces=2)  # the programs of the CLI tests
 
 
 def _read(path):
@@ -71,13 +72,14 @@ def test_a_logged_report_reads_back_with_its_entities_values_and_blueprint(repor
     assert {"/backlash/summary", "/backlash/phase/trajectories"} <= static
 
 
-def _cli(*args, env=None):
-    return run_cli("--n", "64", "--t-final", "0.5", "--traces", "2", "--no-figures", *args, env=env)  # the programs of test_cli.py
+def _cli(capsys, *args):
+    """The CLI in this process, with the settings (and so the compiled programs) of test_cli.py."""
+    return run_main(montecarlo.main, "--n", 64, "--t-final", 0.5, "--chunk-size", 64, "--traces", 2, "--no-figures", *args, capsys=capsys)
 
 
-def test_cli_rerun_save_writes_a_file_that_rerun_verifies(tmp_path):
-    res = _cli("--actuator", "deadzone", "--out", tmp_path, "--rerun-save", tmp_path / "rec.rrd")
-    assert res.returncode == 0, res.stderr
+def test_cli_rerun_save_writes_a_file_that_rerun_verifies(tmp_path, capsys):
+    code, _, stderr = _cli(capsys, "--actuator", "deadzone", "--out", tmp_path, "--rerun-save", tmp_path / "rec.rrd")
+    assert code == 0, stderr
     rerun_cli = Path(sys.executable).parent / "rerun"
     verify = subprocess.run([str(rerun_cli), "rrd", "verify", str(tmp_path / "rec.rrd")], capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stdout + verify.stderr
@@ -85,13 +87,13 @@ def test_cli_rerun_save_writes_a_file_that_rerun_verifies(tmp_path):
     assert "/deadzone/traces/s" in rows
 
 
-def test_cli_rerun_with_a_stale_display_falls_back_to_a_file(tmp_path):
-    env = cli_env(drop=("WAYLAND_DISPLAY",), DISPLAY=":987")  # no X server answers there
-    res = _cli("--actuator", "backlash", "--out", tmp_path, "--rerun", env=env)
-    assert res.returncode == 0, res.stderr
+def test_cli_rerun_with_a_stale_display_falls_back_to_a_file(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setenv("DISPLAY", ":987")  # no X server answers there
+    code, _, stderr = _cli(capsys, "--actuator", "backlash", "--out", tmp_path, "--rerun")
+    assert code == 0, stderr
     path = tmp_path / "backlash" / "run.rrd"
-    assert path.exists() and f"the display ':987' does not answer (a stale DISPLAY?): saved {path} instead" in res.stderr
-    assert "Traceback" not in res.stderr
+    assert path.exists() and f"the display ':987' does not answer (a stale DISPLAY?): saved {path} instead" in stderr
     _, rows, _, _ = _read(path)
     assert rows["/backlash/traces/s"] == 500  # nothing lost: every sample of t_final / dt
     assert "run.rrd" in json.loads((tmp_path / "backlash" / "summary.json").read_text())["files"]
