@@ -16,6 +16,10 @@ import sandwich_jax as sj
 
 QUIET = dict(worst=0, traces=0, envelope_points=0)
 
+# Runs share compiled programs where the property allows (conftest.py): 300 draws at t_final 3 or
+# 5 s without recording; 64 or 256 draws at t_final 0.5 s in chunks of 64 with the default
+# recording, the programs of the CLI tests.
+
 
 @pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
 @pytest.mark.parametrize("sampling", ["uniform", "vertices"])
@@ -30,11 +34,11 @@ def test_theorems_3_and_4_hold_on_1000_draws_inside_the_sets(actuator, sampling)
 
 
 def test_the_analyser_reports_violations_when_true_parameters_leave_the_sets():
-    r = sj.run_montecarlo(sj.paper_scenario("backlash"), 400, spread=3.0, t_final=5.0, **QUIET)
+    r = sj.run_montecarlo(sj.paper_scenario("backlash"), 300, spread=3.0, t_final=5.0, **QUIET)
     c = r.counts()
-    assert c["violated"] > 20, c
+    assert c["violated"] > 15, c
     assert np.nanmax(r.width_ratio) > 2.0
-    assert r.summary()["violation_probability_upper95"] > c["violated"] / 400
+    assert r.summary()["violation_probability_upper95"] > c["violated"] / 300
 
 
 def test_the_analyser_reports_forbidden_steps_with_constant_theta():
@@ -79,7 +83,7 @@ def test_jax_engine_matches_the_numpy_reference(case):
     actuator, overrides, kw = REFERENCE_CASES[case]
     sc = sj.paper_scenario(actuator, **overrides)
     with jax.enable_x64(True):
-        r = sj.run_montecarlo(sc, 200, t_final=3.0, dtype="float64", **kw, **QUIET)
+        r = sj.run_montecarlo(sc, 300, t_final=3.0, dtype="float64", **kw, **QUIET)
     ref = simulate_reference(sc, {k: v.astype(np.float64) for k, v in r.params.items()}, t_final=3.0, dt=1e-3)
     np.testing.assert_array_equal(r.reached, ref["reached"])
     np.testing.assert_array_equal(np.round(np.nan_to_num(r.t_reach, nan=-1e-3) / 1e-3).astype(int), ref["k_reach"])
@@ -118,7 +122,7 @@ def _assert_identical(a: dict, b: dict):
 
 def test_same_seed_same_results_whatever_the_chunk_size_and_device_count():
     sc = sj.paper_scenario("backlash")
-    kw = dict(t_final=2.0, **QUIET)
+    kw = dict(t_final=3.0, **QUIET)
     base = _per_draw(sj.run_montecarlo(sc, 300, **kw))
     _assert_identical(base, _per_draw(sj.run_montecarlo(sc, 300, **kw)))
     _assert_identical(base, _per_draw(sj.run_montecarlo(sc, 300, chunk_size=64, **kw)))
@@ -192,21 +196,21 @@ def test_a_failed_draw_is_reported_as_nonfinite_and_the_others_are_unaffected():
 
 def test_an_interrupted_run_resumes_from_its_saved_chunks(tmp_path):
     sc = sj.paper_scenario("deadzone")
-    kw = dict(t_final=1.0, chunk_size=96, envelope_points=20, worst=0, traces=0, checkpoint_dir=tmp_path)
-    full = sj.run_montecarlo(sc, 300, **kw)
+    kw = dict(t_final=0.5, chunk_size=64, worst=0, traces=0, checkpoint_dir=tmp_path)
+    full = sj.run_montecarlo(sc, 256, **kw)
     chunks = sorted(tmp_path.glob("chunk_*.npz"))
     assert len(chunks) == 4
     chunks[2].unlink()  # the chunk that was in flight when the run was killed
-    resumed = sj.run_montecarlo(sc, 300, **kw)
+    resumed = sj.run_montecarlo(sc, 256, **kw)
     assert resumed.timing["chunks_resumed"] == 3
     _assert_identical(_per_draw(full), _per_draw(resumed))
     np.testing.assert_allclose(resumed.envelope.bands["s"]["q50"], full.envelope.bands["s"]["q50"])
-    other = sj.run_montecarlo(sc, 300, **{**kw, "seed": 5})  # other settings: nothing reused
+    other = sj.run_montecarlo(sc, 256, **{**kw, "seed": 5})  # other settings: nothing reused
     assert other.timing["chunks_resumed"] == 0
 
 
 def test_envelopes_contain_the_traced_draws_and_replay_reproduces_a_draw():
-    r = sj.run_montecarlo(sj.paper_scenario("backlash"), 200, t_final=2.0, traces=3, worst=2, envelope_points=100)
+    r = sj.run_montecarlo(sj.paper_scenario("backlash"), 64, t_final=0.5, traces=2)  # worst 3: six traced draws
     env, tr = r.envelope, r.traces
     assert tr.labels[0] == "nominal" and len(tr.labels) == 6
     every = int(round(env.t[1] / (tr.t[1] - tr.t[0])))
