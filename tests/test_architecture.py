@@ -70,9 +70,9 @@ MY_PD = sj.Controller("my_pd", lambda scenario, dtype: (), _pd_by_hand)
 
 @pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
 def test_a_user_defined_pd_gives_exactly_the_built_in_baseline(actuator):
-    kw = dict(baseline_gains=(30.0, 15.0), theta_rule="constant")
-    built_in = sj.run_montecarlo(sj.paper_scenario(actuator, controller="pd", **kw), 96, t_final=2.0, spread=2.0, **QUIET)
-    mine = sj.run_montecarlo(sj.paper_scenario(actuator, controller=MY_PD, **kw), 96, t_final=2.0, spread=2.0, **QUIET)
+    kw = dict(controller="pd", baseline_gains=(30.0, 15.0))  # the built-in run is the one of the baselines test
+    built_in = sj.run_montecarlo(sj.paper_scenario(actuator, **kw), 64, t_final=3.0, spread=2.0, **QUIET)
+    mine = sj.run_montecarlo(sj.paper_scenario(actuator, **{**kw, "controller": MY_PD}), 64, t_final=3.0, spread=2.0, **QUIET)
     assert mine.scenario.controller.name == "my_pd" and built_in.scenario.controller is sj.PD
     for name, arr in built_in.arrays().items():
         np.testing.assert_array_equal(mine.arrays()[name], arr, err_msg=name)
@@ -106,7 +106,7 @@ def test_simulate_is_the_engine_one_draw_at_a_time_and_is_jit_vmap_and_grad_safe
     sc = sj.paper_scenario("backlash")
     config = sj.SimConfig(t_final=0.1, dt=1e-3)
     sets = sc.uncertain_params()
-    p = sj.sample_true(jax.random.key(0), jnp.arange(16), sets, spread=2.0)
+    p = jax.jit(lambda i: sj.sample_true(jax.random.key(0), i, sets, spread=2.0))(jnp.arange(16))
     assert p["b_r"].shape == (16, 2)  # a vector set stays a vector inside jit
     one = jax.jit(jax.vmap(lambda q: sj.simulate(sc, config, q)))(p)
     batch = sj.simulate_draws(sc, config, {k: np.asarray(v) for k, v in p.items()})

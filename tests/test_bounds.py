@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from cases import unit_deviations
+from cases import measure, unit_deviations
 from hypothesis import given, strategies as st
 
 import sandwich_jax as sj
@@ -17,20 +17,22 @@ FUNCTIONS = {
     "wide trig": lambda x: jnp.sin(x[0]) * jnp.cos(x[1]) + jnp.cos(2.0 * x[0] + x[1]),
     "powers and booleans": lambda x: x[0] ** 0 * x[1] + (x[0] > 0) * x[1] - x[1] ** 3 + 0.0 * x[0],
 }
+# Compiled once per function, for every example hypothesis draws.
+INCLUSIONS = {name: jax.jit(sj.inclusion(f)) for name, f in FUNCTIONS.items()}
+VALUES = {name: jax.jit(jax.vmap(f)) for name, f in FUNCTIONS.items()}
 
 
 @pytest.mark.parametrize("name", sorted(FUNCTIONS))
 @given(centre=st.tuples(st.floats(-4, 4), st.floats(-4, 4)), half=st.tuples(st.floats(0, 3.5), st.floats(0, 3.5)))
 def test_inclusion_contains_every_sampled_value(name, centre, half):
-    f = FUNCTIONS[name]
     lo = np.array(centre) - np.array(half)
     hi = np.array(centre) + np.array(half)
+    u = np.random.default_rng(0).random((4000, 2))
+    corners = np.array([[a, b] for a in (0, 1) for b in (0, 1)])
+    pts = lo + np.vstack([u, corners]) * (hi - lo)
     with jax.enable_x64(True):
-        box = sj.inclusion(f)(sj.Interval(jnp.asarray(lo), jnp.asarray(hi)))
-        u = np.random.default_rng(0).random((4000, 2))
-        corners = np.array([[a, b] for a in (0, 1) for b in (0, 1)])
-        pts = lo + np.vstack([u, corners]) * (hi - lo)
-        vals = np.asarray(jax.vmap(f)(jnp.asarray(pts)))
+        box = INCLUSIONS[name](sj.Interval(jnp.asarray(lo), jnp.asarray(hi)))
+        vals = np.asarray(VALUES[name](jnp.asarray(pts)))
     tol = 1e-9 * (1 + np.abs(vals).max())
     assert np.all(vals >= float(box.lo) - tol) and np.all(vals <= float(box.hi) + tol)
 
@@ -41,7 +43,7 @@ def test_inclusion_matches_immrax_natural_inclusion():
     rng = np.random.default_rng(5)
     lo = rng.uniform(-3, 3, (200, 2))
     hi = lo + rng.uniform(0, 2.5, (200, 2))
-    ours = jax.vmap(lambda a, b: sj.inclusion(f)(sj.Interval(a, b)))(jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))
+    ours = jax.jit(jax.vmap(lambda a, b: sj.inclusion(f)(sj.Interval(a, b))))(jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))
     natif = immrax.natif(f)
     theirs = jax.jit(jax.vmap(lambda a, b: (lambda r: (r.lower, r.upper))(natif(immrax.interval(a, b)))))
     t_lo, t_hi = theirs(jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))
@@ -70,12 +72,12 @@ def test_plant_bounds_are_sound_over_Q_and_P(plant):
     c = rng.uniform(0.1, 2.0, n)
     lo, hi = _random_boxes(rng, n, 300, scale=2.0)
     with jax.enable_x64(True):
-        b = jax.vmap(lambda a, z: sj.plant_bounds(plant, a, z, c, p_lo, p_hi))(jnp.asarray(lo), jnp.asarray(hi))
+        b = jax.jit(jax.vmap(lambda a, z: sj.plant_bounds(plant, a, z, c, p_lo, p_hi)))(lo, hi)
         m = 400
         xs = lo[:, None, :] + (0.5 + 0.5 * unit_deviations(rng, (300, m, n))) * (hi - lo)[:, None, :]
         ps = p_lo + (0.5 + 0.5 * unit_deviations(rng, (300, m, len(names)))) * (p_hi - p_lo)
         as_dict = lambda pv: {k: pv[j] for j, k in enumerate(names)}
-        ev = jax.vmap(jax.vmap(lambda x, pv: (plant.h(x, as_dict(pv)), plant.g(x, as_dict(pv)))))
+        ev = jax.jit(jax.vmap(jax.vmap(lambda x, pv: (plant.h(x, as_dict(pv)), plant.g(x, as_dict(pv))))))
         h, g = map(np.asarray, ev(jnp.asarray(xs), jnp.asarray(ps)))
     tol = 1e-9
     assert np.all(np.abs(h).max(1) <= np.asarray(b.h_M) + tol)
@@ -96,16 +98,15 @@ def test_robot_interval_bound_is_not_absurdly_loose():
     p_hi = np.array([float(plant.param_sets[k].hi) for k in names])
     rng = np.random.default_rng(7)
     x = np.stack([rng.uniform(-1.5, 1.5, 400), rng.uniform(-1.0, 1.0, 400)], 1)
+    _, lo, hi = measure(x, 1.0, 0.7, 0.1, 0.1, 0.1, 0.1, 0.015, 0.015)
     with jax.enable_x64(True):
-        y = sj.dead_zone(jnp.asarray(x), 1.0, 0.7, 0.1, 0.1)
-        lo, hi = map(np.asarray, sj.state_box(y, 1.0, 0.7, 0.1, 0.1, 0.015, 0.015))
-        h_M = np.asarray(jax.vmap(lambda a, z: sj.plant_bounds(plant, a, z, sc.c, p_lo, p_hi).h_M)(jnp.asarray(lo), jnp.asarray(hi)))
+        h_M = np.asarray(jax.jit(jax.vmap(lambda a, z: sj.plant_bounds(plant, a, z, sc.c, p_lo, p_hi).h_M))(lo, hi))
         g1 = np.linspace(0, 1, 25)
         grid = np.stack(np.meshgrid(g1, g1, indexing="ij"), -1).reshape(-1, 2)
         corners = np.array(np.meshgrid(*[[0, 1]] * 3, indexing="ij")).reshape(3, -1).T
         xs = lo[:, None, :] + grid[None] * (hi - lo)[:, None, :]
         ps = p_lo + corners * (p_hi - p_lo)  # |h| is linear in p: its maximum is at a vertex of P
-        hv = jax.vmap(jax.vmap(jax.vmap(lambda xx, pv: plant.h(xx, dict(zip(names, pv))), (None, 0)), (0, None)), (0, None))
+        hv = jax.jit(jax.vmap(jax.vmap(jax.vmap(lambda xx, pv: plant.h(xx, dict(zip(names, pv))), (None, 0)), (0, None)), (0, None)))
         sampled = np.abs(np.asarray(hv(jnp.asarray(xs), jnp.asarray(ps)))).max(axis=(1, 2))
     ratio = h_M / sampled
     assert np.all(ratio >= 1 - 1e-12), "the bound must not be below the sampled maximum"

@@ -106,24 +106,29 @@ def _interrupt(args, pattern: str):
     return proc.returncode, lines + rest.splitlines()
 
 
-def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_numbers(tmp_path):
+def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_numbers(tmp_path, capsys):
     """Interrupted in the first actuator's simulation, then between the actuators: each time exit
-    130 with one line; the third run reuses the finished actuator, and its numbers match an
-    uninterrupted run draw for draw."""
+    130 with one line; the third run (in this process: what is tested is the resume, not a
+    signal) reuses the finished actuator, and its numbers match an uninterrupted run draw for draw."""
     import sandwich_jax as sj
 
-    n = 4096  # 64 chunks: the first one's progress line comes long before the last chunk
-    args = ["--n", n, *SMALL, "--traces", 1, "--no-figures", "--out", tmp_path]
-    for pattern in (rf"^backlash +\[.*\] (?!{n}/)\d+/{n} draws", r"^backlash: compile"):
-        code, lines = _interrupt(args, pattern)
+    common = [*SMALL, "--traces", 1, "--no-figures"]
+    # In the simulation: a million draws, so the run cannot end before the signal whatever the load.
+    long = ["--n", 10**6, *common, "--out", tmp_path / "long"]
+    n = 4096  # 64 chunks; the rerun below completes it
+    args = ["--n", n, *common, "--out", tmp_path]
+    for run, pattern in ((long, r"^backlash +\[.*\] \d+/1000000 draws"), (args, r"^backlash: compile")):
+        code, lines = _interrupt(run, pattern)
         assert code == 130, lines
         assert lines[-1].startswith("interrupted during ") and "rerun the same command to resume" in lines[-1], lines
         assert not any("Traceback" in line for line in lines)
+        if run is long:  # the chunks done so far are kept for the rerun
+            assert "finished chunks kept in" in lines[-1] and any((tmp_path / "long" / "backlash" / "partial").glob("chunk_*.npz"))
     backlash = tmp_path / "backlash" / "summary.json"
     before = backlash.stat().st_mtime_ns
-    res = run_cli(*args)
-    assert res.returncode == 0, res.stderr
-    assert "backlash: finished earlier with the same settings, not simulated again" in res.stderr
+    code, _, stderr = run_main(montecarlo.main, *args, capsys=capsys)
+    assert code == 0, stderr
+    assert "backlash: finished earlier with the same settings, not simulated again" in stderr
     assert backlash.stat().st_mtime_ns == before and not (tmp_path / "deadzone" / "partial").exists()
     ref = sj.run_montecarlo(sj.paper_scenario("backlash"), n, t_final=0.5, chunk_size=64, traces=0, worst=0)
     with np.load(tmp_path / "backlash" / "draws.npz") as z:
@@ -136,10 +141,10 @@ def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_number
     [
         (
             "worstcase.py",
-            ["--actuator", "deadzone", "--budget", "32", "--spread", "1.0", "--t-final", "0.3"],
+            ["--actuator", "deadzone", "--budget", "32", "--spread", "1.0", "--t-final", "0.5"],
             ["summary.json", "worstcase.md", "deadzone_width_spread1.png"],
         ),
-        ("sweep.py", ["--what", "spread", "--n", "16", "--t-final", "0.3"], ["sweeps.json", "sweeps.md", "sweep_spread.png"]),
+        ("sweep.py", ["--what", "spread", "--n", "32", "--t-final", "0.5"], ["sweeps.json", "sweeps.md", "sweep_spread.png"]),
         pytest.param(  # slow twin: the baselines run through the library in test_search_sweeps_baselines.py
             "baselines.py",
             ["--actuator", "deadzone", "--n", "16", "--t-final", "0.3"],

@@ -5,13 +5,14 @@ TRUE actuator output, for states anywhere in the box Q the law sees (its corners
 true parameters anywhere in their sets (vertices included).
 """
 
+import functools
 import itertools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from cases import unit_deviations
+from cases import measure, unit_deviations
 
 import sandwich_jax as sj
 from sandwich_jax._laws import backlash_gap, observe_engagement
@@ -37,29 +38,29 @@ def _states_consistent_with_y(rng, sc):
     x_meas = rng.uniform(-1.2, 1.2, (N, n)) * rng.choice([0.08, 0.4, 1.0], (N, n))
     b_r = np.asarray(sc.b_r.nominal) + np.asarray(sc.b_r.radius) * unit_deviations(rng, (N, n))
     b_l = np.asarray(sc.b_l.nominal) + np.asarray(sc.b_l.radius) * unit_deviations(rng, (N, n))
-    with jax.enable_x64(True):
-        y = np.asarray(sj.dead_zone(jnp.asarray(x_meas), np.array(sc.m_r), np.array(sc.m_l), b_r, b_l))
-        lo, hi = map(
-            np.asarray,
-            sj.state_box(
-                jnp.asarray(y),
-                np.array(sc.m_r),
-                np.array(sc.m_l),
-                np.asarray(sc.b_r.nominal),
-                np.asarray(sc.b_l.nominal),
-                sc.b_r.radius,
-                sc.b_l.radius,
-            ),
-        )
+    y, lo, hi = measure(
+        x_meas,
+        np.array(sc.m_r),
+        np.array(sc.m_l),
+        b_r,
+        b_l,
+        *(np.asarray(u.nominal) for u in (sc.b_r, sc.b_l)),
+        sc.b_r.radius,
+        sc.b_l.radius,
+    )
     # Any x in Q is produced by some breakpoints in the sets: the true state may be anywhere in Q.
     x = lo + (0.5 + 0.5 * unit_deviations(rng, (N, n), vertex_share=0.5)) * (hi - lo)
     return y, x
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _commands(sc, y, state):
+    return jax.vmap(lambda yy, st: sc.controller.step(st, yy, sc)[0])(y, state)
+
+
 def _law(sc, y, state):
     with jax.enable_x64(True):
-        v, _ = jax.vmap(lambda yy, st: sc.controller.step(st, yy, sc))(jnp.asarray(y), state)
-        return np.asarray(v), None
+        return np.asarray(_commands(sc, y, state)), None
 
 
 def _controller_states(rng, sc):
@@ -74,12 +75,16 @@ def _engaged_output(sc, v, a):
     return np.where(v > 0, a["nu"] * (v - a["c_r"]), np.where(v < 0, a["nu"] * (v - a["c_l"]), 0.0))
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _h_and_g(plant, x, p):
+    return jax.vmap(plant.h)(x, p), jax.vmap(plant.g)(x, p)
+
+
 def _s_dot(sc, x, p, u):
     """s' = sum_{i<n} c_i x_{i+1} + c_n (h(x, p) + g(x, p) u), from (2.1) and (2.5)."""
     c = np.asarray(sc.c)
     with jax.enable_x64(True):
-        h = np.asarray(jax.vmap(lambda xx, pp: sc.plant.h(xx, pp))(jnp.asarray(x), p))
-        g = np.asarray(jax.vmap(lambda xx, pp: sc.plant.g(xx, pp))(jnp.asarray(x), p))
+        h, g = map(np.asarray, _h_and_g(sc.plant, x, p))
     return (c[:-1] * x[:, 1:]).sum(1) + c[-1] * (h + g * u)
 
 

@@ -3,7 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-from cases import unit_deviations
+from cases import measure, unit_deviations
 
 import sandwich_jax as sj
 
@@ -26,10 +26,7 @@ def _random_sensor_case(rng, n):
 
 
 def _box(x, m_r, m_l, b_r_hat, b_l_hat, rho_br, rho_bl, b_r, b_l):
-    with jax.enable_x64(True):
-        y = sj.dead_zone(jnp.asarray(x), m_r, m_l, jnp.asarray(b_r), jnp.asarray(b_l))
-        lo, hi = sj.state_box(y, m_r, m_l, b_r_hat, b_l_hat, rho_br, rho_bl)
-        return np.asarray(y), np.asarray(lo), np.asarray(hi)
+    return measure(x, m_r, m_l, b_r, b_l, b_r_hat, b_l_hat, rho_br, rho_bl)
 
 
 def test_true_state_always_lies_in_Q():

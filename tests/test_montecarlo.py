@@ -22,7 +22,8 @@ QUIET = dict(worst=0, traces=0, envelope_points=0)
 
 
 @pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
-@pytest.mark.parametrize("sampling", ["uniform", "vertices"])
+# vertices: slow twin of test_from_outside_the_layer_every_draw_reaches_it_and_stays (vertices, no violation)
+@pytest.mark.parametrize("sampling", ["uniform", pytest.param("vertices", marks=pytest.mark.slow)])
 def test_theorems_3_and_4_hold_on_1000_draws_inside_the_sets(actuator, sampling):
     """Section 5, t_final 10 s, dt 1e-3: every draw reaches the layer and stays inside it, the
     actuator never enters its forbidden region, no draw fails."""

@@ -94,6 +94,12 @@ def _play_operator_continuous(v_path, u0, nu, c_r, c_l):
     return np.array(out)
 
 
+@jax.jit  # the parameters are arguments: one program for every example
+def _sampled_backlash(u0, path, nu, c_r, c_l):
+    """The sampled backlash (2.4) applied along ``path``: the outputs u_k."""
+    return jax.lax.scan(lambda u, v: (sj.backlash(u, v, nu, c_r, c_l),) * 2, u0, path)[1]
+
+
 @given(u0=st.floats(-1, 1), v_end=st.floats(-3, 3), **backlash_params)
 def test_sampled_backlash_equals_the_continuous_play_operator_on_monotone_inputs(u0, v_end, nu, c_r, gap):
     c_l = c_r - gap
@@ -101,13 +107,8 @@ def test_sampled_backlash_equals_the_continuous_play_operator_on_monotone_inputs
     v0 = u0 / nu + 0.5 * (c_r + c_l)
     path = np.linspace(v0, v_end, 400)
     expected = _play_operator_continuous(path, u0, nu, c_r, c_l)
-
-    def scan(u, v):
-        u = sj.backlash(u, v, nu, c_r, c_l)
-        return u, u
-
     with jax.enable_x64(True):
-        _, got = jax.lax.scan(scan, jnp.float64(u0), jnp.asarray(path))
+        got = _sampled_backlash(jnp.float64(u0), jnp.asarray(path), nu, c_r, c_l)
     np.testing.assert_allclose(np.asarray(got), expected, atol=1e-9)
 
 

@@ -1,5 +1,7 @@
 """Uncertain sets, the sampling of true parameters, and the validation of scenarios."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,12 +24,19 @@ def test_uncertain_is_nominal_plus_minus_rho_times_its_magnitude():
         sj.Uncertain(1.0, -0.1)
 
 
+SETS = sj.paper_scenario("backlash").uncertain_params()
+
+
+@functools.partial(jax.jit, static_argnames="sampling")  # as in the engine: spread and the indices are traced
+def _sample(indices, spread, sampling):
+    return sj.sample_true(jax.random.key(3), indices, SETS, spread=spread, sampling=sampling)
+
+
 def _draw(indices, spread=1.0, sampling="uniform"):
     """Flat true values {b_r1, ...} of draws ``indices``; inside jit a vector set stays a vector."""
-    sets = sj.paper_scenario("backlash").uncertain_params()
-    p = sj.sample_true(jax.random.key(3), jnp.asarray(indices), sets, spread=spread, sampling=sampling)
+    p = _sample(jnp.asarray(indices), spread, sampling)
     assert p["b_r"].shape == (len(indices), 2) and p["a1"].shape == (len(indices),)
-    return flatten(sets, p), sets
+    return flatten(SETS, p), SETS
 
 
 def _unit(p, sets):
