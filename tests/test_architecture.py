@@ -94,7 +94,7 @@ def test_a_user_controller_runs_through_the_monte_carlo_the_search_and_the_sweep
     r = sj.run_montecarlo(sc, 64, t_final=1.0, traces=1, worst=1, envelope_points=0)  # the chunks of the sweep below
     assert r.n == 64 and r.traces is not None and np.all(r.active_steps > 0)
     assert r.summary()["scenario"]["controller"] == "bang_bang"
-    res = worst_case_search(sc, budget=64, popsize=32, t_final=1.0)
+    res = worst_case_search(sc, budget=64, popsize=64, t_final=1.0)  # one batch of 64, as the random baseline
     assert res.evaluations == 64 and np.isfinite(res.best_value)
     row = sweep_point(sc, "spread", 2.0, n=64, t_final=1.0)
     assert row["controller"] == "bang_bang" and row["n"] == 64

@@ -115,7 +115,7 @@ def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_number
     common = [*SMALL, "--traces", 1, "--no-figures"]
     # In the simulation: a million draws, so the run cannot end before the signal whatever the load.
     long = ["--n", 10**6, *common, "--out", tmp_path / "long"]
-    n = 4096  # 64 chunks; the rerun below completes it
+    n = 1024  # 16 chunks; the rerun below completes it
     args = ["--n", n, *common, "--out", tmp_path]
     for run, pattern in ((long, r"^backlash +\[.*\] \d+/1000000 draws"), (args, r"^backlash: compile")):
         code, lines = _interrupt(run, pattern)
