@@ -70,7 +70,7 @@ MY_PD = sj.Controller("my_pd", lambda scenario, dtype: (), _pd_by_hand)
 
 @pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
 def test_a_user_defined_pd_gives_exactly_the_built_in_baseline(actuator):
-    kw = dict(controller="pd", baseline_gains=(30.0, 15.0))  # the built-in run is the one of the baselines test
+    kw = dict(controller="pd", baseline_gains=(30.0, 15.0))  # the built-in program is the one of the baselines test
     built_in = sj.run_montecarlo(sj.paper_scenario(actuator, **kw), 64, t_final=3.0, spread=2.0, **QUIET)
     mine = sj.run_montecarlo(sj.paper_scenario(actuator, **{**kw, "controller": MY_PD}), 64, t_final=3.0, spread=2.0, **QUIET)
     assert mine.scenario.controller.name == "my_pd" and built_in.scenario.controller is sj.PD
@@ -91,8 +91,8 @@ BANG_BANG = sj.Controller("bang_bang", lambda scenario, dtype: jnp.zeros((), dty
 
 def test_a_user_controller_runs_through_the_monte_carlo_the_search_and_the_sweeps():
     sc = sj.paper_scenario("backlash", controller=BANG_BANG)
-    r = sj.run_montecarlo(sc, 64, t_final=1.0, traces=1, worst=1, envelope_points=0)  # the chunks of the sweep below
-    assert r.n == 64 and r.traces is not None and np.all(r.active_steps > 0)
+    r = sj.run_montecarlo(sc, 64, t_final=1.0, traces=1, worst=1)  # with the default envelopes
+    assert r.n == 64 and r.traces is not None and r.envelope is not None and np.all(r.active_steps > 0)
     assert r.summary()["scenario"]["controller"] == "bang_bang"
     res = worst_case_search(sc, budget=64, popsize=64, t_final=1.0)  # one batch of 64, as the random baseline
     assert res.evaluations == 64 and np.isfinite(res.best_value)

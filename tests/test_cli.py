@@ -106,34 +106,56 @@ def _interrupt(args, pattern: str):
     return proc.returncode, lines + rest.splitlines()
 
 
-def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_numbers(tmp_path, capsys):
-    """Interrupted in the first actuator's simulation, then between the actuators: each time exit
-    130 with one line; the third run (in this process: what is tested is the resume, not a
-    signal) reuses the finished actuator, and its numbers match an uninterrupted run draw for draw."""
+def _interrupt_in_process(monkeypatch, act: str):
+    """The KeyboardInterrupt a Ctrl-C raises, once ``act`` has saved its first chunk (in order,
+    with no race against the run's end)."""
+    report_progress = montecarlo.Progress.__call__
+
+    def progress(self, done, total):
+        report_progress(self, done, total)
+        if self.label == act:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(montecarlo.Progress, "__call__", progress)
+
+
+def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_numbers(tmp_path, capsys, monkeypatch):
+    """A real SIGINT during a simulation (a million draws, so the run cannot end first): exit 130
+    with one line, the finished chunks kept. Then, in this process, Ctrl-C during the first
+    actuator's simulation and during the second's: each time 130 with one line; each rerun resumes
+    the kept chunks and reuses the finished actuator, and the numbers match an uninterrupted run
+    draw for draw."""
     import sandwich_jax as sj
 
     common = [*SMALL, "--traces", 1, "--no-figures"]
-    # In the simulation: a million draws, so the run cannot end before the signal whatever the load.
-    long = ["--n", 10**6, *common, "--out", tmp_path / "long"]
-    n = 1024  # 16 chunks; the rerun below completes it
+    code, lines = _interrupt(["--n", 10**6, *common, "--out", tmp_path / "long"], r"^backlash +\[.*\] \d+/1000000 draws")
+    assert code == 130 and not any("Traceback" in line for line in lines), lines
+    assert lines[-1].startswith("interrupted during backlash: simulation; ") and "rerun the same command to resume" in lines[-1], lines
+    assert any((tmp_path / "long" / "backlash" / "partial").glob("chunk_*.npz"))
+
+    n = 1024  # 16 chunks
     args = ["--n", n, *common, "--out", tmp_path]
-    for run, pattern in ((long, r"^backlash +\[.*\] \d+/1000000 draws"), (args, r"^backlash: compile")):
-        code, lines = _interrupt(run, pattern)
-        assert code == 130, lines
-        assert lines[-1].startswith("interrupted during ") and "rerun the same command to resume" in lines[-1], lines
-        assert not any("Traceback" in line for line in lines)
-        if run is long:  # the chunks done so far are kept for the rerun
-            assert "finished chunks kept in" in lines[-1] and any((tmp_path / "long" / "backlash" / "partial").glob("chunk_*.npz"))
+    for act in ("backlash", "deadzone"):
+        with monkeypatch.context() as m:
+            _interrupt_in_process(m, act)
+            code, _, stderr = run_main(montecarlo.main, *args, capsys=capsys)
+        kept = tmp_path / act / "partial"
+        assert code == 130 and stderr.splitlines()[-1] == (
+            f"interrupted during {act}: simulation; 1 finished chunks kept in {kept}; rerun the same command to resume"
+        ), stderr
+    assert "(1 of 16 chunks resumed)" in stderr.split("backlash: compile")[1].splitlines()[0]  # the second run's backlash
     backlash = tmp_path / "backlash" / "summary.json"
     before = backlash.stat().st_mtime_ns
     code, _, stderr = run_main(montecarlo.main, *args, capsys=capsys)
     assert code == 0, stderr
     assert "backlash: finished earlier with the same settings, not simulated again" in stderr
+    assert "(1 of 16 chunks resumed)" in stderr.split("deadzone: compile")[1].splitlines()[0]
     assert backlash.stat().st_mtime_ns == before and not (tmp_path / "deadzone" / "partial").exists()
-    ref = sj.run_montecarlo(sj.paper_scenario("backlash"), n, t_final=0.5, chunk_size=64, traces=0, worst=0)
-    with np.load(tmp_path / "backlash" / "draws.npz") as z:
-        for name, arr in ref.arrays().items():
-            np.testing.assert_array_equal(z[name], arr.astype(np.float32) if arr.dtype.kind == "f" else arr, err_msg=name)
+    for act in ("backlash", "deadzone"):
+        ref = sj.run_montecarlo(sj.paper_scenario(act), n, t_final=0.5, chunk_size=64, traces=0, worst=0)
+        with np.load(tmp_path / act / "draws.npz") as z:
+            for name, arr in ref.arrays().items():
+                np.testing.assert_array_equal(z[name], arr.astype(np.float32) if arr.dtype.kind == "f" else arr, err_msg=name)
 
 
 @pytest.mark.parametrize(

@@ -26,7 +26,7 @@ import montecarlo  # noqa: E402
 
 # The settings (and so the compiled programs) of test_cli.py: t_final 0.5 s, chunks of 64 draws.
 SETTINGS = ["--actuator", "deadzone", "--t-final", "0.5", "--chunk-size", "64", "--traces", "0", "--no-figures"]
-SMALL = ["--n", "256", *SETTINGS]
+SMALL = ["--n", "300", *SETTINGS]  # 5 chunks, the last of 44 draws
 
 
 def _free_port() -> int:
@@ -83,7 +83,7 @@ def test_two_processes_give_the_per_draw_results_of_one_and_only_process_0_write
     sc = sj.paper_scenario("deadzone")
     kw = dict(t_final=0.5, chunk_size=64, traces=0, worst=0)  # traces do not enter the chunks, nor their fingerprint
     partial = tmp_path / "p0" / "deadzone" / "partial"
-    default = sj.run_montecarlo(sc, 256, checkpoint_dir=partial, **kw)  # an earlier, interrupted run of the same job
+    default = sj.run_montecarlo(sc, 300, checkpoint_dir=partial, **kw)  # an earlier, interrupted run of the same job
     for chunk in sorted(partial.glob("chunk_*.npz"))[2:]:
         chunk.unlink()
     port = _free_port()
@@ -99,7 +99,7 @@ def test_two_processes_give_the_per_draw_results_of_one_and_only_process_0_write
     two = _draws(folder)
     _assert_identical(two, _as_written(default))
     if len(jax.local_devices()) != 2:  # the default run above had another device count
-        _assert_identical(two, _as_written(sj.run_montecarlo(sc, 256, devices=2, **kw)))
+        _assert_identical(two, _as_written(sj.run_montecarlo(sc, 300, devices=2, **kw)))
 
 
 @pytest.mark.parametrize("victim", [1, pytest.param(0, marks=pytest.mark.slow)])  # 0: the coordinator dies
@@ -126,12 +126,12 @@ def _run(argv):
 
 
 def test_three_shards_merged_equal_one_run_file_by_file(tmp_path, capsys):
-    common = ["--actuator", "deadzone", "--n", 256, "--t-final", 0.5, "--chunk-size", 64, "--traces", 2, "--no-figures"]
+    common = ["--actuator", "deadzone", "--n", 300, "--t-final", 0.5, "--chunk-size", 64, "--traces", 2, "--no-figures"]
     _run([*common, "--out", tmp_path / "one"])
     shards = [tmp_path / f"shard{i}" for i in range(3)]
     for i, folder in enumerate(shards):
         _run([*common, "--shard", f"{i}/3", "--out", folder])
-    assert [len(list((f / "deadzone").glob("chunk_*.npz"))) for f in shards] == [2, 1, 1]  # chunks 0, 3 | 1 | 2
+    assert [len(list((f / "deadzone").glob("chunk_*.npz"))) for f in shards] == [2, 2, 1]  # chunks 0, 3 | 1, 4 (44 draws) | 2
     assert not (shards[0] / "deadzone" / "summary.json").exists()
     assert merge.main(["--out", str(tmp_path / "merged"), *map(str, reversed(shards)), "--no-figures"]) == 0
     one, merged = tmp_path / "one" / "deadzone", tmp_path / "merged" / "deadzone"
@@ -176,7 +176,7 @@ def test_three_shards_merged_equal_one_run_file_by_file(tmp_path, capsys):
         (["--cluster-timeout", "0"], "timeout_s=0 is invalid"),
         (["--shard", "3/3"], "0 <= I < N"),
         (["--shard", "1-3"], "must be I/N"),
-        (["--shard", "0/6"], "the run has 4 chunk(s)"),
+        (["--shard", "0/6"], "the run has 5 chunk(s)"),
     ],
 )
 def test_bad_cluster_and_shard_options_exit_2_with_one_line(tmp_path, capsys, args, message):

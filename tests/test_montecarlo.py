@@ -17,8 +17,8 @@ import sandwich_jax as sj
 QUIET = dict(worst=0, traces=0, envelope_points=0)
 
 # Runs share compiled programs where the property allows (conftest.py): 300 draws at t_final 3 or
-# 5 s without recording; 64 or 256 draws at t_final 0.5 s in chunks of 64 with the default
-# recording, the programs of the CLI tests.
+# 5 s without recording; t_final 0.5 s in chunks of 64 with the default recording, the programs of
+# the CLI tests (a program depends on the chunk size, not on n).
 
 
 @pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
@@ -198,15 +198,15 @@ def test_a_failed_draw_is_reported_as_nonfinite_and_the_others_are_unaffected():
 def test_an_interrupted_run_resumes_from_its_saved_chunks(tmp_path):
     sc = sj.paper_scenario("deadzone")
     kw = dict(t_final=0.5, chunk_size=64, worst=0, traces=0, checkpoint_dir=tmp_path)
-    full = sj.run_montecarlo(sc, 256, **kw)
+    full = sj.run_montecarlo(sc, 300, **kw)
     chunks = sorted(tmp_path.glob("chunk_*.npz"))
-    assert len(chunks) == 4
+    assert len(chunks) == 5  # the last one holds 44 draws
     chunks[2].unlink()  # the chunk that was in flight when the run was killed
-    resumed = sj.run_montecarlo(sc, 256, **kw)
-    assert resumed.timing["chunks_resumed"] == 3
+    resumed = sj.run_montecarlo(sc, 300, **kw)
+    assert resumed.timing["chunks_resumed"] == 4
     _assert_identical(_per_draw(full), _per_draw(resumed))
     np.testing.assert_allclose(resumed.envelope.bands["s"]["q50"], full.envelope.bands["s"]["q50"])
-    other = sj.run_montecarlo(sc, 256, **{**kw, "seed": 5})  # other settings: nothing reused
+    other = sj.run_montecarlo(sc, 300, **{**kw, "seed": 5})  # other settings: nothing reused
     assert other.timing["chunks_resumed"] == 0
 
 

@@ -94,6 +94,7 @@ def test_cli_rerun_with_a_stale_display_falls_back_to_a_file(tmp_path, capsys, m
     assert code == 0, stderr
     path = tmp_path / "backlash" / "run.rrd"
     assert path.exists() and f"the display ':987' does not answer (a stale DISPLAY?): saved {path} instead" in stderr
+    assert "Traceback" not in stderr
     _, rows, _, _ = _read(path)
     assert rows["/backlash/traces/s"] == 500  # nothing lost: every sample of t_final / dt
     assert "run.rrd" in json.loads((tmp_path / "backlash" / "summary.json").read_text())["files"]
