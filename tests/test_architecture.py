@@ -70,9 +70,10 @@ MY_PD = sj.Controller("my_pd", lambda scenario, dtype: (), _pd_by_hand)
 
 @pytest.mark.parametrize("actuator", ["backlash", "deadzone"])
 def test_a_user_defined_pd_gives_exactly_the_built_in_baseline(actuator):
-    kw = dict(controller="pd", baseline_gains=(30.0, 15.0))  # the built-in program is the one of the baselines test
-    built_in = sj.run_montecarlo(sj.paper_scenario(actuator, **kw), 64, t_final=3.0, spread=2.0, **QUIET)
-    mine = sj.run_montecarlo(sj.paper_scenario(actuator, **{**kw, "controller": MY_PD}), 64, t_final=3.0, spread=2.0, **QUIET)
+    run = lambda controller: sj.run_montecarlo(  # the built-in program is the one of the baselines test
+        sj.paper_scenario(actuator, controller=controller, baseline_gains=(30.0, 15.0)), 64, t_final=3.0, spread=2.0, **QUIET
+    )
+    built_in, mine = run("pd"), run(MY_PD)
     assert mine.scenario.controller.name == "my_pd" and built_in.scenario.controller is sj.PD
     for name, arr in built_in.arrays().items():
         np.testing.assert_array_equal(mine.arrays()[name], arr, err_msg=name)

@@ -59,8 +59,9 @@ def _commands(sc, y, state):
 
 
 def _law(sc, y, state):
+    """The commands v of the law for outputs y and observer states, in float64."""
     with jax.enable_x64(True):
-        return np.asarray(_commands(sc, y, state)), None
+        return np.asarray(_commands(sc, y, state))
 
 
 def _controller_states(rng, sc):
@@ -93,7 +94,7 @@ def _reaching_margin(sc, seed):
     rng = np.random.default_rng(seed)
     y, x = _states_consistent_with_y(rng, sc)
     state = _controller_states(rng, sc)
-    v, _ = _law(sc, y, state)
+    v = _law(sc, y, state)
     p = _true_values(rng, sc.plant.param_sets, (N,))
     a = _true_values(rng, sc.act, (N,))
     u = _engaged_output(sc, v, a)
@@ -149,7 +150,7 @@ def test_dead_zone_law_never_commands_inside_the_forbidden_region():
     sc = sj.paper_scenario("deadzone")
     rng = np.random.default_rng(12)
     y, _ = _states_consistent_with_y(rng, sc)
-    v, _ = _law(sc, y, _controller_states(rng, sc))
+    v = _law(sc, y, _controller_states(rng, sc))
     lo_f, hi_f = -float(sc.act["beta_l"].hi), float(sc.act["beta_r"].hi)
     nonzero = v != 0
     assert nonzero.sum() > N // 4
