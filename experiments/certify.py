@@ -109,9 +109,9 @@ def _cells_figure(cert, actuator: str, path: Path) -> None:
                 axes[0].add_collection(PolyCollection(polys(sub, 0.004), facecolors=colour, edgecolors="none", alpha=0.35))
         status_colour = "tab:green" if kind == "proven" else "tab:orange"
         axes[1].add_collection(PolyCollection(polys(cells, 0.004), facecolors=status_colour, edgecolors="none", alpha=0.5))
-    if cert.witness is not None:
+    if cert.diagnostic is not None:
         for ax in axes:
-            ax.plot(*cert.witness["y"], "k*", ms=14, label=f"witness ({cert.witness['case']}, refuted)")
+            ax.plot(*cert.diagnostic["y"], "k*", ms=14, label=f"a {cert.diagnostic['case']} lemma is false here (diagnostic)")
     for ax in axes:
         ax.autoscale()
         ax.set_xlabel("y1: measured angle (sensor dead zone (2.2)) [rad]")
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
         sc = sj.paper_scenario("backlash", gain="as_printed")
         cert = sj.certify(sc, dt=args.dt, max_cells=args.max_cells)
         out["printed_gain_backlash"] = cert.summary()
-        print(f"backlash, gain as printed (4.4b): {cert.status} ({cert.reason}); witness {cert.witness}", flush=True)
+        print(f"backlash, gain as printed (4.4b): {cert.status} ({cert.reason}); diagnostic point {cert.diagnostic}", flush=True)
     if args.dt_sweep:
         _lam_figure(out["sweep_dt"], args.out / "lam_vs_dt.png")
     sj.atomic_write_json(args.out / "summary.json", out)

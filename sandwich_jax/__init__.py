@@ -12,9 +12,11 @@ this and that there is no import cycle). The data path reads down the list:
 2. control     _laws (Theorems 3 and 4, split into gains and v), _controllers (the Controller family)
 3. scenario    _scenario (plant + sensors + actuator + controller, validated)
 4. closed loop _config (SimConfig, Recording), _limitcycle, _engine (one draw: step, scan, Metrics)
-5. analysis    _envelope, _report (per-draw arrays, frozen Report, summary), _certify (the certificate)
+5. analysis    _envelope, _report (per-draw arrays, frozen Report, summary), _certify (the certificate
+               of the one-step lemmas), _reach (the certificate of the layer by a reachable-set fixpoint)
 6. drivers     _devices, _io, _montecarlo (draws -> sharded chunks -> Report, replay), _shards (job
-               arrays: shard runs and their merge), cluster (jax.distributed), search, sweeps
+               arrays: shard runs and their merge), cluster (jax.distributed), search, sweeps,
+               _margin (certified, falsified and sampled on one scale)
 7. outputs     results (files), plotting (figures), rerun_log (Rerun)
 """
 
@@ -31,8 +33,8 @@ TIERS = (
     ("_laws", "_controllers"),
     ("_scenario",),
     ("_config", "_limitcycle", "_engine"),
-    ("_envelope", "_report", "_certify"),
-    ("_devices", "_io", "_montecarlo", "_shards", "cluster", "search", "sweeps"),
+    ("_envelope", "_report", "_certify", "_reach"),
+    ("_devices", "_io", "_montecarlo", "_shards", "cluster", "search", "sweeps", "_margin"),
     ("results", "plotting", "rerun_log"),
 )
 
@@ -53,6 +55,7 @@ from ._laws import (
     law_v as law_v,
     measured_box as measured_box,
 )
+from ._margin import KNOBS as KNOBS, Margin as Margin, margin as margin
 from ._measurement import sliding_bounds as sliding_bounds, state_box as state_box
 from ._montecarlo import (
     MonteCarloSettings as MonteCarloSettings,
@@ -71,6 +74,7 @@ from ._nonlinearities import (
     dead_zone as dead_zone,
 )
 from ._plant import Plant as Plant, jerk_duffing as jerk_duffing, robot_arm as robot_arm
+from ._reach import certify_layer as certify_layer
 from ._report import Report as Report, Traces as Traces, clopper_pearson_upper as clopper_pearson_upper
 from ._scenario import Scenario as Scenario, make_scenario as make_scenario, paper_scenario as paper_scenario
 from ._shards import check_shard as check_shard, merge_shards as merge_shards, run_shard as run_shard

@@ -29,6 +29,7 @@ import dataclasses
 import functools
 import itertools
 import math
+import numbers
 import time
 from typing import NamedTuple
 
@@ -40,35 +41,43 @@ from ._bounds import flat_params
 from ._interval import Interval, inclusion
 from ._laws import backlash_gap, law_gains, measured_box
 from ._measurement import sliding_bounds
-from ._scenario import Scenario, check_positive_sets
+from ._scenario import Scenario, SetsError, check_positive_sets
 
 UP, ZERO, DOWN = 1, 0, -1
 CASE_NAMES = {UP: "UP", ZERO: "ZERO", DOWN: "DOWN"}
-STATUSES = ("certified", "refuted", "undecided")
-GAIN_RTOL = 1e-5  # relative widening of the gains: the controller's float32 law is within ~1e-6 of the real one
+STATUSES = ("certified", "falsified", "undecided")  # certify() itself never falsifies: see _margin
+# Relative widening of the gains: the controller's float32 law differs from the float64 one by up to
+# 1.49e-5 relative (measured near x1 = +-pi, where float32 sin loses digits; tests/test_certify_soundness.py)
+GAIN_RTOL = 3e-5
 CASE_TOL = 1e-5  # a cell may take a case if its s_min/s_max is within this of the sign test (float32 decisions)
 U_PIECE = 5.0  # initial width of the pieces of the held command (docs/design.md section 8)
 ENCLOSURE_ROUNDS = 6  # rounds of the a-priori enclosure iteration before a cell is given up
 REGION_ROUNDS = 4  # rounds of the n = 2 region iteration X -> Lam -> X
 BATCH = 2048  # cells per vmapped evaluation (larger batches compiled slower on the CPU, no faster to run)
-WITNESS_ITEMS = 32  # failed cells searched for a witness per round
+DIAGNOSTIC_ITEMS = 32  # failed cells searched for a point where the lemma is false, per round
 # The kernels are compiled without XLA's backend optimisations: on the 2-core CPU this compiled 3x
 # faster (6 s against 19 s under load) and ran 2x slower (0.026 s per batch), the same results.
 _JIT = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Certificate:
     """The result of :func:`certify` (field names are a contract).
 
     ``status``: "certified" (every lemma proven: for every p in P, once |s_k| <= eps(y_k), s stays
-    in [-lam2, lam1] while the state is in ``region``), "refuted" (``witness`` is a real point where
-    a lemma's sign is wrong) or "undecided". ``eta_up``/``eta_down``: the smallest proven s' on UP
-    cells and -s' on DOWN cells. ``region_proven``: the region was derived (n = 2), not given.
+    in [-lam2, lam1] while the state is in the region) or "undecided" (``reason`` says why;
+    ``diagnostic``, when set, is a real point where a one-step lemma's sign is wrong: a place where
+    the proof fails, NOT a trajectory that leaves the layer, docs/design.md section 10).
+    ``eta_up``/``eta_down``: the smallest proven s' on UP cells and -s' on DOWN cells.
+    ``region``: the bounding box (lo, hi) of the states the lemmas were proven on; for a derived
+    region (n = 2) the region itself is the parallelogram |x1| <= ``region[1][0]``,
+    |s| <= ``region_s`` (``region_s`` is inf for a user box). ``region_proven``: the region was
+    derived (n = 2) and closed, not given.
     ``cells``: cell evaluations; ``undecided_cells``: cells left unproven. ``cell_boxes``: the
     final cells, {"proven": ..., "undecided": ...}, each a dict of arrays: ``ylo``, ``yhi``,
     ``cls`` (sign class of y per channel), ``case`` (1 UP, 0 ZERO, -1 DOWN), the command piece
-    ``t0``, ``t1``; proven cells also ``v_lo``, ``v_hi`` (|v| range of the piece) and their
+    ``v_a``, ``v_b`` (absolute |v| range); proven cells also ``v_lo``, ``v_hi`` (the piece
+    intersected with the cell's own |v| range: what was proven) and their
     ``lam1``, ``lam2`` bounds on s after one period.
     """
 
@@ -83,12 +92,14 @@ class Certificate:
     region_proven: bool
     cells: int
     undecided_cells: int
-    witness: dict | None
+    diagnostic: dict | None
     seconds: float
     dt: float = 0.0
     spread: float = 1.0
     reason: str = ""
     v_bounds: tuple = (math.nan, math.nan)  # largest |v| on UP / DOWN cells: theta K over the region, or the observer's bound (4.5)
+    region_s: float = math.inf
+    spreads: tuple = ()  # ((name, spread), ...) where a parameter's set is scaled apart from ``spread``
     cell_boxes: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
@@ -109,15 +120,18 @@ class Certificate:
             "eta_up": num(self.eta_up),
             "eta_down": num(self.eta_down),
             "region": [[float(v) for v in self.region[0]], [float(v) for v in self.region[1]]],
+            "region_shape": "parallelogram |x1| <= B1, |s| <= S" if math.isfinite(self.region_s) else "box",
+            "region_s": num(self.region_s),
             "region_proven": bool(self.region_proven),
             "cells": int(self.cells),
             "undecided_cells": int(self.undecided_cells),
-            "witness": self.witness,
+            "diagnostic": self.diagnostic,
             "seconds": float(self.seconds),
             "dt": float(self.dt),
             "spread": float(self.spread),
             "reason": self.reason,
             "v_bounds": [num(v) for v in self.v_bounds],
+            "spreads": dict(self.spreads),
         }
 
 
@@ -218,16 +232,35 @@ class _Sets(NamedTuple):
     ends: _Ends
 
 
-def _true_sets(sc: Scenario, spread: float) -> _Sets:
-    out = lambda u: (
-        np.nextafter(np.asarray(u.scaled(spread).lo, float), -np.inf),
-        np.nextafter(np.asarray(u.scaled(spread).hi, float), np.inf),
-    )
-    p = [out(u) for u in sc.plant.param_sets.values()]
-    br, bl = out(sc.b_r), out(sc.b_l)
-    return _Sets(
-        np.array([a for a, _ in p]), np.array([b for _, b in p]), {k: out(u) for k, u in sc.act.items()}, br, bl, _ends(sc, br, bl)
-    )
+def scaled_sets(sc: Scenario, spread: float, spreads=()) -> dict:
+    """Every uncertain set of the scenario scaled by ``spread``, or by its own entry of ``spreads``
+    ({name: spread}, structured names as in ``Scenario.uncertain_params``)."""
+    own = dict(spreads)
+    return {k: u.scaled(own.get(k, spread)) for k, u in sc.uncertain_params().items()}
+
+
+def _true_sets(sc: Scenario, spread: float, spreads=()) -> _Sets:
+    sets = scaled_sets(sc, spread, spreads)
+    out = lambda name: (np.nextafter(np.asarray(sets[name].lo, float), -np.inf), np.nextafter(np.asarray(sets[name].hi, float), np.inf))
+    p = [out(k) for k in sc.plant.param_sets]
+    br, bl = out("b_r"), out("b_l")
+    return _Sets(np.array([a for a, _ in p]), np.array([b for _, b in p]), {k: out(k) for k in sc.act}, br, bl, _ends(sc, br, bl))
+
+
+class Region(NamedTuple):
+    """The states the lemmas are proven on: the box [lo, hi] and, for n = 2, inside it the
+    parallelogram |s| <= s_max with s = c . x (2.5) (s_max = inf: the box alone, a user region)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    c: tuple
+    s_max: float = math.inf
+
+    def contains(self, x, tol: float = 0.0) -> np.ndarray:
+        """Which states x (..., n) lie in the region (within ``tol``)."""
+        x = np.asarray(x, float)
+        inside = np.all((x >= self.lo - tol) & (x <= self.hi + tol), axis=-1)
+        return inside & (np.abs(x @ np.asarray(self.c, float)) <= self.s_max + tol)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,8 +346,48 @@ def enclosure(sts: _Setup, sets: _Sets, x_lo, x_hi, u_lo, u_hi):
     return (f_lo, f_hi), done
 
 
-def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg_hi, vup_hi, vdn_hi):
-    """One cell (y-box x piece [t0, t1] of the command range) under one case: its lemma and bounds."""
+FULL_PIECE = (0.0, math.inf)  # the first piece of the held command: every |v|
+
+
+def piece_ends(mag_lo, mag_hi, v_a, v_b):
+    """The |v| a piece [v_a, v_b] (absolute) covers in a cell whose law commands |v| in
+    [mag_lo, mag_hi]: their intersection (empty when the first end exceeds the second). Absolute
+    ranges, so that the pieces of a cell still cover its command range after a y-split."""
+    return jnp.maximum(mag_lo, v_a), jnp.minimum(mag_hi, v_b)
+
+
+def carried_piece(items: dict, a, b):
+    """The piece a child of a cell inherits: the evaluated absolute range [a, b] of its parent."""
+    return np.asarray(a, float), np.asarray(b, float)
+
+
+def cut_pieces(a, b, n):
+    """``n`` pieces covering [a, b] (the evaluated piece), as absolute ranges ``(v_a, v_b)``; the
+    first starts at a and the last ends at b exactly, and neighbours share their end."""
+    rep = np.repeat(np.arange(len(n)), n)
+    k = np.concatenate([np.arange(m) for m in n]) if len(n) else np.zeros(0, int)
+    a, b, m = a[rep], b[rep], n[rep]
+    edge = lambda j: np.where(j <= 0, a, np.where(j >= m, b, a + (b - a) * j / m))
+    return rep, edge(k), edge(k + 1)
+
+
+def _region_clip(c, x_lo, x_hi, s_a, s_b):
+    """The box [x_lo, x_hi] cut to the strip s_a <= s <= s_b (n = 2; the parallelogram of
+    docs/design.md section 8 is s_a = -S, s_b = S), rounded outward:
+    x2 in [(s_a - c1 x1_hi)/c2, (s_b - c1 x1_lo)/c2], then x1 likewise from x2."""
+    if len(c) != 2:
+        return x_lo, x_hi
+    c1, c2 = float(c[0]), float(c[1])
+    x2_lo = jnp.maximum(x_lo[1], _dn(_dn(s_a - _up(c1 * x_hi[0])) / c2))
+    x2_hi = jnp.minimum(x_hi[1], _up(_up(s_b - _dn(c1 * x_lo[0])) / c2))
+    x1_lo = jnp.maximum(x_lo[0], _dn(_dn(s_a - _up(c2 * x2_hi)) / c1))
+    x1_hi = jnp.minimum(x_hi[0], _up(_up(s_b - _dn(c2 * x2_lo)) / c1))
+    return jnp.stack([x1_lo, x2_lo]), jnp.stack([x1_hi, x2_hi])
+
+
+def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, x_reg_hi, s_a, s_b, vup_hi, vdn_hi):
+    """One cell (y-box x piece [v_a, v_b] of |v|) under one case, for the true states in the box
+    [x_reg_lo, x_reg_hi] with s in [s_a, s_b]: its lemma and its one-period bounds."""
     sc, dt = sts.sc, sts.dt
     c = np.asarray(sc.c)
     ce, te = sts.ctrl_ends, sets.ends
@@ -330,6 +403,7 @@ def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg
     # the TRUE states consistent with the cell (breakpoints in their true sets), inside the region
     x_lo = jnp.maximum(te.lo(ylo, cls, _dn), x_reg_lo)
     x_hi = jnp.minimum(te.hi(yhi, cls, _up), x_reg_hi)
+    x_lo, x_hi = _region_clip(c, x_lo, x_hi, s_a, s_b)
     nonempty = jnp.all(x_lo <= x_hi)
     # the law's own gains: K(Q_in) <= K(Q(y)) <= K(Q_out) for every y in the cell (isotonicity)
     g_in, g_out = law_gains(q_in, sc, rounding="inward"), law_gains(q_out, sc, rounding="outward")
@@ -342,10 +416,10 @@ def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg
     gains_ok = (case == ZERO) | (in_ok & (mag_lo > 0) & jnp.isfinite(mag_lo) & jnp.isfinite(mag_hi) & (mag_hi >= mag_lo))
     if dt == 0:  # continuous time: x is the sample's state, and S grows with u (g > 0): the least |v| decides
         a = b = mag_lo
+        in_piece = jnp.ones((), bool)
     else:
-        d = mag_hi - mag_lo
-        a = jnp.where(t0 <= 0, mag_lo, _dn(_dn(mag_lo + t0 * d)))
-        b = jnp.where(t1 >= 1, mag_hi, _up(_up(mag_lo + t1 * d)))
+        a, b = piece_ends(mag_lo, mag_hi, v_a, v_b)
+        in_piece = (case == ZERO) | (a <= b)  # an empty piece: the law commands no |v| of it here
     va = jnp.where(case == UP, a, jnp.where(case == DOWN, -b, 0.0))
     vb = jnp.where(case == UP, b, jnp.where(case == DOWN, -a, 0.0))
     u_lo, u_hi = _input_set(sts, sets, case, va, vb)
@@ -360,9 +434,10 @@ def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg
     S = inclusion(_sdot(sc), rounding="outward")(Interval(r_lo, r_hi), P, Interval(u_lo, u_hi))
     margin = sc.eta if dt == 0 else 0.0  # dt = 0: the reaching condition of Theorems 3/4 itself
     lemma = jnp.where(case == UP, S.lo >= margin, jnp.where(case == DOWN, S.hi <= -margin, True))
-    ok = found & gains_ok & g_pos & lemma & jnp.isfinite(S.lo) & jnp.isfinite(S.hi)
-    status = jnp.where(possible & nonempty, jnp.where(ok, 1, 2), 0).astype(jnp.int8)
-    s_lo, s_hi = _dot_c(c, x_lo, _dn), _dot_c(c, x_hi, _up)
+    bounds_ok = found & gains_ok & g_pos & jnp.isfinite(S.lo) & jnp.isfinite(S.hi)
+    ok = bounds_ok & lemma
+    status = jnp.where(possible & nonempty & in_piece, jnp.where(ok, 1, 2), 0).astype(jnp.int8)
+    s_lo, s_hi = jnp.maximum(_dot_c(c, x_lo, _dn), s_a), jnp.minimum(_dot_c(c, x_hi, _up), s_b)
     lam1 = _up(s_hi + _up(jnp.maximum(0.0, dt * S.hi)))  # s over the next period, from above
     lam2 = _up(-s_lo + _up(jnp.maximum(0.0, -dt * S.lo)))
     lam1 = jnp.where(case == DOWN, -jnp.inf, lam1)  # s falls on DOWN cells, rises on UP cells
@@ -381,18 +456,25 @@ def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, t0, t1, x_reg_lo, x_reg
         "mag_lo": a,
         "mag_hi": b,
         "s_lo": s_lo,
+        "s_hi": s_hi,
         "sign_failed": sign_failed,
         "score": score,
+        "valid": possible & nonempty & in_piece,  # the law can be in this case and piece here
+        "bounds_ok": bounds_ok,  # every enclosure found and finite: the raw bounds are sound
+        "x1_lo": x_lo[0],
+        "x1_hi": x_hi[0],
+        "r2_lo": r_lo[min(1, sc.order - 1)],  # the period's enclosure of x2
+        "r2_hi": r_hi[min(1, sc.order - 1)],
     }
 
 
 @functools.lru_cache(maxsize=16)
 def _batch_kernel(sts: _Setup):
     cell = functools.partial(_cell, sts)
-    return _JIT(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, None, None, None, None)))
+    return _JIT(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, None, None, None, None, None, None)))
 
 
-# ------------------------------------------------------------------ witnesses: real points, true values
+# ------------------------------------------------------------------ diagnostics: real points, true values
 
 
 def _point_sdot(sts: _Setup, y, x, pv, a1, a2, case):
@@ -412,13 +494,14 @@ def _point_sdot(sts: _Setup, y, x, pv, a1, a2, case):
 
 
 @functools.lru_cache(maxsize=16)
-def _witness_kernel(sts: _Setup):
+def _diagnostic_kernel(sts: _Setup):
     return _JIT(jax.vmap(functools.partial(_point_sdot, sts)))
 
 
-def _witness_points(sts: _Setup, spread: float, ylo, yhi, cls, case, region):
+def _diagnostic_points(sts: _Setup, true: dict, ylo, yhi, cls, case, region: Region):
     """Candidate real points of a cell: y at 3 levels per channel, breakpoints, plant and actuator
-    parameters at the corners of their TRUE sets; x consistent with y (2.2) and inside the region."""
+    parameters at the corners of their TRUE sets (``true``: scaled_sets); x consistent with y (2.2)
+    and inside the region."""
     sc = sts.sc
     n = sc.order
     levels = []
@@ -428,15 +511,15 @@ def _witness_points(sts: _Setup, spread: float, ylo, yhi, cls, case, region):
         else:
             w = yhi[i] - ylo[i]
             levels.append([ylo[i] + f * w for f in (1e-6, 0.5, 1 - 1e-6)])
-    sets = [u.scaled(spread) for u in sc.plant.param_sets.values()]
+    sets = [true[k] for k in sc.plant.param_sets]
     p_corners = np.array(list(itertools.product(*[(float(u.lo), float(u.hi)) for u in sets])))
-    act = {k: u.scaled(spread) for k, u in sc.act.items()}
+    act = {k: true[k] for k in sc.act}
     if sc.actuator == "backlash":
         pair = (act["nu"], act["c_r"] if case == UP else act["c_l"])
     else:
         pair = (act["mu_r"], act["beta_r"]) if case == UP else (act["mu_l"], act["beta_l"])
     a_corners = np.array(list(itertools.product((float(pair[0].lo), float(pair[0].hi)), (float(pair[1].lo), float(pair[1].hi)))))
-    br, bl = sc.b_r.scaled(spread), sc.b_l.scaled(spread)
+    br, bl = true["b_r"], true["b_l"]
     rows = []
     for y in itertools.product(*levels):
         y = np.array(y)
@@ -450,7 +533,7 @@ def _witness_points(sts: _Setup, spread: float, ylo, yhi, cls, case, region):
                 choices.append([-bl.hi[i], br.hi[i]])
         for x in itertools.product(*choices):
             x = np.array(x)
-            if np.all(x >= region[0]) and np.all(x <= region[1]):
+            if region.contains(x):
                 rows.append(np.concatenate([y, x]))
     if not rows:
         return None
@@ -459,13 +542,14 @@ def _witness_points(sts: _Setup, spread: float, ylo, yhi, cls, case, region):
     return yx[grid[:, 0], :n], yx[grid[:, 0], n:], p_corners[grid[:, 1]], a_corners[grid[:, 2]]
 
 
-def _find_witness(sts: _Setup, spread: float, items: dict, order, region) -> dict | None:
-    """A real point among the failed cells where the lemma's sign is wrong (the most violated one)."""
+def _find_diagnostic(sts: _Setup, true: dict, items: dict, order, region: Region) -> dict | None:
+    """A real point among the failed cells where the lemma's sign is wrong (the most violated one):
+    the one-step argument cannot be proven there (not a counterexample to the layer)."""
     sc = sts.sc
     margin = sc.eta if sts.dt == 0 else 0.0
     pts, owner = [], []
     for j in order:
-        got = _witness_points(sts, spread, items["ylo"][j], items["yhi"][j], items["cls"][j], int(items["case"][j]), region)
+        got = _diagnostic_points(sts, true, items["ylo"][j], items["yhi"][j], items["cls"][j], int(items["case"][j]), region)
         if got is not None:
             pts.append(got)
             owner.append(np.full(len(got[0]), j))
@@ -474,7 +558,7 @@ def _find_witness(sts: _Setup, spread: float, items: dict, order, region) -> dic
     y, x, pv, a = (np.concatenate([p[i] for p in pts]) for i in range(4))
     owner = np.concatenate(owner)
     case = items["case"][owner].astype(np.int32)
-    S, in_case, u = map(np.asarray, _witness_kernel(sts)(y, x, pv, a[:, 0], a[:, 1], case))
+    S, in_case, u = map(np.asarray, _diagnostic_kernel(sts)(y, x, pv, a[:, 0], a[:, 1], case))
     tol = 1e-9 * (1.0 + np.abs(S))
     wrong = np.where(case == UP, margin - S, S + margin)  # > 0: the lemma's sign is wrong
     bad = in_case & (wrong > tol)
@@ -491,14 +575,14 @@ def _find_witness(sts: _Setup, spread: float, items: dict, order, region) -> dic
 # ------------------------------------------------------------------ branch and bound over the cells
 
 
-def _initial_cells(sts: _Setup, sets: _Sets, region, width: float) -> dict:
+def _initial_cells(sts: _Setup, sets: _Sets, region: Region, width: float) -> dict:
     """Cells covering phi(region) (2.2): per channel y < 0, y = 0 and y > 0 never share a cell."""
     sc = sts.sc
     (br_lo, _), (bl_lo, _) = sets.b_r, sets.b_l
     per_channel = []
     for i in range(sc.order):
-        y_min = min(0.0, sc.m_l[i] * (region[0][i] + bl_lo[i]))
-        y_max = max(0.0, sc.m_r[i] * (region[1][i] - br_lo[i]))
+        y_min = min(0.0, sc.m_l[i] * (region.lo[i] + bl_lo[i]))
+        y_max = max(0.0, sc.m_r[i] * (region.hi[i] - br_lo[i]))
         pieces = [(0.0, 0.0, 0)]
         for lo, hi, cls in ((y_min, 0.0, -1), (0.0, y_max, 1)):
             if hi > lo:
@@ -512,7 +596,14 @@ def _initial_cells(sts: _Setup, sets: _Sets, region, width: float) -> dict:
     m = len(combos)
     cases = np.repeat(np.array([UP, ZERO, DOWN], np.int8)[None], m, 0).reshape(-1)
     rep = lambda a: np.repeat(a, 3, axis=0)
-    return {"ylo": rep(ylo), "yhi": rep(yhi), "cls": rep(cls), "case": cases, "t0": np.zeros(3 * m), "t1": np.ones(3 * m)}
+    return {
+        "ylo": rep(ylo),
+        "yhi": rep(yhi),
+        "cls": rep(cls),
+        "case": cases,
+        "v_a": np.full(3 * m, float(FULL_PIECE[0])),
+        "v_b": np.full(3 * m, float(FULL_PIECE[1])),
+    }
 
 
 def _take(items: dict, idx) -> dict:
@@ -523,14 +614,17 @@ def _concat(parts: list[dict]) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def _split(sts: _Setup, items: dict, mag_width, split_y, score, min_width: float):
+def _split(sts: _Setup, items: dict, a, b, split_y, score, min_width: float):
     """Children of cells: halves along the y direction of the largest ``score`` among those wider
     than ``min_width``, where ``split_y`` (cells too narrow are returned as left over), and the
-    command piece cut into pieces of at most U_PIECE (halved once it is that narrow)."""
+    evaluated command piece [a, b] cut into absolute pieces of at most U_PIECE (halved once it is
+    that narrow). A child inherits absolute ranges: its own command range lies inside its parent's
+    (isotonicity), so the pieces still cover it."""
     w = np.where(items["cls"] != 0, items["yhi"] - items["ylo"], 0.0)
     wide = w > min_width
     splittable = ~split_y | wide.any(axis=1)
-    par, mw, sy = _take(items, splittable), mag_width[splittable], split_y[splittable]
+    par, sy = _take(items, splittable), split_y[splittable]
+    par["v_a"], par["v_b"] = (p[splittable] for p in carried_piece(items, a, b))
     dim = np.argmax(np.where(wide, np.nan_to_num(score, nan=0.0) + 1e-30, -1.0)[splittable], axis=1)
     rows = np.flatnonzero(sy)
     mid = 0.5 * (par["ylo"][rows, dim[rows]] + par["yhi"][rows, dim[rows]])
@@ -539,31 +633,30 @@ def _split(sts: _Setup, items: dict, mag_width, split_y, score, min_width: float
     high = _take(par, rows)
     high["ylo"][np.arange(len(rows)), dim[rows]] = mid
     children = _concat([low, high])
-    mw = np.concatenate([mw, mw[rows]])
-    cut = (children["case"] != ZERO) & (sts.dt > 0)
-    n_pieces = np.where(cut, np.clip(np.ceil(np.nan_to_num(mw, nan=0.0, posinf=0.0) / U_PIECE), 2, 64), 1).astype(int)
-    rep = np.repeat(np.arange(len(n_pieces)), n_pieces)
-    k = np.concatenate([np.arange(m) for m in n_pieces]) if len(n_pieces) else np.zeros(0, int)
+    width = children["v_b"] - children["v_a"]
+    cut = (children["case"] != ZERO) & (sts.dt > 0) & np.isfinite(width)
+    n_pieces = np.where(cut, np.clip(np.ceil(np.where(cut, width, 0.0) / U_PIECE), 2, 64), 1).astype(int)
+    rep, v_a, v_b = cut_pieces(children["v_a"], children["v_b"], n_pieces)
     out = _take(children, rep)
-    span = out["t1"] - out["t0"]
-    out["t0"], out["t1"] = out["t0"] + span * k / n_pieces[rep], out["t0"] + span * (k + 1) / n_pieces[rep]
+    out["v_a"], out["v_b"] = v_a, v_b
     return out, _take(items, ~splittable)
 
 
-def _bnb(sts: _Setup, sets: _Sets, spread: float, region, vup_hi, vdn_hi, width0, min_width, max_cells):
-    """Branch and bound until every cell is proven, a witness is found, or the budget runs out."""
+def _bnb(sts: _Setup, sets: _Sets, true: dict, region: Region, vup_hi, vdn_hi, width0, min_width, max_cells):
+    """Branch and bound until every cell is proven, a lemma is found false at a real point, or the
+    budget runs out."""
     kernel = _batch_kernel(sts)
     drift = sts.dt > 0 and sts.sc.actuator == "backlash" and sts.sc.theta_rule == "adaptive"
     queue = _initial_cells(sts, sets, region, width0)
-    reg = (jnp.asarray(region[0]), jnp.asarray(region[1]))
+    reg, reg_s = (jnp.asarray(region.lo), jnp.asarray(region.hi)), jnp.asarray(region.s_max)
     acc = {"lam1": -np.inf, "lam2": -np.inf, "eta_up": np.inf, "eta_down": np.inf}
     proven, stuck, down = [], [], []
-    evaluated, witness = 0, None
-    while len(queue["case"]) and evaluated < max_cells and witness is None:
+    evaluated, diagnostic = 0, None
+    while len(queue["case"]) and evaluated < max_cells and diagnostic is None:
         m = min(len(queue["case"]), BATCH, max_cells - evaluated)
         batch, queue = _take(queue, slice(0, m)), _take(queue, slice(m, None))
         pad = {k: np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for k, v in batch.items()}
-        out = kernel(sets, pad["ylo"], pad["yhi"], pad["cls"], pad["case"], pad["t0"], pad["t1"], *reg, vup_hi, vdn_hi)
+        out = kernel(sets, pad["ylo"], pad["yhi"], pad["cls"], pad["case"], pad["v_a"], pad["v_b"], *reg, -reg_s, reg_s, vup_hi, vdn_hi)
         out = {k: np.asarray(v)[:m] for k, v in out.items()}
         evaluated += m
         ok, failed = out["status"] == 1, out["status"] == 2
@@ -587,18 +680,32 @@ def _bnb(sts: _Setup, sets: _Sets, spread: float, region, vup_hi, vdn_hi, width0
             sign = out["sign_failed"][failed]
             if sign.any():
                 wrong = np.where(batch["case"][failed] == UP, out["S_lo"][failed], -out["S_hi"][failed])
-                order = [j for j in np.argsort(wrong) if sign[j]][:WITNESS_ITEMS]
-                witness = _find_witness(sts, spread, bad, order, region)
+                order = [j for j in np.argsort(wrong) if sign[j]][:DIAGNOSTIC_ITEMS]
+                diagnostic = _find_diagnostic(sts, true, bad, order, region)
         again = failed | refine
         if again.any():
             more = _take(batch, again)
-            mag_width = np.where(more["case"] == ZERO, 0.0, out["mag_hi"][again] - out["mag_lo"][again])
-            children, left = _split(sts, more, mag_width, failed[again], out["score"][again], min_width)
+            children, left = _split(sts, more, out["mag_lo"][again], out["mag_hi"][again], failed[again], out["score"][again], min_width)
             stuck.append(left)
             queue = _concat([queue, children]) if len(children["case"]) else queue
-    undecided = sum(len(s["case"]) for s in stuck) + len(queue["case"])
+    at_min = sum(len(s["case"]) for s in stuck)
+    undecided = at_min + len(queue["case"])
     cells = {"proven": _concat(proven) if proven else None, "undecided": _concat([*stuck, queue]) if undecided else None}
-    return acc, evaluated, undecided, witness, cells, down
+    return acc, evaluated, (at_min, len(queue["case"])), diagnostic, cells, down
+
+
+def _undecided_reason(at_min: int, queued: int, cells: dict, min_width: float) -> str:
+    """Which limit stopped the branch and bound, where, and what to try."""
+    parts = []
+    if at_min:
+        parts.append(f"{at_min} cells unproven at the minimum width {min_width:g} (try a smaller min_width)")
+    if queued:
+        parts.append(f"the cell budget ran out with {queued} cells still queued (try a larger max_cells)")
+    box = cells.get("undecided")
+    if box is not None:
+        lo, hi = box["ylo"].min(axis=0), box["yhi"].max(axis=0)
+        parts.append("undecided y in " + ", ".join(f"y{i + 1} [{a:.4g}, {b:.4g}]" for i, (a, b) in enumerate(zip(lo, hi))))
+    return "; ".join(parts)
 
 
 def _streak_bound(sts: _Setup, down, drop: float, base: float, delta: float) -> float:
@@ -633,7 +740,7 @@ def _streak_bound(sts: _Setup, down, drop: float, base: float, delta: float) -> 
 # ------------------------------------------------------------------ the public functions
 
 
-def _check(scenario, dt, spread, region, min_width, max_cells, width):
+def _check(scenario, dt, spread, spreads, region, min_width, max_cells, width) -> Region | None:
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario (sj.paper_scenario or sj.make_scenario)")
     from ._controllers import PAPER_LAWS
@@ -642,14 +749,21 @@ def _check(scenario, dt, spread, region, min_width, max_cells, width):
         raise ValueError(
             f"controller={scenario.controller.name!r} is invalid: the certificate covers the paper's laws (controller='paper')"
         )
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt >= 0):
+    real = lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+    if not (real(dt) and dt >= 0):
         raise ValueError(f"dt={dt!r} is invalid: the control period must be a finite number >= 0 (0: the continuous-time theorem)")
-    if not (isinstance(spread, (int, float)) and math.isfinite(spread) and spread > 0):
+    if not (real(spread) and spread > 0):
         raise ValueError(f"spread={spread!r} is invalid: it must be a finite number > 0 (1 = the design set)")
-    if not (isinstance(max_cells, int) and max_cells >= 1):
+    names = scenario.uncertain_params()
+    for name, v in dict(spreads or {}).items():
+        if name not in names:
+            raise ValueError(f"spreads key {name!r} is invalid: use the uncertain parameters {tuple(names)}")
+        if not (real(v) and v > 0):
+            raise ValueError(f"spreads[{name!r}]={v!r} is invalid: it must be a finite number > 0")
+    if not (isinstance(max_cells, numbers.Integral) and not isinstance(max_cells, bool) and max_cells >= 1):
         raise ValueError(f"max_cells={max_cells!r} is invalid: give an integer >= 1")
     for name, v in (("min_width", min_width), ("cell_width", width)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+        if not (real(v) and v > 0):
             raise ValueError(f"{name}={v!r} is invalid: give a number > 0")
     n = scenario.order
     if region is None:
@@ -664,16 +778,17 @@ def _check(scenario, dt, spread, region, min_width, max_cells, width):
         raise ValueError(f"region={region!r} is invalid: give (lo, hi), two arrays of {n} numbers") from None
     if lo.shape != (n,) or hi.shape != (n,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
         raise ValueError(f"region={region!r} is invalid: give (lo, hi), two arrays of {n} finite numbers with lo < hi")
-    return lo, hi
+    return Region(lo, hi, scenario.c)
 
 
-def _region_n2(sc: Scenario, S: float):
+def region_n2(sc: Scenario, S: float) -> Region:
     """docs/design.md section 8: |s| <= S for all t and x1' = (s - c1 x1)/c2 give |x1| <= B1 =
-    max(|x1(0)|, S/c1) and |x2| <= (S + c1 B1)/c2 (rounded up)."""
+    max(|x1(0)|, S/c1): the parallelogram |x1| <= B1, |s| <= S (rounded up), in the box
+    |x2| <= (S + c1 B1)/c2. Its corners outside |s| <= S are not invariant, so the cells are cut to it."""
     c1, c2 = sc.c
     b1 = np.nextafter(max(abs(sc.x0[0]), np.nextafter(S / c1, np.inf)), np.inf)
     b2 = np.nextafter(np.nextafter(S + np.nextafter(c1 * b1, np.inf), np.inf) / c2, np.inf)
-    return np.array([-b1, -b2]), np.array([b1, b2])
+    return Region(np.array([-b1, -b2]), np.array([b1, b2]), sc.c, float(S))
 
 
 def certify(
@@ -681,30 +796,33 @@ def certify(
     *,
     dt: float,
     spread: float = 1.0,
+    spreads: dict | None = None,
     region=None,
     min_width: float = 1e-3,
     max_cells: int = 2_000_000,
     cell_width: float = 0.02,
 ) -> Certificate:
     """Certify the sampled loop (period ``dt``; 0: the continuous-time theorem) for every true
-    parameter in the sets scaled by ``spread`` (docs/design.md section 8).
+    parameter in the sets scaled by ``spread`` (docs/design.md section 8); ``spreads``
+    ({name: spread}, names of ``Scenario.uncertain_params``) scales single sets apart.
 
-    ``region``: the box (lo, hi) of states the lemmas are proven on; derived for n = 2 (and
-    ``region_proven=True`` when the derivation closes), required for n >= 3. ``cell_width``: the
-    first width of the y-cells; ``min_width``: the narrowest cell before a lemma is given up
-    (then a witness is searched); ``max_cells``: the budget of cell evaluations.
+    ``region``: the box (lo, hi) of states the lemmas are proven on; derived for n = 2 (the
+    parallelogram |x1| <= B1, |s| <= S, and ``region_proven=True`` when the derivation closes),
+    required for n >= 3. ``cell_width``: the first width of the y-cells; ``min_width``: the
+    narrowest cell before a lemma is given up (then a point where it is false is searched, a
+    diagnostic); ``max_cells``: the budget of cell evaluations.
     """
-    user_region = _check(scenario, dt, spread, region, min_width, max_cells, cell_width)
-    check_positive_sets(scenario, spread)
+    user_region = _check(scenario, dt, spread, spreads, region, min_width, max_cells, cell_width)
+    spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
+    check_positive_sets(scenario, spread, dict(spreads))
     t_start = time.perf_counter()
     with jax.enable_x64(True):
-        cert = _certify(scenario, float(dt), float(spread), user_region, float(min_width), max_cells, float(cell_width))
-    cert.seconds = time.perf_counter() - t_start
-    return cert
+        cert = _certify(scenario, float(dt), float(spread), spreads, user_region, float(min_width), int(max_cells), float(cell_width))
+    return dataclasses.replace(cert, seconds=time.perf_counter() - t_start)
 
 
-def _certify(sc: Scenario, dt, spread, user_region, min_width, max_cells, width0) -> Certificate:
-    sts, sets = _Setup(sc, dt), _true_sets(sc, spread)
+def _certify(sc: Scenario, dt, spread, spreads, user_region, min_width, max_cells, width0) -> Certificate:
+    sts, sets, true = _Setup(sc, dt), _true_sets(sc, spread, spreads), scaled_sets(sc, spread, spreads)
     s0 = abs(sum(ci * xi for ci, xi in zip(sc.c, sc.x0)))
     eps = sts.eps_max
     S_reg = max(s0, eps)
@@ -714,18 +832,18 @@ def _certify(sc: Scenario, dt, spread, user_region, min_width, max_cells, width0
     vdn_hi = None
     budget, evaluated, reason = max_cells, 0, ""
     for _ in range(REGION_ROUNDS):
-        region = user_region if user_region is not None else _region_n2(sc, S_reg)
+        region = user_region if user_region is not None else region_n2(sc, S_reg)
         # sup of the gains over the region (every y lies in some first cell): bounds of the adaptive v
         K_r_max, K_l_max = _gain_sup(sts, _initial_cells(sts, sets, region, width0))
         vup_hi = max(sc.theta[0] * K_r_max, d_max, c_r_max) * (1 + GAIN_RTOL)
         base = max(sc.theta[1] * K_l_max, d_max) * (1 + GAIN_RTOL)
         if vdn_hi is None:
             vdn_hi = 2.0 * base if (adaptive and dt > 0) else base
-        acc, n_eval, undecided, witness, cells, down = _bnb(sts, sets, spread, region, vup_hi, vdn_hi, width0, min_width, budget)
+        acc, n_eval, (at_min, queued), diagnostic, cells, down = _bnb(sts, sets, true, region, vup_hi, vdn_hi, width0, min_width, budget)
         evaluated += n_eval
         budget -= n_eval
         lam1, lam2 = max(eps, acc["lam1"]), max(eps, acc["lam2"])
-        complete = witness is None and undecided == 0
+        complete = diagnostic is None and at_min + queued == 0
         redo = False
         if complete and adaptive and dt > 0:  # the left branch of (4.5) drifts during a DOWN streak
             s_floor = min(0.0, *(float(d[2].min()) for d in down)) if down else 0.0
@@ -745,11 +863,14 @@ def _certify(sc: Scenario, dt, spread, user_region, min_width, max_cells, width0
         complete, reason = False, f"the region iteration did not close in {REGION_ROUNDS} rounds"
     if complete and redo:
         complete, reason = False, "the budget ran out before the region iteration closed"
-    status = "refuted" if witness is not None else "certified" if complete else "undecided"
-    if status == "undecided" and not reason:
-        reason = f"{undecided} cells unproven at the minimum width or when the budget ran out"
-    if status == "refuted":
-        reason = f"a {witness['case']} lemma is false at a real point (witness)"
+    status = "certified" if complete else "undecided"
+    if diagnostic is not None:
+        reason = (
+            f"the one-step {diagnostic['case']} lemma is false at a real point (diagnostic): s' has the wrong sign there, "
+            "so this proof cannot succeed on this region; it is not a trajectory that leaves the layer"
+        )
+    elif status == "undecided" and not reason:
+        reason = _undecided_reason(at_min, queued, cells, min_width)
     return Certificate(
         status=status,
         lam1=lam1 if status == "certified" else math.inf,
@@ -758,16 +879,18 @@ def _certify(sc: Scenario, dt, spread, user_region, min_width, max_cells, width0
         eps2_max=eps,
         eta_up=acc["eta_up"],
         eta_down=acc["eta_down"],
-        region=(np.asarray(region[0]), np.asarray(region[1])),
+        region=(np.asarray(region.lo), np.asarray(region.hi)),
         region_proven=user_region is None and status == "certified",
         cells=evaluated,
-        undecided_cells=undecided,
-        witness=witness,
+        undecided_cells=at_min + queued,
+        diagnostic=diagnostic,
         seconds=0.0,
         dt=dt,
         spread=spread,
         reason=reason,
         v_bounds=(float(vup_hi), float(vdn_hi)),
+        region_s=float(region.s_max),
+        spreads=spreads,
         cell_boxes=cells,
     )
 
@@ -800,10 +923,8 @@ def certified_spread(scenario: Scenario, *, dt: float, tol: float = 0.01, hi: fl
     def ok(s):
         try:
             return certify(scenario, dt=dt, spread=s, **options).status == "certified"
-        except ValueError as err:
-            if "spread" in str(err) or "rho" in str(err):  # the enlarged sets leave the model (slopes <= 0)
-                return False
-            raise
+        except SetsError:  # the enlarged sets leave the model (slopes <= 0)
+            return False
 
     lo, up = 0.0, hi
     if ok(1.0):

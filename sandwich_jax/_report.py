@@ -36,6 +36,24 @@ PER_DRAW = (
 QUANTILE_LEVELS = (0.0, 0.5, 0.9, 0.99, 0.999, 1.0)
 
 
+def environment() -> dict:
+    """The versions and the machine a result was computed with."""
+    import jax
+    import jaxlib
+
+    from . import __version__
+
+    return {
+        "sandwich_jax": __version__,
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+        "device_count": jax.device_count(),
+    }
+
+
 def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
     """Exact one-sided upper confidence bound on a probability from k events in n trials."""
     if n <= 0 or k >= n:
@@ -235,11 +253,6 @@ class Report:
 
     def summary(self) -> dict:
         """Everything a reader needs to judge the run and to rerun it; JSON-serialisable."""
-        import jax
-        import jaxlib
-
-        from . import __version__
-
         ok = self.reached & ~self.nonfinite
         counts = self.counts()
         n_steps = self.settings.config.n_steps
@@ -266,14 +279,5 @@ class Report:
             "worst": self.worst(5),
             "certificate": self.certificate,
             "timing": timing,
-            "environment": {
-                "sandwich_jax": __version__,
-                "python": platform.python_version(),
-                "jax": jax.__version__,
-                "jaxlib": jaxlib.__version__,
-                "numpy": np.__version__,
-                "platform": platform.platform(),
-                "devices": list(self.devices),
-                "device_count": len(self.devices),
-            },
+            "environment": {**environment(), "devices": list(self.devices), "device_count": len(self.devices)},
         }

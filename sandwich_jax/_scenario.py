@@ -140,22 +140,28 @@ def validate(sc: Scenario) -> None:
     _check_g_m(sc)
 
 
-def check_positive_sets(sc: Scenario, spread: float) -> None:
-    """The sets (scaled by ``spread``) must keep slopes positive and the backlash lines ordered."""
-    act = {k: u.scaled(spread) for k, u in sc.act.items()}
+class SetsError(ValueError):
+    """The uncertainty sets, scaled by a spread, leave the model (a slope <= 0, lines out of order)."""
+
+
+def check_positive_sets(sc: Scenario, spread: float, spreads: Mapping[str, float] | None = None) -> None:
+    """The sets (scaled by ``spread``, or by ``spreads[name]`` for the names it holds) must keep
+    slopes positive and the backlash lines ordered."""
+    spreads = spreads or {}
+    act = {k: u.scaled(spreads.get(k, spread)) for k, u in sc.act.items()}
     where = "" if spread == 1.0 else f" at spread={spread}"
     rho_txt = lambda u: f"rho*spread={u.rho:g}" if spread != 1.0 else f"rho={u.rho:g}"
     for slope in ("mu_r", "mu_l", "nu"):
         if slope in act and not act[slope].lo > 0:
             u = act[slope]
-            raise ValueError(
+            raise SetsError(
                 f"{rho_txt(u)} makes {slope}^min = {float(u.lo):g} <= 0{where}: the actuator slope must stay positive (rho*spread < 1)"
             )
     for brk in ("beta_r", "beta_l"):
         if brk in act and not act[brk].lo >= 0:
-            raise ValueError(f"{rho_txt(act[brk])} makes {brk}^min < 0{where}: dead-zone breakpoints must stay >= 0")
+            raise SetsError(f"{rho_txt(act[brk])} makes {brk}^min < 0{where}: dead-zone breakpoints must stay >= 0")
     if sc.actuator == "backlash" and not act["c_l"].hi < act["c_r"].lo:
-        raise ValueError(
+        raise SetsError(
             f"c_l^max = {float(act['c_l'].hi):g} >= c_r^min = {float(act['c_r'].lo):g}{where}: "
             "the backlash needs c_l < c_r for every value in the sets"
         )

@@ -294,3 +294,57 @@ def figure_sweep(rows: list, what: str, path, note: str = "") -> Path:
     fig.suptitle(f"Sweep over {what}; Section 5 scenario{note}", fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def figure_margin(summary: dict, path) -> Path:
+    """The margin on one scale (docs/design.md section 10): the knob axis with the certified range,
+    the undecided band and the falsified range, the Monte Carlo violation probability with its
+    Clopper-Pearson 95% bound; and the counterexample's s(t) against the band."""
+    fig, (ax1, ax2) = _subplots(1, 2, figsize=(12, 4.2))
+    knob, lo, up = summary["knob"], summary["lower"], summary["upper"]
+    rows = summary["probability"]
+    k = np.array([r["knob_value"] for r in rows])
+    x_max = max([*(k.tolist() or [1.0]), up or 0.0, lo or 0.0]) * 1.05
+    if lo is not None:
+        ax1.axvspan(
+            0.0 if knob != "theta" else min(k.min(initial=lo), lo) * 0.9,
+            lo,
+            color="tab:green",
+            alpha=0.25,
+            label=f"certified (<= {lo:.3g})",
+        )
+    if up is not None:
+        ax1.axvspan(lo if lo is not None else 0.0, up, color="0.7", alpha=0.4, label="undecided")
+        ax1.axvspan(up, x_max, color="tab:red", alpha=0.2, label=f"falsified (>= {up:.3g}, replayed trajectory)")
+    if len(k):
+        frac = np.array([r["fraction"] for r in rows])
+        cp = np.array([r["cp95"] for r in rows])
+        ax1.plot(k, frac, "o-", color="k", label="Monte Carlo violation fraction (X0 x P(k))")
+        ax1.fill_between(k, frac, cp, color="k", alpha=0.15, label="up to its CP95 bound")
+    ax1.set_xlim(left=min(k.min(initial=1.0), lo or 1.0) * 0.9 if knob != "spread" else 0.8, right=x_max)
+    ax1.set_ylim(-0.02, 1.02)
+    unit = {"spread": "parameter spread k (1 = the design sets)", "dt": "control period Ts [s]", "theta": "theta1 = theta2"}[knob]
+    ax1.set_xlabel(unit)
+    ax1.set_ylabel("P(s leaves the band after entering) [-]")
+    ax1.set_title(
+        f"One scale: proven / undecided / falsified (gap {100 * summary['gap']:.1f}%)" if summary["gap"] is not None else "One scale"
+    )
+    ax1.legend(fontsize=7, loc="upper left")
+    ax1.grid(alpha=0.3)
+    cex = summary["counterexample"]
+    band = summary["band"]
+    if cex is not None:
+        s = np.asarray(cex["s"])
+        t = np.linspace(0.0, cex["t_final"], len(s), endpoint=False)
+        ax2.plot(t, s, lw=0.6, color="tab:red", label=f"s(t), counterexample at {knob} = {up:.3g}")
+        ax2.axvline(cex["t"], color="k", lw=0.8, ls=":", label=f"leaves the band (sample {cex['sample']})")
+        ax2.set_xlim(0.0, cex["t_final"])
+    ax2.axhline(band, color="k", lw=0.8, ls="--", label=f"band +-eps^max = {band:.3g} ((3.9)-(3.11))")
+    ax2.axhline(-band, color="k", lw=0.8, ls="--")
+    ax2.set_xlabel("t [s]")
+    ax2.set_ylabel("s = c . x (2.5) [-]")
+    ax2.set_title("The counterexample, replayed in float64" if cex else "no counterexample found")
+    ax2.legend(fontsize=7, loc="lower right")
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    return save_figure(fig, path)

@@ -154,7 +154,7 @@ def _certificate(lam: float, status: str = "certified", dt: float = 1e-3):
     return sj.Certificate(
         status=status, lam1=lam, lam2=lam, eps1_max=0.368, eps2_max=0.368, eta_up=0.1, eta_down=0.1,
         region=(np.array([-10.0, -10.0]), np.array([10.0, 10.0])), region_proven=True, cells=1,
-        undecided_cells=0, witness=None, seconds=0.0, dt=dt, spread=1.0,
+        undecided_cells=0, diagnostic=None, seconds=0.0, dt=dt, spread=1.0,
     )  # fmt: skip
 
 

@@ -306,13 +306,14 @@ def test_input_set_contains_every_actuator_output_and_is_isotone(act):
 # ------------------------------------------------------------------ the theorem itself (dt = 0)
 
 
-def test_printed_gain_refuted_at_theta_one_with_a_real_witness():
+def test_printed_gain_undecided_at_theta_one_with_a_real_diagnostic_point():
     sc = sj.paper_scenario("backlash", theta=(1.0, 1.0), gain="as_printed")
     assert not jax.config.jax_enable_x64  # the certificate switches float64 on for itself only
     cert = sj.certify(sc, dt=0.0, max_cells=200_000)
     assert not jax.config.jax_enable_x64
-    assert cert.status == "refuted"
-    w = cert.witness
+    assert cert.status == "undecided"  # a lemma false at a point is a diagnostic, not a counterexample
+    assert "not a trajectory" in cert.reason
+    w = cert.diagnostic
     assert w is not None and w["case"] in ("UP", "DOWN")
     json.dumps(cert.summary())
     # recheck the witness from scratch with the true point values
@@ -337,7 +338,7 @@ def test_printed_gain_refuted_at_theta_one_with_a_real_witness():
         assert float(s_max) < 0 and s_dot < sc.eta
 
 
-def test_derived_gain_at_theta_one_is_certified_never_refuted():
+def test_derived_gain_at_theta_one_is_certified():
     sc = sj.paper_scenario("backlash", theta=(1.0, 1.0))
     cert = sj.certify(sc, dt=0.0, region=([-0.5, -0.2], [0.5, 0.2]), max_cells=400_000, min_width=1e-4)
     assert cert.status == "certified", cert.summary()
@@ -389,7 +390,7 @@ def test_a_planted_unsound_bound_is_never_certified():
     plant = sj.Plant(order=2, h=arm.h, g=arm.g, params=dict(arm.params), bound=_understated_bound, name="unsound_arm")
     sc = sj.make_scenario(plant, "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
     cert = sj.certify(sc, dt=0.0, max_cells=50_000)
-    assert cert.status in ("refuted", "undecided"), cert.summary()
+    assert cert.status == "undecided", cert.summary()
 
 
 def test_third_order_plant_with_a_user_region():

@@ -1,0 +1,533 @@
+"""Robustness margins on one scale (docs/design.md section 10): for a knob k (the parameter spread,
+the control period dt, or theta1 = theta2 = theta), a proven lower bound, a falsified upper bound
+and the Monte Carlo violation probability in between, about ONE property:
+
+    for every x0 in X0 and every p in P(k), once |s_k| <= eps(y_k), s stays in the band
+    [-eps2^max, eps1^max] (eps^max: the largest eps(y) over all measurements) at every later sample.
+
+- lower: the largest k CERTIFIED, by the reachable-set fixpoint (``_reach.certify_layer``) or the
+  one-step lemmas (``_certify.certify``) with a certified layer inside the band;
+- upper: the smallest k FALSIFIED: a closed-loop trajectory from X0 that leaves the band after it
+  entered the layer, found by vertices, uniform draws and CMA-ES in the float32 engine and
+  confirmed by a float64 replay with RK4 substeps (the counterexample);
+- probability: the violation fraction of uniform draws from X0 x P(k), with its Clopper-Pearson
+  95% upper bound.
+
+X0 = "layer": x0 anywhere in the layer |s(x0)| <= eps(y(x0)) with |x1| <= eps^max / c1, u = 0 and
+the observer's first interval (the engine's initial actuator and controller state);
+X0 = "paper": the scenario's x(0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import jax
+import numpy as np
+
+from ._certify import Certificate, certify
+from ._config import SimConfig
+from ._montecarlo import simulate_draws, trace_draws
+from ._reach import certify_layer
+from ._report import clopper_pearson_upper, per_draw_arrays
+from ._scenario import Scenario, SetsError, check_positive_sets
+from ._uncertain import flat_names, flat_nominal_radius, structure
+
+KNOBS = ("spread", "dt", "theta")
+X0_SETS = ("layer", "paper")
+LIMITS = {"spread": 4.0, "dt": 0.05, "theta": 20.0}  # the search stops here: upper = inf beyond
+HORIZON = 5.0  # s simulated per falsification draw
+REPLAY_SUBSTEPS = 8  # RK4 substeps per period of the float64 replay of a counterexample
+CERT_CELLS = 400_000  # cell budget of each one-step certificate inside a margin search
+SENSITIVITY_CELLS = 100_000  # the same inside the per-parameter searches
+
+
+@dataclasses.dataclass(frozen=True)
+class Margin:
+    """The result of :func:`margin` (field names are a contract; docs/design.md section 10).
+
+    ``lower``: the largest knob value certified (nan if none was); ``upper``: the smallest one
+    falsified (inf if none up to the search limit); ``gap = (upper - lower) / upper``.
+    ``counterexample``: ``x0``, ``params`` (flat names as in ``Report.params``), ``sample`` (the
+    first sample after entering where s leaves the band), ``width`` (the largest |s| after
+    entering), ``band``, ``knob_value``, ``dt``, ``substeps`` of the float64 replay.
+    ``sensitivity``: {parameter: (lower, upper)} with only that parameter's set scaled.
+    ``probability``: rows {knob value, n, violations, fraction, cp95, per-run violations}.
+    """
+
+    knob: str
+    x0_set: str
+    lower: float
+    upper: float
+    lower_certificate: dict | None
+    counterexample: dict | None
+    sensitivity: dict
+    probability: list
+    band: float
+    dt: float
+    tol: float
+    seconds: float
+    settings: dict
+    log: tuple = ()
+
+    @property
+    def gap(self) -> float:
+        if not (math.isfinite(self.upper) and math.isfinite(self.lower)) or self.upper <= 0:
+            return math.inf
+        return (self.upper - self.lower) / self.upper
+
+    def headline(self) -> str:
+        """The result in the form engineers know."""
+        what = {"spread": "times the modelled uncertainty", "dt": "s control period", "theta": "for theta1 = theta2"}[self.knob]
+        low = f"certified up to {self.lower:.3g} {what}" if math.isfinite(self.lower) else "not certified at any value tried"
+        if self.counterexample is None:
+            return f"{low}; no trajectory left the layer up to {LIMITS[self.knob]:g}"
+        c = self.counterexample
+        return (
+            f"{low}; a trajectory leaves the layer at {self.upper:.3g} "
+            f"(replay: x0 = ({', '.join(f'{v:.4g}' for v in c['x0'])}), sample {c['sample']}, |s| = {c['width']:.4g} > {self.band:.4g}); "
+            f"gap {100 * self.gap:.1f}%"
+        )
+
+    def summary(self) -> dict:
+        num = lambda v: float(v) if math.isfinite(v) else None
+        return {
+            "knob": self.knob,
+            "x0_set": self.x0_set,
+            "lower": num(self.lower),
+            "upper": num(self.upper),
+            "gap": num(self.gap),
+            "headline": self.headline(),
+            "band": self.band,
+            "dt": self.dt,
+            "tol": self.tol,
+            "lower_certificate": self.lower_certificate,
+            "counterexample": self.counterexample,
+            "sensitivity": {k: [num(a), num(b)] for k, (a, b) in self.sensitivity.items()},
+            "probability": self.probability,
+            "seconds": self.seconds,
+            "settings": self.settings,
+            "log": list(self.log),
+        }
+
+
+# ------------------------------------------------------------------ one knob value: scenario, sets, period
+
+
+@dataclasses.dataclass(frozen=True)
+class _Point:
+    """The closed loop at one knob value."""
+
+    sc: Scenario
+    dt: float
+    spread: float
+    spreads: tuple  # ((name, spread), ...)
+
+    def scale(self) -> np.ndarray:
+        """Per flat parameter, the factor on its radius."""
+        own = dict(self.spreads)
+        return np.concatenate([np.full(u.size, own.get(name, self.spread)) for name, u in self.sc.uncertain_params().items()])
+
+
+def _point(sc: Scenario, knob: str, k: float, dt: float, only: str | None) -> _Point:
+    if knob == "spread":
+        return _Point(sc, dt, 1.0, ((only, k),)) if only else _Point(sc, dt, k, ())
+    if knob == "dt":
+        return _Point(sc, k, 1.0, ())
+    return _Point(dataclasses.replace(sc, theta=(k, k)), dt, 1.0, ())
+
+
+def _band(sc: Scenario) -> float:
+    """eps^max: the width of Q along c when every sensor reads zero (3.9)-(3.11)."""
+    w = (np.asarray(sc.b_r.nominal) + sc.b_r.radius) + (np.asarray(sc.b_l.nominal) + sc.b_l.radius)
+    return float(np.sum(np.asarray(sc.c) * w))
+
+
+# ------------------------------------------------------------------ from below: certificates
+
+
+def _certified(pt: _Point, x0_set: str, cells: int = CERT_CELLS) -> Certificate | None:
+    """A certificate of the band at this knob value, or None."""
+    spreads = dict(pt.spreads) or None
+    try:
+        check_positive_sets(pt.sc, pt.spread, spreads)
+    except SetsError:
+        return None
+    band = _band(pt.sc) * (1 + 1e-9)
+    if pt.sc.order == 2 and pt.dt > 0 and (x0_set == "layer" or _paper_x0_in_layer(pt)):
+        cert = certify_layer(pt.sc, dt=pt.dt, spread=pt.spread, spreads=spreads)
+        if cert.status == "certified":
+            return cert
+    cert = certify(pt.sc, dt=pt.dt, spread=pt.spread, spreads=spreads, max_cells=cells)
+    if cert.status == "certified" and cert.lam1 <= band and cert.lam2 <= band:
+        return cert
+    return None
+
+
+def _paper_x0_in_layer(pt: _Point) -> bool:
+    """x(0) lies in the layer for every true breakpoint: |s(x0)| <= eps(y(x0)) at the worst one
+    (then the layer certificate covers the paper's start too)."""
+    sc = pt.sc
+    x0 = np.asarray(sc.x0, float)
+    own = dict(pt.spreads)
+    br, bl = sc.b_r.scaled(own.get("b_r", pt.spread)), sc.b_l.scaled(own.get("b_l", pt.spread))
+    eps = _eps_worst(sc, x0, br, bl)
+    return abs(float(np.dot(sc.c, x0))) <= eps and abs(x0[0]) <= _band(sc) / sc.c[0]
+
+
+def _eps_worst(sc, x, br, bl) -> float:
+    """The smallest eps(y(x)) over true breakpoints in the sets br, bl: a channel may read zero
+    only if it does for every breakpoint in the set."""
+    rho_r, rho_l = np.asarray(sc.b_r.radius, float), np.asarray(sc.b_l.radius, float)
+    zero = (x < np.asarray(br.lo)) & (x > -np.asarray(bl.lo))
+    wide = np.asarray(sc.b_r.nominal) + rho_r + np.asarray(sc.b_l.nominal) + rho_l
+    width = np.where(zero, wide, 2.0 * np.minimum(rho_r, rho_l))
+    return float(np.dot(sc.c, width))
+
+
+# ------------------------------------------------------------------ from above: falsification
+
+
+def _layer_x0(sc: Scenario, flat: np.ndarray, names, rng, band: float) -> np.ndarray:
+    """One x0 per draw in X0 = the layer |s| <= eps(y) (with the draw's true breakpoints),
+    |x1| <= band / c1: uniform in (x1, s) by rejection."""
+    n = len(flat)
+    col = {k: j for j, k in enumerate(names)}
+    b_r = np.stack([flat[:, col[f"b_r{i + 1}"]] for i in range(sc.order)], 1)
+    b_l = np.stack([flat[:, col[f"b_l{i + 1}"]] for i in range(sc.order)], 1)
+    b1 = band / sc.c[0]
+    out = np.full((n, sc.order), np.nan)
+    todo = np.arange(n)
+    for _ in range(200):
+        if not len(todo):
+            break
+        x1 = rng.uniform(-b1, b1, len(todo))
+        s = rng.uniform(-band, band, len(todo))
+        x = np.stack([x1, (s - sc.c[0] * x1) / sc.c[1]], 1)
+        ok = np.abs(s) <= _eps_of(sc, x, b_r[todo], b_l[todo])
+        out[todo[ok]] = x[ok]
+        todo = todo[~ok]
+    return out
+
+
+def _eps_of(sc: Scenario, x, b_r, b_l) -> np.ndarray:
+    """eps(y(x)) of (3.9)-(3.11) for true breakpoints b_r, b_l (per row)."""
+    m_r, m_l = np.asarray(sc.m_r), np.asarray(sc.m_l)
+    y = np.where(x >= b_r, m_r * (x - b_r), np.where(x <= -b_l, m_l * (x + b_l), 0.0))
+    rho_r, rho_l = np.asarray(sc.b_r.radius, float), np.asarray(sc.b_l.radius, float)
+    wide = np.asarray(sc.b_r.nominal) + rho_r + np.asarray(sc.b_l.nominal) + rho_l
+    width = np.where(y > 0, 2 * rho_r, np.where(y < 0, 2 * rho_l, wide))
+    return width @ np.asarray(sc.c)
+
+
+class _Falsifier:
+    """Batched searches for a trajectory from X0 that leaves the band after entering the layer."""
+
+    def __init__(self, knob: str, x0_set: str, seed: int, budget: int, horizon: float):
+        self.knob, self.x0_set, self.seed, self.budget, self.horizon = knob, x0_set, seed, budget, horizon
+
+    def config(self, dt: float) -> SimConfig:
+        return SimConfig(t_final=dt * max(1, round(self.horizon / dt)), dt=dt)
+
+    def excursion(self, pt: _Point, z: np.ndarray, x0) -> np.ndarray:
+        """max |s| after entering minus the band, per draw (inf for a failed draw)."""
+        sets = pt.sc.uncertain_params()
+        nom, rad = flat_nominal_radius(sets)
+        flat = nom + pt.scale() * rad * z
+        cfg = self.config(pt.dt)
+        m = per_draw_arrays(simulate_draws(pt.sc, cfg, structure(sets, flat), x0), cfg.n_steps, cfg.dt)
+        width = np.maximum(m["width_upper"], m["width_lower"])
+        value = np.where(m["reached"], width - _band(pt.sc), -np.inf)
+        return np.where(m["nonfinite"], np.inf, value), flat
+
+    def initial(self, pt: _Point, flat: np.ndarray, rng) -> np.ndarray | None:
+        if self.x0_set == "paper":
+            return None
+        names = flat_names(pt.sc.uncertain_params())
+        return _layer_x0(pt.sc, flat, names, rng, _band(pt.sc))
+
+    def search(self, pt: _Point) -> dict | None:
+        """Vertices, uniform draws, then CMA-ES from the best; the worst draw if it leaves the band."""
+        import cma
+
+        sets = pt.sc.uncertain_params()
+        names = flat_names(sets)
+        nom, rad = flat_nominal_radius(sets)
+        rng = np.random.default_rng(self.seed)
+        P = len(names)
+        n_first = self.budget // 2
+        z = np.where(np.arange(n_first)[:, None] < n_first // 2, rng.choice([-1.0, 1.0], (n_first, P)), rng.uniform(-1, 1, (n_first, P)))
+        flat = nom + pt.scale() * rad * z
+        x0 = self.initial(pt, flat, rng)
+        keep = np.ones(n_first, bool) if x0 is None else np.all(np.isfinite(x0), axis=1)
+        z, x0 = z[keep], None if x0 is None else x0[keep]
+        value, flat = self.excursion(pt, z, x0)
+        best = int(np.argmax(value))
+        best_value, best_z, best_x0 = float(value[best]), z[best], None if x0 is None else x0[best]
+        # CMA-ES over (z, and x0 as (x1, s)) from the best draw; x0 outside the layer scores -inf
+        band, b1 = _band(pt.sc), _band(pt.sc) / pt.sc.c[0]
+        start = best_z if x0 is None else np.concatenate([best_z, [best_x0[0] / b1, pt.sc.c @ best_x0 / band]])
+        es = cma.CMAEvolutionStrategy(start, 0.3, {"bounds": [-1.0, 1.0], "popsize": 64, "seed": self.seed + 1, "verbose": -9})
+        used = len(z)
+        while used + 64 <= self.budget and best_value <= 0:
+            cand = np.clip(np.asarray(es.ask()), -1.0, 1.0)
+            cz = cand[:, :P]
+            cx0 = None
+            ok = np.ones(len(cand), bool)
+            if x0 is not None:
+                x1, s = cand[:, P] * b1, cand[:, P + 1] * band
+                cx0 = np.stack([x1, (s - pt.sc.c[0] * x1) / pt.sc.c[1]], 1)
+                cflat = nom + pt.scale() * rad * cz
+                col = {k: j for j, k in enumerate(names)}
+                b_r = np.stack([cflat[:, col[f"b_r{i + 1}"]] for i in range(2)], 1)
+                b_l = np.stack([cflat[:, col[f"b_l{i + 1}"]] for i in range(2)], 1)
+                ok = np.abs(s) <= _eps_of(pt.sc, cx0, b_r, b_l)
+            v, _ = self.excursion(pt, cz, cx0)
+            v = np.where(ok, v, -np.inf)
+            es.tell(list(cand), list(-np.where(np.isfinite(v), v, np.where(v > 0, 1e6, -1e6))))
+            used += len(cand)
+            j = int(np.argmax(v))
+            if v[j] > best_value:
+                best_value, best_z, best_x0 = float(v[j]), cz[j], None if cx0 is None else cx0[j]
+        if not best_value > 0:
+            return None
+        return self.confirm(pt, nom + pt.scale() * rad * best_z, best_x0)
+
+    def confirm(self, pt: _Point, flat: np.ndarray, x0) -> dict | None:
+        """Replay one draw in float64 with RK4 substeps: the counterexample, or None if it stays."""
+        sets = pt.sc.uncertain_params()
+        names = flat_names(sets)
+        band = _band(pt.sc)
+        with jax.enable_x64(True):
+            cfg = dataclasses.replace(self.config(pt.dt), substeps=REPLAY_SUBSTEPS, dtype="float64")
+            _, rec, t = trace_draws(
+                pt.sc, cfg, structure(sets, flat[None]), None if x0 is None else np.asarray(x0)[None], points=cfg.n_steps
+            )
+        s = np.asarray(rec["s"][0], float)
+        eps = np.minimum(np.asarray(rec["eps1"][0]), np.asarray(rec["eps2"][0]))
+        entered = np.flatnonzero(np.abs(s) <= eps)
+        if not len(entered):
+            return None
+        after = np.arange(len(s)) >= entered[0]
+        out = after & ~(np.abs(s) <= band)  # NaN counts as outside
+        if not out.any():
+            return None
+        x0_used = np.asarray(pt.sc.x0 if x0 is None else x0, float)
+        width = float(np.nanmax(np.abs(s[after]))) if np.isfinite(s[after]).all() else math.inf
+        return {
+            "x0": [float(v) for v in x0_used],
+            "params": {k: float(v) for k, v in zip(names, flat)},
+            "entered_sample": int(entered[0]),
+            "sample": int(np.flatnonzero(out)[0]),
+            "t": float(t[np.flatnonzero(out)[0]]),
+            "width": width,
+            "band": band,
+            "dt": pt.dt,
+            "substeps": REPLAY_SUBSTEPS,
+            "dtype": "float64",
+            "t_final": cfg.t_final,
+            "s": s.tolist() if len(s) <= 20000 else s[:: math.ceil(len(s) / 20000)].tolist(),
+            "scenario_theta": list(pt.sc.theta),
+        }
+
+
+# ------------------------------------------------------------------ the search along the knob
+
+
+def _bisect(test, lo: float, hi: float, tol: float, log, what: str) -> tuple[float, float, object]:
+    """``test(lo)`` false-or-unknown side kept at lo, true at hi: shrink (lo, hi) until
+    (hi - lo) <= tol * hi. Returns (lo, hi, the result at hi)."""
+    best = None
+    while hi - lo > tol * hi:
+        mid = 0.5 * (lo + hi)
+        res = test(mid)
+        log(f"{what} {mid:.4g}: {'yes' if res is not None else 'no'}  [{lo:.4g}, {hi:.4g}]")
+        if res is not None:
+            hi, best = mid, res
+        else:
+            lo = mid
+    return lo, hi, best
+
+
+def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, cells=CERT_CELLS):
+    """(lower, certificate, upper, counterexample) for one knob (only: a single parameter's spread)."""
+    k0 = {"spread": 1.0, "dt": dt, "theta": float(sc.theta[0])}[knob]
+    limit = LIMITS[knob]
+    at = lambda k: _point(sc, knob, k, dt, only)
+
+    def falsified(k):
+        try:
+            return falsifier.search(at(k))
+        except SetsError:
+            return None
+
+    # from above: walk up from the design value until a trajectory leaves the band, then bisect
+    upper, cex, k, below = math.inf, None, k0, k0
+    while k <= limit:
+        cex = falsified(k)
+        log(f"falsify {k:.4g}: {'yes' if cex else 'no'}")
+        if cex is not None:
+            upper = k
+            break
+        below, k = k, k * 1.25 if k > 0 else 0.1
+    if cex is not None and upper > k0:
+        _, upper, found = _bisect(falsified, below, upper, tol / 2, log, "falsify")
+        cex = found or cex
+    # from below: bisect the certified range under the smallest falsified value
+    cert_of = lambda k: _certified(at(k), x0_set, cells)
+    top = upper if math.isfinite(upper) else limit
+    cert = cert_of(k0) if k0 < top else None
+    log(f"certify {k0:.4g}: {'yes' if cert else 'no'}")
+    if cert is not None:
+        lo, hi = k0, top
+        c_hi = cert_of(hi) if not math.isfinite(upper) else None
+        if c_hi is not None:
+            return hi, c_hi, upper, cex
+        while hi - lo > tol / 2 * hi:
+            mid = 0.5 * (lo + hi)
+            c = cert_of(mid)
+            log(f"certify {mid:.4g}: {'yes' if c else 'no'}  [{lo:.4g}, {hi:.4g}]")
+            if c is not None:
+                lo, cert = mid, c
+            else:
+                hi = mid
+        return lo, cert, upper, cex
+    lo, hi = 0.0, k0  # not certified at the design value: look below it
+    best = None
+    while hi - lo > tol / 2 * hi and hi > 1e-6:
+        mid = 0.5 * (lo + hi)
+        c = cert_of(mid) if mid > 0 else None
+        log(f"certify {mid:.4g}: {'yes' if c else 'no'}  [{lo:.4g}, {hi:.4g}]")
+        if c is not None:
+            lo, best = mid, c
+        else:
+            hi = mid
+    return (lo if best is not None else math.nan), best, upper, cex
+
+
+def _probability(sc, knob, x0_set, dt, values, n, seed, falsifier) -> list:
+    """Monte Carlo violation fraction of the band at each knob value, X0 x P(k) uniform."""
+    rows = []
+    for k in values:
+        pt = _point(sc, knob, k, dt, None)
+        try:
+            check_positive_sets(pt.sc, pt.spread)
+        except SetsError:
+            continue
+        rng = np.random.default_rng(seed + 7)
+        sets = pt.sc.uncertain_params()
+        nom, rad = flat_nominal_radius(sets)
+        z = rng.uniform(-1, 1, (n, len(nom)))
+        x0 = falsifier.initial(pt, nom + pt.scale() * rad * z, rng)
+        keep = np.ones(n, bool) if x0 is None else np.all(np.isfinite(x0), axis=1)
+        cfg = falsifier.config(pt.dt)
+        flat = nom + pt.scale() * rad * z[keep]
+        m = per_draw_arrays(simulate_draws(pt.sc, cfg, structure(sets, flat), None if x0 is None else x0[keep]), cfg.n_steps, cfg.dt)
+        width = np.maximum(m["width_upper"], m["width_lower"])
+        bad = m["nonfinite"] | (m["reached"] & (width > _band(pt.sc)))
+        kk, nn = int(bad.sum()), int(keep.sum())
+        rows.append(
+            {
+                "knob_value": float(k),
+                "n": nn,
+                "violations": kk,
+                "fraction": kk / nn if nn else math.nan,
+                "cp95": clopper_pearson_upper(kk, nn),
+                "per_run_violations": int(m["violated"].sum()),
+                "failed": int(m["nonfinite"].sum()),
+            }
+        )
+    return rows
+
+
+def margin(
+    scenario: Scenario,
+    *,
+    knob: str = "spread",
+    dt: float = 1e-3,
+    x0_set: str = "layer",
+    tol: float = 0.01,
+    seed: int = 0,
+    budget: int = 4096,
+    horizon: float = HORIZON,
+    sensitivity: bool = True,
+    sensitivity_tol: float = 0.05,
+    probability_points: int = 8,
+    probability_draws: int = 2000,
+    progress=None,
+) -> Margin:
+    """The robustness margin of ``scenario`` along ``knob`` (docs/design.md section 10).
+
+    ``tol``: relative width of the brackets of both bisections; ``budget``: simulations per
+    falsification (half vertices and uniform draws, half CMA-ES); ``horizon``: seconds simulated
+    per draw; ``sensitivity``: also the (lower, upper) of each uncertain parameter alone (spread
+    knob only, at ``sensitivity_tol``); ``progress``: called with one line per step.
+    """
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario (sj.paper_scenario or sj.make_scenario)")
+    if knob not in KNOBS:
+        raise ValueError(f"knob={knob!r} is invalid: use one of {KNOBS}")
+    if x0_set not in X0_SETS:
+        raise ValueError(f"x0_set={x0_set!r} is invalid: use one of {X0_SETS}")
+    if x0_set == "layer" and scenario.order != 2:
+        raise ValueError(f"x0_set='layer' is invalid for an order-{scenario.order} plant: use x0_set='paper'")
+    for name, v, lo, hi in (("tol", tol, 0, 1), ("sensitivity_tol", sensitivity_tol, 0, 1)):
+        if not (isinstance(v, (int, float)) and lo < v < hi):
+            raise ValueError(f"{name}={v!r} is invalid: give a number in ({lo}, {hi})")
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt={dt!r} is invalid: give the control period, a number > 0")
+    for name, v, least in (
+        ("budget", budget, 128),
+        ("probability_draws", probability_draws, 1),
+        ("probability_points", probability_points, 0),
+    ):
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= least):
+            raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
+    if not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon >= dt):
+        raise ValueError(f"horizon={horizon!r} is invalid: give the simulated time in s, at least dt")
+    t_start = time.perf_counter()
+    lines = []
+
+    def log(line):
+        lines.append(line)
+        if progress:
+            progress(line)
+
+    falsifier = _Falsifier(knob, x0_set, seed, budget, horizon)
+    lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log)
+    sens = {}
+    if sensitivity and knob == "spread":
+        for name in scenario.uncertain_params():
+            lo_p, _, up_p, _ = _search(
+                scenario, knob, x0_set, dt, sensitivity_tol, name, falsifier, lambda line, n=name: log(f"[{n}] {line}"), SENSITIVITY_CELLS
+            )
+            sens[name] = (lo_p, up_p)
+    top = upper if math.isfinite(upper) else LIMITS[knob]
+    base = lower if math.isfinite(lower) else 0.5 * top
+    values = np.linspace(min(base, top) * 0.9, top * 1.15, probability_points) if probability_points else []
+    prob = _probability(scenario, knob, x0_set, dt, values, probability_draws, seed, falsifier)
+    settings = {
+        "budget": budget,
+        "horizon": horizon,
+        "seed": seed,
+        "sensitivity_tol": sensitivity_tol,
+        "probability_draws": probability_draws,
+    }
+    return Margin(
+        knob=knob,
+        x0_set=x0_set,
+        lower=float(lower),
+        upper=float(upper),
+        lower_certificate=None if cert is None else cert.summary(),
+        counterexample=cex,
+        sensitivity=sens,
+        probability=prob,
+        band=_band(scenario),
+        dt=dt,
+        tol=tol,
+        seconds=time.perf_counter() - t_start,
+        settings=settings,
+        log=tuple(lines),
+    )

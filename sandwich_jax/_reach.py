@@ -1,0 +1,422 @@
+"""The layer certificate on the states a trajectory can visit after it has entered the layer
+(docs/design.md section 10): for every p in P, every x0 with |s(x0)| <= eps(y(x0)) in the region,
+s stays in the band [-eps2^max, eps1^max] at every later sample and between samples.
+
+No sign lemma is needed. The argument is an inductive invariant found as a fixpoint on a grid of
+the plane (x1, s) (n = 2), in which the region |x1| <= B1, |s| <= eps^max is a rectangle:
+
+    X_0 = the grid cells that meet the entered set {x : |s(x)| <= eps(y(x))},
+    X_{j+1} = X_j  union  the cells that meet the one-period image of a cell of X_j,
+
+stopping when no cell is added. The image of a cell is the certificate's own one-period enclosure
+(``_certify._cell``: the law's gains on the inner and outer boxes of the cell's measurements, the
+actuator's input set for the held command, the a-priori enclosure R of the period, S = s' over R):
+x1 moves by Ts [inf x2, sup x2] over R and s by Ts [inf S, sup S]. Every x_k after entering lies in
+the fixpoint (induction), and every cell of it keeps s in the band over its whole period, or the
+result is "undecided" and says where the image leaves it. The dead zone's Theorem 3 law is
+memoryless; for the backlash the held input is covered by its input set whatever the history, and
+the adaptive command (4.5) by the bounds of ``_certify`` (the DOWN streak bound from the proven
+decrease of the fixpoint's own DOWN cells).
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+import time
+
+import jax
+import numpy as np
+
+from ._certify import (
+    _JIT,
+    BATCH,
+    DOWN,
+    FULL_PIECE,
+    GAIN_RTOL,
+    U_PIECE,
+    UP,
+    ZERO,
+    Certificate,
+    Region,
+    _cell,
+    _check,
+    _gain_sup,
+    _initial_cells,
+    _Setup,
+    _streak_bound,
+    _true_sets,
+    cut_pieces,
+)
+from ._laws import backlash_gap
+from ._scenario import Scenario, check_positive_sets
+
+GRID = (192, 48)  # cells along x1 and s of the first grid; each refinement doubles both
+X1_MARGIN = 1.125  # the grid reaches this many times B1 along x1: room for the images of cells at |x1| = B1
+REFINE = 2  # refinements of the grid after an image leaves the band or the region
+Y_PIECE = 0.5  # pieces of a cell's measurements, in units of the width 2 m rho_b of one Q_i
+STREAK_ROUNDS = 3
+REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up  # rounds of the adaptive DOWN bound (4.5): guess, fixpoint, streak bound, again
+
+
+def _dn(v):
+    return np.nextafter(v, -np.inf)
+
+
+def _up(v):
+    return np.nextafter(v, np.inf)
+
+
+class _Grid:
+    """Cells [e1_i, e1_{i+1}] x [es_j, es_{j+1}] of the rectangle |x1| <= B1, |s| <= band."""
+
+    def __init__(self, b1: float, band: float, shape):
+        self.e1 = np.linspace(-b1, b1, shape[0] + 1)
+        self.es = np.linspace(-band, band, shape[1] + 1)
+        self.shape = shape
+
+    def boxes(self, idx):
+        """(x1_lo, x1_hi, s_lo, s_hi) of the cells with flat indices idx."""
+        i, j = np.unravel_index(idx, self.shape)
+        return self.e1[i], self.e1[i + 1], self.es[j], self.es[j + 1]
+
+    def touched(self, x1a, x1b, sa, sb) -> np.ndarray:
+        """The cells that meet any of the boxes [x1a, x1b] x [sa, sb] (closed), as a mask."""
+        n1, ns = self.shape
+        i0 = np.clip(np.searchsorted(self.e1[1:], x1a, "left"), 0, n1 - 1)
+        i1 = np.clip(np.searchsorted(self.e1[:-1], x1b, "right") - 1, 0, n1 - 1)
+        j0 = np.clip(np.searchsorted(self.es[1:], sa, "left"), 0, ns - 1)
+        j1 = np.clip(np.searchsorted(self.es[:-1], sb, "right") - 1, 0, ns - 1)
+        diff = np.zeros((n1 + 1, ns + 1), np.int64)  # 2-D difference array: one rectangle per box
+        np.add.at(diff, (i0, j0), 1)
+        np.add.at(diff, (i0, j1 + 1), -1)
+        np.add.at(diff, (i1 + 1, j0), -1)
+        np.add.at(diff, (i1 + 1, j1 + 1), 1)
+        return np.cumsum(np.cumsum(diff, 0), 1)[:n1, :ns] > 0
+
+
+def _classes(x_lo, x_hi, m_r, m_l, br, bl):
+    """Per channel, the sign classes of y = phi(x) (2.2) possible for x in [x_lo, x_hi] and true
+    breakpoints in br, bl, with their y ranges (rounded outward): {cls: (ylo, yhi, possible)}."""
+    (br_lo, br_hi), (bl_lo, bl_hi) = br, bl
+    pos = (np.maximum(0.0, _dn(m_r * _dn(x_lo - br_hi))), _up(m_r * _up(x_hi - br_lo)), x_hi > br_lo)
+    neg = (_dn(m_l * _dn(x_lo + bl_lo)), np.minimum(0.0, _up(m_l * _up(x_hi + bl_hi))), x_lo < -bl_lo)
+    zero = (np.zeros_like(x_lo), np.zeros_like(x_lo), (x_hi >= -bl_hi) & (x_lo <= br_hi))
+    return {1: pos, -1: neg, 0: zero}
+
+
+def _x2_range(c, x1_lo, x1_hi, s_lo, s_hi):
+    c1, c2 = c
+    return _dn(_dn(s_lo - _up(c1 * x1_hi)) / c2), _up(_up(s_hi - _dn(c1 * x1_lo)) / c2)
+
+
+def _split_range(lo, hi, width):
+    """Pieces of [lo_r, hi_r] of at most ``width`` each, per row r: (row, piece lo, piece hi)."""
+    n = np.where(hi > lo, np.ceil((hi - lo) / width), 1).astype(int)
+    rep, a, b = cut_pieces(lo, hi, np.maximum(n, 1))
+    return rep, a, b
+
+
+def _items(sc: Scenario, sets, grid: _Grid, idx) -> dict:
+    """Every (cell, sign classes of y, y-piece, case) of the cells idx: the inputs of ``_cell``.
+    A cell's measurements are cut in pieces of at most Y_PIECE * 2 m rho_b per channel, so that
+    the controller's boxes Q(y) over a piece share an inner box (the law's lower gains)."""
+    x1a, x1b, sa, sb = grid.boxes(idx)
+    x2a, x2b = _x2_range(sc.c, x1a, x1b, sa, sb)
+    lo, hi = np.stack([x1a, x2a], 1), np.stack([x1b, x2b], 1)
+    per = [
+        _classes(lo[:, i], hi[:, i], sc.m_r[i], sc.m_l[i], (sets.b_r[0][i], sets.b_r[1][i]), (sets.b_l[0][i], sets.b_l[1][i]))
+        for i in range(2)
+    ]
+    rho = np.minimum(np.asarray(sc.b_r.radius, float), np.asarray(sc.b_l.radius, float))
+    width = [Y_PIECE * 2.0 * rho[i] * min(sc.m_r[i], sc.m_l[i]) for i in range(2)]
+    parts = []
+    for k1, k2 in itertools.product((-1, 0, 1), repeat=2):
+        (a1, b1, ok1), (a2, b2, ok2) = per[0][k1], per[1][k2]
+        rows = np.flatnonzero(ok1 & ok2)
+        r1, p1a, p1b = _split_range(a1[rows], b1[rows], width[0]) if k1 else (np.arange(len(rows)), a1[rows], b1[rows])
+        # every piece of channel 1 with every piece of channel 2 of the same cell
+        r2, p2a, p2b = _split_range(a2[rows], b2[rows], width[1]) if k2 else (np.arange(len(rows)), a2[rows], b2[rows])
+        start2 = np.searchsorted(r2, np.arange(len(rows)))
+        count2 = np.bincount(r2, minlength=len(rows))
+        take1 = np.repeat(np.arange(len(r1)), count2[r1])
+        take2 = start2[r1[take1]] + (np.arange(len(take1)) - np.repeat(np.cumsum(count2[r1]) - count2[r1], count2[r1]))
+        cell_rows = rows[r1[take1]]
+        ylo = np.stack([p1a[take1], p2a[take2]], 1)
+        yhi = np.stack([p1b[take1], p2b[take2]], 1)
+        for case in (UP, ZERO, DOWN):
+            parts.append(
+                {
+                    "cell": idx[cell_rows],
+                    "ylo": ylo,
+                    "yhi": yhi,
+                    "cls": np.tile(np.array([k1, k2], np.int8), (len(cell_rows), 1)),
+                    "case": np.full(len(cell_rows), case, np.int8),
+                    "x_lo": lo[cell_rows],
+                    "x_hi": hi[cell_rows],
+                    "s_a": sa[cell_rows],
+                    "s_b": sb[cell_rows],
+                    "v_a": np.full(len(cell_rows), FULL_PIECE[0]),
+                    "v_b": np.full(len(cell_rows), FULL_PIECE[1]),
+                    "_m": np.tile(np.minimum(np.asarray(sc.m_r), np.asarray(sc.m_l)), (len(cell_rows), 1)),
+                }
+            )
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _entered(sc: Scenario, sts: _Setup, sets, grid: _Grid, b1: float) -> np.ndarray:
+    """The cells that meet the entered set |s| <= eps(y) (3.9)-(3.11), |x1| <= b1: for some possible
+    sign class of the measurements, the cell holds an s with |s| <= eps of that class (an outer cover)."""
+    idx = np.arange(grid.shape[0] * grid.shape[1])
+    x1a, x1b, sa, sb = grid.boxes(idx)
+    x2a, x2b = _x2_range(sc.c, x1a, x1b, sa, sb)
+    lo, hi = (x1a, x2a), (x1b, x2b)
+    rho_r, rho_l = np.asarray(sc.b_r.radius, float), np.asarray(sc.b_l.radius, float)
+    wide = np.asarray(sc.b_r.nominal) + rho_r + np.asarray(sc.b_l.nominal) + rho_l  # width of Q_i at y_i = 0
+    eps = np.zeros(len(idx))
+    for i in range(2):
+        cl = _classes(lo[i], hi[i], sc.m_r[i], sc.m_l[i], (sets.b_r[0][i], sets.b_r[1][i]), (sets.b_l[0][i], sets.b_l[1][i]))
+        width = np.where(cl[0][2], wide[i], 2.0 * max(rho_r[i], rho_l[i]))  # the widest class possible in the cell
+        eps = eps + sc.c[i] * width
+    s_abs = np.where((sa <= 0) & (sb >= 0), 0.0, np.minimum(np.abs(sa), np.abs(sb)))
+    return ((s_abs <= _up(eps * (1 + 1e-12))) & (x1a <= b1) & (x1b >= -b1)).reshape(grid.shape)
+
+
+@functools.lru_cache(maxsize=16)
+def _kernel(sts: _Setup):
+    cell = functools.partial(_cell, sts)
+    return _JIT(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, None)))
+
+
+def _evaluate(sts: _Setup, sets, items: dict, vup_hi, vdn_hi) -> dict:
+    """``_cell`` on every item, in padded batches of BATCH."""
+    kernel = _kernel(sts)
+    keys = ("ylo", "yhi", "cls", "case", "v_a", "v_b", "x_lo", "x_hi", "s_a", "s_b")
+    outs = []
+    for start in range(0, len(items["case"]), BATCH):
+        part = {k: items[k][start : start + BATCH] for k in keys}
+        m = len(part["case"])
+        pad = {k: np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for k, v in part.items()}
+        out = kernel(sets, *(pad[k] for k in keys), vup_hi, vdn_hi)
+        outs.append({k: np.asarray(v)[:m] for k, v in out.items()})
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def _halve_y(items: dict) -> dict:
+    """Both halves of each item's measurement box along its widest channel (in x units)."""
+    m = np.minimum(np.asarray(items["_m"]), 1.0)
+    w = np.where(items["cls"] != 0, (items["yhi"] - items["ylo"]) / m, -1.0)
+    dim = np.argmax(w, axis=1)
+    rows = np.arange(len(dim))
+    mid = 0.5 * (items["ylo"][rows, dim] + items["yhi"][rows, dim])
+    low = {k: v.copy() for k, v in items.items()}
+    high = {k: v.copy() for k, v in items.items()}
+    low["yhi"][rows, dim] = mid
+    high["ylo"][rows, dim] = mid
+    return {k: np.concatenate([low[k], high[k]]) for k in items}
+
+
+def _step_bounds(dt: float, out: dict) -> dict:
+    """From one item's enclosure: s over the period and the box (x1, s) at the next sample,
+    rounded outward."""
+    S_lo, S_hi = out["S_lo"], out["S_hi"]
+    return {
+        "t_lo": np.where(S_lo >= 0, out["s_lo"], _dn(out["s_lo"] + _dn(dt * S_lo))),  # exact when s cannot fall
+        "t_hi": np.where(S_hi <= 0, out["s_hi"], _up(out["s_hi"] + _up(dt * S_hi))),
+        "s_next_lo": _dn(out["s_lo"] + _dn(dt * S_lo)),
+        "s_next_hi": _up(out["s_hi"] + _up(dt * S_hi)),
+        "x1_next_lo": _dn(out["x1_lo"] + _dn(dt * out["r2_lo"])),
+        "x1_next_hi": _up(out["x1_hi"] + _up(dt * out["r2_hi"])),
+    }
+
+
+def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: float) -> tuple[dict, dict, dict | None]:
+    """The one-period images of the items that the law can take. UP/DOWN items whose command range
+    is wider than U_PIECE are evaluated again in absolute pieces of it (the same cell: the pieces
+    cover its range); items whose image leaves the band or the region are refined, halving their
+    measurement box up to REFINE_DEPTH times (a local branch and bound; the halves cover the box).
+    Returns (items, results, None) or, if an item stays outside after refinement, its record."""
+    dt = sts.dt
+    done_items, done_out = [], []
+    todo = items
+    for depth in range(REFINE_DEPTH + 1):
+        out = _evaluate(sts, sets, todo, vup_hi, vdn_hi)
+        width = out["mag_hi"] - out["mag_lo"]
+        wide = out["valid"] & (todo["case"] != ZERO) & (dt > 0) & np.isfinite(width) & (width > U_PIECE)
+        if wide.any():
+            n = np.clip(np.ceil(width[wide] / U_PIECE), 2, 64).astype(int)
+            rep, v_a, v_b = cut_pieces(out["mag_lo"][wide], out["mag_hi"][wide], n)
+            sub = {k: v[wide][rep] for k, v in todo.items()}
+            sub["v_a"], sub["v_b"] = v_a, v_b
+            out2 = _evaluate(sts, sets, sub, vup_hi, vdn_hi)
+            todo = {k: np.concatenate([v[~wide], sub[k]]) for k, v in todo.items()}
+            out = {k: np.concatenate([v[~wide], out2[k]]) for k, v in out.items()}
+        valid = out["valid"]
+        todo, out = {k: v[valid] for k, v in todo.items()}, {k: v[valid] for k, v in out.items()}
+        b = _step_bounds(dt, out)
+        bad = ~out["bounds_ok"] | ~(b["t_hi"] <= band) | ~(b["t_lo"] >= -band) | ~(b["x1_next_lo"] >= -b1) | ~(b["x1_next_hi"] <= b1)
+        # sound but loose: an UP (DOWN) item whose s may fall (rise) lets the fixpoint creep along s;
+        # refine it while the depth allows, then keep it as it is
+        loose = (
+            ~bad & (depth < REFINE_DEPTH) & (((todo["case"] == UP) & (out["S_lo"] <= 0)) | ((todo["case"] == DOWN) & (out["S_hi"] >= 0)))
+        )
+        keep = ~bad & ~loose
+        done_items.append({k: v[keep] for k, v in todo.items()})
+        done_out.append({k: v[keep] for k, v in {**out, **b}.items()})
+        if not (bad | loose).any():
+            break
+        if bad.any() and depth == REFINE_DEPTH:
+            j = int(np.flatnonzero(bad)[np.argmax(np.maximum(b["t_hi"] - band, -band - b["t_lo"])[bad])])
+            where = {
+                "case": {UP: "UP", ZERO: "ZERO", DOWN: "DOWN"}[int(todo["case"][j])],
+                "x1": [float(todo["x_lo"][j, 0]), float(todo["x_hi"][j, 0])],
+                "s": [float(todo["s_a"][j]), float(todo["s_b"][j])],
+                "y": [[float(a), float(c)] for a, c in zip(todo["ylo"][j], todo["yhi"][j])],
+                "s_over_period": [float(b["t_lo"][j]), float(b["t_hi"][j])],
+                "enclosure_found": bool(out["bounds_ok"][j]),
+            }
+            return {}, {}, where
+        todo = _halve_y({k: v[bad | loose] for k, v in todo.items()})
+        todo["v_a"], todo["v_b"] = np.full(len(todo["case"]), FULL_PIECE[0]), np.full(len(todo["case"]), FULL_PIECE[1])
+    cat = lambda parts: {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return cat(done_items), cat(done_out), None
+
+
+def _fixpoint(sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vdn_hi, max_items: int) -> dict:
+    """The reachable-cell fixpoint on one grid: its cells, its bounds, or where it fails."""
+    sc = sts.sc
+    visited = _entered(sc, sts, sets, grid, b1)
+    frontier = np.flatnonzero(visited.reshape(-1))
+    lam1 = lam2 = -np.inf
+    down, evaluated, rounds = [], 0, 0
+    while len(frontier):
+        items = _items(sc, sets, grid, frontier)
+        if evaluated + len(items["case"]) > max_items:
+            return {"status": "budget", "evaluated": evaluated, "visited": visited, "rounds": rounds}
+        items, out, where = _images(sts, sets, items, vup_hi, vdn_hi, band, grid.e1[-1])
+        rounds += 1
+        if where is not None:
+            return {"status": "leaves", "where": where, "evaluated": evaluated, "visited": visited, "rounds": rounds}
+        evaluated += len(items["case"])
+        lam1, lam2 = max(lam1, float(out["t_hi"].max(initial=-np.inf))), max(lam2, float((-out["t_lo"]).max(initial=-np.inf)))
+        dn_rows = items["case"] == DOWN
+        if dn_rows.any():
+            down.append((out["mag_hi"][dn_rows], -out["S_hi"][dn_rows], out["s_lo"][dn_rows]))
+        new = grid.touched(out["x1_next_lo"], out["x1_next_hi"], out["s_next_lo"], out["s_next_hi"]) & ~visited
+        visited |= new
+        frontier = np.flatnonzero(new.reshape(-1))
+    return {"status": "closed", "evaluated": evaluated, "visited": visited, "rounds": rounds, "lam1": lam1, "lam2": lam2, "down": down}
+
+
+def certify_layer(
+    scenario: Scenario,
+    *,
+    dt: float,
+    spread: float = 1.0,
+    spreads: dict | None = None,
+    grid: tuple = GRID,
+    refine: int = REFINE,
+    max_items: int = 20_000_000,
+) -> Certificate:
+    """Certify the band [-eps^max, eps^max] for every trajectory that starts in the layer
+    (|s(x0)| <= eps(y(x0)), |x1| <= eps^max / c1; u = 0 and the observer's first interval), for
+    every true parameter in the sets scaled by ``spread`` (``spreads``: single sets apart), with
+    the sampled law of period ``dt`` > 0 (docs/design.md section 10). Order-2 plants only.
+
+    ``grid``: cells along x1 and s of the first grid; ``refine``: how often the grid is doubled
+    after an image leaves the band; ``max_items``: the budget of one-period enclosures.
+    """
+    if isinstance(scenario, Scenario) and scenario.order != 2:
+        raise ValueError(f"order={scenario.order} is invalid: certify_layer grids the plane (x1, s) of an order-2 plant")
+    _check(scenario, dt, spread, spreads, None, 1.0, 1, 1.0)
+    if not dt > 0:
+        raise ValueError(f"dt={dt!r} is invalid: certify_layer is about the sampled loop, give dt > 0")
+    shape = tuple(int(g) for g in np.broadcast_to(np.asarray(grid), (2,)))
+    if min(shape) < 2:
+        raise ValueError(f"grid={grid!r} is invalid: give (cells along x1, cells along s), each >= 2")
+    if not (isinstance(refine, int) and refine >= 0):
+        raise ValueError(f"refine={refine!r} is invalid: give an integer >= 0")
+    spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
+    check_positive_sets(scenario, spread, dict(spreads))
+    t_start = time.perf_counter()
+    with jax.enable_x64(True):
+        cert = _certify_layer(scenario, float(dt), float(spread), spreads, shape, refine, int(max_items))
+    return Certificate(**{**cert, "seconds": time.perf_counter() - t_start})
+
+
+def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items) -> dict:
+    sts, sets = _Setup(sc, dt), _true_sets(sc, spread, spreads)
+    band = sts.eps_max
+    c1, c2 = sc.c
+    b1 = float(_up(_up(band / c1)))
+    b1_grid = X1_MARGIN * b1
+    x2_max = float(_up((band + c1 * b1_grid) / c2))
+    region = Region(np.array([-b1_grid, -x2_max]), np.array([b1_grid, x2_max]), sc.c, band)
+    adaptive = sc.actuator == "backlash" and sc.theta_rule == "adaptive"
+    d_min, d_max = backlash_gap(sc) if sc.actuator == "backlash" else (0.0, 0.0)
+    c_r_max = float(sc.act["c_r"].hi) if sc.actuator == "backlash" else 0.0
+    K_r_max, K_l_max = _gain_sup(sts, _initial_cells(sts, sets, region, 0.02))
+    vup_hi = max(sc.theta[0] * K_r_max, d_max, c_r_max) * (1 + GAIN_RTOL)
+    base = max(sc.theta[1] * K_l_max, d_max) * (1 + GAIN_RTOL)
+    vdn_hi = 1.5 * base if adaptive else base
+    evaluated, status, reason, where, result = 0, "undecided", "", None, None
+    for level in range(refine + 1):
+        g = _Grid(b1_grid, band, (shape[0] * 2**level, shape[1] * 2**level))
+        for _ in range(STREAK_ROUNDS):
+            result = _fixpoint(sts, sets, g, band, b1, vup_hi, vdn_hi, max_items - evaluated)
+            evaluated += result["evaluated"]
+            if result["status"] != "closed" or not adaptive:
+                break
+            s_floor = min(0.0, *(float(d[2].min()) for d in result["down"])) if result["down"] else 0.0
+            need = _streak_bound(sts, result["down"], band - s_floor, base, d_max - d_min)
+            if need <= vdn_hi:
+                break
+            if not math.isfinite(need):
+                result = {**result, "status": "streak"}
+                break
+            vdn_hi = need * 1.1
+        else:
+            result = {**result, "status": "streak"}
+        if result["status"] == "closed":
+            status = "certified"
+            break
+        if result["status"] == "budget":
+            reason = (
+                f"the budget of {max_items} one-period enclosures ran out on the {g.shape[0]} x {g.shape[1]} grid (try a larger max_items)"
+            )
+            break
+        if result["status"] == "streak":
+            reason = "the adaptive left-branch command (4.5) is not bounded by the proven DOWN decrease on the fixpoint"
+            break
+        where = result["where"]
+        reason = (
+            f"on the {g.shape[0]} x {g.shape[1]} grid the one-period image of a {where['case']} cell "
+            f"(x1 in [{where['x1'][0]:.4g}, {where['x1'][1]:.4g}], s in [{where['s'][0]:.4g}, {where['s'][1]:.4g}]) "
+            f"leaves the band or the region (s over the period in [{where['s_over_period'][0]:.4g}, {where['s_over_period'][1]:.4g}], "
+            f"band {band:.4g}); a finer grid or a smaller spread may prove it"
+        )
+    lam1 = result["lam1"] if status == "certified" else math.inf  # <= band, checked cell by cell
+    lam2 = result["lam2"] if status == "certified" else math.inf
+    return {
+        "status": status,
+        "lam1": lam1,
+        "lam2": lam2,
+        "eps1_max": band,
+        "eps2_max": band,
+        "eta_up": math.nan,
+        "eta_down": math.nan,
+        "region": (region.lo, region.hi),
+        "region_proven": status == "certified",
+        "cells": evaluated,
+        "undecided_cells": 0 if status == "certified" else 1,
+        "diagnostic": where if status != "certified" else None,
+        "seconds": 0.0,
+        "dt": dt,
+        "spread": spread,
+        "reason": reason,
+        "v_bounds": (float(vup_hi), float(vdn_hi)),
+        "region_s": band,
+        "spreads": spreads,
+        "cell_boxes": {"reach": result["visited"], "x1_edges": g.e1, "s_edges": g.es},
+    }

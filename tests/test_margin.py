@@ -1,0 +1,266 @@
+"""Soundness of the certificates and the margin (docs/design.md sections 8 and 10): the law's own
+commands against the proven pieces, planted bugs that must be caught, the float32 controller
+against the widening of its gains, the layer certificate against closed-loop runs, and the
+falsifier's counterexamples against the independent NumPy reference of the closed loop.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from reference import simulate_reference
+
+import sandwich_jax as sj
+from sandwich_jax import _certify as C, _margin as M, _reach as R
+from sandwich_jax._laws import law_gains, law_v, measured_box
+from sandwich_jax._measurement import sliding_bounds
+
+DT = 2e-3  # a coarse period keeps the certificates of this file fast (both still certify)
+
+
+def _dz_certificate():
+    return sj.certify(sj.paper_scenario("deadzone"), dt=DT)
+
+
+@pytest.fixture(scope="module")
+def deadzone_cert():
+    return _dz_certificate()
+
+
+def _law_commands(sc, y):
+    """The controller's own float32 law at measurements y (m, 2): (case, |v|)."""
+
+    def one(yy):
+        box = measured_box(sc, yy)
+        s_min, s_max, _, _ = sliding_bounds(*box, sc.c)
+        v, _ = law_v(s_min, s_max, law_gains(box, sc), (), sc)
+        return v, s_min, s_max
+
+    v, s_min, s_max = map(np.asarray, jax.jit(jax.vmap(one))(jnp.asarray(y, jnp.float32)))
+    case = np.where(s_max < 0, 1, np.where(s_min > 0, -1, 0))
+    return case, np.abs(v).astype(float)
+
+
+def _uncovered(cert, y, case, mag) -> np.ndarray:
+    """Which (y, case, |v|) lie in no proven piece of a proven cell of the same case and sign class."""
+    cells = cert.cell_boxes["proven"]
+    cls = np.sign(y).astype(np.int8)
+    out = np.ones(len(y), bool)
+    for start in range(0, len(y), 64):
+        sl = slice(start, start + 64)
+        inside = (
+            np.all(cells["cls"][None] == cls[sl, None], axis=2)
+            & np.all((cells["ylo"][None] <= y[sl, None]) & (y[sl, None] <= cells["yhi"][None]), axis=2)
+            & (cells["case"][None] == case[sl, None])
+            & (cells["v_lo"][None] <= mag[sl, None])
+            & (mag[sl, None] <= cells["v_hi"][None])
+        )
+        out[sl] = ~inside.any(axis=1)
+    return out
+
+
+def _probe_measurements(sc, cert, rng, m):
+    """Real measurements (float64) of random states of the region (random true breakpoints) and
+    corners of the proven cells, with the case and |v| the float32 controller commands at their
+    float32 roundings; only the samples where the law commands v != 0."""
+    lo, _ = cert.region
+    x1 = rng.uniform(lo[0], -lo[0], m)
+    s = rng.uniform(-cert.region_s, cert.region_s, m)
+    x = np.stack([x1, (s - sc.c[0] * x1) / sc.c[1]], 1)
+    br = np.asarray(sc.b_r.nominal) + np.asarray(sc.b_r.radius) * rng.uniform(-1, 1, (m, 2))
+    bl = np.asarray(sc.b_l.nominal) + np.asarray(sc.b_l.radius) * rng.uniform(-1, 1, (m, 2))
+    m_r, m_l = np.asarray(sc.m_r), np.asarray(sc.m_l)
+    y_states = np.where(x >= br, m_r * (x - br), np.where(x <= -bl, m_l * (x + bl), 0.0))  # (2.2)
+    cells = cert.cell_boxes["proven"]
+    pick = rng.integers(0, len(cells["case"]), m)
+    corner = np.where(rng.random((m, 2)) < 0.5, cells["ylo"][pick], cells["yhi"][pick])
+    y = np.concatenate([y_states, corner])
+    case, mag = _law_commands(sc, y.astype(np.float32))
+    active = case != 0
+    return y[active], case[active], mag[active]
+
+
+def test_every_command_the_law_applies_lies_in_a_proven_piece(deadzone_cert):
+    sc = sj.paper_scenario("deadzone")
+    assert deadzone_cert.status == "certified", deadzone_cert.reason
+    y, case, mag = _probe_measurements(sc, deadzone_cert, np.random.default_rng(0), 3000)
+    assert len(y) > 1000
+    miss = _uncovered(deadzone_cert, y, case, mag)
+    assert not miss.any(), (y[miss][:3], case[miss][:3], mag[miss][:3])
+
+
+def test_mutant_fractional_pieces_leave_commands_no_proven_piece_covers(monkeypatch):
+    """The audit's bug, planted again: the pieces re-mapped as fractions of each child's own
+    command range. The certificate still says "certified"; the coverage check must catch it."""
+    monkeypatch.setattr(C, "FULL_PIECE", (0.0, 1.0))
+    monkeypatch.setattr(C, "carried_piece", lambda items, a, b: (items["v_a"], items["v_b"]))
+    monkeypatch.setattr(
+        C, "piece_ends", lambda lo, hi, t0, t1: (jnp.where(t0 <= 0, lo, lo + t0 * (hi - lo)), jnp.where(t1 >= 1, hi, lo + t1 * (hi - lo)))
+    )
+
+    def cut(a, b, n):  # fractions of [t0, t1] of the parent's piece
+        rep = np.repeat(np.arange(len(n)), n)
+        k = np.concatenate([np.arange(q) for q in n])
+        return rep, a[rep] + (b[rep] - a[rep]) * k / n[rep], a[rep] + (b[rep] - a[rep]) * (k + 1) / n[rep]
+
+    monkeypatch.setattr(C, "cut_pieces", cut)
+    monkeypatch.setattr(C, "_batch_kernel", C._batch_kernel.__wrapped__)  # recompile with the mutant
+    sc = sj.paper_scenario("deadzone")
+    cert = _dz_certificate()
+    y, case, mag = _probe_measurements(sc, cert, np.random.default_rng(0), 6000)
+    assert cert.status != "certified" or _uncovered(cert, y, case, mag).any()
+
+
+def test_float32_gains_stay_within_the_certificates_widening():
+    """The controller computes its gains in float32; the certificate widens the float64 gains by
+    GAIN_RTOL. Measured worst case (near x1 = +-pi): 1.5e-5."""
+    rng = np.random.default_rng(1)
+    m = 200_000
+    x1 = np.concatenate([rng.uniform(-4, 4, m // 2), np.pi * rng.choice([-1, 1], m // 2) + rng.normal(0, 0.1, m // 2)])
+    x = np.stack([x1, rng.uniform(-0.6, 0.6, m)], 1)
+    for act in ("deadzone", "backlash"):
+        sc = sj.paper_scenario(act)
+        y = np.asarray(sj.dead_zone(jnp.asarray(x, jnp.float32), 1.0, 0.7, 0.1, 0.1))
+        gains = jax.jit(jax.vmap(lambda yy, sc=sc: law_gains(measured_box(sc, yy), sc)))
+        g32 = gains(jnp.asarray(y))
+        with jax.enable_x64(True):
+            g64 = jax.jit(jax.vmap(lambda yy, sc=sc: law_gains(measured_box(sc, yy), sc)))(jnp.asarray(y, jnp.float64))
+            for k in ("K_r", "K_l"):
+                a, b = np.asarray(getattr(g32, k), float), np.asarray(getattr(g64, k))
+                rel = np.abs(a - b) / b
+                assert rel.max() <= C.GAIN_RTOL, (act, k, rel.max())
+                assert rel.max() > C.GAIN_RTOL / 20  # the probe reaches the hard cases near +-pi
+
+
+def test_printed_gain_does_not_certify_the_sampled_loop():
+    """Negative control: the printed (4.4b) gain, theta 1.1, Ts 1e-3 (its DOWN lemma is false near
+    x1 = -pi, docs/design.md section 8)."""
+    cert = sj.certify(sj.paper_scenario("backlash", gain="as_printed"), dt=1e-3, max_cells=300_000)
+    assert cert.status == "undecided"
+    assert cert.lam1 == np.inf
+
+
+def test_the_region_is_the_parallelogram_and_its_box_corners_are_not_in_it(deadzone_cert):
+    r = C.Region(*deadzone_cert.region, (0.1, 1.5), deadzone_cert.region_s)
+    assert deadzone_cert.summary()["region_shape"].startswith("parallelogram")
+    lo, hi = deadzone_cert.region
+    corners = np.array([[lo[0], lo[1]], [hi[0], hi[1]]])
+    assert not r.contains(corners).any()  # |s| > S there: a start there may leave the region
+    assert r.contains(np.zeros((1, 2))).all()
+
+
+# ------------------------------------------------------------------ the layer certificate (reachable set)
+
+
+@pytest.fixture(scope="module")
+def layer_cert():
+    return sj.certify_layer(sj.paper_scenario("deadzone"), dt=1e-3, refine=0)
+
+
+def _layer_draws(sc, spread, n, seed):
+    falsifier = M._Falsifier("spread", "layer", seed, 256, 3.0)
+    pt = M._point(sc, "spread", spread, 1e-3, None)
+    sets = sc.uncertain_params()
+    nom, rad = M.flat_nominal_radius(sets)
+    rng = np.random.default_rng(seed)
+    z = np.where(rng.random((n, len(nom))) < 0.5, rng.choice([-1.0, 1.0], (n, len(nom))), rng.uniform(-1, 1, (n, len(nom))))
+    flat = nom + pt.scale() * rad * z
+    x0 = falsifier.initial(pt, flat, rng)
+    keep = np.all(np.isfinite(x0), axis=1)
+    return flat[keep], x0[keep], falsifier
+
+
+def test_runs_from_the_layer_stay_inside_the_layer_certificates_bound(layer_cert):
+    sc = sj.paper_scenario("deadzone")
+    assert layer_cert.status == "certified", layer_cert.reason
+    assert layer_cert.lam1 <= layer_cert.eps1_max and layer_cert.lam2 <= layer_cert.eps2_max
+    flat, x0, falsifier = _layer_draws(sc, 1.0, 512, 2)
+    cfg = falsifier.config(1e-3)
+    m = sj.simulate_draws(sc, cfg, M.structure(sc.uncertain_params(), flat), x0)
+    arrays = M.per_draw_arrays(m, cfg.n_steps, cfg.dt)
+    assert arrays["reached"].all() and not arrays["nonfinite"].any()
+    tol = 1e-4  # float32 simulation against the real loop
+    assert np.all(arrays["width_upper"] <= layer_cert.lam1 + tol)
+    assert np.all(arrays["width_lower"] <= layer_cert.lam2 + tol)
+    # the fixpoint holds every sampled state: each run's x1 range lies in the visited cells' range
+    reach = layer_cert.cell_boxes["reach"]
+    e1 = layer_cert.cell_boxes["x1_edges"]
+    cols = np.flatnonzero(reach.any(axis=1))
+    assert np.all(np.abs(x0[:, 0]) <= max(abs(e1[cols[0]]), abs(e1[cols[-1] + 1])))
+
+
+def test_mutant_image_without_the_motion_certifies_where_a_trajectory_leaves(monkeypatch):
+    """A planted bug (the image of a cell is the cell itself: no Ts S term) closes the fixpoint at
+    once and 'certifies' a spread at which the falsifier finds a replayed trajectory that leaves the
+    band; the real certificate does not certify there."""
+    sc = sj.paper_scenario("deadzone")
+    pt = M._point(sc, "spread", 1.6, 1e-3, None)
+    cex = M._Falsifier("spread", "layer", 0, 1024, 5.0).search(pt)
+    assert cex is not None and cex["width"] > cex["band"]
+    assert sj.certify_layer(sc, dt=1e-3, spread=1.6, refine=0).status == "undecided"
+    real = R._step_bounds
+
+    def frozen(dt, out):
+        b = real(dt, out)
+        return {**b, "t_lo": out["s_lo"], "t_hi": out["s_hi"], "s_next_lo": out["s_lo"], "s_next_hi": out["s_hi"]}
+
+    monkeypatch.setattr(R, "_step_bounds", frozen)
+    mutant = sj.certify_layer(sc, dt=1e-3, spread=1.6, refine=0)
+    assert mutant.status == "certified"  # ... so a certificate alone is not evidence: the falsifier caught it
+
+
+# ------------------------------------------------------------------ the falsifier against the NumPy reference
+
+
+def test_counterexample_replays_in_the_independent_numpy_loop():
+    sc = sj.paper_scenario("deadzone")
+    pt = M._point(sc, "spread", 1.5, 1e-3, None)
+    cex = M._Falsifier("spread", "layer", 0, 1024, 5.0).search(pt)
+    assert cex is not None
+    steps = cex["sample"] + 1
+    ref = simulate_reference(
+        dataclasses.replace(sc, x0=tuple(cex["x0"])), {k: np.array([v]) for k, v in cex["params"].items()}, steps * 1e-3, 1e-3, substeps=8
+    )
+    assert ref["reached"][0]
+    width = max(ref["width_upper"][0], ref["width_lower"][0])
+    assert width > cex["band"]  # leaves the band [-eps^max, eps^max] after entering the layer
+    sets = {k: u.scaled(1.5) for k, u in sc.uncertain_params().items()}
+    nom, rad = M.flat_nominal_radius(sets)
+    value = np.array([cex["params"][k] for k in M.flat_names(sets)])
+    assert np.all(value >= nom - rad - 1e-12) and np.all(value <= nom + rad + 1e-12)  # p in P(1.5)
+
+
+def test_no_trajectory_leaves_where_the_layer_is_certified(layer_cert):
+    sc = sj.paper_scenario("deadzone")
+    assert layer_cert.status == "certified"
+    assert M._Falsifier("spread", "layer", 1, 1024, 5.0).search(M._point(sc, "spread", 1.0, 1e-3, None)) is None
+
+
+# ------------------------------------------------------------------ the search along the knob
+
+
+def test_search_brackets_the_thresholds_within_tol(monkeypatch):
+    """With a certificate that holds below 1.2 and trajectories that leave above 1.5, the search
+    returns lower in (1.2 (1 - tol), 1.2] and upper in [1.5, 1.5 (1 + tol))."""
+
+    class Falsifier:
+        def search(self, pt):
+            return {"k": pt.spread} if pt.spread >= 1.5 else None
+
+    monkeypatch.setattr(M, "_certified", lambda pt, x0_set, cells=0: "cert" if pt.spread <= 1.2 else None)
+    tol = 0.02
+    lower, cert, upper, cex = M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lambda line: None)
+    assert cert == "cert" and cex["k"] == upper
+    assert 1.2 * (1 - tol) <= lower <= 1.2
+    assert 1.5 <= upper <= 1.5 * (1 + tol)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"knob": "rho"}, "knob="), ({"x0_set": "box"}, "x0_set="), ({"tol": 0}, "tol="), ({"budget": 10}, "budget="), ({"dt": -1.0}, "dt=")],
+)
+def test_margin_refuses_bad_input(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        sj.margin(sj.paper_scenario("deadzone"), **kwargs)
