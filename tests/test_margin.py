@@ -134,6 +134,7 @@ def test_float32_gains_stay_within_the_certificates_widening():
                 assert rel.max() > C.GAIN_RTOL / 20  # the probe reaches the hard cases near +-pi
 
 
+@pytest.mark.slow  # fast twin: test_certify's printed gain at dt = 0, undecided with a diagnostic point
 def test_printed_gain_does_not_certify_the_sampled_loop():
     """Negative control: the printed (4.4b) gain, theta 1.1, Ts 1e-3 (its DOWN lemma is false near
     x1 = -pi, docs/design.md section 8)."""
@@ -207,6 +208,7 @@ def test_mutant_image_without_the_motion_certifies_where_a_trajectory_leaves(mon
         return {**b, "t_lo": out["s_lo"], "t_hi": out["s_hi"], "s_next_lo": out["s_lo"], "s_next_hi": out["s_hi"]}
 
     monkeypatch.setattr(R, "_step_bounds", frozen)
+    monkeypatch.setattr(R, "REFINE_DEPTH", 0)
     mutant = sj.certify_layer(sc, dt=1e-3, spread=1.6, refine=0)
     assert mutant.status == "certified"  # ... so a certificate alone is not evidence: the falsifier caught it
 
