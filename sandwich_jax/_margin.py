@@ -336,18 +336,20 @@ class _Falsifier:
 # ------------------------------------------------------------------ the search along the knob
 
 
-def _bisect(test, lo: float, hi: float, tol: float, log, what: str) -> tuple[float, float, object]:
-    """``test(lo)`` false-or-unknown side kept at lo, true at hi: shrink (lo, hi) until
-    (hi - lo) <= tol * hi. Returns (lo, hi, the result at hi)."""
+def _bisect(test, lo: float, hi: float, tol: float, log, what: str, found_at: str) -> tuple[float, float, object]:
+    """Shrink (lo, hi) until (hi - lo) <= tol * hi; ``test(k)`` gives a result or None, and a
+    result moves the end named by ``found_at`` ("lo": certified below, "hi": falsified above) to k.
+    Returns (lo, hi, the last result found)."""
     best = None
-    while hi - lo > tol * hi:
+    while hi - lo > tol * hi and hi > 1e-9:
         mid = 0.5 * (lo + hi)
-        res = test(mid)
+        res = test(mid) if mid > 0 else None
         log(f"{what} {mid:.4g}: {'yes' if res is not None else 'no'}  [{lo:.4g}, {hi:.4g}]")
-        if res is not None:
-            hi, best = mid, res
-        else:
+        if (res is not None) == (found_at == "lo"):
             lo = mid
+        else:
+            hi = mid
+        best = res if res is not None else best
     return lo, hi, best
 
 
@@ -373,38 +375,21 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, cells=CERT_CELLS):
             break
         below, k = k, k * 1.25 if k > 0 else 0.1
     if cex is not None and upper > k0:
-        _, upper, found = _bisect(falsified, below, upper, tol / 2, log, "falsify")
+        _, upper, found = _bisect(falsified, below, upper, tol / 2, log, "falsify", "hi")
         cex = found or cex
-    # from below: bisect the certified range under the smallest falsified value
+    # from below: the certified range under the smallest falsified value
     cert_of = lambda k: _certified(at(k), x0_set, cells)
     top = upper if math.isfinite(upper) else limit
     cert = cert_of(k0) if k0 < top else None
     log(f"certify {k0:.4g}: {'yes' if cert else 'no'}")
-    if cert is not None:
-        lo, hi = k0, top
-        c_hi = cert_of(hi) if not math.isfinite(upper) else None
-        if c_hi is not None:
-            return hi, c_hi, upper, cex
-        while hi - lo > tol / 2 * hi:
-            mid = 0.5 * (lo + hi)
-            c = cert_of(mid)
-            log(f"certify {mid:.4g}: {'yes' if c else 'no'}  [{lo:.4g}, {hi:.4g}]")
-            if c is not None:
-                lo, cert = mid, c
-            else:
-                hi = mid
-        return lo, cert, upper, cex
-    lo, hi = 0.0, k0  # not certified at the design value: look below it
-    best = None
-    while hi - lo > tol / 2 * hi and hi > 1e-6:
-        mid = 0.5 * (lo + hi)
-        c = cert_of(mid) if mid > 0 else None
-        log(f"certify {mid:.4g}: {'yes' if c else 'no'}  [{lo:.4g}, {hi:.4g}]")
-        if c is not None:
-            lo, best = mid, c
-        else:
-            hi = mid
-    return (lo if best is not None else math.nan), best, upper, cex
+    if cert is not None and not math.isfinite(upper):
+        c_top = cert_of(top)
+        if c_top is not None:
+            return top, c_top, upper, cex
+    lo, hi = (k0, top) if cert is not None else (0.0, k0)  # not certified at the design value: look below it
+    lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo")
+    cert = found or cert
+    return (lo if cert is not None else math.nan), cert, upper, cex
 
 
 def _probability(sc, knob, x0_set, dt, values, n, seed, falsifier) -> list:

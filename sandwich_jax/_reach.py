@@ -258,15 +258,16 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: flo
         bad = ~out["bounds_ok"] | ~(b["t_hi"] <= band) | ~(b["t_lo"] >= -band) | ~(b["x1_next_lo"] >= -b1) | ~(b["x1_next_hi"] <= b1)
         # sound but loose: an UP (DOWN) item whose s may fall (rise) lets the fixpoint creep along s;
         # refine it while the depth allows, then keep it as it is
-        loose = (
-            ~bad & (depth < REFINE_DEPTH) & (((todo["case"] == UP) & (out["S_lo"] <= 0)) | ((todo["case"] == DOWN) & (out["S_hi"] >= 0)))
-        )
+        splittable = (depth < REFINE_DEPTH) & np.any(todo["cls"] != 0, axis=1)  # a point y-box cannot be halved
+        wrong_way = ((todo["case"] == UP) & (out["S_lo"] <= 0)) | ((todo["case"] == DOWN) & (out["S_hi"] >= 0))
+        loose = ~bad & splittable & wrong_way
         keep = ~bad & ~loose
         done_items.append({k: v[keep] for k, v in todo.items()})
         done_out.append({k: v[keep] for k, v in {**out, **b}.items()})
         if not (bad | loose).any():
             break
-        if bad.any() and depth == REFINE_DEPTH:
+        if (bad & ~splittable).any():
+            bad = bad & ~splittable
             j = int(np.flatnonzero(bad)[np.argmax(np.maximum(b["t_hi"] - band, -band - b["t_lo"])[bad])])
             where = {
                 "case": {UP: "UP", ZERO: "ZERO", DOWN: "DOWN"}[int(todo["case"][j])],

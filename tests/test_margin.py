@@ -243,20 +243,25 @@ def test_no_trajectory_leaves_where_the_layer_is_certified(layer_cert):
 # ------------------------------------------------------------------ the search along the knob
 
 
-def test_search_brackets_the_thresholds_within_tol(monkeypatch):
-    """With a certificate that holds below 1.2 and trajectories that leave above 1.5, the search
-    returns lower in (1.2 (1 - tol), 1.2] and upper in [1.5, 1.5 (1 + tol))."""
+@pytest.mark.parametrize("certified_to, falsified_from", [(1.2, 1.5), (0.8, 1.5), (1.2, np.inf)])
+def test_search_brackets_the_thresholds_within_tol(monkeypatch, certified_to, falsified_from):
+    """With a certificate that holds up to ``certified_to`` and trajectories that leave from
+    ``falsified_from`` on, the search returns lower in (certified_to (1 - tol), certified_to] and
+    upper in [falsified_from, falsified_from (1 + tol)) (inf if none up to the limit)."""
 
     class Falsifier:
         def search(self, pt):
-            return {"k": pt.spread} if pt.spread >= 1.5 else None
+            return {"k": pt.spread} if pt.spread >= falsified_from else None
 
-    monkeypatch.setattr(M, "_certified", lambda pt, x0_set, cells=0: "cert" if pt.spread <= 1.2 else None)
+    monkeypatch.setattr(M, "_certified", lambda pt, x0_set, cells=0: "cert" if pt.spread <= certified_to else None)
     tol = 0.02
     lower, cert, upper, cex = M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lambda line: None)
-    assert cert == "cert" and cex["k"] == upper
-    assert 1.2 * (1 - tol) <= lower <= 1.2
-    assert 1.5 <= upper <= 1.5 * (1 + tol)
+    assert cert == "cert"
+    assert certified_to * (1 - tol) <= lower <= certified_to
+    if np.isfinite(falsified_from):
+        assert cex["k"] == upper and falsified_from <= upper <= falsified_from * (1 + tol)
+    else:
+        assert upper == np.inf and cex is None
 
 
 @pytest.mark.parametrize(
