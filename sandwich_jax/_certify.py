@@ -357,7 +357,8 @@ def piece_ends(mag_lo, mag_hi, v_a, v_b):
 
 
 def carried_piece(items: dict, a, b):
-    """The piece a child of a cell inherits: the evaluated absolute range [a, b] of its parent."""
+    """The piece a child of a cell inherits: the evaluated absolute range [a, b] of its parent
+    (``a``, ``b`` are FULL_PIECE where the parent's gains did not bound its command)."""
     return np.asarray(a, float), np.asarray(b, float)
 
 
@@ -367,8 +368,9 @@ def cut_pieces(a, b, n):
     rep = np.repeat(np.arange(len(n)), n)
     k = np.concatenate([np.arange(m) for m in n]) if len(n) else np.zeros(0, int)
     a, b, m = a[rep], b[rep], n[rep]
-    edge = lambda j: np.where(j <= 0, a, np.where(j >= m, b, a + (b - a) * j / m))
-    return rep, edge(k), edge(k + 1)
+    with np.errstate(invalid="ignore"):  # an uncut infinite piece (n = 1) never takes the middle branch
+        edge = lambda j: np.where(j <= 0, a, np.where(j >= m, b, a + (b - a) * j / m))
+        return rep, edge(k), edge(k + 1)
 
 
 def _region_clip(c, x_lo, x_hi, s_a, s_b):
@@ -419,7 +421,8 @@ def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, x_r
         in_piece = jnp.ones((), bool)
     else:
         a, b = piece_ends(mag_lo, mag_hi, v_a, v_b)
-        in_piece = (case == ZERO) | (a <= b)  # an empty piece: the law commands no |v| of it here
+        # an empty piece: the law commands no |v| of it here (NaN gains are no empty piece: they fail)
+        in_piece = (case == ZERO) | ~gains_ok | (a <= b)
     va = jnp.where(case == UP, a, jnp.where(case == DOWN, -b, 0.0))
     vb = jnp.where(case == UP, b, jnp.where(case == DOWN, -a, 0.0))
     u_lo, u_hi = _input_set(sts, sets, case, va, vb)
@@ -461,6 +464,7 @@ def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, x_r
         "score": score,
         "valid": possible & nonempty & in_piece,  # the law can be in this case and piece here
         "bounds_ok": bounds_ok,  # every enclosure found and finite: the raw bounds are sound
+        "gains_ok": gains_ok,  # [mag_lo, mag_hi] bounds the command (else the children start from every |v|)
         "x1_lo": x_lo[0],
         "x1_hi": x_hi[0],
         "r2_lo": r_lo[min(1, sc.order - 1)],  # the period's enclosure of x2
@@ -685,7 +689,12 @@ def _bnb(sts: _Setup, sets: _Sets, true: dict, region: Region, vup_hi, vdn_hi, w
         again = failed | refine
         if again.any():
             more = _take(batch, again)
-            children, left = _split(sts, more, out["mag_lo"][again], out["mag_hi"][again], failed[again], out["score"][again], min_width)
+            # a parent without valid gains (an empty inner box, NaN) does not bound the command:
+            # its children start again from every |v|
+            valid = out["gains_ok"][again]
+            a = np.where(valid, out["mag_lo"][again], FULL_PIECE[0])
+            b = np.where(valid, out["mag_hi"][again], FULL_PIECE[1])
+            children, left = _split(sts, more, a, b, failed[again], out["score"][again], min_width)
             stuck.append(left)
             queue = _concat([queue, children]) if len(children["case"]) else queue
     at_min = sum(len(s["case"]) for s in stuck)
@@ -829,6 +838,7 @@ def _certify(sc: Scenario, dt, spread, spreads, user_region, min_width, max_cell
     adaptive = sc.actuator == "backlash" and sc.theta_rule == "adaptive"
     d_min, d_max = backlash_gap(sc) if sc.actuator == "backlash" else (0.0, 0.0)
     c_r_max = float(sc.act["c_r"].hi) if sc.actuator == "backlash" else 0.0
+    c_r_min = float(sc.act["c_r"].lo) if sc.actuator == "backlash" else 0.0
     vdn_hi = None
     budget, evaluated, reason = max_cells, 0, ""
     for _ in range(REGION_ROUNDS):
@@ -836,7 +846,7 @@ def _certify(sc: Scenario, dt, spread, spreads, user_region, min_width, max_cell
         # sup of the gains over the region (every y lies in some first cell): bounds of the adaptive v
         K_r_max, K_l_max = _gain_sup(sts, _initial_cells(sts, sets, region, width0))
         vup_hi = max(sc.theta[0] * K_r_max, d_max, c_r_max) * (1 + GAIN_RTOL)
-        base = max(sc.theta[1] * K_l_max, d_max) * (1 + GAIN_RTOL)
+        base = max(sc.theta[1] * K_l_max, d_max - min(0.0, c_r_min)) * (1 + GAIN_RTOL)  # |v_0| <= d_max - wlo_0
         if vdn_hi is None:
             vdn_hi = 2.0 * base if (adaptive and dt > 0) else base
         acc, n_eval, (at_min, queued), diagnostic, cells, down = _bnb(sts, sets, true, region, vup_hi, vdn_hi, width0, min_width, budget)

@@ -40,6 +40,7 @@ X0_SETS = ("layer", "paper")
 LIMITS = {"spread": 4.0, "dt": 0.05, "theta": 20.0}  # the search stops here: upper = inf beyond
 HORIZON = 5.0  # s simulated per falsification draw
 REPLAY_SUBSTEPS = 8  # RK4 substeps per period of the float64 replay of a counterexample
+EXCESS_RTOL = 1e-6  # a counterexample leaves the band by more than this, relative (float64 replay)
 CERT_CELLS = 400_000  # cell budget of each one-step certificate inside a margin search
 SENSITIVITY_CELLS = 100_000  # the same inside the per-parameter searches
 
@@ -160,6 +161,8 @@ def _certified(pt: _Point, x0_set: str, cells: int = CERT_CELLS) -> Certificate 
         cert = certify_layer(pt.sc, dt=pt.dt, spread=pt.spread, spreads=spreads)
         if cert.status == "certified":
             return cert
+    if pt.sc.order != 2:  # the one-step certificate needs a user region there: nothing to certify with
+        return None
     cert = certify(pt.sc, dt=pt.dt, spread=pt.spread, spreads=spreads, max_cells=cells)
     if cert.status == "certified" and cert.lam1 <= band and cert.lam2 <= band:
         return cert
@@ -242,6 +245,16 @@ class _Falsifier:
         value = np.where(m["reached"], width - _band(pt.sc), -np.inf)
         return np.where(m["nonfinite"], np.inf, value), flat
 
+    def in_x0(self, pt: _Point, x0: np.ndarray, params: dict) -> bool:
+        """x0 in X0, rechecked in float64 with the draw's own true breakpoints."""
+        if self.x0_set == "paper":
+            return bool(np.all(x0 == np.asarray(pt.sc.x0, float)))
+        n = pt.sc.order
+        b_r = np.array([[params[f"b_r{i + 1}"] for i in range(n)]])
+        b_l = np.array([[params[f"b_l{i + 1}"] for i in range(n)]])
+        s0 = float(np.dot(pt.sc.c, x0))
+        return abs(s0) <= float(_eps_of(pt.sc, x0[None], b_r, b_l)[0]) and abs(x0[0]) <= _band(pt.sc) / pt.sc.c[0]
+
     def initial(self, pt: _Point, flat: np.ndarray, rng) -> np.ndarray | None:
         if self.x0_set == "paper":
             return None
@@ -308,14 +321,17 @@ class _Falsifier:
         s = np.asarray(rec["s"][0], float)
         eps = np.minimum(np.asarray(rec["eps1"][0]), np.asarray(rec["eps2"][0]))
         entered = np.flatnonzero(np.abs(s) <= eps)
-        if not len(entered):
+        x0_used = np.asarray(pt.sc.x0 if x0 is None else x0, float)
+        if not len(entered) or not self.in_x0(pt, x0_used, dict(zip(names, flat))):
             return None
         after = np.arange(len(s)) >= entered[0]
-        out = after & ~(np.abs(s) <= band)  # NaN counts as outside
+        finite = np.isfinite(s)
+        first_bad = np.flatnonzero(~finite)
+        end = first_bad[0] if len(first_bad) else len(s)  # a failed draw is counted by the Monte Carlo, not a counterexample
+        out = after & (np.arange(len(s)) < end) & (np.abs(np.where(finite, s, 0.0)) > band * (1 + EXCESS_RTOL))
         if not out.any():
             return None
-        x0_used = np.asarray(pt.sc.x0 if x0 is None else x0, float)
-        width = float(np.nanmax(np.abs(s[after]))) if np.isfinite(s[after]).all() else math.inf
+        width = float(np.max(np.abs(s[after & (np.arange(len(s)) < end)])))
         return {
             "x0": [float(v) for v in x0_used],
             "params": {k: float(v) for k, v in zip(names, flat)},
@@ -336,12 +352,12 @@ class _Falsifier:
 # ------------------------------------------------------------------ the search along the knob
 
 
-def _bisect(test, lo: float, hi: float, tol: float, log, what: str, found_at: str) -> tuple[float, float, object]:
-    """Shrink (lo, hi) until (hi - lo) <= tol * hi; ``test(k)`` gives a result or None, and a
-    result moves the end named by ``found_at`` ("lo": certified below, "hi": falsified above) to k.
-    Returns (lo, hi, the last result found)."""
+def _bisect(test, lo: float, hi: float, tol: float, log, what: str, found_at: str, floor: float = 0.0) -> tuple[float, float, object]:
+    """Shrink (lo, hi) until (hi - lo) <= tol * hi (or hi <= floor); ``test(k)`` gives a result or
+    None, and a result moves the end named by ``found_at`` ("lo": certified below, "hi": falsified
+    above) to k. Returns (lo, hi, the last result found)."""
     best = None
-    while hi - lo > tol * hi and hi > 1e-9:
+    while hi - lo > tol * hi and hi > floor:
         mid = 0.5 * (lo + hi)
         res = test(mid) if mid > 0 else None
         log(f"{what} {mid:.4g}: {'yes' if res is not None else 'no'}  [{lo:.4g}, {hi:.4g}]")
@@ -386,10 +402,27 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, cells=CERT_CELLS):
         c_top = cert_of(top)
         if c_top is not None:
             return top, c_top, upper, cex
-    lo, hi = (k0, top) if cert is not None else (0.0, k0)  # not certified at the design value: look below it
-    lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo")
+    lo, hi = (k0, top) if cert is not None else (0.0, k0)  # not certified at the design value: look below it, 6 halvings at most
+    lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
     cert = found or cert
+    if cex is not None:
+        check_consistent(cert_of, upper, cex)
     return (lo if cert is not None else math.nan), cert, upper, cex
+
+
+class InconsistentMargin(RuntimeError):
+    """A knob value is both certified and falsified: a certificate or the replay is wrong."""
+
+
+def check_consistent(cert_of, upper: float, cex: dict) -> None:
+    """The certificates must fail where a replayed trajectory leaves the band (a guard against an
+    unsound certificate, at the cost of one more certificate per search)."""
+    cert = cert_of(upper)
+    if cert is not None:
+        raise InconsistentMargin(
+            f"knob value {upper:g} is certified ({cert.status}, Lam {cert.lam1:.4g}) and falsified (x0 {cex['x0']}, "
+            f"sample {cex['sample']}, |s| {cex['width']:.4g} > {cex['band']:.4g}): report this as a bug"
+        )
 
 
 def _probability(sc, knob, x0_set, dt, values, n, seed, falsifier) -> list:

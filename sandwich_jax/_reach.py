@@ -243,7 +243,7 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: flo
     for depth in range(REFINE_DEPTH + 1):
         out = _evaluate(sts, sets, todo, vup_hi, vdn_hi)
         width = out["mag_hi"] - out["mag_lo"]
-        wide = out["valid"] & (todo["case"] != ZERO) & (dt > 0) & np.isfinite(width) & (width > U_PIECE)
+        wide = out["valid"] & out["gains_ok"] & (todo["case"] != ZERO) & (dt > 0) & np.isfinite(width) & (width > U_PIECE)
         if wide.any():
             n = np.clip(np.ceil(width[wide] / U_PIECE), 2, 64).astype(int)
             rep, v_a, v_b = cut_pieces(out["mag_lo"][wide], out["mag_hi"][wide], n)
@@ -359,7 +359,8 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items) 
     c_r_max = float(sc.act["c_r"].hi) if sc.actuator == "backlash" else 0.0
     K_r_max, K_l_max = _gain_sup(sts, _initial_cells(sts, sets, region, 0.02))
     vup_hi = max(sc.theta[0] * K_r_max, d_max, c_r_max) * (1 + GAIN_RTOL)
-    base = max(sc.theta[1] * K_l_max, d_max) * (1 + GAIN_RTOL)
+    c_r_min = float(sc.act["c_r"].lo) if sc.actuator == "backlash" else 0.0
+    base = max(sc.theta[1] * K_l_max, d_max - min(0.0, c_r_min)) * (1 + GAIN_RTOL)  # |v_0| <= d_max - wlo_0
     vdn_hi = 1.5 * base if adaptive else base
     evaluated, status, reason, where, result = 0, "undecided", "", None, None
     for level in range(refine + 1):

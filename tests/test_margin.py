@@ -65,10 +65,13 @@ def _probe_measurements(sc, cert, rng, m):
     """Real measurements (float64) of random states of the region (random true breakpoints) and
     corners of the proven cells, with the case and |v| the float32 controller commands at their
     float32 roundings; only the samples where the law commands v != 0."""
-    lo, _ = cert.region
-    x1 = rng.uniform(lo[0], -lo[0], m)
-    s = rng.uniform(-cert.region_s, cert.region_s, m)
-    x = np.stack([x1, (s - sc.c[0] * x1) / sc.c[1]], 1)
+    lo, hi = cert.region
+    if np.isfinite(cert.region_s):  # the parallelogram
+        x1 = rng.uniform(lo[0], hi[0], m)
+        s = rng.uniform(-cert.region_s, cert.region_s, m)
+        x = np.stack([x1, (s - sc.c[0] * x1) / sc.c[1]], 1)
+    else:  # a user box
+        x = rng.uniform(lo, hi, (m, 2))
     br = np.asarray(sc.b_r.nominal) + np.asarray(sc.b_r.radius) * rng.uniform(-1, 1, (m, 2))
     bl = np.asarray(sc.b_l.nominal) + np.asarray(sc.b_l.radius) * rng.uniform(-1, 1, (m, 2))
     m_r, m_l = np.asarray(sc.m_r), np.asarray(sc.m_l)
@@ -110,7 +113,8 @@ def test_mutant_fractional_pieces_leave_commands_no_proven_piece_covers(monkeypa
     sc = sj.paper_scenario("deadzone")
     cert = _dz_certificate()
     y, case, mag = _probe_measurements(sc, cert, np.random.default_rng(0), 6000)
-    assert cert.status != "certified" or _uncovered(cert, y, case, mag).any()
+    assert cert.status == "certified"  # the bug is silent ...
+    assert _uncovered(cert, y, case, mag).any()  # ... and the coverage check finds the commands it left out
 
 
 def test_float32_gains_stay_within_the_certificates_widening():
@@ -118,8 +122,8 @@ def test_float32_gains_stay_within_the_certificates_widening():
     GAIN_RTOL. Measured worst case (near x1 = +-pi): 1.5e-5."""
     rng = np.random.default_rng(1)
     m = 200_000
-    x1 = np.concatenate([rng.uniform(-4, 4, m // 2), np.pi * rng.choice([-1, 1], m // 2) + rng.normal(0, 0.1, m // 2)])
-    x = np.stack([x1, rng.uniform(-0.6, 0.6, m)], 1)
+    x1 = np.concatenate([rng.uniform(-4.2, 4.2, m // 2), np.pi * rng.choice([-1, 1], m // 2) + rng.normal(0, 0.1, m // 2)])
+    x = np.stack([x1, rng.uniform(-0.7, 0.7, m)], 1)  # the layer grid reaches |x1| = 4.14
     for act in ("deadzone", "backlash"):
         sc = sj.paper_scenario(act)
         y = np.asarray(sj.dead_zone(jnp.asarray(x, jnp.float32), 1.0, 0.7, 0.1, 0.1))
@@ -143,13 +147,25 @@ def test_printed_gain_does_not_certify_the_sampled_loop():
     assert cert.lam1 == np.inf
 
 
-def test_the_region_is_the_parallelogram_and_its_box_corners_are_not_in_it(deadzone_cert):
-    r = C.Region(*deadzone_cert.region, (0.1, 1.5), deadzone_cert.region_s)
+def test_a_start_in_a_corner_of_the_regions_box_leaves_the_box(deadzone_cert):
+    """The region is the parallelogram |x1| <= B1, |s| <= S, not its bounding box: from the box's
+    corner (B1, x2_max), where s = 2 c1 B1 + S > S, the loop carries x1 past B1."""
+    sc = sj.paper_scenario("deadzone")
     assert deadzone_cert.summary()["region_shape"].startswith("parallelogram")
     lo, hi = deadzone_cert.region
-    corners = np.array([[lo[0], lo[1]], [hi[0], hi[1]]])
-    assert not r.contains(corners).any()  # |s| > S there: a start there may leave the region
-    assert r.contains(np.zeros((1, 2))).all()
+    nominal = {k: np.array([u.nominal]) for k, u in sc.uncertain_params().items()}
+    m = sj.simulate_draws(sc, sj.SimConfig(t_final=2.0, dt=1e-3), nominal, np.array([[hi[0], hi[1]]]))
+    assert m.x_max[0, 0] > hi[0]
+
+
+def test_coverage_holds_when_the_first_cells_are_wider_than_the_sensors_accuracy():
+    """First cells of 0.05, wider than 2 m rho_b = 0.021, so their inner boxes are empty: the
+    children of such a cell must start from every |v| again (an audit's finding)."""
+    sc = sj.paper_scenario("deadzone")
+    cert = sj.certify(sc, dt=DT, cell_width=0.05, region=([-1.2, -0.5], [1.2, 0.5]))
+    assert cert.status == "certified", cert.reason
+    y, case, mag = _probe_measurements(sc, cert, np.random.default_rng(5), 3000)
+    assert not _uncovered(cert, y, case, mag).any()
 
 
 # ------------------------------------------------------------------ the layer certificate (reachable set)
@@ -185,22 +201,20 @@ def test_runs_from_the_layer_stay_inside_the_layer_certificates_bound(layer_cert
     tol = 1e-4  # float32 simulation against the real loop
     assert np.all(arrays["width_upper"] <= layer_cert.lam1 + tol)
     assert np.all(arrays["width_lower"] <= layer_cert.lam2 + tol)
-    # the fixpoint holds every sampled state: each run's x1 range lies in the visited cells' range
+    # the fixpoint holds every sampled state: each run's largest |x1| lies in the visited columns
     reach = layer_cert.cell_boxes["reach"]
     e1 = layer_cert.cell_boxes["x1_edges"]
     cols = np.flatnonzero(reach.any(axis=1))
-    assert np.all(np.abs(x0[:, 0]) <= max(abs(e1[cols[0]]), abs(e1[cols[-1] + 1])))
+    assert np.all(arrays["x_max"][:, 0] <= max(abs(e1[cols[0]]), abs(e1[cols[-1] + 1])))
 
 
-def test_mutant_image_without_the_motion_certifies_where_a_trajectory_leaves(monkeypatch):
+def test_mutant_image_without_the_motion_is_caught_by_the_margins_consistency_check(monkeypatch):
     """A planted bug (the image of a cell is the cell itself: no Ts S term) closes the fixpoint at
     once and 'certifies' a spread at which the falsifier finds a replayed trajectory that leaves the
-    band; the real certificate does not certify there."""
+    band: the margin's consistency check must refuse to report it."""
     sc = sj.paper_scenario("deadzone")
-    pt = M._point(sc, "spread", 1.6, 1e-3, None)
-    cex = M._Falsifier("spread", "layer", 0, 1024, 5.0).search(pt)
+    cex = M._Falsifier("spread", "layer", 0, 1024, 5.0).search(M._point(sc, "spread", 1.6, 1e-3, None))
     assert cex is not None and cex["width"] > cex["band"]
-    assert sj.certify_layer(sc, dt=1e-3, spread=1.6, refine=0).status == "undecided"
     real = R._step_bounds
 
     def frozen(dt, out):
@@ -209,8 +223,26 @@ def test_mutant_image_without_the_motion_certifies_where_a_trajectory_leaves(mon
 
     monkeypatch.setattr(R, "_step_bounds", frozen)
     monkeypatch.setattr(R, "REFINE_DEPTH", 0)
-    mutant = sj.certify_layer(sc, dt=1e-3, spread=1.6, refine=0)
-    assert mutant.status == "certified"  # ... so a certificate alone is not evidence: the falsifier caught it
+    cert_of = lambda k: M._certified(M._point(sc, "spread", k, 1e-3, None), "layer")
+    with pytest.raises(M.InconsistentMargin, match="certified .* and falsified"):
+        M.check_consistent(cert_of, 1.6, cex)
+
+
+@pytest.mark.slow  # the fast twin above checks the same search with a planted certificate
+def test_the_real_layer_certificate_does_not_certify_where_a_trajectory_leaves():
+    sc = sj.paper_scenario("deadzone")
+    assert sj.certify_layer(sc, dt=1e-3, spread=1.6, refine=0).status == "undecided"
+
+
+@pytest.mark.slow  # 25 s: the adaptive backlash through the layer fixpoint (the dead zone is the fast twin)
+def test_adaptive_backlash_layer_certificate_and_runs_from_the_layer():
+    sc = sj.paper_scenario("backlash")
+    cert = sj.certify_layer(sc, dt=1e-3, refine=0)
+    assert cert.status == "certified", cert.reason
+    flat, x0, falsifier = _layer_draws(sc, 1.0, 512, 3)
+    cfg = falsifier.config(1e-3)
+    arrays = M.per_draw_arrays(sj.simulate_draws(sc, cfg, M.structure(sc.uncertain_params(), flat), x0), cfg.n_steps, cfg.dt)
+    assert np.all(np.maximum(arrays["width_upper"], arrays["width_lower"]) <= max(cert.lam1, cert.lam2) + 1e-4)
 
 
 # ------------------------------------------------------------------ the falsifier against the NumPy reference
