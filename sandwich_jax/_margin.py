@@ -532,6 +532,10 @@ def margin(
         "seed": seed,
         "sensitivity_tol": sensitivity_tol,
         "probability_draws": probability_draws,
+        "certify_max_cells": CERT_CELLS,
+        "sensitivity_max_cells": SENSITIVITY_CELLS,
+        "replay_substeps": REPLAY_SUBSTEPS,
+        "limit": LIMITS[knob],
     }
     return Margin(
         knob=knob,
