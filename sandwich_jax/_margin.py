@@ -451,7 +451,7 @@ def _probability(sc, knob, x0_set, dt, values, n, seed, falsifier) -> list:
                 "knob_value": float(k),
                 "n": nn,
                 "violations": kk,
-                "fraction": kk / nn if nn else math.nan,
+                "fraction": kk / nn if nn else None,
                 "cp95": clopper_pearson_upper(kk, nn),
                 "per_run_violations": int(m["violated"].sum()),
                 "failed": int(m["nonfinite"].sum()),

@@ -5,6 +5,7 @@ falsifier's counterexamples against the independent NumPy reference of the close
 """
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -303,3 +304,23 @@ def test_search_brackets_the_thresholds_within_tol(monkeypatch, certified_to, fa
 def test_margin_refuses_bad_input(kwargs, match):
     with pytest.raises(ValueError, match=match):
         sj.margin(sj.paper_scenario("deadzone"), **kwargs)
+
+
+def test_margin_summary_is_strict_json_when_nothing_was_certified_or_falsified():
+    m = sj.Margin(
+        knob="spread", x0_set="layer", lower=float("nan"), upper=float("inf"), lower_certificate=None, counterexample=None,
+        sensitivity={"a1": (float("nan"), float("inf"))}, probability=[], band=0.368, dt=1e-3, tol=0.01, seconds=0.0, settings={},
+    )  # fmt: skip
+    s = json.loads(json.dumps(m.summary(), allow_nan=False))
+    assert s["lower"] is None and s["upper"] is None and s["gap"] is None
+    assert "not certified" in m.headline() and "no trajectory left" in m.headline()
+
+
+@pytest.mark.slow  # about 2 min: the whole margin along dt (its parts have fast tests above)
+def test_margin_along_dt_brackets_a_certified_and_a_falsified_period():
+    sc = sj.paper_scenario("deadzone")
+    m = sj.margin(sc, knob="dt", tol=0.05, budget=512, sensitivity=False, probability_points=2, probability_draws=200)
+    assert m.lower < m.upper and m.gap <= 0.1
+    assert m.lower_certificate["status"] == "certified" and m.lower_certificate["dt"] == pytest.approx(m.lower)
+    assert m.counterexample["dt"] == pytest.approx(m.upper) and m.counterexample["width"] > m.band
+    json.dumps(m.summary(), allow_nan=False)
