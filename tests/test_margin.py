@@ -324,3 +324,16 @@ def test_margin_along_dt_brackets_a_certified_and_a_falsified_period():
     assert m.lower_certificate["status"] == "certified" and m.lower_certificate["dt"] == pytest.approx(m.lower)
     assert m.counterexample["dt"] == pytest.approx(m.upper) and m.counterexample["width"] > m.band
     json.dumps(m.summary(), allow_nan=False)
+
+
+def test_each_knob_moves_only_its_own_setting():
+    sc = sj.paper_scenario("backlash")
+    spread, dt, theta = (M._point(sc, knob, 1.5 if knob != "dt" else 2e-3, 1e-3, None) for knob in M.KNOBS)
+    assert (spread.spread, spread.dt, spread.sc.theta) == (1.5, 1e-3, sc.theta)
+    assert (dt.spread, dt.dt, dt.sc.theta) == (1.0, 2e-3, sc.theta)
+    assert (theta.spread, theta.dt, theta.sc.theta) == (1.0, 1e-3, (1.5, 1.5))
+    single = M._point(sc, "spread", 2.0, 1e-3, "b_r")
+    nom, rad = M.flat_nominal_radius(sc.uncertain_params())
+    scale = single.scale()
+    names = M.flat_names(sc.uncertain_params())
+    assert all(scale[i] == (2.0 if n.startswith("b_r") else 1.0) for i, n in enumerate(names))
