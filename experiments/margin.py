@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Robustness margin of the Section 5 design on one scale (docs/design.md section 10).
+"""Robustness margin of the Section 5 design on one scale (docs/design.md section 11).
 
 For one actuator and one knob (the parameter spread, the control period dt, or theta1 = theta2):
 the largest value CERTIFIED (sj.certify_layer / sj.certify), the smallest FALSIFIED (a closed-loop
@@ -59,7 +59,7 @@ def _report_md(summary: dict, actuator: str) -> str:
         summary["headline"],
         "",
         f"Property: for every x0 in X0 ({summary['x0_set']}) and every p in P(k), once |s_k| <= eps(y_k), "
-        f"s stays in the band [-{summary['band']:.4g}, {summary['band']:.4g}] at every later sample (docs/design.md section 10).",
+        f"s stays in the band [-{summary['band']:.4g}, {summary['band']:.4g}] at every later sample (docs/design.md section 11).",
         "",
         "| | value |",
         "|---|---|",

@@ -67,7 +67,7 @@ class Certificate:
     ``status``: "certified" (every lemma proven: for every p in P, once |s_k| <= eps(y_k), s stays
     in [-lam2, lam1] while the state is in the region) or "undecided" (``reason`` says why;
     ``diagnostic``, when set, is a real point where a one-step lemma's sign is wrong: a place where
-    the proof fails, NOT a trajectory that leaves the layer, docs/design.md section 10).
+    the proof fails, NOT a trajectory that leaves the layer, docs/design.md section 11).
     ``eta_up``/``eta_down``: the smallest proven s' on UP cells and -s' on DOWN cells.
     ``region``: the bounding box (lo, hi) of the states the lemmas were proven on; for a derived
     region (n = 2) the region itself is the parallelogram |x1| <= ``region[1][0]``,

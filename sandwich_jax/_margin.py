@@ -1,4 +1,4 @@
-"""Robustness margins on one scale (docs/design.md section 10): for a knob k (the parameter spread,
+"""Robustness margins on one scale (docs/design.md section 11): for a knob k (the parameter spread,
 the control period dt, or theta1 = theta2 = theta), a proven lower bound, a falsified upper bound
 and the Monte Carlo violation probability in between, about ONE property:
 
@@ -47,7 +47,7 @@ SENSITIVITY_CELLS = 100_000  # the same inside the per-parameter searches
 
 @dataclasses.dataclass(frozen=True)
 class Margin:
-    """The result of :func:`margin` (field names are a contract; docs/design.md section 10).
+    """The result of :func:`margin` (field names are a contract; docs/design.md section 11).
 
     ``lower``: the largest knob value certified (nan if none was); ``upper``: the smallest one
     falsified (inf if none up to the search limit); ``gap = (upper - lower) / upper``.
@@ -476,7 +476,7 @@ def margin(
     probability_draws: int = 2000,
     progress=None,
 ) -> Margin:
-    """The robustness margin of ``scenario`` along ``knob`` (docs/design.md section 10).
+    """The robustness margin of ``scenario`` along ``knob`` (docs/design.md section 11).
 
     ``tol``: relative width of the brackets of both bisections; ``budget``: simulations per
     falsification (half vertices and uniform draws, half CMA-ES); ``horizon``: seconds simulated

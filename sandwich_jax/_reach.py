@@ -1,5 +1,5 @@
 """The layer certificate on the states a trajectory can visit after it has entered the layer
-(docs/design.md section 10): for every p in P, every x0 with |s(x0)| <= eps(y(x0)) in the region,
+(docs/design.md section 11): for every p in P, every x0 with |s(x0)| <= eps(y(x0)) in the region,
 s stays in the band [-eps2^max, eps1^max] at every later sample and between samples.
 
 No sign lemma is needed. The argument is an inductive invariant found as a fixpoint on a grid of
@@ -323,7 +323,7 @@ def certify_layer(
     """Certify the band [-eps^max, eps^max] for every trajectory that starts in the layer
     (|s(x0)| <= eps(y(x0)), |x1| <= eps^max / c1; u = 0 and the observer's first interval), for
     every true parameter in the sets scaled by ``spread`` (``spreads``: single sets apart), with
-    the sampled law of period ``dt`` > 0 (docs/design.md section 10). Order-2 plants only.
+    the sampled law of period ``dt`` > 0 (docs/design.md section 11). Order-2 plants only.
 
     ``grid``: cells along x1 and s of the first grid; ``refine``: how often the grid is doubled
     after an image leaves the band; ``max_items``: the budget of one-period enclosures.

@@ -297,7 +297,7 @@ def figure_sweep(rows: list, what: str, path, note: str = "") -> Path:
 
 
 def figure_margin(summary: dict, path) -> Path:
-    """The margin on one scale (docs/design.md section 10): the knob axis with the certified range,
+    """The margin on one scale (docs/design.md section 11): the knob axis with the certified range,
     the undecided band and the falsified range, the Monte Carlo violation probability with its
     Clopper-Pearson 95% bound; and the counterexample's s(t) against the band."""
     fig, (ax1, ax2) = _subplots(1, 2, figsize=(12, 4.2))

@@ -1,4 +1,4 @@
-"""Soundness of the certificates and the margin (docs/design.md sections 8 and 10): the law's own
+"""Soundness of the certificates and the margin (docs/design.md sections 8 and 11): the law's own
 commands against the proven pieces, planted bugs that must be caught, the float32 controller
 against the widening of its gains, the layer certificate against closed-loop runs, and the
 falsifier's counterexamples against the independent NumPy reference of the closed loop.
