@@ -57,6 +57,7 @@ X1_MARGIN = 1.125  # the grid reaches this many times B1 along x1: room for the 
 REFINE = 2  # refinements of the grid after an image leaves the band or the region
 Y_PIECE = 0.5  # pieces of a cell's measurements, in units of the width 2 m rho_b of one Q_i
 STREAK_ROUNDS = 3
+MAX_ITEMS = 6_000_000  # one-period enclosures per certificate: a bound on memory (unbounded refinement ran out of 24 GB here)
 REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up  # rounds of the adaptive DOWN bound (4.5): guess, fixpoint, streak bound, again
 
 
@@ -231,16 +232,20 @@ def _step_bounds(dt: float, out: dict) -> dict:
     }
 
 
-def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: float) -> tuple[dict, dict, dict | None]:
+def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: float, cap: int) -> tuple[dict, dict, dict | None]:
     """The one-period images of the items that the law can take. UP/DOWN items whose command range
     is wider than U_PIECE are evaluated again in absolute pieces of it (the same cell: the pieces
     cover its range); items whose image leaves the band or the region are refined, halving their
     measurement box up to REFINE_DEPTH times (a local branch and bound; the halves cover the box).
+    At most ``cap`` items are evaluated in all: past it, loose items are kept as they are (sound)
+    and an item that still leaves the band ends the evaluation as {"budget": True}.
     Returns (items, results, None) or, if an item stays outside after refinement, its record."""
+    used = 0
     dt = sts.dt
     done_items, done_out = [], []
     todo = items
     for depth in range(REFINE_DEPTH + 1):
+        used += len(todo["case"])
         out = _evaluate(sts, sets, todo, vup_hi, vdn_hi)
         width = out["mag_hi"] - out["mag_lo"]
         wide = out["valid"] & out["gains_ok"] & (todo["case"] != ZERO) & (dt > 0) & np.isfinite(width) & (width > U_PIECE)
@@ -278,6 +283,12 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: flo
                 "enclosure_found": bool(out["bounds_ok"][j]),
             }
             return {}, {}, where
+        if used + 2 * int((bad | loose).sum()) > cap:  # the budget: no more halving
+            if bad.any():
+                return {}, {}, {"budget": True}
+            done_items.append({k: v[loose] for k, v in todo.items()})
+            done_out.append({k: v[loose] for k, v in {**out, **b}.items()})
+            break
         todo = _halve_y({k: v[bad | loose] for k, v in todo.items()})
         todo["v_a"], todo["v_b"] = np.full(len(todo["case"]), FULL_PIECE[0]), np.full(len(todo["case"]), FULL_PIECE[1])
     cat = lambda parts: {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -295,8 +306,10 @@ def _fixpoint(sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vd
         items = _items(sc, sets, grid, frontier)
         if evaluated + len(items["case"]) > max_items:
             return {"status": "budget", "evaluated": evaluated, "visited": visited, "rounds": rounds}
-        items, out, where = _images(sts, sets, items, vup_hi, vdn_hi, band, grid.e1[-1])
+        items, out, where = _images(sts, sets, items, vup_hi, vdn_hi, band, grid.e1[-1], max_items - evaluated)
         rounds += 1
+        if where is not None and where.get("budget"):
+            return {"status": "budget", "evaluated": max_items, "visited": visited, "rounds": rounds}
         if where is not None:
             return {"status": "leaves", "where": where, "evaluated": evaluated, "visited": visited, "rounds": rounds}
         evaluated += len(items["case"])
@@ -318,7 +331,7 @@ def certify_layer(
     spreads: dict | None = None,
     grid: tuple = GRID,
     refine: int = REFINE,
-    max_items: int = 20_000_000,
+    max_items: int = MAX_ITEMS,
 ) -> Certificate:
     """Certify the band [-eps^max, eps^max] for every trajectory that starts in the layer
     (|s(x0)| <= eps(y(x0)), |x1| <= eps^max / c1; u = 0 and the observer's first interval), for
