@@ -41,7 +41,7 @@ def add_cluster_options(ap: argparse.ArgumentParser, shard: bool = False) -> Non
     and, with ``shard``, for one task of a job array."""
     from sandwich_jax.cluster import DEFAULT_TIMEOUT_S
 
-    g = ap.add_argument_group("more than one process (README, 'More than one machine')")
+    g = ap.add_argument_group("more than one process (docs/cluster.md)")
     g.add_argument("--coordinator", metavar="HOST:PORT", help="join a multi-process run whose process 0 listens at HOST:PORT")
     g.add_argument("--num-processes", type=int, metavar="N", help="number of processes of the run (with --coordinator)")
     g.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1 (with --coordinator); process 0 writes the files")

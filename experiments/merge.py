@@ -4,7 +4,7 @@ with the same settings writes: OUT/<actuator>/summary.json, draws.npz, report.md
 
 Each SHARD_DIR is the --out folder of one task. Shards of other settings, seeds or code, and a
 missing, repeated or unfinished shard are refused with a message naming it (exit 2), before
-anything is written. Example (a Slurm array of 4 tasks, see the README):
+anything is written. Example (a Slurm array of 4 tasks, see docs/cluster.md):
 
     python experiments/merge.py --out results results/shards/0 results/shards/1 results/shards/2 results/shards/3
 """

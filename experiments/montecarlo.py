@@ -42,7 +42,7 @@ MAX_TRACES = 256  # each traced draw is recorded in full
 ENVELOPE_POINTS, WORST = 250, 3
 LONG_RUN_S = 60.0  # warn with an estimate beyond this
 REFUSE_RUN_S = 3600.0  # refuse without --yes beyond this
-# Projection constants, measured on the project's 2-core machine (README, Reliability): draw-steps/s
+# Projection constants, measured on the project's 2-core machine (docs/cli.md): draw-steps/s
 # per device, resident bytes per draw (results on the host) and per draw of a chunk (its recorded
 # envelope signals and their reduction), checkpoint bytes per draw, and the fixed part.
 RATE_PER_DEVICE = {"float32": 3.0e7, "float64": 1.5e7}
@@ -313,7 +313,7 @@ def _fmt_time(s: float) -> str:
 
 
 def projection(n: int, chunk: int, n_steps: int, substeps: int, dtype: str, ndev: int, runs: int) -> dict:
-    """Projected peak memory, checkpoint disk and time of ``runs`` actuators (README, Reliability)."""
+    """Projected peak memory, checkpoint disk and time of ``runs`` actuators (docs/cli.md)."""
     # Each extra RK4 substep costs about 1.2 steps (measured: 4 substeps ran 4.6x slower than 1).
     rate = RATE_PER_DEVICE[dtype] * ndev / (1 + 1.2 * (substeps - 1))
     return {

@@ -140,7 +140,7 @@ def pack_state(x: tuple) -> tuple:
     XLA on the CPU has no multi-output fusion: with x_{n-1} and x_n carried as two arrays, each got
     its own fused RK4 kernel and the h evaluations they share (k1..k3) ran twice. A complex carry
     puts both components of a pair in one element of one output, so the shared stages are
-    computed once (measured: the backlash loop ran about 25% faster; README, design section).
+    computed once (measured: the backlash loop ran about 25% faster; docs/architecture.md).
     """
     tail = len(x) % 2
     head = (x[0],) if tail else ()
@@ -187,7 +187,7 @@ def _materialized(k, fn):
     observer, metrics, the RK4 stages) got its own fused kernel that recomputed the interval bounds
     and sin/cos of the whole law, about 8 times per step. Optimisation barriers are removed before
     fusion there; a conditional is not, and its outputs are buffers. ``k >= 0`` always holds but is
-    not known to the compiler. This made the closed loop 3x faster (README, design section).
+    not known to the compiler. This made the closed loop 3x faster (docs/architecture.md).
     """
     return lax.cond(k >= 0, fn, fn)
 

@@ -5,7 +5,7 @@
 interval extension. This is what ``immrax.natif`` does; we keep our own because the bound is
 evaluated at every control sample of every draw, inside a vmapped scan, and immrax's rules for
 sin, cos and integer powers use ``lax.switch``/``lax.cond``, which made the whole closed loop 5x
-slower here (measured; see the README's design section). Every rule below is branch-free
+slower here (measured; see docs/architecture.md). Every rule below is branch-free
 elementwise jnp code, so XLA fuses it with the rest of the step. The tests check soundness on
 random boxes and compare with immrax.
 

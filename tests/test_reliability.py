@@ -1,5 +1,5 @@
 """Reliability of the main job: every bad input is refused with one line and exit code 2 before any
-simulation; the README's table of bad inputs is this file's table."""
+simulation; the table of bad inputs in docs/cli.md is this file's table."""
 
 import importlib.util
 import json
@@ -159,8 +159,7 @@ def test_check_horizon_accepts_periods_that_divide_the_horizon():
 
 
 def _readme_rows() -> list[str]:
-    text = (ROOT / "README.md").read_text()
-    section = text.split("## Reliability", 1)[1].split("\n## ", 1)[0]
+    section = (ROOT / "docs" / "cli.md").read_text()
     rows = [m.group(1) for m in re.finditer(r"^\| `([^`]+)`", section, re.M)]
     return [row.replace("DIR", "{tmp}").replace("FILE", "{file}") for row in rows]
 
