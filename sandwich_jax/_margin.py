@@ -25,11 +25,15 @@ import math
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from ._certify import Certificate, certify
+from ._certify import Certificate, _Setup, certify
 from ._config import SimConfig
+from ._laws import measured_box
+from ._measurement import sliding_bounds
 from ._montecarlo import simulate_draws, trace_draws
+from ._nonlinearities import dead_zone
 from ._reach import certify_layer
 from ._report import clopper_pearson_upper, per_draw_arrays
 from ._scenario import Scenario, SetsError, check_positive_sets
@@ -141,9 +145,22 @@ def _point(sc: Scenario, knob: str, k: float, dt: float, only: str | None) -> _P
 
 
 def _band(sc: Scenario) -> float:
-    """eps^max: the width of Q along c when every sensor reads zero (3.9)-(3.11)."""
-    w = (np.asarray(sc.b_r.nominal) + sc.b_r.radius) + (np.asarray(sc.b_l.nominal) + sc.b_l.radius)
-    return float(np.sum(np.asarray(sc.c) * w))
+    """eps^max, the band the certificates prove (the width of Q along c when every sensor reads zero)."""
+    return _Setup(sc, 0.0).eps_max
+
+
+def _eps(sc: Scenario, x, b_r, b_l) -> np.ndarray:
+    """eps(y(x)) (3.9)-(3.11) per row of x (k, n) for true breakpoints b_r, b_l (k, n) or (n,):
+    the sensors (2.2) and the controller's own box (3.6), in float64."""
+    with jax.enable_x64(True):
+        y = dead_zone(jnp.asarray(x, float), jnp.asarray(sc.m_r), jnp.asarray(sc.m_l), jnp.asarray(b_r, float), jnp.asarray(b_l, float))
+        return np.asarray(sliding_bounds(*measured_box(sc, y), sc.c)[2])
+
+
+def _breakpoints(sc: Scenario, flat: np.ndarray):
+    """The true sensor breakpoints (k, n) of flat parameter rows (k, P)."""
+    p = structure(sc.uncertain_params(), flat)
+    return p["b_r"], p["b_l"]
 
 
 # ------------------------------------------------------------------ from below: certificates
@@ -176,30 +193,19 @@ def _paper_x0_in_layer(pt: _Point) -> bool:
     x0 = np.asarray(sc.x0, float)
     own = dict(pt.spreads)
     br, bl = sc.b_r.scaled(own.get("b_r", pt.spread)), sc.b_l.scaled(own.get("b_l", pt.spread))
-    eps = _eps_worst(sc, x0, br, bl)
+    # the smallest dead zones read zero least often: the smallest eps over the breakpoint sets
+    eps = float(_eps(sc, x0[None], br.lo, bl.lo)[0])
     return abs(float(np.dot(sc.c, x0))) <= eps and abs(x0[0]) <= _band(sc) / sc.c[0]
-
-
-def _eps_worst(sc, x, br, bl) -> float:
-    """The smallest eps(y(x)) over true breakpoints in the sets br, bl: a channel may read zero
-    only if it does for every breakpoint in the set."""
-    rho_r, rho_l = np.asarray(sc.b_r.radius, float), np.asarray(sc.b_l.radius, float)
-    zero = (x < np.asarray(br.lo)) & (x > -np.asarray(bl.lo))
-    wide = np.asarray(sc.b_r.nominal) + rho_r + np.asarray(sc.b_l.nominal) + rho_l
-    width = np.where(zero, wide, 2.0 * np.minimum(rho_r, rho_l))
-    return float(np.dot(sc.c, width))
 
 
 # ------------------------------------------------------------------ from above: falsification
 
 
-def _layer_x0(sc: Scenario, flat: np.ndarray, names, rng, band: float) -> np.ndarray:
+def _layer_x0(sc: Scenario, flat: np.ndarray, rng, band: float) -> np.ndarray:
     """One x0 per draw in X0 = the layer |s| <= eps(y) (with the draw's true breakpoints),
     |x1| <= band / c1: uniform in (x1, s) by rejection."""
     n = len(flat)
-    col = {k: j for j, k in enumerate(names)}
-    b_r = np.stack([flat[:, col[f"b_r{i + 1}"]] for i in range(sc.order)], 1)
-    b_l = np.stack([flat[:, col[f"b_l{i + 1}"]] for i in range(sc.order)], 1)
+    b_r, b_l = _breakpoints(sc, flat)
     b1 = band / sc.c[0]
     out = np.full((n, sc.order), np.nan)
     todo = np.arange(n)
@@ -209,20 +215,10 @@ def _layer_x0(sc: Scenario, flat: np.ndarray, names, rng, band: float) -> np.nda
         x1 = rng.uniform(-b1, b1, len(todo))
         s = rng.uniform(-band, band, len(todo))
         x = np.stack([x1, (s - sc.c[0] * x1) / sc.c[1]], 1)
-        ok = np.abs(s) <= _eps_of(sc, x, b_r[todo], b_l[todo])
+        ok = np.abs(s) <= _eps(sc, x, b_r[todo], b_l[todo])
         out[todo[ok]] = x[ok]
         todo = todo[~ok]
     return out
-
-
-def _eps_of(sc: Scenario, x, b_r, b_l) -> np.ndarray:
-    """eps(y(x)) of (3.9)-(3.11) for true breakpoints b_r, b_l (per row)."""
-    m_r, m_l = np.asarray(sc.m_r), np.asarray(sc.m_l)
-    y = np.where(x >= b_r, m_r * (x - b_r), np.where(x <= -b_l, m_l * (x + b_l), 0.0))
-    rho_r, rho_l = np.asarray(sc.b_r.radius, float), np.asarray(sc.b_l.radius, float)
-    wide = np.asarray(sc.b_r.nominal) + rho_r + np.asarray(sc.b_l.nominal) + rho_l
-    width = np.where(y > 0, 2 * rho_r, np.where(y < 0, 2 * rho_l, wide))
-    return width @ np.asarray(sc.c)
 
 
 class _Falsifier:
@@ -243,23 +239,19 @@ class _Falsifier:
         m = per_draw_arrays(simulate_draws(pt.sc, cfg, structure(sets, flat), x0), cfg.n_steps, cfg.dt)
         width = np.maximum(m["width_upper"], m["width_lower"])
         value = np.where(m["reached"], width - _band(pt.sc), -np.inf)
-        return np.where(m["nonfinite"], np.inf, value), flat
+        return np.where(m["nonfinite"], np.inf, value)
 
-    def in_x0(self, pt: _Point, x0: np.ndarray, params: dict) -> bool:
+    def in_x0(self, pt: _Point, x0: np.ndarray, flat: np.ndarray) -> bool:
         """x0 in X0, rechecked in float64 with the draw's own true breakpoints."""
         if self.x0_set == "paper":
             return bool(np.all(x0 == np.asarray(pt.sc.x0, float)))
-        n = pt.sc.order
-        b_r = np.array([[params[f"b_r{i + 1}"] for i in range(n)]])
-        b_l = np.array([[params[f"b_l{i + 1}"] for i in range(n)]])
         s0 = float(np.dot(pt.sc.c, x0))
-        return abs(s0) <= float(_eps_of(pt.sc, x0[None], b_r, b_l)[0]) and abs(x0[0]) <= _band(pt.sc) / pt.sc.c[0]
+        return abs(s0) <= float(_eps(pt.sc, x0[None], *_breakpoints(pt.sc, flat[None]))[0]) and abs(x0[0]) <= _band(pt.sc) / pt.sc.c[0]
 
     def initial(self, pt: _Point, flat: np.ndarray, rng) -> np.ndarray | None:
         if self.x0_set == "paper":
             return None
-        names = flat_names(pt.sc.uncertain_params())
-        return _layer_x0(pt.sc, flat, names, rng, _band(pt.sc))
+        return _layer_x0(pt.sc, flat, rng, _band(pt.sc))
 
     def search(self, pt: _Point) -> dict | None:
         """Vertices, uniform draws, then CMA-ES from the best; the worst draw if it leaves the band."""
@@ -276,7 +268,7 @@ class _Falsifier:
         x0 = self.initial(pt, flat, rng)
         keep = np.ones(n_first, bool) if x0 is None else np.all(np.isfinite(x0), axis=1)
         z, x0 = z[keep], None if x0 is None else x0[keep]
-        value, flat = self.excursion(pt, z, x0)
+        value = self.excursion(pt, z, x0)
         best = int(np.argmax(value))
         best_value, best_z, best_x0 = float(value[best]), z[best], None if x0 is None else x0[best]
         # CMA-ES over (z, and x0 as (x1, s)) from the best draw; x0 outside the layer scores -inf
@@ -292,12 +284,8 @@ class _Falsifier:
             if x0 is not None:
                 x1, s = cand[:, P] * b1, cand[:, P + 1] * band
                 cx0 = np.stack([x1, (s - pt.sc.c[0] * x1) / pt.sc.c[1]], 1)
-                cflat = nom + pt.scale() * rad * cz
-                col = {k: j for j, k in enumerate(names)}
-                b_r = np.stack([cflat[:, col[f"b_r{i + 1}"]] for i in range(2)], 1)
-                b_l = np.stack([cflat[:, col[f"b_l{i + 1}"]] for i in range(2)], 1)
-                ok = np.abs(s) <= _eps_of(pt.sc, cx0, b_r, b_l)
-            v, _ = self.excursion(pt, cz, cx0)
+                ok = np.abs(s) <= _eps(pt.sc, cx0, *_breakpoints(pt.sc, nom + pt.scale() * rad * cz))
+            v = self.excursion(pt, cz, cx0)
             v = np.where(ok, v, -np.inf)
             es.tell(list(cand), list(-np.where(np.isfinite(v), v, np.where(v > 0, 1e6, -1e6))))
             used += len(cand)
@@ -322,7 +310,7 @@ class _Falsifier:
         eps = np.minimum(np.asarray(rec["eps1"][0]), np.asarray(rec["eps2"][0]))
         entered = np.flatnonzero(np.abs(s) <= eps)
         x0_used = np.asarray(pt.sc.x0 if x0 is None else x0, float)
-        if not len(entered) or not self.in_x0(pt, x0_used, dict(zip(names, flat))):
+        if not len(entered) or not self.in_x0(pt, x0_used, flat):
             return None
         after = np.arange(len(s)) >= entered[0]
         finite = np.isfinite(s)
