@@ -6,17 +6,25 @@ No sign lemma is needed. The argument is an inductive invariant found as a fixpo
 the plane (x1, s) (n = 2), in which the region |x1| <= B1, |s| <= eps^max is a rectangle:
 
     X_0 = the grid cells that meet the entered set {x : |s(x)| <= eps(y(x))},
-    X_{j+1} = X_j  union  the cells that meet the one-period image of a cell of X_j,
+    X_{j+1} = X_j  union  the cells, within the barriers, that meet the image of a cell of X_j,
 
-stopping when no cell is added. The image of a cell is the certificate's own one-period enclosure
+stopping when nothing changes. The image of a cell is the certificate's own one-period enclosure
 (``_certify._cell``: the law's gains on the inner and outer boxes of the cell's measurements, the
 actuator's input set for the held command, the a-priori enclosure R of the period, S = s' over R):
-x1 moves by Ts [inf x2, sup x2] over R and s by Ts [inf S, sup S]. Every x_k after entering lies in
-the fixpoint (induction), and every cell of it keeps s in the band over its whole period, or the
-result is "undecided" and says where the image leaves it. The dead zone's Theorem 3 law is
-memoryless; for the backlash the held input is covered by its input set whatever the history, and
-the adaptive command (4.5) by the bounds of ``_certify`` (the DOWN streak bound from the proven
-decrease of the fixpoint's own DOWN cells).
+x1 moves by Ts [inf x2, sup x2] over R and s by Ts [inf S, sup S].
+
+Cell by cell alone the fixpoint creeps: the image of a cell meets the cell itself, so wherever
+s' may be > 0 it climbs a cell per period, however slowly s really rises while x1 sweeps past.
+So every column of cells also carries two barriers, lines in (x1, s) from the s range the column
+is entered with, s <= b + sigma d (x1 - edge) and s >= a - tau d' (x1 - edge'): a sample of a
+cell below the upper line stays below it if  min(0, s_top - b) + Ts (sup S - sigma inf d x2) <= 0
+(the lemma of ``_slope``: s rises by at most Ts sup S while the line rises by sigma times the
+motion along x1). Cells beyond the lines are not visited, and successors entering other columns
+obey the lines too. Every x_k after entering lies in the fixpoint (induction), and every cell of
+it keeps s in the band over its whole period, or the result is "undecided" and says where the
+image leaves it. The dead zone's Theorem 3 law is memoryless; for the backlash the held input is
+covered by its input set whatever the history, and the adaptive command (4.5) by the bounds of
+``_certify`` (the DOWN streak bound from the proven decrease of the fixpoint's own DOWN cells).
 """
 
 from __future__ import annotations
@@ -295,32 +303,171 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: flo
     return cat(done_items), cat(done_out), None
 
 
+ENTRY_STEPS = 8  # entry ranges are rounded outward to 1/ENTRY_STEPS of a cell's height
+
+_HULL = (  # per cell, over its items: (key, item output, reduction, empty value)
+    ("S_hi", "S_hi", np.maximum, -np.inf),
+    ("S_lo", "S_lo", np.minimum, np.inf),
+    ("r2_lo", "r2_lo", np.minimum, np.inf),
+    ("r2_hi", "r2_hi", np.maximum, -np.inf),
+    ("x1n_lo", "x1_next_lo", np.minimum, np.inf),
+    ("x1n_hi", "x1_next_hi", np.maximum, -np.inf),
+    ("sn_lo", "s_next_lo", np.minimum, np.inf),
+    ("sn_hi", "s_next_hi", np.maximum, -np.inf),
+)
+
+
+def _slope(dt: float, gap, rise, progress):
+    """The least slope sigma >= 0 of a barrier s = b + sigma * (progress along x1) that no sample
+    crosses: for each cell, gap = min(0, distance from the cell to the barrier's base), ``rise``
+    an upper bound of the barrier-ward s' over the period and ``progress`` a lower bound of the
+    motion along x1 in the barrier's direction; the cell keeps its samples below the barrier if
+    gap + Ts (rise - sigma progress) <= 0 (checked rounded outward). None if no sigma does."""
+    need = _up(gap + _up(dt * rise))  # the crossing distance with sigma = 0
+    fwd = progress > 0
+    sigma = max(0.0, float(np.max(_up(need[fwd] / _dn(dt * progress[fwd])), initial=0.0)))
+    sigma = float(_up(sigma * (1 + 1e-9)))
+    gain = np.where(progress > 0, _dn(_dn(dt * sigma) * progress), _dn(_up(dt * sigma) * progress))
+    return sigma if np.all(_up(need - gain) <= 0) else None
+
+
+def _barrier(dt: float, w: float, es, col: dict, cells, base: float, side: int):
+    """A barrier of one column of width w: s <= base + k dist (``side`` +1) or s >= base - k dist
+    (-1), dist = d (x1 - the column's edge where motion in direction d starts), k >= 0, that no
+    sample of the column's cells ``cells`` crosses (``_slope``, over the cells that meet the
+    barrier's side). The successor of a sample on its side obeys the same line at its own x1, in
+    the column or not. Returns (k, d), or None if neither direction holds."""
+    near = es[1:] if side > 0 else es[:-1]  # the cell's edge towards the barrier
+    far = es[:-1] if side > 0 else es[1:]
+    found = []
+    for d in (1, -1):
+        prog = col["r2_lo"] if d > 0 else -col["r2_hi"]
+        k = 0.0
+        while True:
+            edge = _up(base + _up(k * w)) if side > 0 else _dn(base - _up(k * w))
+            met = cells & ((far <= edge) if side > 0 else (far >= edge))
+            gap = np.minimum(0.0, _up(side * (near[met] - base)))
+            rise = col["S_hi"][met] if side > 0 else -col["S_lo"][met]
+            k_new = _slope(dt, gap, rise, prog[met]) if met.any() else 0.0
+            if k_new is None or k_new <= k:
+                break
+            k = k_new
+        if k_new is not None:
+            found.append((k_new, d))  # proven on the cells met by the line of slope k >= k_new
+    return min(found) if found else None
+
+
+def _line(barriers: dict, rows, side: int, x):
+    """Upper (``side`` +1) or lower (-1) barrier bounds on s at x1 = x of the columns ``rows``
+    (rounded outward); where a column has no barrier: none."""
+    k, d, base, anchor = (barriers[side][key][rows] for key in ("k", "d", "base", "anchor"))
+    dist = d * (np.asarray(x) - anchor)
+    held = np.isfinite(k)
+    return np.where(held, base + side * _up(np.where(held, k, 0.0) * _up(dist)), side * np.inf)
+
+
 def _fixpoint(sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vdn_hi, max_items: int) -> dict:
-    """The reachable-cell fixpoint on one grid: its cells, its bounds, or where it fails."""
-    sc = sts.sc
-    visited = _entered(sc, sts, sets, grid, b1)
-    frontier = np.flatnonzero(visited.reshape(-1))
+    """The reachable-cell fixpoint on one grid: its cells, its bounds, or where it fails.
+
+    Cell by cell (every cell met by the one-period image of a visited cell is visited), the image
+    of a cell meets the cell itself, so s could creep up a cell per period wherever s' may be > 0.
+    So each column also carries two barriers in the plane (x1, s) (``_barrier``), based on the s
+    range the column is entered with: no sample of the column crosses them, so cells beyond them
+    are not visited, and the successors that other columns are entered with obey the lines too.
+    Induction over the samples (columns closed: a sample on an edge is in both): each sample after
+    entering the layer lies in a visited cell and within the barriers of every column it is in.
+    Entry ranges and visited cells only grow, the barriers are recomputed from them each round,
+    and the fixpoint is a round that changes neither."""
+    sc, dt = sts.sc, sts.dt
+    n1 = grid.shape[0]
+    r0 = _entered(sc, sts, sets, grid, b1)
+    visited, evaluated = r0.copy(), np.zeros_like(r0)
+    cells = {k: np.full(grid.shape, empty) for k, _, _, empty in _HULL}
+    entry = np.stack([np.where(r0, grid.es[:-1], np.inf).min(1), np.where(r0, grid.es[1:], -np.inf).max(1)], 1)
+    column = np.repeat(np.arange(n1), grid.shape[1]).reshape(grid.shape)
+    edges = np.stack([grid.e1[:-1], grid.e1[1:]], 1)
+    barriers = {side: {"k": np.full(n1, np.inf), "d": np.ones(n1), "base": np.zeros(n1), "anchor": edges[:, 0].copy()} for side in (1, -1)}
+    bound = {1: np.full(n1, np.inf), -1: np.full(n1, -np.inf)}  # the highest and lowest s of a column's samples
+    keys = [None] * n1
     lam1 = lam2 = -np.inf
-    down, evaluated, rounds = [], 0, 0
-    while len(frontier):
-        items = _items(sc, sets, grid, frontier)
-        if evaluated + len(items["case"]) > max_items:
-            return {"status": "budget", "evaluated": evaluated, "visited": visited, "rounds": rounds}
-        items, out, where = _images(sts, sets, items, vup_hi, vdn_hi, band, grid.e1[-1], max_items - evaluated)
+    down, evaluated_n, rounds = [], 0, 0
+    while True:
+        frontier = np.flatnonzero((visited & ~evaluated).reshape(-1))
+        if len(frontier):
+            items = _items(sc, sets, grid, frontier)
+            if evaluated_n + len(items["case"]) > max_items:
+                return {"status": "budget", "evaluated": evaluated_n, "visited": visited, "rounds": rounds}
+            items, out, where = _images(sts, sets, items, vup_hi, vdn_hi, band, grid.e1[-1], max_items - evaluated_n)
+            if where is not None:
+                status = "budget" if where.get("budget") else "leaves"
+                used = max_items if status == "budget" else evaluated_n
+                return {"status": status, "where": where, "evaluated": used, "visited": visited, "rounds": rounds}
+            evaluated_n += len(items["case"])
+            evaluated.reshape(-1)[frontier] = True
+            for key, src, op, _ in _HULL:
+                op.at(cells[key].reshape(-1), items["cell"], out[src])
+            lam1 = max(lam1, float(out["t_hi"].max(initial=-np.inf)))
+            lam2 = max(lam2, float((-out["t_lo"]).max(initial=-np.inf)))
+            dn_rows = items["case"] == DOWN
+            if dn_rows.any():
+                down.append((out["mag_hi"][dn_rows], -out["S_hi"][dn_rows], out["s_lo"][dn_rows]))
         rounds += 1
-        if where is not None and where.get("budget"):
-            return {"status": "budget", "evaluated": max_items, "visited": visited, "rounds": rounds}
-        if where is not None:
-            return {"status": "leaves", "where": where, "evaluated": evaluated, "visited": visited, "rounds": rounds}
-        evaluated += len(items["case"])
-        lam1, lam2 = max(lam1, float(out["t_hi"].max(initial=-np.inf))), max(lam2, float((-out["t_lo"]).max(initial=-np.inf)))
-        dn_rows = items["case"] == DOWN
-        if dn_rows.any():
-            down.append((out["mag_hi"][dn_rows], -out["S_hi"][dn_rows], out["s_lo"][dn_rows]))
-        new = grid.touched(out["x1_next_lo"], out["x1_next_hi"], out["s_next_lo"], out["s_next_hi"]) & ~visited
-        visited |= new
-        frontier = np.flatnonzero(new.reshape(-1))
-    return {"status": "closed", "evaluated": evaluated, "visited": visited, "rounds": rounds, "lam1": lam1, "lam2": lam2, "down": down}
+        before = (visited.copy(), entry.copy())
+        live = visited & np.isfinite(cells["sn_lo"])
+        # the barriers of the columns whose entry range or visited cells changed
+        changed = np.zeros(n1, bool)
+        for i in range(n1):
+            key = (*entry[i], int(live[i].sum()))
+            if key == keys[i]:
+                continue
+            keys[i], changed[i] = key, True
+            col = {k: cells[k][i] for k in ("S_hi", "S_lo", "r2_lo", "r2_hi")}
+            w = edges[i, 1] - edges[i, 0]
+            for side, base in ((1, entry[i, 1]), (-1, entry[i, 0])):
+                found = _barrier(dt, w, grid.es, col, live[i], base, side) if live[i].any() and entry[i, 0] <= entry[i, 1] else None
+                k, d = found if found is not None else (np.inf, 1)
+                barriers[side]["k"][i], barriers[side]["d"][i], barriers[side]["base"][i] = k, d, base
+                barriers[side]["anchor"][i] = edges[i, 0] if d > 0 else edges[i, 1]
+                ends = _line(barriers, [i, i], side, edges[i])
+                bound[side][i] = ends.max() if side > 0 else ends.min()
+        allowed = (grid.es[:-1][None, :] <= bound[1][:, None]) & (grid.es[1:][None, :] >= bound[-1][:, None])
+        # the images of the visited cells near a changed column, within the barriers
+        src = np.flatnonzero(live.reshape(-1))
+        x1a, x1b, sa, sb = (cells[k].reshape(-1)[src] for k in ("x1n_lo", "x1n_hi", "sn_lo", "sn_hi"))
+        i0 = np.clip(np.searchsorted(grid.e1[1:], x1a, "left"), 0, n1 - 1)
+        i1 = np.clip(np.searchsorted(grid.e1[:-1], x1b, "right") - 1, 0, n1 - 1)
+        near = np.concatenate([[0], np.cumsum(changed)])
+        src_col = column.reshape(-1)[src]
+        redo = (near[i1 + 1] > near[i0]) | changed[src_col]
+        x1a, x1b, sa, sb, src_col = x1a[redo], x1b[redo], sa[redo], sb[redo], src_col[redo]
+        visited |= grid.touched(x1a, x1b, sa, sb) & allowed
+        # a successor in another column obeys the lines of its sample's column
+        hi = np.maximum(_line(barriers, src_col, 1, x1a), _line(barriers, src_col, 1, x1b))
+        lo = np.minimum(_line(barriers, src_col, -1, x1a), _line(barriers, src_col, -1, x1b))
+        sa, sb = np.maximum(sa, lo), np.minimum(sb, hi)
+        ok = sa <= sb
+        _enter(grid, entry, src_col[ok], x1a[ok], x1b[ok], sa[ok], sb[ok])
+        unchanged = np.array_equal(visited, before[0]) and np.array_equal(entry, before[1])
+        if unchanged and not (visited & ~evaluated).any():
+            break
+    return {"status": "closed", "evaluated": evaluated_n, "visited": visited, "rounds": rounds, "lam1": lam1, "lam2": lam2, "down": down}
+
+
+def _enter(grid: _Grid, entry, source, x1a, x1b, sa, sb) -> None:
+    """Widen the entry s range of each column met by a box [x1a, x1b] x [sa, sb], except the
+    column ``source`` of the box (its own samples are bounded there already)."""
+    n1 = grid.shape[0]
+    i0 = np.clip(np.searchsorted(grid.e1[1:], x1a, "left"), 0, n1 - 1)
+    i1 = np.clip(np.searchsorted(grid.e1[:-1], x1b, "right") - 1, 0, n1 - 1)
+    q = (grid.es[1] - grid.es[0]) / ENTRY_STEPS  # outward to a fixed lattice: finitely many ranges, so the fixpoint ends
+    sa_q = grid.es[0] + np.floor(_dn(sa - grid.es[0]) / q) * q
+    sb_q = grid.es[0] + np.ceil(_up(sb - grid.es[0]) / q) * q
+    sa, sb = np.minimum(_dn(sa_q), sa), np.maximum(_up(sb_q), sb)
+    for d in range(int(np.max(i1 - i0, initial=-1)) + 1):
+        col = i0 + d
+        ok = (col <= i1) & (col != source)
+        np.minimum.at(entry[:, 0], col[ok], sa[ok])
+        np.maximum.at(entry[:, 1], col[ok], sb[ok])
 
 
 def certify_layer(
@@ -394,7 +541,7 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items) 
         else:
             result = {**result, "status": "streak"}
         if result["status"] == "closed":
-            status = "certified"
+            status, reason, where = "certified", "", None
             break
         if result["status"] == "budget":
             reason = (

@@ -50,8 +50,10 @@ def _dead_zone(x, m_r, m_l, b_r, b_l):
     return np.where(x >= b_r, m_r * (x - b_r), np.where(x <= -b_l, m_l * (x + b_l), 0.0))
 
 
-def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: int = 1) -> dict:
-    """Simulate every draw of ``params`` ({name: (N,)}) and return the metrics of docs/design.md section 5."""
+def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: int = 1, x0=None, on_sample=None) -> dict:
+    """Simulate every draw of ``params`` ({name: (N,)}) and return the metrics of docs/design.md section 5.
+    ``x0``: (N, 2) initial states (default: the scenario's); ``on_sample(x1, x2, reached)``, if
+    given, sees every sample."""
     assert sc.plant.name == "robot_arm", "the reference implements the Section 5 robot only"
     N = len(params["a1"])
     c1, c2 = sc.c
@@ -85,8 +87,7 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
         D_r = D_l = c2 * nu[0]
         d_min, d_max = cr[0] - cl[1], cr[1] - cl[0]
 
-    x1 = np.full(N, sc.x0[0])
-    x2 = np.full(N, sc.x0[1])
+    x1, x2 = (np.full(N, sc.x0[0]), np.full(N, sc.x0[1])) if x0 is None else (np.array(x0[:, 0], float), np.array(x0[:, 1], float))
     u = np.zeros(N)
     wlo = np.full(N, cr[0] if sc.actuator == "backlash" else 0.0)
     whi = np.full(N, cr[1] if sc.actuator == "backlash" else 0.0)
@@ -149,6 +150,8 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
         w_lo = np.where(reached, np.maximum(w_lo, -s), w_lo)
         ds_max = np.where(was, np.maximum(ds_max, np.abs(s - s_prev)), ds_max)
         s_prev = s
+        if on_sample is not None:
+            on_sample(x1, x2, reached)
         eps_max = np.maximum(eps_max, eps)
         x_max = np.maximum(x_max, np.abs(np.stack([x1, x2], 1)))
         for _ in range(substeps):  # RK4 with u held

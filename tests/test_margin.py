@@ -5,6 +5,7 @@ falsifier's counterexamples against the independent NumPy reference of the close
 """
 
 import dataclasses
+import functools
 import json
 
 import jax
@@ -207,6 +208,92 @@ def test_runs_from_the_layer_stay_inside_the_layer_certificates_bound(layer_cert
     e1 = layer_cert.cell_boxes["x1_edges"]
     cols = np.flatnonzero(reach.any(axis=1))
     assert np.all(arrays["x_max"][:, 0] <= max(abs(e1[cols[0]]), abs(e1[cols[-1] + 1])))
+
+
+def _outside_visited(cert, sc, spread, n, seed, seconds=4.0):
+    """Samples, after entering the layer, of float64 reference runs from the layer (vertices and
+    uniform parameters of the scaled sets) that lie in no visited cell of the layer fixpoint."""
+    flat, x0, _ = _layer_draws(sc, spread, n, seed)
+    params = {k: flat[:, j] for j, k in enumerate(M.flat_names(sc.uncertain_params()))}
+    reach, e1, es = (cert.cell_boxes[k] for k in ("reach", "x1_edges", "s_edges"))
+    tol = 1e-9  # a sample on a cell's edge is in both cells
+    misses = []
+
+    def check(x1, x2, reached):
+        s = sc.c[0] * x1 + sc.c[1] * x2
+        i0 = np.clip(np.searchsorted(e1, x1 - tol) - 1, 0, len(e1) - 2)
+        i1 = np.clip(np.searchsorted(e1, x1 + tol) - 1, 0, len(e1) - 2)
+        j0 = np.clip(np.searchsorted(es, s - tol) - 1, 0, len(es) - 2)
+        j1 = np.clip(np.searchsorted(es, s + tol) - 1, 0, len(es) - 2)
+        inside = reach[i0, j0] | reach[i0, j1] | reach[i1, j0] | reach[i1, j1]
+        inside &= (np.abs(x1) <= e1[-1] + tol) & (np.abs(s) <= es[-1] + tol)
+        misses.extend(zip(x1[reached & ~inside], s[reached & ~inside]))
+
+    simulate_reference(sc, params, seconds, 1e-3, substeps=4, x0=x0, on_sample=check)
+    return misses
+
+
+def test_every_sample_after_entering_lies_in_a_visited_cell_of_the_layer_fixpoint(layer_cert):
+    """The fixpoint's claim itself, sample by sample: every state a trajectory visits after
+    entering the layer lies in a visited cell (float64 reference runs, vertex parameters)."""
+    sc = sj.paper_scenario("deadzone")
+    assert layer_cert.status == "certified"
+    assert not _outside_visited(layer_cert, sc, 1.0, 400, 5)
+
+
+def _barrier_violations(seed: int, cases: int = 300) -> tuple[int, int]:
+    """The barrier lemma by sampling: random columns (per cell, bounds of s' and x2 over the
+    period of either sign), a barrier from ``_reach._barrier`` on a random side, then random and
+    extreme samples of the column on the barrier's side and successors s + Ts s', x1 + Ts x2 with
+    s' and x2 anywhere in their cell's bounds. Returns (barriers found, successors across)."""
+    rng = np.random.default_rng(seed)
+    dt, es, e1 = 1e-3, np.linspace(-0.4, 0.4, 25), (-1.0, -0.95)
+    found = crossed = 0
+    for _ in range(cases):
+        n = len(es) - 1
+        S = np.sort(rng.normal(0, 1, (2, n)), axis=0) * rng.choice([0.1, 1.0, 10.0])
+        r2 = np.sort(rng.normal(rng.choice([-0.5, 0.5]), 0.3, (2, n)), axis=0)
+        col = {"S_lo": S[0], "S_hi": S[1], "r2_lo": r2[0], "r2_hi": r2[1]}
+        cells = rng.random(n) < 0.7
+        side, base = int(rng.choice([1, -1])), float(rng.uniform(-0.3, 0.3))
+        barrier = R._barrier(dt, e1[1] - e1[0], es, col, cells, base, side)
+        if barrier is None:
+            continue
+        found += 1
+        k, d = barrier
+        one = {side: {"k": np.array([k]), "d": np.array([d]), "base": np.array([base]), "anchor": np.array([e1[0] if d > 0 else e1[1]])}}
+        line_at = functools.partial(lambda bars, sd, x: R._line(bars, np.zeros(len(x), int), sd, x), one, side)
+        j = rng.choice(np.flatnonzero(cells), 4000)
+        x1 = np.where(rng.random(4000) < 0.3, rng.choice(e1, 4000), rng.uniform(*e1, 4000))
+        line = line_at(x1)
+        s = np.where(rng.random(4000) < 0.5, line, rng.uniform(es[j], es[j + 1]))  # on the line or anywhere
+        keep = (s >= es[j]) & (s <= es[j + 1]) & (side * (line - s) >= 0)
+        pick = lambda lo, hi: np.where(rng.random(4000) < 0.5, rng.choice([0.0, 1.0], 4000), rng.random(4000)) * (hi - lo) + lo
+        s_next = s + dt * pick(col["S_lo"][j], col["S_hi"][j])
+        x1_next = x1 + dt * pick(col["r2_lo"][j], col["r2_hi"][j])
+        crossed += int(np.sum(keep & (side * (line_at(x1_next) - s_next) < 0)))
+    return found, crossed
+
+
+def test_no_successor_crosses_a_barrier():
+    found, crossed = _barrier_violations(0)
+    assert found > 100 and crossed == 0
+
+
+def test_mutant_barrier_without_the_rise_is_caught(monkeypatch):
+    """A planted bug: the barriers ignore the rise of s towards them (flat lines at the entry range)."""
+    real = R._slope
+    monkeypatch.setattr(R, "_slope", lambda dt, gap, rise, progress: real(dt, gap, np.minimum(rise, 0.0), progress))
+    found, crossed = _barrier_violations(0)
+    assert crossed > 0
+
+
+@pytest.mark.slow  # 4 min: the fast twin is the same check at spread 1 with the barrier lemma tested apart
+def test_every_sample_after_entering_lies_in_a_visited_cell_where_s_rises():
+    sc = sj.paper_scenario("deadzone")
+    cert = sj.certify_layer(sc, dt=1e-3, spread=1.2)
+    assert cert.status == "certified", cert.reason
+    assert not _outside_visited(cert, sc, 1.2, 400, 6)
 
 
 def test_mutant_image_without_the_motion_is_caught_by_the_margins_consistency_check(monkeypatch):
