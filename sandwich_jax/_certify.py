@@ -721,7 +721,9 @@ def _streak_bound(sts: _Setup, down, drop: float, base: float, delta: float) -> 
     """Largest |v| a DOWN streak can reach under the adaptive rule (4.5): the observer's left bound
     moves by delta = d_max - d_min per DOWN sample, so |v_j| <= base + j delta, while every DOWN
     sample lowers s by at least Ts psi(|v_j|) >= Ts psi(j delta) (psi: the proven -sup S of the
-    pieces reaching that |v|), and s can fall by at most ``drop`` before the streak ends."""
+    pieces reaching that |v|; nondecreasing in |v|, and it may be <= 0 where a weak command need
+    not lower s), and s can fall by at most ``drop`` before the streak ends: the streak ends
+    before the sum of Ts psi(j delta) exceeds ``drop``."""
     if not down:
         return base
     mag = np.concatenate([d[0] for d in down])
@@ -736,11 +738,11 @@ def _streak_bound(sts: _Setup, down, drop: float, base: float, delta: float) -> 
         if k < 0:
             return base + j * delta  # the streak may reach beyond the proven pieces: prove more
         psi = float(psi_sorted[k])
-        if not psi > 0:
+        if not np.isfinite(psi):
             return math.inf
         if total > drop:
             return base + j * delta
-        total += sts.dt * psi
+        total = np.nextafter(total + np.nextafter(sts.dt * psi, -np.inf), -np.inf)  # a lower bound of the sum
         j += 1
         if j > 10_000_000:
             return math.inf

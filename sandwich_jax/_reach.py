@@ -38,7 +38,6 @@ import jax
 import numpy as np
 
 from ._certify import (
-    _JIT,
     BATCH,
     DOWN,
     FULL_PIECE,
@@ -65,7 +64,8 @@ X1_MARGIN = 1.125  # the grid reaches this many times B1 along x1: room for the 
 REFINE = 2  # refinements of the grid after an image leaves the band or the region
 Y_PIECE = 0.5  # pieces of a cell's measurements, in units of the width 2 m rho_b of one Q_i
 STREAK_ROUNDS = 3
-MAX_ITEMS = 6_000_000  # one-period enclosures per certificate: a bound on memory (unbounded refinement ran out of 24 GB here)
+MAX_ITEMS = 30_000_000  # one-period enclosures per certificate: a bound on time and memory (the backlash at spread 1.3: 2 min, 6.4 GB peak)
+LOOSE_DEPTH = 6  # halvings of an item whose s may move against the law's push (sound as it is, but loose)
 REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up  # rounds of the adaptive DOWN bound (4.5): guess, fixpoint, streak bound, again
 
 
@@ -195,7 +195,8 @@ def _entered(sc: Scenario, sts: _Setup, sets, grid: _Grid, b1: float) -> np.ndar
 @functools.lru_cache(maxsize=16)
 def _kernel(sts: _Setup):
     cell = functools.partial(_cell, sts)
-    return _JIT(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, None)))
+    # fully optimised (the default): 3x the throughput of _certify's level 0 for 3.4 s against 2.7 s to compile
+    return jax.jit(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, None)))
 
 
 def _evaluate(sts: _Setup, sets, items: dict, vup_hi, vdn_hi) -> dict:
@@ -240,17 +241,18 @@ def _step_bounds(dt: float, out: dict) -> dict:
     }
 
 
-def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: float, cap: int) -> tuple[dict, dict, dict | None]:
+def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: float, cap: int, absorb) -> tuple[int, dict | None]:
     """The one-period images of the items that the law can take. UP/DOWN items whose command range
     is wider than U_PIECE are evaluated again in absolute pieces of it (the same cell: the pieces
     cover its range); items whose image leaves the band or the region are refined, halving their
     measurement box up to REFINE_DEPTH times (a local branch and bound; the halves cover the box).
     At most ``cap`` items are evaluated in all: past it, loose items are kept as they are (sound)
     and an item that still leaves the band ends the evaluation as {"budget": True}.
-    Returns (items, results, None) or, if an item stays outside after refinement, its record."""
-    used = 0
+    The final items go to ``absorb(items, results)`` as they are found (memory: one depth at a
+    time). Returns (items absorbed, None) or, if an item stays outside after refinement, (0, its
+    record)."""
+    used = kept = 0
     dt = sts.dt
-    done_items, done_out = [], []
     todo = items
     for depth in range(REFINE_DEPTH + 1):
         used += len(todo["case"])
@@ -273,10 +275,10 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: flo
         # refine it while the depth allows, then keep it as it is
         splittable = (depth < REFINE_DEPTH) & np.any(todo["cls"] != 0, axis=1)  # a point y-box cannot be halved
         wrong_way = ((todo["case"] == UP) & (out["S_lo"] <= 0)) | ((todo["case"] == DOWN) & (out["S_hi"] >= 0))
-        loose = ~bad & splittable & wrong_way
+        loose = ~bad & splittable & wrong_way & (depth < LOOSE_DEPTH)
         keep = ~bad & ~loose
-        done_items.append({k: v[keep] for k, v in todo.items()})
-        done_out.append({k: v[keep] for k, v in {**out, **b}.items()})
+        absorb({k: v[keep] for k, v in todo.items()}, {k: v[keep] for k, v in {**out, **b}.items()})
+        kept += int(keep.sum())
         if not (bad | loose).any():
             break
         if (bad & ~splittable).any():
@@ -290,17 +292,16 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: flo
                 "s_over_period": [float(b["t_lo"][j]), float(b["t_hi"][j])],
                 "enclosure_found": bool(out["bounds_ok"][j]),
             }
-            return {}, {}, where
+            return 0, where
         if used + 2 * int((bad | loose).sum()) > cap:  # the budget: no more halving
             if bad.any():
-                return {}, {}, {"budget": True}
-            done_items.append({k: v[loose] for k, v in todo.items()})
-            done_out.append({k: v[loose] for k, v in {**out, **b}.items()})
+                return 0, {"budget": True}
+            absorb({k: v[loose] for k, v in todo.items()}, {k: v[loose] for k, v in {**out, **b}.items()})
+            kept += int(loose.sum())
             break
         todo = _halve_y({k: v[bad | loose] for k, v in todo.items()})
         todo["v_a"], todo["v_b"] = np.full(len(todo["case"]), FULL_PIECE[0]), np.full(len(todo["case"]), FULL_PIECE[1])
-    cat = lambda parts: {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return cat(done_items), cat(done_out), None
+    return kept, None
 
 
 ENTRY_STEPS = 8  # entry ranges are rounded outward to 1/ENTRY_STEPS of a cell's height
@@ -389,28 +390,31 @@ def _fixpoint(sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vd
     barriers = {side: {"k": np.full(n1, np.inf), "d": np.ones(n1), "base": np.zeros(n1), "anchor": edges[:, 0].copy()} for side in (1, -1)}
     bound = {1: np.full(n1, np.inf), -1: np.full(n1, -np.inf)}  # the highest and lowest s of a column's samples
     keys = [None] * n1
-    lam1 = lam2 = -np.inf
+    lam = [-np.inf, -np.inf]
     down, evaluated_n, rounds = [], 0, 0
+
+    def absorb(items, out):  # an evaluated part of the frontier: into the cells' hulls and the bounds
+        for key, src, op, _ in _HULL:
+            op.at(cells[key].reshape(-1), items["cell"], out[src])
+        lam[0] = max(lam[0], float(out["t_hi"].max(initial=-np.inf)))
+        lam[1] = max(lam[1], float((-out["t_lo"]).max(initial=-np.inf)))
+        dn_rows = items["case"] == DOWN
+        if dn_rows.any():
+            down.append((out["mag_hi"][dn_rows], -out["S_hi"][dn_rows], out["s_lo"][dn_rows]))
+
     while True:
         frontier = np.flatnonzero((visited & ~evaluated).reshape(-1))
         if len(frontier):
             items = _items(sc, sets, grid, frontier)
             if evaluated_n + len(items["case"]) > max_items:
                 return {"status": "budget", "evaluated": evaluated_n, "visited": visited, "rounds": rounds}
-            items, out, where = _images(sts, sets, items, vup_hi, vdn_hi, band, grid.e1[-1], max_items - evaluated_n)
+            kept, where = _images(sts, sets, items, vup_hi, vdn_hi, band, grid.e1[-1], max_items - evaluated_n, absorb)
             if where is not None:
                 status = "budget" if where.get("budget") else "leaves"
                 used = max_items if status == "budget" else evaluated_n
                 return {"status": status, "where": where, "evaluated": used, "visited": visited, "rounds": rounds}
-            evaluated_n += len(items["case"])
+            evaluated_n += kept
             evaluated.reshape(-1)[frontier] = True
-            for key, src, op, _ in _HULL:
-                op.at(cells[key].reshape(-1), items["cell"], out[src])
-            lam1 = max(lam1, float(out["t_hi"].max(initial=-np.inf)))
-            lam2 = max(lam2, float((-out["t_lo"]).max(initial=-np.inf)))
-            dn_rows = items["case"] == DOWN
-            if dn_rows.any():
-                down.append((out["mag_hi"][dn_rows], -out["S_hi"][dn_rows], out["s_lo"][dn_rows]))
         rounds += 1
         before = (visited.copy(), entry.copy())
         live = visited & np.isfinite(cells["sn_lo"])
@@ -450,7 +454,15 @@ def _fixpoint(sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vd
         unchanged = np.array_equal(visited, before[0]) and np.array_equal(entry, before[1])
         if unchanged and not (visited & ~evaluated).any():
             break
-    return {"status": "closed", "evaluated": evaluated_n, "visited": visited, "rounds": rounds, "lam1": lam1, "lam2": lam2, "down": down}
+    return {
+        "status": "closed",
+        "evaluated": evaluated_n,
+        "visited": visited,
+        "rounds": rounds,
+        "lam1": lam[0],
+        "lam2": lam[1],
+        "down": down,
+    }
 
 
 def _enter(grid: _Grid, entry, source, x1a, x1b, sa, sb) -> None:
