@@ -5,6 +5,7 @@ Every run here uses the settings of SMALL (t_final 0.5 s, chunks of 64 draws), w
 and test_montecarlo.py use too: they all run the same compiled programs (conftest.py).
 """
 
+import functools
 import importlib
 import json
 import re
@@ -94,8 +95,13 @@ def test_a_chunk_larger_than_n_is_clamped_and_a_diverging_run_writes_complete_re
 
 
 def _interrupt(args, pattern: str):
-    """Start the CLI, send SIGINT once a stderr line matches ``pattern``: (exit code, stderr lines)."""
-    proc = subprocess.Popen(cli_command(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=cli_env())
+    """Start the CLI, send SIGINT once a stderr line matches ``pattern``: (exit code, stderr lines).
+    The child gets the default SIGINT disposition, as in a terminal: a suite started in the
+    background of a non-interactive shell ignores SIGINT, and a child would inherit that."""
+    restore = functools.partial(signal.signal, signal.SIGINT, signal.SIG_DFL)
+    proc = subprocess.Popen(
+        cli_command(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=cli_env(), preexec_fn=restore
+    )
     lines = []
     for line in proc.stderr:
         lines.append(line.rstrip("\n"))
