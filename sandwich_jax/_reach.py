@@ -63,10 +63,10 @@ GRID = (192, 48)  # cells along x1 and s of the first grid; each refinement doub
 X1_MARGIN = 1.125  # the grid reaches this many times B1 along x1: room for the images of cells at |x1| = B1
 REFINE = 2  # refinements of the grid after an image leaves the band or the region
 Y_PIECE = 0.5  # pieces of a cell's measurements, in units of the width 2 m rho_b of one Q_i
-STREAK_ROUNDS = 3
+STREAK_ROUNDS = 3  # rounds of the adaptive DOWN bound (4.5): guess, fixpoint, streak bound, again
 MAX_ITEMS = 30_000_000  # one-period enclosures per certificate: a bound on time and memory (the backlash at spread 1.3: 2 min, 6.4 GB peak)
-LOOSE_DEPTH = 6  # halvings of an item whose s may move against the law's push (sound as it is, but loose)
-REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up  # rounds of the adaptive DOWN bound (4.5): guess, fixpoint, streak bound, again
+REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up
+ENTRY_STEPS = 8  # entry ranges are rounded outward to 1/ENTRY_STEPS of a cell's height
 
 
 def _dn(v):
@@ -90,11 +90,16 @@ class _Grid:
         i, j = np.unravel_index(idx, self.shape)
         return self.e1[i], self.e1[i + 1], self.es[j], self.es[j + 1]
 
+    def columns(self, x1a, x1b):
+        """The first and last column (closed) met by each x1 range [x1a, x1b]."""
+        n1 = self.shape[0]
+        i0 = np.clip(np.searchsorted(self.e1[1:], x1a, "left"), 0, n1 - 1)
+        return i0, np.clip(np.searchsorted(self.e1[:-1], x1b, "right") - 1, 0, n1 - 1)
+
     def touched(self, x1a, x1b, sa, sb) -> np.ndarray:
         """The cells that meet any of the boxes [x1a, x1b] x [sa, sb] (closed), as a mask."""
         n1, ns = self.shape
-        i0 = np.clip(np.searchsorted(self.e1[1:], x1a, "left"), 0, n1 - 1)
-        i1 = np.clip(np.searchsorted(self.e1[:-1], x1b, "right") - 1, 0, n1 - 1)
+        i0, i1 = self.columns(x1a, x1b)
         j0 = np.clip(np.searchsorted(self.es[1:], sa, "left"), 0, ns - 1)
         j1 = np.clip(np.searchsorted(self.es[:-1], sb, "right") - 1, 0, ns - 1)
         diff = np.zeros((n1 + 1, ns + 1), np.int64)  # 2-D difference array: one rectangle per box
@@ -275,7 +280,7 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: flo
         # refine it while the depth allows, then keep it as it is
         splittable = (depth < REFINE_DEPTH) & np.any(todo["cls"] != 0, axis=1)  # a point y-box cannot be halved
         wrong_way = ((todo["case"] == UP) & (out["S_lo"] <= 0)) | ((todo["case"] == DOWN) & (out["S_hi"] >= 0))
-        loose = ~bad & splittable & wrong_way & (depth < LOOSE_DEPTH)
+        loose = ~bad & splittable & wrong_way
         keep = ~bad & ~loose
         absorb({k: v[keep] for k, v in todo.items()}, {k: v[keep] for k, v in {**out, **b}.items()})
         kept += int(keep.sum())
@@ -304,8 +309,6 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: flo
     return kept, None
 
 
-ENTRY_STEPS = 8  # entry ranges are rounded outward to 1/ENTRY_STEPS of a cell's height
-
 _HULL = (  # per cell, over its items: (key, item output, reduction, empty value)
     ("S_hi", "S_hi", np.maximum, -np.inf),
     ("S_lo", "S_lo", np.minimum, np.inf),
@@ -326,8 +329,7 @@ def _slope(dt: float, gap, rise, progress):
     gap + Ts (rise - sigma progress) <= 0 (checked rounded outward). None if no sigma does."""
     need = _up(gap + _up(dt * rise))  # the crossing distance with sigma = 0
     fwd = progress > 0
-    sigma = max(0.0, float(np.max(_up(need[fwd] / _dn(dt * progress[fwd])), initial=0.0)))
-    sigma = float(_up(sigma * (1 + 1e-9)))
+    sigma = float(_up(np.max(_up(need[fwd] / _dn(dt * progress[fwd])), initial=0.0) * (1 + 1e-9)))
     gain = np.where(progress > 0, _dn(_dn(dt * sigma) * progress), _dn(_up(dt * sigma) * progress))
     return sigma if np.all(_up(need - gain) <= 0) else None
 
@@ -438,8 +440,7 @@ def _fixpoint(sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vd
         # the images of the visited cells near a changed column, within the barriers
         src = np.flatnonzero(live.reshape(-1))
         x1a, x1b, sa, sb = (cells[k].reshape(-1)[src] for k in ("x1n_lo", "x1n_hi", "sn_lo", "sn_hi"))
-        i0 = np.clip(np.searchsorted(grid.e1[1:], x1a, "left"), 0, n1 - 1)
-        i1 = np.clip(np.searchsorted(grid.e1[:-1], x1b, "right") - 1, 0, n1 - 1)
+        i0, i1 = grid.columns(x1a, x1b)
         near = np.concatenate([[0], np.cumsum(changed)])
         src_col = column.reshape(-1)[src]
         redo = (near[i1 + 1] > near[i0]) | changed[src_col]
@@ -468,9 +469,7 @@ def _fixpoint(sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vd
 def _enter(grid: _Grid, entry, source, x1a, x1b, sa, sb) -> None:
     """Widen the entry s range of each column met by a box [x1a, x1b] x [sa, sb], except the
     column ``source`` of the box (its own samples are bounded there already)."""
-    n1 = grid.shape[0]
-    i0 = np.clip(np.searchsorted(grid.e1[1:], x1a, "left"), 0, n1 - 1)
-    i1 = np.clip(np.searchsorted(grid.e1[:-1], x1b, "right") - 1, 0, n1 - 1)
+    i0, i1 = grid.columns(x1a, x1b)
     q = (grid.es[1] - grid.es[0]) / ENTRY_STEPS  # outward to a fixed lattice: finitely many ranges, so the fixpoint ends
     sa_q = grid.es[0] + np.floor(_dn(sa - grid.es[0]) / q) * q
     sb_q = grid.es[0] + np.ceil(_up(sb - grid.es[0]) / q) * q

@@ -233,14 +233,6 @@ def _outside_visited(cert, sc, spread, n, seed, seconds=4.0):
     return misses
 
 
-def test_every_sample_after_entering_lies_in_a_visited_cell_of_the_layer_fixpoint(layer_cert):
-    """The fixpoint's claim itself, sample by sample: every state a trajectory visits after
-    entering the layer lies in a visited cell (float64 reference runs, vertex parameters)."""
-    sc = sj.paper_scenario("deadzone")
-    assert layer_cert.status == "certified"
-    assert not _outside_visited(layer_cert, sc, 1.0, 400, 5)
-
-
 def _barrier_violations(seed: int, cases: int = 300) -> tuple[int, int]:
     """The barrier lemma by sampling: random columns (per cell, bounds of s' and x2 over the
     period of either sign), a barrier from ``_reach._barrier`` on a random side, then random and
@@ -288,8 +280,10 @@ def test_mutant_barrier_without_the_rise_is_caught(monkeypatch):
     assert crossed > 0
 
 
-@pytest.mark.slow  # 4 min: the fast twin is the same check at spread 1 with the barrier lemma tested apart
 def test_every_sample_after_entering_lies_in_a_visited_cell_where_s_rises():
+    """The fixpoint's claim itself, sample by sample, at a spread where the barriers decide (s
+    rises near x1 = -3.09; at spread 1 they never cut a cell): every state of float64 reference
+    runs after entering the layer lies in a visited cell (20 s)."""
     sc = sj.paper_scenario("deadzone")
     cert = sj.certify_layer(sc, dt=1e-3, spread=1.2)
     assert cert.status == "certified", cert.reason
