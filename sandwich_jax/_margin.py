@@ -22,6 +22,7 @@ X0 = "paper": the scenario's x(0).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 
@@ -35,7 +36,7 @@ from ._laws import measured_box
 from ._measurement import sliding_bounds
 from ._montecarlo import simulate_draws, trace_draws
 from ._nonlinearities import dead_zone
-from ._reach import MAX_ITEMS, certify_layer
+from ._reach import GRID, MAX_ITEMS, REFINE, certify_layer
 from ._report import clopper_pearson_upper, per_draw_arrays
 from ._scenario import Scenario, SetsError, check_positive_sets
 from ._uncertain import flat_names, flat_nominal_radius, structure
@@ -45,6 +46,7 @@ X0_SETS = ("layer", "paper")
 LIMITS = {"spread": 4.0, "dt": 0.05, "theta": 20.0}  # the search stops here: upper = inf beyond
 HORIZON = 5.0  # s simulated per falsification draw
 REPLAY_SUBSTEPS = 8  # RK4 substeps per period of the float64 replay of a counterexample
+FIRST_TRY = 0.95  # the first certificate of a search: 5% under the falsified value (the gap a margin aims for)
 EXCESS_RTOL = 1e-6  # a counterexample leaves the band by more than this, relative (float64 replay)
 
 
@@ -168,12 +170,26 @@ def _band(sc: Scenario) -> float:
     return _Setup(sc, 0.0).eps_max
 
 
+@functools.lru_cache(maxsize=8)
+def _eps_kernel(sc: Scenario):
+    def eps(x, b_r, b_l):
+        y = dead_zone(x, jnp.asarray(sc.m_r), jnp.asarray(sc.m_l), b_r, b_l)
+        return sliding_bounds(*measured_box(sc, y), sc.c)[2]
+
+    return jax.jit(eps)
+
+
 def _eps(sc: Scenario, x, b_r, b_l) -> np.ndarray:
     """eps(y(x)) (3.9)-(3.11) per row of x (k, n) for true breakpoints b_r, b_l (k, n) or (n,):
-    the sensors (2.2) and the controller's own box (3.6), in float64."""
+    the sensors (2.2) and the controller's own box (3.6), in float64. The rows are padded to a
+    power of two, so that the rejection sampling's shrinking batches reuse a few compilations."""
+    x = np.asarray(x, float)
+    k = len(x)
+    rows = 1 << max(0, k - 1).bit_length()
+    pad = lambda a: np.concatenate([a, np.repeat(a[:1], rows - k, axis=0)])
+    b_r, b_l = (np.broadcast_to(np.asarray(b, float), x.shape) for b in (b_r, b_l))
     with jax.enable_x64(True):
-        y = dead_zone(jnp.asarray(x, float), jnp.asarray(sc.m_r), jnp.asarray(sc.m_l), jnp.asarray(b_r, float), jnp.asarray(b_l, float))
-        return np.asarray(sliding_bounds(*measured_box(sc, y), sc.c)[2])
+        return np.asarray(_eps_kernel(sc)(pad(x), pad(b_r), pad(b_l)))[:k]
 
 
 def _breakpoints(sc: Scenario, flat: np.ndarray):
@@ -185,8 +201,9 @@ def _breakpoints(sc: Scenario, flat: np.ndarray):
 # ------------------------------------------------------------------ from below: certificates
 
 
-def _certified(pt: _Point, x0_set: str, effort: _Effort = MAIN) -> Certificate | None:
-    """A certificate of the band at this knob value, or None."""
+def _certified(pt: _Point, x0_set: str, effort: _Effort = MAIN, level: int = 0) -> Certificate | None:
+    """A certificate of the band at this knob value, or None; ``level``: the layer fixpoint starts
+    on its grid refined that many times (where a smaller knob value needed it)."""
     spreads = dict(pt.spreads) or None
     try:
         check_positive_sets(pt.sc, pt.spread, spreads)
@@ -196,7 +213,9 @@ def _certified(pt: _Point, x0_set: str, effort: _Effort = MAIN) -> Certificate |
     if pt.sc.order == 2 and pt.dt > 0 and (x0_set == "layer" or _paper_x0_in_layer(pt)):
         # the one-step lemmas fail from about 1.11 times the spread (docs/design.md section 10),
         # short of the fixpoint's reach: where the fixpoint does not certify they are not tried
-        cert = certify_layer(pt.sc, dt=pt.dt, spread=pt.spread, spreads=spreads, max_items=effort.items)
+        level = min(level, REFINE)
+        grid = tuple(g * 2**level for g in GRID)
+        cert = certify_layer(pt.sc, dt=pt.dt, spread=pt.spread, spreads=spreads, grid=grid, refine=REFINE - level, max_items=effort.items)
         return cert if cert.status == "certified" else None
     if pt.sc.order != 2:  # the one-step certificate needs a user region there: nothing to certify with
         return None
@@ -204,6 +223,13 @@ def _certified(pt: _Point, x0_set: str, effort: _Effort = MAIN) -> Certificate |
     if cert.status == "certified" and cert.lam1 <= band and cert.lam2 <= band:
         return cert
     return None
+
+
+def _grid_level(cert) -> int:
+    """How often the layer fixpoint's first grid was refined for ``cert`` (0 for the one-step
+    certificate)."""
+    edges = (getattr(cert, "cell_boxes", None) or {}).get("x1_edges")
+    return 0 if edges is None else round(math.log2((len(edges) - 1) / GRID[0]))
 
 
 def _paper_x0_in_layer(pt: _Point) -> bool:
@@ -401,16 +427,31 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN):
     if cex is not None and upper > k0:
         _, upper, found = _bisect(falsified, below, upper, tol / 2, log, "falsify", "hi")
         cex = found or cex
-    # from below: the certified range under the smallest falsified value
-    cert_of = lambda k: _certified(at(k), x0_set, effort)
+    # from below: the certified range under the smallest falsified value. The first try is at
+    # FIRST_TRY times the falsified value (the gap asked for); a larger knob value starts on the
+    # finest grid a smaller one needed (the coarser ones failed there)
+    level = 0
+
+    def cert_of(k):
+        nonlocal level
+        cert = _certified(at(k), x0_set, effort, level)
+        level = max(level, _grid_level(cert))
+        return cert
+
     top = upper if math.isfinite(upper) else limit
-    cert = cert_of(k0) if k0 < top else None
-    log(f"certify {k0:.4g}: {'yes' if cert else 'no'}")
-    if cert is not None and not math.isfinite(upper):
-        c_top = cert_of(top)
-        if c_top is not None:
-            return top, c_top, upper, cex
-    lo, hi = (k0, top) if cert is not None else (0.0, k0)  # not certified at the design value: look below it, 6 halvings at most
+    cert, hi = None, top
+    if math.isfinite(upper) and FIRST_TRY * upper > k0:
+        cert = cert_of(FIRST_TRY * upper)
+        log(f"certify {FIRST_TRY * upper:.4g}: {'yes' if cert else 'no'}")
+        lo, hi = (FIRST_TRY * upper, top) if cert is not None else (k0, FIRST_TRY * upper)
+    if cert is None:
+        cert = cert_of(k0) if k0 < top else None
+        log(f"certify {k0:.4g}: {'yes' if cert else 'no'}")
+        if cert is not None and not math.isfinite(upper):
+            c_top = cert_of(top)
+            if c_top is not None:
+                return top, c_top, upper, cex
+        lo, hi = (k0, hi) if cert is not None else (0.0, k0)  # not certified at the design value: look below it, 6 halvings at most
     lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
     cert = found or cert
     if cex is not None:

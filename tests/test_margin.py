@@ -424,7 +424,7 @@ def test_search_brackets_the_thresholds_within_tol(monkeypatch, certified_to, fa
         def search(self, pt):
             return {"k": pt.spread} if pt.spread >= falsified_from else None
 
-    monkeypatch.setattr(M, "_certified", lambda pt, x0_set, cells=0: "cert" if pt.spread <= certified_to else None)
+    monkeypatch.setattr(M, "_certified", lambda pt, x0_set, *effort: "cert" if pt.spread <= certified_to else None)
     tol = 0.02
     lower, cert, upper, cex = M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lambda line: None)
     assert cert == "cert"
