@@ -87,6 +87,15 @@ def check_horizon(t_final: float, dt: float, substeps: int = 1, dt_option: bool 
         raise UsageError(str(e)) from None
 
 
+def shown(path: Path) -> str:
+    """``path`` as a line prints it: relative to the repository root when inside it (the default
+    folders are absolute), else as given."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
 def check_writable(path: Path, what: str = "--out") -> None:
     """Refuse a folder this run could not create or write into, creating nothing (a refused run
     leaves no empty folders behind): the nearest existing folder above it takes a test file."""
@@ -194,7 +203,7 @@ def guarded(prog: str, body, interrupted=None) -> int:
     except KeyboardInterrupt as e:
         if interrupted is None:
             interrupted = lambda: (
-                f"{prog}: interrupted after its results were written to {_results[-1]} (a figure may be missing)"
+                f"{prog}: interrupted after its results were written to {shown(_results[-1])} (a figure may be missing)"
                 if _results
                 else f"{prog}: interrupted before its results were written: nothing written; rerun the same command"
             )

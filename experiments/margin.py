@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 
-from _args import ROOT, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in
+from _args import ROOT, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in, shown
 
 PROG = "margin.py"
 
@@ -112,7 +112,7 @@ def _run(args, sj) -> int:
     results_in(args.out)
     figure(PROG, args.out / "one_scale.png", lambda path: figure_margin(summary, path))
     print(m.headline())
-    print(f"results in {args.out}")
+    print(f"results in {shown(args.out)}")
     return 0
 
 

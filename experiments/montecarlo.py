@@ -47,6 +47,7 @@ from _args import (
     in_worker,
     newline,
     number as _number,
+    shown,
     start_cluster,
 )
 
@@ -344,7 +345,7 @@ def print_table(rows, total_s: float, setup_s: float, folders) -> None:
                 f"widest draw {'n/a' if widest is None else f'{widest:.4g}'}; "
                 f"draws wider than Lam: {s['counts'].get('wider_than_certified', 0)}"
             )
-    print(f"total {total_s:.1f} s (setup {setup_s:.1f} s); results in {', '.join(str(f) for f in folders)}")
+    print(f"total {total_s:.1f} s (setup {setup_s:.1f} s); results in {', '.join(shown(f) for f in folders)}")
 
 
 # ---- the run ----------------------------------------------------------------------------------

@@ -49,6 +49,14 @@ def test_a_small_run_writes_every_promised_file(tmp_path, capsys):
     assert "violations" in stdout and "CP95" in stdout and "forbidden" in stdout
 
 
+def test_the_table_names_folders_in_the_repository_relative_to_its_root(tmp_path, capsys):
+    """The committed sample table must not carry the machine's own paths: the default folders are
+    absolute, the line prints them from the repository root; a folder elsewhere stays as given."""
+    montecarlo.print_table([], 1.0, 0.5, [ROOT / "results" / "backlash", ROOT / "experiments" / ".." / "results" / "deadzone", tmp_path])
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last.endswith(f"results in results/backlash, results/deadzone, {tmp_path}"), last
+
+
 def test_help_explains_the_options():
     res = run_cli("--help")
     assert res.returncode == 0
