@@ -35,7 +35,7 @@ from ._devices import DRAWS, draw_devices, draw_mesh, gather, gathered, is_write
 from ._engine import run_loop
 from ._fingerprint import differences, fingerprint, program_hash, provenance
 from ._io import atomic_savez, atomic_write_json
-from ._report import PER_DRAW, Report, Traces, per_draw_arrays
+from ._report import PER_DRAW, Report, Traces, per_draw_arrays, trace_kinds
 from ._scenario import Scenario, check_positive_sets
 from ._uncertain import SAMPLINGS, flat_names, flat_nominal_radius, flatten, sample_true, structure
 
@@ -285,7 +285,7 @@ def chunk_starts(s: MonteCarloSettings, shard: tuple[int, int] = (0, 1)) -> list
 
 def _select_traced(draws: dict, params: dict, s: MonteCarloSettings, sc: Scenario):
     """Which draws to trace: the nominal one, the worst ones, and k random ones:
-    (labels, draw indices with -1 for the nominal draw, structured params of the selection)."""
+    (their kinds, draw indices with -1 for the nominal draw, flat params of the selection)."""
     ratio = draws["width_ratio"]
     order = np.argsort(-np.where(np.isfinite(ratio), ratio, -np.inf), kind="stable")
     failed = np.flatnonzero(draws["nonfinite"] | ~draws["reached"])
@@ -294,12 +294,15 @@ def _select_traced(draws: dict, params: dict, s: MonteCarloSettings, sc: Scenari
     rng = np.random.default_rng(s.seed)
     rest = np.setdiff1d(np.arange(s.n), worst)
     rand = rng.choice(rest, size=min(k_random, rest.size), replace=False).tolist() if rest.size else []
-    labels = ("nominal", *(f"worst #{j + 1} (draw {i})" for j, i in enumerate(worst)), *(f"random (draw {i})" for i in rand))
     indices = np.array([-1] + worst + rand, dtype=np.int64)
+    return trace_kinds(len(worst), len(rand)), indices, traced_params(sc, params, indices)
+
+
+def traced_params(sc: Scenario, params: dict, indices: np.ndarray) -> dict:
+    """The flat true parameters of the traced draws: the nominal ones for index -1 (first)."""
     sets = sc.uncertain_params()
     nominal = dict(zip(flat_names(sets), flat_nominal_radius(sets)[0]))
-    flat = {k: np.concatenate([[nominal[k]], params[k][indices[1:]]]) for k in params}
-    return labels, indices, flat
+    return {k: np.concatenate([[nominal[k]], params[k][indices[1:]]]) for k in params}
 
 
 def run_montecarlo(
@@ -434,9 +437,9 @@ def assemble_report(
     t_trace = time.perf_counter()
     trace = None
     if recording.traces or recording.worst:
-        labels, indices, sel = _select_traced(draws, params, s, scenario)
+        kinds, indices, sel = _select_traced(draws, params, s, scenario)
         per_draw, signals, t = trace_draws(scenario, config, structure(scenario.uncertain_params(), sel), devices=devs)
-        trace = Traces(t=t, labels=labels, indices=indices, params=sel, signals=signals, per_draw=per_draw)
+        trace = Traces(t=t, kinds=kinds, indices=indices, params=sel, signals=signals, per_draw=per_draw)
     sim_s, simulated = timing.pop("simulate_s"), timing.pop("draws_simulated")
     timing.update(
         simulate_s=sim_s,

@@ -112,16 +112,30 @@ def per_draw_arrays(metrics, n_steps: int, dt: float) -> dict[str, np.ndarray]:
     }
 
 
+def trace_kinds(worst: int, random: int) -> tuple:
+    """What each traced draw is, in the order they are traced: the nominal one, the worst ones, random ones."""
+    return ("nominal",) + ("worst",) * worst + ("random",) * random
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Traces:
     """Full trajectories of a few draws (the nominal one, the worst ones, random ones)."""
 
     t: np.ndarray  # (T,) s
-    labels: tuple
+    kinds: tuple  # per traced draw: "nominal", "worst" or "random" (trace_kinds)
     indices: np.ndarray  # draw index, -1 for the nominal draw
     params: dict  # {flat name: (k,)}
     signals: dict  # {"x": (k, T, n), "s", "eps1", "eps2", "s_min", "s_max", "v", "u", "mode": (k, T)}: TRUE x and s
     per_draw: dict  # per traced draw, the arrays of PER_DRAW
+
+    @property
+    def labels(self) -> tuple:
+        """For legends and titles: "nominal", "worst #1 (draw 17)", "random (draw 4)"."""
+        out, worst = [], 0
+        for kind, i in zip(self.kinds, self.indices.tolist()):
+            worst += kind == "worst"
+            out.append({"nominal": "nominal", "worst": f"worst #{worst} (draw {i})"}.get(kind, f"random (draw {i})"))
+        return tuple(out)
 
 
 def _finite_or_none(x):

@@ -53,10 +53,10 @@ def _note(fig, report: Report) -> None:
         fig.text(0.01, 0.005, note, color=WORST_COLOR, fontsize=8, ha="left", va="bottom")
 
 
-def _trace_style(label: str, j: int):
-    if label == "nominal":
+def _trace_style(kind: str, j: int):
+    if kind == "nominal":
         return dict(color=NOMINAL_COLOR, lw=1.4, zorder=5)
-    if label.startswith("worst"):
+    if kind == "worst":
         return dict(color=WORST_COLOR, lw=1.0, zorder=4, alpha=0.9)
     return dict(color=RANDOM_COLORS[j % len(RANDOM_COLORS)], lw=0.8, alpha=0.7, zorder=3)
 
@@ -107,9 +107,9 @@ def figure_sliding_band(report: Report, path, max_panels: int = 4) -> Path:
     draws that stayed finite."""
     tr = report.traces
     ok = drawable(report)
-    finite = [j for j in range(len(tr.labels)) if ok[j]]
-    order = [j for j in finite if tr.labels[j] == "nominal"] + [j for j in finite if tr.labels[j].startswith("worst")][:1]
-    order += [j for j in finite if tr.labels[j].startswith("random")][: max(0, max_panels - len(order))]
+    finite = [j for j in range(len(tr.kinds)) if ok[j]]
+    order = [j for j in finite if tr.kinds[j] == "nominal"] + [j for j in finite if tr.kinds[j] == "worst"][:1]
+    order += [j for j in finite if tr.kinds[j] == "random"][: max(0, max_panels - len(order))]
     s_unit = _unit(report.scenario.plant.state_units[-1])
     fig, axes = _subplots(max(1, len(order)), 1, figsize=(8, 2.4 * max(1, len(order))), sharex=True, squeeze=False)
     for ax, j in zip(axes[:, 0], order):
@@ -118,7 +118,7 @@ def figure_sliding_band(report: Report, path, max_panels: int = 4) -> Path:
         e1m, e2m = tr.per_draw["eps1_max"][j], tr.per_draw["eps2_max"][j]
         ax.axhline(e1m, color="0.4", ls="--", lw=0.8, label=r"$\epsilon_1^{max}$, $-\epsilon_2^{max}$")
         ax.axhline(-e2m, color="0.4", ls="--", lw=0.8)
-        ax.plot(tr.t, s, lw=0.8, **{k: v for k, v in _trace_style(tr.labels[j], j).items() if k != "lw"})
+        ax.plot(tr.t, s, lw=0.8, **{k: v for k, v in _trace_style(tr.kinds[j], j).items() if k != "lw"})
         ratio = max(tr.per_draw["width_upper"][j] / e1m, tr.per_draw["width_lower"][j] / e2m)
         ax.set_title(f"{tr.labels[j]}: width/eps = {ratio:.3f}", fontsize=9, loc="left")
         ax.set_ylabel(f"s{s_unit}")
@@ -184,10 +184,10 @@ def figure_phase_portrait(report: Report, path) -> Path:
     ax.plot(x1, (eps - c1 * x1) / c2, color="0.3", lw=0.8, ls="--", label=r"$s = \pm\epsilon^{max}$")
     ax.plot(x1, (-eps - c1 * x1) / c2, color="0.3", lw=0.8, ls="--")
     shown = 0
-    for j, lab in enumerate(tr.labels):
+    for j, (lab, kind) in enumerate(zip(tr.labels, tr.kinds)):
         if ok[j]:
             x = tr.signals["x"][j]
-            ax.plot(x[:, 0], x[:, 1], label=lab if shown < 6 else None, **_trace_style(lab, j))
+            ax.plot(x[:, 0], x[:, 1], label=lab if shown < 6 else None, **_trace_style(kind, j))
             shown += 1
     if not shown:
         _empty(ax, "every traced draw diverged: no trajectory to draw")

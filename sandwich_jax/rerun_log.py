@@ -38,12 +38,12 @@ ENVELOPE_COLORS = ((90, 140, 200), (60, 110, 190), (30, 80, 170), (60, 110, 190)
 CURSOR_EVERY = 10  # phase-portrait marker every 10 samples
 
 
-def _colors_widths(labels):
+def _colors_widths(kinds):
     colors, widths = [], []
-    for j, lab in enumerate(labels):
-        if lab == "nominal":
+    for j, kind in enumerate(kinds):
+        if kind == "nominal":
             colors.append(NOMINAL), widths.append(2.0)
-        elif lab.startswith("worst"):
+        elif kind == "worst":
             colors.append(WORST), widths.append(2.5)
         else:
             colors.append(PALETTE[j % len(PALETTE)]), widths.append(1.0)
@@ -98,7 +98,7 @@ def log_report(report: Report, rec: rr.RecordingStream, summary_markdown: str | 
     tr, env = report.traces, report.envelope
     if tr is not None and (ok := drawable(report)).any():
         names = [lab for lab, good in zip(tr.labels, ok) if good]
-        colors, widths = _colors_widths(names)
+        colors, widths = _colors_widths([kind for kind, good in zip(tr.kinds, ok) if good])
         sig = {k: np.asarray(v)[ok] for k, v in tr.signals.items()}
         x = sig["x"]  # (k, T, n)
         for i in range(x.shape[2]):

@@ -26,11 +26,11 @@ from ._controllers import Controller, from_settings
 from ._envelope import Envelope
 from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stale
 from ._measurement import Sensors
-from ._montecarlo import MonteCarloSettings, trace_draws
+from ._montecarlo import MonteCarloSettings, trace_draws, traced_params
 from ._plant import Plant, jerk_duffing, robot_arm
-from ._report import PER_DRAW, Report, Traces
+from ._report import PER_DRAW, Report, Traces, trace_kinds
 from ._scenario import Scenario, validate
-from ._uncertain import Uncertain, flat_names, flat_nominal_radius, structure
+from ._uncertain import Uncertain, structure
 
 SUMMARY = "summary.json"
 # Every name a run writes, this version or an earlier one (removed when a new run takes the folder).
@@ -395,12 +395,11 @@ def load_report(
     trace = None
     if traces and "traced/indices" in arrays:
         indices = arrays["traced/indices"]
-        sets = sc.uncertain_params()
-        nominal = dict(zip(flat_names(sets), flat_nominal_radius(sets)[0]))
-        sel = {k: np.concatenate([[nominal[k]], params[k][indices[1:]]]) for k in params}
-        per_draw, signals, t = trace_draws(sc, config, structure(sets, sel))
-        labels = tuple(str(x) for x in arrays["traced/labels"])
-        trace = Traces(t=t, labels=labels, indices=indices, params=sel, signals=signals, per_draw=per_draw)
+        sel = traced_params(sc, params, indices)
+        per_draw, signals, t = trace_draws(sc, config, structure(sc.uncertain_params(), sel))
+        worst = min(recording.worst, settings.n)  # _select_traced traces this many worst draws
+        kinds = trace_kinds(worst, indices.size - 1 - worst)
+        trace = Traces(t=t, kinds=kinds, indices=indices, params=sel, signals=signals, per_draw=per_draw)
     return Report(
         scenario=sc,
         settings=settings,

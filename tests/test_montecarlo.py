@@ -236,7 +236,10 @@ def test_an_interrupted_run_resumes_from_its_saved_chunks(tmp_path):
 def test_envelopes_contain_the_traced_draws_and_replay_reproduces_a_draw():
     r = sj.run_montecarlo(sj.paper_scenario("backlash"), 64, t_final=0.5, traces=2)  # worst 3: six traced draws
     env, tr = r.envelope, r.traces
-    assert tr.labels[0] == "nominal" and len(tr.labels) == 6
+    assert tr.kinds == ("nominal", "worst", "worst", "worst", "random", "random") and tr.indices[0] == -1
+    worst = [int(i) for kind, i in zip(tr.kinds, tr.indices) if kind == "worst"]
+    assert not r.counts()["failed_any"] and sorted(r.width_ratio[worst]) == sorted(np.sort(r.width_ratio)[-3:])
+    assert tr.labels[:2] == ("nominal", f"worst #1 (draw {worst[0]})") and tr.labels[-1] == f"random (draw {tr.indices[-1]})"
     every = int(round(env.t[1] / (tr.t[1] - tr.t[0])))
     for j in range(1, len(tr.labels)):  # every traced draw lies inside the min-max envelope
         s_on_grid = tr.signals["s"][j][::every][: env.t.size]
