@@ -317,7 +317,11 @@ def test_load_report_round_trips_every_per_draw_array_and_replays(diverged, tmp_
     for name, band in diverged.envelope.bands.items():
         for stat, v in band.items():
             np.testing.assert_array_equal(loaded.envelope.bands[name][stat], v)
-    assert loaded.traces.kinds == diverged.traces.kinds and loaded.traces.labels == diverged.traces.labels and np.array_equal(loaded.traces.indices, diverged.traces.indices)
+    assert (
+        loaded.traces.kinds == diverged.traces.kinds
+        and loaded.traces.labels == diverged.traces.labels
+        and np.array_equal(loaded.traces.indices, diverged.traces.indices)
+    )
     np.testing.assert_array_equal(loaded.traces.signals["s"], diverged.traces.signals["s"])
     assert loaded.counts() == diverged.counts()
     again, mine = sj.replay(loaded, 7), sj.replay(diverged, 7)
