@@ -35,7 +35,7 @@ from ._devices import DRAWS, draw_devices, draw_mesh, gather, gathered, is_write
 from ._engine import run_loop
 from ._fingerprint import differences, fingerprint, program_hash, provenance
 from ._io import atomic_savez, atomic_write_json
-from ._report import PER_DRAW, Report, Traces, per_draw_arrays, trace_kinds
+from ._report import PER_DRAW, Report, Traces, environment, per_draw_arrays, trace_kinds
 from ._scenario import Scenario, check_positive_sets
 from ._uncertain import SAMPLINGS, flat_names, flat_nominal_radius, flatten, sample_true, structure
 
@@ -456,7 +456,7 @@ def assemble_report(
         envelope=envelope,
         traces=trace,
         timing=timing,
-        devices=tuple(f"{d.platform}:{d.id}" for d in devs),
+        environment=environment(devs),
         certificate=None if certificate is None else certificate.summary(),
     )
 

@@ -37,8 +37,10 @@ QUANTILE_LEVELS = (0.0, 0.5, 0.9, 0.99, 0.999, 1.0)
 VIOLATION_OF = "a draw that reached the layer and stayed finite (counts: violated of finite_reached)"
 
 
-def environment() -> dict:
-    """The versions and the machine a result was computed with."""
+def environment(devices: list | None = None) -> dict:
+    """The versions and the machine a result is computed with, taken now: call it when the result
+    is computed (the Report keeps it), not when it is read. ``devices``: the devices it ran on
+    (all of this process's JAX devices if not given)."""
     import jax
     import jaxlib
 
@@ -51,7 +53,8 @@ def environment() -> dict:
         "jaxlib": jaxlib.__version__,
         "numpy": np.__version__,
         "platform": platform.platform(),
-        "device_count": jax.device_count(),
+        "device_count": jax.device_count() if devices is None else len(devices),
+        **({} if devices is None else {"devices": [f"{d.platform}:{d.id}" for d in devices]}),
     }
 
 
@@ -192,7 +195,7 @@ class Report:
     envelope: Envelope | None = None
     traces: Traces | None = None
     timing: dict = dataclasses.field(default_factory=dict)
-    devices: tuple = ()
+    environment: dict = dataclasses.field(default_factory=dict)  # environment() when the run was simulated
     certificate: dict | None = None  # Certificate.summary() of the same scenario and dt, if one was given
 
     def wider_than_certified(self) -> np.ndarray:
@@ -305,5 +308,5 @@ class Report:
             "worst": self.worst(5),
             "certificate": self.certificate,
             "timing": timing,
-            "environment": {**environment(), "devices": list(self.devices), "device_count": len(self.devices)},
+            "environment": self.environment,
         }

@@ -408,6 +408,6 @@ def load_report(
         envelope=envelope,
         traces=trace,
         timing=summary.get("timing", {}),
-        devices=tuple(summary.get("environment", {}).get("devices", ())),
+        environment=summary.get("environment", {}),
         certificate=summary.get("certificate"),
     )

@@ -3,6 +3,7 @@ failures, agreement with an independent NumPy implementation, determinism, faile
 
 import json
 import os
+import platform
 import subprocess
 import sys
 
@@ -273,11 +274,14 @@ def test_invalid_monte_carlo_settings_raise_before_any_simulation(kwargs, messag
         sj.run_montecarlo(sj.paper_scenario("backlash"), kw.pop("n"), **kw)
 
 
-def test_summary_is_json_and_records_what_is_needed_to_rerun():
+def test_summary_is_json_and_records_what_is_needed_to_rerun(monkeypatch):
     r = sj.run_montecarlo(sj.paper_scenario("backlash"), 64, t_final=0.5, seed=7, traces=1)
+    python = platform.python_version()
+    monkeypatch.setattr(platform, "python_version", lambda: "0.0.0")  # the environment reading the report is not the run's
     s = json.loads(json.dumps(r.summary(), allow_nan=False))
     assert s["settings"]["seed"] == 7 and s["settings"]["n"] == 64 and s["settings"]["dt"] == 1e-3
     assert s["environment"]["device_count"] == len(jax.devices()) and s["environment"]["jax"] == jax.__version__
+    assert s["environment"]["python"] == python and len(s["environment"]["devices"]) == len(jax.devices())
     assert s["scenario"]["uncertain"]["c_l"] == {"nominal": -0.1, "rho": 0.15}
     assert s["timing"]["draw_steps_per_s"] > 0
 

@@ -3,6 +3,7 @@ simulation; the table of bad inputs in docs/cli.md is this file's table."""
 
 import importlib.util
 import json
+import platform
 import re
 import shlex
 import subprocess
@@ -300,13 +301,15 @@ def test_a_long_run_is_announced_and_yes_overrides_a_refusal(tmp, capsys, monkey
 # ---- a finished run loaded back --------------------------------------------------------------
 
 
-def test_load_report_round_trips_every_per_draw_array_and_replays(diverged, tmp_path):
+def test_load_report_round_trips_every_per_draw_array_and_replays(diverged, tmp_path, monkeypatch):
     from sandwich_jax._report import PER_DRAW
     from sandwich_jax.plotting import figures_for, save_figures
     from sandwich_jax.results import load_report, write_run
 
     write_run(diverged, tmp_path, figures=figures_for(diverged))
+    monkeypatch.setattr(platform, "python_version", lambda: "0.0.0")  # a later reader's environment is not the run's
     loaded = load_report(tmp_path)
+    assert loaded.summary()["environment"] == diverged.environment and diverged.environment["python"] != "0.0.0"
     assert loaded.scenario == diverged.scenario and loaded.settings == diverged.settings
     for name in PER_DRAW:  # as written: floats in float32, the rest exactly
         want = getattr(diverged, name)
