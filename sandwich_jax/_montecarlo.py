@@ -74,6 +74,13 @@ class MonteCarloSettings:
             "worst": r.worst,
         }
 
+    @classmethod
+    def from_dict(cls, d: dict) -> MonteCarloSettings:
+        """The settings of ``as_dict()`` (as read back from a summary.json)."""
+        config = SimConfig(t_final=d["t_final"], dt=d["dt"], substeps=d["substeps"], dtype=d["dtype"])
+        recording = Recording(envelope_points=d["envelope_points"], traces=d["traces"], worst=d["worst"])
+        return cls(d["n"], d["seed"], d["spread"], d["sampling"], d["chunk_size"], config, recording)
+
     def provenance(self, sc: Scenario) -> dict:
         """What the per-chunk results depend on (see _fingerprint): the settings that enter the
         simulation (not traces or worst, which do not change a chunk), the scenario, the traced

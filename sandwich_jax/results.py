@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from ._actuators import BUILT_IN as BUILT_IN_ACTUATORS, Actuator
-from ._config import Recording, SimConfig
 from ._controllers import Controller, from_settings
 from ._envelope import Envelope
 from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stale
@@ -364,18 +363,8 @@ def load_report(
     summary = read_summary(folder)
     check_files(folder, summary, ["draws.npz"])
     sc = _rebuild_scenario(summary["scenario"], plant, controller, actuator)
-    st = summary["settings"]
-    config = SimConfig(t_final=st["t_final"], dt=st["dt"], substeps=st["substeps"], dtype=st["dtype"])
-    recording = Recording(envelope_points=st["envelope_points"], traces=st["traces"], worst=st["worst"])
-    settings = MonteCarloSettings(
-        n=st["n"],
-        seed=st["seed"],
-        spread=st["spread"],
-        sampling=st["sampling"],
-        chunk_size=st["chunk_size"],
-        config=config,
-        recording=recording,
-    )
+    settings = MonteCarloSettings.from_dict(summary["settings"])
+    config, recording = settings.config, settings.recording
     try:
         with np.load(folder / "draws.npz") as z:
             arrays = {k: z[k] for k in z.files}

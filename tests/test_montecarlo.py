@@ -311,3 +311,18 @@ def test_a_gain_that_vanishes_along_the_run_is_named_as_the_failed_assumption():
     c = late.counts()
     assert c["g_assumption_failed"] == 32 and np.all(late.g_fail_steps > 0) and late.failed.all()
     assert late.summary()["counts"]["g_assumption_failed"] == 32
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(),
+        dict(config=sj.SimConfig(t_final=2.5, dt=5e-4, substeps=3), seed=9, spread=1.3, sampling="vertices"),
+        dict(recording=sj.Recording(envelope_points=0, traces=4, worst=1), chunk_size=100),
+    ],
+)
+def test_the_settings_come_back_from_their_dict_as_a_summary_stores_it(kw):
+    from sandwich_jax._montecarlo import MonteCarloSettings, plan_montecarlo
+
+    s = plan_montecarlo(sj.paper_scenario("deadzone"), 777, **kw)
+    assert MonteCarloSettings.from_dict(json.loads(json.dumps(s.as_dict()))) == s
