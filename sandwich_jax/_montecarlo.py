@@ -364,7 +364,7 @@ def run_montecarlo(
     Returns a frozen :class:`Report` with per-draw arrays of shape (n,), the true parameters,
     envelopes, traces, and ``summary()``.
     """
-    s, devs = _plan(
+    s, devs = resolve_run(
         scenario,
         n,
         devices,
@@ -386,11 +386,11 @@ def run_montecarlo(
     wall0 = time.perf_counter()
     ckpt = Checkpoint(checkpoint_dir, s.provenance(scenario)) if checkpoint_dir is not None else None
     timing = new_timing(s)
-    by_start = _collect(scenario, s, devs, ckpt, timing, chunk_starts(s), progress)
+    by_start = simulate_chunks(scenario, s, devs, ckpt, timing, chunk_starts(s), progress)
     return assemble_report(scenario, s, by_start, devs, timing, wall0, certificate)
 
 
-def _plan(
+def resolve_run(
     scenario,
     n,
     devices=None,
@@ -406,7 +406,8 @@ def _plan(
     worst=None,
     **kw,
 ):
-    """The keyword forms of :func:`run_montecarlo` resolved: (settings, devices)."""
+    """The keyword forms of :func:`run_montecarlo` resolved and checked: (settings, devices). The
+    drivers that run part of a Monte Carlo (job-array shards) start from it too."""
     config = with_overrides(config or SimConfig(), t_final=t_final, dt=dt, substeps=substeps, dtype=dtype)
     recording = with_overrides(recording or Recording(), envelope_points=envelope_points, traces=traces, worst=worst)
     devs = tuple(draw_devices(devices))
@@ -417,8 +418,9 @@ def new_timing(s: MonteCarloSettings) -> dict:
     return {"compile_s": 0.0, "simulate_s": 0.0, "chunks": -(-s.n // s.chunk_size), "chunks_resumed": 0, "draws_simulated": 0}
 
 
-def _collect(sc, s, devs, ckpt, timing, starts, progress) -> dict[int, ChunkResult]:
-    """Every chunk of ``starts``, by start, reporting progress in draws."""
+def simulate_chunks(sc, s, devs, ckpt, timing, starts, progress) -> dict[int, ChunkResult]:
+    """Every chunk of ``starts`` of the run ``s``, simulated or loaded from ``ckpt`` (may be None),
+    by start, reporting progress in draws; ``timing`` (from new_timing) is updated in place."""
     by_start, done, total = {}, 0, sum(min(s.chunk_size, s.n - start) for start in starts)
     for start, result in _chunks(sc, s, devs, ckpt, timing, starts):
         by_start[start] = result

@@ -21,7 +21,7 @@ from pathlib import Path
 from ._devices import draw_devices, is_writer
 from ._fingerprint import differences, fingerprint
 from ._io import atomic_write_json
-from ._montecarlo import Checkpoint, MonteCarloSettings, _collect, _plan, assemble_report, chunk_starts, new_timing
+from ._montecarlo import Checkpoint, MonteCarloSettings, assemble_report, chunk_starts, new_timing, resolve_run, simulate_chunks
 from ._report import Report
 from ._scenario import Scenario
 
@@ -48,7 +48,7 @@ def run_shard(scenario: Scenario, n: int, shard: tuple[int, int], folder, *, dev
 
     Every task must resolve the same chunk size: give ``chunk_size`` a multiple of 16 x the device
     count of every machine (it is rounded up otherwise), and at least k chunks in all."""
-    s, devs = _plan(scenario, n, devices, **settings)
+    s, devs = resolve_run(scenario, n, devices, **settings)
     starts = check_shard(s, shard)
     folder = Path(folder)
     provenance = s.provenance(scenario)
@@ -67,7 +67,7 @@ def run_shard(scenario: Scenario, n: int, shard: tuple[int, int], folder, *, dev
     if is_writer():
         atomic_write_json(folder / MANIFEST, manifest)
     timing = new_timing(s)
-    _collect(scenario, s, devs, ckpt, timing, starts, progress)
+    simulate_chunks(scenario, s, devs, ckpt, timing, starts, progress)
     if is_writer() and (gone := ckpt.missing(starts)):  # the folder was deleted or emptied while the shard ran
         raise FileNotFoundError(
             errno.ENOENT, f"{len(gone)} of its {len(starts)} chunks vanished from the folder while the shard ran", str(gone[0])
