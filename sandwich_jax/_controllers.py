@@ -70,6 +70,12 @@ def _theta(theta, law: str, strict: bool) -> tuple[float, float]:
     return theta
 
 
+def _choice(name: str, value, valid: tuple):
+    if value not in valid:
+        raise ValueError(f"{name}={value!r} is invalid: use one of {valid}")
+    return value
+
+
 def _settings(theta=(), theta_rule="", gain="", baseline_gains=()) -> dict:
     """A controller's parameters as a scenario's summary records them."""
     return {"theta": list(theta), "theta_rule": theta_rule, "gain": gain, "baseline_gains": list(baseline_gains)}
@@ -93,6 +99,7 @@ class Theorem3(_PaperLaw):
 
     theta: tuple = (1.1, 1.1)
     name: ClassVar[str] = "theorem3"
+    title: ClassVar[str] = "Theorem 3"
     theta_rule: ClassVar[str] = "constant"
     gain: ClassVar[str] = "derived"  # the dead zone's allowances have one form
 
@@ -113,12 +120,11 @@ class Theorem4(_PaperLaw):
     theta_rule: str = "adaptive"
     gain: str = "derived"
     name: ClassVar[str] = "theorem4"
+    title: ClassVar[str] = "Theorem 4"
 
     def __post_init__(self):
-        if self.gain not in GAINS:
-            raise ValueError(f"gain={self.gain!r} is invalid: use one of {GAINS}")
-        if self.theta_rule not in THETA_RULES:
-            raise ValueError(f"theta_rule={self.theta_rule!r} is invalid: use one of {THETA_RULES}")
+        _choice("gain", self.gain, GAINS)
+        _choice("theta_rule", self.theta_rule, THETA_RULES)
         object.__setattr__(self, "theta", _theta(self.theta, "(4.5)", strict=False))
 
     def init(self, sc: Design, dtype):
@@ -197,6 +203,11 @@ def is_controller(c) -> bool:
     return isinstance(getattr(c, "name", None), str) and callable(getattr(c, "init", None)) and callable(getattr(c, "step", None))
 
 
+def law_title(controller) -> str:
+    """How reports and figures name a controller: "Theorem 3" or "Theorem 4" for the paper's laws, else its name."""
+    return getattr(controller, "title", controller.name)
+
+
 def paper_law(actuator: Actuator) -> type:
     """The paper's law for an actuator: Theorem 4 (with the engagement observer) for one with
     memory (the backlash), Theorem 3 for a memoryless one (the dead zone)."""
@@ -212,17 +223,14 @@ def resolve_controller(spec, actuator: Actuator, theta=None, theta_rule=None, ga
         if given:
             raise ValueError(f"{', '.join(given)} is invalid with the controller {spec.name!r}: its settings are its own fields")
         return spec
-    if spec == "paper":
-        if gain is not None and gain not in GAINS:
-            raise ValueError(f"gain={gain!r} is invalid: use one of {GAINS}")
-        if theta_rule is not None and theta_rule not in THETA_RULES:
-            raise ValueError(f"theta_rule={theta_rule!r} is invalid: use one of {THETA_RULES}")
-        theta = (1.1, 1.1) if theta is None else theta
+    if spec == "paper":  # the laws' own fields hold the defaults and the checks
         if paper_law(actuator) is Theorem4:
-            return Theorem4(theta, theta_rule or "adaptive", gain or "derived")
-        if theta_rule == "adaptive":
+            return Theorem4(**{k: v for k, v in given.items() if k != "baseline_gains"})
+        if gain is not None:
+            _choice("gain", gain, GAINS)  # either: the dead zone's allowances have one form
+        if theta_rule is not None and _choice("theta_rule", theta_rule, THETA_RULES) != Theorem3.theta_rule:
             raise ValueError("theta_rule='adaptive' is invalid for the dead-zone actuator: Theorem 3 has constant theta; use 'constant'")
-        return Theorem3(theta)  # gain: the dead zone's allowances have one form
+        return Theorem3() if theta is None else Theorem3(theta)
     if spec == "pd":
         return PD(baseline_gains or ())
     if spec == "naive_smc":

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from ._controllers import law_title
 from ._io import atomic_write_with
 from ._report import Report
 from .results import diverged_note, drawable
@@ -96,7 +97,7 @@ def figure_paper(report: Report, path) -> Path:
     if axes[0].get_legend_handles_labels()[0]:
         axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("t [s]")
-    fig.suptitle(f"Theorem {'4' if report.scenario.actuator.memory else '3'}, {_title(report)}", fontsize=10)
+    fig.suptitle(f"{law_title(report.scenario.controller)}, {_title(report)}", fontsize=10)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     _note(fig, report)
     return save_figure(fig, path)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ._actuators import BUILT_IN as BUILT_IN_ACTUATORS, Actuator
-from ._controllers import Controller, from_settings
+from ._controllers import Controller, from_settings, law_title
 from ._envelope import Envelope
 from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stale
 from ._measurement import Sensors
@@ -156,7 +156,7 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
     """A readable report of one run: what was run, what held, what broke, and the worst draws."""
     c, s, sc = summary["counts"], summary["settings"], summary["scenario"]
     act = report.scenario.actuator
-    theorem = f"Theorem {4 if act.memory else 3} ({act.label or act.name} actuator)"
+    theorem = f"{law_title(report.scenario.controller)} ({act.label or act.name} actuator)"
     wr = summary["width_ratio"]
     lines = [
         f"# {sc['name']}: {theorem}",

@@ -113,6 +113,14 @@ def test_controllers_carry_their_parameters_and_the_shorthands_build_the_same_on
     )
     assert sj.paper_scenario("deadzone", theta=(1.2, 1.3)).controller == sj.Theorem3((1.2, 1.3))
     assert sj.paper_scenario("backlash", controller="pd", baseline_gains=(30, 15)).controller == sj.PD((30.0, 15.0))
+    assert sj.paper_scenario("backlash").controller == sj.Theorem4() and sj.paper_scenario("deadzone").controller == sj.Theorem3()
+    assert sj.paper_scenario("deadzone", theta_rule="constant", gain="as_printed").controller == sj.Theorem3()  # one dead-zone law
+    # reports and figures name the law, not the actuator's usual one: a PD loop on the backlash is no Theorem 4
+    from sandwich_jax._controllers import law_title
+
+    pd = sj.paper_scenario("backlash", controller="pd", baseline_gains=(30, 15)).controller
+    titles = [law_title(c) for c in (sj.paper_scenario("deadzone").controller, sj.paper_scenario("backlash").controller, pd)]
+    assert titles == ["Theorem 3", "Theorem 4", "pd"]
     sc = sj.paper_scenario("backlash", controller=sj.Theorem4(theta_rule="constant"))
     assert (sc.theta, sc.theta_rule, sc.gain) == ((1.1, 1.1), "constant", "derived")
     assert sc.describe()["theta_rule"] == "constant" and sc.describe()["baseline_gains"] == []
@@ -129,6 +137,8 @@ def test_controllers_carry_their_parameters_and_the_shorthands_build_the_same_on
         (lambda: sj.Theorem4((0.9, 1.0)), r"theta=\(0.9, 1.0\) is invalid: \(4.5\) needs theta1 >= 1"),
         (lambda: sj.Theorem4(theta=(1.1,)), r"theta=\(1.1,\) is invalid: give \(theta1, theta2\)"),
         (lambda: sj.Theorem4(gain="printed"), r"gain='printed' is invalid: use one of"),
+        (lambda: sj.paper_scenario("deadzone", gain="printed"), r"gain='printed' is invalid: use one of"),
+        (lambda: sj.paper_scenario("deadzone", theta_rule="fixed"), r"theta_rule='fixed' is invalid: use one of"),
         (lambda: sj.PD((30.0, -1.0)), r"baseline_gains=\(30.0, -1.0\) is invalid for the PD baseline"),
         (lambda: sj.paper_scenario("backlash", controller=sj.PD((1.0, 2.0, 3.0))), r"give 2 gains > 0"),
         (
