@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import fcntl
+import functools
 import os
 import re
 import signal
@@ -309,7 +310,7 @@ def start_cluster(args, prog: str) -> int | None:
             detect=not args.no_cluster_detect,
             timeout_s=args.cluster_timeout,
             settings=settings,
-            on_lost=_stop_once(prog),
+            on_lost=functools.partial(_stop_once, prog),
         )
     except ValueError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
@@ -326,15 +327,11 @@ def start_cluster(args, prog: str) -> int | None:
 _stopping = threading.Lock()
 
 
-def _stop_once(prog: str):
+def _stop_once(prog: str, message: str) -> None:
     """The one line, once, that ends a process of a multi-process run which lost another: exit 1."""
-
-    def stop(message: str) -> None:
-        _stopping.acquire()  # a second caller waits here for the exit
-        print(f"{prog}: error: {message}: rerun the same command in every process to resume from the saved chunks", file=sys.stderr)
-        exit_process(1)
-
-    return stop
+    _stopping.acquire()  # a second caller waits here for the exit
+    print(f"{prog}: error: {message}: rerun the same command in every process to resume from the saved chunks", file=sys.stderr)
+    exit_process(1)
 
 
 def _stop_without_barrier(prog: str):
@@ -347,7 +344,7 @@ def _stop_without_barrier(prog: str):
         if issubclass(kind, jax.errors.JaxRuntimeError):
             time.sleep(1.0)  # a collective failed: first let the watch name the process that stopped
             first = str(value).strip().splitlines()[0]
-            _stop_once(prog)(f"process {jax.process_index()} of {jax.process_count()} lost the others ({first})")
+            _stop_once(prog, f"process {jax.process_index()} of {jax.process_count()} lost the others ({first})")
         sys.__excepthook__(kind, value, tb)
         exit_process(1)
 

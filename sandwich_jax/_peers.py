@@ -161,7 +161,7 @@ class Watch:
     def __init__(self, me: int, n: int, links: dict[int, _Link], on_lost):
         self.me, self.n, self.links, self.on_lost = me, n, links, on_lost
         self.finished: set[int] = set()
-        self.ended = {i: threading.Event() for i in links}  # a goodbye or the end of the connection
+        self.ended = threading.Event()  # a goodbye or the end of a connection (waited on only where the one link is to process 0)
         self.leaving = False
         self.lock = threading.Lock()
         for i, link in links.items():
@@ -172,12 +172,12 @@ class Watch:
             while (msg := link.receive(None)) is not None:
                 if msg.get("done"):
                     self.finished.add(i)
-                    self.ended[i].set()
+                    self.ended.set()
                 elif "lost" in msg:
                     self._lost(msg["lost"])
         except OSError:
             pass
-        self.ended[i].set()
+        self.ended.set()
         if i not in self.finished:
             self._lost(i)
 
@@ -200,7 +200,7 @@ class Watch:
             for link in self.links.values():
                 link.send({"done": True})
             if self.me != 0:
-                self.ended[0].wait()
+                self.ended.wait()
 
 
 def meet(coordinator: str, num_processes: int, process_id: int, settings: dict, timeout_s: int, on_lost) -> Watch:
