@@ -98,9 +98,8 @@ def test_a_users_saturating_actuator_runs_through_the_library_and_the_certificat
     with jax.enable_x64(True):
         lo, hi = (np.asarray(z) for z in small.actuator.input_set(C._true_sets(small, 1.0).act, case, va, vb))
     assert np.all(lo <= np.asarray(u) + 1e-12) and np.all(np.asarray(u) <= hi + 1e-12) and np.all(np.abs(hi) <= 10.0)
-    runs = [
-        sj.run_montecarlo(sj.paper_scenario(a), 64, t_final=2.0, **QUIET) for a in (base, SaturatedDeadZone(**base.params(), u_max=1e6))
-    ]
+    same = dict(t_final=1.0, spread=1.5, **QUIET)  # the base run is the program test_the_shorthand_and_the_object compiles
+    runs = [sj.run_montecarlo(sj.paper_scenario(a), 64, **same) for a in (base, SaturatedDeadZone(**base.params(), u_max=1e6))]
     np.testing.assert_allclose(runs[1].width_ratio, runs[0].width_ratio, rtol=1e-6)
     assert sj.run_montecarlo(small, 64, t_final=2.0, **QUIET).counts()["violated"] > 0
     cert = sj.certify(small, dt=2e-3)
