@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import fcntl
+import functools
 import os
 import re
 import signal
@@ -85,6 +86,15 @@ def check_horizon(t_final: float, dt: float, substeps: int = 1, dt_option: bool 
         return horizon_steps(t_final, dt, substeps, names=("--t-final", period, "--substeps"), sep=" ", suggest_dt=dt_option)
     except ValueError as e:
         raise UsageError(str(e)) from None
+
+
+def shown(path: Path) -> str:
+    """``path`` as a line prints it: relative to the repository root when inside it (the default
+    folders are absolute), else as given."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
 
 
 def check_writable(path: Path, what: str = "--out") -> None:
@@ -194,7 +204,7 @@ def guarded(prog: str, body, interrupted=None) -> int:
     except KeyboardInterrupt as e:
         if interrupted is None:
             interrupted = lambda: (
-                f"{prog}: interrupted after its results were written to {_results[-1]} (a figure may be missing)"
+                f"{prog}: interrupted after its results were written to {shown(_results[-1])} (a figure may be missing)"
                 if _results
                 else f"{prog}: interrupted before its results were written: nothing written; rerun the same command"
             )
@@ -300,7 +310,7 @@ def start_cluster(args, prog: str) -> int | None:
             detect=not args.no_cluster_detect,
             timeout_s=args.cluster_timeout,
             settings=settings,
-            on_lost=_stop_once(prog),
+            on_lost=functools.partial(_stop_once, prog),
         )
     except ValueError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
@@ -317,15 +327,11 @@ def start_cluster(args, prog: str) -> int | None:
 _stopping = threading.Lock()
 
 
-def _stop_once(prog: str):
+def _stop_once(prog: str, message: str) -> None:
     """The one line, once, that ends a process of a multi-process run which lost another: exit 1."""
-
-    def stop(message: str) -> None:
-        _stopping.acquire()  # a second caller waits here for the exit
-        print(f"{prog}: error: {message}: rerun the same command in every process to resume from the saved chunks", file=sys.stderr)
-        exit_process(1)
-
-    return stop
+    _stopping.acquire()  # a second caller waits here for the exit
+    print(f"{prog}: error: {message}: rerun the same command in every process to resume from the saved chunks", file=sys.stderr)
+    exit_process(1)
 
 
 def _stop_without_barrier(prog: str):
@@ -338,7 +344,7 @@ def _stop_without_barrier(prog: str):
         if issubclass(kind, jax.errors.JaxRuntimeError):
             time.sleep(1.0)  # a collective failed: first let the watch name the process that stopped
             first = str(value).strip().splitlines()[0]
-            _stop_once(prog)(f"process {jax.process_index()} of {jax.process_count()} lost the others ({first})")
+            _stop_once(prog, f"process {jax.process_index()} of {jax.process_count()} lost the others ({first})")
         sys.__excepthook__(kind, value, tb)
         exit_process(1)
 

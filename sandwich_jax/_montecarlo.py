@@ -35,7 +35,7 @@ from ._devices import DRAWS, draw_devices, draw_mesh, gather, gathered, is_write
 from ._engine import run_loop
 from ._fingerprint import differences, fingerprint, program_hash, provenance
 from ._io import atomic_savez, atomic_write_json
-from ._report import PER_DRAW, Report, Traces, per_draw_arrays
+from ._report import PER_DRAW, Report, Traces, environment, per_draw_arrays, trace_kinds
 from ._scenario import Scenario, check_positive_sets
 from ._uncertain import SAMPLINGS, flat_names, flat_nominal_radius, flatten, sample_true, structure
 
@@ -73,6 +73,13 @@ class MonteCarloSettings:
             "traces": r.traces,
             "worst": r.worst,
         }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MonteCarloSettings:
+        """The settings of ``as_dict()`` (as read back from a summary.json)."""
+        config = SimConfig(t_final=d["t_final"], dt=d["dt"], substeps=d["substeps"], dtype=d["dtype"])
+        recording = Recording(envelope_points=d["envelope_points"], traces=d["traces"], worst=d["worst"])
+        return cls(d["n"], d["seed"], d["spread"], d["sampling"], d["chunk_size"], config, recording)
 
     def provenance(self, sc: Scenario) -> dict:
         """What the per-chunk results depend on (see _fingerprint): the settings that enter the
@@ -285,7 +292,7 @@ def chunk_starts(s: MonteCarloSettings, shard: tuple[int, int] = (0, 1)) -> list
 
 def _select_traced(draws: dict, params: dict, s: MonteCarloSettings, sc: Scenario):
     """Which draws to trace: the nominal one, the worst ones, and k random ones:
-    (labels, draw indices with -1 for the nominal draw, structured params of the selection)."""
+    (their kinds, draw indices with -1 for the nominal draw, flat params of the selection)."""
     ratio = draws["width_ratio"]
     order = np.argsort(-np.where(np.isfinite(ratio), ratio, -np.inf), kind="stable")
     failed = np.flatnonzero(draws["nonfinite"] | ~draws["reached"])
@@ -294,12 +301,15 @@ def _select_traced(draws: dict, params: dict, s: MonteCarloSettings, sc: Scenari
     rng = np.random.default_rng(s.seed)
     rest = np.setdiff1d(np.arange(s.n), worst)
     rand = rng.choice(rest, size=min(k_random, rest.size), replace=False).tolist() if rest.size else []
-    labels = ("nominal", *(f"worst #{j + 1} (draw {i})" for j, i in enumerate(worst)), *(f"random (draw {i})" for i in rand))
     indices = np.array([-1] + worst + rand, dtype=np.int64)
+    return trace_kinds(len(worst), len(rand)), indices, traced_params(sc, params, indices)
+
+
+def traced_params(sc: Scenario, params: dict, indices: np.ndarray) -> dict:
+    """The flat true parameters of the traced draws: the nominal ones for index -1 (first)."""
     sets = sc.uncertain_params()
     nominal = dict(zip(flat_names(sets), flat_nominal_radius(sets)[0]))
-    flat = {k: np.concatenate([[nominal[k]], params[k][indices[1:]]]) for k in params}
-    return labels, indices, flat
+    return {k: np.concatenate([[nominal[k]], params[k][indices[1:]]]) for k in params}
 
 
 def run_montecarlo(
@@ -354,7 +364,7 @@ def run_montecarlo(
     Returns a frozen :class:`Report` with per-draw arrays of shape (n,), the true parameters,
     envelopes, traces, and ``summary()``.
     """
-    s, devs = _plan(
+    s, devs = resolve_run(
         scenario,
         n,
         devices,
@@ -376,11 +386,11 @@ def run_montecarlo(
     wall0 = time.perf_counter()
     ckpt = Checkpoint(checkpoint_dir, s.provenance(scenario)) if checkpoint_dir is not None else None
     timing = new_timing(s)
-    by_start = _collect(scenario, s, devs, ckpt, timing, chunk_starts(s), progress)
+    by_start = simulate_chunks(scenario, s, devs, ckpt, timing, chunk_starts(s), progress)
     return assemble_report(scenario, s, by_start, devs, timing, wall0, certificate)
 
 
-def _plan(
+def resolve_run(
     scenario,
     n,
     devices=None,
@@ -396,7 +406,8 @@ def _plan(
     worst=None,
     **kw,
 ):
-    """The keyword forms of :func:`run_montecarlo` resolved: (settings, devices)."""
+    """The keyword forms of :func:`run_montecarlo` resolved and checked: (settings, devices). The
+    drivers that run part of a Monte Carlo (job-array shards) start from it too."""
     config = with_overrides(config or SimConfig(), t_final=t_final, dt=dt, substeps=substeps, dtype=dtype)
     recording = with_overrides(recording or Recording(), envelope_points=envelope_points, traces=traces, worst=worst)
     devs = tuple(draw_devices(devices))
@@ -407,8 +418,9 @@ def new_timing(s: MonteCarloSettings) -> dict:
     return {"compile_s": 0.0, "simulate_s": 0.0, "chunks": -(-s.n // s.chunk_size), "chunks_resumed": 0, "draws_simulated": 0}
 
 
-def _collect(sc, s, devs, ckpt, timing, starts, progress) -> dict[int, ChunkResult]:
-    """Every chunk of ``starts``, by start, reporting progress in draws."""
+def simulate_chunks(sc, s, devs, ckpt, timing, starts, progress) -> dict[int, ChunkResult]:
+    """Every chunk of ``starts`` of the run ``s``, simulated or loaded from ``ckpt`` (may be None),
+    by start, reporting progress in draws; ``timing`` (from new_timing) is updated in place."""
     by_start, done, total = {}, 0, sum(min(s.chunk_size, s.n - start) for start in starts)
     for start, result in _chunks(sc, s, devs, ckpt, timing, starts):
         by_start[start] = result
@@ -434,9 +446,9 @@ def assemble_report(
     t_trace = time.perf_counter()
     trace = None
     if recording.traces or recording.worst:
-        labels, indices, sel = _select_traced(draws, params, s, scenario)
+        kinds, indices, sel = _select_traced(draws, params, s, scenario)
         per_draw, signals, t = trace_draws(scenario, config, structure(scenario.uncertain_params(), sel), devices=devs)
-        trace = Traces(t=t, labels=labels, indices=indices, params=sel, signals=signals, per_draw=per_draw)
+        trace = Traces(t=t, kinds=kinds, indices=indices, params=sel, signals=signals, per_draw=per_draw)
     sim_s, simulated = timing.pop("simulate_s"), timing.pop("draws_simulated")
     timing.update(
         simulate_s=sim_s,
@@ -453,7 +465,7 @@ def assemble_report(
         envelope=envelope,
         traces=trace,
         timing=timing,
-        devices=tuple(f"{d.platform}:{d.id}" for d in devs),
+        environment=environment(devs),
         certificate=None if certificate is None else certificate.summary(),
     )
 

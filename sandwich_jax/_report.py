@@ -37,8 +37,10 @@ QUANTILE_LEVELS = (0.0, 0.5, 0.9, 0.99, 0.999, 1.0)
 VIOLATION_OF = "a draw that reached the layer and stayed finite (counts: violated of finite_reached)"
 
 
-def environment() -> dict:
-    """The versions and the machine a result was computed with."""
+def environment(devices: list | None = None) -> dict:
+    """The versions and the machine a result is computed with, taken now: call it when the result
+    is computed (the Report keeps it), not when it is read. ``devices``: the devices it ran on
+    (all of this process's JAX devices if not given)."""
     import jax
     import jaxlib
 
@@ -51,7 +53,8 @@ def environment() -> dict:
         "jaxlib": jaxlib.__version__,
         "numpy": np.__version__,
         "platform": platform.platform(),
-        "device_count": jax.device_count(),
+        "device_count": jax.device_count() if devices is None else len(devices),
+        **({} if devices is None else {"devices": [f"{d.platform}:{d.id}" for d in devices]}),
     }
 
 
@@ -112,16 +115,30 @@ def per_draw_arrays(metrics, n_steps: int, dt: float) -> dict[str, np.ndarray]:
     }
 
 
+def trace_kinds(worst: int, random: int) -> tuple:
+    """What each traced draw is, in the order they are traced: the nominal one, the worst ones, random ones."""
+    return ("nominal",) + ("worst",) * worst + ("random",) * random
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Traces:
     """Full trajectories of a few draws (the nominal one, the worst ones, random ones)."""
 
     t: np.ndarray  # (T,) s
-    labels: tuple
+    kinds: tuple  # per traced draw: "nominal", "worst" or "random" (trace_kinds)
     indices: np.ndarray  # draw index, -1 for the nominal draw
     params: dict  # {flat name: (k,)}
     signals: dict  # {"x": (k, T, n), "s", "eps1", "eps2", "s_min", "s_max", "v", "u", "mode": (k, T)}: TRUE x and s
     per_draw: dict  # per traced draw, the arrays of PER_DRAW
+
+    @property
+    def labels(self) -> tuple:
+        """For legends and titles: "nominal", "worst #1 (draw 17)", "random (draw 4)"."""
+        out, worst = [], 0
+        for kind, i in zip(self.kinds, self.indices.tolist()):
+            worst += kind == "worst"
+            out.append({"nominal": "nominal", "worst": f"worst #{worst} (draw {i})"}.get(kind, f"random (draw {i})"))
+        return tuple(out)
 
 
 def _finite_or_none(x):
@@ -178,7 +195,7 @@ class Report:
     envelope: Envelope | None = None
     traces: Traces | None = None
     timing: dict = dataclasses.field(default_factory=dict)
-    devices: tuple = ()
+    environment: dict = dataclasses.field(default_factory=dict)  # environment() when the run was simulated
     certificate: dict | None = None  # Certificate.summary() of the same scenario and dt, if one was given
 
     def wider_than_certified(self) -> np.ndarray:
@@ -291,5 +308,5 @@ class Report:
             "worst": self.worst(5),
             "certificate": self.certificate,
             "timing": timing,
-            "environment": {**environment(), "devices": list(self.devices), "device_count": len(self.devices)},
+            "environment": self.environment,
         }

@@ -21,16 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from ._actuators import BUILT_IN as BUILT_IN_ACTUATORS, Actuator
-from ._config import Recording, SimConfig
-from ._controllers import Controller, from_settings
+from ._controllers import Controller, from_settings, law_title
 from ._envelope import Envelope
 from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stale
 from ._measurement import Sensors
-from ._montecarlo import MonteCarloSettings, trace_draws
+from ._montecarlo import MonteCarloSettings, trace_draws, traced_params
 from ._plant import Plant, jerk_duffing, robot_arm
-from ._report import PER_DRAW, Report, Traces
+from ._report import PER_DRAW, Report, Traces, trace_kinds
 from ._scenario import Scenario, validate
-from ._uncertain import Uncertain, flat_names, flat_nominal_radius, structure
+from ._uncertain import Uncertain, structure
 
 SUMMARY = "summary.json"
 # Every name a run writes, this version or an earlier one (removed when a new run takes the folder).
@@ -157,7 +156,7 @@ def render_markdown(report: Report, summary: dict, figures: list[str]) -> str:
     """A readable report of one run: what was run, what held, what broke, and the worst draws."""
     c, s, sc = summary["counts"], summary["settings"], summary["scenario"]
     act = report.scenario.actuator
-    theorem = f"Theorem {4 if act.memory else 3} ({act.label or act.name} actuator)"
+    theorem = f"{law_title(report.scenario.controller)} ({act.label or act.name} actuator)"
     wr = summary["width_ratio"]
     lines = [
         f"# {sc['name']}: {theorem}",
@@ -364,18 +363,8 @@ def load_report(
     summary = read_summary(folder)
     check_files(folder, summary, ["draws.npz"])
     sc = _rebuild_scenario(summary["scenario"], plant, controller, actuator)
-    st = summary["settings"]
-    config = SimConfig(t_final=st["t_final"], dt=st["dt"], substeps=st["substeps"], dtype=st["dtype"])
-    recording = Recording(envelope_points=st["envelope_points"], traces=st["traces"], worst=st["worst"])
-    settings = MonteCarloSettings(
-        n=st["n"],
-        seed=st["seed"],
-        spread=st["spread"],
-        sampling=st["sampling"],
-        chunk_size=st["chunk_size"],
-        config=config,
-        recording=recording,
-    )
+    settings = MonteCarloSettings.from_dict(summary["settings"])
+    config, recording = settings.config, settings.recording
     try:
         with np.load(folder / "draws.npz") as z:
             arrays = {k: z[k] for k in z.files}
@@ -395,12 +384,11 @@ def load_report(
     trace = None
     if traces and "traced/indices" in arrays:
         indices = arrays["traced/indices"]
-        sets = sc.uncertain_params()
-        nominal = dict(zip(flat_names(sets), flat_nominal_radius(sets)[0]))
-        sel = {k: np.concatenate([[nominal[k]], params[k][indices[1:]]]) for k in params}
-        per_draw, signals, t = trace_draws(sc, config, structure(sets, sel))
-        labels = tuple(str(x) for x in arrays["traced/labels"])
-        trace = Traces(t=t, labels=labels, indices=indices, params=sel, signals=signals, per_draw=per_draw)
+        sel = traced_params(sc, params, indices)
+        per_draw, signals, t = trace_draws(sc, config, structure(sc.uncertain_params(), sel))
+        worst = min(recording.worst, settings.n)  # _select_traced traces this many worst draws
+        kinds = trace_kinds(worst, indices.size - 1 - worst)
+        trace = Traces(t=t, kinds=kinds, indices=indices, params=sel, signals=signals, per_draw=per_draw)
     return Report(
         scenario=sc,
         settings=settings,
@@ -409,6 +397,6 @@ def load_report(
         envelope=envelope,
         traces=trace,
         timing=summary.get("timing", {}),
-        devices=tuple(summary.get("environment", {}).get("devices", ())),
+        environment=summary.get("environment", {}),
         certificate=summary.get("certificate"),
     )

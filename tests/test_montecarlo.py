@@ -3,6 +3,7 @@ failures, agreement with an independent NumPy implementation, determinism, faile
 
 import json
 import os
+import platform
 import subprocess
 import sys
 
@@ -236,7 +237,10 @@ def test_an_interrupted_run_resumes_from_its_saved_chunks(tmp_path):
 def test_envelopes_contain_the_traced_draws_and_replay_reproduces_a_draw():
     r = sj.run_montecarlo(sj.paper_scenario("backlash"), 64, t_final=0.5, traces=2)  # worst 3: six traced draws
     env, tr = r.envelope, r.traces
-    assert tr.labels[0] == "nominal" and len(tr.labels) == 6
+    assert tr.kinds == ("nominal", "worst", "worst", "worst", "random", "random") and tr.indices[0] == -1
+    worst = [int(i) for kind, i in zip(tr.kinds, tr.indices) if kind == "worst"]
+    assert not r.counts()["failed_any"] and sorted(r.width_ratio[worst]) == sorted(np.sort(r.width_ratio)[-3:])
+    assert tr.labels[:2] == ("nominal", f"worst #1 (draw {worst[0]})") and tr.labels[-1] == f"random (draw {tr.indices[-1]})"
     every = int(round(env.t[1] / (tr.t[1] - tr.t[0])))
     for j in range(1, len(tr.labels)):  # every traced draw lies inside the min-max envelope
         s_on_grid = tr.signals["s"][j][::every][: env.t.size]
@@ -270,11 +274,14 @@ def test_invalid_monte_carlo_settings_raise_before_any_simulation(kwargs, messag
         sj.run_montecarlo(sj.paper_scenario("backlash"), kw.pop("n"), **kw)
 
 
-def test_summary_is_json_and_records_what_is_needed_to_rerun():
+def test_summary_is_json_and_records_what_is_needed_to_rerun(monkeypatch):
     r = sj.run_montecarlo(sj.paper_scenario("backlash"), 64, t_final=0.5, seed=7, traces=1)
+    python = platform.python_version()
+    monkeypatch.setattr(platform, "python_version", lambda: "0.0.0")  # the environment reading the report is not the run's
     s = json.loads(json.dumps(r.summary(), allow_nan=False))
     assert s["settings"]["seed"] == 7 and s["settings"]["n"] == 64 and s["settings"]["dt"] == 1e-3
     assert s["environment"]["device_count"] == len(jax.devices()) and s["environment"]["jax"] == jax.__version__
+    assert s["environment"]["python"] == python and len(s["environment"]["devices"]) == len(jax.devices())
     assert s["scenario"]["uncertain"]["c_l"] == {"nominal": -0.1, "rho": 0.15}
     assert s["timing"]["draw_steps_per_s"] > 0
 
@@ -304,3 +311,18 @@ def test_a_gain_that_vanishes_along_the_run_is_named_as_the_failed_assumption():
     c = late.counts()
     assert c["g_assumption_failed"] == 32 and np.all(late.g_fail_steps > 0) and late.failed.all()
     assert late.summary()["counts"]["g_assumption_failed"] == 32
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(),
+        dict(config=sj.SimConfig(t_final=2.5, dt=5e-4, substeps=3), seed=9, spread=1.3, sampling="vertices"),
+        dict(recording=sj.Recording(envelope_points=0, traces=4, worst=1), chunk_size=100),
+    ],
+)
+def test_the_settings_come_back_from_their_dict_as_a_summary_stores_it(kw):
+    from sandwich_jax._montecarlo import MonteCarloSettings, plan_montecarlo
+
+    s = plan_montecarlo(sj.paper_scenario("deadzone"), 777, **kw)
+    assert MonteCarloSettings.from_dict(json.loads(json.dumps(s.as_dict()))) == s
