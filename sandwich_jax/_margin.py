@@ -46,7 +46,6 @@ X0_SETS = ("layer", "paper")
 LIMITS = {"spread": 4.0, "dt": 0.05, "theta": 20.0}  # the search stops here: upper = inf beyond
 HORIZON = 5.0  # s simulated per falsification draw
 REPLAY_SUBSTEPS = 8  # RK4 substeps per period of the float64 replay of a counterexample
-FIRST_TRY = 0.95  # the first certificate of a search: 5% under the falsified value (the gap a margin aims for)
 EXCESS_RTOL = 1e-6  # a counterexample leaves the band by more than this, relative (float64 replay)
 
 
@@ -427,9 +426,8 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN):
     if cex is not None and upper > k0:
         _, upper, found = _bisect(falsified, below, upper, tol / 2, log, "falsify", "hi")
         cex = found or cex
-    # from below: the certified range under the smallest falsified value. The first try is at
-    # FIRST_TRY times the falsified value (the gap asked for); a larger knob value starts on the
-    # finest grid a smaller one needed (the coarser ones failed there)
+    # from below: the certified range under the smallest falsified value; a larger knob value
+    # starts on the finest grid a smaller one needed (the coarser ones failed there)
     level = 0
 
     def cert_of(k):
@@ -439,19 +437,13 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN):
         return cert
 
     top = upper if math.isfinite(upper) else limit
-    cert, hi = None, top
-    if math.isfinite(upper) and FIRST_TRY * upper > k0:
-        cert = cert_of(FIRST_TRY * upper)
-        log(f"certify {FIRST_TRY * upper:.4g}: {'yes' if cert else 'no'}")
-        lo, hi = (FIRST_TRY * upper, top) if cert is not None else (k0, FIRST_TRY * upper)
-    if cert is None:
-        cert = cert_of(k0) if k0 < top else None
-        log(f"certify {k0:.4g}: {'yes' if cert else 'no'}")
-        if cert is not None and not math.isfinite(upper):
-            c_top = cert_of(top)
-            if c_top is not None:
-                return top, c_top, upper, cex
-        lo, hi = (k0, hi) if cert is not None else (0.0, k0)  # not certified at the design value: look below it, 6 halvings at most
+    cert = cert_of(k0) if k0 < top else None
+    log(f"certify {k0:.4g}: {'yes' if cert else 'no'}")
+    if cert is not None and not math.isfinite(upper):
+        c_top = cert_of(top)
+        if c_top is not None:
+            return top, c_top, upper, cex
+    lo, hi = (k0, top) if cert is not None else (0.0, k0)  # not certified at the design value: look below it, 6 halvings at most
     lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
     cert = found or cert
     if cex is not None:
