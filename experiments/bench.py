@@ -1,16 +1,22 @@
 #!/usr/bin/env python
-"""Throughput of the Monte Carlo engine against the independent NumPy reference, in one run.
+"""Throughput of the Monte Carlo engine against a minimal hand-written kernel and the independent
+NumPy reference, in one run.
 
-Section 5 scenario (backlash, Theorem 4), RK4 one substep, float32 unless stated. Each engine row
-is timed on a warm, already compiled program (compilation is reported separately); the NumPy
-reference (tests/reference.py, float64, vectorised over draws) runs the same closed loop.
+Section 5 scenario (backlash, Theorem 4), RK4 one substep, float32 unless stated. Every row is
+timed on a warm, already compiled program (compilation is reported separately), and the rows take
+turns: each repetition runs every row once, so a change of load on a shared machine touches every
+row alike; the median is reported, with the ratio to the engine without recording. The reference
+rows: a minimal JAX kernel of the same loop (experiments/_kernel.py: the same plant, dead zones and
+law, a hand-written bound, no observer, one metric) and the NumPy reference (tests/reference.py,
+float64, vectorised over draws).
 
-    python experiments/bench.py                 # the table (about a minute on 2 cores)
+    python experiments/bench.py                 # the table (a few minutes on 2 cores)
     python experiments/bench.py --million       # also n = 1,000,000, chunked, with its peak memory
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import resource
@@ -35,22 +41,53 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def _engine_row(label, sc, n, t_final, reps, **kw):
+def _engine(sc, n, t_final, dtype="float32", **kw):
+    """A timed call of the engine (``run_montecarlo``'s own simulation time, the host's envelope
+    statistics included when it records), warmed up: ``(call, compile seconds)``."""
+    import jax
+
     import sandwich_jax as sj
 
-    quiet = dict(worst=0, traces=0, envelope_points=0)
+    quiet = dict(worst=0, traces=0, envelope_points=0, dtype=dtype)
     quiet.update(kw)
-    first = sj.run_montecarlo(sc, n, t_final=t_final, **quiet)  # compiles and warms up
-    rates = [sj.run_montecarlo(sc, n, t_final=t_final, **quiet).timing["draw_steps_per_s"] for _ in range(reps)]
-    rates.sort()
-    return {
-        "label": label,
-        "draws": n,
-        "steps": int(round(t_final / 1e-3)),
-        "rate": rates[len(rates) // 2],
-        "best": rates[-1],
-        "compile_s": first.timing["compile_s"],
-    }
+    x64 = jax.enable_x64(True) if dtype == "float64" else contextlib.nullcontext()
+
+    def call():
+        with x64:
+            return sj.run_montecarlo(sc, n, t_final=t_final, **quiet).timing["simulate_s"]
+
+    with x64:
+        first = sj.run_montecarlo(sc, n, t_final=t_final, **quiet)  # compiles and warms up
+    return call, first.timing["compile_s"]
+
+
+def _kernel(sc, n, t_final):
+    """A timed call of the minimal kernel on every device (experiments/_kernel.py)."""
+    import jax
+    import jax.numpy as jnp
+    from _kernel import compiled
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    import sandwich_jax as sj
+    from sandwich_jax._devices import DRAWS, draw_mesh
+
+    law = sj.paper_scenario("backlash", theta_rule="constant")  # no observer
+    mesh = draw_mesh(jax.local_devices())  # this process's devices: the kernel has no collectives
+    spec = NamedSharding(mesh, P(DRAWS))
+    n = -(-n // (16 * mesh.size)) * 16 * mesh.size  # as the engine's chunks
+    p = jax.device_put(sj.sample_true(jax.random.key(0), jnp.arange(n), law.uncertain_params()), spec)
+    x0 = jax.device_put(jnp.tile(jnp.asarray(law.x0, jnp.float32), (n, 1)), spec)
+    t = time.perf_counter()
+    fn = compiled(law, int(round(t_final / PAPER_DT)), PAPER_DT, mesh, P(DRAWS)).lower(p, x0).compile()
+    compile_s = time.perf_counter() - t
+    jax.block_until_ready(fn(p, x0))
+
+    def call():
+        t = time.perf_counter()
+        jax.block_until_ready(fn(p, x0))
+        return time.perf_counter() - t
+
+    return call, compile_s
 
 
 def _reference_row(sc, n, t_final):
@@ -64,14 +101,28 @@ def _reference_row(sc, n, t_final):
     simulate_reference(sc, {k: v.astype(np.float64) for k, v in params.items()}, t_final=t_final, dt=1e-3)
     dt = time.perf_counter() - t
     steps = int(round(t_final / 1e-3))
-    return {
-        "label": "NumPy reference (float64, vectorised)",
-        "draws": n,
-        "steps": steps,
-        "rate": n * steps / dt,
-        "best": n * steps / dt,
-        "compile_s": 0.0,
-    }
+    return {"label": "NumPy reference (float64, vectorised)", "draws": n, "steps": steps, "rate": n * steps / dt, "rates": [n * steps / dt]}
+
+
+def _timed_rows(rows: dict, n: int, steps: int, reps: int) -> list[dict]:
+    """Every row of ``rows`` ({label: (call, compile seconds)}) timed ``reps`` times, taking turns."""
+    seconds = {label: [] for label in rows}
+    for _ in range(reps):
+        for label, (call, _) in rows.items():
+            seconds[label].append(call())
+    out = []
+    for label, (_, compile_s) in rows.items():
+        rates = sorted(n * steps / s for s in seconds[label])
+        out.append({"label": label, "draws": n, "steps": steps, "rate": rates[len(rates) // 2], "rates": rates, "compile_s": compile_s})
+    return out
+
+
+def _load() -> str:
+    """The 1, 5 and 15 minute load averages: a shared machine's other work shows here."""
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "unknown"
 
 
 def _million(n: int) -> dict:
@@ -96,7 +147,7 @@ def _main(argv) -> int:
     ap.add_argument(
         "--t-final", type=number(float, "--t-final", 0), default=10.0, help="simulated seconds per engine row (default 10, dt = 1e-3)"
     )
-    ap.add_argument("--reps", type=number(int, "--reps", 0), default=3, help="timed repetitions per engine row; the median is reported")
+    ap.add_argument("--reps", type=number(int, "--reps", 0), default=3, help="timed turns of every row; the median is reported (default 3)")
     ap.add_argument("--million", action="store_true", help="also run 1,000,000 draws chunked and report the peak memory")
     ap.add_argument("--json", type=Path, help="also write the table as JSON")
     add_cluster_options(ap)
@@ -107,6 +158,9 @@ def _main(argv) -> int:
     return launch(PROG, args, lambda sj, writer: _run(args, sj, writer), args.json)
 
 
+BASELINE = "engine, no recording"
+
+
 def _run(args, sj, writer: bool) -> int:
     import jax
 
@@ -114,34 +168,40 @@ def _run(args, sj, writer: bool) -> int:
     devices = sj.draw_devices()
     n_dev = len(devices)
     kinds = sorted({d.device_kind for d in devices})  # the engine assumes no CPU: say what it ran on
-    rows = [
-        _reference_row(sc, args.n, 1.0),
-        _engine_row("engine, 1 device", sc, args.n, args.t_final, args.reps, devices=1),
-        _engine_row(f"engine, all {n_dev} devices", sc, args.n, args.t_final, args.reps),
-        _engine_row(f"engine, all {n_dev} devices, with envelopes", sc, args.n, args.t_final, args.reps, envelope_points=250),
-    ]
-    with jax.enable_x64(True):
-        rows.append(_engine_row(f"engine, all {n_dev} devices, float64", sc, args.n, args.t_final, max(1, args.reps - 2), dtype="float64"))
-    base = rows[0]["rate"]
+    n, t = args.n, args.t_final
+    reference = _reference_row(sc, n, 1.0)
+    rows = {
+        BASELINE: _engine(sc, n, t),
+        "engine, default recording (envelopes)": _engine(sc, n, t, envelope_points=250),
+        "engine, float64": _engine(sc, n, t, "float64"),
+        "engine, float64, default recording": _engine(sc, n, t, "float64", envelope_points=250),
+        "engine, 1 device": _engine(sc, n, t, devices=1),
+        "minimal kernel (hand bound, no observer, 1 metric)": _kernel(sc, n, t),
+    }
+    timed = [reference, *_timed_rows(rows, n, int(round(t / PAPER_DT)), args.reps)]
     if not writer:
         return 0
-    print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; jax {jax.__version__}")
+    base = next(r["rate"] for r in timed if r["label"] == BASELINE)
+    print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; jax {jax.__version__}; load average {_load()}")
     print(f"platform: {devices[0].platform} ({', '.join(kinds)}), {n_dev} device(s) in {jax.process_count()} process(es)")
-    print(f"Section 5 backlash scenario, dt = 1e-3 s, engine rows {args.n} draws x {int(args.t_final / 1e-3)} steps, median of {args.reps}")
-    head = f"{'configuration':48s} {'draw-steps/s':>13s} {'x NumPy':>8s} {'compile s':>9s}"
+    print(f"Section 5 backlash scenario, dt = 1e-3 s, {n} draws x {int(round(t / PAPER_DT))} steps, median of {args.reps} turns")
+    print(f"(every row on all {n_dev} devices unless it says otherwise; the NumPy reference over 1,000 steps)")
+    head = f"{'configuration':52s} {'draw-steps/s':>13s} {'x no rec.':>9s} {'x NumPy':>8s} {'compile s':>9s}"
     print(head)
     print("-" * len(head))
-    for r in rows:
-        print(f"{r['label']:48s} {r['rate']:13.3g} {r['rate'] / base:8.1f} {r['compile_s']:9.2f}")
+    for r in timed:
+        compile_s = f"{r['compile_s']:9.2f}" if "compile_s" in r else f"{'':9s}"
+        print(f"{r['label']:52s} {r['rate']:13.3g} {r['rate'] / base:9.2f} {r['rate'] / reference['rate']:8.1f} {compile_s}")
     result = {
         "machine": _cpu_model(),
         "cores": os.cpu_count(),
+        "load_average": _load(),
         "jax": jax.__version__,
         "platform": devices[0].platform,
         "device_kinds": kinds,
         "processes": jax.process_count(),
         "devices": n_dev,
-        "rows": rows,
+        "rows": timed,
     }
     print(f"peak resident memory of this benchmark process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     if args.million:
