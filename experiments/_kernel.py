@@ -35,7 +35,9 @@ def kernel(sc, n_steps: int, dt: float):
 
     def run(p, x0):
         def sense(x, i):
-            return jnp.where(x >= p["b_r"][:, i], m_r * (x - p["b_r"][:, i]), jnp.where(x <= -p["b_l"][:, i], m_l * (x + p["b_l"][:, i]), 0.0))
+            return jnp.where(
+                x >= p["b_r"][:, i], m_r * (x - p["b_r"][:, i]), jnp.where(x <= -p["b_l"][:, i], m_l * (x + p["b_l"][:, i]), 0.0)
+            )
 
         def f(x1, x2, u):
             return x2, -p["a1"] * x2 + p["a2"] * x2**2 * jnp.cos(x1) - p["a3"] * jnp.sin(x1) + u

@@ -34,7 +34,8 @@ def chunk_stats(rec: dict, finite: np.ndarray) -> dict:
         if vals.shape[0] == 0:
             vals = np.full((1, *arr.shape[1:]), np.nan)
         # The draws sorted along a contiguous last axis first: np.quantile of sorted data takes the
-        # same order statistics (the same numbers), about 4x faster than partitioning along axis 0.
+        # same order statistics (the same numbers; of tied -0 and +0 either may come), about 2x faster
+        # than partitioning along axis 0.
         ordered = np.asarray(np.sort(np.moveaxis(vals, 0, -1), axis=-1), dtype=np.float64)
         qs = np.quantile(ordered, QUANTILES, axis=-1)
         for stat, value in zip(STATS, (vals.min(0).astype(np.float64), vals.max(0).astype(np.float64), *qs)):

@@ -1,0 +1,63 @@
+"""What is done for speed changes no result: recording or not, every per-draw value is the same
+bit for bit, and the envelope statistics from sorted draws are the same numbers (docs/performance.md)."""
+
+import jax
+import numpy as np
+import pytest
+
+import sandwich_jax as sj
+from sandwich_jax import _envelope
+
+
+def _bits(a):
+    a = np.asarray(a)
+    return a.view(np.dtype(f"u{a.dtype.itemsize}")) if a.dtype.kind == "f" else a
+
+
+def _old_chunk_stats(rec, finite):
+    """The statistics as computed before the sort: float64 copies reduced along the draw axis."""
+    out = {"count": np.array(int(finite.sum()))}
+    for name, arr in rec.items():
+        vals = np.asarray(arr[finite], dtype=np.float64)
+        if vals.shape[0] == 0:
+            vals = np.full((1, *arr.shape[1:]), np.nan)
+        for stat, value in zip(_envelope.STATS, (vals.min(0), vals.max(0), *np.quantile(vals, _envelope.QUANTILES, axis=0))):
+            out[f"{name}/{stat}"] = value
+    return out
+
+
+@pytest.mark.parametrize("draws", [1, 2, 37, 1000])
+def test_envelope_statistics_of_sorted_draws_are_the_same_numbers(draws):
+    rng = np.random.default_rng(draws)
+    rec = {
+        "x": rng.standard_normal((draws, 9, 2)).astype(np.float32),
+        "s": np.round(rng.standard_normal((draws, 9)), 1).astype(np.float32),  # ties
+        "v": rng.standard_normal((draws, 9)).astype(np.float64),
+    }
+    rec["s"][:, 3] = np.nan  # a NaN column: the quantiles and the extremes say NaN alike
+    for finite in (np.ones(draws, bool), rng.random(draws) < 0.5, np.zeros(draws, bool)):
+        new, old = _envelope.chunk_stats(rec, finite), _old_chunk_stats(rec, finite)
+        assert new.keys() == old.keys()
+        for k in old:
+            assert new[k].dtype == old[k].dtype and new[k].shape == old[k].shape, k
+            np.testing.assert_array_equal(new[k], old[k], err_msg=k)  # equal values (a zero's sign may differ among -0 and +0 ties)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_recording_changes_no_per_draw_result(dtype):
+    """The default recording (envelopes, traced draws) against none, in one dtype: every per-draw
+    array identical, and each traced draw's values equal to its row of the run."""
+    with jax.enable_x64(dtype == "float64"):
+        sc = sj.paper_scenario("backlash")
+        kw = dict(t_final=0.5, chunk_size=64, dtype=dtype)
+        recorded = sj.run_montecarlo(sc, 64, traces=2, **kw)
+        plain = sj.run_montecarlo(sc, 64, worst=0, traces=0, envelope_points=0, **kw)
+    a, b = recorded.arrays(), plain.arrays()
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(_bits(a[k]), _bits(b[k]), err_msg=k)
+    tr = recorded.traces
+    for j, i in enumerate(tr.indices):
+        if i >= 0:  # not the nominal draw
+            for k, v in tr.per_draw.items():
+                np.testing.assert_array_equal(_bits(v[j]), _bits(a[k][i]), err_msg=k)
