@@ -55,6 +55,15 @@ MAX_TRACES = 256  # each traced draw is recorded in full
 PROGRESS_CHUNK = 4096  # draws per chunk by default (balanced, as the library's), so that the progress bar moves
 LONG_RUN_S = 60.0  # warn with an estimate beyond this
 REFUSE_RUN_S = 3600.0  # refuse without --yes beyond this
+STAGE_NAMES = {
+    "certificate": "certificate",
+    "compile": "compile",
+    "simulate": "simulate",
+    "traces": "traced draws",
+    "rerun": "Rerun recording",
+    "figures": "figures",
+    "files": "writing",
+}
 
 
 def _rho(text):
@@ -150,6 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=folder("--out"), default=Path("results"), help="output folder; results go to OUT/<actuator>/ (default results/)"
     )
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help=f"compile every program afresh instead of reusing XLA's compiled programs from {_tilde(default_cache_folder())} "
+        "(or $JAX_COMPILATION_CACHE_DIR)",
+    )
     p.add_argument("--yes", action="store_true", help="run even when the projected time, memory or disk is over the limits")
     p.add_argument(
         "--force", action="store_true", help="simulate even an actuator whose folder holds a finished run with the same settings and code"
@@ -172,6 +187,45 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_cluster_options(p, shard=True)
     return p
+
+
+def default_cache_folder() -> Path:
+    """Where the compiled programs are kept between runs: $XDG_CACHE_HOME/sandwich_jax/xla, by
+    default ~/.cache/sandwich_jax/xla (outside the repository; delete it at any time)."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "sandwich_jax" / "xla"
+
+
+def _tilde(path: Path) -> str:
+    home = str(Path.home())
+    return "~" + str(path)[len(home) :] if str(path).startswith(home + os.sep) else str(path)
+
+
+def use_compile_cache(args, jax) -> None:
+    """XLA's persistent compilation cache, before anything is compiled: a rerun (another --n, seed,
+    spread or output folder) loads the compiled programs instead of compiling them again. It holds
+    executables only, keyed on the program, the XLA version and its flags, so a hit runs the same
+    program as a fresh compile and gives the same results. $JAX_COMPILATION_CACHE_DIR, when set, is
+    used as it is; a folder that cannot be made only costs the cache (a note says so)."""
+    if args.no_compile_cache:
+        jax.config.update("jax_enable_compilation_cache", False)
+        args.cache = None
+        return
+    args.cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if args.cache:
+        return
+    folder = default_cache_folder()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        _err(f"montecarlo.py: note: no compilation cache ({folder}: {e.strerror or e}); every program is compiled afresh")
+        return
+    args.cache = str(folder)
+    jax.config.update("jax_compilation_cache_dir", args.cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # the small programs of the tracing too
+
+
+def _cache_words(args) -> str:
+    return f"compilation cache {_tilde(Path(args.cache))}" if getattr(args, "cache", None) else "no compilation cache"
 
 
 # ---- checks that need no JAX ------------------------------------------------------------------
@@ -446,11 +500,11 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
         sj.run_shard(
             job["sc"], args.n, args.shard, folder, progress=Progress(act, projected_s) if sj.cluster.is_writer() else None, **job["kw"]
         )
-        return None, 0.0
+        return None, {}
     if not sj.cluster.is_writer():  # more than one process: process 0 alone writes files and prints,
         # and owns the checkpoints; it shares the saved chunks with the others (docs/design.md section 9)
         sj.run_montecarlo(job["sc"], args.n, checkpoint_dir=job["folder"] / "partial", certificate=certificate, **job["kw"])
-        return None, 0.0
+        return None, {}
     partial = folder / "partial"
     keep = ("run.rrd",) if sink and sink[2].get("save") == folder / "run.rrd" else ()
     claim_folder(folder, keep)  # the earlier run's results go before this run writes anything
@@ -461,7 +515,8 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
         job["sc"], args.n, progress=Progress(act, projected_s), checkpoint_dir=partial, certificate=certificate, **job["kw"]
     )
     t = report.timing
-    times = {"compile": t["compile_s"], "simulate": t["simulate_s"], "traces": t["traces_s"]}
+    times = {"certificate": certificate.seconds} if certificate else {}
+    times.update(compile=t["compile_s"], simulate=t["simulate_s"], traces=t["traces_s"])
     if sink is not None:
         stage.text = f"{act}: Rerun recording"
         t0 = time.perf_counter()
@@ -480,18 +535,33 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
     stage.text = f"{act}: writing results"
     t0 = time.perf_counter()
     extra = {"cli": {"fingerprint": job["fp"](), "argv": sys.argv[1:], "chunks_resumed": t["chunks_resumed"]}}
-    figures = {}
+    figures, drawing = {}, [0.0]
     if not args.no_figures:
         from sandwich_jax.plotting import figures_for
 
-        figures = figures_for(report)
+        figures = {name: _timed(fn, drawing) for name, fn in figures_for(report).items()}
     written = write_run(report, folder, figures=figures, keep=keep, extra=extra)
-    times["files" if args.no_figures else "figures and files"] = time.perf_counter() - t0
+    if figures:
+        times["figures"] = drawing[0]
+    times["files"] = time.perf_counter() - t0 - drawing[0]
     shutil.rmtree(partial)  # the summary is written: the chunks are no longer needed to resume
     stage.partial = None
     resumed = f" ({t['chunks_resumed']} of {t['chunks']} chunks resumed)" if t["chunks_resumed"] else ""
     _err(f"{act}: " + ", ".join(f"{k} {v:.2g} s" for k, v in times.items()) + f"{resumed} -> {folder}")
-    return json.loads(written["summary"].read_text()), sum(times.values())
+    return json.loads(written["summary"].read_text()), times
+
+
+def _timed(fn, total: list):
+    """``fn``, adding the seconds each call takes to ``total[0]``."""
+
+    def call(*args, **kw):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kw)
+        finally:
+            total[0] += time.perf_counter() - t0
+
+    return call
 
 
 class Stage:
@@ -558,6 +628,7 @@ def _main(argv, stage: Stage) -> int:
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
+    use_compile_cache(args, jax)
     if (code := start_cluster(args, "montecarlo.py")) is not None:
         return code
     import sandwich_jax as sj
@@ -586,10 +657,14 @@ def _main(argv, stage: Stage) -> int:
         )
         rows[job["act"]] = (summary, "reused")
 
+    stages: dict[str, float] = {}
+
     def work():
         for job in todo:
-            summary, seconds = run_job(job, args, sj, sinks.get(job["act"]), stage, projected_s)
-            rows[job["act"]] = (summary, f"{seconds:.1f}s")
+            summary, times = run_job(job, args, sj, sinks.get(job["act"]), stage, projected_s)
+            rows[job["act"]] = (summary, f"{sum(times.values()):.1f}s")
+            for k, v in times.items():
+                stages[k] = stages.get(k, 0.0) + v
 
     stage.text = "the simulation's start"
     in_worker(work)  # the main thread waits, so Ctrl-C is seen at once at any stage
@@ -600,7 +675,14 @@ def _main(argv, stage: Stage) -> int:
     if args.shard or not writer:
         return 0
     order = [a for a in ACTUATORS if a in rows]
-    print_table([(a, *rows[a]) for a in order], time.perf_counter() - t_start, setup_s, [args.out.resolve() / a for a in order])
+    total_s = time.perf_counter() - t_start
+    print_table([(a, *rows[a]) for a in order], total_s, setup_s, [args.out.resolve() / a for a in order])
+    if stages:
+        print(
+            f"time by stage: start-up and checks {setup_s:.1f} s, " + ", ".join(f"{STAGE_NAMES[k]} {v:.1f} s" for k, v in stages.items()),
+            end="",
+        )
+        print(f", other {max(0.0, total_s - setup_s - sum(stages.values())):.1f} s ({_cache_words(args)})")
     wider = {a: rows[a][0]["counts"].get("wider_than_certified", 0) for a in order}
     for act, k in wider.items():
         if k:

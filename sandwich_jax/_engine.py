@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -229,26 +230,24 @@ def _recorded(record: str, signals: Signals) -> dict:
     return signals._asdict()
 
 
-def run_loop(sc: Scenario, cfg: SimConfig, p: dict, x0=None, record: str | None = None, every: int = 1) -> tuple[Metrics, dict | None]:
-    """Run one draw over ``cfg.n_steps`` samples: final metrics and, if asked, recorded signals.
-
-    ``record``: None, "envelope" (x, s, v, u) or "trace" (every field of :class:`Signals`), kept
-    every ``every`` samples, shape (T, ...).
-    """
+def _initial_carry(sc: Scenario, cfg: SimConfig, x0) -> Carry:
     dtype = jnp.dtype(cfg.dtype)
     n = sc.order
     x0 = jnp.asarray(sc.x0 if x0 is None else x0, dtype)
-    carry = Carry(
+    return Carry(
         x=pack_state(tuple(x0[i] for i in range(n))),
         u=jnp.zeros((), dtype),
         ctrl=sc.controller.init(sc, dtype),
         s_prev=jnp.zeros((), dtype),
         metrics=init_metrics(n, dtype),
     )
-    one = lambda c, k: step(sc, cfg, c, k, p)
 
-    def run(c, ks):  # steps without recording
-        return lax.scan(lambda c, k: (one(c, k)[0], None), c, ks)[0]
+
+def _loop(cfg: SimConfig, one, carry: Carry, record: str | None, every: int) -> tuple[Metrics, dict | None]:
+    """``cfg.n_steps`` samples of ``one(carry, k) -> (carry, signals)`` from ``carry``."""
+
+    def run(c, ks):  # steps without recording; none traced when there are none (tracing is slow)
+        return lax.scan(lambda c, k: (one(c, k)[0], None), c, ks)[0] if ks.shape[0] else c
 
     n_steps = cfg.n_steps
     steps = lambda first, count: first + jnp.arange(count, dtype=jnp.int32)
@@ -265,6 +264,29 @@ def run_loop(sc: Scenario, cfg: SimConfig, p: dict, x0=None, record: str | None 
     carry, rec = lax.scan(block, carry, steps(0, n_blocks) * every)
     carry = run(carry, steps(n_blocks * every, n_steps - n_blocks * every))
     return carry.metrics, rec
+
+
+def run_loop(sc: Scenario, cfg: SimConfig, p: dict, x0=None, record: str | None = None, every: int = 1) -> tuple[Metrics, dict | None]:
+    """Run one draw over ``cfg.n_steps`` samples: final metrics and, if asked, recorded signals.
+
+    ``record``: None, "envelope" (x, s, v, u) or "trace" (every field of :class:`Signals`), kept
+    every ``every`` samples, shape (T, ...).
+    """
+    return _loop(cfg, lambda c, k: step(sc, cfg, c, k, p), _initial_carry(sc, cfg, x0), record, every)
+
+
+def run_batch(sc: Scenario, cfg: SimConfig, p: dict, x0=None, record: str | None = None, every: int = 1) -> tuple[Metrics, dict | None]:
+    """:func:`run_loop` of a batch of draws (leading axis of ``p`` and of ``x0``, shape (N, n), or
+    None): ``vmap(run_loop)`` element for element, but the scan runs over the batched step, so
+    JAX batches the step once instead of batching each scan to a fixpoint (tracing took 2-3x as
+    long). Recorded signals have shape (N, T, ...).
+    """
+    size = len(next(iter(p.values())))
+    x0 = jnp.broadcast_to(jnp.asarray(sc.x0, cfg.dtype), (size, sc.order)) if x0 is None else x0
+    carry = jax.vmap(lambda x: _initial_carry(sc, cfg, x))(x0)
+    one = jax.vmap(lambda c, q, k: step(sc, cfg, c, k, q), in_axes=(0, 0, None))
+    metrics, rec = _loop(cfg, lambda c, k: one(c, p, k), carry, record, every)
+    return metrics, None if rec is None else jax.tree.map(lambda a: jnp.moveaxis(a, 0, 1), rec)
 
 
 def simulate(scenario: Scenario, config: SimConfig, params: dict, x0=None) -> Metrics:

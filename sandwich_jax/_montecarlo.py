@@ -32,7 +32,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from . import _envelope
 from ._config import Recording, SimConfig, check_int, check_positive, with_overrides
 from ._devices import DRAWS, draw_devices, draw_mesh, gather, gathered, is_writer, share_from_writer, to_global
-from ._engine import run_loop
+from ._engine import run_batch
 from ._fingerprint import differences, fingerprint, program_hash, provenance
 from ._io import atomic_savez, atomic_write_json
 from ._report import PER_DRAW, Report, Traces, per_draw_arrays
@@ -144,7 +144,7 @@ def _chunk_program(sc: Scenario, cfg: SimConfig, record: str | None, every: int,
 
     def chunk(seed, spread, indices):
         p = sample_true(jax.random.key(seed), indices, sets, spread=spread, sampling=sampling, dtype=dtype)
-        metrics, rec = jax.vmap(lambda q: run_loop(sc, cfg, q, None, record, every))(p)
+        metrics, rec = run_batch(sc, cfg, p, None, record, every)
         return p, metrics, rec
 
     return chunk
@@ -171,7 +171,7 @@ def _chunk_fn(sc: Scenario, cfg: SimConfig, record: str | None, every: int, samp
 def _explicit_fn(sc: Scenario, cfg: SimConfig, record: str | None, every: int, devices: tuple):
     """Compiled: explicit true params and initial states -> (metrics, recorded signals), sharded."""
     mesh = draw_mesh(list(devices))
-    run = lambda p, x0: jax.vmap(lambda q, x: run_loop(sc, cfg, q, x, record, every))(p, x0)
+    run = lambda p, x0: run_batch(sc, cfg, p, x0, record, every)
     sharded = jax.shard_map(run, mesh=mesh, in_specs=P(DRAWS), out_specs=P(DRAWS), check_vma=False)
     return jax.jit(sharded, out_shardings=gathered(mesh)), NamedSharding(mesh, P(DRAWS))
 
