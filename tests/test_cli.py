@@ -45,8 +45,45 @@ def test_a_small_run_writes_every_promised_file(tmp_path, capsys):
         assert "Worst draws" in (folder / "report.md").read_text()
         assert (folder / "phase_portrait.png").stat().st_size > 10_000
         assert act in stdout and str(folder.resolve()) in stdout
-        assert re.search(rf"^{act}: compile [\d.]+ s, simulate [\d.e-]+ s, traces [\d.]+ s, figures and files [\d.]+ s -> ", stderr, re.M)
+        assert re.search(
+            rf"^{act}: compile [\d.]+ s, simulate [\d.e-]+ s, traces [\d.]+ s, figures [\d.e-]+ s, files [\d.e-]+ s -> ", stderr, re.M
+        )
     assert "violations" in stdout and "CP95" in stdout and "forbidden" in stdout
+    total = float(re.search(r"^total ([\d.]+) s", stdout, re.M).group(1))
+    stages = re.search(r"^time by stage: (.*) \((compilation cache .*|no compilation cache)\)$", stdout, re.M).group(1)
+    seconds = dict((name, float(t)) for name, t in re.findall(r"([a-z -]+?) ([\d.]+) s(?:, |$)", stages))
+    assert list(seconds) == ["start-up and checks", "compile", "simulate", "traced draws", "figures", "writing", "other"]
+    assert abs(sum(seconds.values()) - total) <= 0.1 * len(seconds)  # every second of the run in one stage (rounded to 0.1 s)
+
+
+def test_the_compilation_cache_is_outside_the_repository_and_can_be_turned_off(tmp_path, monkeypatch):
+    class Config:
+        def __init__(self):
+            self.values = {}
+
+        def update(self, name, value):
+            self.values[name] = value
+
+    def use(*argv, env=None):
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+        for k, v in (env or {}).items():
+            monkeypatch.setenv(k, v)
+        args = montecarlo.build_parser().parse_args(list(argv))
+        jax = type("jax", (), {"config": Config()})()
+        montecarlo.use_compile_cache(args, jax)
+        return args, jax.config.values
+
+    args, values = use(env={"XDG_CACHE_HOME": str(tmp_path / "xdg")})
+    folder = tmp_path / "xdg" / "sandwich_jax" / "xla"
+    assert folder.is_dir() and values["jax_compilation_cache_dir"] == str(folder) == args.cache
+    assert not str(folder.resolve()).startswith(str(ROOT.resolve()))
+    args, values = use("--no-compile-cache", env={"XDG_CACHE_HOME": str(tmp_path / "other")})
+    assert values == {"jax_enable_compilation_cache": False} and args.cache is None and not (tmp_path / "other").exists()
+    args, values = use(env={"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "mine")})
+    assert values == {} and args.cache == str(tmp_path / "mine")  # the caller's own cache, as JAX reads it
+    (tmp_path / "file").write_text("")
+    args, values = use(env={"XDG_CACHE_HOME": str(tmp_path / "file")})  # a folder that cannot be made
+    assert values == {} and args.cache is None
 
 
 def test_help_explains_the_options():
@@ -70,6 +107,7 @@ def test_help_explains_the_options():
         "--out",
         "--yes",
         "--rerun-connect",
+        "--no-compile-cache",
     ):
         assert flag in res.stdout
 
