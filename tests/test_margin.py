@@ -46,20 +46,27 @@ def _law_commands(sc, y):
 
 
 def _uncovered(cert, y, case, mag) -> np.ndarray:
-    """Which (y, case, |v|) lie in no proven piece of a proven cell of the same case and sign class."""
+    """Which (y, case, |v|) lie in no proven piece of a proven cell of the same case and sign class.
+    The pieces are sorted by their lower y1, so each probe looks only at those whose y1 range can
+    hold its y1 (lower end within the widest piece below it)."""
     cells = cert.cell_boxes["proven"]
     cls = np.sign(y).astype(np.int8)
+    order = np.argsort(cells["ylo"][:, 0], kind="stable")
+    lo1 = cells["ylo"][order, 0]
+    reach = np.max(cells["yhi"][:, 0] - cells["ylo"][:, 0])
+    first = np.searchsorted(lo1, y[:, 0] - reach, "left")
+    last = np.searchsorted(lo1, y[:, 0], "right")
     out = np.ones(len(y), bool)
-    for start in range(0, len(y), 64):
-        sl = slice(start, start + 64)
+    for j in range(len(y)):
+        c = order[first[j] : last[j]]
         inside = (
-            np.all(cells["cls"][None] == cls[sl, None], axis=2)
-            & np.all((cells["ylo"][None] <= y[sl, None]) & (y[sl, None] <= cells["yhi"][None]), axis=2)
-            & (cells["case"][None] == case[sl, None])
-            & (cells["v_lo"][None] <= mag[sl, None])
-            & (mag[sl, None] <= cells["v_hi"][None])
+            np.all(cells["cls"][c] == cls[j], axis=1)
+            & np.all((cells["ylo"][c] <= y[j]) & (y[j] <= cells["yhi"][c]), axis=1)
+            & (cells["case"][c] == case[j])
+            & (cells["v_lo"][c] <= mag[j])
+            & (mag[j] <= cells["v_hi"][c])
         )
-        out[sl] = ~inside.any(axis=1)
+        out[j] = not inside.any()
     return out
 
 
@@ -284,9 +291,10 @@ def test_mutant_barrier_without_the_rise_is_caught(monkeypatch):
 def test_every_sample_after_entering_lies_in_a_visited_cell_where_s_rises():
     """The fixpoint's claim itself, sample by sample, at a spread where the barriers decide (s
     rises near x1 = -3.09; at spread 1 they never cut a cell): every state of float64 reference
-    runs after entering the layer lies in a visited cell (20 s)."""
+    runs after entering the layer lies in a visited cell (on the grid 384 x 96, the first that
+    certifies 1.2)."""
     sc = sj.paper_scenario("deadzone")
-    cert = sj.certify_layer(sc, dt=1e-3, spread=1.2)
+    cert = sj.certify_layer(sc, dt=1e-3, spread=1.2, grid=(384, 96), refine=0)
     assert cert.status == "certified", cert.reason
     assert not _outside_visited(cert, sc, 1.2, 400, 6)
 
