@@ -443,6 +443,34 @@ def test_search_brackets_the_thresholds_within_tol(monkeypatch, certified_to, fa
         assert upper == np.inf and cex is None
 
 
+def test_each_certificate_of_a_search_starts_on_the_finest_grid_an_earlier_one_needed(monkeypatch):
+    """The level passed to every certificate of a search is the largest refinement of the
+    certificates found before it (any level is sound; the coarser ones failed there)."""
+
+    class Cert:
+        def __init__(self, level):
+            self.cell_boxes = {"x1_edges": np.zeros(R.GRID[0] * 2**level + 1)}
+
+    calls, finest = [], [0]
+
+    def certified(pt, x0_set, effort, level):
+        calls.append((level, finest[0]))
+        if pt.spread > 1.2:
+            return None
+        cert = Cert(max(level, 2 if pt.spread > 1.15 else 1 if pt.spread > 1.05 else 0))
+        finest[0] = max(finest[0], M._grid_level(cert))
+        return cert
+
+    class Falsifier:
+        def search(self, pt):
+            return {"k": pt.spread} if pt.spread >= 1.5 else None
+
+    monkeypatch.setattr(M, "_certified", certified)
+    lower, *_ = M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, 0.02, None, Falsifier(), lambda line: None)
+    assert 1.15 < lower <= 1.2 and len(calls) > 4
+    assert all(level == before for level, before in calls) and calls[-1][0] == 2
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [({"knob": "rho"}, "knob="), ({"x0_set": "box"}, "x0_set="), ({"tol": 0}, "tol="), ({"budget": 10}, "budget="), ({"dt": -1.0}, "dt=")],
