@@ -679,11 +679,13 @@ def _main(argv, stage: Stage) -> int:
     total_s = time.perf_counter() - t_start
     print_table([(a, *rows[a]) for a in order], total_s, setup_s, [args.out.resolve() / a for a in order])
     if stages:
-        print(
-            f"time by stage: start-up and checks {setup_s:.1f} s, " + ", ".join(f"{STAGE_NAMES[k]} {v:.1f} s" for k, v in stages.items()),
-            end="",
-        )
-        print(f", other {max(0.0, total_s - setup_s - sum(stages.values())):.1f} s ({_cache_words(args)})")
+        other = max(0.0, total_s - setup_s - sum(stages.values()))
+        parts = [
+            f"start-up and checks {setup_s:.1f} s",
+            *(f"{STAGE_NAMES[k]} {v:.1f} s" for k, v in stages.items()),
+            f"other {other:.1f} s",
+        ]
+        print(f"time by stage: {', '.join(parts)} ({_cache_words(args)})")
     wider = {a: rows[a][0]["counts"].get("wider_than_certified", 0) for a in order}
     for act, k in wider.items():
         if k:
