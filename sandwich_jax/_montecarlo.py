@@ -290,13 +290,19 @@ def chunk_starts(s: MonteCarloSettings, shard: tuple[int, int] = (0, 1)) -> list
     return list(range(0, s.n, s.chunk_size))[i::k]
 
 
+def worst_traced(s: MonteCarloSettings) -> int:
+    """How many worst draws a run traces (the failed ones first, then the widest): Recording.worst,
+    at most n."""
+    return min(s.recording.worst, s.n)
+
+
 def _select_traced(draws: dict, params: dict, s: MonteCarloSettings, sc: Scenario):
     """Which draws to trace: the nominal one, the worst ones, and k random ones:
     (their kinds, draw indices with -1 for the nominal draw, flat params of the selection)."""
     ratio = draws["width_ratio"]
     order = np.argsort(-np.where(np.isfinite(ratio), ratio, -np.inf), kind="stable")
     failed = np.flatnonzero(draws["nonfinite"] | ~draws["reached"])
-    k_worst, k_random = s.recording.worst, s.recording.traces
+    k_worst, k_random = worst_traced(s), s.recording.traces
     worst = list(dict.fromkeys([*failed[:k_worst].tolist(), *order[:k_worst].tolist()]))[:k_worst]
     rng = np.random.default_rng(s.seed)
     rest = np.setdiff1d(np.arange(s.n), worst)

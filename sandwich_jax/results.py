@@ -25,7 +25,7 @@ from ._controllers import Controller, from_settings, law_title
 from ._envelope import Envelope
 from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stale
 from ._measurement import Sensors
-from ._montecarlo import MonteCarloSettings, trace_draws, traced_params
+from ._montecarlo import MonteCarloSettings, trace_draws, traced_params, worst_traced
 from ._plant import Plant, jerk_duffing, robot_arm
 from ._report import PER_DRAW, Report, Traces, trace_kinds
 from ._scenario import Scenario, validate
@@ -364,7 +364,7 @@ def load_report(
     check_files(folder, summary, ["draws.npz"])
     sc = _rebuild_scenario(summary["scenario"], plant, controller, actuator)
     settings = MonteCarloSettings.from_dict(summary["settings"])
-    config, recording = settings.config, settings.recording
+    config = settings.config
     try:
         with np.load(folder / "draws.npz") as z:
             arrays = {k: z[k] for k in z.files}
@@ -386,7 +386,7 @@ def load_report(
         indices = arrays["traced/indices"]
         sel = traced_params(sc, params, indices)
         per_draw, signals, t = trace_draws(sc, config, structure(sc.uncertain_params(), sel))
-        worst = min(recording.worst, settings.n)  # _select_traced traces this many worst draws
+        worst = worst_traced(settings)
         kinds = trace_kinds(worst, indices.size - 1 - worst)
         trace = Traces(t=t, kinds=kinds, indices=indices, params=sel, signals=signals, per_draw=per_draw)
     return Report(
