@@ -50,6 +50,8 @@ STATUSES = ("certified", "falsified", "undecided")  # certify() itself never fal
 # 1.49e-5 relative (measured near x1 = +-pi, where float32 sin loses digits; tests/test_certify_soundness.py)
 GAIN_RTOL = 3e-5
 CASE_TOL = 1e-5  # a cell may take a case if its s_min/s_max is within this of the sign test (float32 decisions)
+OBSERVER_ULPS = 8  # float32 rounding of (4.5) and its observer per DOWN sample, in ulps of the largest command
+STREAK_MAX = 1_000_000  # DOWN samples a streak bound follows at most (beyond: no bound proven)
 U_PIECE = 5.0  # initial width of the pieces of the held command (docs/design.md section 8)
 ENCLOSURE_ROUNDS = 6  # rounds of the a-priori enclosure iteration before a cell is given up
 REGION_ROUNDS = 4  # rounds of the n = 2 region iteration X -> Lam -> X
@@ -78,7 +80,9 @@ class Certificate:
     ``cls`` (sign class of y per channel), ``case`` (1 UP, 0 ZERO, -1 DOWN), the command piece
     ``v_a``, ``v_b`` (absolute |v| range); proven cells also ``v_lo``, ``v_hi`` (the piece
     intersected with the cell's own |v| range: what was proven) and their
-    ``lam1``, ``lam2`` bounds on s after one period.
+    ``lam1``, ``lam2`` bounds on s after one period. A ``certify_layer`` certificate has instead
+    the fixpoint's grid: ``reach`` (the visited cells), ``x1_edges``, ``s_edges`` and ``v_down``
+    (per column of x1, the bound of |v| on its DOWN samples).
     """
 
     status: str
@@ -432,6 +436,7 @@ def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, x_r
     theta1, theta2 = sc.theta
     lo_r, lo_l = _dn(_dn(theta1 * g_in.K_r) * (1 - GAIN_RTOL)), _dn(_dn(theta2 * g_in.K_l) * (1 - GAIN_RTOL))
     hi_r, hi_l = _up(_up(theta1 * g_out.K_r) * (1 + GAIN_RTOL)), _up(_up(theta2 * g_out.K_l) * (1 + GAIN_RTOL))
+    gain_hi = jnp.where(case == UP, hi_r, hi_l)  # theta K from the gains alone
     if is_adaptive(sc):  # (4.5): v is the running max, bounded over the region
         hi_r, hi_l = jnp.maximum(hi_r, vup_hi), jnp.maximum(hi_l, vdn_hi)
     mag_lo, mag_hi = jnp.where(case == UP, lo_r, lo_l), jnp.where(case == UP, hi_r, hi_l)
@@ -478,6 +483,7 @@ def _cell(sts: _Setup, sets: _Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, x_r
         "lam2": lam2,
         "mag_lo": a,
         "mag_hi": b,
+        "gain_hi": gain_hi,
         "s_lo": s_lo,
         "s_hi": s_hi,
         "sign_failed": sign_failed,
@@ -686,11 +692,11 @@ def _bnb(sts: _Setup, sets: _Sets, true: dict, region: Region, vup_hi, vdn_hi, w
                 acc["eta_up"] = min(acc["eta_up"], float(out["S_lo"][up_ok].min()))
             if dn_ok.any():
                 acc["eta_down"] = min(acc["eta_down"], float((-out["S_hi"][dn_ok]).min()))
-                down.append((out["mag_hi"][dn_ok], -out["S_hi"][dn_ok], out["s_lo"][dn_ok]))
+                down.append({"mag": out["mag_hi"][dn_ok], "rate": -out["S_hi"][dn_ok], "s_lo": out["s_lo"][dn_ok]})
             extra = {"v_lo": out["mag_lo"], "v_hi": out["mag_hi"], "lam1": out["lam1"], "lam2": out["lam2"]}
             proven.append(_take({**batch, **extra}, ok_final))
         # DOWN pieces of the adaptive rule are cut to U_PIECE even when proven: the streak bound
-        # (_streak_bound) needs the decrease as a function of |v|
+        # (streak_bounds) needs the decrease as a function of |v|
         refine = ok & ~ok_final
         if failed.any():
             bad = _take(batch, failed)
@@ -730,35 +736,75 @@ def _undecided_reason(at_min: int, queued: int, cells: dict, min_width: float) -
     return "; ".join(parts)
 
 
-def _streak_bound(sts: _Setup, down, drop: float, base: float, delta: float) -> float:
-    """Largest |v| a DOWN streak can reach under the adaptive rule (4.5): the observer's left bound
-    moves by delta = d_max - d_min per DOWN sample, so |v_j| <= base + j delta, while every DOWN
-    sample lowers s by at least Ts psi(|v_j|) >= Ts psi(j delta) (psi: the proven -sup S of the
-    pieces reaching that |v|; nondecreasing in |v|, and it may be <= 0 where a weak command need
-    not lower s), and s can fall by at most ``drop`` before the streak ends: the streak ends
-    before the sum of Ts psi(j delta) exceeds ``drop``."""
-    if not down:
-        return base
-    mag = np.concatenate([d[0] for d in down])
-    rate = np.concatenate([d[1] for d in down])
-    order = np.argsort(-mag)
-    psi_sorted = np.minimum.accumulate(rate[order])  # min rate over pieces with mag >= mag[order[k]]
-    mags = mag[order]
-    total, j = 0.0, 0
-    while True:
-        w = j * delta
-        k = np.searchsorted(-mags, -w, side="right") - 1  # pieces with mag >= w
-        if k < 0:
-            return base + j * delta  # the streak may reach beyond the proven pieces: prove more
-        psi = float(psi_sorted[k])
-        if not np.isfinite(psi):
-            return math.inf
-        if total > drop:
-            return base + j * delta
-        total = np.nextafter(total + np.nextafter(sts.dt * psi, -np.inf), -np.inf)  # a lower bound of the sum
-        j += 1
-        if j > 10_000_000:
-            return math.inf
+def streak_bounds(dt: float, down: dict, drop: float, base: float, delta: float, n: int = 1, width: float = math.inf) -> np.ndarray:
+    """Largest |v| a DOWN sample can get under the adaptive rule (4.5), per column i of x1 of
+    ``width`` (the region as one column when n = 1), from the proven DOWN pieces ``down``: arrays
+    ``col`` (the column of the piece's cell), ``mag`` (the largest |v| it covers), ``rate`` (its
+    proven -sup S), ``r2`` (its sup |x2| over the period) and ``gain`` (its sup theta2 K_l from the
+    gains alone; absent: ``base`` bounds them all).
+
+    In a streak of DOWN samples 0..j the observer's left end becomes v + d_min after each, so
+    |v_m| >= |v_{m-1}| + delta >= m delta, and |v_j| <= max(base, the streak's gains) + j delta
+    (delta = d_max - d_min, widened by the controller's float32 rounding). Sample m lowers s by at
+    least Ts psi(m delta), psi: the least rate of the pieces, in the columns the streak can have
+    visited, that reach m delta (no piece reaches it: no sample there commands it, by induction
+    over the samples), and s falls by at most ``drop`` in a streak. The streak's samples lie within
+    j Ts sup|x2| of its last one, so a window of columns around i bounds a short streak with only
+    its own pieces; a streak of j samples whose fall exceeds ``drop`` in its window does not exist,
+    nor does a longer one in the same window. Returns (n,) bounds; inf where none is proven."""
+    mag, rate = np.asarray(down["mag"], float), np.asarray(down["rate"], float)
+    if not len(mag):
+        return np.full(n, base)
+    col = np.asarray(down.get("col", np.zeros(len(mag), int)))
+    vmax = max(float(mag.max()), base)
+    err = OBSERVER_ULPS * 2.0**-23 * 3.0 * vmax  # ulps of the largest command the bound can give (<= base + vmax)
+    d_lo, d_hi = delta - err, delta + err
+    m_max = int(vmax / d_lo) + 2 if d_lo > 0 else STREAK_MAX + 1
+    if m_max > STREAK_MAX or not np.all(np.isfinite(mag)):
+        return np.full(n, math.inf)
+    first_m = np.zeros((n, m_max), float) + np.inf  # rate of a piece at the largest m with m d_lo <= its |v|
+    np.minimum.at(first_m, (col, np.floor(mag / d_lo).astype(int)), rate)
+    psi = np.minimum.accumulate(first_m[:, ::-1], axis=1)[:, ::-1]  # psi[c, m]: least rate of column c reaching m d_lo
+    gain = np.full(n, base)
+    if "gain" in down:
+        np.maximum.at(gain, col, np.asarray(down["gain"], float))
+    reach = float(np.nextafter(dt * float(np.max(down["r2"])), np.inf)) if "r2" in down else math.inf
+
+    def longest(p):  # the last j whose fall sum_{m<j} Ts psi(m) may not exceed drop, per row
+        terms = np.nextafter(dt * p, -np.inf)
+        finite = np.isfinite(terms)
+        t = np.where(finite, np.minimum(terms, 2.0 * abs(drop) + 1.0), 0.0)  # one term past drop ends the streak anyway
+        j = np.arange(1, p.shape[1] + 1)
+        fall = np.cumsum(t, axis=1) - j * 2.0**-52 * np.cumsum(np.abs(t), axis=1)  # a lower bound of the sum
+        fall = np.where(np.logical_or.accumulate(~finite, axis=1), np.inf, fall)
+        over = np.concatenate([np.zeros((p.shape[0], 1), bool), fall > drop], axis=1)  # over[:, j]: j samples fell too far
+        return np.argmax(over, axis=1) - 1  # psi is inf past the last m: the fall ends over drop
+
+    j_all = int(longest(psi.min(0, keepdims=True))[0])  # any window: the whole region
+    psi = psi[:, : j_all + 2]
+    rows = np.arange(n)
+    longest_j, top, j_prev = np.zeros(n, int), gain.copy(), np.full(n, -1)
+    psi_h, gain_h = psi.copy(), gain.copy()
+    for h in range(n):
+        if h:  # the window of columns i - h .. i + h
+            np.minimum(psi_h[h:], psi[:-h], out=psi_h[h:])  # column i - h
+            np.minimum(psi_h[:-h], psi[h:], out=psi_h[:-h])  # column i + h
+            np.maximum(gain_h[h:], gain[:-h], out=gain_h[h:])
+            np.maximum(gain_h[:-h], gain[h:], out=gain_h[:-h])
+        if reach == 0:  # the streaks stay in their column
+            fits = j_all
+        elif math.isfinite(reach) and math.isfinite(width):  # a streak of j samples moves x1 by at most j reach
+            fits = j_all if h * width >= j_all * reach else int(h * width / reach)
+        else:  # no bound on the motion: only the whole region holds a streak
+            fits = 0
+        j_top = np.where((rows - h <= 0) & (rows + h >= n - 1), j_all, fits)
+        j = np.minimum(j_top, longest(psi_h))  # the longest streak of j_prev < j <= j_top samples in this window
+        new = j > j_prev
+        longest_j, top = np.where(new, j, longest_j), np.where(new, gain_h, top)
+        j_prev = j_top
+        if np.all(j_top >= j_all):
+            break
+    return top + longest_j * d_hi
 
 
 # ------------------------------------------------------------------ the public functions
@@ -895,8 +941,9 @@ def _certify(sc: Scenario, dt, spread, spreads, user_region, min_width, max_cell
         complete = diagnostic is None and at_min + queued == 0
         redo = False
         if complete and adaptive and dt > 0:  # the left branch of (4.5) drifts during a DOWN streak
-            s_floor = min(0.0, *(float(d[2].min()) for d in down)) if down else 0.0
-            need = _streak_bound(sts, down, max(S_reg, lam1) - s_floor, base, delta)
+            pieces = _concat(down) if down else {"mag": np.zeros(0), "rate": np.zeros(0), "s_lo": np.zeros(0)}
+            s_floor = min(0.0, float(pieces["s_lo"].min(initial=0.0)))
+            need = float(streak_bounds(sts.dt, pieces, max(S_reg, lam1) - s_floor, base, delta)[0])
             if need > vdn_hi:
                 if not math.isfinite(need):
                     complete, reason = False, "the adaptive left-branch command (4.5) is not bounded by the proven DOWN decrease"

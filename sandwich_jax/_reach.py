@@ -24,7 +24,8 @@ obey the lines too. Every x_k after entering lies in the fixpoint (induction), a
 it keeps s in the band over its whole period, or the result is "undecided" and says where the
 image leaves it. The dead zone's Theorem 3 law is memoryless; for the backlash the held input is
 covered by its input set whatever the history, and the adaptive command (4.5) by the bounds of
-``_certify`` (the DOWN streak bound from the proven decrease of the fixpoint's own DOWN cells).
+``_certify``: on DOWN samples, a bound per column of the grid from the proven decrease of the
+fixpoint's own DOWN cells near it (``streak_bounds``), raised until it holds every streak.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from ._certify import (
     BATCH,
     DOWN,
     FULL_PIECE,
+    GAIN_RTOL,
     U_PIECE,
     UP,
     ZERO,
@@ -49,11 +51,11 @@ from ._certify import (
     _cell,
     _check,
     _Setup,
-    _streak_bound,
     _true_sets,
     command_bounds,
     cut_pieces,
     is_adaptive,
+    streak_bounds,
 )
 from ._scenario import Scenario, check_positive_sets
 
@@ -61,7 +63,8 @@ GRID = (192, 48)  # cells along x1 and s of the first grid; each refinement doub
 X1_MARGIN = 1.125  # the grid reaches this many times B1 along x1: room for the images of cells at |x1| = B1
 REFINE = 2  # refinements of the grid after an image leaves the band or the region
 Y_PIECE = 0.5  # pieces of a cell's measurements, in units of the width 2 m rho_b of one Q_i
-STREAK_ROUNDS = 3  # rounds of the adaptive DOWN bound (4.5): guess, fixpoint, streak bound, again
+STREAK_SLACK = 0.01  # a short column's next DOWN bound: its streak bound widened by this, relative, doubled each round
+STREAK_ROUNDS = 5  # raises of the adaptive DOWN bound (4.5) per grid, after the fixpoint with the gains alone
 MAX_ITEMS = 30_000_000  # kept one-period enclosures per certificate (the halved parents and command pieces evaluated on the way are not counted): a bound on time
 REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up
 ENTRY_STEPS = 8  # entry ranges are rounded outward to 1/ENTRY_STEPS of a cell's height
@@ -199,19 +202,20 @@ def _entered(sc: Scenario, sts: _Setup, sets, grid: _Grid, b1: float) -> np.ndar
 def _kernel(sts: _Setup):
     cell = functools.partial(_cell, sts)
     # fully optimised (the default): 3x the throughput of _certify's level 0 for 3.4 s against 2.7 s to compile
-    return jax.jit(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, None)))
+    return jax.jit(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
 
 
-def _evaluate(sts: _Setup, sets, items: dict, vup_hi, vdn_hi) -> dict:
-    """``_cell`` on every item, in padded batches of BATCH."""
+def _evaluate(sts: _Setup, sets, items: dict, vup_hi) -> dict:
+    """``_cell`` on every item, in padded batches of BATCH (each item with its column's DOWN
+    command bound ``vdn``)."""
     kernel = _kernel(sts)
-    keys = ("ylo", "yhi", "cls", "case", "v_a", "v_b", "x_lo", "x_hi", "s_a", "s_b")
+    keys = ("ylo", "yhi", "cls", "case", "v_a", "v_b", "x_lo", "x_hi", "s_a", "s_b", "vdn")
     outs = []
     for start in range(0, len(items["case"]), BATCH):
         part = {k: items[k][start : start + BATCH] for k in keys}
         m = len(part["case"])
         pad = {k: np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for k, v in part.items()}
-        out = kernel(sets, *(pad[k] for k in keys), vup_hi, vdn_hi)
+        out = kernel(sets, *(pad[k] for k in keys[:-1]), vup_hi, pad["vdn"])
         outs.append({k: np.asarray(v)[:m] for k, v in out.items()})
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
@@ -244,7 +248,7 @@ def _step_bounds(dt: float, out: dict) -> dict:
     }
 
 
-def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: float, cap: int, absorb) -> tuple[int, dict | None]:
+def _images(sts: _Setup, sets, items: dict, vup_hi, band: float, b1: float, cap: int, absorb) -> tuple[int, dict | None]:
     """The one-period images of the items that the law can take. UP/DOWN items whose command range
     is wider than U_PIECE are evaluated again in absolute pieces of it (the same cell: the pieces
     cover its range); items whose image leaves the band or the region are refined, halving their
@@ -259,7 +263,7 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: flo
     todo = items
     for depth in range(REFINE_DEPTH + 1):
         used += len(todo["case"])
-        out = _evaluate(sts, sets, todo, vup_hi, vdn_hi)
+        out = _evaluate(sts, sets, todo, vup_hi)
         width = out["mag_hi"] - out["mag_lo"]
         wide = out["valid"] & out["gains_ok"] & (todo["case"] != ZERO) & (dt > 0) & np.isfinite(width) & (width > U_PIECE)
         if wide.any():
@@ -267,7 +271,7 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, vdn_hi, band: float, b1: flo
             rep, v_a, v_b = cut_pieces(out["mag_lo"][wide], out["mag_hi"][wide], n)
             sub = {k: v[wide][rep] for k, v in todo.items()}
             sub["v_a"], sub["v_b"] = v_a, v_b
-            out2 = _evaluate(sts, sets, sub, vup_hi, vdn_hi)
+            out2 = _evaluate(sts, sets, sub, vup_hi)
             todo = {k: np.concatenate([v[~wide], sub[k]]) for k, v in todo.items()}
             out = {k: np.concatenate([v[~wide], out2[k]]) for k, v in out.items()}
         valid = out["valid"]
@@ -368,7 +372,7 @@ def _line(barriers: dict, rows, side: int, x):
     return np.where(held, base + side * _up(np.where(held, k, 0.0) * _up(dist)), side * np.inf)
 
 
-def _fixpoint(sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vdn_hi, max_items: int) -> dict:
+class _Fixpoint:
     """The reachable-cell fixpoint on one grid: its cells, its bounds, or where it fails.
 
     Cell by cell (every cell met by the one-period image of a visited cell is visited), the image
@@ -379,90 +383,149 @@ def _fixpoint(sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vd
     Induction over the samples (columns closed: a sample on an edge is in both): each sample after
     entering the layer lies in a visited cell and within the barriers of every column it is in.
     Entry ranges and visited cells only grow, the barriers are recomputed from them each round,
-    and the fixpoint is a round that changes neither."""
-    sc, dt = sts.sc, sts.dt
-    n1 = grid.shape[0]
-    r0 = _entered(sc, sts, sets, grid, b1)
-    visited, evaluated = r0.copy(), np.zeros_like(r0)
-    cells = {k: np.full(grid.shape, empty) for k, _, _, empty in _HULL}
-    entry = np.stack([np.where(r0, grid.es[:-1], np.inf).min(1), np.where(r0, grid.es[1:], -np.inf).max(1)], 1)
-    column = np.repeat(np.arange(n1), grid.shape[1]).reshape(grid.shape)
-    edges = np.stack([grid.e1[:-1], grid.e1[1:]], 1)
-    barriers = {side: {"k": np.full(n1, np.inf), "d": np.ones(n1), "base": np.zeros(n1), "anchor": edges[:, 0].copy()} for side in (1, -1)}
-    bound = {1: np.full(n1, np.inf), -1: np.full(n1, -np.inf)}  # the highest and lowest s of a column's samples
-    keys = [None] * n1
-    lam = [-np.inf, -np.inf]
-    down, evaluated_n, rounds = [], 0, 0
+    and the fixpoint is a round that changes neither.
 
-    def absorb(items, out):  # an evaluated part of the frontier: into the cells' hulls and the bounds
+    ``vdn``: the bound of the DOWN command per column (the adaptive rule (4.5); the gains alone for
+    a constant theta). ``raise_down`` widens it where the streak bound needs more: the DOWN items
+    of the evaluated cells there get the new part of the command range, and ``run`` goes on from
+    where it stopped (the images only grow with the command, so the fixpoint is the one a fresh
+    start with the wider bound would reach, and nothing evaluated before is lost)."""
+
+    def __init__(self, sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vdn):
+        self.sts, self.sets, self.grid, self.band, self.b1, self.vup_hi = sts, sets, grid, band, b1, vup_hi
+        self.vdn = np.asarray(vdn, float)
+        n1 = grid.shape[0]
+        r0 = _entered(sts.sc, sts, sets, grid, b1)
+        self.visited, self.evaluated = r0.copy(), np.zeros_like(r0)
+        self.cells = {k: np.full(grid.shape, empty) for k, _, _, empty in _HULL}
+        self.entry = np.stack([np.where(r0, grid.es[:-1], np.inf).min(1), np.where(r0, grid.es[1:], -np.inf).max(1)], 1)
+        self.edges = np.stack([grid.e1[:-1], grid.e1[1:]], 1)
+        self.barriers = {
+            side: {"k": np.full(n1, np.inf), "d": np.ones(n1), "base": np.zeros(n1), "anchor": self.edges[:, 0].copy()} for side in (1, -1)
+        }
+        self.bound = {1: np.full(n1, np.inf), -1: np.full(n1, -np.inf)}  # the highest and lowest s of a column's samples
+        self.keys = [None] * n1
+        self.lam = [-np.inf, -np.inf]
+        self.down, self.evaluated_n, self.rounds = [], 0, 0
+
+    def _absorb(self, items, out):  # an evaluated part of the frontier: into the cells' hulls and the bounds
         for key, src, op, _ in _HULL:
-            op.at(cells[key].reshape(-1), items["cell"], out[src])
-        lam[0] = max(lam[0], float(out["t_hi"].max(initial=-np.inf)))
-        lam[1] = max(lam[1], float((-out["t_lo"]).max(initial=-np.inf)))
-        dn_rows = items["case"] == DOWN
-        if dn_rows.any():
-            down.append((out["mag_hi"][dn_rows], -out["S_hi"][dn_rows], out["s_lo"][dn_rows]))
+            op.at(self.cells[key].reshape(-1), items["cell"], out[src])
+        self.lam[0] = max(self.lam[0], float(out["t_hi"].max(initial=-np.inf)))
+        self.lam[1] = max(self.lam[1], float((-out["t_lo"]).max(initial=-np.inf)))
+        dn = items["case"] == DOWN
+        if dn.any():
+            r2 = np.maximum(np.abs(out["r2_lo"][dn]), np.abs(out["r2_hi"][dn]))
+            col = items["cell"][dn] // self.grid.shape[1]
+            self.down.append(
+                {
+                    "mag": out["mag_hi"][dn],
+                    "rate": -out["S_hi"][dn],
+                    "s_lo": out["s_lo"][dn],
+                    "col": col,
+                    "gain": out["gain_hi"][dn],
+                    "r2": r2,
+                }
+            )
 
-    while True:
-        frontier = np.flatnonzero((visited & ~evaluated).reshape(-1))
-        if len(frontier):
-            items = _items(sc, sets, grid, frontier)
-            if evaluated_n + len(items["case"]) > max_items:
-                return {"status": "budget", "evaluated": evaluated_n, "visited": visited, "rounds": rounds}
-            kept, where = _images(sts, sets, items, vup_hi, vdn_hi, band, grid.e1[-1], max_items - evaluated_n, absorb)
-            if where is not None:
-                status = "budget" if where.get("budget") else "leaves"
-                used = max_items if status == "budget" else evaluated_n
-                return {"status": status, "where": where, "evaluated": used, "visited": visited, "rounds": rounds}
-            evaluated_n += kept
-            evaluated.reshape(-1)[frontier] = True
-        rounds += 1
-        before = (visited.copy(), entry.copy())
-        live = visited & np.isfinite(cells["sn_lo"])
-        # the barriers of the columns whose entry range or visited cells changed
-        changed = np.zeros(n1, bool)
-        for i in range(n1):
-            key = (*entry[i], int(live[i].sum()))
-            if key == keys[i]:
-                continue
-            keys[i], changed[i] = key, True
-            col = {k: cells[k][i] for k in ("S_hi", "S_lo", "r2_lo", "r2_hi")}
-            w = edges[i, 1] - edges[i, 0]
-            for side, base in ((1, entry[i, 1]), (-1, entry[i, 0])):
-                found = _barrier(dt, w, grid.es, col, live[i], base, side) if live[i].any() and entry[i, 0] <= entry[i, 1] else None
-                k, d = found if found is not None else (np.inf, 1)
-                barriers[side]["k"][i], barriers[side]["d"][i], barriers[side]["base"][i] = k, d, base
-                barriers[side]["anchor"][i] = edges[i, 0] if d > 0 else edges[i, 1]
-                ends = _line(barriers, [i, i], side, edges[i])
-                bound[side][i] = ends.max() if side > 0 else ends.min()
-        allowed = (grid.es[:-1][None, :] <= bound[1][:, None]) & (grid.es[1:][None, :] >= bound[-1][:, None])
-        # the images of the visited cells near a changed column, within the barriers
-        src = np.flatnonzero(live.reshape(-1))
-        x1a, x1b, sa, sb = (cells[k].reshape(-1)[src] for k in ("x1n_lo", "x1n_hi", "sn_lo", "sn_hi"))
-        i0, i1 = grid.columns(x1a, x1b)
-        near = np.concatenate([[0], np.cumsum(changed)])
-        src_col = column.reshape(-1)[src]
-        redo = (near[i1 + 1] > near[i0]) | changed[src_col]
-        x1a, x1b, sa, sb, src_col = x1a[redo], x1b[redo], sa[redo], sb[redo], src_col[redo]
-        visited |= grid.touched(x1a, x1b, sa, sb) & allowed
-        # a successor in another column obeys the lines of its sample's column
-        hi = np.maximum(_line(barriers, src_col, 1, x1a), _line(barriers, src_col, 1, x1b))
-        lo = np.minimum(_line(barriers, src_col, -1, x1a), _line(barriers, src_col, -1, x1b))
-        sa, sb = np.maximum(sa, lo), np.minimum(sb, hi)
-        ok = sa <= sb
-        _enter(grid, entry, src_col[ok], x1a[ok], x1b[ok], sa[ok], sb[ok])
-        unchanged = np.array_equal(visited, before[0]) and np.array_equal(entry, before[1])
-        if unchanged and not (visited & ~evaluated).any():
-            break
-    return {
-        "status": "closed",
-        "evaluated": evaluated_n,
-        "visited": visited,
-        "rounds": rounds,
-        "lam1": lam[0],
-        "lam2": lam[1],
-        "down": down,
-    }
+    def _image(self, items, max_items):  # None, or the run's end: budget or where an image leaves
+        if self.evaluated_n + len(items["case"]) > max_items:
+            return {"status": "budget", "evaluated": self.evaluated_n}
+        kept, where = _images(
+            self.sts, self.sets, items, self.vup_hi, self.band, self.grid.e1[-1], max_items - self.evaluated_n, self._absorb
+        )
+        if where is not None:
+            if where.get("budget"):
+                return {"status": "budget", "where": where, "evaluated": max_items}
+            return {"status": "leaves", "where": where}
+        self.evaluated_n += kept
+        return None
+
+    def raise_down(self, vdn, max_items):
+        """The DOWN bound per column becomes ``vdn`` (>= the old one): the evaluated cells of the
+        columns that grew get their DOWN items over the new part of the command range (absolute
+        pieces [old, new], cut and refined as any item). Returns None, or how the run ended."""
+        grew = np.flatnonzero(vdn > self.vdn)
+        cols = np.flatnonzero(self.evaluated.reshape(-1)) // self.grid.shape[1]
+        idx = np.flatnonzero(self.evaluated.reshape(-1))[np.isin(cols, grew)]
+        old, self.vdn = self.vdn, np.asarray(vdn, float)
+        for i in grew:
+            self.keys[i] = None  # the column's hull may change: its barriers again
+        if not len(idx):
+            return None
+        items = _items(self.sts.sc, self.sets, self.grid, idx)
+        items = {k: v[items["case"] == DOWN] for k, v in items.items()}
+        col = items["cell"] // self.grid.shape[1]
+        items["v_a"], items["v_b"], items["vdn"] = old[col], self.vdn[col], self.vdn[col]
+        return self._image(items, max_items)
+
+    def run(self, max_items: int) -> dict:
+        """Go on until the fixpoint closes (status "closed", with lam1, lam2 and the DOWN pieces),
+        an image leaves the band or the grid ("leaves", with where), or ``max_items`` ("budget")."""
+        dt, grid = self.sts.dt, self.grid
+        n1 = grid.shape[0]
+        cells, entry, barriers, bound, keys, edges = self.cells, self.entry, self.barriers, self.bound, self.keys, self.edges
+        column = np.repeat(np.arange(n1), grid.shape[1]).reshape(grid.shape)
+        while True:
+            frontier = np.flatnonzero((self.visited & ~self.evaluated).reshape(-1))
+            if len(frontier):
+                items = _items(self.sts.sc, self.sets, grid, frontier)
+                items["vdn"] = self.vdn[items["cell"] // grid.shape[1]]
+                stop = self._image(items, max_items)
+                if stop is not None:
+                    return self.ended(stop)
+                self.evaluated.reshape(-1)[frontier] = True
+            self.rounds += 1
+            before = (self.visited.copy(), entry.copy())
+            live = self.visited & np.isfinite(cells["sn_lo"])
+            # the barriers of the columns whose entry range or visited cells changed
+            changed = np.zeros(n1, bool)
+            for i in range(n1):
+                key = (*entry[i], int(live[i].sum()))
+                if key == keys[i]:
+                    continue
+                keys[i], changed[i] = key, True
+                col = {k: cells[k][i] for k in ("S_hi", "S_lo", "r2_lo", "r2_hi")}
+                w = edges[i, 1] - edges[i, 0]
+                for side, base in ((1, entry[i, 1]), (-1, entry[i, 0])):
+                    found = _barrier(dt, w, grid.es, col, live[i], base, side) if live[i].any() and entry[i, 0] <= entry[i, 1] else None
+                    k, d = found if found is not None else (np.inf, 1)
+                    barriers[side]["k"][i], barriers[side]["d"][i], barriers[side]["base"][i] = k, d, base
+                    barriers[side]["anchor"][i] = edges[i, 0] if d > 0 else edges[i, 1]
+                    ends = _line(barriers, [i, i], side, edges[i])
+                    bound[side][i] = ends.max() if side > 0 else ends.min()
+            allowed = (grid.es[:-1][None, :] <= bound[1][:, None]) & (grid.es[1:][None, :] >= bound[-1][:, None])
+            # the images of the visited cells near a changed column, within the barriers
+            src = np.flatnonzero(live.reshape(-1))
+            x1a, x1b, sa, sb = (cells[k].reshape(-1)[src] for k in ("x1n_lo", "x1n_hi", "sn_lo", "sn_hi"))
+            i0, i1 = grid.columns(x1a, x1b)
+            near = np.concatenate([[0], np.cumsum(changed)])
+            src_col = column.reshape(-1)[src]
+            redo = (near[i1 + 1] > near[i0]) | changed[src_col]
+            x1a, x1b, sa, sb, src_col = x1a[redo], x1b[redo], sa[redo], sb[redo], src_col[redo]
+            self.visited |= grid.touched(x1a, x1b, sa, sb) & allowed
+            # a successor in another column obeys the lines of its sample's column
+            hi = np.maximum(_line(barriers, src_col, 1, x1a), _line(barriers, src_col, 1, x1b))
+            lo = np.minimum(_line(barriers, src_col, -1, x1a), _line(barriers, src_col, -1, x1b))
+            sa, sb = np.maximum(sa, lo), np.minimum(sb, hi)
+            ok = sa <= sb
+            _enter(grid, entry, src_col[ok], x1a[ok], x1b[ok], sa[ok], sb[ok])
+            unchanged = np.array_equal(self.visited, before[0]) and np.array_equal(entry, before[1])
+            if unchanged and not (self.visited & ~self.evaluated).any():
+                break
+        down = self.down
+        return self.ended(
+            {
+                "status": "closed",
+                "lam1": self.lam[0],
+                "lam2": self.lam[1],
+                "down": {k: np.concatenate([d[k] for d in down]) for k in down[0]} if down else None,
+            }
+        )
+
+    def ended(self, out: dict) -> dict:
+        """A run's end ``out`` with the enclosures used, the visited cells and the rounds."""
+        return {"evaluated": self.evaluated_n, **out, "visited": self.visited, "rounds": self.rounds}
 
 
 def _enter(grid: _Grid, entry, source, x1a, x1b, sa, sb) -> None:
@@ -527,25 +590,29 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items) 
     region = Region(np.array([-b1_grid, -x2_max]), np.array([b1_grid, x2_max]), sc.c, band)
     adaptive = is_adaptive(sc)
     vup_hi, base, delta = command_bounds(sts, sets, region, 0.02)
-    vdn_hi = 1.5 * base if adaptive else base
+    first = sc.actuator.engagement_reach()[1] * (1 + GAIN_RTOL)  # what (4.5) adds to the first DOWN command of a streak
     evaluated, status, reason, where, result = 0, "undecided", "", None, None
     for level in range(refine + 1):
         g = _Grid(b1_grid, band, (shape[0] * 2**level, shape[1] * 2**level))
-        for _ in range(STREAK_ROUNDS):
-            result = _fixpoint(sts, sets, g, band, b1, vup_hi, vdn_hi, max_items - evaluated)
-            evaluated += result["evaluated"]
-            if result["status"] != "closed" or not adaptive:
+        vdn = np.zeros(g.shape[0]) if adaptive else np.full(g.shape[0], base)  # adaptive: the gains alone, then the streak bounds
+        fp, budget = _Fixpoint(sts, sets, g, band, b1, vup_hi, vdn), max_items - evaluated
+        result = fp.run(budget)
+        for rnd in range(STREAK_ROUNDS + 1):
+            if result["status"] != "closed" or not adaptive or result["down"] is None:
                 break
-            s_floor = min(0.0, *(float(d[2].min()) for d in result["down"])) if result["down"] else 0.0
-            need = _streak_bound(sts, result["down"], band - s_floor, base, delta)
-            if need <= vdn_hi:
+            pieces = result["down"]
+            s_floor = min(0.0, float(pieces["s_lo"].min()))
+            need = streak_bounds(dt, pieces, band - s_floor, first, delta, g.shape[0], float(np.min(np.diff(g.e1))))
+            short = np.isin(np.arange(g.shape[0]), pieces["col"]) & ~(need <= fp.vdn)  # columns with DOWN samples
+            if not short.any():
                 break
-            if not math.isfinite(need):
+            if rnd == STREAK_ROUNDS or not np.all(np.isfinite(need[short])):
                 result = {**result, "status": "streak"}
                 break
-            vdn_hi = need * 1.1
-        else:
-            result = {**result, "status": "streak"}
+            stop = fp.raise_down(np.where(short, need * (1 + STREAK_SLACK * 2**rnd), fp.vdn), budget)  # more room each round
+            result = fp.ended(stop) if stop is not None else fp.run(budget)
+        evaluated += result["evaluated"]
+        vdn = fp.vdn
         if result["status"] == "closed":
             status, reason, where = "certified", "", None
             break
@@ -583,8 +650,8 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items) 
         "dt": dt,
         "spread": spread,
         "reason": reason,
-        "v_bounds": (float(vup_hi), float(vdn_hi)),
+        "v_bounds": (float(vup_hi), float(vdn.max())),
         "region_s": band,
         "spreads": spreads,
-        "cell_boxes": {"reach": result["visited"], "x1_edges": g.e1, "s_edges": g.es},
+        "cell_boxes": {"reach": result["visited"], "x1_edges": g.e1, "s_edges": g.es, "v_down": vdn},
     }

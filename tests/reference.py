@@ -52,8 +52,8 @@ def _dead_zone(x, m_r, m_l, b_r, b_l):
 
 def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: int = 1, x0=None, on_sample=None) -> dict:
     """Simulate every draw of ``params`` ({name: (N,)}) and return the metrics of docs/design.md section 5.
-    ``x0``: (N, 2) initial states (default: the scenario's); ``on_sample(x1, x2, reached)``, if
-    given, sees every sample."""
+    ``x0``: (N, 2) initial states (default: the scenario's); ``on_sample(x1, x2, reached, v)``, if
+    given, sees every sample and the command the law holds over its period."""
     assert sc.plant.name == "robot_arm", "the reference implements the Section 5 robot only"
     N = len(params["a1"])
     c1, c2 = sc.c
@@ -151,7 +151,7 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
         ds_max = np.where(was, np.maximum(ds_max, np.abs(s - s_prev)), ds_max)
         s_prev = s
         if on_sample is not None:
-            on_sample(x1, x2, reached)
+            on_sample(x1, x2, reached, v)
         eps_max = np.maximum(eps_max, eps)
         x_max = np.maximum(x_max, np.abs(np.stack([x1, x2], 1)))
         for _ in range(substeps):  # RK4 with u held

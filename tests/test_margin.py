@@ -6,7 +6,9 @@ falsifier's counterexamples against the independent NumPy reference of the close
 
 import dataclasses
 import functools
+import inspect
 import json
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -227,7 +229,7 @@ def _outside_visited(cert, sc, spread, n, seed, seconds=4.0):
     tol = 1e-9  # a sample on a cell's edge is in both cells
     misses = []
 
-    def check(x1, x2, reached):
+    def check(x1, x2, reached, v):
         s = sc.c[0] * x1 + sc.c[1] * x2
         i0 = np.clip(np.searchsorted(e1, x1 - tol) - 1, 0, len(e1) - 2)
         i1 = np.clip(np.searchsorted(e1, x1 + tol) - 1, 0, len(e1) - 2)
@@ -313,8 +315,9 @@ def _layer_piece_misses(seed: int, cells: int = 150, probes: int = 3000) -> tupl
         grid = R._Grid(1.1 * band / sc.c[0], band, (96, 24))
         idx = rng.choice(grid.shape[0] * grid.shape[1], cells, replace=False)
         items = R._items(sc, sets, grid, idx)
+        items["vdn"] = np.full(len(items["case"]), 120.0)
         kept = []
-        R._images(sts, sets, items, 60.0, 120.0, band, grid.e1[-1], 10**7, lambda it, out: kept.append((it, out)))
+        R._images(sts, sets, items, 60.0, band, grid.e1[-1], 10**7, lambda it, out: kept.append((it, out)))
         k = {key: np.concatenate([it[key] for it, _ in kept]) for key in ("cell", "case", "cls", "ylo", "yhi")}
         a, b = (np.concatenate([out[key] for _, out in kept]) for key in ("mag_lo", "mag_hi"))
         pick = rng.integers(0, len(items["case"]), probes)
@@ -322,7 +325,7 @@ def _layer_piece_misses(seed: int, cells: int = 150, probes: int = 3000) -> tupl
         u = np.where(rng.random(probe["ylo"].shape) < 0.2, rng.integers(0, 2, probe["ylo"].shape), rng.random(probe["ylo"].shape))
         y = probe["ylo"] + u * (probe["yhi"] - probe["ylo"])
         probe["ylo"], probe["yhi"] = y, y.copy()
-        at = R._evaluate(sts, sets, probe, 60.0, 120.0)
+        at = R._evaluate(sts, sets, probe, 60.0)
     ok = at["valid"] & at["gains_ok"] & (probe["case"] != C.ZERO)
     t = np.where(rng.random(probes) < 0.2, rng.integers(0, 2, probes), rng.random(probes))
     v = at["mag_lo"] + t * (at["mag_hi"] - at["mag_lo"])
@@ -390,6 +393,114 @@ def test_adaptive_backlash_layer_certificate_and_runs_from_the_layer():
     cfg = falsifier.config(1e-3)
     arrays = M.per_draw_arrays(sj.simulate_draws(sc, cfg, M.structure(sc.uncertain_params(), flat), x0), cfg.n_steps, cfg.dt)
     assert np.all(np.maximum(arrays["width_upper"], arrays["width_lower"]) <= max(cert.lam1, cert.lam2) + 1e-4)
+
+
+# ------------------------------------------------------------------ the adaptive DOWN command (4.5) per column
+
+
+def _streak_reference(dt, pieces, drop, base, delta, n, width):
+    """The per-column bound of the DOWN command by its definition, streak length by streak
+    length: a streak of j earlier DOWN samples ending in column i lies within j Ts sup|x2| of it
+    (the columns i - h .. i + h), its m-th sample commands |v| >= m delta and lowers s by at least
+    Ts times the least rate of the window's pieces reaching m delta, and it exists only if no
+    prefix has fallen by more than ``drop``; its command is at most the window's largest gain (or
+    ``base``) plus j delta."""
+    reach = dt * pieces["r2"].max()
+    need = np.full(n, -np.inf)
+    for i in range(n):
+        for j in range(0, 10_000):
+            h = 0 if j == 0 else int(np.ceil(j * reach / width))
+            win = np.abs(pieces["col"] - i) <= h
+            rates = [pieces["rate"][win & (pieces["mag"] >= m * delta)] for m in range(j)]
+            falls = np.cumsum([dt * r.min() if len(r) else np.inf for r in rates])
+            if np.all(falls <= drop):
+                need[i] = max(need[i], max(base, pieces["gain"][win].max(initial=-np.inf)) + j * delta)
+            if h > n and not np.all(falls <= drop):  # the window holds every column: no longer streak
+                break
+    return need
+
+
+def _random_pieces(rng, n):
+    m = 40
+    rate = np.where(rng.random(m) < 0.3, rng.uniform(-0.01, 0.02, m), rng.uniform(0.05, 2.0, m))
+    return {
+        "col": rng.integers(0, n, m),
+        "mag": rng.uniform(0.1, 3.0, m),
+        "rate": rate,
+        "gain": rng.uniform(0.1, 1.5, m),
+        "r2": rng.uniform(0.0, rng.uniform(5.0, 60.0), m),
+        "s_lo": np.zeros(m),
+    }
+
+
+def _streak_misses(monkeypatch, bounds, cases=40):
+    """Random pieces on 8 columns of width 1 (Ts 0.01, delta 0.05): how many cases ``bounds``
+    differs from the definition (the controller's float32 allowance set to zero)."""
+    monkeypatch.setattr(C, "OBSERVER_ULPS", 0)
+    rng = np.random.default_rng(7)
+    differ = 0
+    for _ in range(cases):
+        pieces, drop, base = _random_pieces(rng, 8), float(rng.uniform(0.002, 0.05)), float(rng.uniform(0.0, 1.0))
+        got = bounds(0.01, pieces, drop, base, 0.05, 8, 1.0)
+        differ += not np.allclose(got, _streak_reference(0.01, pieces, drop, base, 0.05, 8, 1.0), rtol=1e-12)
+    return differ
+
+
+def test_the_down_streak_bound_per_column_equals_its_definition(monkeypatch):
+    assert _streak_misses(monkeypatch, C.streak_bounds) == 0
+
+
+def _mutant(fn, old: str, new: str):
+    """``fn`` with one line of its source changed (a planted bug), in its own module's namespace."""
+    src = textwrap.dedent(inspect.getsource(fn))
+    assert old in src
+    space = dict(vars(inspect.getmodule(fn)))
+    exec(src.replace(old, new), space)
+    return space[fn.__name__]
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("int(h * width / reach)", "int(2 * h * width / reach)"),  # the window grows too fast: x1 moves half as far
+        ("np.where(new, gain_h, top)", "np.where(new, gain, top)"),  # the column's own gains only
+        ("fall > drop], axis=1)", "fall >= 0.5 * drop], axis=1)"),  # s falls by half of what it can
+    ],
+)
+def test_mutants_of_the_down_streak_bound_disagree_with_its_definition(monkeypatch, old, new):
+    assert _streak_misses(monkeypatch, _mutant(C.streak_bounds, old, new)) > 0
+
+
+def _down_commands_over_bound(cert, sc, dt, n, seed):
+    """The largest |v| / (the certificate's bound of its column) over the DOWN samples of float64
+    reference runs from the layer (vertices and uniform parameters)."""
+    vd, e1 = cert.cell_boxes["v_down"], cert.cell_boxes["x1_edges"]
+    flat, x0, _ = _layer_draws(sc, 1.0, n, seed)
+    params = {k: flat[:, j] for j, k in enumerate(M.flat_names(sc.uncertain_params()))}
+    worst = [0.0]
+
+    def check(x1, x2, reached, v):
+        i0 = np.clip(np.searchsorted(e1, x1 - 1e-9) - 1, 0, len(vd) - 1)  # a sample on an edge: either column
+        i1 = np.clip(np.searchsorted(e1, x1 + 1e-9) - 1, 0, len(vd) - 1)
+        dn = v < 0
+        worst.append(float(np.max(-v[dn] / np.maximum(vd[i0], vd[i1])[dn], initial=0.0)))
+
+    simulate_reference(sc, params, 3.0, dt, substeps=2, x0=x0, on_sample=check)
+    return max(worst)
+
+
+def test_down_commands_of_runs_from_the_layer_stay_under_their_columns_bound(monkeypatch):
+    """At Ts 2.2 ms (where one bound for all columns does not certify), every DOWN command of the
+    reference runs stays under its column's bound; the column's gains alone (no drift of the
+    observer during a streak) do not bound them."""
+    sc, dt = sj.paper_scenario("backlash"), 2.2e-3
+    cert = sj.certify_layer(sc, dt=dt, refine=0)
+    assert cert.status == "certified", cert.reason
+    assert 0.9 < _down_commands_over_bound(cert, sc, dt, 256, 5) <= 1.0
+    no_drift = _mutant(C.streak_bounds, "return top + longest_j * d_hi", "return gain")  # the column's gains alone
+    monkeypatch.setattr(R, "streak_bounds", no_drift)
+    mutant = sj.certify_layer(sc, dt=dt, refine=0)
+    assert mutant.status == "certified" and _down_commands_over_bound(mutant, sc, dt, 256, 5) > 1.0
 
 
 # ------------------------------------------------------------------ the falsifier against the NumPy reference
