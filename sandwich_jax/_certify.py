@@ -794,7 +794,7 @@ def streak_bounds(dt: float, down: dict, drop: float, base: float, delta: float,
         if reach == 0:  # the streaks stay in their column
             fits = j_all
         elif math.isfinite(reach) and math.isfinite(width):  # a streak of j samples moves x1 by at most j reach
-            fits = j_all if h * width >= j_all * reach else int(h * width / reach)
+            fits = j_all if h * width >= j_all * reach else int(h * width / reach * (1 - 1e-12))  # rounded down
         else:  # no bound on the motion: only the whole region holds a streak
             fits = 0
         j_top = np.where((rows - h <= 0) & (rows + h >= n - 1), j_all, fits)
