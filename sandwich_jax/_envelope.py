@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -25,20 +27,32 @@ class Envelope:
     draws: int  # finite draws that entered the envelope
 
 
+def _signal_stats(arr, finite: np.ndarray) -> tuple:
+    """min, max and the QUANTILES of one signal (m, T, ...) over its finite draws, each (T, ...)."""
+    vals = np.asarray(arr)[finite]
+    if vals.shape[0] == 0:
+        vals = np.full((1, *arr.shape[1:]), np.nan)
+    # The draws sorted along a contiguous last axis first: np.quantile of sorted data takes the
+    # same order statistics (the same numbers; of tied -0 and +0 either may come), about 2x faster
+    # than partitioning along axis 0; it may reorder its own sorted copy.
+    ordered = np.asarray(np.sort(np.moveaxis(vals, 0, -1), axis=-1), dtype=np.float64)
+    qs = np.quantile(ordered, QUANTILES, axis=-1, overwrite_input=True)
+    return (vals.min(0).astype(np.float64), vals.max(0).astype(np.float64), *qs)
+
+
+@functools.lru_cache(maxsize=1)
+def _pool() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1), thread_name_prefix="envelope")
+
+
 def chunk_stats(rec: dict, finite: np.ndarray) -> dict:
     """Stats of one chunk's recorded signals ({signal: (m, T, ...)}) over its draws that stayed
-    finite: ``{"count": k, "<signal>/<stat>": (T, ...)}``."""
+    finite: ``{"count": k, "<signal>/<stat>": (T, ...)}``. The signals take turns on the host's
+    cores (NumPy's sort and partition release the GIL); each signal's numbers are its own."""
     out = {"count": np.array(int(finite.sum()))}
-    for name, arr in rec.items():
-        vals = np.asarray(arr)[finite]
-        if vals.shape[0] == 0:
-            vals = np.full((1, *arr.shape[1:]), np.nan)
-        # The draws sorted along a contiguous last axis first: np.quantile of sorted data takes the
-        # same order statistics (the same numbers; of tied -0 and +0 either may come), about 2x faster
-        # than partitioning along axis 0.
-        ordered = np.asarray(np.sort(np.moveaxis(vals, 0, -1), axis=-1), dtype=np.float64)
-        qs = np.quantile(ordered, QUANTILES, axis=-1)
-        for stat, value in zip(STATS, (vals.min(0).astype(np.float64), vals.max(0).astype(np.float64), *qs)):
+    done = {name: _pool().submit(_signal_stats, arr, finite) for name, arr in rec.items()}
+    for name, job in done.items():
+        for stat, value in zip(STATS, job.result()):
             out[f"{name}/{stat}"] = value
     return out
 
