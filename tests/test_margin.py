@@ -462,7 +462,7 @@ def _mutant(fn, old: str, new: str):
 @pytest.mark.parametrize(
     "old, new",
     [
-        ("int(h * width / reach)", "int(2 * h * width / reach)"),  # the window grows too fast: x1 moves half as far
+        ("int(h * width / reach", "int(2 * h * width / reach"),  # the window grows too fast: x1 moves half as far
         ("np.where(new, gain_h, top)", "np.where(new, gain, top)"),  # the column's own gains only
         ("fall > drop], axis=1)", "fall >= 0.5 * drop], axis=1)"),  # s falls by half of what it can
     ],
