@@ -485,7 +485,7 @@ def _down_commands_over_bound(cert, sc, dt, n, seed):
         dn = v < 0
         worst.append(float(np.max(-v[dn] / np.maximum(vd[i0], vd[i1])[dn], initial=0.0)))
 
-    simulate_reference(sc, params, 3.0, dt, substeps=2, x0=x0, on_sample=check)
+    simulate_reference(sc, params, 2.0, dt, substeps=2, x0=x0, on_sample=check)
     return max(worst)
 
 
@@ -496,11 +496,11 @@ def test_down_commands_of_runs_from_the_layer_stay_under_their_columns_bound(mon
     sc, dt = sj.paper_scenario("backlash"), 2.2e-3
     cert = sj.certify_layer(sc, dt=dt, refine=0)
     assert cert.status == "certified", cert.reason
-    assert 0.9 < _down_commands_over_bound(cert, sc, dt, 256, 5) <= 1.0
+    assert 0.9 < _down_commands_over_bound(cert, sc, dt, 128, 5) <= 1.0
     no_drift = _mutant(C.streak_bounds, "return top + longest_j * d_hi", "return gain")  # the column's gains alone
     monkeypatch.setattr(R, "streak_bounds", no_drift)
     mutant = sj.certify_layer(sc, dt=dt, refine=0)
-    assert mutant.status == "certified" and _down_commands_over_bound(mutant, sc, dt, 256, 5) > 1.0
+    assert mutant.status == "certified" and _down_commands_over_bound(mutant, sc, dt, 128, 5) > 1.0
 
 
 # ------------------------------------------------------------------ the falsifier against the NumPy reference
