@@ -757,7 +757,7 @@ def streak_bounds(dt: float, down: dict, drop: float, base: float, delta: float,
         return np.full(n, base)
     col = np.asarray(down.get("col", np.zeros(len(mag), int)))
     vmax = max(float(mag.max()), base)
-    err = OBSERVER_ULPS * 2.0**-23 * 3.0 * vmax  # ulps of the largest command the bound can give (<= base + vmax)
+    err = OBSERVER_ULPS * 2.0**-23 * 3.0 * vmax  # ulps of the largest command the bound can give (<= 2 vmax, with room)
     d_lo, d_hi = delta - err, delta + err
     m_max = int(vmax / d_lo) + 2 if d_lo > 0 else STREAK_MAX + 1
     if m_max > STREAK_MAX or not np.all(np.isfinite(mag)):
@@ -914,11 +914,18 @@ def command_bounds(sts: _Setup, sets: _Sets, region: Region, width0: float) -> t
     delta, the growth of the adaptive left command per DOWN sample (4.5)); the actuator gives what
     its engagement point adds (``Actuator.engagement_reach``: nothing for a memoryless one)."""
     sc = sts.sc
-    up, down, delta = sc.actuator.engagement_reach()
+    up, _, delta = sc.actuator.engagement_reach()
     K_r_max, K_l_max = _gain_sup(sts, _initial_cells(sts, sets, region, width0))
     vup_hi = max(sc.theta[0] * K_r_max, up) * (1 + GAIN_RTOL)
-    base = max(sc.theta[1] * K_l_max, down) * (1 + GAIN_RTOL)
+    base = max(sc.theta[1] * K_l_max * (1 + GAIN_RTOL), streak_start(sc))
     return vup_hi, base, delta
+
+
+def streak_start(sc: Scenario) -> float:
+    """What the adaptive rule (4.5) may add to the first DOWN command of a streak, beyond theta2 K_l
+    (``Actuator.engagement_reach``: d_max - min(0, c_r^min); 0 for a memoryless actuator), widened
+    as the gains are."""
+    return sc.actuator.engagement_reach()[1] * (1 + GAIN_RTOL)
 
 
 def _certify(sc: Scenario, dt, spread, spreads, user_region, min_width, max_cells, width0) -> Certificate:
@@ -941,9 +948,11 @@ def _certify(sc: Scenario, dt, spread, spreads, user_region, min_width, max_cell
         complete = diagnostic is None and at_min + queued == 0
         redo = False
         if complete and adaptive and dt > 0:  # the left branch of (4.5) drifts during a DOWN streak
-            pieces = _concat(down) if down else {"mag": np.zeros(0), "rate": np.zeros(0), "s_lo": np.zeros(0)}
-            s_floor = min(0.0, float(pieces["s_lo"].min(initial=0.0)))
-            need = float(streak_bounds(sts.dt, pieces, max(S_reg, lam1) - s_floor, base, delta)[0])
+            need = base
+            if down:
+                pieces = _concat(down)
+                s_floor = min(0.0, float(pieces["s_lo"].min()))
+                need = float(streak_bounds(sts.dt, pieces, max(S_reg, lam1) - s_floor, base, delta)[0])
             if need > vdn_hi:
                 if not math.isfinite(need):
                     complete, reason = False, "the adaptive left-branch command (4.5) is not bounded by the proven DOWN decrease"

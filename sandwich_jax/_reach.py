@@ -42,7 +42,6 @@ from ._certify import (
     BATCH,
     DOWN,
     FULL_PIECE,
-    GAIN_RTOL,
     U_PIECE,
     UP,
     ZERO,
@@ -56,6 +55,7 @@ from ._certify import (
     cut_pieces,
     is_adaptive,
     streak_bounds,
+    streak_start,
 )
 from ._scenario import Scenario, check_positive_sets
 
@@ -446,8 +446,8 @@ class _Fixpoint:
         columns that grew get their DOWN items over the new part of the command range (absolute
         pieces [old, new], cut and refined as any item). Returns None, or how the run ended."""
         grew = np.flatnonzero(vdn > self.vdn)
-        cols = np.flatnonzero(self.evaluated.reshape(-1)) // self.grid.shape[1]
-        idx = np.flatnonzero(self.evaluated.reshape(-1))[np.isin(cols, grew)]
+        idx = np.flatnonzero(self.evaluated.reshape(-1))
+        idx = idx[np.isin(idx // self.grid.shape[1], grew)]
         old, self.vdn = self.vdn, np.asarray(vdn, float)
         for i in grew:
             self.keys[i] = None  # the column's hull may change: its barriers again
@@ -590,7 +590,7 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items) 
     region = Region(np.array([-b1_grid, -x2_max]), np.array([b1_grid, x2_max]), sc.c, band)
     adaptive = is_adaptive(sc)
     vup_hi, base, delta = command_bounds(sts, sets, region, 0.02)
-    first = sc.actuator.engagement_reach()[1] * (1 + GAIN_RTOL)  # what (4.5) adds to the first DOWN command of a streak
+    first = streak_start(sc)
     evaluated, status, reason, where, result = 0, "undecided", "", None, None
     for level in range(refine + 1):
         g = _Grid(b1_grid, band, (shape[0] * 2**level, shape[1] * 2**level))
