@@ -46,6 +46,19 @@ def _main(argv) -> int:
         help="random seed of the falsification and the Monte Carlo (default 0)",
     )
     ap.add_argument("--no-sensitivity", action="store_true", help="skip the per-parameter margins")
+    ap.add_argument(
+        "--boxes",
+        type=number(int, "--boxes", 1, exclusive=False),
+        default=1,
+        help="if the gap is above --gap-goal: one more certificate there by a branch and bound over the parameter box, "
+        "of at most this many layer fixpoints (default 1: none; each takes up to about 2 minutes)",
+    )
+    ap.add_argument(
+        "--gap-goal",
+        type=number(float, "--gap-goal", 0.001, below=1),
+        default=0.05,
+        help="the gap (upper - lower) / upper that --boxes tries to prove (default 0.05)",
+    )
     ap.add_argument("--out", type=folder("--out"), help="output folder (default results/margin/<actuator>_<knob>/)")
     args = ap.parse_args(argv)
     args.out = args.out or ROOT / "results" / "margin" / f"{args.actuator}_{args.knob}"
@@ -84,7 +97,9 @@ def _report_md(summary: dict, actuator: str) -> str:
     if cert:
         lines += [
             "",
-            f"Certificate at the lower bound: {cert['status']}, Lam = ({cert['lam1']:.4g}, {cert['lam2']:.4g}), {cert['cells']} enclosures, {cert['seconds']:.1f} s.",
+            f"Certificate at the lower bound: {cert['status']}, Lam = ({cert['lam1']:.4g}, {cert['lam2']:.4g}), {cert['cells']} enclosures, "
+            + (f"a branch and bound over P of {cert['boxes']} fixpoints, " if cert.get("boxes", 1) > 1 else "")
+            + f"{cert['seconds']:.1f} s.",
         ]
     return "\n".join(lines) + "\n"
 
@@ -104,6 +119,8 @@ def _run(args, sj) -> int:
         seed=args.seed,
         budget=args.budget,
         sensitivity=not args.no_sensitivity,
+        boxes=args.boxes,
+        gap_goal=args.gap_goal,
         progress=progress,
     )
     summary = {**m.summary(), "actuator": args.actuator, "environment": environment()}

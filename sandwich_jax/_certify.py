@@ -82,7 +82,9 @@ class Certificate:
     intersected with the cell's own |v| range: what was proven) and their
     ``lam1``, ``lam2`` bounds on s after one period. A ``certify_layer`` certificate has instead
     the fixpoint's grid: ``reach`` (the visited cells), ``x1_edges``, ``s_edges`` and ``v_down``
-    (per column of x1, the bound of |v| on its DOWN samples).
+    (per column of x1, the bound of |v| on its DOWN samples); after a branch and bound over P
+    (``boxes`` > 1) those of its leaf on the finest grid, and ``boxes``: every certified box of P
+    ({flat name: [lo, hi]}).
     """
 
     status: str
@@ -105,6 +107,7 @@ class Certificate:
     region_s: float = math.inf
     spreads: tuple = ()  # ((name, spread), ...) where a parameter's set is scaled apart from ``spread``
     cell_boxes: dict = dataclasses.field(default_factory=dict, repr=False)
+    boxes: int = 1  # certify_layer: the boxes of P a fixpoint ran on (a branch and bound over P; 1: P at once)
 
     @property
     def allowance(self) -> tuple[float, float]:
@@ -119,6 +122,13 @@ class Certificate:
         scale = "" if self.spread == 1 else f" scaled by {self.spread:g}"
         scale += "".join(f", {name}'s by {v:g}" for name, v in self.spreads)
         params = f"every parameter in the design set{scale}"
+        if self.boxes > 1:
+            leaves = len(self.cell_boxes.get("boxes", ())) if self.status == "certified" else 0
+            params += (
+                f" (a branch and bound over P: {leaves} boxes cover it, of {self.boxes} tried)"
+                if leaves
+                else f" ({self.boxes} boxes of P tried)"
+            )
         when = f"at every later sample (dt = {self.dt:g} s)" if self.dt > 0 else "for all later t (the continuous-time theorem, dt = 0)"
         if layer:
             what = f"every trajectory that starts in the layer (|s(x0)| <= eps(y(x0))) stays in the band [-{band:.4g}, {band:.4g}] {when}"
@@ -142,7 +152,7 @@ class Certificate:
         d = self.diagnostic
         if d is None:
             return None
-        if "y" not in d:  # certify_layer: the cell whose one-period image leaves the band
+        if "s_over_period" in d:  # certify_layer: the cell whose one-period image leaves the band
             return (
                 f"a {d['case']} cell x1 in [{d['x1'][0]:.4g}, {d['x1'][1]:.4g}], s in [{d['s'][0]:.4g}, {d['s'][1]:.4g}] "
                 f"whose one-period image reaches s in [{d['s_over_period'][0]:.4g}, {d['s_over_period'][1]:.4g}], outside the band"
@@ -191,6 +201,7 @@ class Certificate:
             "reason": self.reason,
             "v_bounds": [num(v) for v in self.v_bounds],
             "spreads": dict(self.spreads),
+            "boxes": int(self.boxes),
             "claim": self.claim(),
             "witness": self.witness(),
         }

@@ -62,6 +62,7 @@ class _Effort:
 
     cells: int
     items: int
+    boxes: int = 1  # boxes of P per layer certificate (a branch and bound over P; 1: P at once)
 
 
 MAIN = _Effort(cells=400_000, items=MAX_ITEMS)  # the margin's own search
@@ -214,7 +215,9 @@ def _certified(pt: _Point, x0_set: str, effort: _Effort = MAIN, level: int = 0) 
         # short of the fixpoint's reach: where the fixpoint does not certify they are not tried
         level = min(level, REFINE)
         grid = tuple(g * 2**level for g in GRID)
-        cert = certify_layer(pt.sc, dt=pt.dt, spread=pt.spread, spreads=spreads, grid=grid, refine=REFINE - level, max_items=effort.items)
+        cert = certify_layer(
+            pt.sc, dt=pt.dt, spread=pt.spread, spreads=spreads, grid=grid, refine=REFINE - level, max_items=effort.items, boxes=effort.boxes
+        )
         return cert if cert.status == "certified" else None
     if pt.sc.order != 2:  # the one-step certificate needs a user region there: nothing to certify with
         return None
@@ -451,6 +454,18 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN):
     return (lo if cert is not None else math.nan), cert, upper, cex
 
 
+def _closer(sc, knob, x0_set, dt, lower, cert, upper, goal, boxes, log):
+    """(lower, certificate), raised to the knob value where the gap is ``goal`` (rounded up to 4
+    digits, so the gap is at most ``goal``) if a branch and bound over P of at most ``boxes``
+    fixpoints certifies it there; unchanged otherwise (also when the gap is within ``goal``)."""
+    k = float(_outward(upper * (1 - goal), 1))
+    if not (k < upper and (math.isnan(lower) or k > lower)):
+        return lower, cert
+    found = _certified(_point(sc, knob, k, dt, None), x0_set, dataclasses.replace(MAIN, boxes=boxes), REFINE)
+    log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} boxes): " + (f"yes, {found.boxes} boxes" if found else "no"))
+    return (k, found) if found is not None else (lower, cert)
+
+
 class InconsistentMargin(RuntimeError):
     """A knob value is both certified and falsified: a certificate or the replay is wrong."""
 
@@ -515,6 +530,8 @@ def margin(
     sensitivity_tol: float = 0.05,
     probability_points: int = 8,
     probability_draws: int = 2000,
+    boxes: int = 1,
+    gap_goal: float = 0.05,
     progress=None,
 ) -> Margin:
     """The robustness margin of ``scenario`` along ``knob`` (docs/design.md section 11).
@@ -522,7 +539,10 @@ def margin(
     ``tol``: relative width of the brackets of both bisections; ``budget``: simulations per
     falsification (half vertices and uniform draws, half CMA-ES); ``horizon``: seconds simulated
     per draw; ``sensitivity``: also the (lower, upper) of each uncertain parameter alone (spread
-    knob only, at ``sensitivity_tol``); ``progress``: called with one line per step.
+    knob only, at ``sensitivity_tol``); ``boxes`` > 1: where the bisection leaves a gap above
+    ``gap_goal``, one more certificate at the knob value of that gap (rounded up to 4 digits) by
+    a branch and bound over P of at most ``boxes`` layer fixpoints (layer certificates only; its
+    time grows with ``boxes``); ``progress``: called with one line per step.
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario (sj.paper_scenario or sj.make_scenario)")
@@ -532,7 +552,7 @@ def margin(
         raise ValueError(f"x0_set={x0_set!r} is invalid: use one of {X0_SETS}")
     if x0_set == "layer" and scenario.order != 2:
         raise ValueError(f"x0_set='layer' is invalid for an order-{scenario.order} plant: use x0_set='paper'")
-    for name, v, lo, hi in (("tol", tol, 0, 1), ("sensitivity_tol", sensitivity_tol, 0, 1)):
+    for name, v, lo, hi in (("tol", tol, 0, 1), ("sensitivity_tol", sensitivity_tol, 0, 1), ("gap_goal", gap_goal, 0.001, 1)):
         if not (isinstance(v, (int, float)) and lo < v < hi):
             raise ValueError(f"{name}={v!r} is invalid: give a number in ({lo}, {hi})")
     if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
@@ -541,6 +561,7 @@ def margin(
         ("budget", budget, 128),
         ("probability_draws", probability_draws, 1),
         ("probability_points", probability_points, 0),
+        ("boxes", boxes, 1),
     ):
         if not (isinstance(v, int) and not isinstance(v, bool) and v >= least):
             raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
@@ -556,6 +577,8 @@ def margin(
 
     falsifier = _Falsifier(knob, x0_set, seed, budget, horizon)
     lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log)
+    if boxes > 1 and math.isfinite(upper):
+        lower, cert = _closer(scenario, knob, x0_set, dt, lower, cert, upper, gap_goal, boxes, log)
     sens = {}
     if sensitivity and knob == "spread":
         quick = _Falsifier(knob, x0_set, seed, budget // SENSITIVITY_BUDGET, horizon)
@@ -581,6 +604,8 @@ def margin(
         "sensitivity_max_items": SENSITIVITY.items,
         "replay_substeps": REPLAY_SUBSTEPS,
         "limit": LIMITS[knob],
+        "boxes": boxes,
+        "gap_goal": gap_goal,
     }
     return Margin(
         knob=knob,

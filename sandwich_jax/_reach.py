@@ -49,6 +49,7 @@ from ._certify import (
     Region,
     _cell,
     _check,
+    _ends,
     _Setup,
     _true_sets,
     command_bounds,
@@ -298,6 +299,7 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, band: float, b1: float, cap:
                 "y": [[float(a), float(c)] for a, c in zip(todo["ylo"][j], todo["yhi"][j])],
                 "s_over_period": [float(b["t_lo"][j]), float(b["t_hi"][j])],
                 "enclosure_found": bool(out["bounds_ok"][j]),
+                "_item": {k: v[j : j + 1] for k, v in todo.items()},  # for the split of P (popped there)
             }
             return 0, where
         if used + 2 * int((bad | loose).sum()) > cap:  # the budget: no more halving
@@ -552,6 +554,7 @@ def certify_layer(
     grid: tuple = GRID,
     refine: int = REFINE,
     max_items: int = MAX_ITEMS,
+    boxes: int = 1,
 ) -> Certificate:
     """Certify the band [-eps^max, eps^max] for every trajectory that starts in the layer
     (|s(x0)| <= eps(y(x0)), |x1| <= eps^max / c1; u = 0 and the observer's first interval), for
@@ -560,7 +563,10 @@ def certify_layer(
 
     ``grid``: cells along x1 and s of the first grid; ``refine``: how often the grid is doubled
     after an image leaves the band; ``max_items``: the budget of kept one-period enclosures (the
-    certificate's ``cells``).
+    certificate's ``cells``) per box of P; ``boxes``: the most fixpoints of a branch and bound over
+    the parameter box P (1: P at once). A true parameter is constant along a trajectory, so a
+    cover of P by boxes each certified alone certifies P; a box whose image leaves the band is
+    halved along the parameter that narrows that image most (``_split``).
     """
     if isinstance(scenario, Scenario) and scenario.order != 2:
         raise ValueError(f"order={scenario.order} is invalid: certify_layer grids the plane (x1, s) of an order-2 plant")
@@ -570,24 +576,157 @@ def certify_layer(
     shape = tuple(int(g) for g in np.broadcast_to(np.asarray(grid), (2,)))
     if min(shape) < 2:
         raise ValueError(f"grid={grid!r} is invalid: give (cells along x1, cells along s), each >= 2")
-    if not (isinstance(refine, int) and refine >= 0):
-        raise ValueError(f"refine={refine!r} is invalid: give an integer >= 0")
+    for name, v, least in (("refine", refine, 0), ("boxes", boxes, 1)):
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= least):
+            raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
     spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
     check_positive_sets(scenario, spread, dict(spreads))
     t_start = time.perf_counter()
     with jax.enable_x64(True):
-        cert = _certify_layer(scenario, float(dt), float(spread), spreads, shape, refine, int(max_items))
+        cert = _certify_layer(scenario, float(dt), float(spread), spreads, shape, refine, int(max_items), boxes)
     return Certificate(**{**cert, "seconds": time.perf_counter() - t_start})
 
 
-def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items) -> dict:
-    sts, sets = _Setup(sc, dt), _true_sets(sc, spread, spreads)
+def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, boxes) -> dict:
+    sts, full = _Setup(sc, dt), _true_sets(sc, spread, spreads)
     band = sts.eps_max
     c1, c2 = sc.c
     b1 = float(_up(_up(band / c1)))
     b1_grid = X1_MARGIN * b1
     x2_max = float(_up((band + c1 * b1_grid) / c2))
     region = Region(np.array([-b1_grid, -x2_max]), np.array([b1_grid, x2_max]), sc.c, band)
+    names, p_lo, p_hi = _coordinates(sc, full)
+    share = lambda box: float(np.prod((box[1] - box[0]) / (p_hi - p_lo)))  # of P's volume (its ends differ: rounded outward)
+    # depth first over boxes of P (flat coordinates); the low half of a split first
+    todo, leaves, runs, evaluated = [(p_lo, p_hi)], [], 0, 0
+    while todo:
+        lo, hi = todo.pop()
+        sets = _box_sets(sc, full, lo, hi)
+        out = _one_box(sts, sets, region, b1, shape, refine, max_items)
+        runs += 1
+        evaluated += out["cells"]
+        item = (out["diagnostic"] or {}).pop("_item", None)
+        if out["status"] == "certified":
+            leaves.append({**out, "box": (lo, hi)})
+            continue
+        if item is None or runs + len(todo) + 2 > boxes:  # the budget of fixpoints: undecided, with the box left
+            if boxes > 1:
+                proven = sum(share(lf["box"]) for lf in leaves)
+                box = {n: [float(a), float(b)] for n, a, b, a0, b0 in zip(names, lo, hi, p_lo, p_hi) if (a, b) != (a0, b0)}
+                out["reason"] += (
+                    f"; a branch and bound over P proved {proven:.1%} of its volume in {runs} of at most {boxes} boxes, "
+                    f"and this box is left: {box}"
+                )
+                if out["diagnostic"] is not None:
+                    out["diagnostic"]["box"] = box
+            return {**out, "cells": evaluated, "boxes": runs, "spread": spread, "spreads": spreads}
+        low, high = _halves(lo, hi, _split(sts, sc, full, lo, hi, item, out["v_bounds"][0], band, region.hi[0]))
+        todo += [high, low]
+    inside = all(np.all(p_lo <= lf["box"][0]) and np.all(lf["box"][1] <= p_hi) for lf in leaves)
+    if not (inside and abs(sum(share(lf["box"]) for lf in leaves) - 1.0) <= 1e-9):  # a guard: the halves cover P by construction
+        out = {**out, "status": "undecided", "lam1": math.inf, "lam2": math.inf, "region_proven": False, "undecided_cells": 1}
+        return {
+            **out,
+            "reason": "the certified boxes of P do not cover it",
+            "cells": evaluated,
+            "boxes": runs,
+            "spread": spread,
+            "spreads": spreads,
+        }
+    finest = max(leaves, key=lambda lf: len(lf["cell_boxes"]["x1_edges"]))
+    cell_boxes = dict(finest["cell_boxes"])
+    if len(leaves) > 1:
+        cell_boxes["boxes"] = [
+            {"box": {n: [float(a), float(b)] for n, a, b in zip(names, *lf["box"])}, **lf["cell_boxes"]} for lf in leaves
+        ]
+    return {
+        **{k: v for k, v in finest.items() if k != "box"},
+        "lam1": max(lf["lam1"] for lf in leaves),  # every leaf's <= band
+        "lam2": max(lf["lam2"] for lf in leaves),
+        "v_bounds": tuple(max(lf["v_bounds"][i] for lf in leaves) for i in range(2)),
+        "cells": evaluated,
+        "boxes": runs,
+        "cell_boxes": cell_boxes,
+        "spread": spread,
+        "spreads": spreads,
+    }
+
+
+def _coordinates(sc: Scenario, sets):
+    """The true parameter box P as flat coordinates (names as in ``Report.params``): (names, lo, hi)."""
+    names, lo, hi = [], [], []
+    for name, unc in sc.uncertain_params().items():
+        if name in sc.plant.param_sets:
+            i = list(sc.plant.param_sets).index(name)
+            a, b = sets.p_lo[i : i + 1], sets.p_hi[i : i + 1]
+        else:
+            a, b = sets.act[name] if name in sets.act else getattr(sets, name)
+        a, b = np.atleast_1d(np.asarray(a, float)), np.atleast_1d(np.asarray(b, float))
+        names += [name] if isinstance(unc.nominal, float) else [f"{name}{j + 1}" for j in range(len(a))]
+        lo += list(a)
+        hi += list(b)
+    return names, np.array(lo), np.array(hi)
+
+
+def _box_sets(sc: Scenario, full, lo, hi):
+    """The true sets ``full`` with the box [lo, hi] of flat coordinates (``_coordinates``' order)."""
+    p_lo, p_hi, act, rest, j = full.p_lo.copy(), full.p_hi.copy(), dict(full.act), {}, 0
+    for name in sc.uncertain_params():
+        if name in sc.plant.param_sets:
+            i = list(sc.plant.param_sets).index(name)
+            p_lo[i], p_hi[i] = lo[j], hi[j]
+            j += 1
+            continue
+        a = np.asarray(full.act[name][0] if name in full.act else getattr(full, name)[0], float)
+        m = a.size
+        box = (lo[j : j + m].reshape(a.shape), hi[j : j + m].reshape(a.shape))
+        j += m
+        if name in full.act:
+            act[name] = box
+        else:
+            rest[name] = box
+    b_r, b_l = rest.get("b_r", full.b_r), rest.get("b_l", full.b_l)
+    return full._replace(p_lo=p_lo, p_hi=p_hi, act=act, b_r=b_r, b_l=b_l, ends=_ends(sc, b_r, b_l))
+
+
+def _halves(lo, hi, k: int):
+    """The box [lo, hi] halved along coordinate k: two closed boxes that share the face at the
+    midpoint, so that together they cover it."""
+    mid = 0.5 * (lo[k] + hi[k])
+    low_hi, high_lo = hi.copy(), lo.copy()
+    low_hi[k], high_lo[k] = mid, mid
+    return (lo, low_hi), (high_lo, hi)
+
+
+def _split(sts: _Setup, sc: Scenario, full, lo, hi, item: dict, vup_hi, band: float, b1: float) -> int:
+    """The coordinate of P to halve: the one whose worse half takes the failing item's one-period
+    image least far outside the band and the region (a heuristic: any choice keeps the cover);
+    ties go to the coordinate widest against P."""
+    _, f_lo, f_hi = _coordinates(sc, full)
+    best, pick = None, 0
+    for k in range(len(lo)):
+        if not hi[k] > lo[k]:
+            continue
+        mid, worst = 0.5 * (lo[k] + hi[k]), -np.inf
+        for a, b in ((lo[k], mid), (mid, hi[k])):
+            h_lo, h_hi = lo.copy(), hi.copy()
+            h_lo[k], h_hi[k] = a, b
+            out = _evaluate(sts, _box_sets(sc, full, h_lo, h_hi), item, vup_hi)
+            st = _step_bounds(sts.dt, out)
+            excess = np.max([st["t_hi"] - band, -band - st["t_lo"], -b1 - st["x1_next_lo"], st["x1_next_hi"] - b1], axis=0)
+            excess = np.where(out["valid"], np.where(out["bounds_ok"], excess, np.inf), -np.inf)
+            worst = max(worst, float(excess.max()))
+        key = (worst, -(hi[k] - lo[k]) / (f_hi[k] - f_lo[k]))
+        if best is None or key < best:
+            best, pick = key, k
+    return pick
+
+
+def _one_box(sts: _Setup, sets, region: Region, b1: float, shape, refine, max_items) -> dict:
+    """The layer fixpoint for the true sets ``sets`` (one box of P), refining the grid."""
+    sc, dt = sts.sc, sts.dt
+    band = sts.eps_max
+    b1_grid = float(region.hi[0])
     adaptive = is_adaptive(sc)
     vup_hi, base, delta = command_bounds(sts, sets, region, 0.02)
     first = streak_start(sc)
@@ -631,6 +770,8 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items) 
             f"leaves the band or the region (s over the period in [{where['s_over_period'][0]:.4g}, {where['s_over_period'][1]:.4g}], "
             f"band {band:.4g}); a finer grid or a smaller spread may prove it"
         )
+    if where is not None and result["status"] != "leaves":
+        where.pop("_item", None)  # P is split where an image leaves the band, not where a budget ran out
     lam1 = result["lam1"] if status == "certified" else math.inf  # <= band, checked cell by cell
     lam2 = result["lam2"] if status == "certified" else math.inf
     return {
@@ -648,10 +789,8 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items) 
         "diagnostic": where if status != "certified" else None,
         "seconds": 0.0,
         "dt": dt,
-        "spread": spread,
         "reason": reason,
         "v_bounds": (float(vup_hi), float(vdn.max())),
         "region_s": band,
-        "spreads": spreads,
         "cell_boxes": {"reach": result["visited"], "x1_edges": g.e1, "s_edges": g.es, "v_down": vdn},
     }

@@ -224,8 +224,15 @@ def _outside_visited(cert, sc, spread, n, seed, seconds=4.0):
     """Samples, after entering the layer, of float64 reference runs from the layer (vertices and
     uniform parameters of the scaled sets) that lie in no visited cell of the layer fixpoint."""
     flat, x0, _ = _layer_draws(sc, spread, n, seed)
+    return _samples_outside(cert.cell_boxes, sc, flat, x0, 1e-3, seconds)
+
+
+def _samples_outside(grid: dict, sc, flat, x0, dt, seconds):
+    """Samples, after entering the layer, of float64 reference runs at the parameters ``flat``
+    from ``x0`` that lie in no visited cell of a fixpoint's grid (``reach``, ``x1_edges``,
+    ``s_edges``)."""
     params = {k: flat[:, j] for j, k in enumerate(M.flat_names(sc.uncertain_params()))}
-    reach, e1, es = (cert.cell_boxes[k] for k in ("reach", "x1_edges", "s_edges"))
+    reach, e1, es = (grid[k] for k in ("reach", "x1_edges", "s_edges"))
     tol = 1e-9  # a sample on a cell's edge is in both cells
     misses = []
 
@@ -239,7 +246,7 @@ def _outside_visited(cert, sc, spread, n, seed, seconds=4.0):
         inside &= (np.abs(x1) <= e1[-1] + tol) & (np.abs(s) <= es[-1] + tol)
         misses.extend(zip(x1[reached & ~inside], s[reached & ~inside]))
 
-    simulate_reference(sc, params, seconds, 1e-3, substeps=4, x0=x0, on_sample=check)
+    simulate_reference(sc, params, seconds, dt, substeps=4, x0=x0, on_sample=check)
     return misses
 
 
@@ -393,6 +400,121 @@ def test_adaptive_backlash_layer_certificate_and_runs_from_the_layer():
     cfg = falsifier.config(1e-3)
     arrays = M.per_draw_arrays(sj.simulate_draws(sc, cfg, M.structure(sc.uncertain_params(), flat), x0), cfg.n_steps, cfg.dt)
     assert np.all(np.maximum(arrays["width_upper"], arrays["width_lower"]) <= max(cert.lam1, cert.lam2) + 1e-4)
+
+
+# ------------------------------------------------------------------ the branch and bound over P
+
+SPLIT = dict(dt=2e-3, spread=1.07, grid=(96, 24), refine=0)  # the dead zone: P at once fails here, three boxes certify
+
+
+@pytest.fixture(scope="module")
+def split_cert():
+    return sj.certify_layer(sj.paper_scenario("deadzone"), **SPLIT, boxes=8)
+
+
+def _design_box(sc, spread):
+    """P scaled by ``spread`` in flat coordinates, from the scenario's own sets: (names, lo, hi)."""
+    sets = C.scaled_sets(sc, spread)
+    lo = np.concatenate([np.atleast_1d(np.asarray(u.lo, float)) for u in sets.values()])
+    hi = np.concatenate([np.atleast_1d(np.asarray(u.hi, float)) for u in sets.values()])
+    return list(M.flat_names(sets)), lo, hi
+
+
+def _leaf_arrays(cert, names):
+    leaves = cert.cell_boxes["boxes"]
+    return (np.array([[leaf["box"][k][i] for k in names] for leaf in leaves]) for i in (0, 1))
+
+
+def test_a_branch_and_bound_over_p_certifies_where_p_at_once_does_not(split_cert):
+    sc = sj.paper_scenario("deadzone")
+    assert sj.certify_layer(sc, **SPLIT).status == "undecided"
+    assert split_cert.status == "certified", split_cert.reason
+    assert split_cert.lam1 <= split_cert.eps1_max and split_cert.lam2 <= split_cert.eps2_max
+    names, lo, hi = _design_box(sc, SPLIT["spread"])
+    a, b = _leaf_arrays(split_cert, names)
+    assert len(a) > 1 and split_cert.boxes >= len(a) and "boxes cover it" in split_cert.claim()
+    # the certified boxes cover P: random points and the corners of P each lie in one of them
+    rng = np.random.default_rng(0)
+    u = np.concatenate([rng.random((4000, len(lo))), rng.integers(0, 2, (200, len(lo)))])
+    points = lo + u * (hi - lo)
+    assert np.all(np.any(np.all((a[None] <= points[:, None]) & (points[:, None] <= b[None]), axis=2), axis=1))
+
+
+def test_runs_at_each_boxs_parameters_stay_in_that_boxs_visited_cells(split_cert):
+    """Each box's own fixpoint against float64 reference runs from the layer at vertices and
+    uniform parameters of that box."""
+    sc = sj.paper_scenario("deadzone")
+    names, _, _ = _design_box(sc, SPLIT["spread"])
+    a, b = _leaf_arrays(split_cert, names)
+    rng = np.random.default_rng(1)
+    for leaf, lo, hi in zip(split_cert.cell_boxes["boxes"], a, b):
+        u = np.where(rng.random((96, len(lo))) < 0.5, rng.integers(0, 2, (96, len(lo))), rng.random((96, len(lo))))
+        flat = lo + u * (hi - lo)
+        x0 = M._layer_x0(sc, flat, rng, split_cert.eps1_max)
+        keep = np.all(np.isfinite(x0), axis=1)
+        assert keep.sum() > 48
+        assert not _samples_outside(leaf, sc, flat[keep], x0[keep], SPLIT["dt"], 3.0)
+
+
+def test_the_flat_coordinates_of_p_are_the_scenarios_own_sets():
+    """``_coordinates`` names and reads every uncertain set as ``flat_names`` does (outward by one
+    ulp at most), and ``_box_sets`` writes a box back where ``_coordinates`` reads it, for both
+    actuators."""
+    rng = np.random.default_rng(2)
+    for act in ("deadzone", "backlash"):
+        sc = sj.paper_scenario(act)
+        full = C._true_sets(sc, 1.3, ())
+        names, lo, hi = R._coordinates(sc, full)
+        want_names, want_lo, want_hi = _design_box(sc, 1.3)
+        assert names == want_names
+        assert np.all((lo <= want_lo) & (np.nextafter(lo, np.inf) >= want_lo))
+        assert np.all((hi >= want_hi) & (np.nextafter(hi, -np.inf) <= want_hi))
+        u = np.sort(rng.random((2, len(lo))), axis=0)
+        sub = (lo + u[0] * (hi - lo), lo + u[1] * (hi - lo))
+        back = R._coordinates(sc, R._box_sets(sc, full, *sub))
+        assert np.array_equal(back[1], sub[0]) and np.array_equal(back[2], sub[1])
+
+
+def test_the_halves_of_a_box_cover_it():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        lo = rng.normal(0, 10, 5)
+        hi = lo + rng.exponential(1, 5)
+        k = int(rng.integers(0, 5))
+        (a1, b1), (a2, b2) = R._halves(lo, hi, k)
+        for a, b in ((a1, b1), (a2, b2)):
+            assert np.all((lo <= a) & (a <= b) & (b <= hi))
+        x = lo + rng.random((500, 5)) * (hi - lo)
+        x[:50, k] = rng.choice([lo[k], hi[k], 0.5 * (lo[k] + hi[k])], 50)
+        inside = lambda a, b, x=x: np.all((a <= x) & (x <= b), axis=1)
+        assert np.all(inside(a1, b1) | inside(a2, b2))
+
+
+def test_mutant_halves_with_a_gap_stop_certifying(monkeypatch):
+    """A planted bug: the upper half starts a quarter of the way past the midpoint, so the boxes no
+    longer cover P; the branch and bound's own check must refuse to certify."""
+    real = R._halves
+
+    def gap(lo, hi, k):
+        low, (h_lo, h_hi) = real(lo, hi, k)
+        h_lo = h_lo.copy()
+        h_lo[k] += 0.25 * (h_hi[k] - h_lo[k])
+        return low, (h_lo, h_hi)
+
+    monkeypatch.setattr(R, "_halves", gap)
+    cert = sj.certify_layer(sj.paper_scenario("deadzone"), **SPLIT, boxes=8)
+    assert cert.status == "undecided" and "do not cover" in cert.reason
+
+
+def test_an_undecided_layer_certificate_says_where_its_image_leaves():
+    """The diagnostic of certify_layer is a cell, not a lemma's point: witness, str and summary."""
+    cert = sj.certify_layer(sj.paper_scenario("deadzone"), **{**SPLIT, "spread": 1.085})
+    assert cert.status == "undecided"
+    w = cert.witness()
+    assert "cell x1 in" in w and "outside the band" in w
+    assert w in str(cert)
+    summary = json.loads(json.dumps(cert.summary(), allow_nan=False))
+    assert summary["witness"] == w and summary["boxes"] == 1
 
 
 # ------------------------------------------------------------------ the adaptive DOWN command (4.5) per column
@@ -582,9 +704,43 @@ def test_each_certificate_of_a_search_starts_on_the_finest_grid_an_earlier_one_n
     assert all(level == before for level, before in calls) and calls[-1][0] == 2
 
 
+@pytest.mark.parametrize("split_certifies", [True, False])
+def test_the_branch_and_bound_closes_the_gap_to_the_goal_or_leaves_the_bisection(monkeypatch, split_certifies):
+    """``_closer``: one certificate, with the branch and bound's budget, at the knob value whose
+    gap is the goal rounded up to 4 digits (so the gap is at most the goal), or nothing."""
+    calls = []
+
+    class Cert:
+        boxes = 7
+
+    def certified(pt, x0_set, effort, level):
+        calls.append((pt.spread, effort.boxes))
+        return Cert() if split_certifies else None
+
+    monkeypatch.setattr(M, "_certified", certified)
+    lines = []
+    sc = sj.paper_scenario("backlash")
+    lower, cert = M._closer(sc, "spread", "layer", 1e-3, 1.2106, "plain", 1.31348, 0.05, 64, lines.append)
+    assert calls == [(1.248, 64)] and len(lines) == 1
+    if split_certifies:
+        assert lower == 1.248 and isinstance(cert, Cert) and (1.31348 - lower) / 1.31348 <= 0.05 and "yes, 7 boxes" in lines[0]
+    else:
+        assert (lower, cert) == (1.2106, "plain") and lines[0].endswith("no")
+    calls.clear()
+    assert M._closer(sc, "spread", "layer", 1e-3, 1.25, "plain", 1.31348, 0.05, 64, lines.append) == (1.25, "plain") and not calls
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
-    [({"knob": "rho"}, "knob="), ({"x0_set": "box"}, "x0_set="), ({"tol": 0}, "tol="), ({"budget": 10}, "budget="), ({"dt": -1.0}, "dt=")],
+    [
+        ({"knob": "rho"}, "knob="),
+        ({"x0_set": "box"}, "x0_set="),
+        ({"tol": 0}, "tol="),
+        ({"budget": 10}, "budget="),
+        ({"dt": -1.0}, "dt="),
+        ({"boxes": 0}, "boxes="),
+        ({"gap_goal": 0.0}, "gap_goal="),
+    ],
 )
 def test_margin_refuses_bad_input(kwargs, match):
     with pytest.raises(ValueError, match=match):
