@@ -201,7 +201,7 @@ def _breakpoints(sc: Scenario, flat: np.ndarray):
 # ------------------------------------------------------------------ from below: certificates
 
 
-def _certified(pt: _Point, x0_set: str, effort: _Effort = MAIN, level: int = 0) -> Certificate | None:
+def _certified(pt: _Point, x0_set: str, effort: _Effort = MAIN, level: int = 0, progress=None) -> Certificate | None:
     """A certificate of the band at this knob value, or None; ``level``: the layer fixpoint starts
     on its grid refined that many times (where a smaller knob value needed it)."""
     spreads = dict(pt.spreads) or None
@@ -216,7 +216,15 @@ def _certified(pt: _Point, x0_set: str, effort: _Effort = MAIN, level: int = 0) 
         level = min(level, REFINE)
         grid = tuple(g * 2**level for g in GRID)
         cert = certify_layer(
-            pt.sc, dt=pt.dt, spread=pt.spread, spreads=spreads, grid=grid, refine=REFINE - level, max_items=effort.items, boxes=effort.boxes
+            pt.sc,
+            dt=pt.dt,
+            spread=pt.spread,
+            spreads=spreads,
+            grid=grid,
+            refine=REFINE - level,
+            max_items=effort.items,
+            boxes=effort.boxes,
+            progress=progress,
         )
         return cert if cert.status == "certified" else None
     if pt.sc.order != 2:  # the one-step certificate needs a user region there: nothing to certify with
@@ -461,7 +469,8 @@ def _closer(sc, knob, x0_set, dt, lower, cert, upper, goal, boxes, log):
     k = float(_outward(upper * (1 - goal), 1))
     if not (k < upper and (math.isnan(lower) or k > lower)):
         return lower, cert
-    found = _certified(_point(sc, knob, k, dt, None), x0_set, dataclasses.replace(MAIN, boxes=boxes), REFINE)
+    log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} boxes) ...")
+    found = _certified(_point(sc, knob, k, dt, None), x0_set, dataclasses.replace(MAIN, boxes=boxes), REFINE, lambda line: log(f"  {line}"))
     log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} boxes): " + (f"yes, {found.boxes} boxes" if found else "no"))
     return (k, found) if found is not None else (lower, cert)
 

@@ -555,6 +555,7 @@ def certify_layer(
     refine: int = REFINE,
     max_items: int = MAX_ITEMS,
     boxes: int = 1,
+    progress=None,
 ) -> Certificate:
     """Certify the band [-eps^max, eps^max] for every trajectory that starts in the layer
     (|s(x0)| <= eps(y(x0)), |x1| <= eps^max / c1; u = 0 and the observer's first interval), for
@@ -566,7 +567,8 @@ def certify_layer(
     certificate's ``cells``) per box of P; ``boxes``: the most fixpoints of a branch and bound over
     the parameter box P (1: P at once). A true parameter is constant along a trajectory, so a
     cover of P by boxes each certified alone certifies P; a box whose image leaves the band is
-    halved along the parameter that narrows that image most (``_split``).
+    halved along the parameter that narrows that image most (``_split``). ``progress``: called
+    with a line per box of the branch and bound.
     """
     if isinstance(scenario, Scenario) and scenario.order != 2:
         raise ValueError(f"order={scenario.order} is invalid: certify_layer grids the plane (x1, s) of an order-2 plant")
@@ -583,11 +585,11 @@ def certify_layer(
     check_positive_sets(scenario, spread, dict(spreads))
     t_start = time.perf_counter()
     with jax.enable_x64(True):
-        cert = _certify_layer(scenario, float(dt), float(spread), spreads, shape, refine, int(max_items), boxes)
+        cert = _certify_layer(scenario, float(dt), float(spread), spreads, shape, refine, int(max_items), boxes, progress)
     return Certificate(**{**cert, "seconds": time.perf_counter() - t_start})
 
 
-def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, boxes) -> dict:
+def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, boxes, progress=None) -> dict:
     sts, full = _Setup(sc, dt), _true_sets(sc, spread, spreads)
     band = sts.eps_max
     c1, c2 = sc.c
@@ -606,6 +608,9 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
         runs += 1
         evaluated += out["cells"]
         item = (out["diagnostic"] or {}).pop("_item", None)
+        if progress and boxes > 1:
+            done = sum(share(lf["box"]) for lf in leaves) + (share((lo, hi)) if out["status"] == "certified" else 0.0)
+            progress(f"box {runs} of at most {boxes} ({share((lo, hi)):.3g} of P): {out['status']}; {done:.1%} of P proven")
         if out["status"] == "certified":
             leaves.append({**out, "box": (lo, hi)})
             continue

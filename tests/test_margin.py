@@ -407,9 +407,12 @@ def test_adaptive_backlash_layer_certificate_and_runs_from_the_layer():
 SPLIT = dict(dt=2e-3, spread=1.07, grid=(96, 24), refine=0)  # the dead zone: P at once fails here, three boxes certify
 
 
+SPLIT_LINES = []
+
+
 @pytest.fixture(scope="module")
 def split_cert():
-    return sj.certify_layer(sj.paper_scenario("deadzone"), **SPLIT, boxes=8)
+    return sj.certify_layer(sj.paper_scenario("deadzone"), **SPLIT, boxes=8, progress=SPLIT_LINES.append)
 
 
 def _design_box(sc, spread):
@@ -429,6 +432,7 @@ def test_a_branch_and_bound_over_p_certifies_where_p_at_once_does_not(split_cert
     sc = sj.paper_scenario("deadzone")
     assert sj.certify_layer(sc, **SPLIT).status == "undecided"
     assert split_cert.status == "certified", split_cert.reason
+    assert split_cert.boxes == len(SPLIT_LINES) and SPLIT_LINES[-1].endswith("100.0% of P proven")
     assert split_cert.lam1 <= split_cert.eps1_max and split_cert.lam2 <= split_cert.eps2_max
     names, lo, hi = _design_box(sc, SPLIT["spread"])
     a, b = _leaf_arrays(split_cert, names)
@@ -713,7 +717,7 @@ def test_the_branch_and_bound_closes_the_gap_to_the_goal_or_leaves_the_bisection
     class Cert:
         boxes = 7
 
-    def certified(pt, x0_set, effort, level):
+    def certified(pt, x0_set, effort, level, progress):
         calls.append((pt.spread, effort.boxes))
         return Cert() if split_certifies else None
 
@@ -721,11 +725,11 @@ def test_the_branch_and_bound_closes_the_gap_to_the_goal_or_leaves_the_bisection
     lines = []
     sc = sj.paper_scenario("backlash")
     lower, cert = M._closer(sc, "spread", "layer", 1e-3, 1.2106, "plain", 1.31348, 0.05, 64, lines.append)
-    assert calls == [(1.248, 64)] and len(lines) == 1
+    assert calls == [(1.248, 64)] and len(lines) == 2
     if split_certifies:
-        assert lower == 1.248 and isinstance(cert, Cert) and (1.31348 - lower) / 1.31348 <= 0.05 and "yes, 7 boxes" in lines[0]
+        assert lower == 1.248 and isinstance(cert, Cert) and (1.31348 - lower) / 1.31348 <= 0.05 and "yes, 7 boxes" in lines[-1]
     else:
-        assert (lower, cert) == (1.2106, "plain") and lines[0].endswith("no")
+        assert (lower, cert) == (1.2106, "plain") and lines[-1].endswith("no")
     calls.clear()
     assert M._closer(sc, "spread", "layer", 1e-3, 1.25, "plain", 1.31348, 0.05, 64, lines.append) == (1.25, "plain") and not calls
 
