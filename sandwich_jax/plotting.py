@@ -25,6 +25,15 @@ def _subplots(*grid, figsize, **kw):
     return fig, fig.subplots(*grid, **kw)
 
 
+def _margins(fig, rows: int = 1, *, top: float, left: float = 0.8, right: float = 0.2, bottom: float = 0.6, gap: float = 0.0):
+    """Margins in inches around a column of ``rows`` axes, ``gap`` between them: a fixed layout
+    for the figures of every Monte Carlo run (tight_layout measures every tick label in an extra
+    drawing pass, 40% of the figures' time; the labels of these figures are short)."""
+    w, h = fig.get_size_inches()
+    height = (h - top - bottom - (rows - 1) * gap) / rows
+    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h, hspace=gap / height)
+
+
 NOMINAL_COLOR = "black"
 WORST_COLOR = "tab:red"
 RANDOM_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
@@ -98,7 +107,7 @@ def figure_paper(report: Report, path) -> Path:
         axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(f"{law_title(report.scenario.controller)}, {_title(report)}", fontsize=10)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    _margins(fig, len(panels), top=0.7, gap=0.4)
     _note(fig, report)
     return save_figure(fig, path)
 
@@ -133,7 +142,7 @@ def figure_sliding_band(report: Report, path, max_panels: int = 4) -> Path:
         f"Sliding variable s = c.x (2.5) against the layer (3.9)-(3.11); the band is wide while a sensor reads 0\n{_title(report)}",
         fontsize=9,
     )
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    _margins(fig, max(1, len(order)), top=0.6, gap=0.35)
     _note(fig, report)
     return save_figure(fig, path)
 
@@ -161,7 +170,7 @@ def figure_width_histogram(report: Report, path) -> Path:
     )
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    _margins(fig, top=0.5, bottom=0.6)
     return save_figure(fig, path)
 
 
@@ -200,7 +209,7 @@ def figure_phase_portrait(report: Report, path) -> Path:
     ax.set_title(f"Phase portrait; {_title(report)}", fontsize=9)
     ax.legend(fontsize=7, loc="lower left")
     ax.grid(alpha=0.3)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    _margins(fig, top=0.35, bottom=0.65)
     _note(fig, report)
     return save_figure(fig, path)
 

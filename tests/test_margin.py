@@ -460,11 +460,12 @@ def test_runs_at_each_boxs_parameters_stay_in_that_boxs_visited_cells(split_cert
         assert not _samples_outside(leaf, sc, flat[keep], x0[keep], SPLIT["dt"], 3.0)
 
 
-def test_the_flat_coordinates_of_p_are_the_scenarios_own_sets():
-    """``_coordinates`` names and reads every uncertain set as ``flat_names`` does (outward by one
-    ulp at most), and ``_box_sets`` writes a box back where ``_coordinates`` reads it, for both
-    actuators."""
+def _coordinate_misses(box_sets) -> int:
+    """``_coordinates`` must name and read every uncertain set as ``flat_names`` does (outward by
+    one ulp at most), and ``box_sets`` write a box back where ``_coordinates`` reads it (both
+    actuators, random sub-boxes). Returns the sub-boxes that do not come back."""
     rng = np.random.default_rng(2)
+    misses = 0
     for act in ("deadzone", "backlash"):
         sc = sj.paper_scenario(act)
         full = C._true_sets(sc, 1.3, ())
@@ -473,10 +474,31 @@ def test_the_flat_coordinates_of_p_are_the_scenarios_own_sets():
         assert names == want_names
         assert np.all((lo <= want_lo) & (np.nextafter(lo, np.inf) >= want_lo))
         assert np.all((hi >= want_hi) & (np.nextafter(hi, -np.inf) <= want_hi))
-        u = np.sort(rng.random((2, len(lo))), axis=0)
-        sub = (lo + u[0] * (hi - lo), lo + u[1] * (hi - lo))
-        back = R._coordinates(sc, R._box_sets(sc, full, *sub))
-        assert np.array_equal(back[1], sub[0]) and np.array_equal(back[2], sub[1])
+        for _ in range(20):
+            u = np.sort(rng.random((2, len(lo))), axis=0)
+            sub = (lo + u[0] * (hi - lo), lo + u[1] * (hi - lo))
+            back = R._coordinates(sc, box_sets(sc, full, *sub))
+            misses += not (np.array_equal(back[1], sub[0]) and np.array_equal(back[2], sub[1]))
+    return misses
+
+
+def test_the_flat_coordinates_of_p_are_the_scenarios_own_sets():
+    assert _coordinate_misses(R._box_sets) == 0
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        (
+            "p_lo[i], p_hi[i] = lo[j], hi[j]",
+            "p_lo[i], p_hi[i] = lo[j - (j > 0)], hi[j - (j > 0)]",
+        ),  # a plant parameter gets its neighbour's range
+        ("act[name] = box", "act[name] = (box[0], box[0])"),  # an actuator set shrunk to its lower end
+    ],
+)
+def test_mutants_of_the_box_sets_are_caught(old, new):
+    """Planted bugs: a box of P certified with the sets of another box."""
+    assert _coordinate_misses(_mutant(R._box_sets, old, new)) > 0
 
 
 def test_the_halves_of_a_box_cover_it():
