@@ -601,6 +601,12 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
     share = lambda box: float(np.prod((box[1] - box[0]) / (p_hi - p_lo)))  # of P's volume (its ends differ: rounded outward)
     # depth first over boxes of P (flat coordinates); the low half of a split first
     todo, leaves, runs, evaluated = [(p_lo, p_hi)], [], 0, 0
+
+    def say(box, what):
+        if progress and boxes > 1:
+            proven = sum(share(lf["box"]) for lf in leaves)
+            progress(f"box {runs} of at most {boxes} ({share(box):.3g} of P): {what}; {proven:.1%} of P proven")
+
     while todo:
         lo, hi = todo.pop()
         sets = _box_sets(sc, full, lo, hi)
@@ -608,13 +614,12 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
         runs += 1
         evaluated += out["cells"]
         item = (out["diagnostic"] or {}).pop("_item", None)
-        if progress and boxes > 1:
-            done = sum(share(lf["box"]) for lf in leaves) + (share((lo, hi)) if out["status"] == "certified" else 0.0)
-            progress(f"box {runs} of at most {boxes} ({share((lo, hi)):.3g} of P): {out['status']}; {done:.1%} of P proven")
         if out["status"] == "certified":
             leaves.append({**out, "box": (lo, hi)})
+            say((lo, hi), "certified")
             continue
         if item is None or runs + len(todo) + 2 > boxes:  # the budget of fixpoints: undecided, with the box left
+            say((lo, hi), "undecided, not split further")
             if boxes > 1:
                 proven = sum(share(lf["box"]) for lf in leaves)
                 box = {n: [float(a), float(b)] for n, a, b, a0, b0 in zip(names, lo, hi, p_lo, p_hi) if (a, b) != (a0, b0)}
@@ -625,7 +630,9 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
                 if out["diagnostic"] is not None:
                     out["diagnostic"]["box"] = box
             return {**out, "cells": evaluated, "boxes": runs, "spread": spread, "spreads": spreads}
-        low, high = _halves(lo, hi, _split(sts, sc, full, lo, hi, item, out["v_bounds"][0], band, region.hi[0]))
+        k = _split(sts, sc, full, lo, hi, item, out["v_bounds"][0], band, region.hi[0])
+        say((lo, hi), f"undecided, halved along {names[k]}")
+        low, high = _halves(lo, hi, k)
         todo += [high, low]
     inside = all(np.all(p_lo <= lf["box"][0]) and np.all(lf["box"][1] <= p_hi) for lf in leaves)
     if not (inside and abs(sum(share(lf["box"]) for lf in leaves) - 1.0) <= 1e-9):  # a guard: the halves cover P by construction
