@@ -66,6 +66,8 @@ EXIT_2 = [
     ("margin.py --dt 0", "--dt must be > 0, got 0"),
     ("margin.py --tol 1", "--tol must be > 0 and < 1, got 1"),
     ("margin.py --budget 100", "--budget must be >= 128, got 100"),
+    ("margin.py --boxes 0", "--boxes must be >= 1, got 0"),
+    ("margin.py --gap-goal 1", "--gap-goal must be > 0.001 and < 1, got 1"),
     ("margin.py --knob rho", "invalid choice: 'rho'"),
     ("margin.py --out {file}", "--out {file} is not writable (a file, not a folder)"),
     ("bench.py --reps 0", "--reps must be > 0, got 0"),
