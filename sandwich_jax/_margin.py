@@ -114,7 +114,7 @@ class Margin:
         return (
             f"{low}; a trajectory leaves the layer at {_outward(self.upper, 1)} "
             f"(replay: x0 = ({', '.join(f'{v:.4g}' for v in c['x0'])}), sample {c['sample']}, |s| = {c['width']:.4g} > {self.band:.4g}); "
-            f"gap {100 * self.gap:.1f}%"
+            f"gap {100 * self.gap:.3g}%"
         )
 
     def summary(self) -> dict:
