@@ -49,7 +49,7 @@ REPLAY_SUBSTEPS = 8  # RK4 substeps per period of the float64 replay of a counte
 EXCESS_RTOL = 1e-6  # a counterexample leaves the band by more than this, relative (float64 replay)
 
 
-def _outward(v: float, way: int, digits: int = 4) -> str:
+def outward(v: float, way: int, digits: int = 4) -> str:
     """``v`` to ``digits`` significant digits, rounded down (way -1: a proven lower bound must not
     grow in print) or up (+1: nor a falsified value shrink)."""
     q = 10.0 ** (math.floor(math.log10(abs(v))) - digits + 1)
@@ -107,12 +107,12 @@ class Margin:
     def headline(self) -> str:
         """The result in the form engineers know."""
         what = {"spread": "times the modelled uncertainty", "dt": "s control period", "theta": "for theta1 = theta2"}[self.knob]
-        low = f"certified up to {_outward(self.lower, -1)} {what}" if math.isfinite(self.lower) else "not certified at any value tried"
+        low = f"certified up to {outward(self.lower, -1)} {what}" if math.isfinite(self.lower) else "not certified at any value tried"
         if self.counterexample is None:
             return f"{low}; no trajectory left the layer up to {LIMITS[self.knob]:g}"
         c = self.counterexample
         return (
-            f"{low}; a trajectory leaves the layer at {_outward(self.upper, 1)} "
+            f"{low}; a trajectory leaves the layer at {outward(self.upper, 1)} "
             f"(replay: x0 = ({', '.join(f'{v:.4g}' for v in c['x0'])}), sample {c['sample']}, |s| = {c['width']:.4g} > {self.band:.4g}); "
             f"gap {100 * self.gap:.3g}%"
         )
@@ -466,7 +466,7 @@ def _closer(sc, knob, x0_set, dt, lower, cert, upper, goal, boxes, log):
     """(lower, certificate), raised to the knob value where the gap is ``goal`` (rounded up to 4
     digits, so the gap is at most ``goal``) if a branch and bound over P of at most ``boxes``
     fixpoints certifies it there; unchanged otherwise (also when the gap is within ``goal``)."""
-    k = float(_outward(upper * (1 - goal), 1))
+    k = float(outward(upper * (1 - goal), 1))
     if not (k < upper and (math.isnan(lower) or k > lower)):
         return lower, cert
     log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} boxes) ...")

@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 
 from ._controllers import law_title
 from ._io import atomic_write_with
-from ._margin import _outward
+from ._margin import outward
 from ._report import Report
 from .results import diverged_note, drawable
 
@@ -322,11 +322,11 @@ def figure_margin(summary: dict, path) -> Path:
             lo,
             color="tab:green",
             alpha=0.25,
-            label=f"certified (<= {_outward(lo, -1)})",
+            label=f"certified (<= {outward(lo, -1)})",
         )
     if up is not None:
         ax1.axvspan(lo if lo is not None else 0.0, up, color="0.7", alpha=0.4, label="undecided")
-        ax1.axvspan(up, x_max, color="tab:red", alpha=0.2, label=f"falsified (>= {_outward(up, 1)}, replayed trajectory)")
+        ax1.axvspan(up, x_max, color="tab:red", alpha=0.2, label=f"falsified (>= {outward(up, 1)}, replayed trajectory)")
     if len(k):
         frac = np.array([r["fraction"] for r in rows])
         cp = np.array([r["cp95"] for r in rows])
@@ -347,7 +347,7 @@ def figure_margin(summary: dict, path) -> Path:
     if cex is not None:
         s = np.asarray(cex["s"])
         t = np.linspace(0.0, cex["t_final"], len(s), endpoint=False)
-        ax2.plot(t, s, lw=0.6, color="tab:red", label=f"s(t), counterexample at {knob} = {_outward(up, 1)}")
+        ax2.plot(t, s, lw=0.6, color="tab:red", label=f"s(t), counterexample at {knob} = {outward(up, 1)}")
         ax2.axvline(cex["t"], color="k", lw=0.8, ls=":", label=f"leaves the band (sample {cex['sample']})")
         ax2.set_xlim(0.0, cex["t_final"])
     ax2.axhline(band, color="k", lw=0.8, ls="--", label=f"band +-eps^max = {band:.3g} ((3.9)-(3.11))")
