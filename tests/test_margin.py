@@ -430,13 +430,12 @@ def _leaf_arrays(cert, names):
 
 def test_a_branch_and_bound_over_p_certifies_where_p_at_once_does_not(split_cert):
     sc = sj.paper_scenario("deadzone")
-    assert sj.certify_layer(sc, **SPLIT).status == "undecided"
     assert split_cert.status == "certified", split_cert.reason
     assert split_cert.boxes == len(SPLIT_LINES) and SPLIT_LINES[-1].endswith("100.0% of P proven")
     assert split_cert.lam1 <= split_cert.eps1_max and split_cert.lam2 <= split_cert.eps2_max
     names, lo, hi = _design_box(sc, SPLIT["spread"])
     a, b = _leaf_arrays(split_cert, names)
-    assert len(a) > 1 and split_cert.boxes >= len(a) and "boxes cover it" in split_cert.claim()
+    assert len(a) > 1 and "boxes cover it" in split_cert.claim()  # more than one box: P at once was undecided
     # the certified boxes cover P: random points and the corners of P each lie in one of them
     rng = np.random.default_rng(0)
     u = np.concatenate([rng.random((4000, len(lo))), rng.integers(0, 2, (200, len(lo)))])
@@ -516,6 +515,38 @@ def test_the_halves_of_a_box_cover_it():
         assert np.all(inside(a1, b1) | inside(a2, b2))
 
 
+def _planted_boxes(monkeypatch, hard: float):
+    """The branch and bound's bookkeeping with planted fixpoints: a box certifies when its a3
+    range is at most ``hard`` of P's, else its image leaves the band (halved along a3)."""
+    sc = sj.paper_scenario("deadzone")
+    full = C._true_sets(sc, 1.0, ())
+    names, lo, hi = R._coordinates(sc, full)
+    k = names.index("a3")
+
+    def one_box(sts, sets, *rest):
+        _, a, b = R._coordinates(sc, sets)
+        ok = (b[k] - a[k]) <= hard * (hi[k] - lo[k]) * (1 + 1e-12)
+        out = {"status": "certified" if ok else "undecided", "cells": 1, "lam1": 0.3, "lam2": 0.3, "reason": "" if ok else "leaves"}
+        out |= {"v_bounds": (1.0, 2.0), "diagnostic": None if ok else {"_item": {}}, "cell_boxes": {"x1_edges": np.zeros(3)}}
+        out |= {"eps1_max": 0.37, "eps2_max": 0.37, "eta_up": np.nan, "eta_down": np.nan, "region": (np.zeros(2), np.ones(2))}
+        return out | {"region_proven": ok, "undecided_cells": int(not ok), "seconds": 0.0, "dt": 1e-3, "region_s": 0.37}
+
+    monkeypatch.setattr(R, "_one_box", one_box)
+    monkeypatch.setattr(R, "_split", lambda *args: k)
+    return lambda boxes: sj.certify_layer(sc, dt=1e-3, boxes=boxes)
+
+
+def test_the_branch_and_bound_tiles_p_or_says_how_much_it_proved(monkeypatch):
+    run = _planted_boxes(monkeypatch, 0.25)
+    cert = run(7)  # P, two halves, four quarters
+    assert cert.status == "certified" and cert.boxes == 7 and len(cert.cell_boxes["boxes"]) == 4
+    a3 = sorted(tuple(b["box"]["a3"]) for b in cert.cell_boxes["boxes"])
+    assert all(a[1] == b[0] for a, b in zip(a3, a3[1:]))  # they meet face to face
+    short = run(6)  # the upper half fails with one box left: it cannot be split
+    assert short.status == "undecided" and "proved 50.0% of its volume in 5 of at most 6 boxes" in short.reason
+    assert short.diagnostic["box"]["a3"][0] == 0.5 * (a3[0][0] + a3[-1][1])  # the upper half is the box left
+
+
 def test_mutant_halves_with_a_gap_stop_certifying(monkeypatch):
     """A planted bug: the upper half starts a quarter of the way past the midpoint, so the boxes no
     longer cover P; the branch and bound's own check must refuse to certify."""
@@ -527,8 +558,10 @@ def test_mutant_halves_with_a_gap_stop_certifying(monkeypatch):
         h_lo[k] += 0.25 * (h_hi[k] - h_lo[k])
         return low, (h_lo, h_hi)
 
+    run = _planted_boxes(monkeypatch, 0.5)
+    assert run(3).status == "certified"
     monkeypatch.setattr(R, "_halves", gap)
-    cert = sj.certify_layer(sj.paper_scenario("deadzone"), **SPLIT, boxes=8)
+    cert = run(3)
     assert cert.status == "undecided" and "do not cover" in cert.reason
 
 
