@@ -465,13 +465,17 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN):
 def _closer(sc, knob, x0_set, dt, lower, cert, upper, goal, boxes, log):
     """(lower, certificate), raised to the knob value where the gap is ``goal`` (rounded up to 4
     digits, so the gap is at most ``goal``) if a branch and bound over P of at most ``boxes``
-    fixpoints certifies it there; unchanged otherwise (also when the gap is within ``goal``)."""
+    fixpoints, each on the finest grid, certifies it there; unchanged otherwise (also when the gap
+    is within ``goal``, or where the layer fixpoint does not apply)."""
     k = float(outward(upper * (1 - goal), 1))
-    if not (k < upper and (math.isnan(lower) or k > lower)):
+    pt = _point(sc, knob, k, dt, None)
+    layer = pt.sc.order == 2 and (x0_set == "layer" or _paper_x0_in_layer(pt))
+    if not (layer and k < upper and (math.isnan(lower) or k > lower)):
         return lower, cert
-    log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} boxes) ...")
-    found = _certified(_point(sc, knob, k, dt, None), x0_set, dataclasses.replace(MAIN, boxes=boxes), REFINE, lambda line: log(f"  {line}"))
-    log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} boxes): " + (f"yes, {found.boxes} boxes" if found else "no"))
+    log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} fixpoints) ...")
+    found = _certified(pt, x0_set, dataclasses.replace(MAIN, boxes=boxes), REFINE, lambda line: log(f"  {line}"))
+    said = f"yes, {len(found.cell_boxes.get('boxes', ())) or 1} boxes cover P ({found.boxes} fixpoints)" if found else "no"
+    log(f"certify {k:.4g} by a branch and bound over P: {said}")
     return (k, found) if found is not None else (lower, cert)
 
 

@@ -567,8 +567,9 @@ def certify_layer(
     certificate's ``cells``) per box of P; ``boxes``: the most fixpoints of a branch and bound over
     the parameter box P (1: P at once). A true parameter is constant along a trajectory, so a
     cover of P by boxes each certified alone certifies P; a box whose image leaves the band is
-    halved along the parameter that narrows that image most (``_split``). ``progress``: called
-    with a line per box of the branch and bound.
+    halved along the parameter that narrows that image most (``_split``); a split needs two more
+    fixpoints, so ``boxes`` = 2 splits nothing. ``progress``: called with a line per box of the
+    branch and bound.
     """
     if isinstance(scenario, Scenario) and scenario.order != 2:
         raise ValueError(f"order={scenario.order} is invalid: certify_layer grids the plane (x1, s) of an order-2 plant")
@@ -625,7 +626,7 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
                 box = {n: [float(a), float(b)] for n, a, b, a0, b0 in zip(names, lo, hi, p_lo, p_hi) if (a, b) != (a0, b0)}
                 out["reason"] += (
                     f"; a branch and bound over P proved {proven:.1%} of its volume in {runs} of at most {boxes} boxes, "
-                    f"and this box is left: {box}"
+                    f"and this box is left (with {len(todo)} others not tried): {box}"
                 )
                 if out["diagnostic"] is not None:
                     out["diagnostic"]["box"] = box
@@ -633,18 +634,17 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
         k = _split(sts, sc, full, lo, hi, item, out["v_bounds"][0], band, region.hi[0])
         say((lo, hi), f"undecided, halved along {names[k]}")
         low, high = _halves(lo, hi, k)
+        if not _cover(lo, hi, low, high):  # a guard: then the leaves of the tree cover P, by induction
+            out = {**out, "status": "undecided", "lam1": math.inf, "lam2": math.inf, "region_proven": False, "undecided_cells": 1}
+            return {
+                **out,
+                "reason": "the halves of a box of P do not cover it",
+                "cells": evaluated,
+                "boxes": runs,
+                "spread": spread,
+                "spreads": spreads,
+            }
         todo += [high, low]
-    inside = all(np.all(p_lo <= lf["box"][0]) and np.all(lf["box"][1] <= p_hi) for lf in leaves)
-    if not (inside and abs(sum(share(lf["box"]) for lf in leaves) - 1.0) <= 1e-9):  # a guard: the halves cover P by construction
-        out = {**out, "status": "undecided", "lam1": math.inf, "lam2": math.inf, "region_proven": False, "undecided_cells": 1}
-        return {
-            **out,
-            "reason": "the certified boxes of P do not cover it",
-            "cells": evaluated,
-            "boxes": runs,
-            "spread": spread,
-            "spreads": spreads,
-        }
     finest = max(leaves, key=lambda lf: len(lf["cell_boxes"]["x1_edges"]))
     cell_boxes = dict(finest["cell_boxes"])
     if len(leaves) > 1:
@@ -708,6 +708,18 @@ def _halves(lo, hi, k: int):
     low_hi, high_lo = hi.copy(), lo.copy()
     low_hi[k], high_lo[k] = mid, mid
     return (lo, low_hi), (high_lo, hi)
+
+
+def _cover(lo, hi, low, high) -> bool:
+    """Two boxes are [lo, hi] cut in two along one coordinate: the same ranges elsewhere, and along
+    it [lo_k, m] and [m, hi_k] with lo_k <= m <= hi_k."""
+    (a1, b1), (a2, b2) = low, high
+    cut = (b1 != hi) | (a2 != lo)
+    k = int(np.argmax(cut))
+    same = np.ones(len(lo), bool)
+    same[k] = False
+    rest = np.all((a1 == lo) & (b2 == hi) & ((b1 == hi) | ~same) & ((a2 == lo) | ~same))
+    return bool(cut.sum() <= 1 and rest and a1[k] == lo[k] and b2[k] == hi[k] and b1[k] == a2[k] and lo[k] <= b1[k] <= hi[k])
 
 
 def _split(sts: _Setup, sc: Scenario, full, lo, hi, item: dict, vup_hi, band: float, b1: float) -> int:

@@ -407,12 +407,16 @@ def test_adaptive_backlash_layer_certificate_and_runs_from_the_layer():
 SPLIT = dict(dt=2e-3, spread=1.07, grid=(96, 24), refine=0)  # the dead zone: P at once fails here, three boxes certify
 
 
-SPLIT_LINES = []
+@pytest.fixture(scope="module")
+def split_run():
+    """(the certificate, its progress lines)."""
+    lines = []
+    return sj.certify_layer(sj.paper_scenario("deadzone"), **SPLIT, boxes=8, progress=lines.append), lines
 
 
 @pytest.fixture(scope="module")
-def split_cert():
-    return sj.certify_layer(sj.paper_scenario("deadzone"), **SPLIT, boxes=8, progress=SPLIT_LINES.append)
+def split_cert(split_run):
+    return split_run[0]
 
 
 def _design_box(sc, spread):
@@ -428,10 +432,11 @@ def _leaf_arrays(cert, names):
     return (np.array([[leaf["box"][k][i] for k in names] for leaf in leaves]) for i in (0, 1))
 
 
-def test_a_branch_and_bound_over_p_certifies_where_p_at_once_does_not(split_cert):
+def test_a_branch_and_bound_over_p_certifies_where_p_at_once_does_not(split_run):
     sc = sj.paper_scenario("deadzone")
+    split_cert, lines = split_run
     assert split_cert.status == "certified", split_cert.reason
-    assert split_cert.boxes == len(SPLIT_LINES) and SPLIT_LINES[-1].endswith("100.0% of P proven")
+    assert split_cert.boxes == len(lines) and lines[-1].endswith("100.0% of P proven")
     assert split_cert.lam1 <= split_cert.eps1_max and split_cert.lam2 <= split_cert.eps2_max
     names, lo, hi = _design_box(sc, SPLIT["spread"])
     a, b = _leaf_arrays(split_cert, names)
@@ -473,11 +478,16 @@ def _coordinate_misses(box_sets) -> int:
         assert names == want_names
         assert np.all((lo <= want_lo) & (np.nextafter(lo, np.inf) >= want_lo))
         assert np.all((hi >= want_hi) & (np.nextafter(hi, -np.inf) <= want_hi))
+        same = box_sets(sc, full, lo, hi)  # P itself: every field as it was
+        misses += not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(same), jax.tree.leaves(full)))
         for _ in range(20):
             u = np.sort(rng.random((2, len(lo))), axis=0)
             sub = (lo + u[0] * (hi - lo), lo + u[1] * (hi - lo))
-            back = R._coordinates(sc, box_sets(sc, full, *sub))
+            sets = box_sets(sc, full, *sub)
+            back = R._coordinates(sc, sets)
             misses += not (np.array_equal(back[1], sub[0]) and np.array_equal(back[2], sub[1]))
+            ends = C._ends(sc, sets.b_r, sets.b_l)  # the state boxes of y (3.1)-(3.5) from the box's own breakpoints
+            misses += not all(np.array_equal(a, b) for a, b in zip(sets.ends, ends))
     return misses
 
 
@@ -493,6 +503,7 @@ def test_the_flat_coordinates_of_p_are_the_scenarios_own_sets():
             "p_lo[i], p_hi[i] = lo[j - (j > 0)], hi[j - (j > 0)]",
         ),  # a plant parameter gets its neighbour's range
         ("act[name] = box", "act[name] = (box[0], box[0])"),  # an actuator set shrunk to its lower end
+        ("ends=_ends(sc, b_r, b_l)", "ends=_ends(sc, (b_r[1], b_r[1]), (b_l[1], b_l[1]))"),  # the breakpoints' upper ends only
     ],
 )
 def test_mutants_of_the_box_sets_are_caught(old, new):
@@ -547,20 +558,20 @@ def test_the_branch_and_bound_tiles_p_or_says_how_much_it_proved(monkeypatch):
     assert short.diagnostic["box"]["a3"][0] == 0.5 * (a3[0][0] + a3[-1][1])  # the upper half is the box left
 
 
-def test_mutant_halves_with_a_gap_stop_certifying(monkeypatch):
-    """A planted bug: the upper half starts a quarter of the way past the midpoint, so the boxes no
-    longer cover P; the branch and bound's own check must refuse to certify."""
+def _gap(low, high, k):  # the upper half starts a quarter of the way past the midpoint
+    h_lo = high[0].copy()
+    h_lo[k] += 0.25 * (high[1][k] - h_lo[k])
+    return low, (h_lo, high[1])
+
+
+@pytest.mark.parametrize("bug", [_gap, lambda low, high, k: (low, low)], ids=["a gap", "the lower half twice"])
+def test_mutant_halves_that_do_not_cover_their_box_stop_certifying(monkeypatch, bug):
+    """Planted bugs in the halving: the boxes no longer cover P (one of them keeps P's volume);
+    the branch and bound's own check must refuse to certify."""
     real = R._halves
-
-    def gap(lo, hi, k):
-        low, (h_lo, h_hi) = real(lo, hi, k)
-        h_lo = h_lo.copy()
-        h_lo[k] += 0.25 * (h_hi[k] - h_lo[k])
-        return low, (h_lo, h_hi)
-
     run = _planted_boxes(monkeypatch, 0.5)
     assert run(3).status == "certified"
-    monkeypatch.setattr(R, "_halves", gap)
+    monkeypatch.setattr(R, "_halves", lambda lo, hi, k: bug(*real(lo, hi, k), k))
     cert = run(3)
     assert cert.status == "undecided" and "do not cover" in cert.reason
 
@@ -771,6 +782,7 @@ def test_the_branch_and_bound_closes_the_gap_to_the_goal_or_leaves_the_bisection
 
     class Cert:
         boxes = 7
+        cell_boxes = {"boxes": [{}, {}, {}, {}]}
 
     def certified(pt, x0_set, effort, level, progress):
         calls.append((pt.spread, effort.boxes))
@@ -782,7 +794,12 @@ def test_the_branch_and_bound_closes_the_gap_to_the_goal_or_leaves_the_bisection
     lower, cert = M._closer(sc, "spread", "layer", 1e-3, 1.2106, "plain", 1.31348, 0.05, 64, lines.append)
     assert calls == [(1.248, 64)] and len(lines) == 2
     if split_certifies:
-        assert lower == 1.248 and isinstance(cert, Cert) and (1.31348 - lower) / 1.31348 <= 0.05 and "yes, 7 boxes" in lines[-1]
+        assert (
+            lower == 1.248
+            and isinstance(cert, Cert)
+            and (1.31348 - lower) / 1.31348 <= 0.05
+            and "yes, 4 boxes cover P (7 fixpoints)" in lines[-1]
+        )
     else:
         assert (lower, cert) == (1.2106, "plain") and lines[-1].endswith("no")
     calls.clear()
