@@ -201,6 +201,12 @@ def _breakpoints(sc: Scenario, flat: np.ndarray):
 # ------------------------------------------------------------------ from below: certificates
 
 
+def _layer_applies(pt: _Point, x0_set: str) -> bool:
+    """The layer fixpoint (``certify_layer``) certifies this point: an order-2 sampled loop whose
+    X0 lies in the layer."""
+    return pt.sc.order == 2 and pt.dt > 0 and (x0_set == "layer" or _paper_x0_in_layer(pt))
+
+
 def _certified(pt: _Point, x0_set: str, effort: _Effort = MAIN, level: int = 0, progress=None) -> Certificate | None:
     """A certificate of the band at this knob value, or None; ``level``: the layer fixpoint starts
     on its grid refined that many times (where a smaller knob value needed it)."""
@@ -210,7 +216,7 @@ def _certified(pt: _Point, x0_set: str, effort: _Effort = MAIN, level: int = 0, 
     except SetsError:
         return None
     band = _band(pt.sc) * (1 + 1e-9)
-    if pt.sc.order == 2 and pt.dt > 0 and (x0_set == "layer" or _paper_x0_in_layer(pt)):
+    if _layer_applies(pt, x0_set):
         # the one-step lemmas fail from about 1.11 times the spread (docs/design.md section 10),
         # short of the fixpoint's reach: where the fixpoint does not certify they are not tried
         level = min(level, REFINE)
@@ -469,8 +475,7 @@ def _closer(sc, knob, x0_set, dt, lower, cert, upper, goal, boxes, log):
     is within ``goal``, or where the layer fixpoint does not apply)."""
     k = float(outward(upper * (1 - goal), 1))
     pt = _point(sc, knob, k, dt, None)
-    layer = pt.sc.order == 2 and (x0_set == "layer" or _paper_x0_in_layer(pt))
-    if not (layer and k < upper and (math.isnan(lower) or k > lower)):
+    if not (_layer_applies(pt, x0_set) and k < upper and (math.isnan(lower) or k > lower)):
         return lower, cert
     log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} fixpoints) ...")
     found = _certified(pt, x0_set, dataclasses.replace(MAIN, boxes=boxes), REFINE, lambda line: log(f"  {line}"))

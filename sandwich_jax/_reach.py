@@ -631,7 +631,7 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
                 if out["diagnostic"] is not None:
                     out["diagnostic"]["box"] = box
             return {**out, "cells": evaluated, "boxes": runs, "spread": spread, "spreads": spreads}
-        k = _split(sts, sc, full, lo, hi, item, out["v_bounds"][0], band, region.hi[0])
+        k = _split(sts, sc, full, lo, hi, p_hi - p_lo, item, out["v_bounds"][0], band, region.hi[0])
         say((lo, hi), f"undecided, halved along {names[k]}")
         low, high = _halves(lo, hi, k)
         if not _cover(lo, hi, low, high):  # a guard: then the leaves of the tree cover P, by induction
@@ -711,22 +711,20 @@ def _halves(lo, hi, k: int):
 
 
 def _cover(lo, hi, low, high) -> bool:
-    """Two boxes are [lo, hi] cut in two along one coordinate: the same ranges elsewhere, and along
-    it [lo_k, m] and [m, hi_k] with lo_k <= m <= hi_k."""
+    """Two boxes are [lo, hi] cut in two along one coordinate k: the same ranges elsewhere, and
+    along k [lo_k, m] and [m, hi_k] with lo_k <= m <= hi_k."""
     (a1, b1), (a2, b2) = low, high
-    cut = (b1 != hi) | (a2 != lo)
-    k = int(np.argmax(cut))
-    same = np.ones(len(lo), bool)
-    same[k] = False
-    rest = np.all((a1 == lo) & (b2 == hi) & ((b1 == hi) | ~same) & ((a2 == lo) | ~same))
-    return bool(cut.sum() <= 1 and rest and a1[k] == lo[k] and b2[k] == hi[k] and b1[k] == a2[k] and lo[k] <= b1[k] <= hi[k])
+    cut = np.flatnonzero((b1 != hi) | (a2 != lo))
+    if len(cut) != 1:
+        return False
+    k = cut[0]
+    return bool(np.array_equal(a1, lo) and np.array_equal(b2, hi) and b1[k] == a2[k] and lo[k] <= b1[k] <= hi[k])
 
 
-def _split(sts: _Setup, sc: Scenario, full, lo, hi, item: dict, vup_hi, band: float, b1: float) -> int:
+def _split(sts: _Setup, sc: Scenario, full, lo, hi, width, item: dict, vup_hi, band: float, b1: float) -> int:
     """The coordinate of P to halve: the one whose worse half takes the failing item's one-period
     image least far outside the band and the region (a heuristic: any choice keeps the cover);
     ties go to the coordinate widest against P."""
-    _, f_lo, f_hi = _coordinates(sc, full)
     best, pick = None, 0
     for k in range(len(lo)):
         if not hi[k] > lo[k]:
@@ -740,7 +738,7 @@ def _split(sts: _Setup, sc: Scenario, full, lo, hi, item: dict, vup_hi, band: fl
             excess = np.max([st["t_hi"] - band, -band - st["t_lo"], -b1 - st["x1_next_lo"], st["x1_next_hi"] - b1], axis=0)
             excess = np.where(out["valid"], np.where(out["bounds_ok"], excess, np.inf), -np.inf)
             worst = max(worst, float(excess.max()))
-        key = (worst, -(hi[k] - lo[k]) / (f_hi[k] - f_lo[k]))
+        key = (worst, -(hi[k] - lo[k]) / width[k])
         if best is None or key < best:
             best, pick = key, k
     return pick
