@@ -98,10 +98,11 @@ class _Grid:
         i0 = np.clip(np.searchsorted(self.e1[1:], x1a, "left"), 0, n1 - 1)
         return i0, np.clip(np.searchsorted(self.e1[:-1], x1b, "right") - 1, 0, n1 - 1)
 
-    def touched(self, x1a, x1b, sa, sb) -> np.ndarray:
-        """The cells that meet any of the boxes [x1a, x1b] x [sa, sb] (closed), as a mask."""
+    def touched(self, x1a, x1b, sa, sb, cols=None) -> np.ndarray:
+        """The cells that meet any of the boxes [x1a, x1b] x [sa, sb] (closed), as a mask
+        (``cols``: their ``columns`` where known)."""
         n1, ns = self.shape
-        i0, i1 = self.columns(x1a, x1b)
+        i0, i1 = self.columns(x1a, x1b) if cols is None else cols
         j0 = np.clip(np.searchsorted(self.es[1:], sa, "left"), 0, ns - 1)
         j1 = np.clip(np.searchsorted(self.es[:-1], sb, "right") - 1, 0, ns - 1)
         diff = np.zeros((n1 + 1, ns + 1), np.int64)  # 2-D difference array: one rectangle per box
@@ -199,26 +200,51 @@ def _entered(sc: Scenario, sts: _Setup, sets, grid: _Grid, b1: float) -> np.ndar
     return ((s_abs <= _up(eps * (1 + 1e-12))) & (x1a <= b1) & (x1b >= -b1)).reshape(grid.shape)
 
 
+OUTPUTS = (
+    "S_lo",
+    "S_hi",
+    "mag_lo",
+    "mag_hi",
+    "gain_hi",
+    "s_lo",
+    "s_hi",
+    "x1_lo",
+    "x1_hi",
+    "r2_lo",
+    "r2_hi",
+    "valid",
+    "bounds_ok",
+    "gains_ok",
+)
+INPUTS = ("ylo", "yhi", "cls", "case", "v_a", "v_b", "x_lo", "x_hi", "s_a", "s_b", "vdn")
+
+
 @functools.lru_cache(maxsize=16)
 def _kernel(sts: _Setup):
-    cell = functools.partial(_cell, sts)
+    # only the outputs the fixpoint reads: XLA drops the rest (the one-step lemma's status, the
+    # split score's gradient)
+    cell = lambda sets, *a: {k: v for k, v in _cell(sts, sets, *a).items() if k in OUTPUTS}
     # fully optimised (the default): 3x the throughput of _certify's level 0 for 3.4 s against 2.7 s to compile
     return jax.jit(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
 
 
 def _evaluate(sts: _Setup, sets, items: dict, vup_hi) -> dict:
-    """``_cell`` on every item, in padded batches of BATCH (each item with its column's DOWN
-    command bound ``vdn``)."""
+    """``_cell`` on every item (the fixpoint's OUTPUTS), in batches of BATCH, the last one padded
+    (each item with its column's DOWN command bound ``vdn``)."""
     kernel = _kernel(sts)
-    keys = ("ylo", "yhi", "cls", "case", "v_a", "v_b", "x_lo", "x_hi", "s_a", "s_b", "vdn")
-    outs = []
-    for start in range(0, len(items["case"]), BATCH):
-        part = {k: items[k][start : start + BATCH] for k in keys}
-        m = len(part["case"])
-        pad = {k: np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for k, v in part.items()}
-        out = kernel(sets, *(pad[k] for k in keys[:-1]), vup_hi, pad["vdn"])
-        outs.append({k: np.asarray(v)[:m] for k, v in out.items()})
-    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    n = len(items["case"])
+    res = None
+    for start in range(0, n, BATCH):
+        part = [items[k][start : start + BATCH] for k in INPUTS]
+        m = len(part[0])
+        if m < BATCH:
+            part = [np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for v in part]
+        out = kernel(sets, *part[:-1], vup_hi, part[-1])
+        if res is None:
+            res = {k: np.empty((n,) + v.shape[1:], v.dtype) for k, v in out.items()}
+        for k, v in out.items():
+            res[k][start : start + m] = np.asarray(v)[:m]
+    return res if res is not None else {}
 
 
 def _halve_y(items: dict) -> dict:
@@ -249,7 +275,7 @@ def _step_bounds(dt: float, out: dict) -> dict:
     }
 
 
-def _images(sts: _Setup, sets, items: dict, vup_hi, band: float, b1: float, cap: int, absorb) -> tuple[int, dict | None]:
+def _images(sts: _Setup, sets, items: dict, vup_hi, band: float, b1: float, cap: int, absorb, absorbed=None) -> tuple[int, dict | None]:
     """The one-period images of the items that the law can take. UP/DOWN items whose command range
     is wider than U_PIECE are evaluated again in absolute pieces of it (the same cell: the pieces
     cover its range); items whose image leaves the band or the region are refined, halving their
@@ -257,61 +283,84 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, band: float, b1: float, cap:
     At most ``cap`` items are evaluated in all: past it, loose items are kept as they are (sound)
     and an item that still leaves the band ends the evaluation as {"budget": True}.
     The final items go to ``absorb(items, results)`` as they are found (memory: one depth at a
-    time). Returns (items absorbed, None) or, if an item stays outside after refinement, (0, its
+    time), with the keys ``absorbed`` (of the items, of the results; default ``_ABSORBED``). Returns (items absorbed, None) or, if an item stays outside after refinement, (0, its
     record)."""
     used = kept = 0
     dt = sts.dt
-    todo = items
+    todo, wanted = items, absorbed or _ABSORBED
     for depth in range(REFINE_DEPTH + 1):
         used += len(todo["case"])
         out = _evaluate(sts, sets, todo, vup_hi)
         width = out["mag_hi"] - out["mag_lo"]
         wide = out["valid"] & out["gains_ok"] & (todo["case"] != ZERO) & (dt > 0) & np.isfinite(width) & (width > U_PIECE)
-        if wide.any():
+        parts = [(todo, out, np.flatnonzero(~wide & out["valid"]))]  # the items the law can take: the narrow ones,
+        if wide.any():  # then the pieces of the wide ones
             n = np.clip(np.ceil(width[wide] / U_PIECE), 2, 64).astype(int)
             rep, v_a, v_b = cut_pieces(out["mag_lo"][wide], out["mag_hi"][wide], n)
-            sub = {k: v[wide][rep] for k, v in todo.items()}
+            sub = {k: v[np.flatnonzero(wide)[rep]] for k, v in todo.items()}
             sub["v_a"], sub["v_b"] = v_a, v_b
             out2 = _evaluate(sts, sets, sub, vup_hi)
-            todo = {k: np.concatenate([v[~wide], sub[k]]) for k, v in todo.items()}
-            out = {k: np.concatenate([v[~wide], out2[k]]) for k, v in out.items()}
-        valid = out["valid"]
-        todo, out = {k: v[valid] for k, v in todo.items()}, {k: v[valid] for k, v in out.items()}
+            parts.append((sub, out2, np.flatnonzero(out2["valid"])))
+        rows = functools.partial(_rows, parts)
+        out = {k: rows(k, of=1) for k in _STEPPED}
+        cls, case = rows("cls"), rows("case")
         b = _step_bounds(dt, out)
         bad = ~out["bounds_ok"] | ~(b["t_hi"] <= band) | ~(b["t_lo"] >= -band) | ~(b["x1_next_lo"] >= -b1) | ~(b["x1_next_hi"] <= b1)
         # sound but loose: an UP (DOWN) item whose s may fall (rise) lets the fixpoint creep along s;
         # refine it while the depth allows, then keep it as it is
-        splittable = (depth < REFINE_DEPTH) & np.any(todo["cls"] != 0, axis=1)  # a point y-box cannot be halved
-        wrong_way = ((todo["case"] == UP) & (out["S_lo"] <= 0)) | ((todo["case"] == DOWN) & (out["S_hi"] >= 0))
+        splittable = (depth < REFINE_DEPTH) & np.any(cls != 0, axis=1)  # a point y-box cannot be halved
+        wrong_way = ((case == UP) & (out["S_lo"] <= 0)) | ((case == DOWN) & (out["S_hi"] >= 0))
         loose = ~bad & splittable & wrong_way
         keep = ~bad & ~loose
-        absorb({k: v[keep] for k, v in todo.items()}, {k: v[keep] for k, v in {**out, **b}.items()})
+        res = {**out, **b}
+        final = lambda sel, rows=rows, res=res: absorb({k: rows(k, sel) for k in wanted[0]}, {k: res[k][sel] for k in wanted[1]})
+        final(keep)
         kept += int(keep.sum())
         if not (bad | loose).any():
             break
         if (bad & ~splittable).any():
             bad = bad & ~splittable
             j = int(np.flatnonzero(bad)[np.argmax(np.maximum(b["t_hi"] - band, -band - b["t_lo"])[bad])])
+            one = np.arange(len(case)) == j
+            item = {k: rows(k, one) for k in todo}
             where = {
-                "case": {UP: "UP", ZERO: "ZERO", DOWN: "DOWN"}[int(todo["case"][j])],
-                "x1": [float(todo["x_lo"][j, 0]), float(todo["x_hi"][j, 0])],
-                "s": [float(todo["s_a"][j]), float(todo["s_b"][j])],
-                "y": [[float(a), float(c)] for a, c in zip(todo["ylo"][j], todo["yhi"][j])],
+                "case": {UP: "UP", ZERO: "ZERO", DOWN: "DOWN"}[int(case[j])],
+                "x1": [float(item["x_lo"][0, 0]), float(item["x_hi"][0, 0])],
+                "s": [float(item["s_a"][0]), float(item["s_b"][0])],
+                "y": [[float(a), float(c)] for a, c in zip(item["ylo"][0], item["yhi"][0])],
                 "s_over_period": [float(b["t_lo"][j]), float(b["t_hi"][j])],
                 "enclosure_found": bool(out["bounds_ok"][j]),
-                "_item": {k: v[j : j + 1] for k, v in todo.items()},  # for the split of P (popped there)
+                "_item": item,  # for the split of P (popped there)
             }
             return 0, where
         if used + 2 * int((bad | loose).sum()) > cap:  # the budget: no more halving
             if bad.any():
                 return 0, {"budget": True}
-            absorb({k: v[loose] for k, v in todo.items()}, {k: v[loose] for k, v in {**out, **b}.items()})
+            final(loose)
             kept += int(loose.sum())
             break
         # the halves keep their command piece [v_a, v_b]: the law's |v| over a half lies inside the
         # parent's range (isotonicity), whose other pieces were kept over the whole parent box
-        todo = _halve_y({k: v[bad | loose] for k, v in todo.items()})
+        todo = _halve_y({k: rows(k, bad | loose) for k in todo})
     return kept, None
+
+
+_STEPPED = ("S_lo", "S_hi", "s_lo", "s_hi", "x1_lo", "x1_hi", "r2_lo", "r2_hi", "mag_lo", "mag_hi", "gain_hi", "bounds_ok")
+_ABSORBED = (  # what the fixpoint's cells and bounds take from a kept item: its keys, its results' keys
+    ("cell", "case"),
+    ("S_lo", "S_hi", "s_lo", "r2_lo", "r2_hi", "mag_hi", "gain_hi", "t_lo", "t_hi", "x1_next_lo", "x1_next_hi", "s_next_lo", "s_next_hi"),
+)
+
+
+def _rows(parts, key: str, sel=None, of: int = 0) -> np.ndarray:
+    """The values of ``key`` of the items (``of`` 0) or of their results (1) that the law can
+    take, over every part (items, results, the rows taken) in turn; ``sel``: a mask over them."""
+    got, at = [], 0
+    for part in parts:
+        idx = part[2]
+        got.append(part[of][key][idx if sel is None else idx[sel[at : at + len(idx)]]])
+        at += len(idx)
+    return np.concatenate(got)
 
 
 _HULL = (  # per cell, over its items: (key, item output, reduction, empty value)
@@ -406,13 +455,16 @@ class _Fixpoint:
             side: {"k": np.full(n1, np.inf), "d": np.ones(n1), "base": np.zeros(n1), "anchor": self.edges[:, 0].copy()} for side in (1, -1)
         }
         self.bound = {1: np.full(n1, np.inf), -1: np.full(n1, -np.inf)}  # the highest and lowest s of a column's samples
-        self.keys = [None] * n1
+        self.key = np.full((n1, 3), np.nan)  # per column: the entry range and live cells its barriers were found for
+        self.cols = np.zeros((2, r0.size), np.intp)  # per cell: the first and last column its image meets
+        self.dirty = np.zeros(r0.size, bool)  # cells whose image grew since ``cols`` was found
         self.lam = [-np.inf, -np.inf]
         self.down, self.evaluated_n, self.rounds = [], 0, 0
 
     def _absorb(self, items, out):  # an evaluated part of the frontier: into the cells' hulls and the bounds
         for key, src, op, _ in _HULL:
             op.at(self.cells[key].reshape(-1), items["cell"], out[src])
+        self.dirty[items["cell"]] = True
         self.lam[0] = max(self.lam[0], float(out["t_hi"].max(initial=-np.inf)))
         self.lam[1] = max(self.lam[1], float((-out["t_lo"]).max(initial=-np.inf)))
         dn = items["case"] == DOWN
@@ -451,8 +503,7 @@ class _Fixpoint:
         idx = np.flatnonzero(self.evaluated.reshape(-1))
         idx = idx[np.isin(idx // self.grid.shape[1], grew)]
         old, self.vdn = self.vdn, np.asarray(vdn, float)
-        for i in grew:
-            self.keys[i] = None  # the column's hull may change: its barriers again
+        self.key[grew] = np.nan  # the columns' hulls may change: their barriers again
         if not len(idx):
             return None
         items = _items(self.sts.sc, self.sets, self.grid, idx)
@@ -465,9 +516,7 @@ class _Fixpoint:
         """Go on until the fixpoint closes (status "closed", with lam1, lam2 and the DOWN pieces),
         an image leaves the band or the grid ("leaves", with where), or ``max_items`` ("budget")."""
         dt, grid = self.sts.dt, self.grid
-        n1 = grid.shape[0]
-        cells, entry, barriers, bound, keys, edges = self.cells, self.entry, self.barriers, self.bound, self.keys, self.edges
-        column = np.repeat(np.arange(n1), grid.shape[1]).reshape(grid.shape)
+        cells, entry, barriers, bound, edges = self.cells, self.entry, self.barriers, self.bound, self.edges
         while True:
             frontier = np.flatnonzero((self.visited & ~self.evaluated).reshape(-1))
             if len(frontier):
@@ -481,12 +530,10 @@ class _Fixpoint:
             before = (self.visited.copy(), entry.copy())
             live = self.visited & np.isfinite(cells["sn_lo"])
             # the barriers of the columns whose entry range or visited cells changed
-            changed = np.zeros(n1, bool)
-            for i in range(n1):
-                key = (*entry[i], int(live[i].sum()))
-                if key == keys[i]:
-                    continue
-                keys[i], changed[i] = key, True
+            key = np.column_stack([entry, live.sum(1)])
+            changed = ~np.all(key == self.key, axis=1)
+            self.key[changed] = key[changed]
+            for i in np.flatnonzero(changed):
                 col = {k: cells[k][i] for k in ("S_hi", "S_lo", "r2_lo", "r2_hi")}
                 w = edges[i, 1] - edges[i, 0]
                 for side, base in ((1, entry[i, 1]), (-1, entry[i, 0])):
@@ -498,20 +545,23 @@ class _Fixpoint:
                     bound[side][i] = ends.max() if side > 0 else ends.min()
             allowed = (grid.es[:-1][None, :] <= bound[1][:, None]) & (grid.es[1:][None, :] >= bound[-1][:, None])
             # the images of the visited cells near a changed column, within the barriers
+            grew = np.flatnonzero(self.dirty)
+            self.cols[:, grew] = grid.columns(cells["x1n_lo"].reshape(-1)[grew], cells["x1n_hi"].reshape(-1)[grew])
+            self.dirty[grew] = False
             src = np.flatnonzero(live.reshape(-1))
-            x1a, x1b, sa, sb = (cells[k].reshape(-1)[src] for k in ("x1n_lo", "x1n_hi", "sn_lo", "sn_hi"))
-            i0, i1 = grid.columns(x1a, x1b)
+            i0, i1 = self.cols[:, src]
             near = np.concatenate([[0], np.cumsum(changed)])
-            src_col = column.reshape(-1)[src]
-            redo = (near[i1 + 1] > near[i0]) | changed[src_col]
-            x1a, x1b, sa, sb, src_col = x1a[redo], x1b[redo], sa[redo], sb[redo], src_col[redo]
-            self.visited |= grid.touched(x1a, x1b, sa, sb) & allowed
+            redo = (near[i1 + 1] > near[i0]) | changed[src // grid.shape[1]]
+            src, i0, i1 = src[redo], i0[redo], i1[redo]
+            src_col = src // grid.shape[1]
+            x1a, x1b, sa, sb = (cells[k].reshape(-1)[src] for k in ("x1n_lo", "x1n_hi", "sn_lo", "sn_hi"))
+            self.visited |= grid.touched(x1a, x1b, sa, sb, (i0, i1)) & allowed
             # a successor in another column obeys the lines of its sample's column
             hi = np.maximum(_line(barriers, src_col, 1, x1a), _line(barriers, src_col, 1, x1b))
             lo = np.minimum(_line(barriers, src_col, -1, x1a), _line(barriers, src_col, -1, x1b))
             sa, sb = np.maximum(sa, lo), np.minimum(sb, hi)
             ok = sa <= sb
-            _enter(grid, entry, src_col[ok], x1a[ok], x1b[ok], sa[ok], sb[ok])
+            _enter(grid, entry, src_col[ok], i0[ok], i1[ok], sa[ok], sb[ok])
             unchanged = np.array_equal(self.visited, before[0]) and np.array_equal(entry, before[1])
             if unchanged and not (self.visited & ~self.evaluated).any():
                 break
@@ -530,10 +580,9 @@ class _Fixpoint:
         return {"evaluated": self.evaluated_n, **out, "visited": self.visited, "rounds": self.rounds}
 
 
-def _enter(grid: _Grid, entry, source, x1a, x1b, sa, sb) -> None:
-    """Widen the entry s range of each column met by a box [x1a, x1b] x [sa, sb], except the
-    column ``source`` of the box (its own samples are bounded there already)."""
-    i0, i1 = grid.columns(x1a, x1b)
+def _enter(grid: _Grid, entry, source, i0, i1, sa, sb) -> None:
+    """Widen the entry s range of each of the columns i0 ... i1 that a box meets with its s range
+    [sa, sb], except the column ``source`` of the box (its own samples are bounded there already)."""
     q = (grid.es[1] - grid.es[0]) / ENTRY_STEPS  # outward to a fixed lattice: finitely many ranges, so the fixpoint ends
     sa_q = grid.es[0] + np.floor(_dn(sa - grid.es[0]) / q) * q
     sb_q = grid.es[0] + np.ceil(_up(sb - grid.es[0]) / q) * q

@@ -324,7 +324,8 @@ def _layer_piece_misses(seed: int, cells: int = 150, probes: int = 3000) -> tupl
         items = R._items(sc, sets, grid, idx)
         items["vdn"] = np.full(len(items["case"]), 120.0)
         kept = []
-        R._images(sts, sets, items, 60.0, band, grid.e1[-1], 10**7, lambda it, out: kept.append((it, out)))
+        wanted = (("cell", "case", "cls", "ylo", "yhi"), ("mag_lo", "mag_hi"))
+        R._images(sts, sets, items, 60.0, band, grid.e1[-1], 10**7, lambda it, out: kept.append((it, out)), wanted)
         k = {key: np.concatenate([it[key] for it, _ in kept]) for key in ("cell", "case", "cls", "ylo", "yhi")}
         a, b = (np.concatenate([out[key] for _, out in kept]) for key in ("mag_lo", "mag_hi"))
         pick = rng.integers(0, len(items["case"]), probes)
