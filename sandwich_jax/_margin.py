@@ -419,8 +419,9 @@ def _bisect(test, lo: float, hi: float, tol: float, log, what: str, found_at: st
     return lo, hi, best
 
 
-def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN):
-    """(lower, certificate, upper, counterexample) for one knob (only: a single parameter's spread)."""
+def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=None):
+    """(lower, certificate, upper, counterexample) for one knob (only: a single parameter's
+    spread); ``goal``: (gap_goal, boxes), the main search's branch and bound over P (``_at_goal``)."""
     k0 = {"spread": 1.0, "dt": dt, "theta": float(sc.theta[0])}[knob]
     limit = LIMITS[knob]
     at = lambda k: _point(sc, knob, k, dt, only)
@@ -447,41 +448,50 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN):
     # starts on the finest grid a smaller one needed (the coarser ones failed there)
     level = 0
 
-    def cert_of(k):
+    def cert_of(k, effort=effort, progress=None):
         nonlocal level
-        cert = _certified(at(k), x0_set, effort, level)
+        cert = _certified(at(k), x0_set, effort, level, progress)
         level = max(level, _grid_level(cert))
         return cert
 
     top = upper if math.isfinite(upper) else limit
-    cert = cert_of(k0) if k0 < top else None
-    log(f"certify {k0:.4g}: {'yes' if cert else 'no'}")
-    if cert is not None and not math.isfinite(upper):
-        c_top = cert_of(top)
-        if c_top is not None:
-            return top, c_top, upper, cex
-    lo, hi = (k0, top) if cert is not None else (0.0, k0)  # not certified at the design value: look below it, 6 halvings at most
-    lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
-    cert = found or cert
+    tried = _at_goal(at, x0_set, upper, goal, cert_of, log) if goal is not None else None
+    if tried is not None and tried[1] is not None and len(tried[1].cell_boxes.get("boxes", ())) > 1:
+        lo, cert = tried  # the gap is at most the goal, by boxes of P: the search stops there
+    else:
+        if tried is not None and tried[1] is not None:  # P at once certifies the goal: the bisection above it
+            (lo, cert), hi = tried, top
+        else:
+            cert = cert_of(k0) if k0 < top else None
+            log(f"certify {k0:.4g}: {'yes' if cert else 'no'}")
+            if cert is not None and not math.isfinite(upper):
+                c_top = cert_of(top)
+                if c_top is not None:
+                    return top, c_top, upper, cex
+            top = tried[0] if tried is not None else top  # the goal failed: the bisection below it
+            lo, hi = (k0, top) if cert is not None else (0.0, k0)  # not certified at the design value: look below it, 6 halvings at most
+        lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
+        cert = found or cert
     if cex is not None:
         check_consistent(cert_of, upper, cex)
     return (lo if cert is not None else math.nan), cert, upper, cex
 
 
-def _closer(sc, knob, x0_set, dt, lower, cert, upper, goal, boxes, log):
-    """(lower, certificate), raised to the knob value where the gap is ``goal`` (rounded up to 4
-    digits, so the gap is at most ``goal``) if a branch and bound over P of at most ``boxes``
-    fixpoints, each on the finest grid, certifies it there; unchanged otherwise (also when the gap
-    is within ``goal``, or where the layer fixpoint does not apply)."""
-    k = float(outward(upper * (1 - goal), 1))
-    pt = _point(sc, knob, k, dt, None)
-    if not (_layer_applies(pt, x0_set) and k < upper and (math.isnan(lower) or k > lower)):
-        return lower, cert
+def _at_goal(at, x0_set, upper, goal, cert_of, log):
+    """(k, certificate or None) at the knob value k where the gap is ``gap_goal`` (upper times
+    (1 - gap_goal), rounded up to 4 digits, so the gap is at most the goal), by a branch and
+    bound over P of at most ``boxes`` fixpoints; None where it is not tried (no falsified value,
+    or where the layer fixpoint does not apply)."""
+    gap_goal, boxes = goal
+    k = float(outward(upper * (1 - gap_goal), 1)) if math.isfinite(upper) else math.nan
+    if not (math.isfinite(k) and k < upper and _layer_applies(at(k), x0_set)):
+        return None
     log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} fixpoints) ...")
-    found = _certified(pt, x0_set, dataclasses.replace(MAIN, boxes=boxes), REFINE, lambda line: log(f"  {line}"))
-    said = f"yes, {len(found.cell_boxes.get('boxes', ())) or 1} boxes cover P ({found.boxes} fixpoints)" if found else "no"
+    found = cert_of(k, dataclasses.replace(MAIN, boxes=boxes), lambda line: log(f"  {line}"))
+    n = len(found.cell_boxes.get("boxes", ())) if found else 0
+    said = "no" if not found else f"yes, {n} boxes cover P ({found.boxes} fixpoints)" if n > 1 else "yes, P at once"
     log(f"certify {k:.4g} by a branch and bound over P: {said}")
-    return (k, found) if found is not None else (lower, cert)
+    return k, found
 
 
 class InconsistentMargin(RuntimeError):
@@ -594,9 +604,8 @@ def margin(
             progress(line)
 
     falsifier = _Falsifier(knob, x0_set, seed, budget, horizon)
-    lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log)
-    if boxes > 1 and math.isfinite(upper):
-        lower, cert = _closer(scenario, knob, x0_set, dt, lower, cert, upper, gap_goal, boxes, log)
+    goal = (gap_goal, boxes) if boxes > 1 else None
+    lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log, goal=goal)
     sens = {}
     if sensitivity and knob == "spread":
         quick = _Falsifier(knob, x0_set, seed, budget // SENSITIVITY_BUDGET, horizon)

@@ -649,42 +649,54 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
     region = Region(np.array([-b1_grid, -x2_max]), np.array([b1_grid, x2_max]), sc.c, band)
     names, p_lo, p_hi = _coordinates(sc, full)
     share = lambda box: float(np.prod((box[1] - box[0]) / (p_hi - p_lo)))  # of P's volume (its ends differ: rounded outward)
-    # depth first over boxes of P (flat coordinates); the low half of a split first
-    todo, leaves, runs, evaluated = [(p_lo, p_hi)], [], 0, 0
+    # depth first over boxes of P (flat coordinates); the low half of a split first. A half in
+    # which the failing item of its parent's fixpoint still leaves the band (``_split``'s excess)
+    # is halved again at once, without a fixpoint of its own (a heuristic: a fixpoint there would
+    # most likely fail at the same cell); its halves run theirs
+    # A half starts on the grid its parent failed on (the coarser ones failed there)
+    todo, leaves, runs, evaluated = [(p_lo, p_hi, None, 0)], [], 0, 0
 
-    def say(box, what):
+    def say(box, what, fixpoint=True):
         if progress and boxes > 1:
             proven = sum(share(lf["box"]) for lf in leaves)
-            progress(f"box {runs} of at most {boxes} ({share(box):.3g} of P): {what}; {proven:.1%} of P proven")
+            head = f"box {runs} of at most {boxes}" if fixpoint else "no fixpoint"
+            progress(f"{head} ({share(box):.3g} of P): {what}; {proven:.1%} of P proven")
 
     while todo:
-        lo, hi = todo.pop()
-        sets = _box_sets(sc, full, lo, hi)
-        out = _one_box(sts, sets, region, b1, shape, refine, max_items)
-        runs += 1
-        evaluated += out["cells"]
-        item = (out["diagnostic"] or {}).pop("_item", None)
-        if out["status"] == "certified":
-            leaves.append({**out, "box": (lo, hi)})
-            say((lo, hi), "certified")
-            continue
-        if item is None or runs + len(todo) + 2 > boxes:  # the budget of fixpoints: undecided, with the box left
-            say((lo, hi), "undecided, not split further")
-            if boxes > 1:
-                proven = sum(share(lf["box"]) for lf in leaves)
-                box = {n: [float(a), float(b)] for n, a, b, a0, b0 in zip(names, lo, hi, p_lo, p_hi) if (a, b) != (a0, b0)}
-                out["reason"] += (
-                    f"; a branch and bound over P proved {proven:.1%} of its volume in {runs} of at most {boxes} boxes, "
-                    f"and this box is left (with {len(todo)} others not tried): {box}"
-                )
-                if out["diagnostic"] is not None:
-                    out["diagnostic"]["box"] = box
-            return {**out, "cells": evaluated, "boxes": runs, "spread": spread, "spreads": spreads}
-        k = _split(sts, sc, full, lo, hi, p_hi - p_lo, item, out["v_bounds"][0], band, region.hi[0])
-        say((lo, hi), f"undecided, halved along {names[k]}")
+        lo, hi, hint, level = todo.pop()
+        if hint is not None and runs + len(todo) + 2 <= boxes:
+            (item, vup_hi), out = hint, None
+        else:
+            sets = _box_sets(sc, full, lo, hi)
+            out = last = _one_box(sts, sets, region, b1, shape, refine, max_items, level)
+            level = round(math.log2((len(out["cell_boxes"]["x1_edges"]) - 1) / shape[0]))
+            runs += 1
+            evaluated += out["cells"]
+            item, vup_hi = (out["diagnostic"] or {}).pop("_item", None), out["v_bounds"][0]
+            if out["status"] == "certified":
+                leaves.append({**out, "box": (lo, hi)})
+                say((lo, hi), "certified")
+                continue
+            if item is None or runs + len(todo) + 2 > boxes:  # the budget of fixpoints: undecided, with the box left
+                say((lo, hi), "undecided, not split further")
+                if boxes > 1:
+                    proven = sum(share(lf["box"]) for lf in leaves)
+                    box = {n: [float(a), float(b)] for n, a, b, a0, b0 in zip(names, lo, hi, p_lo, p_hi) if (a, b) != (a0, b0)}
+                    out["reason"] += (
+                        f"; a branch and bound over P proved {proven:.1%} of its volume in {runs} of at most {boxes} boxes, "
+                        f"and this box is left (with {len(todo)} others not tried): {box}"
+                    )
+                    if out["diagnostic"] is not None:
+                        out["diagnostic"]["box"] = box
+                return {**out, "cells": evaluated, "boxes": runs, "spread": spread, "spreads": spreads}
+        k, excess = _split(sts, sc, full, lo, hi, p_hi - p_lo, item, vup_hi, band, region.hi[0])
+        if out is None:
+            say((lo, hi), f"the failing cell's image above leaves the band here too, halved along {names[k]}", False)
+        else:
+            say((lo, hi), f"undecided, halved along {names[k]}")
         low, high = _halves(lo, hi, k)
         if not _cover(lo, hi, low, high):  # a guard: then the leaves of the tree cover P, by induction
-            out = {**out, "status": "undecided", "lam1": math.inf, "lam2": math.inf, "region_proven": False, "undecided_cells": 1}
+            out = {**(out or last), "status": "undecided", "lam1": math.inf, "lam2": math.inf, "region_proven": False, "undecided_cells": 1}
             return {
                 **out,
                 "reason": "the halves of a box of P do not cover it",
@@ -693,7 +705,8 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
                 "spread": spread,
                 "spreads": spreads,
             }
-        todo += [high, low]
+        hints = [(item, vup_hi) if out is not None and e > 0 else None for e in excess]
+        todo += [(*high, hints[1], level), (*low, hints[0], level)]
     finest = max(leaves, key=lambda lf: len(lf["cell_boxes"]["x1_edges"]))
     cell_boxes = dict(finest["cell_boxes"])
     if len(leaves) > 1:
@@ -770,31 +783,33 @@ def _cover(lo, hi, low, high) -> bool:
     return bool(np.array_equal(a1, lo) and np.array_equal(b2, hi) and b1[k] == a2[k] and lo[k] <= b1[k] <= hi[k])
 
 
-def _split(sts: _Setup, sc: Scenario, full, lo, hi, width, item: dict, vup_hi, band: float, b1: float) -> int:
-    """The coordinate of P to halve: the one whose worse half takes the failing item's one-period
+def _split(sts: _Setup, sc: Scenario, full, lo, hi, width, item: dict, vup_hi, band: float, b1: float):
+    """The coordinate k of P to halve: the one whose worse half takes the failing item's one-period
     image least far outside the band and the region (a heuristic: any choice keeps the cover);
-    ties go to the coordinate widest against P."""
-    best, pick = None, 0
+    ties go to the coordinate widest against P. Returns (k, how far the image leaves in its low
+    and its high half: > 0 outside)."""
+    best, pick = None, (0, (np.inf, np.inf))
     for k in range(len(lo)):
         if not hi[k] > lo[k]:
             continue
-        mid, worst = 0.5 * (lo[k] + hi[k]), -np.inf
+        mid, excess = 0.5 * (lo[k] + hi[k]), []
         for a, b in ((lo[k], mid), (mid, hi[k])):
             h_lo, h_hi = lo.copy(), hi.copy()
             h_lo[k], h_hi[k] = a, b
             out = _evaluate(sts, _box_sets(sc, full, h_lo, h_hi), item, vup_hi)
             st = _step_bounds(sts.dt, out)
-            excess = np.max([st["t_hi"] - band, -band - st["t_lo"], -b1 - st["x1_next_lo"], st["x1_next_hi"] - b1], axis=0)
-            excess = np.where(out["valid"], np.where(out["bounds_ok"], excess, np.inf), -np.inf)
-            worst = max(worst, float(excess.max()))
-        key = (worst, -(hi[k] - lo[k]) / width[k])
+            e = np.max([st["t_hi"] - band, -band - st["t_lo"], -b1 - st["x1_next_lo"], st["x1_next_hi"] - b1], axis=0)
+            e = np.where(out["valid"], np.where(out["bounds_ok"], e, np.inf), -np.inf)
+            excess.append(float(e.max()))
+        key = (max(excess), -(hi[k] - lo[k]) / width[k])
         if best is None or key < best:
-            best, pick = key, k
+            best, pick = key, (k, tuple(excess))
     return pick
 
 
-def _one_box(sts: _Setup, sets, region: Region, b1: float, shape, refine, max_items) -> dict:
-    """The layer fixpoint for the true sets ``sets`` (one box of P), refining the grid."""
+def _one_box(sts: _Setup, sets, region: Region, b1: float, shape, refine, max_items, start: int = 0) -> dict:
+    """The layer fixpoint for the true sets ``sets`` (one box of P), refining the grid (from
+    ``shape`` refined ``start`` times, at most ``refine`` times)."""
     sc, dt = sts.sc, sts.dt
     band = sts.eps_max
     b1_grid = float(region.hi[0])
@@ -802,7 +817,7 @@ def _one_box(sts: _Setup, sets, region: Region, b1: float, shape, refine, max_it
     vup_hi, base, delta = command_bounds(sts, sets, region, 0.02)
     first = streak_start(sc)
     evaluated, status, reason, where, result = 0, "undecided", "", None, None
-    for level in range(refine + 1):
+    for level in range(start, refine + 1):
         g = _Grid(b1_grid, band, (shape[0] * 2**level, shape[1] * 2**level))
         vdn = np.zeros(g.shape[0]) if adaptive else np.full(g.shape[0], base)  # adaptive: the gains alone, then the streak bounds
         fp, budget = _Fixpoint(sts, sets, g, band, b1, vup_hi, vdn), max_items - evaluated

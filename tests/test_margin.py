@@ -437,7 +437,7 @@ def test_a_branch_and_bound_over_p_certifies_where_p_at_once_does_not(split_run)
     sc = sj.paper_scenario("deadzone")
     split_cert, lines = split_run
     assert split_cert.status == "certified", split_cert.reason
-    assert split_cert.boxes == len(lines) and lines[-1].endswith("100.0% of P proven")
+    assert split_cert.boxes == sum(line.startswith("box ") for line in lines) and lines[-1].endswith("100.0% of P proven")
     assert split_cert.lam1 <= split_cert.eps1_max and split_cert.lam2 <= split_cert.eps2_max
     names, lo, hi = _design_box(sc, SPLIT["spread"])
     a, b = _leaf_arrays(split_cert, names)
@@ -527,9 +527,10 @@ def test_the_halves_of_a_box_cover_it():
         assert np.all(inside(a1, b1) | inside(a2, b2))
 
 
-def _planted_boxes(monkeypatch, hard: float):
+def _planted_boxes(monkeypatch, hard: float, excess=(0.0, 0.0)):
     """The branch and bound's bookkeeping with planted fixpoints: a box certifies when its a3
-    range is at most ``hard`` of P's, else its image leaves the band (halved along a3)."""
+    range is at most ``hard`` of P's, else its image leaves the band (halved along a3, the
+    failing item's image leaving its low and high half by ``excess``)."""
     sc = sj.paper_scenario("deadzone")
     full = C._true_sets(sc, 1.0, ())
     names, lo, hi = R._coordinates(sc, full)
@@ -544,7 +545,7 @@ def _planted_boxes(monkeypatch, hard: float):
         return out | {"region_proven": ok, "undecided_cells": int(not ok), "seconds": 0.0, "dt": 1e-3, "region_s": 0.37}
 
     monkeypatch.setattr(R, "_one_box", one_box)
-    monkeypatch.setattr(R, "_split", lambda *args: k)
+    monkeypatch.setattr(R, "_split", lambda *args: (k, excess))
     return lambda boxes: sj.certify_layer(sc, dt=1e-3, boxes=boxes)
 
 
@@ -557,6 +558,20 @@ def test_the_branch_and_bound_tiles_p_or_says_how_much_it_proved(monkeypatch):
     short = run(6)  # the upper half fails with one box left: it cannot be split
     assert short.status == "undecided" and "proved 50.0% of its volume in 5 of at most 6 boxes" in short.reason
     assert short.diagnostic["box"]["a3"][0] == 0.5 * (a3[0][0] + a3[-1][1])  # the upper half is the box left
+
+
+def test_a_half_where_the_failing_image_still_leaves_is_halved_without_a_fixpoint(monkeypatch):
+    """The low half of each failing box is predicted to fail too: it is halved at once, and its
+    halves run their fixpoints; the leaves still tile P."""
+    cert = _planted_boxes(monkeypatch, 0.25, excess=(1.0, -1.0))(8)
+    # P fails; its low half is halved unseen (two quarters certify); the high half fails, and its
+    # low quarter is halved unseen (two eighths) while its high quarter certifies
+    assert cert.status == "certified" and cert.boxes == 7
+    a3 = sorted(tuple(b["box"]["a3"]) for b in cert.cell_boxes["boxes"])
+    assert len(a3) == 5 and all(a[1] == b[0] for a, b in zip(a3, a3[1:]))
+    names, lo, hi = R._coordinates(sj.paper_scenario("deadzone"), C._true_sets(sj.paper_scenario("deadzone"), 1.0, ()))
+    k = names.index("a3")
+    assert a3[0][0] == lo[k] and a3[-1][1] == hi[k]
 
 
 def _gap(low, high, k):  # the upper half starts a quarter of the way past the midpoint
@@ -757,7 +772,7 @@ def test_each_certificate_of_a_search_starts_on_the_finest_grid_an_earlier_one_n
 
     calls, finest = [], [0]
 
-    def certified(pt, x0_set, effort, level):
+    def certified(pt, x0_set, effort, level, progress=None):
         calls.append((level, finest[0]))
         if pt.spread > 1.2:
             return None
@@ -775,36 +790,46 @@ def test_each_certificate_of_a_search_starts_on_the_finest_grid_an_earlier_one_n
     assert all(level == before for level, before in calls) and calls[-1][0] == 2
 
 
-@pytest.mark.parametrize("split_certifies", [True, False])
-def test_the_branch_and_bound_closes_the_gap_to_the_goal_or_leaves_the_bisection(monkeypatch, split_certifies):
-    """``_closer``: one certificate, with the branch and bound's budget, at the knob value whose
-    gap is the goal rounded up to 4 digits (so the gap is at most the goal), or nothing."""
+@pytest.mark.parametrize(
+    "plain_to, boxes_to",
+    [(1.2, 1.26), (1.27, 1.27), (1.1, 1.2)],
+    ids=["boxes certify the goal", "P at once certifies the goal", "the goal fails"],
+)
+def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, boxes_to):
+    """With ``goal`` (gap_goal, boxes) the first certificate is tried at the knob value whose gap
+    is the goal, rounded up to 4 digits, with the branch and bound's budget. Where boxes of P
+    certify it the search stops there (the gap at most the goal); where P at once does, the
+    bisection goes on above it; where it fails, the bisection looks below it."""
     calls = []
 
     class Cert:
-        boxes = 7
-        cell_boxes = {"boxes": [{}, {}, {}, {}]}
+        def __init__(self, n):
+            self.boxes, self.cell_boxes = 2 * n - 1, {"x1_edges": np.zeros(R.GRID[0] + 1), "boxes": [{}] * n if n > 1 else ()}
 
-    def certified(pt, x0_set, effort, level, progress):
+    def certified(pt, x0_set, effort, level, progress=None):
         calls.append((pt.spread, effort.boxes))
-        return Cert() if split_certifies else None
+        if pt.spread <= plain_to:
+            return Cert(1)
+        return Cert(3) if effort.boxes > 1 and pt.spread <= boxes_to else None
+
+    class Falsifier:
+        def search(self, pt):
+            return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.3 else None
 
     monkeypatch.setattr(M, "_certified", certified)
-    lines = []
-    sc = sj.paper_scenario("backlash")
-    lower, cert = M._closer(sc, "spread", "layer", 1e-3, 1.2106, "plain", 1.31348, 0.05, 64, lines.append)
-    assert calls == [(1.248, 64)] and len(lines) == 2
-    if split_certifies:
-        assert (
-            lower == 1.248
-            and isinstance(cert, Cert)
-            and (1.31348 - lower) / 1.31348 <= 0.05
-            and "yes, 4 boxes cover P (7 fixpoints)" in lines[-1]
-        )
+    tol, lines = 0.02, []
+    lower, cert, upper, cex = M._search(
+        sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lines.append, goal=(0.05, 64)
+    )
+    goal = float(M.outward(upper * 0.95, 1))
+    assert 1.3 <= upper <= 1.3 * (1 + tol) and calls[0] == (goal, 64) and (upper - goal) / upper <= 0.05
+    assert all(b == 1 for _, b in calls[1:]) and calls[-1] == (upper, 1)  # then plain ones; the last: the consistency check
+    if boxes_to >= goal > plain_to:
+        assert lower == goal and len(calls) == 2 and "yes, 3 boxes cover P (5 fixpoints)" in lines[-1]
+    elif plain_to >= goal:
+        assert plain_to * (1 - tol) <= lower <= plain_to and "yes, P at once" in " ".join(lines)
     else:
-        assert (lower, cert) == (1.2106, "plain") and lines[-1].endswith("no")
-    calls.clear()
-    assert M._closer(sc, "spread", "layer", 1e-3, 1.25, "plain", 1.31348, 0.05, 64, lines.append) == (1.25, "plain") and not calls
+        assert plain_to * (1 - tol) <= lower <= plain_to and all(k < goal for k, _ in calls[1:-1])
 
 
 @pytest.mark.parametrize(
