@@ -50,14 +50,15 @@ def _main(argv) -> int:
         "--boxes",
         type=number(int, "--boxes", 1, exclusive=False),
         default=1,
-        help="if the gap is above --gap-goal: one more certificate there by a branch and bound over the parameter box, "
-        "of at most this many layer fixpoints (default 1: none; each takes up to about 2 minutes)",
+        help="first certify the knob value where the gap is --gap-goal by a branch and bound over the parameter box, "
+        "of at most this many layer fixpoints; where it holds, the search stops there (default 1: none, the bisection "
+        "from the design value; a fixpoint takes up to about 1.5 minutes)",
     )
     ap.add_argument(
         "--gap-goal",
         type=number(float, "--gap-goal", 0.001, below=1),
         default=0.05,
-        help="the gap (upper - lower) / upper that --boxes tries to prove (default 0.05)",
+        help="the gap (upper - lower) / upper that --boxes tries first (default 0.05)",
     )
     ap.add_argument("--out", type=folder("--out"), help="output folder (default results/margin/<actuator>_<knob>/)")
     args = ap.parse_args(argv)

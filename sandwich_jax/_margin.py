@@ -448,9 +448,9 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
     # starts on the finest grid a smaller one needed (the coarser ones failed there)
     level = 0
 
-    def cert_of(k, effort=effort, progress=None):
+    def cert_of(k, effort=effort, progress=None, start=0):
         nonlocal level
-        cert = _certified(at(k), x0_set, effort, level, progress)
+        cert = _certified(at(k), x0_set, effort, max(level, start), progress)
         level = max(level, _grid_level(cert))
         return cert
 
@@ -480,14 +480,16 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
 def _at_goal(at, x0_set, upper, goal, cert_of, log):
     """(k, certificate or None) at the knob value k where the gap is ``gap_goal`` (upper times
     (1 - gap_goal), rounded up to 4 digits, so the gap is at most the goal), by a branch and
-    bound over P of at most ``boxes`` fixpoints; None where it is not tried (no falsified value,
-    or where the layer fixpoint does not apply)."""
+    bound over P of at most ``boxes`` fixpoints, each on the finest grid (the goal is where the
+    plain fixpoint is expected to fail: its coarser grids, 26 s of the backlash's 103 s for P,
+    would fail first); None where it is not tried (no falsified value, or where the layer
+    fixpoint does not apply)."""
     gap_goal, boxes = goal
     k = float(outward(upper * (1 - gap_goal), 1)) if math.isfinite(upper) else math.nan
     if not (math.isfinite(k) and k < upper and _layer_applies(at(k), x0_set)):
         return None
     log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} fixpoints) ...")
-    found = cert_of(k, dataclasses.replace(MAIN, boxes=boxes), lambda line: log(f"  {line}"))
+    found = cert_of(k, dataclasses.replace(MAIN, boxes=boxes), lambda line: log(f"  {line}"), REFINE)
     n = len(found.cell_boxes.get("boxes", ())) if found else 0
     said = "no" if not found else f"yes, {n} boxes cover P ({found.boxes} fixpoints)" if n > 1 else "yes, P at once"
     log(f"certify {k:.4g} by a branch and bound over P: {said}")
@@ -567,10 +569,11 @@ def margin(
     ``tol``: relative width of the brackets of both bisections; ``budget``: simulations per
     falsification (half vertices and uniform draws, half CMA-ES); ``horizon``: seconds simulated
     per draw; ``sensitivity``: also the (lower, upper) of each uncertain parameter alone (spread
-    knob only, at ``sensitivity_tol``); ``boxes`` > 1: where the bisection leaves a gap above
-    ``gap_goal``, one more certificate at the knob value of that gap (rounded up to 4 digits) by
-    a branch and bound over P of at most ``boxes`` layer fixpoints (layer certificates only; its
-    time grows with ``boxes``); ``progress``: called with one line per step.
+    knob only, at ``sensitivity_tol``); ``boxes`` > 1: first a certificate at the knob value
+    where the gap is ``gap_goal`` (rounded up to 4 digits) by a branch and bound over P of at
+    most ``boxes`` layer fixpoints (layer certificates only; its time grows with ``boxes``): where
+    boxes of P certify it the search stops there, where P at once does the bisection goes on
+    above it, else below it; ``progress``: called with one line per step.
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario (sj.paper_scenario or sj.make_scenario)")

@@ -797,9 +797,9 @@ def test_each_certificate_of_a_search_starts_on_the_finest_grid_an_earlier_one_n
 )
 def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, boxes_to):
     """With ``goal`` (gap_goal, boxes) the first certificate is tried at the knob value whose gap
-    is the goal, rounded up to 4 digits, with the branch and bound's budget. Where boxes of P
-    certify it the search stops there (the gap at most the goal); where P at once does, the
-    bisection goes on above it; where it fails, the bisection looks below it."""
+    is the goal, rounded up to 4 digits, with the branch and bound's budget on the finest grid.
+    Where boxes of P certify it the search stops there (the gap at most the goal); where P at
+    once does, the bisection goes on above it; where it fails, the bisection looks below it."""
     calls = []
 
     class Cert:
@@ -807,7 +807,7 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
             self.boxes, self.cell_boxes = 2 * n - 1, {"x1_edges": np.zeros(R.GRID[0] + 1), "boxes": [{}] * n if n > 1 else ()}
 
     def certified(pt, x0_set, effort, level, progress=None):
-        calls.append((pt.spread, effort.boxes))
+        calls.append((pt.spread, effort.boxes) if effort.boxes == 1 else (pt.spread, effort.boxes, level))
         if pt.spread <= plain_to:
             return Cert(1)
         return Cert(3) if effort.boxes > 1 and pt.spread <= boxes_to else None
@@ -822,7 +822,7 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
         sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lines.append, goal=(0.05, 64)
     )
     goal = float(M.outward(upper * 0.95, 1))
-    assert 1.3 <= upper <= 1.3 * (1 + tol) and calls[0] == (goal, 64) and (upper - goal) / upper <= 0.05
+    assert 1.3 <= upper <= 1.3 * (1 + tol) and calls[0] == (goal, 64, R.REFINE) and (upper - goal) / upper <= 0.05
     assert all(b == 1 for _, b in calls[1:]) and calls[-1] == (upper, 1)  # then plain ones; the last: the consistency check
     if boxes_to >= goal > plain_to:
         assert lower == goal and len(calls) == 2 and "yes, 3 boxes cover P (5 fixpoints)" in lines[-1]
