@@ -21,9 +21,13 @@ X0 = "paper": the scenario's x(0).
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import dataclasses
 import functools
 import math
+import multiprocessing
+import os
 import time
 
 import jax
@@ -419,9 +423,10 @@ def _bisect(test, lo: float, hi: float, tol: float, log, what: str, found_at: st
     return lo, hi, best
 
 
-def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=None):
+def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=None, side=None):
     """(lower, certificate, upper, counterexample) for one knob (only: a single parameter's
-    spread); ``goal``: (gap_goal, boxes), the main search's branch and bound over P (``_at_goal``)."""
+    spread); ``goal``: (gap_goal, boxes), the main search's branch and bound over P (``_at_goal``);
+    ``side``: an executor that runs the consistency check beside it (``_beside``)."""
     k0 = {"spread": 1.0, "dt": dt, "theta": float(sc.theta[0])}[knob]
     limit = LIMITS[knob]
     at = lambda k: _point(sc, knob, k, dt, only)
@@ -455,6 +460,9 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
         return cert
 
     top = upper if math.isfinite(upper) else limit
+    check = None
+    if goal is not None and side is not None and cex is not None:  # the consistency check, on the finest grid
+        check = side.submit(_certified, at(upper), x0_set, effort, REFINE)
     tried = _at_goal(at, x0_set, upper, goal, cert_of, log) if goal is not None else None
     if tried is not None and tried[1] is not None and len(tried[1].cell_boxes.get("boxes", ())) > 1:
         lo, cert = tried  # the gap is at most the goal, by boxes of P: the search stops there
@@ -473,8 +481,17 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
         lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
         cert = found or cert
     if cex is not None:
-        check_consistent(cert_of, upper, cex)
+        check_consistent(cert_of if check is None else lambda k: check.result(), upper, cex)
     return (lo if cert is not None else math.nan), cert, upper, cex
+
+
+def _beside(boxes: int):
+    """An executor of one more process for the consistency check, beside the goal's branch and
+    bound (both take one core; the check is one plain fixpoint, 60-80 s for the backlash), or a
+    null context with one core or ``boxes`` = 1 (then the check runs after the search)."""
+    if boxes == 1 or (os.cpu_count() or 1) < 2:
+        return contextlib.nullcontext()
+    return concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
 
 
 def _at_goal(at, x0_set, upper, goal, cert_of, log):
@@ -608,7 +625,8 @@ def margin(
 
     falsifier = _Falsifier(knob, x0_set, seed, budget, horizon)
     goal = (gap_goal, boxes) if boxes > 1 else None
-    lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log, goal=goal)
+    with _beside(boxes) as side:
+        lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log, goal=goal, side=side)
     sens = {}
     if sensitivity and knob == "spread":
         quick = _Falsifier(knob, x0_set, seed, budget // SENSITIVITY_BUDGET, horizon)

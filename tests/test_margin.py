@@ -4,11 +4,15 @@ against the widening of its gains, the layer certificate against closed-loop run
 falsifier's counterexamples against the independent NumPy reference of the closed loop.
 """
 
+import concurrent.futures
+import contextlib
 import dataclasses
 import functools
 import inspect
 import json
+import os
 import textwrap
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -830,6 +834,56 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
         assert plain_to * (1 - tol) <= lower <= plain_to and "yes, P at once" in " ".join(lines)
     else:
         assert plain_to * (1 - tol) <= lower <= plain_to and all(k < goal for k, _ in calls[1:-1])
+
+
+@pytest.mark.parametrize("bug", [False, True], ids=["sound", "a certificate at the falsified value"])
+def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bug):
+    """With an executor ``side`` the consistency check runs there, on the finest grid, while the
+    goal's branch and bound runs here (a thread pool stands in for the second process): its
+    answer still decides, and a certificate at the falsified value stops the search."""
+    checks = []
+
+    class Cert:
+        boxes, status, lam1 = 5, "certified", 0.3
+        cell_boxes = {"x1_edges": np.zeros(R.GRID[0] + 1), "boxes": [{}] * 3}
+
+    def certified(pt, x0_set, effort, level, progress=None):
+        if effort.boxes == 1:
+            checks.append((pt.spread, level, threading.current_thread() is threading.main_thread()))
+            return Cert() if bug else None
+        return Cert() if pt.spread <= 1.26 else None
+
+    class Falsifier:
+        def search(self, pt):
+            return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.3 else None
+
+    monkeypatch.setattr(M, "_certified", certified)
+    search = lambda side: M._search(
+        sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, 0.02, None, Falsifier(), lambda line: None, goal=(0.05, 64), side=side
+    )
+    with concurrent.futures.ThreadPoolExecutor(1) as side:
+        if bug:
+            with pytest.raises(M.InconsistentMargin, match="certified .* and falsified"):
+                search(side)
+        else:
+            lower, _, upper, _ = search(side)
+            assert lower == float(M.outward(upper * 0.95, 1))
+    assert len(checks) == 1 and checks[0][1] == R.REFINE and not checks[0][2]  # one check, in the side thread
+    assert 1.3 <= checks[0][0] <= 1.3 * 1.02
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: the check runs after the search")
+def test_a_certificate_in_the_second_process_is_the_one_computed_here():
+    """The consistency check's process (spawned: its own JAX) gets the knob value by pickle and
+    returns the same certificate as this process."""
+    pt = M._point(sj.paper_scenario("deadzone"), "spread", 1.0, DT, None)
+    with M._beside(64) as side:
+        there = side.submit(M._certified, pt, "layer", M.MAIN, 0).result()
+    here = M._certified(pt, "layer", M.MAIN, 0)
+    assert there.status == here.status == "certified"
+    assert (there.cells, there.lam1, there.lam2) == (here.cells, here.lam1, here.lam2)
+    assert np.array_equal(there.cell_boxes["reach"], here.cell_boxes["reach"])
+    assert isinstance(M._beside(1), contextlib.nullcontext)
 
 
 @pytest.mark.parametrize(
