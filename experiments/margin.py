@@ -122,6 +122,7 @@ def _run(args, sj) -> int:
         sensitivity=not args.no_sensitivity,
         boxes=args.boxes,
         gap_goal=args.gap_goal,
+        check_process=True,  # with --boxes, the consistency check on the other core (this script has the __main__ guard)
         progress=progress,
     )
     summary = {**m.summary(), "actuator": args.actuator, "environment": environment()}

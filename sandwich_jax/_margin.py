@@ -22,12 +22,14 @@ X0 = "paper": the scenario's x(0).
 from __future__ import annotations
 
 import concurrent.futures
+import concurrent.futures.process
 import contextlib
 import dataclasses
 import functools
 import math
 import multiprocessing
 import os
+import pickle
 import time
 
 import jax
@@ -453,57 +455,74 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
     # starts on the finest grid a smaller one needed (the coarser ones failed there)
     level = 0
 
-    def cert_of(k, effort=effort, progress=None, start=0):
+    def cert_of(k, effort=effort, progress=None, start=None):  # start: this grid, not the search's
         nonlocal level
-        cert = _certified(at(k), x0_set, effort, max(level, start), progress)
-        level = max(level, _grid_level(cert))
+        cert = _certified(at(k), x0_set, effort, level if start is None else start, progress)
+        level = max(level, _grid_level(cert)) if start is None else level
         return cert
 
     top = upper if math.isfinite(upper) else limit
     check = None
-    if goal is not None and side is not None and cex is not None:  # the consistency check, on the finest grid
-        check = side.submit(_certified, at(upper), x0_set, effort, REFINE)
-    tried = _at_goal(at, x0_set, upper, goal, cert_of, log) if goal is not None else None
+    if goal is not None and side is not None and cex is not None:  # the consistency check, every grid in turn
+        check = side.submit(_certified, at(upper), x0_set, effort, 0)
+    tried = _at_goal(at, x0_set, k0, upper, goal, cert_of, log) if goal is not None else None
     if tried is not None and tried[1] is not None and len(tried[1].cell_boxes.get("boxes", ())) > 1:
         lo, cert = tried  # the gap is at most the goal, by boxes of P: the search stops there
     else:
         if tried is not None and tried[1] is not None:  # P at once certifies the goal: the bisection above it
             (lo, cert), hi = tried, top
-        else:
+        else:  # no goal, or it failed: the bisection from the design value (the certified set is not an interval)
             cert = cert_of(k0) if k0 < top else None
             log(f"certify {k0:.4g}: {'yes' if cert else 'no'}")
             if cert is not None and not math.isfinite(upper):
                 c_top = cert_of(top)
                 if c_top is not None:
                     return top, c_top, upper, cex
-            top = tried[0] if tried is not None else top  # the goal failed: the bisection below it
             lo, hi = (k0, top) if cert is not None else (0.0, k0)  # not certified at the design value: look below it, 6 halvings at most
         lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
         cert = found or cert
     if cex is not None:
-        check_consistent(cert_of if check is None else lambda k: check.result(), upper, cex)
+        check_consistent(cert_of if check is None else functools.partial(_result, check, cert_of), upper, cex)
     return (lo if cert is not None else math.nan), cert, upper, cex
 
 
-def _beside(boxes: int):
+@contextlib.contextmanager
+def _beside(boxes: int, wanted: bool):
     """An executor of one more process for the consistency check, beside the goal's branch and
-    bound (both take one core; the check is one plain fixpoint, 60-80 s for the backlash), or a
-    null context with one core or ``boxes`` = 1 (then the check runs after the search)."""
-    if boxes == 1 or (os.cpu_count() or 1) < 2:
-        return contextlib.nullcontext()
-    return concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    bound (both take one core; the check is one plain fixpoint, 60-80 s for the backlash), or None
+    where not ``wanted``, with one core or with ``boxes`` = 1 (then the check runs after the
+    search). On an error the worker is not waited for."""
+    if not wanted or boxes == 1 or (os.cpu_count() or 1) < 2:
+        yield None
+        return
+    pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        yield pool
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
 
 
-def _at_goal(at, x0_set, upper, goal, cert_of, log):
+def _result(check, cert_of, k):
+    """The certificate of the second process, or this process's own where that one could not
+    run (a scenario that does not pickle, a worker that died)."""
+    try:
+        return check.result()
+    except (pickle.PicklingError, AttributeError, TypeError, concurrent.futures.process.BrokenProcessPool):
+        return cert_of(k)
+
+
+def _at_goal(at, x0_set, k0, upper, goal, cert_of, log):
     """(k, certificate or None) at the knob value k where the gap is ``gap_goal`` (upper times
     (1 - gap_goal), rounded up to 4 digits, so the gap is at most the goal), by a branch and
     bound over P of at most ``boxes`` fixpoints, each on the finest grid (the goal is where the
     plain fixpoint is expected to fail: its coarser grids, 26 s of the backlash's 103 s for P,
     would fail first); None where it is not tried (no falsified value, or where the layer
-    fixpoint does not apply)."""
+    fixpoint does not apply, or the goal is not above the design value ``k0``)."""
     gap_goal, boxes = goal
     k = float(outward(upper * (1 - gap_goal), 1)) if math.isfinite(upper) else math.nan
-    if not (math.isfinite(k) and k < upper and _layer_applies(at(k), x0_set)):
+    if not (math.isfinite(k) and k0 < k < upper and _layer_applies(at(k), x0_set)):
         return None
     log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} fixpoints) ...")
     found = cert_of(k, dataclasses.replace(MAIN, boxes=boxes), lambda line: log(f"  {line}"), REFINE)
@@ -579,6 +598,7 @@ def margin(
     probability_draws: int = 2000,
     boxes: int = 1,
     gap_goal: float = 0.05,
+    check_process: bool = False,
     progress=None,
 ) -> Margin:
     """The robustness margin of ``scenario`` along ``knob`` (docs/design.md section 11).
@@ -589,8 +609,13 @@ def margin(
     knob only, at ``sensitivity_tol``); ``boxes`` > 1: first a certificate at the knob value
     where the gap is ``gap_goal`` (rounded up to 4 digits) by a branch and bound over P of at
     most ``boxes`` layer fixpoints (layer certificates only; its time grows with ``boxes``): where
-    boxes of P certify it the search stops there, where P at once does the bisection goes on
-    above it, else below it; ``progress``: called with one line per step.
+    boxes of P certify it the search stops there (where the plain search would have gone past
+    the goal, as on the dead zone, ``boxes`` = 1 gives the larger lower bound), where P at once
+    does the bisection goes on above it, else the search is the plain one; ``check_process``:
+    with ``boxes`` > 1 and two cores, the consistency check runs in a second, spawned process
+    beside the branch and bound (the calling script needs an ``if __name__ == "__main__":`` guard;
+    a scenario that does not pickle is checked here, after the search); ``progress``: called
+    with one line per step.
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario (sj.paper_scenario or sj.make_scenario)")
@@ -613,6 +638,8 @@ def margin(
     ):
         if not (isinstance(v, int) and not isinstance(v, bool) and v >= least):
             raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
+    if not isinstance(check_process, bool):
+        raise ValueError(f"check_process={check_process!r} is invalid: give True or False")
     if not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon >= dt):
         raise ValueError(f"horizon={horizon!r} is invalid: give the simulated time in s, at least dt")
     t_start = time.perf_counter()
@@ -625,7 +652,7 @@ def margin(
 
     falsifier = _Falsifier(knob, x0_set, seed, budget, horizon)
     goal = (gap_goal, boxes) if boxes > 1 else None
-    with _beside(boxes) as side:
+    with _beside(boxes, check_process) as side:
         lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log, goal=goal, side=side)
     sens = {}
     if sensitivity and knob == "spread":

@@ -67,6 +67,8 @@ Y_PIECE = 0.5  # pieces of a cell's measurements, in units of the width 2 m rho_
 STREAK_SLACK = 0.01  # a short column's next DOWN bound: its streak bound widened by this, relative, doubled each round
 STREAK_ROUNDS = 5  # raises of the adaptive DOWN bound (4.5) per grid, after the fixpoint with the gains alone
 MAX_ITEMS = 30_000_000  # kept one-period enclosures per certificate (the halved parents and command pieces evaluated on the way are not counted): a bound on time
+SPLITS = 6  # halvings of P that lead to a box before it is given up (1/64 of P): past them a failing box is
+# most likely a corner chase, its failing cell reached from every smaller box around it
 REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up
 ENTRY_STEPS = 8  # entry ranges are rounded outward to 1/ENTRY_STEPS of a cell's height
 
@@ -617,8 +619,8 @@ def certify_layer(
     the parameter box P (1: P at once). A true parameter is constant along a trajectory, so a
     cover of P by boxes each certified alone certifies P; a box whose image leaves the band is
     halved along the parameter that narrows that image most (``_split``); a split needs two more
-    fixpoints, so ``boxes`` = 2 splits nothing. ``progress``: called with a line per box of the
-    branch and bound.
+    fixpoints, so ``boxes`` = 2 splits nothing; a box SPLITS halvings deep that still fails
+    ends it. ``progress``: called with a line per box of the branch and bound.
     """
     if isinstance(scenario, Scenario) and scenario.order != 2:
         raise ValueError(f"order={scenario.order} is invalid: certify_layer grids the plane (x1, s) of an order-2 plant")
@@ -654,7 +656,7 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
     # is halved again at once, without a fixpoint of its own (a heuristic: a fixpoint there would
     # most likely fail at the same cell); its halves run theirs
     # A half starts on the grid its parent failed on (the coarser ones failed there)
-    todo, leaves, runs, evaluated = [(p_lo, p_hi, None, 0)], [], 0, 0
+    todo, leaves, runs, evaluated = [(p_lo, p_hi, None, 0, 0)], [], 0, 0
 
     def say(box, what, fixpoint=True):
         if progress and boxes > 1:
@@ -663,12 +665,12 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
             progress(f"{head} ({share(box):.3g} of P): {what}; {proven:.1%} of P proven")
 
     while todo:
-        lo, hi, hint, level = todo.pop()
-        if hint is not None and runs + len(todo) + 2 <= boxes:
-            (item, vup_hi), out = hint, None
+        lo, hi, hint, level, depth = todo.pop()
+        if hint is not None and runs + len(todo) + 2 <= boxes and depth < SPLITS:
+            (item, vup_hi, parent), out = hint, None
         else:
             sets = _box_sets(sc, full, lo, hi)
-            out = last = _one_box(sts, sets, region, b1, shape, refine, max_items, level)
+            out = _one_box(sts, sets, region, b1, shape, refine, max_items, level)
             level = round(math.log2((len(out["cell_boxes"]["x1_edges"]) - 1) / shape[0]))
             runs += 1
             evaluated += out["cells"]
@@ -677,14 +679,16 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
                 leaves.append({**out, "box": (lo, hi)})
                 say((lo, hi), "certified")
                 continue
-            if item is None or runs + len(todo) + 2 > boxes:  # the budget of fixpoints: undecided, with the box left
+            if item is None or runs + len(todo) + 2 > boxes or depth == SPLITS:  # the budgets: undecided, with the box left
                 say((lo, hi), "undecided, not split further")
                 if boxes > 1:
                     proven = sum(share(lf["box"]) for lf in leaves)
                     box = {n: [float(a), float(b)] for n, a, b, a0, b0 in zip(names, lo, hi, p_lo, p_hi) if (a, b) != (a0, b0)}
                     out["reason"] += (
                         f"; a branch and bound over P proved {proven:.1%} of its volume in {runs} of at most {boxes} boxes, "
-                        f"and this box is left (with {len(todo)} others not tried): {box}"
+                        f"and this box is left (with {len(todo)} others not tried"
+                        + (f"; it is {SPLITS} halvings of P deep, the most" if depth == SPLITS else "")
+                        + f"): {box}"
                     )
                     if out["diagnostic"] is not None:
                         out["diagnostic"]["box"] = box
@@ -696,7 +700,14 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
             say((lo, hi), f"undecided, halved along {names[k]}")
         low, high = _halves(lo, hi, k)
         if not _cover(lo, hi, low, high):  # a guard: then the leaves of the tree cover P, by induction
-            out = {**(out or last), "status": "undecided", "lam1": math.inf, "lam2": math.inf, "region_proven": False, "undecided_cells": 1}
+            out = {
+                **(out or parent),
+                "status": "undecided",
+                "lam1": math.inf,
+                "lam2": math.inf,
+                "region_proven": False,
+                "undecided_cells": 1,
+            }
             return {
                 **out,
                 "reason": "the halves of a box of P do not cover it",
@@ -705,8 +716,8 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
                 "spread": spread,
                 "spreads": spreads,
             }
-        hints = [(item, vup_hi) if out is not None and e > 0 else None for e in excess]
-        todo += [(*high, hints[1], level), (*low, hints[0], level)]
+        hints = [(item, vup_hi, out) if out is not None and e > 0 else None for e in excess]
+        todo += [(*high, hints[1], level, depth + 1), (*low, hints[0], level, depth + 1)]
     finest = max(leaves, key=lambda lf: len(lf["cell_boxes"]["x1_edges"]))
     cell_boxes = dict(finest["cell_boxes"])
     if len(leaves) > 1:

@@ -5,12 +5,12 @@ falsifier's counterexamples against the independent NumPy reference of the close
 """
 
 import concurrent.futures
-import contextlib
 import dataclasses
 import functools
 import inspect
 import json
 import os
+import pickle
 import textwrap
 import threading
 
@@ -531,20 +531,23 @@ def test_the_halves_of_a_box_cover_it():
         assert np.all(inside(a1, b1) | inside(a2, b2))
 
 
-def _planted_boxes(monkeypatch, hard: float, excess=(0.0, 0.0)):
+def _planted_boxes(monkeypatch, hard: float, excess=(0.0, 0.0), starts=None):
     """The branch and bound's bookkeeping with planted fixpoints: a box certifies when its a3
     range is at most ``hard`` of P's, else its image leaves the band (halved along a3, the
-    failing item's image leaving its low and high half by ``excess``)."""
+    failing item's image leaving its low and high half by ``excess``) on the grid refined once
+    more than it started on (appended to ``starts``)."""
     sc = sj.paper_scenario("deadzone")
     full = C._true_sets(sc, 1.0, ())
     names, lo, hi = R._coordinates(sc, full)
     k = names.index("a3")
 
-    def one_box(sts, sets, *rest):
+    def one_box(sts, sets, region, b1, shape, refine, max_items, start):
+        (starts if starts is not None else []).append(start)
         _, a, b = R._coordinates(sc, sets)
         ok = (b[k] - a[k]) <= hard * (hi[k] - lo[k]) * (1 + 1e-12)
         out = {"status": "certified" if ok else "undecided", "cells": 1, "lam1": 0.3, "lam2": 0.3, "reason": "" if ok else "leaves"}
-        out |= {"v_bounds": (1.0, 2.0), "diagnostic": None if ok else {"_item": {}}, "cell_boxes": {"x1_edges": np.zeros(3)}}
+        edges = np.zeros(shape[0] * 2 ** min(start + 1, refine) + 1)
+        out |= {"v_bounds": (1.0, 2.0), "diagnostic": None if ok else {"_item": {}}, "cell_boxes": {"x1_edges": edges}}
         out |= {"eps1_max": 0.37, "eps2_max": 0.37, "eta_up": np.nan, "eta_down": np.nan, "region": (np.zeros(2), np.ones(2))}
         return out | {"region_proven": ok, "undecided_cells": int(not ok), "seconds": 0.0, "dt": 1e-3, "region_s": 0.37}
 
@@ -562,6 +565,60 @@ def test_the_branch_and_bound_tiles_p_or_says_how_much_it_proved(monkeypatch):
     short = run(6)  # the upper half fails with one box left: it cannot be split
     assert short.status == "undecided" and "proved 50.0% of its volume in 5 of at most 6 boxes" in short.reason
     assert short.diagnostic["box"]["a3"][0] == 0.5 * (a3[0][0] + a3[-1][1])  # the upper half is the box left
+
+
+def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit():
+    """The kernel returns only the outputs the fixpoint reads (XLA drops the rest): each must be
+    the one of the full ``_cell``, bit for bit, on the items of random cells of both actuators."""
+    rng = np.random.default_rng(4)
+    for act in ("deadzone", "backlash"):
+        sc = sj.paper_scenario(act)
+        with jax.enable_x64(True):
+            sts, sets = C._Setup(sc, 1e-3), C._true_sets(sc, 1.2, ())
+            grid = R._Grid(1.1 * sts.eps_max / sc.c[0], sts.eps_max, (96, 24))
+            items = R._items(sc, sets, grid, rng.choice(96 * 24, 40, replace=False))
+            items["vdn"] = np.full(len(items["case"]), 50.0)
+            part = {k: v[: R.BATCH] for k, v in items.items()}
+            got = R._evaluate(sts, sets, part, 40.0)
+            full = jax.jit(jax.vmap(functools.partial(C._cell, sts), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
+            want = full(sets, *(part[k] for k in R.INPUTS[:-1]), 40.0, part["vdn"])
+        assert set(got) == set(R.OUTPUTS)
+        for k in R.OUTPUTS:
+            assert np.array_equal(got[k], np.asarray(want[k]), equal_nan=True), (act, k)
+
+
+def test_the_goal_is_not_tried_at_or_below_the_design_value_and_a_failed_check_process_falls_back():
+    at = lambda k: M._point(sj.paper_scenario("deadzone"), "spread", k, 1e-3, None)
+    never = lambda *a: pytest.fail("no certificate")
+    assert M._at_goal(at, "layer", 1.0, 1.05, (0.05, 64), never, never) is None  # 1.05 x 0.95 < 1
+
+    class Unpicklable:
+        def result(self):
+            raise pickle.PicklingError("a lambda in the scenario")
+
+    assert M._result(Unpicklable(), lambda k: ("here", k), 1.3) == ("here", 1.3)
+
+
+def test_a_half_starts_on_the_grid_its_parent_failed_on(monkeypatch):
+    starts = []
+    assert _planted_boxes(monkeypatch, 0.25, starts=starts)(7).status == "certified"
+    assert starts == [0, 1, 2, 2, 1, 2, 2]  # P, its low half and quarters, its high half and quarters
+
+
+def test_a_half_predicted_to_fail_runs_its_own_fixpoint_where_the_budget_cannot_split_it(monkeypatch):
+    """P fails; its low half would be halved unseen, but a budget of 3 fixpoints has no room for
+    its halves: the half runs its fixpoint, fails, and the answer is undecided with that box."""
+    cert = _planted_boxes(monkeypatch, 0.25, excess=(1.0, -1.0))(3)
+    assert cert.status == "undecided" and cert.boxes == 2
+    assert "proved 0.0% of its volume in 2 of at most 3 boxes" in cert.reason and "1 others not tried" in cert.reason
+
+
+def test_a_box_halved_six_times_that_still_fails_ends_the_branch_and_bound(monkeypatch):
+    """A box of 1/64 of P is not halved again (a corner chase): undecided, depth first, after the
+    seven fixpoints down to it, whatever the budget."""
+    cert = _planted_boxes(monkeypatch, 1 / 128)(1000)
+    assert cert.status == "undecided" and cert.boxes == R.SPLITS + 1
+    assert f"{R.SPLITS} halvings of P deep" in cert.reason and "proved 0.0% of its volume" in cert.reason
 
 
 def test_a_half_where_the_failing_image_still_leaves_is_halved_without_a_fixpoint(monkeypatch):
@@ -803,7 +860,7 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
     """With ``goal`` (gap_goal, boxes) the first certificate is tried at the knob value whose gap
     is the goal, rounded up to 4 digits, with the branch and bound's budget on the finest grid.
     Where boxes of P certify it the search stops there (the gap at most the goal); where P at
-    once does, the bisection goes on above it; where it fails, the bisection looks below it."""
+    once does, the bisection goes on above it; where it fails, the plain search follows."""
     calls = []
 
     class Cert:
@@ -822,9 +879,8 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
 
     monkeypatch.setattr(M, "_certified", certified)
     tol, lines = 0.02, []
-    lower, cert, upper, cex = M._search(
-        sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lines.append, goal=(0.05, 64)
-    )
+    search = lambda goal: M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lines.append, goal=goal)
+    lower, cert, upper, cex = search((0.05, 64))
     goal = float(M.outward(upper * 0.95, 1))
     assert 1.3 <= upper <= 1.3 * (1 + tol) and calls[0] == (goal, 64, R.REFINE) and (upper - goal) / upper <= 0.05
     assert all(b == 1 for _, b in calls[1:]) and calls[-1] == (upper, 1)  # then plain ones; the last: the consistency check
@@ -833,12 +889,14 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
     elif plain_to >= goal:
         assert plain_to * (1 - tol) <= lower <= plain_to and "yes, P at once" in " ".join(lines)
     else:
-        assert plain_to * (1 - tol) <= lower <= plain_to and all(k < goal for k, _ in calls[1:-1])
+        after = calls[1:]
+        calls.clear()
+        assert search(None)[0] == lower and calls == after  # the plain search, call for call
 
 
 @pytest.mark.parametrize("bug", [False, True], ids=["sound", "a certificate at the falsified value"])
 def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bug):
-    """With an executor ``side`` the consistency check runs there, on the finest grid, while the
+    """With an executor ``side`` the consistency check runs there, from the coarsest grid, while the
     goal's branch and bound runs here (a thread pool stands in for the second process): its
     answer still decides, and a certificate at the falsified value stops the search."""
     checks = []
@@ -868,7 +926,7 @@ def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bu
         else:
             lower, _, upper, _ = search(side)
             assert lower == float(M.outward(upper * 0.95, 1))
-    assert len(checks) == 1 and checks[0][1] == R.REFINE and not checks[0][2]  # one check, in the side thread
+    assert len(checks) == 1 and checks[0][1] == 0 and not checks[0][2]  # one check, every grid in turn, in the side thread
     assert 1.3 <= checks[0][0] <= 1.3 * 1.02
 
 
@@ -877,13 +935,15 @@ def test_a_certificate_in_the_second_process_is_the_one_computed_here():
     """The consistency check's process (spawned: its own JAX) gets the knob value by pickle and
     returns the same certificate as this process."""
     pt = M._point(sj.paper_scenario("deadzone"), "spread", 1.0, DT, None)
-    with M._beside(64) as side:
+    with M._beside(64, True) as side:
         there = side.submit(M._certified, pt, "layer", M.MAIN, 0).result()
     here = M._certified(pt, "layer", M.MAIN, 0)
     assert there.status == here.status == "certified"
     assert (there.cells, there.lam1, there.lam2) == (here.cells, here.lam1, here.lam2)
     assert np.array_equal(there.cell_boxes["reach"], here.cell_boxes["reach"])
-    assert isinstance(M._beside(1), contextlib.nullcontext)
+    for boxes, wanted in ((1, True), (64, False)):
+        with M._beside(boxes, wanted) as side:
+            assert side is None
 
 
 @pytest.mark.parametrize(
