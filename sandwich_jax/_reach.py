@@ -654,8 +654,9 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
     # depth first over boxes of P (flat coordinates); the low half of a split first. A half in
     # which the failing item of its parent's fixpoint still leaves the band (``_split``'s excess)
     # is halved again at once, without a fixpoint of its own (a heuristic: a fixpoint there would
-    # most likely fail at the same cell); its halves run theirs
-    # A half starts on the grid its parent failed on (the coarser ones failed there)
+    # most likely fail at the same cell); its halves run theirs. A half starts on the grid its
+    # parent failed on (the coarser ones failed there); a box SPLITS halvings deep that still
+    # fails ends the search
     todo, leaves, runs, evaluated = [(p_lo, p_hi, None, 0, 0)], [], 0, 0
 
     def say(box, what, fixpoint=True):
