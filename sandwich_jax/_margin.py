@@ -42,7 +42,7 @@ from ._laws import measured_box
 from ._measurement import sliding_bounds
 from ._montecarlo import simulate_draws, trace_draws
 from ._nonlinearities import dead_zone
-from ._reach import GRID, MAX_ITEMS, REFINE, certify_layer
+from ._reach import GRID, MAX_ITEMS, REFINE, certify_layer, refinements
 from ._report import clopper_pearson_upper, per_draw_arrays
 from ._scenario import Scenario, SetsError, check_positive_sets
 from ._uncertain import flat_names, flat_nominal_radius, structure
@@ -251,7 +251,7 @@ def _grid_level(cert) -> int:
     """How often the layer fixpoint's first grid was refined for ``cert`` (0 for the one-step
     certificate)."""
     edges = (getattr(cert, "cell_boxes", None) or {}).get("x1_edges")
-    return 0 if edges is None else round(math.log2((len(edges) - 1) / GRID[0]))
+    return 0 if edges is None else refinements(edges, GRID[0])
 
 
 def _paper_x0_in_layer(pt: _Point) -> bool:

@@ -184,6 +184,11 @@ def _items(sc: Scenario, sets, grid: _Grid, idx) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
+def refinements(x1_edges, first: int) -> int:
+    """How often a grid of ``first`` columns was doubled to have the column edges ``x1_edges``."""
+    return round(math.log2((len(x1_edges) - 1) / first))
+
+
 def _entered(sc: Scenario, sts: _Setup, sets, grid: _Grid, b1: float) -> np.ndarray:
     """The cells that meet the entered set |s| <= eps(y) (3.9)-(3.11), |x1| <= b1: for some possible
     sign class of the measurements, the cell holds an s with |s| <= eps of that class (an outer cover)."""
@@ -285,7 +290,8 @@ def _images(sts: _Setup, sets, items: dict, vup_hi, band: float, b1: float, cap:
     At most ``cap`` items are evaluated in all: past it, loose items are kept as they are (sound)
     and an item that still leaves the band ends the evaluation as {"budget": True}.
     The final items go to ``absorb(items, results)`` as they are found (memory: one depth at a
-    time), with the keys ``absorbed`` (of the items, of the results; default ``_ABSORBED``). Returns (items absorbed, None) or, if an item stays outside after refinement, (0, its
+    time), with the keys ``absorbed`` (of the items, of the results; default ``_ABSORBED``).
+    Returns (items absorbed, None) or, if an item stays outside after refinement, (0, its
     record)."""
     used = kept = 0
     dt = sts.dt
@@ -672,7 +678,7 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
         else:
             sets = _box_sets(sc, full, lo, hi)
             out = _one_box(sts, sets, region, b1, shape, refine, max_items, level)
-            level = round(math.log2((len(out["cell_boxes"]["x1_edges"]) - 1) / shape[0]))
+            level = refinements(out["cell_boxes"]["x1_edges"], shape[0])
             runs += 1
             evaluated += out["cells"]
             item, vup_hi = (out["diagnostic"] or {}).pop("_item", None), out["v_bounds"][0]
