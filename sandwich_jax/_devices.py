@@ -123,6 +123,20 @@ def gather(tree):
     return jax.tree.map(np.asarray, tree)
 
 
+def row_blocks(arr, m: int) -> list:
+    """The first ``m`` rows of an output of a call compiled with :func:`gathered`, as numpy arrays of
+    its distinct shards in row order. On the CPU they are views of XLA's buffers, not copies: a
+    large output is read where it was computed instead of copied into fresh host memory."""
+    blocks, rows = [], 0
+    for shard in sorted(arr.addressable_shards, key=lambda sh: sh.index[0].start or 0):
+        start = shard.index[0].start or 0
+        if start == rows < m:  # the next rows (a replicated output's other copies start at 0 again)
+            block = np.asarray(shard.data)[: m - rows]
+            blocks.append(block)
+            rows += len(block)
+    return blocks
+
+
 def share_from_writer(blobs: list[bytes]) -> list[bytes]:
     """``blobs`` as process 0 has them, in every process (the other processes pass as many
     placeholders): how process 0 hands out what it alone read from disk, in two broadcasts."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -27,17 +28,47 @@ class Envelope:
     draws: int  # finite draws that entered the envelope
 
 
-def _signal_stats(arr, finite: np.ndarray) -> tuple:
-    """min, max and the QUANTILES of one signal (m, T, ...) over its finite draws, each (T, ...)."""
-    vals = np.asarray(arr)[finite]
-    if vals.shape[0] == 0:
-        vals = np.full((1, *arr.shape[1:]), np.nan)
-    # The draws sorted along a contiguous last axis first: np.quantile of sorted data takes the
-    # same order statistics (the same numbers; of tied -0 and +0 either may come), about 2x faster
-    # than partitioning along axis 0; it may reorder its own sorted copy.
-    ordered = np.asarray(np.sort(np.moveaxis(vals, 0, -1), axis=-1), dtype=np.float64)
-    qs = np.quantile(ordered, QUANTILES, axis=-1, overwrite_input=True)
-    return (vals.min(0).astype(np.float64), vals.max(0).astype(np.float64), *qs)
+def _quantile(ordered: np.ndarray, q: float) -> np.ndarray:
+    """``np.quantile(ordered, q, axis=-1)`` in float64 of data sorted along its last axis, the same
+    numbers: the default ("linear") method interpolates the two order statistics around the virtual
+    index (n - 1) q at its fractional part, which is what np.quantile of that pair alone computes at
+    that fraction. A row with a NaN (sorted last) gives NaN, as np.quantile does."""
+    n = ordered.shape[-1]
+    index = (n - 1) * q
+    j = int(np.floor(index))
+    pair = np.asarray(ordered[..., [j, min(j + 1, n - 1)]], dtype=np.float64)
+    return np.where(np.isnan(ordered[..., -1]), np.nan, np.quantile(pair, index - j, axis=-1))
+
+
+_LOCK = threading.Lock()  # one chunk at a time owns the scratch buffers
+_SCRATCH: dict = {}  # signal -> the (rows, draws) buffer its draws are sorted in, kept between chunks
+
+
+def _draws_last(name: str, blocks: list, finite: np.ndarray) -> np.ndarray:
+    """The finite draws of one signal's blocks (m_i, T, ...) as the columns of a (T x ..., draws)
+    array: one transposing copy into a buffer kept from an earlier chunk with as many rows and at
+    least as many draws (fresh memory was the slowest part of taking in a chunk on a VM that
+    returns freed pages to its host: 0.4 s for 50 MB; docs/performance.md)."""
+    rows, m = int(np.prod(blocks[0].shape[1:], dtype=int)), sum(len(b) for b in blocks)
+    buf = _SCRATCH.get(name)
+    if buf is None or buf.shape[0] != rows or buf.shape[1] < m or buf.dtype != blocks[0].dtype:
+        buf = _SCRATCH[name] = np.empty((rows, m), blocks[0].dtype)
+    buf = buf[:, :m]  # a shorter last chunk sorts in the same memory
+    col = 0
+    for block in blocks:
+        buf[:, col : col + len(block)] = block.reshape(len(block), rows).T
+        col += len(block)
+    return buf if finite.all() else buf[:, finite]
+
+
+def _sort_rows(arrays: list, parts: int) -> None:
+    """Sort every row of ``arrays`` in place, in about ``parts`` equal pieces on the host's cores
+    (NumPy's sort releases the GIL)."""
+    total = sum(len(a) for a in arrays)
+    step = max(1, -(-total // parts))
+    pieces = [a[i : i + step] for a in arrays for i in range(0, len(a), step)]
+    for job in [_pool().submit(piece.sort, axis=-1) for piece in pieces]:
+        job.result()
 
 
 @functools.lru_cache(maxsize=1)
@@ -46,14 +77,23 @@ def _pool() -> ThreadPoolExecutor:
 
 
 def chunk_stats(rec: dict, finite: np.ndarray) -> dict:
-    """Stats of one chunk's recorded signals ({signal: (m, T, ...)}) over its draws that stayed
-    finite: ``{"count": k, "<signal>/<stat>": (T, ...)}``. The signals take turns on the host's
-    cores (NumPy's sort and partition release the GIL); each signal's numbers are its own."""
-    out = {"count": np.array(int(finite.sum()))}
-    done = {name: _pool().submit(_signal_stats, arr, finite) for name, arr in rec.items()}
-    for name, job in done.items():
-        for stat, value in zip(STATS, job.result()):
-            out[f"{name}/{stat}"] = value
+    """Stats of one chunk's recorded signals over its draws that stayed finite: ``rec`` holds each
+    signal as blocks of draws in draw order ({signal: [(m_i, T, ...)]}, as
+    ``_devices.row_blocks`` gives them), ``finite`` (sum m_i,) says which draws enter. Returns
+    ``{"count": k, "<signal>/<stat>": (T, ...)}``, min and max exactly as np.min and np.max, the
+    quantiles as np.quantile, of the finite draws (NaN where there are none)."""
+    count = int(finite.sum())
+    out = {"count": np.array(count)}
+    with _LOCK:
+        cols = {name: _draws_last(name, blocks, finite) for name, blocks in rec.items()}
+        if count:
+            ends = {name: (c.min(axis=-1), c.max(axis=-1)) for name, c in cols.items()}
+            _sort_rows(list(cols.values()), os.cpu_count() or 1)
+        for name, c in cols.items():
+            shape = rec[name][0].shape[1:]
+            stats = (*ends[name], *(_quantile(c, q) for q in QUANTILES)) if count else [np.full(len(c), np.nan)] * len(STATS)
+            for stat, value in zip(STATS, stats):
+                out[f"{name}/{stat}"] = np.asarray(value, dtype=np.float64).reshape(shape)
     return out
 
 

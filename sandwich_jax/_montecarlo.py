@@ -31,7 +31,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from . import _envelope
 from ._config import Recording, SimConfig, check_int, check_positive, with_overrides
-from ._devices import DRAWS, draw_devices, draw_mesh, gather, gathered, is_writer, share_from_writer, to_global
+from ._devices import DRAWS, draw_devices, draw_mesh, gather, gathered, is_writer, row_blocks, share_from_writer, to_global
 from ._engine import run_batch
 from ._fingerprint import differences, fingerprint, program_hash, provenance
 from ._io import atomic_savez, atomic_write_json
@@ -241,11 +241,12 @@ class ChunkResult(NamedTuple):
 
 
 def _chunk_result(sc: Scenario, s: MonteCarloSettings, out, m: int) -> ChunkResult:
-    p, metrics, rec = gather(out)
-    first = lambda tree: jax.tree.map(lambda a: a[:m], tree)
+    p, metrics, rec = out
+    first = lambda tree: jax.tree.map(lambda a: a[:m], gather(tree))
     draws = per_draw_arrays(first(metrics), s.config.n_steps, s.config.dt)
     params = flatten(sc.uncertain_params(), first(p))
-    env = _envelope.chunk_stats(first(rec), ~draws["nonfinite"]) if rec is not None else None
+    blocks = {name: row_blocks(a, m) for name, a in rec.items()} if rec is not None else None  # read in place
+    env = _envelope.chunk_stats(blocks, ~draws["nonfinite"]) if rec is not None else None
     return ChunkResult(draws, params, env)
 
 

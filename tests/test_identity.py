@@ -36,7 +36,9 @@ def test_envelope_statistics_of_sorted_draws_are_the_same_numbers(draws):
     }
     rec["s"][:, 3] = np.nan  # a NaN column: the quantiles and the extremes say NaN alike
     for finite in (np.ones(draws, bool), rng.random(draws) < 0.5, np.zeros(draws, bool)):
-        new, old = _envelope.chunk_stats(rec, finite), _old_chunk_stats(rec, finite)
+        cut = draws // 3  # blocks of draws as the shards of a chunk come (the first may be empty)
+        blocks = {name: [a[:cut], a[cut:]] for name, a in rec.items()}
+        new, old = _envelope.chunk_stats(blocks, finite), _old_chunk_stats(rec, finite)
         assert new.keys() == old.keys()
         for k in old:
             assert new[k].dtype == old[k].dtype and new[k].shape == old[k].shape, k
