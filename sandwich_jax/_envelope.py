@@ -41,7 +41,7 @@ def _quantile(ordered: np.ndarray, q: float) -> np.ndarray:
 
 
 _LOCK = threading.Lock()  # one chunk at a time owns the scratch buffers
-_SCRATCH: dict = {}  # signal -> the (rows, draws) buffer its draws are sorted in, kept between chunks
+_SCRATCH: dict = {}  # (signal, dtype) -> the (rows, draws) buffer its draws are sorted in, kept between chunks
 
 
 def _draws_last(name: str, blocks: list, finite: np.ndarray) -> np.ndarray:
@@ -50,9 +50,10 @@ def _draws_last(name: str, blocks: list, finite: np.ndarray) -> np.ndarray:
     least as many draws (fresh memory was the slowest part of taking in a chunk on a VM that
     returns freed pages to its host: 0.4 s for 50 MB; docs/performance.md)."""
     rows, m = int(np.prod(blocks[0].shape[1:], dtype=int)), sum(len(b) for b in blocks)
-    buf = _SCRATCH.get(name)
-    if buf is None or buf.shape[0] != rows or buf.shape[1] < m or buf.dtype != blocks[0].dtype:
-        buf = _SCRATCH[name] = np.empty((rows, m), blocks[0].dtype)
+    key = (name, blocks[0].dtype)
+    buf = _SCRATCH.get(key)
+    if buf is None or buf.shape[0] != rows or buf.shape[1] < m:
+        buf = _SCRATCH[key] = np.empty((rows, m), blocks[0].dtype)
     buf = buf[:, :m]  # a shorter last chunk sorts in the same memory
     col = 0
     for block in blocks:
