@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk-size",
         type=_number(int, "--chunk-size", 0),
         default=None,
-        help=f"draws per compiled call (default: balanced chunks of at most {PROGRESS_CHUNK}; at most --n)",
+        help=f"draws per compiled call (default: balanced chunks of at most {PROGRESS_CHUNK} on CPUs, 262144 per GPU; at most --n)",
     )
     p.add_argument(
         "--out", type=folder("--out"), default=Path("results"), help="output folder; results go to OUT/<actuator>/ (default results/)"
@@ -623,17 +623,19 @@ def _main(argv, stage: Stage) -> int:
         _err(f"montecarlo.py: note: --chunk-size={args.chunk_size} is more than --n={args.n}: using chunks of {args.n}")
     import jax
 
-    from sandwich_jax._montecarlo import balanced_chunk
-
-    args.chunk = min(args.chunk_size, args.n) if args.chunk_size else balanced_chunk(args.n, PROGRESS_CHUNK)
-
     if args.x64:
         jax.config.update("jax_enable_x64", True)
     use_compile_cache(args, jax)
     if (code := start_cluster(args, "montecarlo.py")) is not None:
         return code
     import sandwich_jax as sj
+    from sandwich_jax._montecarlo import balanced_chunk, chunk_cap
 
+    args.chunk = (
+        min(args.chunk_size, args.n)
+        if args.chunk_size
+        else balanced_chunk(args.n, chunk_cap(sj.draw_devices(args.devices), PROGRESS_CHUNK))
+    )
     todo, reused = plan(args, sj)
     writer = sj.cluster.is_writer()  # process 0 alone writes: the folders it checks and holds
     mine = [args.out / act for act in (ACTUATORS if args.actuator == "both" else (args.actuator,))] if writer else []

@@ -39,7 +39,8 @@ from ._report import PER_DRAW, Report, Traces, environment, per_draw_arrays, tra
 from ._scenario import Scenario, check_positive_sets
 from ._uncertain import SAMPLINGS, flat_names, flat_nominal_radius, flatten, sample_true, structure
 
-DEFAULT_CHUNK = 16384  # draws per chunk: large enough to amortise each scan step over the batch
+DEFAULT_CHUNK = 16384  # draws per chunk on CPUs: large enough to amortise each scan step over the batch
+GPU_CHUNK_PER_DEVICE = 262144  # an accelerator needs far more draws in flight to fill its cores
 MAX_TRACE_POINTS = 20000
 LANES = 16
 
@@ -94,6 +95,13 @@ class MonteCarloSettings:
         return fingerprint(self.provenance(sc))
 
 
+def chunk_cap(devices, cpu: int = DEFAULT_CHUNK) -> int:
+    """The most draws per chunk by default on ``devices``: ``cpu`` on CPUs (whose devices share
+    one machine's caches and memory), GPU_CHUNK_PER_DEVICE per accelerator otherwise (a 262,144-draw
+    chunk records 1.3 GB of envelope signals)."""
+    return cpu if all(d.platform == "cpu" for d in devices) else GPU_CHUNK_PER_DEVICE * len(devices)
+
+
 def balanced_chunk(n: int, cap: int = DEFAULT_CHUNK) -> int:
     """Draws per chunk by default: the fewest chunks of at most ``cap`` draws, balanced."""
     return -(-n // -(-n // cap))
@@ -113,8 +121,8 @@ def plan_montecarlo(
 ) -> MonteCarloSettings:
     """Check every setting of a Monte Carlo before any compilation; return the resolved settings.
 
-    The chunk size defaults to balanced chunks of at most DEFAULT_CHUNK draws and is rounded up to a
-    multiple of 16 x the device count (an odd per-device batch ran the loop 2x slower on the CPU).
+    The chunk size defaults to balanced chunks of at most ``chunk_cap(devices)`` draws (16,384 on
+    CPUs, 262,144 per GPU) and is rounded up to a multiple of 16 x the device count (an odd per-device batch ran the loop 2x slower on the CPU).
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
@@ -124,10 +132,11 @@ def plan_montecarlo(
     if sampling not in SAMPLINGS:
         raise ValueError(f"sampling={sampling!r} is invalid: use one of {SAMPLINGS}")
     check_positive_sets(scenario, spread)
+    devs = draw_devices(devices)
     if chunk_size is None:
-        chunk_size = balanced_chunk(n)
+        chunk_size = balanced_chunk(n, chunk_cap(devs))
     check_int("chunk_size", chunk_size)
-    ndev = len(draw_devices(devices))
+    ndev = len(devs)
     chunk_size = -(-chunk_size // (LANES * ndev)) * (LANES * ndev)
     return MonteCarloSettings(
         n=int(n),
@@ -355,7 +364,8 @@ def run_montecarlo(
       sampling: "uniform" inside the box, or "vertices" (random corners).
       devices: None (every device of every process; on a CPU one per core), an int (the first k
         of each process) or a list.
-      chunk_size: draws per compiled call (default: balanced chunks of at most 16384), rounded up
+      chunk_size: draws per compiled call (default: balanced chunks of at most 16384 on CPUs,
+        262,144 per GPU), rounded up
         to a multiple of 16 x the device count.
       progress: called as ``progress(draws_done, n)`` after each chunk.
       checkpoint_dir: if given, each finished chunk is saved there atomically and a rerun with the

@@ -156,6 +156,26 @@ def test_same_seed_same_results_whatever_the_chunk_size_and_device_count():
     assert not np.array_equal(other["param_a1"], base["param_a1"])
 
 
+def test_default_chunks_are_sized_per_backend():
+    """CPUs get chunks of at most 16,384 draws, accelerators 262,144 per device (a GPU needs far
+    more draws in flight); balanced chunks never pass the cap and cover n in the fewest chunks."""
+    from types import SimpleNamespace
+
+    from sandwich_jax._montecarlo import balanced_chunk, chunk_cap, plan_montecarlo
+
+    cpu, gpu = SimpleNamespace(platform="cpu"), SimpleNamespace(platform="gpu")
+    assert chunk_cap([cpu, cpu]) == 16384 and chunk_cap([cpu], cpu=4096) == 4096
+    assert chunk_cap([gpu]) == 262144 and chunk_cap([gpu] * 4, cpu=4096) == 4 * 262144
+    for n in (1, 999, 16384, 16385, 1_000_000):
+        for cap in (4096, 16384, 1 << 20):
+            size = balanced_chunk(n, cap)
+            assert size <= cap and -(-n // size) == -(-n // cap)
+    # this machine's devices are CPUs: the library's default is the CPU cap, balanced (10,000),
+    # rounded up to a multiple of 16 x the device count
+    lanes = 16 * len(sj.draw_devices())
+    assert plan_montecarlo(sj.paper_scenario("backlash"), 20000).chunk_size == -(-10000 // lanes) * lanes
+
+
 @pytest.mark.slow  # twin of test_same_seed_same_results_whatever_the_chunk_size_and_device_count (1 vs 2 devices in-process)
 def test_one_cpu_device_in_a_fresh_process_gives_identical_per_draw_results(tmp_path):
     """A process that only ever had one CPU device (JAX_NUM_CPU_DEVICES=1) against this one."""
