@@ -42,8 +42,9 @@ def _cpu_model() -> str:
 
 
 def _engine(sc, n, t_final, dtype="float32", **kw):
-    """A timed call of the engine (``run_montecarlo``'s own simulation time, the host's envelope
-    statistics included when it records), warmed up: ``(call, compile seconds)``."""
+    """A timed call of the engine (``run_montecarlo``'s own simulation time and the CPU time of all
+    its threads, the host's envelope statistics included when it records), warmed up:
+    ``(call, compile seconds)``, ``call() -> (wall s, CPU s)``."""
     import jax
 
     import sandwich_jax as sj
@@ -54,7 +55,8 @@ def _engine(sc, n, t_final, dtype="float32", **kw):
 
     def call():
         with x64:
-            return sj.run_montecarlo(sc, n, t_final=t_final, **quiet).timing["simulate_s"]
+            timing = sj.run_montecarlo(sc, n, t_final=t_final, **quiet).timing
+            return timing["simulate_s"], timing["simulate_cpu_s"]
 
     with x64:
         first = sj.run_montecarlo(sc, n, t_final=t_final, **quiet)  # compiles and warms up
@@ -83,9 +85,9 @@ def _kernel(sc, n, t_final):
     jax.block_until_ready(fn(p, x0))
 
     def call():
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn(p, x0))
-        return time.perf_counter() - t
+        return time.perf_counter() - t, time.process_time() - c
 
     return call, compile_s
 
@@ -97,23 +99,44 @@ def _reference_row(sc, n, t_final):
     import sandwich_jax as sj
 
     params = sj.run_montecarlo(sc, n, t_final=1e-3, worst=0, traces=0, envelope_points=0).params
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     simulate_reference(sc, {k: v.astype(np.float64) for k, v in params.items()}, t_final=t_final, dt=1e-3)
-    dt = time.perf_counter() - t
-    steps = int(round(t_final / 1e-3))
-    return {"label": "NumPy reference (float64, vectorised)", "draws": n, "steps": steps, "rate": n * steps / dt, "rates": [n * steps / dt]}
+    dt, cpu = time.perf_counter() - t, time.process_time() - c
+    work = n * int(round(t_final / 1e-3))
+    return {
+        "label": "NumPy reference (float64, vectorised)",
+        "draws": n,
+        "steps": work // n,
+        "rate": work / dt,
+        "rates": [work / dt],
+        "cpu_rate": work / cpu,
+    }
 
 
 def _timed_rows(rows: dict, n: int, steps: int, reps: int) -> list[dict]:
-    """Every row of ``rows`` ({label: (call, compile seconds)}) timed ``reps`` times, taking turns."""
+    """Every row of ``rows`` ({label: (call, compile seconds)}) timed ``reps`` times, taking turns:
+    the median rate per wall-clock second and per CPU second (of all threads: the work, which does
+    not depend on the share of a loaded machine the row got)."""
     seconds = {label: [] for label in rows}
     for _ in range(reps):
         for label, (call, _) in rows.items():
             seconds[label].append(call())
     out = []
     for label, (_, compile_s) in rows.items():
-        rates = sorted(n * steps / s for s in seconds[label])
-        out.append({"label": label, "draws": n, "steps": steps, "rate": rates[len(rates) // 2], "rates": rates, "compile_s": compile_s})
+        rates = sorted(n * steps / wall for wall, _ in seconds[label])
+        cpu_rates = sorted(n * steps / cpu for _, cpu in seconds[label])
+        median = lambda v: v[len(v) // 2]
+        out.append(
+            {
+                "label": label,
+                "draws": n,
+                "steps": steps,
+                "rate": median(rates),
+                "rates": rates,
+                "cpu_rate": median(cpu_rates),
+                "compile_s": compile_s,
+            }
+        )
     return out
 
 
@@ -181,17 +204,19 @@ def _run(args, sj, writer: bool) -> int:
     timed = [reference, *_timed_rows(rows, n, int(round(t / PAPER_DT)), args.reps)]
     if not writer:
         return 0
-    base = next(r["rate"] for r in timed if r["label"] == BASELINE)
+    base = next(r for r in timed if r["label"] == BASELINE)
     print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; jax {jax.__version__}; load average {_load()}")
     print(f"platform: {devices[0].platform} ({', '.join(kinds)}), {n_dev} device(s) in {jax.process_count()} process(es)")
     print(f"Section 5 backlash scenario, dt = 1e-3 s, {n} draws x {int(round(t / PAPER_DT))} steps, median of {args.reps} turns")
     print(f"(every row on all {n_dev} devices unless it says otherwise; the NumPy reference over 1,000 steps)")
-    head = f"{'configuration':52s} {'draw-steps/s':>13s} {'x no rec.':>9s} {'x NumPy':>8s} {'compile s':>9s}"
+    print("x no rec.: the rate over the engine's without recording, per wall-clock second and per CPU second")
+    head = f"{'configuration':52s} {'draw-steps/s':>13s} {'x no rec.':>9s} {'(CPU)':>6s} {'x NumPy':>8s} {'compile s':>9s}"
     print(head)
     print("-" * len(head))
     for r in timed:
         compile_s = f"{r['compile_s']:9.2f}" if "compile_s" in r else f"{'':9s}"
-        print(f"{r['label']:52s} {r['rate']:13.3g} {r['rate'] / base:9.2f} {r['rate'] / reference['rate']:8.1f} {compile_s}")
+        ratio, cpu_ratio = r["rate"] / base["rate"], r["cpu_rate"] / base["cpu_rate"]
+        print(f"{r['label']:52s} {r['rate']:13.3g} {ratio:9.2f} {cpu_ratio:6.2f} {r['rate'] / reference['rate']:8.1f} {compile_s}")
     result = {
         "machine": _cpu_model(),
         "cores": os.cpu_count(),

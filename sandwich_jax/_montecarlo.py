@@ -280,7 +280,7 @@ def _chunks(
     t0 = time.perf_counter()
     compiled = fn.lower(seed, spread, indices(0)).compile()  # once, outside the timed loop
     timing["compile_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     pending = compiled(seed, spread, indices(todo[0]))  # asynchronous: returns before the chunk is done
     for j, start in enumerate(todo):
         out = pending
@@ -290,6 +290,7 @@ def _chunks(
         if ckpt:
             ckpt.save(start, result)
         timing["simulate_s"] = time.perf_counter() - t0
+        timing["simulate_cpu_s"] = time.process_time() - c0  # every thread's: the work, whatever share of the machine the run gets
         timing["draws_simulated"] += len(result.draws["reached"])
         yield start, result
 
@@ -432,7 +433,14 @@ def resolve_run(
 
 
 def new_timing(s: MonteCarloSettings) -> dict:
-    return {"compile_s": 0.0, "simulate_s": 0.0, "chunks": -(-s.n // s.chunk_size), "chunks_resumed": 0, "draws_simulated": 0}
+    return {
+        "compile_s": 0.0,
+        "simulate_s": 0.0,
+        "simulate_cpu_s": 0.0,
+        "chunks": -(-s.n // s.chunk_size),
+        "chunks_resumed": 0,
+        "draws_simulated": 0,
+    }
 
 
 def simulate_chunks(sc, s, devs, ckpt, timing, starts, progress) -> dict[int, ChunkResult]:
@@ -473,7 +481,10 @@ def assemble_report(
         wall_s=time.perf_counter() - wall0,
         draw_steps_per_s=simulated * config.n_steps / sim_s if simulated and sim_s > 0 else None,
     )
-    timing = {k: timing[k] for k in ("compile_s", "simulate_s", "traces_s", "wall_s", "draw_steps_per_s", "chunks", "chunks_resumed")}
+    timing = {
+        k: timing[k]
+        for k in ("compile_s", "simulate_s", "simulate_cpu_s", "traces_s", "wall_s", "draw_steps_per_s", "chunks", "chunks_resumed")
+    }
     return Report(
         scenario=scenario,
         settings=s,

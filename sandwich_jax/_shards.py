@@ -134,6 +134,6 @@ def merge_shards(folders, *, devices=None) -> Report:
                 f"shard {m['shard'][0]}/{k} in {folder} is unfinished ({len(absent)} of {len(m['chunks'])} chunks missing): rerun its command to resume"
             )
         by_start.update(chunks)
-        for key in ("compile_s", "simulate_s", "draws_simulated", "chunks_resumed"):
+        for key in ("compile_s", "simulate_s", "simulate_cpu_s", "draws_simulated", "chunks_resumed"):
             timing[key] += m["timing"][key]
     return assemble_report(scenario, s, by_start, tuple(draw_devices(devices)), timing, wall0)
