@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk-size",
         type=_number(int, "--chunk-size", 0),
         default=None,
-        help=f"draws per compiled call (default: balanced chunks of at most {PROGRESS_CHUNK} on CPUs, 262144 per GPU; at most --n)",
+        help=f"draws per compiled call (default: balanced chunks of at most {PROGRESS_CHUNK} on CPUs, 262144 per accelerator; at most --n)",
     )
     p.add_argument(
         "--out", type=folder("--out"), default=Path("results"), help="output folder; results go to OUT/<actuator>/ (default results/)"
@@ -442,9 +442,13 @@ def open_sinks(args, jobs, sj) -> dict:
 
 def plan(args, sj) -> tuple[list, list]:
     """Validate every setting with the library's own checks; return (jobs to run, finished ones)."""
+    from sandwich_jax._montecarlo import balanced_chunk, chunk_cap
+
     actuators = ACTUATORS if args.actuator == "both" else (args.actuator,)
     try:
-        ndev = len(sj.draw_devices(args.devices))
+        devices = sj.draw_devices(args.devices)
+        ndev = len(devices)
+        args.chunk = min(args.chunk_size, args.n) if args.chunk_size else balanced_chunk(args.n, chunk_cap(devices, PROGRESS_CHUNK))
         config = sj.SimConfig(t_final=args.t_final, dt=args.dt, substeps=args.substeps)
         recording = sj.Recording(traces=args.traces)  # the library's envelope points and worst draws
         jobs = []
@@ -629,14 +633,8 @@ def _main(argv, stage: Stage) -> int:
     if (code := start_cluster(args, "montecarlo.py")) is not None:
         return code
     import sandwich_jax as sj
-    from sandwich_jax._montecarlo import balanced_chunk, chunk_cap
 
-    args.chunk = (
-        min(args.chunk_size, args.n)
-        if args.chunk_size
-        else balanced_chunk(args.n, chunk_cap(sj.draw_devices(args.devices), PROGRESS_CHUNK))
-    )
-    todo, reused = plan(args, sj)
+    todo, reused = plan(args, sj)  # also sets args.chunk: the default chunk size depends on the devices
     writer = sj.cluster.is_writer()  # process 0 alone writes: the folders it checks and holds
     mine = [args.out / act for act in (ACTUATORS if args.actuator == "both" else (args.actuator,))] if writer else []
     for out in mine:

@@ -134,6 +134,8 @@ def row_blocks(arr, m: int) -> list:
             block = np.asarray(shard.data)[: m - rows]
             blocks.append(block)
             rows += len(block)
+    if rows != m:
+        raise RuntimeError(f"the shards of this process hold {rows} of the first {m} rows: gather the output instead")
     return blocks
 
 

@@ -30,9 +30,10 @@ class Envelope:
 
 def _quantile(ordered: np.ndarray, q: float) -> np.ndarray:
     """``np.quantile(ordered, q, axis=-1)`` in float64 of data sorted along its last axis, the same
-    numbers: the default ("linear") method interpolates the two order statistics around the virtual
-    index (n - 1) q at its fractional part, which is what np.quantile of that pair alone computes at
-    that fraction. A row with a NaN (sorted last) gives NaN, as np.quantile does."""
+    values (a zero's sign may differ among tied -0 and +0): the default ("linear") method
+    interpolates the two order statistics around the virtual index (n - 1) q at its fractional
+    part, which is what np.quantile of that pair alone computes at that fraction. A row with a NaN
+    (sorted last) gives NaN, as np.quantile does."""
     n = ordered.shape[-1]
     index = (n - 1) * q
     j = int(np.floor(index))
@@ -40,6 +41,7 @@ def _quantile(ordered: np.ndarray, q: float) -> np.ndarray:
     return np.where(np.isnan(ordered[..., -1]), np.nan, np.quantile(pair, index - j, axis=-1))
 
 
+KEEP_BYTES = 1 << 28  # scratch buffers up to this size are kept between chunks (a CPU chunk's: 33 MB)
 _LOCK = threading.Lock()  # one chunk at a time owns the scratch buffers
 _SCRATCH: dict = {}  # (signal, dtype) -> the (rows, draws) buffer its draws are sorted in, kept between chunks
 
@@ -49,22 +51,26 @@ def _draws_last(name: str, blocks: list, finite: np.ndarray) -> np.ndarray:
     array: one transposing copy into a buffer kept from an earlier chunk with as many rows and at
     least as many draws (fresh memory was the slowest part of taking in a chunk on a VM that
     returns freed pages to its host: 0.4 s for 50 MB; docs/performance.md)."""
-    rows, m = int(np.prod(blocks[0].shape[1:], dtype=int)), sum(len(b) for b in blocks)
+    rows, count = int(np.prod(blocks[0].shape[1:], dtype=int)), int(finite.sum())
     key = (name, blocks[0].dtype)
     buf = _SCRATCH.get(key)
-    if buf is None or buf.shape[0] != rows or buf.shape[1] < m:
-        buf = _SCRATCH[key] = np.empty((rows, m), blocks[0].dtype)
-    buf = buf[:, :m]  # a shorter last chunk sorts in the same memory
-    col = 0
+    if buf is None or buf.shape[0] != rows or buf.shape[1] < count:
+        buf = np.empty((rows, count), blocks[0].dtype)
+        if buf.nbytes <= KEEP_BYTES:
+            _SCRATCH[key] = buf
+    col = start = 0
     for block in blocks:
+        keep = finite[start : start + len(block)]
+        start += len(block)
+        block = block if keep.all() else block[keep]
         buf[:, col : col + len(block)] = block.reshape(len(block), rows).T
         col += len(block)
-    return buf if finite.all() else buf[:, finite]
+    return buf[:, :count]  # a shorter chunk sorts in the same memory
 
 
 def _sort_rows(arrays: list, parts: int) -> None:
-    """Sort every row of ``arrays`` in place, in about ``parts`` equal pieces on the host's cores
-    (NumPy's sort releases the GIL)."""
+    """Sort every row of ``arrays`` in place, in about ``parts`` equal pieces on the envelope's
+    threads (NumPy's sort releases the GIL)."""
     total = sum(len(a) for a in arrays)
     step = max(1, -(-total // parts))
     pieces = [a[i : i + step] for a in arrays for i in range(0, len(a), step)]
@@ -92,7 +98,7 @@ def chunk_stats(rec: dict, finite: np.ndarray) -> dict:
             _sort_rows(list(cols.values()), os.cpu_count() or 1)
         for name, c in cols.items():
             shape = rec[name][0].shape[1:]
-            stats = (*ends[name], *(_quantile(c, q) for q in QUANTILES)) if count else [np.full(len(c), np.nan)] * len(STATS)
+            stats = (*ends[name], *(_quantile(c, q) for q in QUANTILES)) if count else [np.full(len(c), np.nan) for _ in STATS]
             for stat, value in zip(STATS, stats):
                 out[f"{name}/{stat}"] = np.asarray(value, dtype=np.float64).reshape(shape)
     return out

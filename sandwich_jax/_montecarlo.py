@@ -97,9 +97,12 @@ class MonteCarloSettings:
 
 def chunk_cap(devices, cpu: int = DEFAULT_CHUNK) -> int:
     """The most draws per chunk by default on ``devices``: ``cpu`` on CPUs (whose devices share
-    one machine's caches and memory), GPU_CHUNK_PER_DEVICE per accelerator otherwise (a 262,144-draw
-    chunk records 1.3 GB of envelope signals)."""
-    return cpu if all(d.platform == "cpu" for d in devices) else GPU_CHUNK_PER_DEVICE * len(devices)
+    one machine's caches and memory), otherwise GPU_CHUNK_PER_DEVICE per accelerator of this
+    process (a run over several processes gathers each chunk's outputs onto every device, and a
+    262,144-draw chunk records 1.3 GB of envelope signals)."""
+    if all(d.platform == "cpu" for d in devices):
+        return cpu
+    return GPU_CHUNK_PER_DEVICE * max(1, sum(d.process_index == jax.process_index() for d in devices))
 
 
 def balanced_chunk(n: int, cap: int = DEFAULT_CHUNK) -> int:
@@ -122,7 +125,7 @@ def plan_montecarlo(
     """Check every setting of a Monte Carlo before any compilation; return the resolved settings.
 
     The chunk size defaults to balanced chunks of at most ``chunk_cap(devices)`` draws (16,384 on
-    CPUs, 262,144 per GPU) and is rounded up to a multiple of 16 x the device count (an odd per-device batch ran the loop 2x slower on the CPU).
+    CPUs, 262,144 per accelerator) and is rounded up to a multiple of 16 x the device count (an odd per-device batch ran the loop 2x slower on the CPU).
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
@@ -254,8 +257,9 @@ def _chunk_result(sc: Scenario, s: MonteCarloSettings, out, m: int) -> ChunkResu
     first = lambda tree: jax.tree.map(lambda a: a[:m], gather(tree))
     draws = per_draw_arrays(first(metrics), s.config.n_steps, s.config.dt)
     params = flatten(sc.uncertain_params(), first(p))
-    blocks = {name: row_blocks(a, m) for name, a in rec.items()} if rec is not None else None  # read in place
-    env = _envelope.chunk_stats(blocks, ~draws["nonfinite"]) if rec is not None else None
+    env = None
+    if rec is not None:  # the recorded signals read in place, not gathered
+        env = _envelope.chunk_stats({name: row_blocks(a, m) for name, a in rec.items()}, ~draws["nonfinite"])
     return ChunkResult(draws, params, env)
 
 
@@ -290,7 +294,7 @@ def _chunks(
         if ckpt:
             ckpt.save(start, result)
         timing["simulate_s"] = time.perf_counter() - t0
-        timing["simulate_cpu_s"] = time.process_time() - c0  # every thread's: the work, whatever share of the machine the run gets
+        timing["simulate_cpu_s"] = time.process_time() - c0  # every thread's CPU time over the same span
         timing["draws_simulated"] += len(result.draws["reached"])
         yield start, result
 
@@ -366,7 +370,7 @@ def run_montecarlo(
       devices: None (every device of every process; on a CPU one per core), an int (the first k
         of each process) or a list.
       chunk_size: draws per compiled call (default: balanced chunks of at most 16384 on CPUs,
-        262,144 per GPU), rounded up
+        262,144 per accelerator), rounded up
         to a multiple of 16 x the device count.
       progress: called as ``progress(draws_done, n)`` after each chunk.
       checkpoint_dir: if given, each finished chunk is saved there atomically and a rerun with the

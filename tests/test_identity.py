@@ -45,6 +45,31 @@ def test_envelope_statistics_of_sorted_draws_are_the_same_numbers(draws):
             np.testing.assert_array_equal(new[k], old[k], err_msg=k)  # equal values (a zero's sign may differ among -0 and +0 ties)
 
 
+def test_envelope_statistics_of_a_smaller_chunk_after_a_larger_are_the_same_numbers():
+    """The scratch buffer a chunk's draws are sorted in is kept for the next chunk: a smaller
+    chunk (fewer rows' worth of draws, some not finite) after a larger one must not read the
+    larger one's draws."""
+    rng = np.random.default_rng(7)
+    big, small = rng.standard_normal((1000, 9)).astype(np.float32), rng.standard_normal((37, 9)).astype(np.float32)
+    finite = rng.random(37) < 0.7
+    _envelope.chunk_stats({"s": [big]}, np.ones(1000, bool))
+    new, old = _envelope.chunk_stats({"s": [small[:20], small[20:]]}, finite), _old_chunk_stats({"s": small}, finite)
+    for k in old:
+        np.testing.assert_array_equal(new[k], old[k], err_msg=k)
+
+
+def test_envelopes_are_the_same_on_one_device_and_on_all():
+    """The recorded signals are read from each device's shard in place: the envelope of a run on
+    one device and on every device (the same chunks) must be the same numbers."""
+    sc = sj.paper_scenario("backlash")
+    kw = dict(t_final=0.5, chunk_size=64, traces=0, worst=0)
+    one, every = sj.run_montecarlo(sc, 100, devices=1, **kw), sj.run_montecarlo(sc, 100, **kw)
+    assert one.envelope.draws == every.envelope.draws == 100
+    for signal, stats in every.envelope.bands.items():
+        for stat, value in stats.items():
+            np.testing.assert_array_equal(one.envelope.bands[signal][stat], value, err_msg=f"{signal}/{stat}")
+
+
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_recording_changes_no_per_draw_result(dtype):
     """The default recording (envelopes, traced draws) against none, in one dtype: every per-draw

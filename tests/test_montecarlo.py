@@ -163,9 +163,11 @@ def test_default_chunks_are_sized_per_backend():
 
     from sandwich_jax._montecarlo import balanced_chunk, chunk_cap, plan_montecarlo
 
-    cpu, gpu = SimpleNamespace(platform="cpu"), SimpleNamespace(platform="gpu")
+    cpu = SimpleNamespace(platform="cpu", process_index=0)
+    gpu, remote = SimpleNamespace(platform="gpu", process_index=0), SimpleNamespace(platform="gpu", process_index=1)
     assert chunk_cap([cpu, cpu]) == 16384 and chunk_cap([cpu], cpu=4096) == 4096
     assert chunk_cap([gpu]) == 262144 and chunk_cap([gpu] * 4, cpu=4096) == 4 * 262144
+    assert chunk_cap([gpu, gpu, remote, remote]) == 2 * 262144  # per accelerator of this process
     for n in (1, 999, 16384, 16385, 1_000_000):
         for cap in (4096, 16384, 1 << 20):
             size = balanced_chunk(n, cap)
@@ -174,6 +176,26 @@ def test_default_chunks_are_sized_per_backend():
     # rounded up to a multiple of 16 x the device count
     lanes = 16 * len(sj.draw_devices())
     assert plan_montecarlo(sj.paper_scenario("backlash"), 20000).chunk_size == -(-10000 // lanes) * lanes
+
+
+def test_row_blocks_read_the_first_rows_of_a_sharded_or_replicated_output_in_place():
+    """The envelope reads a chunk's recorded signals from the devices' buffers: the blocks must be
+    the output's first m rows in order (sharded: one block per shard; replicated: one copy), views
+    rather than fresh copies, and asking for more rows than there are is an error."""
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    from sandwich_jax._devices import DRAWS, draw_mesh, row_blocks
+
+    mesh = draw_mesh(jax.local_devices())
+    x = np.arange(32 * 3, dtype=np.float32).reshape(32, 3)
+    for spec, per_shard in ((P(DRAWS), 32 // mesh.size), (P(), 32)):
+        arr = jax.device_put(x, NamedSharding(mesh, spec))
+        for m in sorted({1, per_shard - 1, per_shard, per_shard + 1, 32} & set(range(1, 33))):
+            blocks = row_blocks(arr, m)
+            np.testing.assert_array_equal(np.concatenate(blocks), x[:m])
+            assert not any(b.flags.writeable for b in blocks)  # XLA's buffers, read where they are
+        with pytest.raises(RuntimeError, match="32 of the first 33 rows"):
+            row_blocks(arr, 33)
 
 
 @pytest.mark.slow  # twin of test_same_seed_same_results_whatever_the_chunk_size_and_device_count (1 vs 2 devices in-process)
