@@ -121,11 +121,11 @@ def _timed_rows(rows: dict, n: int, steps: int, reps: int) -> list[dict]:
     for _ in range(reps):
         for label, (call, _) in rows.items():
             seconds[label].append(call())
+    median = lambda v: sorted(v)[len(v) // 2]
     out = []
     for label, (_, compile_s) in rows.items():
         rates = sorted(n * steps / wall for wall, _ in seconds[label])
-        cpu_rates = sorted(n * steps / cpu for _, cpu in seconds[label])
-        median = lambda v: v[len(v) // 2]
+        cpu_rates = [n * steps / cpu for _, cpu in seconds[label]]
         out.append(
             {
                 "label": label,

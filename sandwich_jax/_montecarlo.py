@@ -125,7 +125,8 @@ def plan_montecarlo(
     """Check every setting of a Monte Carlo before any compilation; return the resolved settings.
 
     The chunk size defaults to balanced chunks of at most ``chunk_cap(devices)`` draws (16,384 on
-    CPUs, 262,144 per accelerator) and is rounded up to a multiple of 16 x the device count (an odd per-device batch ran the loop 2x slower on the CPU).
+    CPUs, 262,144 per accelerator) and is rounded up to a multiple of 16 x the device count (an
+    odd per-device batch ran the loop 2x slower on the CPU).
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
@@ -369,9 +370,8 @@ def run_montecarlo(
       sampling: "uniform" inside the box, or "vertices" (random corners).
       devices: None (every device of every process; on a CPU one per core), an int (the first k
         of each process) or a list.
-      chunk_size: draws per compiled call (default: balanced chunks of at most 16384 on CPUs,
-        262,144 per accelerator), rounded up
-        to a multiple of 16 x the device count.
+      chunk_size: draws per compiled call (default: balanced chunks of at most 16,384 on CPUs,
+        262,144 per accelerator), rounded up to a multiple of 16 x the device count.
       progress: called as ``progress(draws_done, n)`` after each chunk.
       checkpoint_dir: if given, each finished chunk is saved there atomically and a rerun with the
         same settings, scenario, plant, actuator and controller program, package code and JAX resumes from the
