@@ -383,43 +383,52 @@ _HULL = (  # per cell, over its items: (key, item output, reduction, empty value
 )
 
 
-def _slope(dt: float, gap, rise, progress):
-    """The least slope sigma >= 0 of a barrier s = b + sigma * (progress along x1) that no sample
-    crosses: for each cell, gap = min(0, distance from the cell to the barrier's base), ``rise``
-    an upper bound of the barrier-ward s' over the period and ``progress`` a lower bound of the
-    motion along x1 in the barrier's direction; the cell keeps its samples below the barrier if
-    gap + Ts (rise - sigma progress) <= 0 (checked rounded outward). None if no sigma does."""
-    need = _up(gap + _up(dt * rise))  # the crossing distance with sigma = 0
-    fwd = progress > 0
-    sigma = float(_up(np.max(_up(need[fwd] / _dn(dt * progress[fwd])), initial=0.0) * (1 + 1e-9)))
-    gain = np.where(progress > 0, _dn(_dn(dt * sigma) * progress), _dn(_up(dt * sigma) * progress))
-    return sigma if np.all(_up(need - gain) <= 0) else None
+def _slope(dt: float, gap, rise, progress, met):
+    """Per column (row), the least slope sigma >= 0 of a barrier s = b + sigma * (progress along
+    x1) that no sample crosses: for each cell met by the line (``met``), gap = min(0, distance
+    from the cell to the barrier's base), ``rise`` an upper bound of the barrier-ward s' over the
+    period and ``progress`` a lower bound of the motion along x1 in the barrier's direction; the
+    cell keeps its samples below the barrier if gap + Ts (rise - sigma progress) <= 0 (checked
+    rounded outward). NaN where no sigma does, 0 where the line meets no cell."""
+    with np.errstate(all="ignore"):  # the cells not met may hold empty hulls (+-inf): masked out
+        need = _up(gap + _up(dt * rise))  # the crossing distance with sigma = 0
+        fwd = met & (progress > 0)
+        ratio = np.where(fwd, _up(need / _dn(dt * progress)), -np.inf)
+        sigma = _up(np.max(ratio, axis=1, initial=0.0) * (1 + 1e-9))[:, None]
+        gain = np.where(progress > 0, _dn(_dn(dt * sigma) * progress), _dn(_up(dt * sigma) * progress))
+        holds = np.all(~met | (_up(need - gain) <= 0), axis=1)
+    return np.where(met.any(axis=1), np.where(holds, sigma[:, 0], np.nan), 0.0)
 
 
-def _barrier(dt: float, w: float, es, col: dict, cells, base: float, side: int):
-    """A barrier of one column of width w: s <= base + k dist (``side`` +1) or s >= base - k dist
-    (-1), dist = d (x1 - the column's edge where motion in direction d starts), k >= 0, that no
-    sample of the column's cells ``cells`` crosses (``_slope``, over the cells that meet the
-    barrier's side). The successor of a sample on its side obeys the same line at its own x1, in
-    the column or not. Returns (k, d), or None if neither direction holds."""
+def _barrier(dt: float, w, es, col: dict, cells, base, side: int):
+    """The barriers of columns (rows) of widths w: s <= base + k dist (``side`` +1) or
+    s >= base - k dist (-1), dist = d (x1 - the column's edge where motion in direction d starts),
+    k >= 0, that no sample of the column's cells ``cells`` crosses (``_slope``, over the cells that
+    meet the barrier's side). The successor of a sample on its side obeys the same line at its own
+    x1, in the column or not. Returns per column (k, d), the least k and on a tie d = -1; k = inf
+    (d = 1) where neither direction holds."""
     near = es[1:] if side > 0 else es[:-1]  # the cell's edge towards the barrier
     far = es[:-1] if side > 0 else es[1:]
-    found = []
+    with np.errstate(invalid="ignore"):
+        gap = np.minimum(0.0, _up(side * (near[None, :] - base[:, None])))
+    rise = col["S_hi"] if side > 0 else -col["S_lo"]
+    best_k, best_d = np.full(len(base), np.inf), np.ones(len(base))
     for d in (1, -1):
         prog = col["r2_lo"] if d > 0 else -col["r2_hi"]
-        k = 0.0
-        while True:
-            edge = _up(base + _up(k * w)) if side > 0 else _dn(base - _up(k * w))
-            met = cells & ((far <= edge) if side > 0 else (far >= edge))
-            gap = np.minimum(0.0, _up(side * (near[met] - base)))
-            rise = col["S_hi"][met] if side > 0 else -col["S_lo"][met]
-            k_new = _slope(dt, gap, rise, prog[met]) if met.any() else 0.0
-            if k_new is None or k_new <= k:
-                break
-            k = k_new
-        if k_new is not None:
-            found.append((k_new, d))  # proven on the cells met by the line of slope k >= k_new
-    return min(found) if found else None
+        k, k_new, active = np.zeros(len(base)), np.full(len(base), np.nan), np.ones(len(base), bool)
+        while active.any():  # per column: steepen the line until the cells it meets need no more
+            a = np.flatnonzero(active)
+            edge = _up(base[a] + _up(k[a] * w[a])) if side > 0 else _dn(base[a] - _up(k[a] * w[a]))
+            met = cells[a] & ((far[None, :] <= edge[:, None]) if side > 0 else (far[None, :] >= edge[:, None]))
+            found = _slope(dt, gap[a], rise[a], prog[a], met)
+            stop = np.isnan(found) | (found <= k[a])
+            k_new[a] = found
+            k[a[~stop]] = found[~stop]
+            active[a[stop]] = False
+        # proven on the cells met by the line of slope k >= k_new; the least k, d = -1 on a tie
+        take = ~np.isnan(k_new) & ((k_new < best_k) if d > 0 else (k_new <= best_k))
+        best_k, best_d = np.where(take, k_new, best_k), np.where(take, d, best_d)
+    return best_k, best_d
 
 
 def _line(barriers: dict, rows, side: int, x):
@@ -541,16 +550,18 @@ class _Fixpoint:
             key = np.column_stack([entry, live.sum(1)])
             changed = ~np.all(key == self.key, axis=1)
             self.key[changed] = key[changed]
-            for i in np.flatnonzero(changed):
-                col = {k: cells[k][i] for k in ("S_hi", "S_lo", "r2_lo", "r2_hi")}
-                w = edges[i, 1] - edges[i, 0]
-                for side, base in ((1, entry[i, 1]), (-1, entry[i, 0])):
-                    found = _barrier(dt, w, grid.es, col, live[i], base, side) if live[i].any() and entry[i, 0] <= entry[i, 1] else None
-                    k, d = found if found is not None else (np.inf, 1)
-                    barriers[side]["k"][i], barriers[side]["d"][i], barriers[side]["base"][i] = k, d, base
-                    barriers[side]["anchor"][i] = edges[i, 0] if d > 0 else edges[i, 1]
-                    ends = _line(barriers, [i, i], side, edges[i])
-                    bound[side][i] = ends.max() if side > 0 else ends.min()
+            ch = np.flatnonzero(changed)
+            col = {k: cells[k][ch] for k in ("S_hi", "S_lo", "r2_lo", "r2_hi")}
+            w, has = edges[ch, 1] - edges[ch, 0], live[ch].any(1) & (entry[ch, 0] <= entry[ch, 1])
+            sub = np.flatnonzero(has)
+            for side, base in ((1, entry[ch, 1]), (-1, entry[ch, 0])):
+                k, d = np.full(len(ch), np.inf), np.ones(len(ch))
+                if len(sub):
+                    k[sub], d[sub] = _barrier(dt, w[sub], grid.es, {n: v[sub] for n, v in col.items()}, live[ch][sub], base[sub], side)
+                barriers[side]["k"][ch], barriers[side]["d"][ch], barriers[side]["base"][ch] = k, d, base
+                barriers[side]["anchor"][ch] = np.where(d > 0, edges[ch, 0], edges[ch, 1])
+                ends = _line(barriers, ch, side, edges[ch, 0]), _line(barriers, ch, side, edges[ch, 1])
+                bound[side][ch] = np.maximum(*ends) if side > 0 else np.minimum(*ends)
             allowed = (grid.es[:-1][None, :] <= bound[1][:, None]) & (grid.es[1:][None, :] >= bound[-1][:, None])
             # the images of the visited cells near a changed column, within the barriers
             grew = np.flatnonzero(self.dirty)

@@ -269,11 +269,10 @@ def _barrier_violations(seed: int, cases: int = 300) -> tuple[int, int]:
         col = {"S_lo": S[0], "S_hi": S[1], "r2_lo": r2[0], "r2_hi": r2[1]}
         cells = rng.random(n) < 0.7
         side, base = int(rng.choice([1, -1])), float(rng.uniform(-0.3, 0.3))
-        barrier = R._barrier(dt, e1[1] - e1[0], es, col, cells, base, side)
-        if barrier is None:
+        k, d = (v[0] for v in R._barrier(dt, np.array([e1[1] - e1[0]]), es, {n: v[None] for n, v in col.items()}, cells[None], np.array([base]), side))
+        if not np.isfinite(k):
             continue
         found += 1
-        k, d = barrier
         one = {side: {"k": np.array([k]), "d": np.array([d]), "base": np.array([base]), "anchor": np.array([e1[0] if d > 0 else e1[1]])}}
         line_at = functools.partial(lambda bars, sd, x: R._line(bars, np.zeros(len(x), int), sd, x), one, side)
         j = rng.choice(np.flatnonzero(cells), 4000)
@@ -293,10 +292,26 @@ def test_no_successor_crosses_a_barrier():
     assert found > 100 and crossed == 0
 
 
+def test_the_barriers_of_many_columns_at_once_are_those_of_each_alone():
+    """``_barrier`` runs the columns of a round side by side: each row's (k, d) is the one it
+    gets alone, whatever the other rows need (more steepening rounds, no barrier at all)."""
+    rng = np.random.default_rng(3)
+    dt, es, n, m = 1e-3, np.linspace(-0.4, 0.4, 25), 24, 40
+    S = np.sort(rng.normal(0, 1, (2, m, n)), axis=0) * rng.choice([0.1, 1.0, 10.0], (m, 1))
+    r2 = np.sort(rng.normal(rng.choice([-0.5, 0.5], (m, 1)), 0.3, (2, m, n)), axis=0)
+    col = {"S_lo": S[0], "S_hi": S[1], "r2_lo": r2[0], "r2_hi": r2[1]}
+    cells, base, w = rng.random((m, n)) < 0.7, rng.uniform(-0.3, 0.3, m), rng.uniform(0.01, 0.1, m)
+    for side in (1, -1):
+        k, d = R._barrier(dt, w, es, col, cells, base, side)
+        alone = [R._barrier(dt, w[[i]], es, {q: v[[i]] for q, v in col.items()}, cells[[i]], base[[i]], side) for i in range(m)]
+        assert np.array_equal(k, [a[0][0] for a in alone]) and np.array_equal(d, [a[1][0] for a in alone])
+        assert np.isfinite(k).any() and not np.isfinite(k).all()  # both outcomes occur
+
+
 def test_mutant_barrier_without_the_rise_is_caught(monkeypatch):
     """A planted bug: the barriers ignore the rise of s towards them (flat lines at the entry range)."""
     real = R._slope
-    monkeypatch.setattr(R, "_slope", lambda dt, gap, rise, progress: real(dt, gap, np.minimum(rise, 0.0), progress))
+    monkeypatch.setattr(R, "_slope", lambda dt, gap, rise, progress, met: real(dt, gap, np.minimum(rise, 0.0), progress, met))
     found, crossed = _barrier_violations(0)
     assert crossed > 0
 
