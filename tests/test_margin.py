@@ -269,7 +269,8 @@ def _barrier_violations(seed: int, cases: int = 300) -> tuple[int, int]:
         col = {"S_lo": S[0], "S_hi": S[1], "r2_lo": r2[0], "r2_hi": r2[1]}
         cells = rng.random(n) < 0.7
         side, base = int(rng.choice([1, -1])), float(rng.uniform(-0.3, 0.3))
-        k, d = (v[0] for v in R._barrier(dt, np.array([e1[1] - e1[0]]), es, {n: v[None] for n, v in col.items()}, cells[None], np.array([base]), side))
+        one_col = {n: v[None] for n, v in col.items()}
+        k, d = (v[0] for v in R._barrier(dt, np.array([e1[1] - e1[0]]), es, one_col, cells[None], np.array([base]), side))
         if not np.isfinite(k):
             continue
         found += 1
