@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from . import _interval
 from ._interval import Interval, inclusion
 from ._plant import Plant
 
@@ -36,11 +37,11 @@ def _inclusions(plant: Plant, rounding: str | None = None):
 
 def directed(x, rounding: str | None, up: bool):
     """One ulp up or down when the bound must round that way ("outward" rounds bounds up, g_m down,
-    "inward" the opposite); unchanged without rounding."""
+    "inward" the opposite; ``_interval.toward``, floored at the smallest normal); unchanged
+    without rounding."""
     if rounding is None:
         return x
-    towards = jnp.inf if up == (rounding == "outward") else -jnp.inf
-    return jnp.nextafter(x, jnp.asarray(towards, jnp.result_type(x)))
+    return _interval.toward(x, up == (rounding == "outward"))
 
 
 def sigma_bound(lo, hi, c, rounding=None):

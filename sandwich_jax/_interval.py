@@ -11,7 +11,8 @@ random boxes and compare with immrax.
 
 By default rounding is not directed: the bounds are exact up to the float rounding of the
 endpoints (the Monte Carlo's path). ``inclusion(f, rounding="outward")`` widens every rounded
-result by as many ulps as the rule rounds (``jnp.nextafter``), so the interval contains the
+result by as many ulps as the rule rounds (``toward``: ``jnp.nextafter``, and never closer to zero
+than the smallest normal number, since XLA flushes subnormals), so the interval contains the
 real-arithmetic natural inclusion; ``rounding="inward"`` narrows instead, so the interval lies
 inside it (NaN where it would invert). Transcendental functions (sin, exp, ...) are trusted to 1
 ulp; tan, arctan2, sinh and erf to the ulps in ``_ULPS``. The certificate (docs/design.md section 8)
@@ -320,14 +321,26 @@ _ULPS: dict = {
 ROUNDINGS = (None, "outward", "inward")
 
 
+def toward(x, up: bool, k: int = 1):
+    """``x`` moved k ulps towards +inf (``up``) or -inf, floored at +-the smallest normal number:
+    XLA flushes subnormal results to zero, so a result whose true value lies within the smallest
+    normal of zero may read 0 (or a subnormal input 0), and only +-that normal bounds it."""
+    dtype = jnp.result_type(x)
+    tiny = jnp.finfo(dtype).tiny
+    y = x
+    for _ in range(k):
+        y = jnp.nextafter(y, jnp.asarray(jnp.inf if up else -jnp.inf, dtype))
+    return jnp.where(jnp.abs(x) < tiny, jnp.asarray(tiny if up else -tiny, dtype), y)
+
+
 def round_down(x):
-    """The float below ``x`` (one ulp towards -inf): a lower bound of a rounded result."""
-    return jnp.nextafter(x, jnp.asarray(-jnp.inf, jnp.result_type(x)))
+    """A lower bound of a rounded result: one ulp towards -inf (``toward``)."""
+    return toward(x, up=False)
 
 
 def round_up(x):
-    """The float above ``x`` (one ulp towards +inf): an upper bound of a rounded result."""
-    return jnp.nextafter(x, jnp.asarray(jnp.inf, jnp.result_type(x)))
+    """An upper bound of a rounded result: one ulp towards +inf (``toward``)."""
+    return toward(x, up=True)
 
 
 def times_range(z, a_lo, a_hi):
@@ -336,17 +349,11 @@ def times_range(z, a_lo, a_hi):
     return round_down(jnp.minimum(p, q)), round_up(jnp.maximum(p, q))
 
 
-def _step(x, k: int, towards: float):
-    for _ in range(k):
-        x = jnp.nextafter(x, jnp.asarray(towards, x.dtype))
-    return x
-
-
 def _directed(out: Interval, k: int, rounding: str) -> Interval:
     """``out`` moved k ulps outward (a superset) or inward (a subset; NaN where it would invert)."""
     if rounding == "outward":
-        return Interval(_step(out.lo, k, -jnp.inf), _step(out.hi, k, jnp.inf))
-    lo, hi = _step(out.lo, k, jnp.inf), _step(out.hi, k, -jnp.inf)
+        return Interval(toward(out.lo, False, k), toward(out.hi, True, k))
+    lo, hi = toward(out.lo, True, k), toward(out.hi, False, k)
     bad = lo > hi
     return Interval(jnp.where(bad, jnp.nan, lo), jnp.where(bad, jnp.nan, hi))
 

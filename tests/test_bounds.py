@@ -181,3 +181,48 @@ def test_robot_interval_bound_is_not_absurdly_loose():
     ratio = h_M / sampled
     assert np.all(ratio >= 1 - 1e-12), "the bound must not be below the sampled maximum"
     assert ratio.max() <= ROBOT_TIGHTNESS, f"interval bound is {ratio.max():.2f}x the sampled maximum"
+
+
+def _floorless(x, up: bool, k: int = 1):
+    """The mutant: ``_interval.toward`` without its floor at the smallest normal number."""
+    for _ in range(k):
+        x = jnp.nextafter(x, jnp.asarray(jnp.inf if up else -jnp.inf, jnp.result_type(x)))
+    return x
+
+
+def _flush_probes() -> list[bool]:
+    """Outward bounds of products whose true value is subnormal, computed under jit (where XLA
+    flushes it to zero): round_up/round_down, the interval rule of a product and ``_bounds.directed``,
+    in float32 and float64. Each entry: whether the bound holds against the exact product."""
+    from fractions import Fraction
+
+    from sandwich_jax import _bounds, _interval
+
+    held = []
+    for dtype, a, b in ((np.float32, 1e-30, 1e-10), (np.float64, 1e-200, 1e-120)):
+        with jax.enable_x64(dtype == np.float64):
+            a, b = dtype(a), dtype(b)
+            exact = Fraction(float(a)) * Fraction(float(b))  # 1e-40, 1e-320: below the smallest normal
+            up, down = jax.jit(lambda x, y: (_interval.round_up(x * y), _interval.round_down(-(x * y))))(a, b)
+            box = jax.jit(_interval.inclusion(lambda x, y: x * y, "outward"))(_interval.Interval(a, a), _interval.Interval(b, b))
+            g = jax.jit(lambda x, y: (_bounds.directed(x * y, "outward", True), _bounds.directed(-(x * y), "outward", False)))(a, b)
+            held += [Fraction(float(up)) >= exact, Fraction(float(down)) <= -exact]
+            held += [Fraction(float(box.lo)) <= exact <= Fraction(float(box.hi))]
+            held += [Fraction(float(g[0])) >= exact, Fraction(float(g[1])) <= -exact]
+    return held
+
+
+def test_outward_rounding_survives_flush_to_zero_under_jit():
+    assert all(_flush_probes())
+
+
+def test_mutant_outward_rounding_without_the_floor_is_caught(monkeypatch):
+    from sandwich_jax import _interval
+
+    monkeypatch.setattr(_interval, "toward", _floorless)
+    jax.clear_caches()  # the jitted probes must trace the mutant
+    try:
+        held = _flush_probes()
+    finally:
+        jax.clear_caches()
+    assert not any(held)  # every probe, in float32 and float64
