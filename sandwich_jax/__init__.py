@@ -14,8 +14,9 @@ this and that there is no import cycle). The data path reads down the list:
                _controllers (the controller family: Theorem3, Theorem4, PD, NaiveSMC, Controller)
 3. scenario    _scenario (plant + sensors + actuator + controller, validated)
 4. closed loop _config (SimConfig, Recording), _limitcycle, _engine (one draw: step, scan, Metrics)
-5. analysis    _envelope, _report (per-draw arrays, frozen Report, summary), _certify (the certificate
-               of the one-step lemmas), _reach (the certificate of the layer by a reachable-set fixpoint)
+5. analysis    _envelope, _report (per-draw arrays, frozen Report, summary), _period (the one-period
+               enclosure of a cell, shared by both certificates), _certify (the certificate of the
+               one-step lemmas), _reach (the certificate of the layer by a reachable-set fixpoint)
 6. drivers     _devices, _io, _fingerprint (what determines a run's results), _cost (the projected
                memory, disk and time of a run), _montecarlo (draws ->
                sharded chunks -> Report, replay), _shards (job
@@ -37,7 +38,7 @@ TIERS = (
     ("_laws", "_controllers"),
     ("_scenario",),
     ("_config", "_limitcycle", "_engine"),
-    ("_envelope", "_report", "_certify", "_reach"),
+    ("_envelope", "_report", "_period", "_certify", "_reach"),
     ("_devices", "_io", "_fingerprint", "_cost", "_montecarlo", "_shards", "_peers", "cluster", "search", "sweeps", "_margin"),
     ("results", "plotting", "rerun_log"),
 )

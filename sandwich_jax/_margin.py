@@ -36,12 +36,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._certify import Certificate, _Setup, certify
+from ._certify import Certificate, certify
 from ._config import SimConfig
 from ._laws import measured_box
 from ._measurement import sliding_bounds
 from ._montecarlo import simulate_draws, trace_draws
 from ._nonlinearities import dead_zone
+from ._period import Setup
 from ._reach import GRID, MAX_ITEMS, REFINE, certify_layer, refinements
 from ._report import clopper_pearson_upper, per_draw_arrays
 from ._scenario import Scenario, SetsError, check_positive_sets
@@ -173,7 +174,7 @@ def _point(sc: Scenario, knob: str, k: float, dt: float, only: str | None) -> _P
 
 def _band(sc: Scenario) -> float:
     """eps^max, the band the certificates prove (the width of Q along c when every sensor reads zero)."""
-    return _Setup(sc, 0.0).eps_max
+    return Setup(sc, 0.0).eps_max
 
 
 @functools.lru_cache(maxsize=8)

@@ -9,7 +9,7 @@ the plane (x1, s) (n = 2), in which the region |x1| <= B1, |s| <= eps^max is a r
     X_{j+1} = X_j  union  the cells, within the barriers, that meet the image of a cell of X_j,
 
 stopping when nothing changes. The image of a cell is the certificate's own one-period enclosure
-(``_certify._cell``: the law's gains on the inner and outer boxes of the cell's measurements, the
+(``_period.one_period``: the law's gains on the inner and outer boxes of the cell's measurements, the
 actuator's input set for the held command, the a-priori enclosure R of the period, S = s' over R):
 x1 moves by Ts [inf x2, sup x2] over R and s by Ts [inf S, sup S].
 
@@ -38,26 +38,8 @@ import time
 import jax
 import numpy as np
 
-from ._certify import (
-    BATCH,
-    DOWN,
-    FULL_PIECE,
-    U_PIECE,
-    UP,
-    ZERO,
-    Certificate,
-    Region,
-    _cell,
-    _check,
-    _ends,
-    _Setup,
-    _true_sets,
-    command_bounds,
-    cut_pieces,
-    is_adaptive,
-    streak_bounds,
-    streak_start,
-)
+from ._certify import BATCH, U_PIECE, Certificate, check_arguments, command_bounds, cut_pieces, streak_bounds, streak_start
+from ._period import DOWN, FULL_PIECE, UP, ZERO, Region, Setup, is_adaptive, one_period, state_ends, true_sets
 from ._scenario import Scenario, check_positive_sets
 
 GRID = (192, 48)  # cells along x1 and s of the first grid; each refinement doubles both
@@ -138,7 +120,7 @@ def _split_range(lo, hi, width):
 
 
 def _items(sc: Scenario, sets, grid: _Grid, idx) -> dict:
-    """Every (cell, sign classes of y, y-piece, case) of the cells idx: the inputs of ``_cell``.
+    """Every (cell, sign classes of y, y-piece, case) of the cells idx: the inputs of ``one_period``.
     A cell's measurements are cut in pieces of at most Y_PIECE * 2 m rho_b per channel, so that
     the controller's boxes Q(y) over a piece share an inner box (the law's lower gains)."""
     x1a, x1b, sa, sb = grid.boxes(idx)
@@ -189,7 +171,7 @@ def refinements(x1_edges, first: int) -> int:
     return round(math.log2((len(x1_edges) - 1) / first))
 
 
-def _entered(sc: Scenario, sts: _Setup, sets, grid: _Grid, b1: float) -> np.ndarray:
+def _entered(sc: Scenario, sts: Setup, sets, grid: _Grid, b1: float) -> np.ndarray:
     """The cells that meet the entered set |s| <= eps(y) (3.9)-(3.11), |x1| <= b1: for some possible
     sign class of the measurements, the cell holds an s with |s| <= eps of that class (an outer cover)."""
     idx = np.arange(grid.shape[0] * grid.shape[1])
@@ -227,31 +209,35 @@ INPUTS = ("ylo", "yhi", "cls", "case", "v_a", "v_b", "x_lo", "x_hi", "s_a", "s_b
 
 
 @functools.lru_cache(maxsize=16)
-def _kernel(sts: _Setup):
+def _kernel(sts: Setup):
     # only the outputs the fixpoint reads: XLA drops the rest (the one-step lemma's status, the
-    # split score's gradient)
-    cell = lambda sets, *a: {k: v for k, v in _cell(sts, sets, *a).items() if k in OUTPUTS}
+    # split score's gradient). One device: on the CPU its program already runs on every core
+    # (a batch split over one device per core ran no faster, docs/performance.md)
+    cell = lambda sets, *a: {k: v for k, v in one_period(sts, sets, *a).items() if k in OUTPUTS}
     # fully optimised (the default): 3x the throughput of _certify's level 0 for 3.4 s against 2.7 s to compile
     return jax.jit(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
 
 
-def _evaluate(sts: _Setup, sets, items: dict, vup_hi) -> dict:
-    """``_cell`` on every item (the fixpoint's OUTPUTS), in batches of BATCH, the last one padded
-    (each item with its column's DOWN command bound ``vdn``)."""
-    kernel = _kernel(sts)
+def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
+    """``one_period`` on every item (the fixpoint's OUTPUTS), in batches of BATCH, the last one
+    padded (each item with its column's DOWN command bound ``vdn``). Every batch is dispatched
+    before the first is read back, so the host prepares the next while the device computes."""
+    kernel, size = _kernel(sts), BATCH
     n = len(items["case"])
-    res = None
-    for start in range(0, n, BATCH):
-        part = [items[k][start : start + BATCH] for k in INPUTS]
+    running = []
+    for start in range(0, n, size):
+        part = [items[k][start : start + size] for k in INPUTS]
         m = len(part[0])
-        if m < BATCH:
-            part = [np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for v in part]
-        out = kernel(sets, *part[:-1], vup_hi, part[-1])
-        if res is None:
-            res = {k: np.empty((n,) + v.shape[1:], v.dtype) for k, v in out.items()}
+        if m < size:
+            part = [np.concatenate([v, np.repeat(v[:1], size - m, axis=0)]) for v in part]
+        running.append((start, m, kernel(sets, *part[:-1], vup_hi, part[-1])))
+    res = {}
+    for start, m, out in running:
         for k, v in out.items():
+            if k not in res:
+                res[k] = np.empty((n,) + v.shape[1:], v.dtype)
             res[k][start : start + m] = np.asarray(v)[:m]
-    return res if res is not None else {}
+    return res
 
 
 def _halve_y(items: dict) -> dict:
@@ -282,7 +268,7 @@ def _step_bounds(dt: float, out: dict) -> dict:
     }
 
 
-def _images(sts: _Setup, sets, items: dict, vup_hi, band: float, b1: float, cap: int, absorb, absorbed=None) -> tuple[int, dict | None]:
+def _images(sts: Setup, sets, items: dict, vup_hi, band: float, b1: float, cap: int, absorb, absorbed=None) -> tuple[int, dict | None]:
     """The one-period images of the items that the law can take. UP/DOWN items whose command range
     is wider than U_PIECE are evaluated again in absolute pieces of it (the same cell: the pieces
     cover its range); items whose image leaves the band or the region are refined, halving their
@@ -459,7 +445,7 @@ class _Fixpoint:
     where it stopped (the images only grow with the command, so the fixpoint is the one a fresh
     start with the wider bound would reach, and nothing evaluated before is lost)."""
 
-    def __init__(self, sts: _Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vdn):
+    def __init__(self, sts: Setup, sets, grid: _Grid, band: float, b1: float, vup_hi, vdn):
         self.sts, self.sets, self.grid, self.band, self.b1, self.vup_hi = sts, sets, grid, band, b1, vup_hi
         self.vdn = np.asarray(vdn, float)
         n1 = grid.shape[0]
@@ -641,7 +627,7 @@ def certify_layer(
     """
     if isinstance(scenario, Scenario) and scenario.order != 2:
         raise ValueError(f"order={scenario.order} is invalid: certify_layer grids the plane (x1, s) of an order-2 plant")
-    _check(scenario, dt, spread, spreads, None, 1.0, 1, 1.0)
+    check_arguments(scenario, dt, spread, spreads, None, 1.0, 1, 1.0)
     if not dt > 0:
         raise ValueError(f"dt={dt!r} is invalid: certify_layer is about the sampled loop, give dt > 0")
     shape = tuple(int(g) for g in np.broadcast_to(np.asarray(grid), (2,)))
@@ -659,7 +645,7 @@ def certify_layer(
 
 
 def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, boxes, progress=None) -> dict:
-    sts, full = _Setup(sc, dt), _true_sets(sc, spread, spreads)
+    sts, full = Setup(sc, dt), true_sets(sc, spread, spreads)
     band = sts.eps_max
     c1, c2 = sc.c
     b1 = float(_up(_up(band / c1)))
@@ -789,7 +775,7 @@ def _box_sets(sc: Scenario, full, lo, hi):
         else:
             rest[name] = box
     b_r, b_l = rest.get("b_r", full.b_r), rest.get("b_l", full.b_l)
-    return full._replace(p_lo=p_lo, p_hi=p_hi, act=act, b_r=b_r, b_l=b_l, ends=_ends(sc, b_r, b_l))
+    return full._replace(p_lo=p_lo, p_hi=p_hi, act=act, b_r=b_r, b_l=b_l, ends=state_ends(sc, b_r, b_l))
 
 
 def _halves(lo, hi, k: int):
@@ -812,7 +798,7 @@ def _cover(lo, hi, low, high) -> bool:
     return bool(np.array_equal(a1, lo) and np.array_equal(b2, hi) and b1[k] == a2[k] and lo[k] <= b1[k] <= hi[k])
 
 
-def _split(sts: _Setup, sc: Scenario, full, lo, hi, width, item: dict, vup_hi, band: float, b1: float):
+def _split(sts: Setup, sc: Scenario, full, lo, hi, width, item: dict, vup_hi, band: float, b1: float):
     """The coordinate k of P to halve: the one whose worse half takes the failing item's one-period
     image least far outside the band and the region (a heuristic: any choice keeps the cover);
     ties go to the coordinate widest against P. Returns (k, how far the image leaves in its low
@@ -836,7 +822,7 @@ def _split(sts: _Setup, sc: Scenario, full, lo, hi, width, item: dict, vup_hi, b
     return pick
 
 
-def _one_box(sts: _Setup, sets, region: Region, b1: float, shape, refine, max_items, start: int = 0) -> dict:
+def _one_box(sts: Setup, sets, region: Region, b1: float, shape, refine, max_items, start: int = 0) -> dict:
     """The layer fixpoint for the true sets ``sets`` (one box of P), refining the grid (from
     ``shape`` refined ``start`` times, at most ``refine`` times)."""
     sc, dt = sts.sc, sts.dt

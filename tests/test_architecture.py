@@ -58,8 +58,9 @@ def test_no_module_imports_a_higher_tier_and_there_is_no_cycle():
 
 
 def test_the_drivers_and_outputs_use_only_public_functions_of_other_modules():
+    """And the layer certificate uses only the public seam of the one-step one (``_period``)."""
     modules = {p.stem for p in PACKAGE.glob("*.py")}
-    for name in (m for tier in sj.TIERS[5:] for m in tier if m != "_margin"):  # _margin builds on _certify's own cell setup
+    for name in (*(m for tier in sj.TIERS[5:] for m in tier), "_reach"):
         for node in ast.walk(ast.parse((PACKAGE / f"{name}.py").read_text())):
             if isinstance(node, ast.ImportFrom) and node.level >= 1:
                 private = [a.name for a in node.names if a.name.startswith("_") and a.name not in modules]

@@ -15,7 +15,7 @@ import pytest
 from cases import unit_deviations
 
 import sandwich_jax as sj
-from sandwich_jax import _certify as C
+from sandwich_jax import _certify as C, _period as Pd
 from sandwich_jax._laws import law_gains, law_v, measured_box
 from sandwich_jax._measurement import sliding_bounds
 
@@ -121,8 +121,8 @@ def test_enclosure_contains_rk4_trajectories_from_random_points_of_its_cell():
     u_c = rng.uniform(-60, 60, m)
     u_h = rng.uniform(0, 5, m)
     with jax.enable_x64(True):
-        sts, sets = C._Setup(sc, dt), C._true_sets(sc, 1.0)
-        enc = jax.jit(jax.vmap(lambda lo, hi, a, b: C.enclosure(sts, sets, lo, hi, a, b)))
+        sts, sets = Pd.Setup(sc, dt), Pd.true_sets(sc, 1.0)
+        enc = jax.jit(jax.vmap(lambda lo, hi, a, b: Pd.enclosure(sts, sets, lo, hi, a, b)))
         (r_lo, r_hi), found = enc(centre - half, centre + half, u_c - u_h, u_c + u_h)
         r_lo, r_hi, found = map(np.asarray, (r_lo, r_hi, found))
         x0 = centre + half * unit_deviations(rng, (m, 2))
@@ -263,12 +263,12 @@ def test_gains_inner_box_below_outer_box_and_the_law_at_every_y(act):
     y = ylo + rng.random((m, 2)) * (yhi - ylo)
     y = np.where((cls > 0) & (y == 0), 1e-9, y)
     with jax.enable_x64(True):
-        sts = C._Setup(sc, 1e-3)
+        sts = Pd.Setup(sc, 1e-3)
         ce = sts.ctrl_ends
 
         def three(a, b, k, yy):
-            q_out = (ce.lo(a, k, C._dn), ce.hi(b, k, C._up))
-            q_in = (ce.lo(b, k, C._up), ce.hi(a, k, C._dn))
+            q_out = (ce.lo(a, k, Pd._dn), ce.hi(b, k, Pd._up))
+            q_in = (ce.lo(b, k, Pd._up), ce.hi(a, k, Pd._dn))
             box = measured_box(sc, yy)
             return law_gains(q_in, sc, "inward").K_r, law_gains(box, sc).K_r, law_gains(q_out, sc, "outward").K_r, q_in, box, q_out
 
@@ -301,7 +301,7 @@ def test_input_set_contains_every_actuator_output_and_is_isotone(act):
     else:
         u = np.asarray(sj.dead_zone(v, at["mu_r"], at["mu_l"], at["beta_r"], at["beta_l"]))
     with jax.enable_x64(True):
-        sets = C._true_sets(sc, 1.0)
+        sets = Pd.true_sets(sc, 1.0)
         f = jax.jit(jax.vmap(lambda c, a, b: sc.actuator.input_set(sets.act, c, a, b)))
         outer = [np.asarray(z) for z in f(case, va, vb)]
         inner = [np.asarray(z) for z in f(case, va_in, vb_in)]

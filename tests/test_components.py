@@ -83,7 +83,7 @@ def test_a_users_saturating_actuator_runs_through_the_library_and_the_certificat
     import jax
     from saturation import SaturatedDeadZone
 
-    from sandwich_jax import _certify as C
+    from sandwich_jax import _period as Pd
 
     base = SECTION5["deadzone"]
     small = sj.paper_scenario(SaturatedDeadZone(**base.params(), u_max=10.0))
@@ -96,7 +96,7 @@ def test_a_users_saturating_actuator_runs_through_the_library_and_the_certificat
     true = {k: u.lo + rng.random(2000) * (u.hi - u.lo) for k, u in base.params().items()}
     u, _ = small.actuator.actuate(0.0, v, true)
     with jax.enable_x64(True):
-        lo, hi = (np.asarray(z) for z in small.actuator.input_set(C._true_sets(small, 1.0).act, case, va, vb))
+        lo, hi = (np.asarray(z) for z in small.actuator.input_set(Pd.true_sets(small, 1.0).act, case, va, vb))
     assert np.all(lo <= np.asarray(u) + 1e-12) and np.all(np.asarray(u) <= hi + 1e-12) and np.all(np.abs(hi) <= 10.0)
     same = dict(t_final=1.0, spread=1.5, **QUIET)  # the base run is the program test_the_shorthand_and_the_object compiles
     runs = [sj.run_montecarlo(sj.paper_scenario(a), 64, **same) for a in (base, SaturatedDeadZone(**base.params(), u_max=1e6))]

@@ -11,6 +11,8 @@ import inspect
 import json
 import os
 import pickle
+import subprocess
+import sys
 import textwrap
 import threading
 
@@ -21,7 +23,7 @@ import pytest
 from reference import simulate_reference
 
 import sandwich_jax as sj
-from sandwich_jax import _certify as C, _margin as M, _reach as R
+from sandwich_jax import _certify as C, _margin as M, _period as Pd, _reach as R
 from sandwich_jax._laws import law_gains, law_v, measured_box
 from sandwich_jax._measurement import sliding_bounds
 
@@ -115,7 +117,7 @@ def test_mutant_fractional_pieces_leave_commands_no_proven_piece_covers(monkeypa
     monkeypatch.setattr(C, "FULL_PIECE", (0.0, 1.0))
     monkeypatch.setattr(C, "carried_piece", lambda items, a, b: (items["v_a"], items["v_b"]))
     monkeypatch.setattr(
-        C, "piece_ends", lambda lo, hi, t0, t1: (jnp.where(t0 <= 0, lo, lo + t0 * (hi - lo)), jnp.where(t1 >= 1, hi, lo + t1 * (hi - lo)))
+        Pd, "piece_ends", lambda lo, hi, t0, t1: (jnp.where(t0 <= 0, lo, lo + t0 * (hi - lo)), jnp.where(t1 >= 1, hi, lo + t1 * (hi - lo)))
     )
 
     def cut(a, b, n):  # fractions of [t0, t1] of the parent's piece
@@ -149,8 +151,8 @@ def test_float32_gains_stay_within_the_certificates_widening():
             for k in ("K_r", "K_l"):
                 a, b = np.asarray(getattr(g32, k), float), np.asarray(getattr(g64, k))
                 rel = np.abs(a - b) / b
-                assert rel.max() <= C.GAIN_RTOL, (act, k, rel.max())
-                assert rel.max() > C.GAIN_RTOL / 20  # the probe reaches the hard cases near +-pi
+                assert rel.max() <= Pd.GAIN_RTOL, (act, k, rel.max())
+                assert rel.max() > Pd.GAIN_RTOL / 20  # the probe reaches the hard cases near +-pi
 
 
 @pytest.mark.slow  # fast twin: test_certify's printed gain at dt = 0, undecided with a diagnostic point
@@ -337,7 +339,7 @@ def _layer_piece_misses(seed: int, cells: int = 150, probes: int = 3000) -> tupl
     sc = sj.paper_scenario("backlash")
     rng = np.random.default_rng(seed)
     with jax.enable_x64(True):
-        sts, sets = C._Setup(sc, 1e-3), C._true_sets(sc, 1.2, ())
+        sts, sets = Pd.Setup(sc, 1e-3), Pd.true_sets(sc, 1.2, ())
         band = sts.eps_max
         grid = R._Grid(1.1 * band / sc.c[0], band, (96, 24))
         idx = rng.choice(grid.shape[0] * grid.shape[1], cells, replace=False)
@@ -354,7 +356,7 @@ def _layer_piece_misses(seed: int, cells: int = 150, probes: int = 3000) -> tupl
         y = probe["ylo"] + u * (probe["yhi"] - probe["ylo"])
         probe["ylo"], probe["yhi"] = y, y.copy()
         at = R._evaluate(sts, sets, probe, 60.0)
-    ok = at["valid"] & at["gains_ok"] & (probe["case"] != C.ZERO)
+    ok = at["valid"] & at["gains_ok"] & (probe["case"] != Pd.ZERO)
     t = np.where(rng.random(probes) < 0.2, rng.integers(0, 2, probes), rng.random(probes))
     v = at["mag_lo"] + t * (at["mag_hi"] - at["mag_lo"])
     miss = 0
@@ -384,6 +386,46 @@ def test_mutant_halves_that_drop_part_of_their_piece_are_caught(monkeypatch):
     monkeypatch.setattr(R, "_halve_y", halve)
     _, miss = _layer_piece_misses(0)
     assert miss > 0
+
+
+def _step_bound_misses(seed: int, n: int = 4000) -> int:
+    """``_reach._step_bounds`` against exact rational arithmetic: for random enclosures (s, x1,
+    S = s', x2 = x1' over the period, at the scales of the fixpoint's cells and of a wider
+    grid), the bounds of s over the period and of (x1, s) at the next sample must contain
+    s + Ts S and x1 + Ts x2 for every value in the enclosure (the sums are rounded, so without
+    outward rounding about half of them end inside). Returns how many bounds miss."""
+    from fractions import Fraction as F
+
+    rng = np.random.default_rng(seed)
+    scale = rng.choice([1e-3, 0.05, 1.0, 30.0], (n, 1))
+    out = {}
+    for lo, hi, size in (("s_lo", "s_hi", 0.5), ("S_lo", "S_hi", 40.0), ("x1_lo", "x1_hi", 2.0), ("r2_lo", "r2_hi", 5.0)):
+        v = np.sort(rng.normal(0.0, size, (n, 2)) * scale, axis=1)
+        out[lo], out[hi] = v[:, 0], v[:, 1]
+    dt = float(rng.choice([1e-3, 2e-3, 7e-4]))
+    b = R._step_bounds(dt, out)
+    misses = 0
+    for i in range(n):
+        x = {k: F(float(v[i])) for k, v in out.items()}
+        got = {k: F(float(v[i])) for k, v in b.items()}
+        s_lo, s_hi = x["s_lo"] + F(dt) * x["S_lo"], x["s_hi"] + F(dt) * x["S_hi"]  # the extreme successors
+        misses += got["s_next_lo"] > s_lo or got["s_next_hi"] < s_hi
+        misses += got["x1_next_lo"] > x["x1_lo"] + F(dt) * x["r2_lo"] or got["x1_next_hi"] < x["x1_hi"] + F(dt) * x["r2_hi"]
+        # s over the period: between the sample's own s and the successor (s moves monotonically in the bound)
+        misses += got["t_lo"] > min(x["s_lo"], s_lo) or got["t_hi"] < max(x["s_hi"], s_hi)
+    return misses
+
+
+def test_the_step_bounds_are_rounded_outward():
+    assert _step_bound_misses(0) == 0
+
+
+def test_mutant_step_bounds_without_outward_rounding_is_caught(monkeypatch):
+    """A planted bug (the audit's): every ``_up``/``_dn`` of ``_step_bounds`` removed, so each
+    bound moves by about one ulp; the exact comparison must see it."""
+    monkeypatch.setattr(R, "_up", lambda v: v)
+    monkeypatch.setattr(R, "_dn", lambda v: v)
+    assert _step_bound_misses(0) > 100
 
 
 def test_mutant_image_without_the_motion_is_caught_by_the_margins_consistency_check(monkeypatch):
@@ -442,7 +484,7 @@ def split_cert(split_run):
 
 def _design_box(sc, spread):
     """P scaled by ``spread`` in flat coordinates, from the scenario's own sets: (names, lo, hi)."""
-    sets = C.scaled_sets(sc, spread)
+    sets = Pd.scaled_sets(sc, spread)
     lo = np.concatenate([np.atleast_1d(np.asarray(u.lo, float)) for u in sets.values()])
     hi = np.concatenate([np.atleast_1d(np.asarray(u.hi, float)) for u in sets.values()])
     return list(M.flat_names(sets)), lo, hi
@@ -493,7 +535,7 @@ def _coordinate_misses(box_sets) -> int:
     misses = 0
     for act in ("deadzone", "backlash"):
         sc = sj.paper_scenario(act)
-        full = C._true_sets(sc, 1.3, ())
+        full = Pd.true_sets(sc, 1.3, ())
         names, lo, hi = R._coordinates(sc, full)
         want_names, want_lo, want_hi = _design_box(sc, 1.3)
         assert names == want_names
@@ -507,7 +549,7 @@ def _coordinate_misses(box_sets) -> int:
             sets = box_sets(sc, full, *sub)
             back = R._coordinates(sc, sets)
             misses += not (np.array_equal(back[1], sub[0]) and np.array_equal(back[2], sub[1]))
-            ends = C._ends(sc, sets.b_r, sets.b_l)  # the state boxes of y (3.1)-(3.5) from the box's own breakpoints
+            ends = Pd.state_ends(sc, sets.b_r, sets.b_l)  # the state boxes of y (3.1)-(3.5) from the box's own breakpoints
             misses += not all(np.array_equal(a, b) for a, b in zip(sets.ends, ends))
     return misses
 
@@ -524,7 +566,7 @@ def test_the_flat_coordinates_of_p_are_the_scenarios_own_sets():
             "p_lo[i], p_hi[i] = lo[j - (j > 0)], hi[j - (j > 0)]",
         ),  # a plant parameter gets its neighbour's range
         ("act[name] = box", "act[name] = (box[0], box[0])"),  # an actuator set shrunk to its lower end
-        ("ends=_ends(sc, b_r, b_l)", "ends=_ends(sc, (b_r[1], b_r[1]), (b_l[1], b_l[1]))"),  # the breakpoints' upper ends only
+        ("ends=state_ends(sc, b_r, b_l)", "ends=state_ends(sc, (b_r[1], b_r[1]), (b_l[1], b_l[1]))"),  # the breakpoints' upper ends only
     ],
 )
 def test_mutants_of_the_box_sets_are_caught(old, new):
@@ -553,7 +595,7 @@ def _planted_boxes(monkeypatch, hard: float, excess=(0.0, 0.0), starts=None):
     failing item's image leaving its low and high half by ``excess``) on the grid refined once
     more than it started on (appended to ``starts``)."""
     sc = sj.paper_scenario("deadzone")
-    full = C._true_sets(sc, 1.0, ())
+    full = Pd.true_sets(sc, 1.0, ())
     names, lo, hi = R._coordinates(sc, full)
     k = names.index("a3")
 
@@ -585,18 +627,18 @@ def test_the_branch_and_bound_tiles_p_or_says_how_much_it_proved(monkeypatch):
 
 def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit():
     """The kernel returns only the outputs the fixpoint reads (XLA drops the rest): each must be
-    the one of the full ``_cell``, bit for bit, on the items of random cells of both actuators."""
+    the one of the full ``one_period``, bit for bit, on the items of random cells of both actuators."""
     rng = np.random.default_rng(4)
     for act in ("deadzone", "backlash"):
         sc = sj.paper_scenario(act)
         with jax.enable_x64(True):
-            sts, sets = C._Setup(sc, 1e-3), C._true_sets(sc, 1.2, ())
+            sts, sets = Pd.Setup(sc, 1e-3), Pd.true_sets(sc, 1.2, ())
             grid = R._Grid(1.1 * sts.eps_max / sc.c[0], sts.eps_max, (96, 24))
             items = R._items(sc, sets, grid, rng.choice(96 * 24, 40, replace=False))
             items["vdn"] = np.full(len(items["case"]), 50.0)
             part = {k: v[: R.BATCH] for k, v in items.items()}
             got = R._evaluate(sts, sets, part, 40.0)
-            full = jax.jit(jax.vmap(functools.partial(C._cell, sts), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
+            full = jax.jit(jax.vmap(functools.partial(Pd.one_period, sts), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
             want = full(sets, *(part[k] for k in R.INPUTS[:-1]), 40.0, part["vdn"])
         assert set(got) == set(R.OUTPUTS)
         for k in R.OUTPUTS:
@@ -646,7 +688,7 @@ def test_a_half_where_the_failing_image_still_leaves_is_halved_without_a_fixpoin
     assert cert.status == "certified" and cert.boxes == 7
     a3 = sorted(tuple(b["box"]["a3"]) for b in cert.cell_boxes["boxes"])
     assert len(a3) == 5 and all(a[1] == b[0] for a, b in zip(a3, a3[1:]))
-    names, lo, hi = R._coordinates(sj.paper_scenario("deadzone"), C._true_sets(sj.paper_scenario("deadzone"), 1.0, ()))
+    names, lo, hi = R._coordinates(sj.paper_scenario("deadzone"), Pd.true_sets(sj.paper_scenario("deadzone"), 1.0, ()))
     k = names.index("a3")
     assert a3[0][0] == lo[k] and a3[-1][1] == hi[k]
 
@@ -1019,3 +1061,37 @@ def test_the_headline_rounds_the_proven_bound_down_and_the_falsified_value_up():
         band=0.368, dt=1e-3, tol=0.01, seconds=0.0, settings={},
     )  # fmt: skip
     assert "certified up to 1.299 times" in m.headline() and "leaves the layer at 1.301 " in m.headline()
+
+
+_ON_DEVICES = """
+import hashlib, json
+import jax
+import sandwich_jax as sj
+cert = sj.certify_layer(sj.paper_scenario("deadzone"), dt=2e-3, grid=(48, 12), refine=0)
+reach = hashlib.sha256(cert.cell_boxes["reach"].tobytes()).hexdigest()
+print(json.dumps([jax.device_count(), cert.status, cert.lam1, cert.lam2, cert.cells, reach]))
+"""
+
+
+def test_a_layer_certificate_is_the_same_on_one_and_on_two_devices():
+    """The fixpoint's answer does not depend on how many devices JAX splits the host into: this
+    process (one device per core) against a fresh one with a single device."""
+    import hashlib
+
+    if jax.device_count() < 2:
+        pytest.skip("one device here: the two-device side needs two cores")
+    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "1", "JAX_PLATFORMS": "cpu"}
+    done = subprocess.run([sys.executable, "-c", _ON_DEVICES], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    one = json.loads(done.stdout.strip().splitlines()[-1])
+    cert = sj.certify_layer(sj.paper_scenario("deadzone"), dt=2e-3, grid=(48, 12), refine=0)
+    here = [
+        jax.device_count(),
+        cert.status,
+        cert.lam1,
+        cert.lam2,
+        cert.cells,
+        hashlib.sha256(cert.cell_boxes["reach"].tobytes()).hexdigest(),
+    ]
+    assert one[0] == 1 and here[0] >= 2
+    assert one[1:] == here[1:]
