@@ -12,11 +12,23 @@ float64, vectorised over draws).
 
     python experiments/bench.py                 # the table (a few minutes on 2 cores)
     python experiments/bench.py --million       # also n = 1,000,000, chunked, with its peak memory
+
+The proofs: ``--rows certificates`` times the layer certificate (``sj.certify_layer``, Ts = 1e-3)
+at spread 1.0 and 1.2 for each actuator, ``--rows margins`` one spread margin per actuator
+(``sj.margin``, no sensitivity rows; the backlash with boxes = 64), each in a fresh process after
+a warm-up that compiles its kernels. ``--baseline DIR`` (a checkout of other code, such as
+``git worktree add /tmp/base HEAD~5``) runs every proof row under that code too, the two taking
+turns, and prints the ratio; the throughput is in enclosures (the certificate's kept one-period
+enclosures, its ``cells``) per wall-clock second and per CPU second.
+
+    python experiments/bench.py --rows certificates --baseline /tmp/base
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import json
 import os
 import platform
 import resource
@@ -25,7 +37,19 @@ import sys
 import time
 from pathlib import Path
 
-from _args import PAPER_DT, ROOT, add_cluster_options, check_file, check_horizon, exit_process, guarded, launch, number, parser
+from _args import (
+    PAPER_DT,
+    ROOT,
+    UsageError,
+    add_cluster_options,
+    check_file,
+    check_horizon,
+    exit_process,
+    guarded,
+    launch,
+    number,
+    parser,
+)
 
 PROG = "bench.py"
 sys.path.insert(0, str(ROOT / "tests"))  # the NumPy reference lives with the tests
@@ -140,6 +164,79 @@ def _timed_rows(rows: dict, n: int, steps: int, reps: int) -> list[dict]:
     return out
 
 
+PROOF_ROWS = {  # label: (what, actuator, spread or margin options)
+    "certificates": [(f"certify_layer {act}, spread {k}", "certificate", act, k) for act in ("deadzone", "backlash") for k in (1.0, 1.2)],
+    "margins": [("margin deadzone, spread", "margin", "deadzone", 1), ("margin backlash, spread, boxes=64", "margin", "backlash", 64)],
+}
+_PROOF = """
+import json, sys, time
+import sandwich_jax as sj
+what, act, arg = sys.argv[1], sys.argv[2], float(sys.argv[3])
+sc = sj.paper_scenario(act)
+sj.certify_layer(sc, dt=1e-3, spread=1.0)  # compiles the kernels
+t, c = time.perf_counter(), time.process_time()
+if what == "certificate":
+    cert = sj.certify_layer(sc, dt=1e-3, spread=arg)
+    out = {"status": cert.status, "cells": cert.cells}
+else:
+    m = sj.margin(sc, knob="spread", sensitivity=False, boxes=int(arg))
+    out = {"status": f"{m.lower:.4g} .. {m.upper:.4g}", "cells": None}
+print(json.dumps({**out, "wall_s": time.perf_counter() - t, "cpu_s": time.process_time() - c}))
+"""
+
+
+def _proof_run(code: Path, row) -> dict:
+    """One proof row in a fresh process on the code of the checkout ``code``."""
+    _, what, act, arg = row
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    done = subprocess.run([sys.executable, "-c", _PROOF, what, act, str(arg)], cwd=code, env=env, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(f"the proof row {row[0]!r} failed under {code}: {done.stderr.strip().splitlines()[-1:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _proof_rows(kinds, reps: int, baseline: Path | None) -> list[dict]:
+    """The proof rows, each run ``reps`` times on this code and on ``baseline``, taking turns:
+    the median wall and CPU seconds; the status and enclosures must agree between the codes."""
+    codes = {"this code": ROOT, **({"baseline": baseline} if baseline else {})}
+    rows = [row for kind in kinds for row in PROOF_ROWS[kind]]
+    runs = {(row[0], name): [] for row in rows for name in codes}
+    for rep in range(reps):
+        for row in rows:
+            for name, code in codes.items():
+                runs[row[0], name].append(r := _proof_run(code, row))
+                print(f"  turn {rep + 1}/{reps}: {row[0]} on {name}: {r['wall_s']:.1f} s, {r['status']}", flush=True)
+    median = lambda v: sorted(v)[len(v) // 2]
+    out = []
+    for row in rows:
+        entry = {"label": row[0]}
+        for name in codes:
+            got = runs[row[0], name]
+            entry[name] = {"wall_s": median([g["wall_s"] for g in got]), "cpu_s": median([g["cpu_s"] for g in got]), **got[0]}
+        out.append(entry)
+    return out
+
+
+def _print_proofs(rows: list[dict]) -> None:
+    base = "baseline" in rows[0]
+    head = f"{'proof (Ts = 1e-3)':36s} {'status':>20s} {'enclosures':>11s} {'wall s':>7s} {'encl./s':>9s} {'encl./CPU s':>11s}"
+    head += f" {'base s':>7s} {'x base':>6s}" if base else ""
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        new = r["this code"]
+        cells = new["cells"]
+        rate = f"{cells / new['wall_s']:9.3g} {cells / new['cpu_s']:11.3g}" if cells else f"{'':9s} {'':11s}"
+        line = f"{r['label']:36s} {new['status']:>20s} {cells or '':>11} {new['wall_s']:7.1f} {rate}"
+        if base:
+            old = r["baseline"]
+            same = (
+                "" if (old["status"], old["cells"]) == (new["status"], new["cells"]) else f"  (baseline: {old['status']}, {old['cells']})"
+            )
+            line += f" {old['wall_s']:7.1f} {old['wall_s'] / new['wall_s']:6.2f}{same}"
+        print(line)
+
+
 def _load() -> str:
     """The 1, 5 and 15 minute load averages: a shared machine's other work shows here."""
     try:
@@ -173,24 +270,80 @@ def _main(argv) -> int:
     ap.add_argument("--reps", type=number(int, "--reps", 0), default=3, help="timed turns of every row; the median is reported (default 3)")
     ap.add_argument("--million", action="store_true", help="also run 1,000,000 draws chunked and report the peak memory")
     ap.add_argument("--json", type=Path, help="also write the table as JSON")
+    ap.add_argument(
+        "--rows",
+        type=_rows,
+        default=("engine",),
+        help="comma-separated tables: engine (the Monte Carlo rows), certificates, margins (default engine)",
+    )
+    ap.add_argument("--baseline", type=Path, help="a checkout of other code: every proof row also runs on it, taking turns")
     add_cluster_options(ap)
     args = ap.parse_args(argv)
     check_horizon(args.t_final, PAPER_DT, dt_option=False)
+    if args.baseline is not None and not (args.baseline / "sandwich_jax" / "__init__.py").is_file():
+        raise UsageError(
+            f"--baseline {args.baseline} holds no sandwich_jax package: give a checkout such as `git worktree add /tmp/base HEAD~1`"
+        )
     if args.json is not None:
         check_file(args.json, "--json")
     return launch(PROG, args, lambda sj, writer: _run(args, sj, writer), args.json)
 
 
 BASELINE = "engine, no recording"
+TABLES = ("engine", *PROOF_ROWS)
+
+
+def _rows(text: str) -> tuple:
+    kinds = tuple(k.strip() for k in text.split(","))
+    bad = [k for k in kinds if k not in TABLES]
+    if bad or not kinds:
+        raise argparse.ArgumentTypeError(f"--rows {text!r} is invalid: give a comma-separated choice of {', '.join(TABLES)}")
+    return kinds
 
 
 def _run(args, sj, writer: bool) -> int:
     import jax
 
-    sc = sj.paper_scenario("backlash")
     devices = sj.draw_devices()
-    n_dev = len(devices)
     kinds = sorted({d.device_kind for d in devices})  # the engine assumes no CPU: say what it ran on
+    result = {
+        "machine": _cpu_model(),
+        "cores": os.cpu_count(),
+        "load_average": _load(),
+        "jax": jax.__version__,
+        "platform": devices[0].platform,
+        "device_kinds": kinds,
+        "processes": jax.process_count(),
+        "devices": len(devices),
+    }
+    if writer:
+        print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; jax {jax.__version__}; load average {_load()}")
+        print(f"platform: {devices[0].platform} ({', '.join(kinds)}), {len(devices)} device(s) in {jax.process_count()} process(es)")
+    if "engine" in args.rows:
+        result["rows"] = _engine_table(args, sj, devices, writer)
+    proofs = [k for k in args.rows if k != "engine"]
+    if proofs and writer:
+        print(f"the proofs, median of {args.reps} turns{' against --baseline ' + str(args.baseline) if args.baseline else ''}:")
+        result["proofs"] = _proof_rows(proofs, args.reps, args.baseline)
+        _print_proofs(result["proofs"])
+    if not writer:
+        return 0
+    print(f"peak resident memory of this benchmark process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+    if args.million:
+        m = _million(1_000_000)
+        result["million"] = m
+        print(
+            f"n = 1,000,000 (chunked, envelopes on): {m['wall_s']:.0f} s wall, {m['rate']:.3g} draw-steps/s, "
+            f"peak resident memory {m['peak_rss_mb']:.0f} MB, {m['violated']} violations"
+        )
+    if args.json:
+        sj.atomic_write_json(args.json, result)
+    return 0
+
+
+def _engine_table(args, sj, devices, writer: bool) -> list[dict]:
+    sc = sj.paper_scenario("backlash")
+    n_dev = len(devices)
     n, t = args.n, args.t_final
     reference = _reference_row(sc, n, 1.0)
     rows = {
@@ -203,10 +356,8 @@ def _run(args, sj, writer: bool) -> int:
     }
     timed = [reference, *_timed_rows(rows, n, int(round(t / PAPER_DT)), args.reps)]
     if not writer:
-        return 0
+        return timed
     base = next(r for r in timed if r["label"] == BASELINE)
-    print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; jax {jax.__version__}; load average {_load()}")
-    print(f"platform: {devices[0].platform} ({', '.join(kinds)}), {n_dev} device(s) in {jax.process_count()} process(es)")
     print(f"Section 5 backlash scenario, dt = 1e-3 s, {n} draws x {int(round(t / PAPER_DT))} steps, median of {args.reps} turns")
     print(f"(every row on all {n_dev} devices unless it says otherwise; the NumPy reference over 1,000 steps)")
     print("x no rec.: the rate over the engine's without recording, per wall-clock second and per CPU second")
@@ -217,28 +368,7 @@ def _run(args, sj, writer: bool) -> int:
         compile_s = f"{r['compile_s']:9.2f}" if "compile_s" in r else f"{'':9s}"
         ratio, cpu_ratio = r["rate"] / base["rate"], r["cpu_rate"] / base["cpu_rate"]
         print(f"{r['label']:52s} {r['rate']:13.3g} {ratio:9.2f} {cpu_ratio:6.2f} {r['rate'] / reference['rate']:8.1f} {compile_s}")
-    result = {
-        "machine": _cpu_model(),
-        "cores": os.cpu_count(),
-        "load_average": _load(),
-        "jax": jax.__version__,
-        "platform": devices[0].platform,
-        "device_kinds": kinds,
-        "processes": jax.process_count(),
-        "devices": n_dev,
-        "rows": timed,
-    }
-    print(f"peak resident memory of this benchmark process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
-    if args.million:
-        m = _million(1_000_000)
-        result["million"] = m
-        print(
-            f"n = 1,000,000 (chunked, envelopes on): {m['wall_s']:.0f} s wall, {m['rate']:.3g} draw-steps/s, "
-            f"peak resident memory {m['peak_rss_mb']:.0f} MB, {m['violated']} violations"
-        )
-    if args.json:
-        sj.atomic_write_json(args.json, result)
-    return 0
+    return timed
 
 
 if __name__ == "__main__":

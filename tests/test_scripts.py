@@ -75,6 +75,8 @@ EXIT_2 = [
     ("bench.py --t-final inf", "--t-final must be a finite number > 0, got inf"),
     ("bench.py --json {tmp}", "--json {tmp} is a folder: give a file name such as {tmp}/bench.json"),
     ("bench.py --json {file}/b.json", "--json folder {file} is not writable (a file, not a folder)"),
+    ("bench.py --rows engine,proofs", "--rows 'engine,proofs' is invalid: give a comma-separated choice of engine, certificates, margins"),
+    ("bench.py --rows certificates --baseline {tmp}", "--baseline {tmp} holds no sandwich_jax package"),
     ("merge.py --out {file} {tmp}", "--out {file} is not writable (a file, not a folder)"),
     ("merge.py --out '' {tmp}", "--out must name a folder, got ''"),
     ("merge.py --out {tmp}/out {tmp}", "{tmp} holds no shard (no <actuator>/shard.json)"),
