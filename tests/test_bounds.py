@@ -219,10 +219,5 @@ def test_outward_rounding_survives_flush_to_zero_under_jit():
 def test_mutant_outward_rounding_without_the_floor_is_caught(monkeypatch):
     from sandwich_jax import _interval
 
-    monkeypatch.setattr(_interval, "toward", _floorless)
-    jax.clear_caches()  # the jitted probes must trace the mutant
-    try:
-        held = _flush_probes()
-    finally:
-        jax.clear_caches()
-    assert not any(held)  # every probe, in float32 and float64
+    monkeypatch.setattr(_interval, "toward", _floorless)  # the probes jit fresh functions: they trace the mutant
+    assert not any(_flush_probes())  # every probe, in float32 and float64
