@@ -38,7 +38,7 @@ import time
 import jax
 import numpy as np
 
-from ._certify import BATCH, U_PIECE, Certificate, check_arguments, command_bounds, cut_pieces, streak_bounds, streak_start
+from ._certify import U_PIECE, Certificate, check_arguments, command_bounds, cut_pieces, streak_bounds, streak_start
 from ._period import DOWN, FULL_PIECE, UP, ZERO, Region, Setup, is_adaptive, one_period, state_ends, true_sets
 from ._scenario import Scenario, check_positive_sets
 
@@ -52,6 +52,8 @@ MAX_ITEMS = 30_000_000  # kept one-period enclosures per certificate (the halved
 SPLITS = 6  # halvings of P that lead to a box before it is given up (1/64 of P): past them a failing box is
 # most likely a corner chase, its failing cell reached from every smaller box around it
 REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up
+BATCH = 1024  # items per kernel call: most calls are a round's remainder, padded to a full batch
+# (backlash at spread 1.2: 16-18 s against 20-22 s with 2048, the dead zone the same; 512 no faster)
 ENTRY_STEPS = 8  # entry ranges are rounded outward to 1/ENTRY_STEPS of a cell's height
 
 
