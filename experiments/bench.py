@@ -16,7 +16,8 @@ float64, vectorised over draws).
 The proofs: ``--rows certificates`` times the layer certificate (``sj.certify_layer``, Ts = 1e-3)
 at spread 1.0 and 1.2 for each actuator, ``--rows margins`` one spread margin per actuator
 (``sj.margin``, no sensitivity rows; the backlash with boxes = 64), each in a fresh process after
-a warm-up that compiles its kernels. ``--baseline DIR`` (a checkout of other code, such as
+a warm-up certificate that compiles the fixpoint's kernel (a margin's Monte Carlo and falsifier
+compile inside its time). ``--baseline DIR`` (a checkout of other code, such as
 ``git worktree add /tmp/base HEAD~5``) runs every proof row under that code too, the two taking
 turns, and prints the ratio; the throughput is in enclosures (the certificate's kept one-period
 enclosures, its ``cells``) per wall-clock second and per CPU second.
@@ -197,7 +198,8 @@ def _proof_run(code: Path, row) -> dict:
 
 def _proof_rows(kinds, reps: int, baseline: Path | None) -> list[dict]:
     """The proof rows, each run ``reps`` times on this code and on ``baseline``, taking turns:
-    the median wall and CPU seconds; the status and enclosures must agree between the codes."""
+    the median wall and CPU seconds; the status and enclosures of the first turn (a line whose
+    baseline differs says so)."""
     codes = {"this code": ROOT, **({"baseline": baseline} if baseline else {})}
     rows = [row for kind in kinds for row in PROOF_ROWS[kind]]
     runs = {(row[0], name): [] for row in rows for name in codes}

@@ -11,8 +11,8 @@ random boxes and compare with immrax.
 
 By default rounding is not directed: the bounds are exact up to the float rounding of the
 endpoints (the Monte Carlo's path). ``inclusion(f, rounding="outward")`` widens every rounded
-result by as many ulps as the rule rounds (``toward``: ``jnp.nextafter``, and never closer to zero
-than the smallest normal number, since XLA flushes subnormals), so the interval contains the
+result by as many ulps as the rule rounds (``toward``: ``jnp.nextafter``, from +-the smallest
+normal number where the result is closer to zero, since XLA flushes subnormals to zero), so the interval contains the
 real-arithmetic natural inclusion; ``rounding="inward"`` narrows instead, so the interval lies
 inside it (NaN where it would invert). Transcendental functions (sin, exp, ...) are trusted to 1
 ulp; tan, arctan2, sinh and erf to the ulps in ``_ULPS``. The certificate (docs/design.md section 8)
@@ -322,15 +322,16 @@ ROUNDINGS = (None, "outward", "inward")
 
 
 def toward(x, up: bool, k: int = 1):
-    """``x`` moved k ulps towards +inf (``up``) or -inf, floored at +-the smallest normal number:
-    XLA flushes subnormal results to zero, so a result whose true value lies within the smallest
-    normal of zero may read 0 (or a subnormal input 0), and only +-that normal bounds it."""
+    """``x`` moved k ulps towards +inf (``up``) or -inf, from at least +-the smallest normal
+    number: XLA flushes subnormal results to zero, so a result that reads 0 (or a subnormal) may
+    stand for any true value closer to zero than the smallest normal, and a rule's k ulps of error
+    come on top of that."""
     dtype = jnp.result_type(x)
     tiny = jnp.finfo(dtype).tiny
-    y = x
+    y = jnp.where(jnp.abs(x) < tiny, jnp.asarray(tiny if up else -tiny, dtype), x)
     for _ in range(k):
         y = jnp.nextafter(y, jnp.asarray(jnp.inf if up else -jnp.inf, dtype))
-    return jnp.where(jnp.abs(x) < tiny, jnp.asarray(tiny if up else -tiny, dtype), y)
+    return y
 
 
 def round_down(x):

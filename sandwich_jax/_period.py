@@ -13,7 +13,7 @@ true parameter in the boxes ``Sets`` and every state consistent with the cell:
 
 Float64 with outward rounding everywhere (``_interval.inclusion(rounding="outward")``), the law's
 inner gains with inward rounding. ``_certify`` (the one-step lemmas) and ``_reach`` (the layer
-fixpoint) both call it; the independent checker must not.
+fixpoint) both call it; a checker of their certificates must re-derive it with its own code.
 """
 
 from __future__ import annotations

@@ -30,6 +30,7 @@ fixpoint's own DOWN cells near it (``streak_bounds``), raised until it holds eve
 
 from __future__ import annotations
 
+import collections
 import functools
 import itertools
 import math
@@ -53,7 +54,8 @@ SPLITS = 6  # halvings of P that lead to a box before it is given up (1/64 of P)
 # most likely a corner chase, its failing cell reached from every smaller box around it
 REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up
 BATCH = 1024  # items per kernel call: most calls are a round's remainder, padded to a full batch
-# (backlash at spread 1.2: 16-18 s against 20-22 s with 2048, the dead zone the same; 512 no faster)
+# (backlash at spread 1.2: 15.7-17.8 s against 19.5-22.4 s with 2048 in alternating runs; 512 no faster)
+IN_FLIGHT = 16  # batches dispatched ahead of the one read back (outputs of about 120 kB each)
 ENTRY_STEPS = 8  # entry ranges are rounded outward to 1/ENTRY_STEPS of a cell's height
 
 
@@ -222,23 +224,30 @@ def _kernel(sts: Setup):
 
 def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
     """``one_period`` on every item (the fixpoint's OUTPUTS), in batches of BATCH, the last one
-    padded (each item with its column's DOWN command bound ``vdn``). Every batch is dispatched
-    before the first is read back, so the host prepares the next while the device computes."""
+    padded (each item with its column's DOWN command bound ``vdn``). Up to IN_FLIGHT batches are
+    dispatched before the first is read back, so the host prepares the next while the device
+    computes, and the outputs held at once stay bounded."""
     kernel, size = _kernel(sts), BATCH
     n = len(items["case"])
-    running = []
+    res, running = {}, collections.deque()
+
+    def collect():
+        start, m, out = running.popleft()
+        for k, v in out.items():
+            if k not in res:
+                res[k] = np.empty((n,) + v.shape[1:], v.dtype)
+            res[k][start : start + m] = np.asarray(v)[:m]
+
     for start in range(0, n, size):
         part = [items[k][start : start + size] for k in INPUTS]
         m = len(part[0])
         if m < size:
             part = [np.concatenate([v, np.repeat(v[:1], size - m, axis=0)]) for v in part]
         running.append((start, m, kernel(sets, *part[:-1], vup_hi, part[-1])))
-    res = {}
-    for start, m, out in running:
-        for k, v in out.items():
-            if k not in res:
-                res[k] = np.empty((n,) + v.shape[1:], v.dtype)
-            res[k][start : start + m] = np.asarray(v)[:m]
+        if len(running) > IN_FLIGHT:
+            collect()
+    while running:
+        collect()
     return res
 
 

@@ -219,5 +219,10 @@ def test_outward_rounding_survives_flush_to_zero_under_jit():
 def test_mutant_outward_rounding_without_the_floor_is_caught(monkeypatch):
     from sandwich_jax import _interval
 
+    flushed = [jax.jit(lambda x, y: x * y)(np.float32(1e-30), np.float32(1e-10))]
+    with jax.enable_x64(True):
+        flushed.append(jax.jit(lambda x, y: x * y)(1e-200, 1e-120))
+    if any(float(f) != 0.0 for f in flushed):
+        pytest.skip("this backend keeps subnormal products: the mutant is harmless here")
     monkeypatch.setattr(_interval, "toward", _floorless)  # the probes jit fresh functions: they trace the mutant
     assert not any(_flush_probes())  # every probe, in float32 and float64

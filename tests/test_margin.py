@@ -295,19 +295,52 @@ def test_no_successor_crosses_a_barrier():
     assert found > 100 and crossed == 0
 
 
-def test_the_barriers_of_many_columns_at_once_are_those_of_each_alone():
-    """``_barrier`` runs the columns of a round side by side: each row's (k, d) is the one it
-    gets alone, whatever the other rows need (more steepening rounds, no barrier at all)."""
+def _one_column_barrier(dt, w, es, col, cells, base, side):
+    """The barrier of one column, written from the lemma of ``_reach._slope`` cell by cell in
+    plain Python (a reference for the vectorised ``_barrier``): for d = +1 and -1, steepen the
+    line from k = 0 until the cells it meets need no steeper one; (k, d) with the least k (d = -1
+    on a tie), or (inf, 1) if neither direction holds."""
+    up, dn = (lambda v: float(np.nextafter(v, np.inf))), (lambda v: float(np.nextafter(v, -np.inf)))
+    found = []
+    for d in (1, -1):
+        k = 0.0
+        while True:
+            edge = up(base + up(k * w)) if side > 0 else dn(base - up(k * w))
+            met = [j for j in range(len(cells)) if cells[j] and ((es[j] <= edge) if side > 0 else (es[j + 1] >= edge))]
+            need, prog = {}, {}
+            for j in met:
+                gap = min(0.0, up(side * ((es[j + 1] if side > 0 else es[j]) - base)))
+                need[j] = up(gap + up(dt * (col["S_hi"][j] if side > 0 else -col["S_lo"][j])))
+                prog[j] = col["r2_lo"][j] if d > 0 else -col["r2_hi"][j]
+            sigma = up(max([up(need[j] / dn(dt * prog[j])) for j in met if prog[j] > 0] + [0.0]) * (1 + 1e-9))
+            gain = lambda p, sigma=sigma: dn(dn(dt * sigma) * p) if p > 0 else dn(up(dt * sigma) * p)
+            k_new = (sigma if all(up(need[j] - gain(prog[j])) <= 0 for j in met) else None) if met else 0.0
+            if k_new is None or k_new <= k:
+                break
+            k = k_new
+        if k_new is not None:
+            found.append((k_new, d))
+    return min(found) if found else (np.inf, 1)
+
+
+def test_the_barriers_of_many_columns_at_once_are_those_of_the_lemma_column_by_column():
+    """``_barrier`` runs the columns of a round side by side: each row's (k, d) is the one the
+    plain column-by-column reference gives, whatever the other rows need (more steepening rounds,
+    no barrier at all), with unvisited cells' empty hulls (+-inf) among the rows as in a round."""
     rng = np.random.default_rng(3)
-    dt, es, n, m = 1e-3, np.linspace(-0.4, 0.4, 25), 24, 40
+    dt, es, n, m = 1e-3, np.linspace(-0.4, 0.4, 25), 24, 60
     S = np.sort(rng.normal(0, 1, (2, m, n)), axis=0) * rng.choice([0.1, 1.0, 10.0], (m, 1))
     r2 = np.sort(rng.normal(rng.choice([-0.5, 0.5], (m, 1)), 0.3, (2, m, n)), axis=0)
+    cells = rng.random((m, n)) < 0.7
+    empty = ~cells & (rng.random((m, n)) < 0.5)  # never visited: the hull's empty values
+    S[0][empty], S[1][empty], r2[0][empty], r2[1][empty] = np.inf, -np.inf, np.inf, -np.inf
     col = {"S_lo": S[0], "S_hi": S[1], "r2_lo": r2[0], "r2_hi": r2[1]}
-    cells, base, w = rng.random((m, n)) < 0.7, rng.uniform(-0.3, 0.3, m), rng.uniform(0.01, 0.1, m)
+    base, w = rng.uniform(-0.3, 0.3, m), rng.uniform(0.01, 0.1, m)
+    base[:4] = es[[3, 8, 12, 20]]  # bases on cell edges
     for side in (1, -1):
         k, d = R._barrier(dt, w, es, col, cells, base, side)
-        alone = [R._barrier(dt, w[[i]], es, {q: v[[i]] for q, v in col.items()}, cells[[i]], base[[i]], side) for i in range(m)]
-        assert np.array_equal(k, [a[0][0] for a in alone]) and np.array_equal(d, [a[1][0] for a in alone])
+        ref = [_one_column_barrier(dt, w[i], es, {q: v[i] for q, v in col.items()}, cells[i], base[i], side) for i in range(m)]
+        assert np.array_equal(k, [r[0] for r in ref]) and np.array_equal(d, [r[1] for r in ref])
         assert np.isfinite(k).any() and not np.isfinite(k).all()  # both outcomes occur
 
 
