@@ -191,9 +191,10 @@ def _floorless(x, up: bool, k: int = 1):
 
 
 def _flush_probes() -> list[bool]:
-    """Outward bounds of products whose true value is subnormal, computed under jit (where XLA
-    flushes it to zero): round_up/round_down, the interval rule of a product and ``_bounds.directed``,
-    in float32 and float64. Each entry: whether the bound holds against the exact product."""
+    """Bounds of products whose true value is subnormal, computed under jit (where XLA flushes it
+    to zero): round_up/round_down, the interval rule of a product outward and inward, and
+    ``_bounds.directed``, in float32 and float64. Each entry: whether the bound holds against the
+    exact product."""
     from fractions import Fraction
 
     from sandwich_jax import _bounds, _interval
@@ -208,6 +209,9 @@ def _flush_probes() -> list[bool]:
             g = jax.jit(lambda x, y: (_bounds.directed(x * y, "outward", True), _bounds.directed(-(x * y), "outward", False)))(a, b)
             held += [Fraction(float(up)) >= exact, Fraction(float(down)) <= -exact]
             held += [Fraction(float(box.lo)) <= exact <= Fraction(float(box.hi))]
+            # inward: inside the exact value's range, or empty (NaN) where no float interval is
+            inner = jax.jit(_interval.inclusion(lambda x, y: x * y, "inward"))(_interval.Interval(a, a), _interval.Interval(b, b))
+            held += [bool(np.isnan(inner.lo)) or exact <= Fraction(float(inner.lo)) <= Fraction(float(inner.hi)) <= exact]
             held += [Fraction(float(g[0])) >= exact, Fraction(float(g[1])) <= -exact]
     return held
 
