@@ -148,26 +148,26 @@ def _items(sc: Scenario, sets, grid: _Grid, idx) -> dict:
         take1 = np.repeat(np.arange(len(r1)), count2[r1])
         take2 = start2[r1[take1]] + (np.arange(len(take1)) - np.repeat(np.cumsum(count2[r1]) - count2[r1], count2[r1]))
         cell_rows = rows[r1[take1]]
-        ylo = np.stack([p1a[take1], p2a[take2]], 1)
-        yhi = np.stack([p1b[take1], p2b[take2]], 1)
-        for case in (UP, ZERO, DOWN):
-            parts.append(
-                {
-                    "cell": idx[cell_rows],
-                    "ylo": ylo,
-                    "yhi": yhi,
-                    "cls": np.tile(np.array([k1, k2], np.int8), (len(cell_rows), 1)),
-                    "case": np.full(len(cell_rows), case, np.int8),
-                    "x_lo": lo[cell_rows],
-                    "x_hi": hi[cell_rows],
-                    "s_a": sa[cell_rows],
-                    "s_b": sb[cell_rows],
-                    "v_a": np.full(len(cell_rows), FULL_PIECE[0]),
-                    "v_b": np.full(len(cell_rows), FULL_PIECE[1]),
-                    "_m": np.tile(np.minimum(np.asarray(sc.m_r), np.asarray(sc.m_l)), (len(cell_rows), 1)),
-                }
-            )
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        parts.append((cell_rows, np.stack([p1a[take1], p2a[take2]], 1), np.stack([p1b[take1], p2b[take2]], 1), (k1, k2)))
+    # per class pair, its pieces under each case in turn (UP, ZERO, DOWN)
+    cases = (UP, ZERO, DOWN)
+    tri = lambda v: np.concatenate([v] * len(cases))
+    at = np.concatenate([tri(p[0]) for p in parts])
+    n = len(at)
+    return {
+        "cell": idx[at],
+        "ylo": np.concatenate([tri(p[1]) for p in parts]),
+        "yhi": np.concatenate([tri(p[2]) for p in parts]),
+        "cls": np.repeat(np.array([p[3] for p in parts], np.int8), [len(cases) * len(p[0]) for p in parts], axis=0).reshape(n, 2),
+        "case": np.concatenate([np.repeat(np.array(cases, np.int8), len(p[0])) for p in parts]),
+        "x_lo": lo[at],
+        "x_hi": hi[at],
+        "s_a": sa[at],
+        "s_b": sb[at],
+        "v_a": np.full(n, FULL_PIECE[0]),
+        "v_b": np.full(n, FULL_PIECE[1]),
+        "_m": np.tile(np.minimum(np.asarray(sc.m_r), np.asarray(sc.m_l)), (n, 1)),
+    }
 
 
 def refinements(x1_edges, first: int) -> int:
