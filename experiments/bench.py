@@ -138,6 +138,11 @@ def _reference_row(sc, n, t_final):
     }
 
 
+def _median(v):
+    """The middle value (the upper one of an even count)."""
+    return sorted(v)[len(v) // 2]
+
+
 def _timed_rows(rows: dict, n: int, steps: int, reps: int) -> list[dict]:
     """Every row of ``rows`` ({label: (call, compile seconds)}) timed ``reps`` times, taking turns:
     the median rate per wall-clock second and per CPU second (of all threads: the work, which does
@@ -146,7 +151,6 @@ def _timed_rows(rows: dict, n: int, steps: int, reps: int) -> list[dict]:
     for _ in range(reps):
         for label, (call, _) in rows.items():
             seconds[label].append(call())
-    median = lambda v: sorted(v)[len(v) // 2]
     out = []
     for label, (_, compile_s) in rows.items():
         rates = sorted(n * steps / wall for wall, _ in seconds[label])
@@ -156,16 +160,16 @@ def _timed_rows(rows: dict, n: int, steps: int, reps: int) -> list[dict]:
                 "label": label,
                 "draws": n,
                 "steps": steps,
-                "rate": median(rates),
+                "rate": _median(rates),
                 "rates": rates,
-                "cpu_rate": median(cpu_rates),
+                "cpu_rate": _median(cpu_rates),
                 "compile_s": compile_s,
             }
         )
     return out
 
 
-PROOF_ROWS = {  # label: (what, actuator, spread or margin options)
+PROOF_ROWS = {  # table: rows (label, "certificate" or "margin", actuator, spread or the margin's boxes)
     "certificates": [(f"certify_layer {act}, spread {k}", "certificate", act, k) for act in ("deadzone", "backlash") for k in (1.0, 1.2)],
     "margins": [("margin deadzone, spread", "margin", "deadzone", 1), ("margin backlash, spread, boxes=64", "margin", "backlash", 64)],
 }
@@ -208,13 +212,12 @@ def _proof_rows(kinds, reps: int, baseline: Path | None) -> list[dict]:
             for name, code in codes.items():
                 runs[row[0], name].append(r := _proof_run(code, row))
                 print(f"  turn {rep + 1}/{reps}: {row[0]} on {name}: {r['wall_s']:.1f} s, {r['status']}", flush=True)
-    median = lambda v: sorted(v)[len(v) // 2]
     out = []
     for row in rows:
         entry = {"label": row[0]}
         for name in codes:
             got = runs[row[0], name]
-            entry[name] = {"wall_s": median([g["wall_s"] for g in got]), "cpu_s": median([g["cpu_s"] for g in got]), **got[0]}
+            entry[name] = {"wall_s": _median([g["wall_s"] for g in got]), "cpu_s": _median([g["cpu_s"] for g in got]), **got[0]}
         out.append(entry)
     return out
 
@@ -282,6 +285,8 @@ def _main(argv) -> int:
     add_cluster_options(ap)
     args = ap.parse_args(argv)
     check_horizon(args.t_final, PAPER_DT, dt_option=False)
+    if args.baseline is not None and args.rows == ("engine",):
+        raise UsageError("--baseline compares the proof rows: give --rows certificates, margins or both")
     if args.baseline is not None and not (args.baseline / "sandwich_jax" / "__init__.py").is_file():
         raise UsageError(
             f"--baseline {args.baseline} holds no sandwich_jax package: give a checkout such as `git worktree add /tmp/base HEAD~1`"
@@ -298,7 +303,7 @@ TABLES = ("engine", *PROOF_ROWS)
 def _rows(text: str) -> tuple:
     kinds = tuple(k.strip() for k in text.split(","))
     bad = [k for k in kinds if k not in TABLES]
-    if bad or not kinds:
+    if bad:
         raise argparse.ArgumentTypeError(f"--rows {text!r} is invalid: give a comma-separated choice of {', '.join(TABLES)}")
     return kinds
 

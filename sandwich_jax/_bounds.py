@@ -11,8 +11,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from . import _interval
-from ._interval import Interval, inclusion
+from ._interval import Interval, inclusion, round_down, round_up
 from ._plant import Plant
 
 
@@ -37,11 +36,10 @@ def _inclusions(plant: Plant, rounding: str | None = None):
 
 def directed(x, rounding: str | None, up: bool):
     """One ulp up or down when the bound must round that way ("outward" rounds bounds up, g_m down,
-    "inward" the opposite; ``_interval.toward``, floored at the smallest normal); unchanged
-    without rounding."""
+    "inward" the opposite; ``round_up``/``round_down``); unchanged without rounding."""
     if rounding is None:
         return x
-    return _interval.toward(x, up == (rounding == "outward"))
+    return round_up(x) if up == (rounding == "outward") else round_down(x)
 
 
 def sigma_bound(lo, hi, c, rounding=None):

@@ -12,11 +12,11 @@ random boxes and compare with immrax.
 By default rounding is not directed: the bounds are exact up to the float rounding of the
 endpoints (the Monte Carlo's path). ``inclusion(f, rounding="outward")`` widens every rounded
 result by as many ulps as the rule rounds (``toward``: ``jnp.nextafter``, from +-the smallest
-normal number where the result is closer to zero, since XLA flushes subnormals to zero), so the interval contains the
-real-arithmetic natural inclusion; ``rounding="inward"`` narrows instead, so the interval lies
-inside it (NaN where it would invert). Transcendental functions (sin, exp, ...) are trusted to 1
-ulp; tan, arctan2, sinh and erf to the ulps in ``_ULPS``. The certificate (docs/design.md section 8)
-uses both. Besides the paper's functions, a user's plant may use sign (Coulomb friction), tan (the
+normal number where the result is closer to zero, since XLA flushes subnormals to zero), so the
+interval contains the real-arithmetic natural inclusion; ``rounding="inward"`` narrows instead,
+so the interval lies inside it (NaN where it would invert). Transcendental functions (sin, exp,
+...) are trusted to 1 ulp; tan, arctan2, sinh and erf to the ulps in ``_ULPS``. The certificate
+(docs/design.md section 8) uses both. Besides the paper's functions, a user's plant may use sign (Coulomb friction), tan (the
 whole line over a box that holds a pole), arctan2, sinh and erf.
 """
 

@@ -158,7 +158,7 @@ def _items(sc: Scenario, sets, grid: _Grid, idx) -> dict:
         "cell": idx[at],
         "ylo": np.concatenate([tri(p[1]) for p in parts]),
         "yhi": np.concatenate([tri(p[2]) for p in parts]),
-        "cls": np.repeat(np.array([p[3] for p in parts], np.int8), [len(cases) * len(p[0]) for p in parts], axis=0).reshape(n, 2),
+        "cls": np.repeat(np.array([p[3] for p in parts], np.int8), [len(cases) * len(p[0]) for p in parts], axis=0),
         "case": np.concatenate([np.repeat(np.array(cases, np.int8), len(p[0])) for p in parts]),
         "x_lo": lo[at],
         "x_hi": hi[at],
@@ -227,7 +227,7 @@ def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
     padded (each item with its column's DOWN command bound ``vdn``). Up to IN_FLIGHT batches are
     dispatched before the first is read back, so the host prepares the next while the device
     computes, and the outputs held at once stay bounded."""
-    kernel, size = _kernel(sts), BATCH
+    kernel = _kernel(sts)
     n = len(items["case"])
     res, running = {}, collections.deque()
 
@@ -238,11 +238,11 @@ def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
                 res[k] = np.empty((n,) + v.shape[1:], v.dtype)
             res[k][start : start + m] = np.asarray(v)[:m]
 
-    for start in range(0, n, size):
-        part = [items[k][start : start + size] for k in INPUTS]
+    for start in range(0, n, BATCH):
+        part = [items[k][start : start + BATCH] for k in INPUTS]
         m = len(part[0])
-        if m < size:
-            part = [np.concatenate([v, np.repeat(v[:1], size - m, axis=0)]) for v in part]
+        if m < BATCH:
+            part = [np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for v in part]
         running.append((start, m, kernel(sets, *part[:-1], vup_hi, part[-1])))
         if len(running) > IN_FLIGHT:
             collect()
@@ -548,15 +548,13 @@ class _Fixpoint:
             changed = ~np.all(key == self.key, axis=1)
             self.key[changed] = key[changed]
             ch = np.flatnonzero(changed)
-            col = {k: cells[k][ch] for k in ("S_hi", "S_lo", "r2_lo", "r2_hi")}
-            w, has = edges[ch, 1] - edges[ch, 0], live[ch].any(1) & (entry[ch, 0] <= entry[ch, 1])
-            sub = np.flatnonzero(has)
-            for side, base in ((1, entry[ch, 1]), (-1, entry[ch, 0])):
-                k, d = np.full(len(ch), np.inf), np.ones(len(ch))
-                if len(sub):
-                    k[sub], d[sub] = _barrier(dt, w[sub], grid.es, {n: v[sub] for n, v in col.items()}, live[ch][sub], base[sub], side)
-                barriers[side]["k"][ch], barriers[side]["d"][ch], barriers[side]["base"][ch] = k, d, base
-                barriers[side]["anchor"][ch] = np.where(d > 0, edges[ch, 0], edges[ch, 1])
+            held = ch[live[ch].any(1) & (entry[ch, 0] <= entry[ch, 1])]  # the changed columns that can hold a barrier
+            col = {k: cells[k][held] for k in ("S_hi", "S_lo", "r2_lo", "r2_hi")}
+            for side, base in ((1, entry[:, 1]), (-1, entry[:, 0])):
+                bar = barriers[side]
+                bar["k"][ch], bar["d"][ch], bar["base"][ch] = np.inf, 1.0, base[ch]
+                bar["k"][held], bar["d"][held] = _barrier(dt, edges[held, 1] - edges[held, 0], grid.es, col, live[held], base[held], side)
+                bar["anchor"][ch] = np.where(bar["d"][ch] > 0, edges[ch, 0], edges[ch, 1])
                 ends = _line(barriers, ch, side, edges[ch, 0]), _line(barriers, ch, side, edges[ch, 1])
                 bound[side][ch] = np.maximum(*ends) if side > 0 else np.minimum(*ends)
             allowed = (grid.es[:-1][None, :] <= bound[1][:, None]) & (grid.es[1:][None, :] >= bound[-1][:, None])

@@ -426,7 +426,7 @@ def _step_bound_misses(seed: int, n: int = 4000) -> int:
     S = s', x2 = x1' over the period, at the scales of the fixpoint's cells and of a wider
     grid), the bounds of s over the period and of (x1, s) at the next sample must contain
     s + Ts S and x1 + Ts x2 for every value in the enclosure (the sums are rounded, so without
-    outward rounding about half of them end inside). Returns how many bounds miss."""
+    outward rounding about half of them fall on the wrong side). Returns how many bounds miss."""
     from fractions import Fraction as F
 
     rng = np.random.default_rng(seed)
@@ -1110,24 +1110,18 @@ print(json.dumps([jax.device_count(), cert.status, cert.lam1, cert.lam2, cert.ce
 
 
 def test_a_layer_certificate_is_the_same_on_one_and_on_two_devices():
-    """The fixpoint's answer does not depend on how many devices JAX splits the host into: this
-    process (one device per core) against a fresh one with a single device."""
-    import hashlib
+    """The fixpoint's answer does not depend on how many devices JAX splits the host into: the
+    same script in this process (one device per core) and in a fresh one with a single device."""
+    import contextlib
+    import io
 
     if jax.device_count() < 2:
         pytest.skip("one device here: the two-device side needs two cores")
     env = {**os.environ, "JAX_NUM_CPU_DEVICES": "1", "JAX_PLATFORMS": "cpu"}
     done = subprocess.run([sys.executable, "-c", _ON_DEVICES], env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
-    one = json.loads(done.stdout.strip().splitlines()[-1])
-    cert = sj.certify_layer(sj.paper_scenario("deadzone"), dt=2e-3, grid=(48, 12), refine=0)
-    here = [
-        jax.device_count(),
-        cert.status,
-        cert.lam1,
-        cert.lam2,
-        cert.cells,
-        hashlib.sha256(cert.cell_boxes["reach"].tobytes()).hexdigest(),
-    ]
+    with contextlib.redirect_stdout(io.StringIO()) as printed:
+        exec(_ON_DEVICES, {})
+    one, here = (json.loads(text.strip().splitlines()[-1]) for text in (done.stdout, printed.getvalue()))
     assert one[0] == 1 and here[0] >= 2
-    assert one[1:] == here[1:]
+    assert one[1:] == here[1:] and one[1] == "certified"

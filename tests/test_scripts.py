@@ -77,6 +77,7 @@ EXIT_2 = [
     ("bench.py --json {file}/b.json", "--json folder {file} is not writable (a file, not a folder)"),
     ("bench.py --rows engine,proofs", "--rows 'engine,proofs' is invalid: give a comma-separated choice of engine, certificates, margins"),
     ("bench.py --rows certificates --baseline {tmp}", "--baseline {tmp} holds no sandwich_jax package"),
+    ("bench.py --baseline {tmp}", "--baseline compares the proof rows: give --rows certificates, margins or both"),
     ("merge.py --out {file} {tmp}", "--out {file} is not writable (a file, not a folder)"),
     ("merge.py --out '' {tmp}", "--out must name a folder, got ''"),
     ("merge.py --out {tmp}/out {tmp}", "{tmp} holds no shard (no <actuator>/shard.json)"),
