@@ -18,7 +18,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_DT = 1e-3  # the control period of Section 5, for the scripts without --dt
-MAX_DRAWS = 2**31 - 2**20  # draw indices are int32 (a padded chunk must still fit)
 
 
 class UsageError(Exception):
@@ -246,9 +245,13 @@ def add_run_options(ap: argparse.ArgumentParser, out: str, n: int = 2000) -> Non
 
 def check_run_options(args) -> None:
     """The shared run options against each other: --t-final a whole number of periods of PAPER_DT."""
-    if args.n > MAX_DRAWS:
-        raise UsageError(f"--n={args.n} is too large: at most {MAX_DRAWS} draws per Monte Carlo (draw indices are int32)")
     check_horizon(args.t_final, PAPER_DT, dt_option=False)
+
+
+def check_draws(n: int):
+    """``launch(check=...)`` of a script that runs Monte Carlos of ``n`` draws: the library's own
+    limits (``sj.plan_montecarlo``), before anything is compiled."""
+    return lambda sj: sj.plan_montecarlo(sj.paper_scenario("backlash"), n)
 
 
 def _shard(text: str) -> tuple[int, int]:

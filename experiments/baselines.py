@@ -15,6 +15,7 @@ import numpy as np
 from _args import (
     add_cluster_options,
     add_run_options,
+    check_draws,
     check_run_options,
     check_writable,
     exit_process,
@@ -46,7 +47,7 @@ def _main(argv) -> int:
     args = ap.parse_args(argv)
     check_run_options(args)
     check_writable(args.out)
-    return launch(PROG, args, lambda sj, writer: _run(args, sj, writer), args.out)
+    return launch(PROG, args, lambda sj, writer: _run(args, sj, writer), args.out, check=check_draws(args.n))
 
 
 def _run(args, sj, writer: bool) -> int:

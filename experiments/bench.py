@@ -43,6 +43,7 @@ from _args import (
     ROOT,
     UsageError,
     add_cluster_options,
+    check_draws,
     check_file,
     check_horizon,
     exit_process,
@@ -293,7 +294,7 @@ def _main(argv) -> int:
         )
     if args.json is not None:
         check_file(args.json, "--json")
-    return launch(PROG, args, lambda sj, writer: _run(args, sj, writer), args.json)
+    return launch(PROG, args, lambda sj, writer: _run(args, sj, writer), args.json, check=check_draws(args.n))
 
 
 BASELINE = "engine, no recording"

@@ -33,7 +33,6 @@ import warnings
 from pathlib import Path
 
 from _args import (
-    MAX_DRAWS,
     Parser,
     UsageError,
     add_cluster_options,
@@ -166,7 +165,11 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"compile every program afresh instead of reusing XLA's compiled programs from {_tilde(default_cache_folder())} "
         "(or $JAX_COMPILATION_CACHE_DIR)",
     )
-    p.add_argument("--yes", action="store_true", help="run even when the projected time, memory or disk is over the limits")
+    p.add_argument(
+        "--yes",
+        action="store_true",
+        help="run even when the projected time or disk is over the limits (a run that does not fit in memory is refused)",
+    )
     p.add_argument(
         "--force", action="store_true", help="simulate even an actuator whose folder holds a finished run with the same settings and code"
     )
@@ -234,8 +237,6 @@ def _cache_words(args) -> str:
 
 def check_arguments(args) -> None:
     """Everything that needs no JAX, so that these errors come in a fraction of a second."""
-    if args.n > MAX_DRAWS:
-        raise UsageError(f"--n={args.n} is too large: at most {MAX_DRAWS} draws per actuator (draw indices are int32)")
     if args.traces > MAX_TRACES:
         raise UsageError(f"--traces={args.traces} is too many: at most {MAX_TRACES} (each traced draw is recorded in full)")
     args.n_steps = check_horizon(args.t_final, args.dt, args.substeps)
@@ -297,16 +298,6 @@ def display_problem() -> str | None:
     return f"the display {x11 or wayland!r} does not answer (a stale DISPLAY?)"
 
 
-def _memory_available() -> float | None:
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return float(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
-
-
 def _fmt_bytes(b: float) -> str:
     return f"{b / 1e9:.3g} GB" if b >= 1e9 else f"{b / 1e6:.3g} MB"
 
@@ -316,13 +307,9 @@ def _fmt_time(s: float) -> str:
 
 
 def check_resources(proj: dict, args, out: Path) -> list[str]:
-    """Refuse (UsageError) what would not fit or take over an hour, unless --yes; the warnings to print."""
+    """Refuse (UsageError) what would not fit on the disk or take over an hour, unless --yes; the
+    warnings to print (the memory is the library's check, sj.plan_montecarlo)."""
     problems, warnings = [], []
-    avail = _memory_available()
-    if avail is not None and proj["memory"] > 0.8 * avail:
-        problems.append(
-            f"needs about {_fmt_bytes(proj['memory'])} of memory and {_fmt_bytes(avail)} is available: lower --n or --chunk-size"
-        )
     free = shutil.disk_usage(out if out.exists() else next(p for p in out.resolve().parents if p.exists())).free
     if proj["disk"] > 0.9 * free:
         problems.append(f"needs about {_fmt_bytes(proj['disk'])} of disk under {out} and {_fmt_bytes(free)} is free: lower --n")

@@ -16,6 +16,7 @@ from _args import (
     UsageError,
     add_cluster_options,
     add_run_options,
+    check_draws,
     check_horizon,
     check_run_options,
     check_writable,
@@ -52,7 +53,7 @@ def _main(argv) -> int:
         except UsageError as e:
             raise UsageError(f"the dt sweep (periods {', '.join(f'{v:g}' for v in DEFAULT_VALUES['dt'])} s): {e}") from None
     check_writable(args.out)
-    return launch(PROG, args, lambda sj, writer: _run(args, whats, sj, writer), args.out)
+    return launch(PROG, args, lambda sj, writer: _run(args, whats, sj, writer), args.out, check=check_draws(args.n))
 
 
 def _run(args, whats, sj, writer: bool) -> int:

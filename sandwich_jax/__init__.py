@@ -44,7 +44,7 @@ TIERS = (
 )
 
 from . import cluster as cluster
-from ._actuators import Actuator as Actuator, Backlash as Backlash, DeadZone as DeadZone, SetsError as SetsError
+from ._actuators import Actuator as Actuator, Backlash as Backlash, DeadZone as DeadZone
 from ._bounds import Bounds as Bounds, plant_bounds as plant_bounds
 from ._certify import Certificate as Certificate, certified_spread as certified_spread, certify as certify
 from ._config import Recording as Recording, SimConfig as SimConfig
@@ -94,5 +94,5 @@ from ._reach import certify_layer as certify_layer
 from ._report import Report as Report, Traces as Traces, clopper_pearson_upper as clopper_pearson_upper
 from ._scenario import Scenario as Scenario, make_scenario as make_scenario, paper_scenario as paper_scenario
 from ._shards import check_shard as check_shard, merge_shards as merge_shards, run_shard as run_shard
-from ._uncertain import Uncertain as Uncertain, flat_names as flat_names, sample_true as sample_true
+from ._uncertain import SetsError as SetsError, Uncertain as Uncertain, flat_names as flat_names, sample_true as sample_true
 from .results import load_report as load_report

@@ -18,6 +18,7 @@ whose observer needs ``gap()`` and ``engagement()``; a memoryless actuator gets 
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 from typing import ClassVar
 
@@ -25,22 +26,14 @@ import jax.numpy as jnp
 
 from ._interval import round_down, round_up, times_range
 from ._nonlinearities import GAP, LEFT, RIGHT, backlash_mode, dead_zone
-from ._uncertain import Uncertain
-
-
-class SetsError(ValueError):
-    """The uncertainty sets, scaled by a spread, leave the model (a slope <= 0, lines out of order)."""
-
-
-def _spread_words(u: Uncertain, spread: float) -> tuple[str, str]:
-    """How a message names the set's width and, off the design set, the spread."""
-    return (f"rho*spread={u.rho:g}" if spread != 1.0 else f"rho={u.rho:g}"), ("" if spread == 1.0 else f" at spread={spread}")
+from ._uncertain import SetsError, Uncertain, spread_words
 
 
 @dataclasses.dataclass(frozen=True)
-class Actuator:
+class Actuator(abc.ABC):
     """Base of the actuator family: subclasses declare their parameters as ``Uncertain`` fields
-    (scalars) and implement the methods below (see the module docstring)."""
+    (scalars) and implement the abstract methods below (see the module docstring); a subclass that
+    lacks one cannot be made (a TypeError naming the missing methods)."""
 
     name: ClassVar[str] = "actuator"  # in summaries, and the shorthand of a built-in
     label: ClassVar[str] = ""  # in words, "the {label} actuator" (default: the name)
@@ -66,11 +59,39 @@ class Actuator:
         spreads = spreads or {}
         return dataclasses.replace(self, **{k: u.scaled(spreads.get(k, spread)) for k, u in self.params().items()})
 
+    @abc.abstractmethod
+    def actuate(self, u_prev, v, p):
+        """``(u, mode)``: the output for the command v held after u_prev, true values ``p[name]``."""
+
+    @abc.abstractmethod
+    def allowances(self, c_n: float, gain: str) -> tuple[float, float, float, float]:
+        """(A_r, A_l, D_r, D_l): the actuator's terms in the gains of (3.15)/(4.4), from the sets."""
+
+    @abc.abstractmethod
+    def input_set(self, sets: dict, case, va, vb):
+        """(lo, hi): every output for a held command in [va, vb] over the boxes ``sets[name] = (lo, hi)``."""
+
+    @abc.abstractmethod
+    def check(self, spread: float = 1.0) -> None:
+        """A ``SetsError`` unless the sets (already scaled by ``spread``) stay inside the model."""
+
+    @abc.abstractmethod
+    def line(self, up: bool) -> tuple[str, str]:
+        """The (slope, breakpoint) names of the line a positive (``up``) or negative command engages."""
+
+    @abc.abstractmethod
+    def engaged_input(self, a1, a2, v, case):
+        """The output on the commanded line with slope a1 and breakpoint a2 (diagnostics)."""
+
+    @abc.abstractmethod
+    def engagement_reach(self) -> tuple[float, float, float]:
+        """What the command may reach beyond theta K: (right, left, growth per DOWN sample)."""
+
     def _check_slopes(self, slopes, spread: float) -> None:
         for slope in slopes:
             u = getattr(self, slope)
             if not u.lo > 0:
-                rho, where = _spread_words(u, spread)
+                rho, where = spread_words(u, spread)
                 raise SetsError(
                     f"{rho} makes {slope}^min = {float(u.lo):g} <= 0{where}: the actuator slope must stay positive (rho*spread < 1)"
                 )
@@ -118,7 +139,7 @@ class DeadZone(Actuator):
         self._check_slopes(("mu_r", "mu_l"), spread)
         for brk in ("beta_r", "beta_l"):
             if not getattr(self, brk).lo >= 0:
-                rho, where = _spread_words(getattr(self, brk), spread)
+                rho, where = spread_words(getattr(self, brk), spread)
                 raise SetsError(f"{rho} makes {brk}^min < 0{where}: dead-zone breakpoints must stay >= 0")
 
     def line(self, up: bool) -> tuple[str, str]:

@@ -57,7 +57,7 @@ from ._period import (
     sdot,
     true_sets,
 )
-from ._scenario import Scenario, SetsError, check_positive_sets
+from ._scenario import Scenario, SetsError, check_positive_sets, described
 
 CASE_NAMES = {UP: "UP", ZERO: "ZERO", DOWN: "DOWN"}
 STATUSES = ("certified", "falsified", "undecided")  # certify() itself never falsifies: see _margin
@@ -94,7 +94,8 @@ class Certificate:
     the fixpoint's grid: ``reach`` (the visited cells), ``x1_edges``, ``s_edges`` and ``v_down``
     (per column of x1, the bound of |v| on its DOWN samples); after a branch and bound over P
     (``boxes`` > 1) those of its leaf on the finest grid, and ``boxes``: every certified box of P
-    ({flat name: [lo, hi]}).
+    ({flat name: [lo, hi]}). ``scenario``: the ``describe()`` of the scenario certified (a
+    Monte Carlo refuses the certificate of another, ``Scenario.differences``).
     """
 
     status: str
@@ -118,6 +119,7 @@ class Certificate:
     spreads: tuple = ()  # ((name, spread), ...) where a parameter's set is scaled apart from ``spread``
     cell_boxes: dict = dataclasses.field(default_factory=dict, repr=False)
     boxes: int = 1  # certify_layer: the boxes of P a fixpoint ran on (a branch and bound over P; 1: P at once)
+    scenario: dict = dataclasses.field(default_factory=dict, repr=False)  # the certified scenario's describe(), as JSON reads it
 
     @property
     def allowance(self) -> tuple[float, float]:
@@ -638,7 +640,7 @@ def certify(
     t_start = time.perf_counter()
     with jax.enable_x64(True):
         cert = _certify(scenario, float(dt), float(spread), spreads, user_region, float(min_width), int(max_cells), float(cell_width))
-    return dataclasses.replace(cert, seconds=time.perf_counter() - t_start)
+    return dataclasses.replace(cert, seconds=time.perf_counter() - t_start, scenario=described(scenario))
 
 
 def command_bounds(sts: Setup, sets: Sets, region: Region, width0: float) -> tuple[float, float, float]:

@@ -1,6 +1,7 @@
 """What a Monte Carlo run will cost, projected before it starts: peak memory, disk (its chunk
-checkpoints and its files) and time (docs/cli.md). The scripts refuse or warn from it; a Python
-user can ask the same before a long run.
+checkpoints and its files) and time (docs/cli.md). ``plan_montecarlo`` refuses a run whose
+memory is not there (``memory_problem``), for every entry point; the scripts also refuse or warn
+on disk and time; a Python user can ask the same before a long run.
 
 The constants were measured on the project's 2-core machine: draw-steps/s per device, resident
 bytes per draw (results on the host) and per draw of a chunk (its recorded envelope signals and
@@ -10,6 +11,8 @@ every chunk and in draws.npz, and of the figures, report and summary.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 RATE_PER_DEVICE = {"float32": 3.0e7, "float64": 1.5e7}
 HOST_BYTES_PER_DRAW = {"float32": 400, "float64": 700}
@@ -36,3 +39,30 @@ def projected_cost(n: int, chunk: int, n_steps: int, substeps: int = 1, dtype: s
         + runs * (n * DISK_BYTES_PER_DRAW[dtype] + ENVELOPE_DISK_BYTES + FILES_DISK_BYTES),
         "time": runs * (n * n_steps / rate + 5.0),  # plus compilation, traces and figures
     }
+
+
+MEMORY_SHARE = 0.8  # of the memory available now, the most a run may plan to hold
+
+
+def memory_available() -> float | None:
+    """Bytes of memory available now (Linux's MemAvailable), None where it is not known."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def fmt_bytes(b: float) -> str:
+    return f"{b / 1e9:.3g} GB" if b >= 1e9 else f"{b / 1e6:.3g} MB"
+
+
+def memory_problem(n: int, chunk: int, n_steps: int, substeps: int, dtype: str, devices: int) -> str | None:
+    """Why a Monte Carlo of ``n`` draws in chunks of ``chunk`` cannot run in the memory available
+    now (more than ``MEMORY_SHARE`` of it), or None."""
+    need, avail = projected_cost(n, chunk, n_steps, substeps, dtype, devices)["memory"], memory_available()
+    if avail is None or need <= MEMORY_SHARE * avail:
+        return None
+    return f"n={n} needs about {fmt_bytes(need)} of memory and {fmt_bytes(avail)} is available: lower n or chunk_size"

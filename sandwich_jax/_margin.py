@@ -46,7 +46,7 @@ from ._period import Setup
 from ._reach import GRID, MAX_ITEMS, REFINE, certify_layer, refinements
 from ._report import clopper_pearson_upper, per_draw_arrays
 from ._scenario import Scenario, SetsError, check_positive_sets
-from ._uncertain import flat_names, flat_nominal_radius, structure
+from ._uncertain import flat_names, flat_nominal_radius, is_real, structure
 
 KNOBS = ("spread", "dt", "theta")
 X0_SETS = ("layer", "paper")
@@ -627,9 +627,9 @@ def margin(
     if x0_set == "layer" and scenario.order != 2:
         raise ValueError(f"x0_set='layer' is invalid for an order-{scenario.order} plant: use x0_set='paper'")
     for name, v, lo, hi in (("tol", tol, 0, 1), ("sensitivity_tol", sensitivity_tol, 0, 1), ("gap_goal", gap_goal, 0.001, 1)):
-        if not (isinstance(v, (int, float)) and lo < v < hi):
+        if not (is_real(v) and lo < v < hi):
             raise ValueError(f"{name}={v!r} is invalid: give a number in ({lo}, {hi})")
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+    if not (is_real(dt) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt={dt!r} is invalid: give the control period, a number > 0")
     for name, v, least in (
         ("budget", budget, 128),
@@ -641,8 +641,9 @@ def margin(
             raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
     if not isinstance(check_process, bool):
         raise ValueError(f"check_process={check_process!r} is invalid: give True or False")
-    if not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon >= dt):
+    if not (is_real(horizon) and math.isfinite(horizon) and horizon >= dt):
         raise ValueError(f"horizon={horizon!r} is invalid: give the simulated time in s, at least dt")
+    dt, tol, horizon, sensitivity_tol, gap_goal = (float(v) for v in (dt, tol, horizon, sensitivity_tol, gap_goal))
     t_start = time.perf_counter()
     lines = []
 

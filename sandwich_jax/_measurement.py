@@ -11,7 +11,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from ._uncertain import Uncertain
+from ._uncertain import SetsError, Uncertain, spread_words
 
 
 def state_box(y, m_r, m_l, b_r_hat, b_l_hat, rho_br, rho_bl):
@@ -85,6 +85,18 @@ class Sensors:
             for i, m in enumerate(vec):
                 if not m > 0:
                     raise ValueError(f"{what}{i + 1}={m} is invalid: sensor slopes (2.2) must be > 0")
+
+    def check_sets(self, spread: float = 1.0, spreads=None) -> None:
+        """The breakpoints, their sets scaled by ``spread`` (``spreads[name]`` for b_r, b_l), must
+        stay >= 0 (2.2): a ``SetsError`` naming the channel otherwise."""
+        spreads = spreads or {}
+        for what in ("b_r", "b_l"):
+            u = getattr(self, what).scaled(spreads.get(what, spread))
+            lows = np.atleast_1d(u.lo)
+            if (bad := np.flatnonzero(~(lows >= 0))).size:
+                rho, where = spread_words(u, spreads.get(what, spread))
+                i = int(bad[0])
+                raise SetsError(f"{rho} makes {what}{i + 1}^min = {lows[i]:g} < 0{where}: sensor breakpoints (2.2) must stay >= 0")
 
     def box(self, y):
         """The box Q (3.6) of the states consistent with y, from the KNOWN sensor data: ``(lo, hi)``."""

@@ -31,6 +31,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from . import _envelope
 from ._config import Recording, SimConfig, check_int, check_positive, with_overrides
+from ._cost import memory_problem
 from ._devices import DRAWS, draw_devices, draw_mesh, gather, gathered, is_writer, row_blocks, share_from_writer, to_global
 from ._engine import run_batch
 from ._fingerprint import differences, fingerprint, program_hash, provenance
@@ -110,6 +111,9 @@ def balanced_chunk(n: int, cap: int = DEFAULT_CHUNK) -> int:
     return -(-n // -(-n // cap))
 
 
+MAX_DRAWS = 2**31 - 2**20  # draw indices are int32 (a padded chunk must still fit)
+
+
 def plan_montecarlo(
     scenario: Scenario,
     n: int,
@@ -130,6 +134,8 @@ def plan_montecarlo(
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
+    if isinstance(n, (int, np.integer)) and n > MAX_DRAWS:
+        raise ValueError(f"n={n} is too large: at most {MAX_DRAWS} draws per Monte Carlo (draw indices are int32)")
     check_int("n", n)
     check_int("seed", seed, minimum=0, maximum=2**32 - 1)
     check_positive("spread", spread)
@@ -142,13 +148,16 @@ def plan_montecarlo(
     check_int("chunk_size", chunk_size)
     ndev = len(devs)
     chunk_size = -(-chunk_size // (LANES * ndev)) * (LANES * ndev)
+    config = config or SimConfig()
+    if problem := memory_problem(int(n), min(int(n), chunk_size), config.n_steps, config.substeps, config.dtype, ndev):
+        raise ValueError(problem)
     return MonteCarloSettings(
         n=int(n),
         seed=int(seed),
         spread=float(spread),
         sampling=sampling,
         chunk_size=int(chunk_size),
-        config=config or SimConfig(),
+        config=config,
         recording=recording or Recording(),
     )
 
@@ -404,7 +413,7 @@ def run_montecarlo(
         traces=traces,
         worst=worst,
     )
-    _check_certificate(certificate, s.config, s.spread)
+    _check_certificate(certificate, scenario, s.config, s.spread)
     wall0 = time.perf_counter()
     ckpt = Checkpoint(checkpoint_dir, s.provenance(scenario)) if checkpoint_dir is not None else None
     timing = new_timing(s)
@@ -502,11 +511,18 @@ def assemble_report(
     )
 
 
-def _check_certificate(certificate, config: SimConfig, spread: float) -> None:
+def _check_certificate(certificate, scenario: Scenario, config: SimConfig, spread: float) -> None:
     if certificate is None:
         return
     if not hasattr(certificate, "summary") or not hasattr(certificate, "lam1"):
         raise ValueError(f"certificate={certificate!r} is invalid: give the result of sj.certify(scenario, dt=...)")
+    if not certificate.scenario:
+        raise ValueError("certificate names no scenario: give the result of sj.certify(scenario, dt=...) for this run's scenario")
+    if differ := scenario.differences(certificate.scenario):
+        raise ValueError(
+            f"certificate for another scenario ({', '.join(differ)} differ from this run's {scenario.name!r}): "
+            "certify this run's scenario, sj.certify(scenario, dt=...)"
+        )
     if certificate.dt != config.dt:
         raise ValueError(f"certificate for dt={certificate.dt:g} is invalid for this run's dt={config.dt:g}: certify with the same dt")
     if certificate.spread < spread:

@@ -41,7 +41,7 @@ import numpy as np
 
 from ._certify import U_PIECE, Certificate, check_arguments, command_bounds, cut_pieces, streak_bounds, streak_start
 from ._period import DOWN, FULL_PIECE, UP, ZERO, Region, Setup, is_adaptive, one_period, state_ends, true_sets
-from ._scenario import Scenario, check_positive_sets
+from ._scenario import Scenario, check_positive_sets, described
 
 GRID = (192, 48)  # cells along x1 and s of the first grid; each refinement doubles both
 X1_MARGIN = 1.125  # the grid reaches this many times B1 along x1: room for the images of cells at |x1| = B1
@@ -650,7 +650,7 @@ def certify_layer(
     t_start = time.perf_counter()
     with jax.enable_x64(True):
         cert = _certify_layer(scenario, float(dt), float(spread), spreads, shape, refine, int(max_items), boxes, progress)
-    return Certificate(**{**cert, "seconds": time.perf_counter() - t_start})
+    return Certificate(**{**cert, "seconds": time.perf_counter() - t_start, "scenario": described(scenario)})
 
 
 def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, boxes, progress=None) -> dict:

@@ -8,6 +8,7 @@ its numbers are compile-time constants of the simulation.
 from __future__ import annotations
 
 import dataclasses
+import json
 import traceback
 import warnings
 from collections.abc import Callable, Mapping
@@ -17,14 +18,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._actuators import BUILT_IN as BUILT_IN_ACTUATORS, Actuator, SetsError as SetsError
+from ._actuators import BUILT_IN as BUILT_IN_ACTUATORS, Actuator
 from ._bounds import plant_bounds
 from ._controllers import BUILT_IN, PAPER_LAWS, PD, THEOREM4, NaiveSMC, _settings, is_controller, paper_law, resolve_controller
 from ._laws import measured_box
 from ._measurement import Sensors
 from ._nonlinearities import dead_zone
 from ._plant import Plant, robot_arm
-from ._uncertain import Uncertain
+from ._uncertain import SetsError as SetsError, Uncertain, is_real
 
 ACTUATORS = tuple(sorted(BUILT_IN_ACTUATORS))  # the shorthands: "backlash", "deadzone"
 
@@ -90,6 +91,17 @@ class Scenario:
             "x0": list(self.x0),
         }
 
+    def differences(self, other: dict) -> list[str]:
+        """The keys of ``other`` (a ``describe()`` read back from JSON) whose values differ from
+        this scenario's, its name aside: [] when it describes the same numbers."""
+        mine = described(self)
+        return sorted(k for k in {*mine, *other} - {"name"} if mine.get(k) != other.get(k))
+
+
+def described(sc: Scenario) -> dict:
+    """``sc.describe()`` as JSON reads it back (tuples are lists there): what a certificate records."""
+    return json.loads(json.dumps(sc.describe()))
+
 
 def _controller_settings(controller) -> dict:
     """The controller's parameters under the summary's keys (theta, theta_rule, gain, baseline_gains)."""
@@ -131,8 +143,10 @@ def validate(sc: Scenario) -> None:
 
 def check_positive_sets(sc: Scenario, spread: float, spreads: Mapping[str, float] | None = None) -> None:
     """The sets (scaled by ``spread``, or by ``spreads[name]`` for the names it holds) must keep
-    the actuator inside its model (``Actuator.check``: slopes > 0, the backlash lines ordered)."""
+    the actuator inside its model (``Actuator.check``: slopes > 0, the backlash lines ordered) and
+    the sensor breakpoints >= 0 (``Sensors.check_sets``)."""
     sc.actuator.scaled(spread, spreads).check(spread)
+    sc.sensors.check_sets(spread, spreads)
 
 
 class _Recorded(dict):
@@ -315,7 +329,7 @@ def make_scenario(
     memory) with ``theta`` (default Section 5's (1.1, 1.1)), ``theta_rule`` (default "adaptive"
     for Theorem 4) and ``gain`` (Theorem 4); "pd" with ``baseline_gains``; "naive_smc".
     """
-    if not (np.isfinite(rho) and 0 <= rho):
+    if not (is_real(rho) and np.isfinite(rho) and 0 <= rho):
         raise ValueError(f"rho={rho!r} is invalid: the relative uncertainty must be >= 0 (and < 1)")
     n = plant.order
     act = built_in_actuator(actuator, rho, actuator_nominal)

@@ -8,6 +8,7 @@ of the paper is ``radius = rho * |nominal|``.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Mapping
 
 import jax
@@ -15,6 +16,20 @@ import jax.numpy as jnp
 import numpy as np
 
 SAMPLINGS = ("uniform", "vertices")
+
+
+class SetsError(ValueError):
+    """The uncertainty sets, scaled by a spread, leave the model (a slope <= 0, lines out of order)."""
+
+
+def spread_words(u: Uncertain, spread: float) -> tuple[str, str]:
+    """How a message names the set's width and, off the design set, the spread."""
+    return (f"rho*spread={u.rho:g}" if spread != 1.0 else f"rho={u.rho:g}"), ("" if spread == 1.0 else f" at spread={spread}")
+
+
+def is_real(value) -> bool:
+    """A real number (a Python or NumPy int or float), not a bool, a string or an array."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
 def _as_tuple(value) -> float | tuple[float, ...]:
@@ -39,12 +54,11 @@ class Uncertain:
 
     def __post_init__(self):
         object.__setattr__(self, "nominal", _as_tuple(self.nominal))
-        rho = float(self.rho)
-        if not np.isfinite(rho) or rho < 0:
+        if not (is_real(self.rho) and np.isfinite(self.rho) and self.rho >= 0):
             raise ValueError(f"rho={self.rho!r} is invalid: the relative uncertainty must be a finite number >= 0")
         if not np.all(np.isfinite(self.nominal)):
             raise ValueError(f"nominal={self.nominal!r} is invalid: it must be finite")
-        object.__setattr__(self, "rho", rho)
+        object.__setattr__(self, "rho", float(self.rho))
 
     @property
     def size(self) -> int:

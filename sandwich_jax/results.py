@@ -2,10 +2,13 @@
 read a finished run back (:func:`load_report`).
 
 A run owns its folder (:func:`write_run`): the previous run's summary.json goes first, then every
-other file that run wrote; the new files follow and summary.json comes last, listing them with
-their sha256, and the sha256 of its own content. So a folder with a summary.json holds one
-complete run, a folder without one holds no stale results next to new ones, and a damaged or
-edited file is found when the run is read back (:func:`read_summary`, :func:`check_files`).
+other file that run wrote. The new draws.npz follows, then a first summary.json (marked
+``incomplete``: the results, loadable, before any figure), the figures and report.md, and last the
+final summary.json listing every file with its sha256 and the sha256 of its own content. So a
+folder with a summary.json holds one run that :func:`load_report` loads (complete, or marked
+incomplete when a later file did not fit), a folder without one holds no stale results next to
+new ones, and a damaged or edited file is found when the run is read back (:func:`read_summary`,
+:func:`check_files`).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import warnings
 import zipfile
 from collections.abc import Mapping
@@ -32,6 +36,7 @@ from ._scenario import Scenario, validate
 from ._uncertain import Uncertain, structure
 
 SUMMARY = "summary.json"
+INCOMPLETE = "incomplete"  # a first summary.json: the results are there, a later file is not
 # Every name a run writes, this version or an earlier one (removed when a new run takes the folder).
 RUN_FILES = (
     "draws.npz",
@@ -124,7 +129,7 @@ def finished_run(folder, fingerprint) -> dict | None:
         raise
     except (OSError, ValueError):
         return None
-    complete = all((folder / f).exists() for f in summary.get("files", ["-"])) and "figure_errors" not in summary
+    complete = all((folder / f).exists() for f in summary.get("files", ["-"])) and not {"figure_errors", INCOMPLETE} & summary.keys()
     return summary if complete else None
 
 
@@ -257,7 +262,8 @@ def claim_folder(folder, keep=()) -> list[str]:
 
 def write_run(report: Report, folder, *, figures: Mapping | None = None, keep=(), extra: dict | None = None) -> dict:
     """Write one run to ``folder``, which it owns: stale files of an earlier run are removed
-    first, then draws.npz, the figures, report.md, and last summary.json listing every file.
+    first, then draws.npz, a first summary.json marked ``incomplete`` (the results, loadable), the
+    figures, report.md, and last the final summary.json listing every file.
 
     ``figures``: {file name: fn(report, path)}, e.g. ``sandwich_jax.plotting.figures_for(report)``;
     a figure that fails is reported and skipped, never the results. ``keep``: files this run
@@ -267,7 +273,10 @@ def write_run(report: Report, folder, *, figures: Mapping | None = None, keep=()
     folder.mkdir(parents=True, exist_ok=True)
     removed = claim_folder(folder, keep)
     summary = report.summary()
+    notes = {"traces_diverged": note} if (note := diverged_note(report)) else {}
     draws = atomic_savez(folder / "draws.npz", _draw_arrays(report))
+    first = {**summary, **(extra or {})}
+    _write_summary(folder, first, [draws], notes={**notes, INCOMPLETE: "the figures and report.md were not written"})
     paths, failed = [], {}
     for name, fn in (figures or {}).items():
         try:
@@ -283,23 +292,24 @@ def write_run(report: Report, folder, *, figures: Mapping | None = None, keep=()
             stacklevel=2,
         )
     md = atomic_write_text(folder / "report.md", render_markdown(report, summary, [p.name for p in paths]))
-    files = [draws.name, *(p.name for p in paths), md.name, *(k for k in keep if (folder / k).exists()), SUMMARY]
-    summary.update(extra or {})
-    summary["files"] = files
-    if errors:
-        summary["figure_errors"] = errors
-    note = diverged_note(report)
-    if note:
-        summary["traces_diverged"] = note
-    summary["sha256"] = {p.name: _sha256(p) for p in (draws, *paths, md)}
-    summary["summary_sha256"] = _summary_hash(summary)
+    notes = {"figure_errors": errors, **notes} if errors else notes
+    kept = [folder / k for k in keep if (folder / k).exists()]
     return {
         "draws": draws,
         "figures": paths,
         "report": md,
-        "summary": atomic_write_json(folder / SUMMARY, summary),
+        "summary": _write_summary(folder, first, [draws, *paths, md], kept, notes),
         "removed": removed,
     }
+
+
+def _write_summary(folder: Path, summary: dict, hashed: list[Path], kept=(), notes=None) -> Path:
+    """summary.json: ``summary``, the files (``hashed``, ``kept``, itself), ``notes``, the sha256
+    of each ``hashed`` file and of its own content."""
+    summary = {**summary, "files": [p.name for p in (*hashed, *kept)] + [SUMMARY], **(notes or {})}
+    summary["sha256"] = {p.name: _sha256(p) for p in hashed}
+    summary["summary_sha256"] = _summary_hash(summary)
+    return atomic_write_json(folder / SUMMARY, summary)
 
 
 BUILT_IN_PLANTS = {"robot_arm": robot_arm, "jerk_duffing": jerk_duffing}
@@ -342,10 +352,19 @@ def _rebuild_scenario(d: dict, plant: Plant | None, controller, actuator: Actuat
         name=d["name"],
     )
     validate(sc)
-    if (got := json.loads(json.dumps(sc.describe()))) != d:  # as JSON: tuples are lists there
-        diff = sorted(k for k in d if got.get(k) != d[k])
+    if diff := sc.differences(d):
         raise ValueError(f"the plant or controller given does not rebuild the run's scenario: {diff} differ")
     return sc
+
+
+def _run_folder(folder) -> Path:
+    """``folder`` as a Path, or ValueError unless it is a path that is not a file."""
+    if not isinstance(folder, (str, os.PathLike)):
+        raise ValueError(f"folder={folder!r} is invalid: give the folder of a finished run, a path such as 'results/deadzone'")
+    folder = Path(folder)
+    if folder.is_file():
+        raise ValueError(f"{folder} is a file: give the folder of a finished run, such as {str(folder.parent)!r}")
+    return folder
 
 
 def load_report(
@@ -357,9 +376,11 @@ def load_report(
     Per-draw results come back as written (float32), the true parameters exactly (the run's
     dtype), the envelope exactly; the traced draws are re-simulated (``traces=False`` skips
     that). A user's own plant, actuator or controller must be passed (their functions are not in the files).
-    A missing, damaged or edited summary.json or draws.npz raises :class:`DamagedRun` naming it.
+    A missing, damaged or edited summary.json or draws.npz raises :class:`DamagedRun` naming it;
+    a folder without a summary.json (or not a folder) raises ValueError. A run whose last files
+    did not fit (its summary.json says ``incomplete``) loads: its results are all there.
     """
-    folder = Path(folder)
+    folder = _run_folder(folder)
     summary = read_summary(folder)
     check_files(folder, summary, ["draws.npz"])
     sc = _rebuild_scenario(summary["scenario"], plant, controller, actuator)

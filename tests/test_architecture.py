@@ -3,6 +3,7 @@ and controllers as a family that a user extends."""
 
 import ast
 import dataclasses
+import json
 from pathlib import Path
 
 import jax
@@ -166,11 +167,12 @@ def test_settings_objects_validate_themselves_and_the_keywords_override_them():
     np.testing.assert_array_equal(a.width_ratio, b.width_ratio)
 
 
-def _certificate(lam: float, status: str = "certified", dt: float = 1e-3):
+def _certificate(lam: float, status: str = "certified", dt: float = 1e-3, scenario=None):
     return sj.Certificate(
         status=status, lam1=lam, lam2=lam, eps1_max=0.368, eps2_max=0.368, eta_up=0.1, eta_down=0.1,
         region=(np.array([-10.0, -10.0]), np.array([10.0, 10.0])), region_proven=True, cells=1,
         undecided_cells=0, diagnostic=None, seconds=0.0, dt=dt, spread=1.0,
+        scenario=json.loads(json.dumps((scenario or sj.paper_scenario("deadzone")).describe())),
     )  # fmt: skip
 
 
@@ -190,6 +192,19 @@ def test_a_draw_wider_than_a_certified_layer_is_flagged_and_a_mismatched_certifi
         sj.run_montecarlo(sc, 32, t_final=0.5, certificate=_certificate(1.0, dt=1e-2), **QUIET)
     with pytest.raises(ValueError, match="does not cover this run's spread=2"):
         sj.run_montecarlo(sc, 32, t_final=0.5, spread=2.0, certificate=_certificate(1.0), **QUIET)
+    # another plant's, another set's or another law's certificate (the same name or not), or one naming none
+    spring = sj.make_scenario(sj.jerk_duffing(), "deadzone", c=(1.0, 2.0, 1.0), x0=(0.1, 0.0, 0.0), eta=0.01, name="deadzone")
+    for other, differ in (
+        (spring, "c, m_l, m_r, order, plant, state_names, state_units, uncertain, x0"),
+        (sj.paper_scenario("deadzone", rho=0.1), "uncertain"),
+        (sj.paper_scenario("deadzone", theta=(1.2, 1.2)), "theta"),
+    ):
+        with pytest.raises(ValueError, match=rf"^certificate for another scenario \({differ} differ from this run's 'deadzone'\)"):
+            sj.run_montecarlo(other, 32, t_final=0.5, certificate=_certificate(1e3), **QUIET)
+    with pytest.raises(ValueError, match="certificate names no scenario"):
+        sj.run_montecarlo(sc, 32, t_final=0.5, certificate=dataclasses.replace(_certificate(1e3), scenario={}), **QUIET)
+    renamed = sj.paper_scenario("deadzone", name="mine")  # the same numbers under another name: the certificate holds
+    assert sj.run_montecarlo(renamed, 32, t_final=0.5, certificate=_certificate(1e3), **QUIET).counts()["wider_than_certified"] == 0
 
 
 def test_no_module_branches_on_an_actuator_name():

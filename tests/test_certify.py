@@ -52,6 +52,9 @@ def test_monte_carlo_widths_stay_inside_the_certified_layer(certified, act, tmp_
     tol = 1e-4  # float32 RK4 of the simulator against the exact solution
     assert np.all(rep.width_upper[ok] <= cert.lam1 + tol)
     assert np.all(rep.width_lower[ok] <= cert.lam2 + tol)
+    other = "deadzone" if act == "backlash" else "backlash"  # the other actuator's certificate is refused before the run
+    with pytest.raises(ValueError, match=r"^certificate for another scenario \(.*actuator.* differ from this run's"):
+        sj.run_montecarlo(certified[other][0], 64, dt=COARSE_DT, spread=SPREAD, certificate=cert)
 
 
 def _true_sample(rng, sets, shape):

@@ -4,6 +4,7 @@ the string shorthands build the same objects and give the same results."""
 
 import dataclasses
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -74,6 +75,32 @@ def test_sensors_are_one_object_the_scenario_reads_and_checks():
         sj.paper_scenario("deadzone", sensors=sj.Sensors((1.0, 1.0, 1.0), (0.7, 0.7), sensors.b_r, sensors.b_l))
     with pytest.raises(ValueError, match=r"Sensors b_l=0.1 is invalid: give an sj.Uncertain"):
         sj.Sensors((1.0, 1.0), (0.7, 0.7), sensors.b_r, 0.1)
+    # breakpoints below zero leave the dead zone (2.2), in the design set or scaled by a spread
+    negative = sj.Sensors((1.0, 1.0), (0.7, 0.7), U((-0.1, -0.1), 0.1), sensors.b_l)
+    with pytest.raises(sj.SetsError, match=r"^rho=0.1 makes b_r1\^min = -0.11 < 0: sensor breakpoints \(2.2\) must stay >= 0"):
+        sj.paper_scenario("deadzone", sensors=negative)
+    wide = sj.paper_scenario("deadzone", sensors=sj.Sensors((1.0, 1.0), (0.7, 0.7), U((0.1, 0.2), 0.5), sensors.b_l))
+    with pytest.raises(sj.SetsError, match=r"^rho\*spread=1.25 makes b_r1\^min = -0.025 < 0 at spread=2.5: sensor breakpoints"):
+        sj.run_montecarlo(wide, 32, t_final=0.1, spread=2.5)
+    with pytest.raises(sj.SetsError, match=r"makes b_l1\^min = -0.005 < 0 at spread=7.0"):
+        sj.certify(wide, dt=1e-3, spreads={"b_l": 7.0})
+
+
+def test_an_actuator_without_its_methods_cannot_be_made_and_the_error_names_them():
+    """The family's interface is abstract: a subclass with only ``actuate`` fails when it is made,
+    not deep inside a run."""
+
+    @dataclasses.dataclass(frozen=True)
+    class OnlyActuate(sj.Actuator):
+        k: sj.Uncertain
+
+        def actuate(self, u_prev, v, p):
+            return p["k"] * v, jnp.int8(0)
+
+    with pytest.raises(TypeError, match=r"abstract methods? .*allowances, check, engaged_input, engagement_reach, input_set, line"):
+        OnlyActuate(U(1.0, 0.1))
+    with pytest.raises(TypeError, match="abstract"):
+        sj.Actuator()
 
 
 def test_a_users_saturating_actuator_runs_through_the_library_and_the_certificate_uses_its_input_set():

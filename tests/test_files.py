@@ -4,6 +4,7 @@ file and what to do, nothing saved is lost, and the disk projection covers what 
 import errno
 import json
 import os
+from pathlib import Path
 
 import montecarlo as mc
 import numpy as np
@@ -79,6 +80,51 @@ def test_figures_that_do_not_fit_are_one_line_and_the_results_are_complete(tmp_p
     monkeypatch.undo()
     code, _, err = run_main(mc.main, "--n", 64, *DEADZONE, "--out", tmp_path, capsys=capsys)
     assert code == 0 and "finished earlier" not in err and (tmp_path / "deadzone" / "sliding_band.png").exists(), err
+
+
+def test_a_full_disk_at_the_summary_leaves_a_run_that_loads_or_none_and_the_rerun_completes_it(tmp_path, capsys, monkeypatch):
+    """The results go first: draws.npz, then a summary.json marked incomplete, then the figures,
+    report.md and the final summary.json. Where the final one does not fit, the folder loads (its
+    results are all there) and is not reused as finished; where the first does not, load_report
+    names the folder as holding no finished run."""
+    from matplotlib.figure import Figure
+
+    import sandwich_jax._io as io
+    from sandwich_jax.results import load_report
+
+    def summaries_fit(m, k: int):
+        real, count = io.atomic_write_text, [0]
+
+        def write(path, text):
+            if Path(path).name == "summary.json":
+                count[0] += 1
+                if count[0] > k:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+            return real(path, text)
+
+        m.setattr(io, "atomic_write_text", write)
+
+    args, folder = ["--n", 64, *DEADZONE, "--out", tmp_path], tmp_path / "deadzone"
+    for k in (0, 1):
+        with monkeypatch.context() as m:
+            _full_disk_after(m, (Figure, "savefig"), 0)
+            summaries_fit(m, k)
+            code, _, err = run_main(mc.main, *args, "--yes", capsys=capsys)
+        assert code == 1 and "Traceback" not in err, err
+        assert f"could not write {folder / 'summary.json'} (No space left on device) during deadzone: writing results" in err, err
+        if k == 0:  # not even the first summary: no finished run, and the results are not said to be complete
+            assert "the results are complete without them" not in err, err
+            with pytest.raises(ValueError, match=r"holds no finished run: summary.json is missing"):
+                load_report(folder)
+        else:
+            assert "the results are complete without them" in err, err
+            loaded = load_report(folder, traces=False)
+            assert loaded.n == 64 and json.loads((folder / "summary.json").read_text())["incomplete"]
+    code, _, err = run_main(mc.main, *args, capsys=capsys)  # the disk freed: the same command completes the folder
+    assert code == 0 and "finished earlier" not in err, err
+    summary = json.loads((folder / "summary.json").read_text())
+    assert "incomplete" not in summary and {"sliding_band.png", "report.md"} <= set(summary["files"])
+    np.testing.assert_array_equal(load_report(folder, traces=False).width_ratio, loaded.width_ratio)
 
 
 # ---- damaged or edited files -------------------------------------------------------------------

@@ -1050,6 +1050,14 @@ def test_a_certificate_in_the_second_process_is_the_one_computed_here():
         ({"dt": -1.0}, "dt="),
         ({"boxes": 0}, "boxes="),
         ({"gap_goal": 0.0}, "gap_goal="),
+        ({"dt": "1e-3"}, "dt="),
+        ({"dt": True}, "dt="),
+        # NumPy scalars are numbers (as sj.certify takes them): the first bad input named is the next one
+        ({"dt": np.float32(1e-3), "tol": np.float64(0.01), "budget": 10}, "^budget=10 is invalid"),
+        (
+            {"dt": np.float32(1e-3), "horizon": np.float32(1e-4)},
+            r"^horizon=np.float32\(1e-04\) is invalid: give the simulated time in s, at least dt",
+        ),
     ],
 )
 def test_margin_refuses_bad_input(kwargs, match):

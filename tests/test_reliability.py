@@ -29,7 +29,7 @@ EXIT_2 = [
     ("--n ten", "--n must be an integer > 0, got 'ten'"),
     ("--n 1.5", "--n must be an integer > 0, got '1.5'"),
     ("--n=-5", "--n must be > 0, got -5"),
-    ("--n 1e12", "--n=1000000000000 is too large: at most"),
+    ("--n 1e12", "n=1000000000000 is too large: at most 2146435072 draws per Monte Carlo"),
     ("--dt 0", "--dt must be > 0, got 0"),
     ("--dt=-1e-3", "--dt must be > 0, got -1e-3"),
     ("--dt 20", "--dt=20 is invalid: the control period must not exceed --t-final=10"),
@@ -63,7 +63,7 @@ EXIT_2 = [
     ("--devices 0", "--devices must be > 0, got 0"),
     ("--devices 99", "devices=99 is invalid: this process has"),
     ("--chunk-size 0", "--chunk-size must be > 0, got 0"),
-    ("--n 2000000 --chunk-size 2000000", "--n=2000000 needs about 41.5 GB of memory"),
+    ("--n 2000000 --chunk-size 2000000", "n=2000000 needs about 41.5 GB of memory and"),
     ("--n 1e7 --t-final 100", "would take about"),
     ("--out {file}/results", "--out {file}/results/backlash is not writable"),
     ("--rerun-save {tmp}", "is a folder: give a file name such as"),
@@ -77,7 +77,7 @@ EXIT_2 = [
     ("--out ''", "--out must name a folder, got '' (use --out . for the current folder)"),
 ]
 # Rows run in a subprocess: they switch JAX to float64, which must not leak into this process.
-SUBPROCESS_ONLY = {"--x64 --n 1e8": "--n=100000000 needs about"}
+SUBPROCESS_ONLY = {"--x64 --n 1e8": "n=100000000 needs about 70.8 GB of memory and"}
 # Inputs that are not refused, and the test that checks what they get.
 OTHER = {
     "--chunk-size 1e9 --n 64": "test_a_chunk_larger_than_n_is_clamped_and_a_diverging_run_writes_complete_results",
@@ -277,7 +277,11 @@ def test_a_run_owns_its_folder(diverged, tmp_path, monkeypatch):
     monkeypatch.setattr(results, "render_markdown", broken)
     with pytest.raises(OSError, match="disk full"):
         results.write_run(diverged, tmp_path)
-    assert not (tmp_path / "summary.json").exists()  # no summary vouches for a mix of two runs
+    # the summary left vouches for the new draws alone, marked incomplete, and no file of the earlier run is left
+    first = json.loads((tmp_path / "summary.json").read_text())
+    assert first["files"] == ["draws.npz", "summary.json"] and list(first["sha256"]) == ["draws.npz"] and first["incomplete"]
+    assert {p.name for p in tmp_path.iterdir()} == {"draws.npz", "summary.json", "notes.txt"}
+    assert results.finished_run(tmp_path, lambda: first.get("cli", {}).get("fingerprint")) is None
 
 
 # ---- projected cost ----------------------------------------------------------------------------
@@ -348,3 +352,9 @@ def test_load_report_needs_a_users_plant_and_names_a_missing_run(diverged, tmp_p
     assert loaded.scenario == mine and loaded.scenario.plant.state_names == ("pos", "vel")
     with pytest.raises(ValueError, match=r"holds no finished run: summary.json is missing"):
         load_report(tmp_path / "nothing")
+    with pytest.raises(
+        ValueError, match=rf"^{tmp_path / 'summary.json'} is a file: give the folder of a finished run, such as '{tmp_path}'"
+    ):
+        load_report(tmp_path / "summary.json")
+    with pytest.raises(ValueError, match=r"^folder=5 is invalid: give the folder of a finished run, a path such as"):
+        load_report(5)

@@ -21,7 +21,8 @@ from sandwich_jax import search, sweeps
 # (bench.py: --json {tmp}/out/b.json) unless it gives its own.
 EXIT_2 = [
     ("baselines.py --n 0", "--n must be > 0, got 0"),
-    ("baselines.py --n 1e12", "--n=1000000000000 is too large: at most 2146435072 draws"),
+    ("baselines.py --n 1e12", "n=1000000000000 is too large: at most 2146435072 draws"),
+    ("bench.py --n 2e9", "n=2000000000 needs about 801 GB of memory and"),
     (
         "baselines.py --n 1e3 --t-final 0.0015",
         "the control period dt=0.001 does not divide --t-final=0.0015 (1.5 periods): use --t-final 0.001 or 0.002",
