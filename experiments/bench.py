@@ -353,6 +353,11 @@ def _engine_table(args, sj, devices, writer: bool) -> list[dict]:
     sc = sj.paper_scenario("backlash")
     n_dev = len(devices)
     n, t = args.n, args.t_final
+    if writer:
+        print(
+            f"the engine rows: the NumPy reference, then 6 configurations compiled and warmed up, then {args.reps} timed turns ...",
+            flush=True,
+        )
     reference = _reference_row(sc, n, 1.0)
     rows = {
         BASELINE: _engine(sc, n, t),

@@ -89,7 +89,18 @@ def _report_md(summary: dict, actuator: str) -> str:
         lines += ["## Sensitivity (only that parameter's set scaled)", "", "| parameter | lower | upper |", "|---|---|---|"]
         lines += [f"| {k} | {num(a)} | {num(b)} |" for k, (a, b) in summary["sensitivity"].items()]
         lines.append("")
-    lines += ["## Monte Carlo along the knob", "", "| k | draws | violations | CP95 | per-run criterion |", "|---|---|---|---|---|"]
+    lines += [
+        "## Monte Carlo along the knob",
+        "",
+        f"Uniform draws of p in P(k) and x0 in X0. *Leave the band*: the draws whose s leaves [-{summary['band']:.4g}, "
+        f"{summary['band']:.4g}] after entering the layer (the property above, the one certified); *CP95*: the Clopper-Pearson "
+        "95% upper bound on that probability. *Per-run criterion*: the Monte Carlo's own count (montecarlo.py's "
+        "violations), |s| beyond the largest eps1, eps2 of that run's measurements, a narrower bound than the band: "
+        "it is not what the certificate proves, so it may be nonzero below the certified value.",
+        "",
+        "| k | draws | leave the band | CP95 | per-run criterion |",
+        "|---|---|---|---|---|",
+    ]
     lines += [
         f"| {r['knob_value']:.4g} | {r['n']} | {r['violations']} | {r['cp95']:.3g} | {r['per_run_violations']} |"
         for r in summary["probability"]

@@ -458,15 +458,18 @@ def plan(args, sj) -> tuple[list, list]:
                 sj.check_shard(s, args.shard)
             folder = (args.out / act).resolve()
             # traced only where a finished run may be reused, and to record it
-            fp = functools.partial(sj.results.run_fingerprint, s, sc, figures=not args.no_figures)
-            jobs.append(dict(act=act, sc=sc, kw=kw, folder=folder, fp=fp, dtype=config.dtype, ndev=ndev))
+            prov = functools.cache(functools.partial(sj.results.run_provenance, s, sc, figures=not args.no_figures))
+            jobs.append(dict(act=act, sc=sc, kw=kw, folder=folder, prov=prov, dtype=config.dtype, ndev=ndev))
     except ValueError as e:
         raise UsageError(str(e)) from None
     todo, reused = [], []
     alone = sj.cluster.process_count() == 1  # with several processes all must take the same decision: no reuse
     for job in jobs:
         try:
-            summary = None if args.force or not alone else sj.results.finished_run(job["folder"], job["fp"])
+            summary = None if args.force or not alone else sj.results.finished_run(job["folder"], lambda j=job: fingerprint(j))
+            why = "" if summary is not None or args.force or not alone else sj.results.rerun_reason(job["folder"], job["prov"]())
+            if why:
+                _err(f"montecarlo.py: note: the run in {job['folder']} is not reused: {why}; it is simulated again")
         except sj.results.DamagedRun as e:
             _err(f"montecarlo.py: note: the finished run in {job['folder']} is not reused: {e.problem}; it is simulated again")
             summary = None
@@ -475,6 +478,13 @@ def plan(args, sj) -> tuple[list, list]:
         else:
             reused.append((job, summary))
     return todo, reused
+
+
+def fingerprint(job) -> str:
+    """The hash of a job's run provenance (what its folder's files depend on)."""
+    import sandwich_jax as sj
+
+    return sj.results.run_fingerprint(job["prov"]())
 
 
 def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
@@ -526,7 +536,8 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
         times["rerun"] = time.perf_counter() - t0
     stage.text = f"{act}: writing results"
     t0 = time.perf_counter()
-    extra = {"cli": {"fingerprint": job["fp"](), "argv": sys.argv[1:], "chunks_resumed": t["chunks_resumed"]}}
+    cli = {"fingerprint": fingerprint(job), "argv": sys.argv[1:], "chunks_resumed": t["chunks_resumed"], "provenance": job["prov"]()}
+    extra = {"cli": cli}
     figures, drawing = {}, [0.0]
     if not args.no_figures:
         from sandwich_jax.plotting import figures_for

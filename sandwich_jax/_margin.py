@@ -652,6 +652,10 @@ def margin(
         if progress:
             progress(line)
 
+    log(
+        f"the {knob} margin of {scenario.name!r} at dt = {dt:g}: falsifications up from the design value, then certificates "
+        f"below the first failure (the first of each compiles its program) ..."
+    )
     falsifier = _Falsifier(knob, x0_set, seed, budget, horizon)
     goal = (gap_goal, boxes) if boxes > 1 else None
     with _beside(boxes, check_process) as side:

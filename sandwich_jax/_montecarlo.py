@@ -560,7 +560,9 @@ class Checkpoint:
         saved = sorted(self.folder.glob("chunk_*.npz"))
         if saved and old.get("fingerprint") != fp:
             why = differences(old.get("provenance", {}), provenance) if old else f"no readable {self.STAMP} beside them"
-            warnings.warn(f"{len(saved)} saved chunk(s) in {self.folder} not resumed: {why or 'another fingerprint'}", stacklevel=3)
+            warnings.warn(
+                f"{len(saved)} saved chunk(s) in {self.folder} deleted, not resumed: {why or 'another fingerprint'}", stacklevel=3
+            )
             for old_chunk in saved:
                 old_chunk.unlink()
         (self.folder / "fingerprint.txt").unlink(missing_ok=True)  # the stamp of earlier versions

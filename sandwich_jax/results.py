@@ -27,6 +27,7 @@ import numpy as np
 from ._actuators import BUILT_IN as BUILT_IN_ACTUATORS, Actuator
 from ._controllers import Controller, from_settings, law_title
 from ._envelope import Envelope
+from ._fingerprint import differences, fingerprint
 from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stale
 from ._measurement import Sensors
 from ._montecarlo import MonteCarloSettings, trace_draws, traced_params, worst_traced
@@ -104,12 +105,36 @@ def check_files(folder, summary: dict, names=None) -> None:
             raise DamagedRun(f"{path} is damaged or edited (its sha256 differs from the one {SUMMARY} records)")
 
 
-def run_fingerprint(settings: MonteCarloSettings, scenario: Scenario, *, figures: bool = True) -> str:
-    """What the files of one run folder depend on: the simulation's fingerprint (settings,
+def run_provenance(settings: MonteCarloSettings, scenario: Scenario, *, figures: bool = True) -> dict:
+    """What the files of one run folder depend on: the simulation's provenance (settings,
     scenario, traced program, package code, JAX), what is recorded, and whether figures are drawn."""
     rec = settings.recording
-    blob = json.dumps([settings.fingerprint(scenario), rec.traces, rec.worst, rec.envelope_points, bool(figures)])
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    files = {"traces": rec.traces, "worst": rec.worst, "envelope_points": rec.envelope_points, "figures": bool(figures)}
+    return {**settings.provenance(scenario), "files": files}
+
+
+def run_fingerprint(provenance: dict) -> str:
+    """The hash of a :func:`run_provenance`: equal for two runs that write the same files."""
+    return fingerprint(provenance)
+
+
+def rerun_reason(folder, provenance: dict) -> str:
+    """Why the run in ``folder`` is not the one ``provenance`` (:func:`run_provenance`) would
+    write, in words: what differs from the provenance its summary records, or that it is
+    incomplete; "" when there is no readable summary."""
+    try:
+        summary = read_summary(folder)
+    except (OSError, ValueError):
+        return ""
+    if INCOMPLETE in summary or "figure_errors" in summary:
+        return "it is incomplete (a file did not fit)"
+    old = summary.get("cli", {}).get("provenance")
+    if not isinstance(old, dict):
+        return "its summary.json records no provenance (an earlier version wrote it)"
+    if why := differences(old, provenance):
+        return why
+    files = {k: (old.get("files", {}).get(k), v) for k, v in provenance["files"].items() if old.get("files", {}).get(k) != v}
+    return ("other recording: " + ", ".join(f"{k} {a!r} vs {b!r}" for k, (a, b) in files.items())) if files else ""
 
 
 def finished_run(folder, fingerprint) -> dict | None:

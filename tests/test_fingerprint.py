@@ -73,7 +73,7 @@ def test_a_change_to_the_package_code_invalidates_the_saved_chunks(tmp_path, mon
     sc = sj.paper_scenario("deadzone")
     sj.run_montecarlo(sc, 64, checkpoint_dir=tmp_path, **KW)
     monkeypatch.setattr(_fingerprint, "code_version", lambda: "0" * 16)  # as if a source file had changed
-    with pytest.warns(UserWarning, match=r"2 saved chunk\(s\) in .* not resumed: other sandwich_jax code"):
+    with pytest.warns(UserWarning, match=r"2 saved chunk\(s\) in \S+ deleted, not resumed: other sandwich_jax code"):
         again = sj.run_montecarlo(sc, 64, checkpoint_dir=tmp_path, **KW)
     assert again.timing["chunks_resumed"] == 0
 
@@ -102,3 +102,10 @@ def test_the_cli_reuses_a_finished_run_only_with_the_same_code_and_says_how_to_f
     monkeypatch.setattr(_fingerprint, "code_version", lambda: "0" * 16)  # as if a source file had changed
     code, _, err = run_main(montecarlo.main, *args, capsys=capsys)
     assert code == 0 and simulated(err) and "finished earlier" not in err, err
+    folder = tmp_path / "deadzone"
+    note = (
+        f"montecarlo.py: note: the run in {folder} is not reused: other sandwich_jax code (its source files changed); it is simulated again"
+    )
+    assert note in err, err
+    code, _, err = run_main(montecarlo.main, *args, "--traces", 2, capsys=capsys)  # another recording: said so too
+    assert code == 0 and simulated(err) and f"the run in {folder} is not reused: other recording: traces 0 vs 2" in err, err
