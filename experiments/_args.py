@@ -17,6 +17,16 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# The library's built-in actuators (sj.BUILT_IN_ACTUATORS, a test keeps the two equal), here so that
+# the options are parsed before JAX is imported.
+ACTUATORS = ("backlash", "deadzone")
+
+
+def actuators(choice: str) -> tuple[str, ...]:
+    """The actuators of an --actuator choice: one of ACTUATORS, or "both"."""
+    return ACTUATORS if choice == "both" else (choice,)
+
+
 PAPER_DT = 1e-3  # the control period of Section 5, for the scripts without --dt
 
 
@@ -78,11 +88,11 @@ def check_horizon(t_final: float, dt: float, substeps: int = 1, dt_option: bool 
     """The number of control steps, by the library's rule (``horizon_steps``: dt divides t_final,
     the steps fit the int32 counter) in the options' words. ``dt_option``: the script takes --dt
     (else dt is fixed and only --t-final is suggested)."""
-    from sandwich_jax._config import horizon_steps
+    import sandwich_jax as sj
 
     period = "--dt" if dt_option else "the control period dt"
     try:
-        return horizon_steps(t_final, dt, substeps, names=("--t-final", period, "--substeps"), sep=" ", suggest_dt=dt_option)
+        return sj.SimConfig.horizon_steps(t_final, dt, substeps, names=("--t-final", period, "--substeps"), sep=" ", suggest_dt=dt_option)
     except ValueError as e:
         raise UsageError(str(e)) from None
 

@@ -13,6 +13,8 @@ import time
 
 import numpy as np
 from _args import (
+    ACTUATORS,
+    actuators,
     add_cluster_options,
     add_run_options,
     check_draws,
@@ -41,7 +43,7 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     ap = parser(PROG, __doc__)
-    ap.add_argument("--actuator", choices=("backlash", "deadzone", "both"), default="both")
+    ap.add_argument("--actuator", choices=(*ACTUATORS, "both"), default="both")
     add_run_options(ap, "baselines")
     add_cluster_options(ap)
     args = ap.parse_args(argv)
@@ -51,9 +53,9 @@ def _main(argv) -> int:
 
 
 def _run(args, sj, writer: bool) -> int:
-    actuators = ("backlash", "deadzone") if args.actuator == "both" else (args.actuator,)
+    chosen = actuators(args.actuator)
     rows, traces = [], {}
-    for act in actuators:
+    for act in chosen:
         for ctrl, extra in CONTROLLERS.items():
             t0 = time.perf_counter()
             sc = sj.paper_scenario(act, controller=ctrl, name=f"{act}-{ctrl}", **extra)
@@ -101,7 +103,7 @@ def _run(args, sj, writer: bool) -> int:
         )
     sj.atomic_write_text(args.out / "baselines.md", "\n".join(md) + "\n")
     results_in(args.out)
-    figure(PROG, args.out / "nominal_trajectories.png", lambda path: _trajectories(traces, actuators, path))
+    figure(PROG, args.out / "nominal_trajectories.png", lambda path: _trajectories(traces, chosen, path))
     return 0
 
 

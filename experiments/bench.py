@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 from _args import (
+    ACTUATORS,
     PAPER_DT,
     ROOT,
     UsageError,
@@ -93,20 +94,20 @@ def _kernel(sc, n, t_final):
     """A timed call of the minimal kernel on every device (experiments/_kernel.py)."""
     import jax
     import jax.numpy as jnp
+    import numpy as np
     from _kernel import compiled
-    from jax.sharding import NamedSharding, PartitionSpec as P
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
     import sandwich_jax as sj
-    from sandwich_jax._devices import DRAWS, draw_mesh
 
     law = sj.paper_scenario("backlash", theta_rule="constant")  # no observer
-    mesh = draw_mesh(jax.local_devices())  # this process's devices: the kernel has no collectives
-    spec = NamedSharding(mesh, P(DRAWS))
+    mesh = Mesh(np.asarray(jax.local_devices()), ("draws",))  # this process's devices: the kernel has no collectives
+    spec = NamedSharding(mesh, P("draws"))
     n = -(-n // (16 * mesh.size)) * 16 * mesh.size  # as the engine's chunks
     p = jax.device_put(sj.sample_true(jax.random.key(0), jnp.arange(n), law.uncertain_params()), spec)
     x0 = jax.device_put(jnp.tile(jnp.asarray(law.x0, jnp.float32), (n, 1)), spec)
     t = time.perf_counter()
-    fn = compiled(law, int(round(t_final / PAPER_DT)), PAPER_DT, mesh, P(DRAWS)).lower(p, x0).compile()
+    fn = compiled(law, int(round(t_final / PAPER_DT)), PAPER_DT, mesh, P("draws")).lower(p, x0).compile()
     compile_s = time.perf_counter() - t
     jax.block_until_ready(fn(p, x0))
 
@@ -171,7 +172,7 @@ def _timed_rows(rows: dict, n: int, steps: int, reps: int) -> list[dict]:
 
 
 PROOF_ROWS = {  # table: rows (label, "certificate" or "margin", actuator, spread or the margin's boxes)
-    "certificates": [(f"certify_layer {act}, spread {k}", "certificate", act, k) for act in ("deadzone", "backlash") for k in (1.0, 1.2)],
+    "certificates": [(f"certify_layer {act}, spread {k}", "certificate", act, k) for act in sorted(ACTUATORS) for k in (1.0, 1.2)],
     "margins": [("margin deadzone, spread", "margin", "deadzone", 1), ("margin backlash, spread, boxes=64", "margin", "backlash", 64)],
 }
 _PROOF = """

@@ -22,7 +22,7 @@ import platform
 import time
 from pathlib import Path
 
-from _args import ROOT, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in
+from _args import ACTUATORS, ROOT, actuators, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in
 
 PROG = "certify.py"
 SWEEP_DT = (0.0, 1e-3, 2e-3, 5e-3)
@@ -34,7 +34,7 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     ap = parser(PROG, __doc__)
-    ap.add_argument("--actuator", choices=("backlash", "deadzone", "both"), default="both")
+    ap.add_argument("--actuator", choices=(*ACTUATORS, "both"), default="both")
     period = number(float, "--dt", 0, exclusive=False)
     ap.add_argument("--dt", type=period, default=1e-3, help="control period in s (0: the continuous-time theorem; default 1e-3)")
     ap.add_argument(
@@ -179,7 +179,7 @@ def _lam_figure(sweep: dict, path: Path) -> None:
 
 
 def _run(args, sj) -> int:
-    actuators = ("backlash", "deadzone") if args.actuator == "both" else (args.actuator,)
+    chosen = actuators(args.actuator)
     out = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "processor": platform.processor()},
         "dt": args.dt,
@@ -189,7 +189,7 @@ def _run(args, sj) -> int:
     header = f"{'actuator':9s} {'status':10s} {'Lam1':>7s} {'Lam2':>7s} {'eps^max':>7s} {'allow.':>7s} {'eta_up':>9s} {'eta_down':>9s} {'cells':>9s} {'time':>7s}"
     print(header)
     figures = []
-    for act in actuators:
+    for act in chosen:
         sc = sj.paper_scenario(act)
         cert = sj.certify(sc, dt=args.dt, max_cells=args.max_cells)
         proven = cert.status == "certified"  # nothing below is printed as proven otherwise
@@ -229,7 +229,7 @@ def _run(args, sj) -> int:
             lam = f"Lam1={s['lam1']:.4g} Lam2={s['lam2']:.4g}" if c.status == "certified" else f"({c.reason})"
             print(f"{act:9s} dt={dt:<8g} {c.status:10s} {lam} cells={c.cells} {c.seconds:.1f}s", flush=True)
         out["sweep_dt"][act] = rows
-    if "backlash" in actuators:  # the gain as printed in (4.4b), with the paper's theta = 1.1
+    if "backlash" in chosen:  # the gain as printed in (4.4b), with the paper's theta = 1.1
         sc = sj.paper_scenario("backlash", gain="as_printed")
         cert = sj.certify(sc, dt=args.dt, max_cells=args.max_cells)
         out["printed_gain_backlash"] = cert.summary()

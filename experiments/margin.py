@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 
-from _args import ROOT, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in, shown
+from _args import ACTUATORS, ROOT, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in, shown
 
 PROG = "margin.py"
 
@@ -27,7 +27,7 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     ap = parser(PROG, __doc__)
-    ap.add_argument("--actuator", choices=("backlash", "deadzone"), default="backlash")
+    ap.add_argument("--actuator", choices=ACTUATORS, default="backlash")
     ap.add_argument("--knob", choices=("spread", "dt", "theta"), default="spread")
     ap.add_argument("--x0-set", choices=("layer", "paper"), default="layer", help="X0: anywhere in the layer (default) or the paper's x(0)")
     ap.add_argument(
@@ -117,7 +117,6 @@ def _report_md(summary: dict, actuator: str) -> str:
 
 
 def _run(args, sj) -> int:
-    from sandwich_jax._report import environment
     from sandwich_jax.plotting import figure_margin
 
     t0 = time.perf_counter()
@@ -136,7 +135,7 @@ def _run(args, sj) -> int:
         check_process=True,  # with --boxes, the consistency check on the other core (this script has the __main__ guard)
         progress=progress,
     )
-    summary = {**m.summary(), "actuator": args.actuator, "environment": environment()}
+    summary = {**m.summary(), "actuator": args.actuator, "environment": sj.results.environment()}
     sj.atomic_write_json(args.out / "summary.json", summary)
     sj.atomic_write_text(args.out / "report.md", _report_md(summary, args.actuator))
     results_in(args.out)

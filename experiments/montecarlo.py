@@ -33,8 +33,10 @@ import warnings
 from pathlib import Path
 
 from _args import (
+    ACTUATORS,
     Parser,
     UsageError,
+    actuators,
     add_cluster_options,
     check_horizon,
     check_writable,
@@ -50,7 +52,6 @@ from _args import (
     start_cluster,
 )
 
-ACTUATORS = ("backlash", "deadzone")
 MAX_TRACES = 256  # each traced draw is recorded in full
 PROGRESS_CHUNK = 4096  # draws per chunk by default (balanced, as the library's), so that the progress bar moves
 LONG_RUN_S = 60.0  # warn with an estimate beyond this
@@ -429,17 +430,17 @@ def open_sinks(args, jobs, sj) -> dict:
 
 def plan(args, sj) -> tuple[list, list]:
     """Validate every setting with the library's own checks; return (jobs to run, finished ones)."""
-    from sandwich_jax._montecarlo import balanced_chunk, chunk_cap
-
-    actuators = ACTUATORS if args.actuator == "both" else (args.actuator,)
+    chosen = actuators(args.actuator)
     try:
         devices = sj.draw_devices(args.devices)
         ndev = len(devices)
-        args.chunk = min(args.chunk_size, args.n) if args.chunk_size else balanced_chunk(args.n, chunk_cap(devices, PROGRESS_CHUNK))
+        args.chunk = (
+            min(args.chunk_size, args.n) if args.chunk_size else sj.MonteCarloSettings.default_chunk(args.n, devices, PROGRESS_CHUNK)
+        )
         config = sj.SimConfig(t_final=args.t_final, dt=args.dt, substeps=args.substeps)
         recording = sj.Recording(traces=args.traces)  # the library's envelope points and worst draws
         jobs = []
-        for act in actuators:
+        for act in chosen:
             overrides = dict(theta=tuple(args.theta), gain=args.gain)
             if args.theta_rule and act == "backlash":
                 overrides["theta_rule"] = args.theta_rule
@@ -634,7 +635,7 @@ def _main(argv, stage: Stage) -> int:
 
     todo, reused = plan(args, sj)  # also sets args.chunk: the default chunk size depends on the devices
     writer = sj.cluster.is_writer()  # process 0 alone writes: the folders it checks and holds
-    mine = [args.out / act for act in (ACTUATORS if args.actuator == "both" else (args.actuator,))] if writer else []
+    mine = [args.out / act for act in actuators(args.actuator)] if writer else []
     for out in mine:
         check_writable(out, "--out")
     projected_s = 0.0

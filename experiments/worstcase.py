@@ -16,8 +16,10 @@ from __future__ import annotations
 import time
 
 from _args import (
+    ACTUATORS,
     ROOT,
     UsageError,
+    actuators,
     add_cluster_options,
     check_horizon,
     check_writable,
@@ -41,7 +43,7 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     ap = parser(PROG, __doc__)
-    ap.add_argument("--actuator", choices=("backlash", "deadzone", "both"), default="both")
+    ap.add_argument("--actuator", choices=(*ACTUATORS, "both"), default="both")
     ap.add_argument(
         "--spread", type=number(float, "--spread", 0), nargs="+", default=[1.0, 1.6], help="spreads to search at (1 = the design set)"
     )
@@ -69,21 +71,20 @@ def _main(argv) -> int:
 
 
 def _check_spreads(args, sj) -> None:
-    """Every spread before the first search: a bad one (rho * spread >= 1) costs no work."""
-    from sandwich_jax._scenario import check_positive_sets
-
-    for act in ("backlash", "deadzone") if args.actuator == "both" else (args.actuator,):
+    """Every spread before the first search: a bad one (rho * spread >= 1) costs no work (the
+    library's check of a run at that spread)."""
+    for act in actuators(args.actuator):
         for spread in args.spread:
-            check_positive_sets(sj.paper_scenario(act), spread)
+            sj.plan_montecarlo(sj.paper_scenario(act), 1, spread=spread)
 
 
 def _run(args, sj, writer: bool) -> int:
     from sandwich_jax.plotting import figure_search
     from sandwich_jax.search import worst_case_search
 
-    actuators = ("backlash", "deadzone") if args.actuator == "both" else (args.actuator,)
-    cases = [(act, sp, "width", None) for act in actuators for sp in args.spread]
-    cases += [(act, 1.0, "reach_time", X0_BOX) for act in actuators]
+    chosen = actuators(args.actuator)
+    cases = [(act, sp, "width", None) for act in chosen for sp in args.spread]
+    cases += [(act, 1.0, "reach_time", X0_BOX) for act in chosen]
     rows, out, figures = [], [], []
     for act, spread, objective, box in cases:
         sc = sj.paper_scenario(act)

@@ -92,7 +92,7 @@ from ._nonlinearities import (
 from ._plant import Plant as Plant, jerk_duffing as jerk_duffing, robot_arm as robot_arm
 from ._reach import certify_layer as certify_layer
 from ._report import Report as Report, Traces as Traces, clopper_pearson_upper as clopper_pearson_upper
-from ._scenario import Scenario as Scenario, make_scenario as make_scenario, paper_scenario as paper_scenario
+from ._scenario import ACTUATORS as ACTUATORS, Scenario as Scenario, make_scenario as make_scenario, paper_scenario as paper_scenario
 from ._shards import check_shard as check_shard, merge_shards as merge_shards, run_shard as run_shard
 from ._uncertain import SetsError as SetsError, Uncertain as Uncertain, flat_names as flat_names, sample_true as sample_true
 from .results import load_report as load_report

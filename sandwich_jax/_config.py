@@ -85,6 +85,7 @@ class SimConfig:
     dt: float = 1e-3
     substeps: int = 1
     dtype: str | None = None
+    horizon_steps = staticmethod(horizon_steps)  # the rule it checks, for entry points that name the settings their own way
 
     def __post_init__(self):
         check_positive("t_final", self.t_final)

@@ -58,6 +58,12 @@ class MonteCarloSettings:
     config: SimConfig
     recording: Recording
 
+    @staticmethod
+    def default_chunk(n: int, devices=None, cpu_cap: int = DEFAULT_CHUNK) -> int:
+        """Draws per chunk by default for ``n`` draws on ``devices`` (``sj.draw_devices``): the
+        fewest balanced chunks of at most ``cpu_cap`` draws on CPUs, or of the accelerators' cap."""
+        return balanced_chunk(n, chunk_cap(draw_devices(devices), cpu_cap))
+
     def as_dict(self) -> dict:
         """Flat and JSON-safe: n, seed, the SimConfig fields, spread, sampling, chunk size, recording."""
         c, r = self.config, self.recording
@@ -144,7 +150,7 @@ def plan_montecarlo(
     check_positive_sets(scenario, spread)
     devs = draw_devices(devices)
     if chunk_size is None:
-        chunk_size = balanced_chunk(n, chunk_cap(devs))
+        chunk_size = MonteCarloSettings.default_chunk(n, devs)
     check_int("chunk_size", chunk_size)
     ndev = len(devs)
     chunk_size = -(-chunk_size // (LANES * ndev)) * (LANES * ndev)

@@ -32,7 +32,7 @@ from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stal
 from ._measurement import Sensors
 from ._montecarlo import MonteCarloSettings, trace_draws, traced_params, worst_traced
 from ._plant import Plant, jerk_duffing, robot_arm
-from ._report import PER_DRAW, Report, Traces, trace_kinds
+from ._report import PER_DRAW, Report, Traces, environment as environment, trace_kinds
 from ._scenario import Scenario, validate
 from ._uncertain import Uncertain, structure
 

@@ -16,6 +16,7 @@ from sandwich_jax.search import worst_case_search
 from sandwich_jax.sweeps import sweep_point
 
 PACKAGE = Path(sj.__file__).parent
+ROOT = PACKAGE.parent
 QUIET = dict(worst=0, traces=0, envelope_points=0)
 
 
@@ -66,6 +67,24 @@ def test_the_drivers_and_outputs_use_only_public_functions_of_other_modules():
             if isinstance(node, ast.ImportFrom) and node.level >= 1:
                 private = [a.name for a in node.names if a.name.startswith("_") and a.name not in modules]
                 assert not private, f"{name} imports {private} from {node.module}"
+
+
+def test_no_script_uses_a_private_name_of_the_package_and_the_actuator_choices_are_the_librarys():
+    """The scripts are thin clients of the public API; their one actuator list (parsed before
+    JAX is imported) is the library's built-ins."""
+    import _args
+
+    for path in sorted((ROOT / "experiments").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            used = []
+            if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "sandwich_jax":
+                used = [p for p in node.module.split(".")[1:] if p.startswith("_")] + [a.name for a in node.names if a.name.startswith("_")]
+            elif isinstance(node, ast.Import):
+                used = [a.name for a in node.names if a.name.startswith("sandwich_jax.") and "._" in a.name]
+            elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in ("sj", "sandwich_jax"):
+                used = [node.attr] if node.attr.startswith("_") and node.attr != "__version__" else []
+            assert not used, f"{path.name}:{node.lineno} uses the private {used}"
+    assert _args.ACTUATORS == sj.ACTUATORS
 
 
 @dataclasses.dataclass(frozen=True)

@@ -109,3 +109,22 @@ def test_the_cli_reuses_a_finished_run_only_with_the_same_code_and_says_how_to_f
     assert note in err, err
     code, _, err = run_main(montecarlo.main, *args, "--traces", 2, capsys=capsys)  # another recording: said so too
     assert code == 0 and simulated(err) and f"the run in {folder} is not reused: other recording: traces 0 vs 2" in err, err
+
+
+def test_the_committed_main_job_results_are_what_this_code_writes():
+    """results/deadzone and results/backlash are the README's main job (montecarlo.py --n 10000)
+    as this code writes them: a change of anything they depend on (the package's code included)
+    must regenerate and commit them, or a fresh clone's first command rewrites them."""
+    import json
+
+    import montecarlo
+    from _args import ROOT
+
+    recorded = json.loads((ROOT / "results" / "deadzone" / "summary.json").read_text())["environment"]["device_count"]
+    if len(sj.draw_devices()) != recorded:
+        pytest.skip(f"the committed results were made on {recorded} devices (the default chunk size depends on them)")
+    args = montecarlo.build_parser().parse_args(["--n", "10000", "--out", str(ROOT / "results")])
+    montecarlo.check_arguments(args)
+    todo, reused = montecarlo.plan(args, sj)
+    stale = {job["act"]: sj.results.rerun_reason(job["folder"], job["prov"]()) or "no finished run there" for job in todo}
+    assert not stale and len(reused) == 2, f"{stale}: run `python experiments/montecarlo.py --n 10000` and commit results/"
