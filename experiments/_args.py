@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# The library's built-in actuators (sj.BUILT_IN_ACTUATORS, a test keeps the two equal), here so that
+# The library's built-in actuators (sj.ACTUATORS, a test keeps the two equal), here so that
 # the options are parsed before JAX is imported.
 ACTUATORS = ("backlash", "deadzone")
 

@@ -16,7 +16,7 @@ from jax import lax
 
 def kernel(sc, n_steps: int, dt: float):
     """``(params, x0) -> max |s|`` per draw for the backlash scenario ``sc`` (params as
-    ``sj.sample_true`` gives them, batched over draws; x0 shape (n, 2))."""
+    ``sj.maths.sample_true`` gives them, batched over draws; x0 shape (n, 2))."""
     P = sc.plant.param_sets
     a1M, a2M, a3M = (float(P[k].hi) for k in ("a1", "a2", "a3"))
     c1, c2 = sc.c

@@ -91,7 +91,7 @@ def _run(args, sj, writer: bool) -> int:
                 )
     if not writer:
         return 0
-    sj.atomic_write_json(args.out / "baselines.json", rows)
+    sj.io.atomic_write_json(args.out / "baselines.json", rows)
     head = "| actuator | controller | violations | width/eps median | width/eps max | limit cycles | x1 range, last quarter (median, rad) | forbidden draws | forbidden share of samples (median) | mean abs(u) (median) | max abs(v) (median) |"
     md = [head, "|---" * 11 + "|"]
     fmt = lambda v, f=".3f": "n/a" if v is None else format(v, f)
@@ -101,7 +101,7 @@ def _run(args, sj, writer: bool) -> int:
             f"| {r_['actuator']} | {name} | {r_['violated']}/{r_['draws']} | {fmt(r_['width_ratio_q50'])} | {fmt(r_['width_ratio_max'])} | {r_['limit_cycles']} | "
             f"{fmt(r_['final_x1_range_q50'], '.2g')} | {r_['forbidden_draws']} | {fmt(r_['forbidden_fraction_q50'])} | {fmt(r_['u_mean_abs_q50'])} | {fmt(r_['v_max_q50'], '.3g')} |"
         )
-    sj.atomic_write_text(args.out / "baselines.md", "\n".join(md) + "\n")
+    sj.io.atomic_write_text(args.out / "baselines.md", "\n".join(md) + "\n")
     results_in(args.out)
     figure(PROG, args.out / "nominal_trajectories.png", lambda path: _trajectories(traces, chosen, path))
     return 0

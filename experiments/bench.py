@@ -104,7 +104,7 @@ def _kernel(sc, n, t_final):
     mesh = Mesh(np.asarray(jax.local_devices()), ("draws",))  # this process's devices: the kernel has no collectives
     spec = NamedSharding(mesh, P("draws"))
     n = -(-n // (16 * mesh.size)) * 16 * mesh.size  # as the engine's chunks
-    p = jax.device_put(sj.sample_true(jax.random.key(0), jnp.arange(n), law.uncertain_params()), spec)
+    p = jax.device_put(sj.maths.sample_true(jax.random.key(0), jnp.arange(n), law.uncertain_params()), spec)
     x0 = jax.device_put(jnp.tile(jnp.asarray(law.x0, jnp.float32), (n, 1)), spec)
     t = time.perf_counter()
     fn = compiled(law, int(round(t_final / PAPER_DT)), PAPER_DT, mesh, P("draws")).lower(p, x0).compile()
@@ -346,7 +346,7 @@ def _run(args, sj, writer: bool) -> int:
             f"peak resident memory {m['peak_rss_mb']:.0f} MB, {m['violated']} violations"
         )
     if args.json:
-        sj.atomic_write_json(args.json, result)
+        sj.io.atomic_write_json(args.json, result)
     return 0
 
 

@@ -236,7 +236,7 @@ def _run(args, sj) -> int:
         print(f"backlash, gain as printed (4.4b): {cert.claim()}", flush=True)
         if (w := cert.witness()) is not None:
             print(f"backlash, gain as printed (4.4b): witness: {w}", flush=True)
-    sj.atomic_write_json(args.out / "summary.json", out)
+    sj.io.atomic_write_json(args.out / "summary.json", out)
     results_in(args.out)
     if args.dt_sweep:
         figures.append(("lam_vs_dt.png", lambda path: _lam_figure(out["sweep_dt"], path)))

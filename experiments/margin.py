@@ -136,8 +136,8 @@ def _run(args, sj) -> int:
         progress=progress,
     )
     summary = {**m.summary(), "actuator": args.actuator, "environment": sj.results.environment()}
-    sj.atomic_write_json(args.out / "summary.json", summary)
-    sj.atomic_write_text(args.out / "report.md", _report_md(summary, args.actuator))
+    sj.io.atomic_write_json(args.out / "summary.json", summary)
+    sj.io.atomic_write_text(args.out / "report.md", _report_md(summary, args.actuator))
     results_in(args.out)
     figure(PROG, args.out / "one_scale.png", lambda path: figure_margin(summary, path))
     print(m.headline())

@@ -54,7 +54,7 @@ def _merge(args, groups: dict, sj) -> int:
 
     t0 = time.perf_counter()
     try:  # every shard is checked before anything is written
-        reports = {name: sj.merge_shards(folders) for name, folders in groups.items()}
+        reports = {name: sj.cluster.merge_shards(folders) for name, folders in groups.items()}
     except ValueError as e:
         raise UsageError(str(e)) from None
     for name in reports:

@@ -456,7 +456,7 @@ def plan(args, sj) -> tuple[list, list]:
             )
             s = sj.plan_montecarlo(sc, args.n, **kw)
             if args.shard:
-                sj.check_shard(s, args.shard)
+                sj.cluster.check_shard(s, args.shard)
             folder = (args.out / act).resolve()
             # traced only where a finished run may be reused, and to record it
             prov = functools.cache(functools.partial(sj.results.run_provenance, s, sc, figures=not args.no_figures))
@@ -500,7 +500,7 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
         _err(f"{act}: certificate ({certificate.seconds:.1f} s): {certificate.claim()}")
     if args.shard:  # one job-array task: resumable chunks in OUT/<actuator>/ for experiments/merge.py (docs/design.md section 9)
         stage.text, stage.partial = f"{act}: shard {args.shard[0]}/{args.shard[1]}", folder
-        sj.run_shard(
+        sj.cluster.run_shard(
             job["sc"], args.n, args.shard, folder, progress=Progress(act, projected_s) if sj.cluster.is_writer() else None, **job["kw"]
         )
         return None, {}

@@ -72,7 +72,7 @@ def _run(args, whats, sj, writer: bool) -> int:
             print(f"{what}: {len(table[what])} points in {time.perf_counter() - t0:.0f} s", flush=True)
     if not writer:
         return 0
-    sj.atomic_write_json(args.out / "sweeps.json", table)
+    sj.io.atomic_write_json(args.out / "sweeps.json", table)
     md = []
     for what, rows in table.items():
         md += [
@@ -87,7 +87,7 @@ def _run(args, whats, sj, writer: bool) -> int:
             for r in rows
         ]
         md.append("")
-    sj.atomic_write_text(args.out / "sweeps.md", "\n".join(md))
+    sj.io.atomic_write_text(args.out / "sweeps.md", "\n".join(md))
     results_in(args.out)
     for what, rows in table.items():
         figure(PROG, args.out / f"sweep_{what}.png", lambda path, rows=rows, what=what: figure_sweep(rows, what, path, NOTES[what]))

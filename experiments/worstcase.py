@@ -115,10 +115,10 @@ def _run(args, sj, writer: bool) -> int:
             )
     if not writer:
         return 0
-    sj.atomic_write_json(args.out / "summary.json", out)
+    sj.io.atomic_write_json(args.out / "summary.json", out)
     md = ["| actuator | spread | objective | CMA-ES best | uniform best (same budget) | simulations |", "|---|---|---|---|---|---|"]
     md += [f"| {a} | {sp:g} | {o} | {b:.4f} | {r:.4f} | {n} |" for a, sp, o, b, r, n, _ in rows]
-    sj.atomic_write_text(args.out / "worstcase.md", "\n".join(md) + "\n")
+    sj.io.atomic_write_text(args.out / "worstcase.md", "\n".join(md) + "\n")
     results_in(args.out)
     for name, draw in figures:
         figure(PROG, args.out / name, draw)

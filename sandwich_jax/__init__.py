@@ -8,7 +8,7 @@ Equation numbers in the code are the paper's; docs/design.md holds the maths as 
 The modules form tiers, and a module imports only from its own tier or lower ones (a test checks
 this and that there is no import cycle). The data path reads down the list:
 
-1. maths       _uncertain, _nonlinearities, _interval, _actuators (the Actuator family), _measurement,
+1. maths       _version, _uncertain, _nonlinearities, _interval, _actuators (the Actuator family), _measurement,
                _plant, _bounds
 2. control     _laws (Theorems 3 and 4, split into gains and v; Design, what a controller may know),
                _controllers (the controller family: Theorem3, Theorem4, PD, NaiveSMC, Controller)
@@ -22,7 +22,12 @@ this and that there is no import cycle). The data path reads down the list:
                sharded chunks -> Report, replay), _shards (job
                arrays: shard runs and their merge), cluster (jax.distributed), search, sweeps,
                _margin (certified, falsified and sampled on one scale)
-7. outputs     results (files), plotting (figures), rerun_log (Rerun)
+7. outputs     results (files), plotting (figures), rerun_log (Rerun), and the two faces of the
+               package besides this one: maths (the paper's functions), io (files)
+
+The names below (``__all__``) are the user's: build a scenario, run it, prove it. The paper's
+maths are under ``sj.maths``, files under ``sj.io``, job arrays and jax.distributed under
+``sj.cluster``.
 """
 
 from ._devices import request_cpu_devices as _request_cpu_devices
@@ -31,68 +36,49 @@ from ._devices import request_cpu_devices as _request_cpu_devices
 # over them, so a notebook user gets every core as the CLI does.
 _request_cpu_devices()
 
-__version__ = "0.1.0"
-
 TIERS = (
-    ("_uncertain", "_nonlinearities", "_interval", "_actuators", "_measurement", "_plant", "_bounds"),
+    ("_version", "_uncertain", "_nonlinearities", "_interval", "_actuators", "_measurement", "_plant", "_bounds"),
     ("_laws", "_controllers"),
     ("_scenario",),
     ("_config", "_limitcycle", "_engine"),
     ("_envelope", "_report", "_period", "_certify", "_reach"),
     ("_devices", "_io", "_fingerprint", "_cost", "_montecarlo", "_shards", "_peers", "cluster", "search", "sweeps", "_margin"),
-    ("results", "plotting", "rerun_log"),
+    ("results", "plotting", "rerun_log", "maths", "io"),
 )
 
-from . import cluster as cluster
+from . import cluster as cluster, io as io, maths as maths
 from ._actuators import Actuator as Actuator, Backlash as Backlash, DeadZone as DeadZone
-from ._bounds import Bounds as Bounds, plant_bounds as plant_bounds
 from ._certify import Certificate as Certificate, certified_spread as certified_spread, certify as certify
 from ._config import Recording as Recording, SimConfig as SimConfig
-from ._controllers import (
-    NAIVE_SMC as NAIVE_SMC,
-    PD as PD,
-    THEOREM3 as THEOREM3,
-    THEOREM4 as THEOREM4,
-    Controller as Controller,
-    NaiveSMC as NaiveSMC,
-    Theorem3 as Theorem3,
-    Theorem4 as Theorem4,
-)
+from ._controllers import PD as PD, Controller as Controller, NaiveSMC as NaiveSMC, Theorem3 as Theorem3, Theorem4 as Theorem4
 from ._cost import projected_cost as projected_cost
 from ._devices import draw_devices as draw_devices
 from ._engine import Metrics as Metrics, Signals as Signals, simulate as simulate
-from ._interval import Interval as Interval, inclusion as inclusion
-from ._io import atomic_write_json as atomic_write_json, atomic_write_text as atomic_write_text
-from ._laws import (
-    EngagementInterval as EngagementInterval,
-    Gains as Gains,
-    allowances as allowances,
-    law_gains as law_gains,
-    law_v as law_v,
-    measured_box as measured_box,
-)
-from ._margin import KNOBS as KNOBS, Margin as Margin, margin as margin
-from ._measurement import Sensors as Sensors, sliding_bounds as sliding_bounds, state_box as state_box
+from ._margin import Margin as Margin, margin as margin
+from ._measurement import Sensors as Sensors
 from ._montecarlo import (
     MonteCarloSettings as MonteCarloSettings,
     plan_montecarlo as plan_montecarlo,
     replay as replay,
     run_montecarlo as run_montecarlo,
-    simulate_draws as simulate_draws,
-    trace_draws as trace_draws,
-)
-from ._nonlinearities import (
-    GAP as GAP,
-    LEFT as LEFT,
-    RIGHT as RIGHT,
-    backlash as backlash,
-    backlash_mode as backlash_mode,
-    dead_zone as dead_zone,
 )
 from ._plant import Plant as Plant, jerk_duffing as jerk_duffing, robot_arm as robot_arm
 from ._reach import certify_layer as certify_layer
-from ._report import Report as Report, Traces as Traces, clopper_pearson_upper as clopper_pearson_upper
+from ._report import Report as Report
 from ._scenario import ACTUATORS as ACTUATORS, Scenario as Scenario, make_scenario as make_scenario, paper_scenario as paper_scenario
-from ._shards import check_shard as check_shard, merge_shards as merge_shards, run_shard as run_shard
-from ._uncertain import SetsError as SetsError, Uncertain as Uncertain, flat_names as flat_names, sample_true as sample_true
+from ._uncertain import SetsError as SetsError, Uncertain as Uncertain
+from ._version import __version__ as __version__
 from .results import load_report as load_report
+
+__all__ = [
+    # a scenario: the plant, its sensors and actuator, the controller
+    "Scenario", "make_scenario", "paper_scenario", "Plant", "robot_arm", "jerk_duffing", "Uncertain", "SetsError", "Sensors",
+    "Actuator", "DeadZone", "Backlash", "ACTUATORS", "Controller", "Theorem3", "Theorem4", "PD", "NaiveSMC",
+    # running it: one draw, a Monte Carlo, its report
+    "SimConfig", "Recording", "MonteCarloSettings", "plan_montecarlo", "run_montecarlo", "projected_cost", "draw_devices",
+    "simulate", "Metrics", "Signals", "replay", "Report", "load_report",
+    # proving it
+    "certify", "certify_layer", "Certificate", "certified_spread", "margin", "Margin",
+    # the other faces
+    "maths", "io", "cluster",
+]  # fmt: skip

@@ -292,7 +292,7 @@ def run_batch(sc: Scenario, cfg: SimConfig, p: dict, x0=None, record: str | None
 def simulate(scenario: Scenario, config: SimConfig, params: dict, x0=None) -> Metrics:
     """One draw of the sampled-data closed loop: its :class:`Metrics` (docs/design.md section 5).
 
-    ``params``: the TRUE parameters {name: value} as :func:`sj.sample_true` gives them (a vector
+    ``params``: the TRUE parameters {name: value} as :func:`sj.maths.sample_true` gives them (a vector
     coefficient such as ``b_r`` stays a vector of shape (n,)); ``x0`` (shape (n,)) overrides the
     scenario's initial state. Pure: safe under ``jit``, ``vmap`` and ``grad``.
     """

@@ -232,7 +232,7 @@ def simulate_draws(scenario: Scenario, config: SimConfig, params: dict, x0=None,
     """A batch of explicit draws, sharded over the devices: their :class:`sj.Metrics` (numpy arrays,
     leading axis k).
 
-    ``params``: structured true parameters {name: (k,) or (k, size)}, as :func:`sj.sample_true`
+    ``params``: structured true parameters {name: (k,) or (k, size)}, as :func:`sj.maths.sample_true`
     returns them; ``x0``: (k, n) initial states or None (the scenario's).
     """
     return _simulate_explicit(scenario, config, params, x0, None, 1, devices)[0]

@@ -44,7 +44,7 @@ def environment(devices: list | None = None) -> dict:
     import jax
     import jaxlib
 
-    from . import __version__
+    from ._version import __version__
 
     return {
         "sandwich_jax": __version__,

@@ -11,6 +11,10 @@ missing or disagreeing process, or one that dies, ends the run with a one-line m
 Slurm: under ``srun`` with several tasks JAX reads the job's variables itself; a partial set of
 ``SLURM_*`` variables (an ``salloc`` shell, a one-task step) is not taken for a cluster, and
 ``detect=False`` turns detection off altogether.
+
+Job arrays without jax.distributed: :func:`run_shard` runs one task's share of a Monte Carlo,
+:func:`check_shard` checks a task's settings first, and :func:`merge_shards` merges the tasks'
+folders into the one run's Report (docs/cluster.md).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import jax
 
 from ._devices import is_writer as is_writer
 from ._peers import JoinError as JoinError, Watch, meet
+from ._shards import check_shard as check_shard, merge_shards as merge_shards, run_shard as run_shard
 
 
 def process_count() -> int:

@@ -15,8 +15,8 @@ def unit_deviations(rng, shape, vertex_share=1 / 3):
 
 @jax.jit  # one program per shape, instead of one per operation and shape when run op by op
 def _measure(x, m_r, m_l, b_r, b_l, b_r_hat, b_l_hat, rho_br, rho_bl):
-    y = sj.dead_zone(x, m_r, m_l, b_r, b_l)
-    return (y, *sj.state_box(y, m_r, m_l, b_r_hat, b_l_hat, rho_br, rho_bl))
+    y = sj.maths.dead_zone(x, m_r, m_l, b_r, b_l)
+    return (y, *sj.maths.state_box(y, m_r, m_l, b_r_hat, b_l_hat, rho_br, rho_bl))
 
 
 def measure(x, m_r, m_l, b_r, b_l, b_r_hat, b_l_hat, rho_br, rho_bl):

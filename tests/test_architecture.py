@@ -69,6 +69,25 @@ def test_the_drivers_and_outputs_use_only_public_functions_of_other_modules():
                 assert not private, f"{name} imports {private} from {node.module}"
 
 
+def test_the_public_face_is_all_and_docs_python_md_names_every_name_of_it():
+    """``sj.__all__`` (and the faces' own) is what the top level offers besides the tiers and the
+    version; docs/python.md names each as sj.<name> (sj.maths.<name>, ...), and every sj.<name>
+    it names exists."""
+    import re
+
+    faces = {"": sj, "maths.": sj.maths, "io.": sj.io}
+    public = {n for n in dir(sj) if not n.startswith("_")} - {"TIERS", "results", "plotting", "search", "sweeps", "rerun_log"}
+    assert public == set(sj.__all__), public ^ set(sj.__all__)
+    text = (ROOT / "docs" / "python.md").read_text()
+    for prefix, face in faces.items():
+        assert len(face.__all__) == len(set(face.__all__))
+        missing = [n for n in face.__all__ if not re.search(rf"\bsj\.{re.escape(prefix)}{n}\b", text)]
+        assert not missing, f"docs/python.md does not name sj.{prefix}{missing}"
+    for face_name, name in re.findall(r"\bsj\.(?:(maths|io|cluster)\.)?([A-Za-z_]\w*)", text):
+        owner = getattr(sj, face_name) if face_name else sj
+        assert hasattr(owner, name), f"docs/python.md names sj.{face_name + '.' if face_name else ''}{name}, which does not exist"
+
+
 def test_no_script_uses_a_private_name_of_the_package_and_the_actuator_choices_are_the_librarys():
     """The scripts are thin clients of the public API; their one actuator list (parsed before
     JAX is imported) is the library's built-ins."""
@@ -141,10 +160,10 @@ def test_simulate_is_the_engine_one_draw_at_a_time_and_is_jit_vmap_and_grad_safe
     sc = sj.paper_scenario("backlash")
     config = sj.SimConfig(t_final=0.1, dt=1e-3)
     sets = sc.uncertain_params()
-    p = jax.jit(lambda i: sj.sample_true(jax.random.key(0), i, sets, spread=2.0))(jnp.arange(16))
+    p = jax.jit(lambda i: sj.maths.sample_true(jax.random.key(0), i, sets, spread=2.0))(jnp.arange(16))
     assert p["b_r"].shape == (16, 2)  # a vector set stays a vector inside jit
     one = jax.jit(jax.vmap(lambda q: sj.simulate(sc, config, q)))(p)
-    batch = sj.simulate_draws(sc, config, {k: np.asarray(v) for k, v in p.items()})
+    batch = sj.maths.simulate_draws(sc, config, {k: np.asarray(v) for k, v in p.items()})
     for name in ("width_upper", "eps1_max", "ds_max", "forbidden_steps", "x_max"):
         np.testing.assert_array_equal(np.asarray(getattr(one, name)), getattr(batch, name), err_msg=name)
     q0 = jax.tree.map(lambda a: a[0], p)

@@ -24,7 +24,7 @@ FUNCTIONS = {
     "tan": lambda x: jnp.tan(0.3 * x[0]) * x[1],  # a pole at |x0| = 5.24: most boxes hold none
 }
 # Compiled once per function, for every example hypothesis draws.
-INCLUSIONS = {name: jax.jit(sj.inclusion(f)) for name, f in FUNCTIONS.items()}
+INCLUSIONS = {name: jax.jit(sj.maths.inclusion(f)) for name, f in FUNCTIONS.items()}
 VALUES = {name: jax.jit(jax.vmap(f)) for name, f in FUNCTIONS.items()}
 
 
@@ -37,7 +37,7 @@ def test_inclusion_contains_every_sampled_value(name, centre, half):
     corners = np.array([[a, b] for a in (0, 1) for b in (0, 1)])
     pts = lo + np.vstack([u, corners]) * (hi - lo)
     with jax.enable_x64(True):
-        box = INCLUSIONS[name](sj.Interval(jnp.asarray(lo), jnp.asarray(hi)))
+        box = INCLUSIONS[name](sj.maths.Interval(jnp.asarray(lo), jnp.asarray(hi)))
         vals = np.asarray(VALUES[name](jnp.asarray(pts)))
     tol = 1e-9 * (1 + np.abs(vals).max())
     assert np.all(vals >= float(box.lo) - tol) and np.all(vals <= float(box.hi) + tol)
@@ -49,7 +49,9 @@ def test_inclusion_matches_immrax_natural_inclusion():
     rng = np.random.default_rng(5)
     lo = rng.uniform(-3, 3, (200, 2))
     hi = lo + rng.uniform(0, 2.5, (200, 2))
-    ours = jax.jit(jax.vmap(lambda a, b: sj.inclusion(f)(sj.Interval(a, b))))(jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))
+    ours = jax.jit(jax.vmap(lambda a, b: sj.maths.inclusion(f)(sj.maths.Interval(a, b))))(
+        jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
+    )
     natif = immrax.natif(f)
     theirs = jax.jit(jax.vmap(lambda a, b: (lambda r: (r.lower, r.upper))(natif(immrax.interval(a, b)))))
     t_lo, t_hi = theirs(jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32))
@@ -64,7 +66,7 @@ def test_tan_is_the_whole_line_exactly_over_boxes_that_hold_a_pole():
     lo = rng.uniform(-10, 10, 3000)
     hi = lo + rng.choice([1e-3, 0.3, 2.0, 4.0], 3000) * rng.random(3000)
     with jax.enable_x64(True):
-        box = jax.jit(jax.vmap(sj.inclusion(jnp.tan)))(sj.Interval(jnp.asarray(lo), jnp.asarray(hi)))
+        box = jax.jit(jax.vmap(sj.maths.inclusion(jnp.tan)))(sj.maths.Interval(jnp.asarray(lo), jnp.asarray(hi)))
     whole = np.isinf(np.asarray(box.lo)) & np.isinf(np.asarray(box.hi))
     mpmath.mp.dps = 50
     poles = np.array(
@@ -85,8 +87,8 @@ def test_atan2_covers_the_branch_cut_and_is_tight_away_from_it():
     lo = rng.uniform(-2, 2, (3000, 2))
     hi = lo + rng.uniform(0, 1.5, (3000, 2))
     with jax.enable_x64(True):
-        box = jax.jit(jax.vmap(sj.inclusion(lambda y, x: jnp.arctan2(y, x))))(
-            *(sj.Interval(jnp.asarray(lo[:, k]), jnp.asarray(hi[:, k])) for k in (0, 1))
+        box = jax.jit(jax.vmap(sj.maths.inclusion(lambda y, x: jnp.arctan2(y, x))))(
+            *(sj.maths.Interval(jnp.asarray(lo[:, k]), jnp.asarray(hi[:, k])) for k in (0, 1))
         )
     b_lo, b_hi = np.asarray(box.lo), np.asarray(box.hi)
     u = np.linspace(0, 1, 60)
@@ -115,7 +117,7 @@ def test_outward_rounding_of_the_user_plant_rules_contains_the_exact_value(dtype
     for name, (f, exact, scale) in rules.items():
         x = np.random.default_rng(1).uniform(-scale, scale, 400).astype(dtype)
         with jax.enable_x64(True):
-            box = jax.jit(jax.vmap(sj.inclusion(f, rounding="outward")))(sj.Interval(jnp.asarray(x), jnp.asarray(x)))
+            box = jax.jit(jax.vmap(sj.maths.inclusion(f, rounding="outward")))(sj.maths.Interval(jnp.asarray(x), jnp.asarray(x)))
         for xi, a, b in zip(x, np.asarray(box.lo), np.asarray(box.hi)):
             e = exact(mpmath.mpf(float(xi)))
             assert mpmath.mpf(float(a)) <= e <= mpmath.mpf(float(b)), (name, xi)
@@ -123,7 +125,7 @@ def test_outward_rounding_of_the_user_plant_rules_contains_the_exact_value(dtype
 
 def test_inclusion_refuses_unknown_primitives_with_a_clear_message():
     with pytest.raises(NotImplementedError, match="bound="):
-        sj.inclusion(lambda x: jax.lax.erf_inv(x))(sj.Interval(jnp.float32(0.1), jnp.float32(0.2)))
+        sj.maths.inclusion(lambda x: jax.lax.erf_inv(x))(sj.maths.Interval(jnp.float32(0.1), jnp.float32(0.2)))
 
 
 def _random_boxes(rng, n, count, scale):
@@ -142,7 +144,7 @@ def test_plant_bounds_are_sound_over_Q_and_P(plant):
     c = rng.uniform(0.1, 2.0, n)
     lo, hi = _random_boxes(rng, n, 300, scale=2.0)
     with jax.enable_x64(True):
-        b = jax.jit(jax.vmap(lambda a, z: sj.plant_bounds(plant, a, z, c, p_lo, p_hi)))(lo, hi)
+        b = jax.jit(jax.vmap(lambda a, z: sj.maths.plant_bounds(plant, a, z, c, p_lo, p_hi)))(lo, hi)
         m = 400
         xs = lo[:, None, :] + (0.5 + 0.5 * unit_deviations(rng, (300, m, n))) * (hi - lo)[:, None, :]
         ps = p_lo + (0.5 + 0.5 * unit_deviations(rng, (300, m, len(names)))) * (p_hi - p_lo)
@@ -170,7 +172,7 @@ def test_robot_interval_bound_is_not_absurdly_loose():
     x = np.stack([rng.uniform(-1.5, 1.5, 400), rng.uniform(-1.0, 1.0, 400)], 1)
     _, lo, hi = measure(x, 1.0, 0.7, 0.1, 0.1, 0.1, 0.1, 0.015, 0.015)
     with jax.enable_x64(True):
-        h_M = np.asarray(jax.jit(jax.vmap(lambda a, z: sj.plant_bounds(plant, a, z, sc.c, p_lo, p_hi).h_M))(lo, hi))
+        h_M = np.asarray(jax.jit(jax.vmap(lambda a, z: sj.maths.plant_bounds(plant, a, z, sc.c, p_lo, p_hi).h_M))(lo, hi))
         g1 = np.linspace(0, 1, 25)
         grid = np.stack(np.meshgrid(g1, g1, indexing="ij"), -1).reshape(-1, 2)
         corners = np.array(np.meshgrid(*[[0, 1]] * 3, indexing="ij")).reshape(3, -1).T

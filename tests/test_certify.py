@@ -99,7 +99,7 @@ def test_random_points_of_proven_cells_satisfy_their_lemma_over_one_rk4_period(c
         lo, hi = at["nu"] * (v - at["c_r"]), at["nu"] * (v - at["c_l"])
         u = lo + rng.choice([0.0, 1.0, rng.random()], m) * (hi - lo)
     else:
-        u = np.asarray(sj.dead_zone(v, at["mu_r"], at["mu_l"], at["beta_r"], at["beta_l"]))
+        u = np.asarray(sj.maths.dead_zone(v, at["mu_r"], at["mu_l"], at["beta_r"], at["beta_l"]))
     p = _true_sample(rng, {k: s.scaled(SPREAD) for k, s in sc.plant.param_sets.items()}, (m,))
     with jax.enable_x64(True):
         _, s = jax.jit(jax.vmap(lambda xx, uu, pp: _rk4(sc, xx, uu, pp, COARSE_DT)))(jnp.asarray(x), jnp.asarray(u), p)
@@ -191,7 +191,7 @@ def _nested_boxes(rng, m, k, scale):
 
 def _apply(F, boxes, uses_u):
     (xl, xh), (pl, ph), (ul, uh) = boxes
-    args = lambda a, b, c, d, e, f: (sj.Interval(a, b), sj.Interval(c, d)) + ((sj.Interval(e, f),) if uses_u else ())
+    args = lambda a, b, c, d, e, f: (sj.maths.Interval(a, b), sj.maths.Interval(c, d)) + ((sj.maths.Interval(e, f),) if uses_u else ())
     return jax.vmap(lambda *z: F(*args(*z)))(xl, xh, pl, ph, ul, uh)
 
 
@@ -207,7 +207,7 @@ def test_inclusion_rules_are_isotone(name, rounding):
     pi, po = (pi[0] + p_c, pi[1] + p_c), (po[0] + p_c, po[1] + p_c)
     ui, uo = _nested_boxes(rng, m, 1, 50.0)
     ui, uo = (ui[0][:, 0], ui[1][:, 0]), (uo[0][:, 0], uo[1][:, 0])
-    F = sj.inclusion(f if uses_u else (lambda x, pv: f(x, pv)), rounding=rounding)
+    F = sj.maths.inclusion(f if uses_u else (lambda x, pv: f(x, pv)), rounding=rounding)
     with jax.enable_x64(True):
         a = _apply(F, (xi, pi, ui), uses_u)
         b = _apply(F, (xo, po, uo), uses_u)
@@ -231,10 +231,10 @@ def test_outward_rounding_contains_the_exact_value_and_inward_lies_inside(degene
     xh = np.zeros((m, 2)) if degenerate else rng.uniform(0, 0.3, (m, 2))
     pc = np.array([1.0, 3.5, 34.335]) * rng.uniform(0.85, 1.15, (m, 3))
     ph = np.zeros((m, 3)) if degenerate else pc * 0.15 * rng.random((m, 3))
-    out = sj.inclusion(_robot_h, rounding="outward")
-    inw = sj.inclusion(_robot_h, rounding="inward")
+    out = sj.maths.inclusion(_robot_h, rounding="outward")
+    inw = sj.maths.inclusion(_robot_h, rounding="inward")
     with jax.enable_x64(True):
-        box = lambda F: jax.vmap(lambda a, b, c, d: F(sj.Interval(a, b), sj.Interval(c, d)))(xc - xh, xc + xh, pc - ph, pc + ph)
+        box = lambda F: jax.vmap(lambda a, b, c, d: F(sj.maths.Interval(a, b), sj.maths.Interval(c, d)))(xc - xh, xc + xh, pc - ph, pc + ph)
         o, i = box(out), box(inw)
         o_lo, o_hi, i_lo, i_hi = map(np.asarray, (o.lo, o.hi, i.lo, i.hi))
     mpmath.iv.dps = 60
@@ -300,9 +300,9 @@ def test_input_set_contains_every_actuator_output_and_is_isotone(act):
     v = va_in + rng.random(m) * (vb_in - va_in)
     at = _true_sample(rng, sc.act, (m,))
     if act == "backlash":
-        u = np.asarray(sj.backlash(rng.uniform(-60, 60, m), v, at["nu"], at["c_r"], at["c_l"]))
+        u = np.asarray(sj.maths.backlash(rng.uniform(-60, 60, m), v, at["nu"], at["c_r"], at["c_l"]))
     else:
-        u = np.asarray(sj.dead_zone(v, at["mu_r"], at["mu_l"], at["beta_r"], at["beta_l"]))
+        u = np.asarray(sj.maths.dead_zone(v, at["mu_r"], at["mu_l"], at["beta_r"], at["beta_l"]))
     with jax.enable_x64(True):
         sets = Pd.true_sets(sc, 1.0)
         f = jax.jit(jax.vmap(lambda c, a, b: sc.actuator.input_set(sets.act, c, a, b)))
@@ -388,7 +388,7 @@ def test_law_v_never_commands_less_than_theta_K_whatever_the_observer_state():
             box = measured_box(sc, yy)
             s_min, s_max, _, _ = sliding_bounds(*box, sc.c)
             g = law_gains(box, sc)
-            v, _ = law_v(s_min, s_max, g, sj.EngagementInterval(a, b), sc)
+            v, _ = law_v(s_min, s_max, g, sj.maths.EngagementInterval(a, b), sc)
             return v, s_min, s_max, g.K_r, g.K_l
 
         v, s_min, s_max, K_r, K_l = map(np.asarray, jax.jit(jax.vmap(one))(jnp.asarray(y), jnp.asarray(wlo), jnp.asarray(whi)))
@@ -401,7 +401,7 @@ def test_law_v_never_commands_less_than_theta_K_whatever_the_observer_state():
 
 
 def _understated_bound(lo, hi, p_lo, p_hi):
-    b = sj.plant_bounds(sj.robot_arm(), lo, hi, (0.1, 1.5), p_lo, p_hi)
+    b = sj.maths.plant_bounds(sj.robot_arm(), lo, hi, (0.1, 1.5), p_lo, p_hi)
     return 0.3 * b.h_M, b.g_m, b.g_M  # h_M too small: the law's gains are too small
 
 

@@ -54,7 +54,7 @@ def test_an_actuator_names_its_parameters_and_the_scenario_draws_them():
         (lambda: sj.paper_scenario(dataclasses.replace(SECTION5["deadzone"], beta_l=U(-0.1, 0.1))), r"rho=0.1 makes beta_l\^min < 0"),
         (lambda: sj.make_scenario(sj.robot_arm(), SECTION5["backlash"], actuator_nominal={"nu": 1.0}, c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01), r"actuator_nominal=.* is invalid with an sj.Actuator"),
         (lambda: sj.make_scenario(sj.robot_arm(), "deadzone", actuator_nominal={"mu_r": 1.0}, c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01), r"is invalid for the 'deadzone' actuator: give exactly mu_r, mu_l, beta_r, beta_l"),
-        (lambda: sj.paper_scenario(SECTION5["deadzone"], controller=sj.THEOREM4), r"controller='theorem4' is invalid for the 'deadzone' actuator"),
+        (lambda: sj.paper_scenario(SECTION5["deadzone"], controller=sj.Theorem4()), r"controller='theorem4' is invalid for the 'deadzone' actuator"),
         (lambda: sj.paper_scenario(object()), r"actuator=<object .*> is invalid: use one of \('backlash', 'deadzone'\) or an sj.Actuator"),
     ],
 )  # fmt: skip
@@ -68,7 +68,7 @@ def test_sensors_are_one_object_the_scenario_reads_and_checks():
     given = sj.paper_scenario("deadzone", sensors=sensors)
     assert given == sj.paper_scenario("deadzone") and given.m_l == (0.7, 0.7) and given.b_r is sensors.b_r
     y = np.array([0.3, -0.2])
-    np.testing.assert_array_equal(sensors.box(y), sj.state_box(y, 1.0, 0.7, 0.1, 0.1, 0.015, 0.015))
+    np.testing.assert_array_equal(sensors.box(y), sj.maths.state_box(y, 1.0, 0.7, 0.1, 0.1, 0.015, 0.015))
     wider = sj.paper_scenario("deadzone", sensors=sj.Sensors((1.0, 1.0), (0.7, 0.7), U((0.1, 0.1), 0.3), U((0.1, 0.1), 0.3)))
     assert wider.uncertain_params()["b_r"].rho == 0.3 and wider.uncertain_params()["mu_r"].rho == 0.15
     with pytest.raises(ValueError, match=r"m_r has 3 entries but the plant has order 2"):

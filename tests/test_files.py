@@ -189,7 +189,7 @@ def test_merge_names_a_damaged_shard_chunk_and_rerunning_that_shard_repairs_it(t
     sc = sj.paper_scenario("deadzone")
     shards = [tmp_path / f"s{i}" for i in range(2)]
     for i, d in enumerate(shards):
-        sj.run_shard(sc, 256, (i, 2), d / "deadzone", **KW)
+        sj.cluster.run_shard(sc, 256, (i, 2), d / "deadzone", **KW)
     bad = shards[1] / "deadzone" / "chunk_0000000064.npz"
     _truncate(bad)
     assert merge.main(["--out", str(tmp_path / "merged"), "--no-figures", *map(str, shards)]) == 2
@@ -199,8 +199,8 @@ def test_merge_names_a_damaged_shard_chunk_and_rerunning_that_shard_repairs_it(t
         == f"merge.py: error: {bad} is damaged (1 chunk(s) of shard 1/2): rerun that shard's command to simulate them again, then merge\n"
     )
     with pytest.warns(UserWarning, match=f"{bad} is damaged"):
-        sj.run_shard(sc, 256, (1, 2), shards[1] / "deadzone", **KW)
-    merged = sj.merge_shards([d / "deadzone" for d in shards])
+        sj.cluster.run_shard(sc, 256, (1, 2), shards[1] / "deadzone", **KW)
+    merged = sj.cluster.merge_shards([d / "deadzone" for d in shards])
     for name, arr in sj.run_montecarlo(sc, 256, **KW).arrays().items():
         np.testing.assert_array_equal(getattr(merged, name), arr, err_msg=name)
 
@@ -232,7 +232,7 @@ def test_a_shard_whose_folder_is_deleted_while_it_runs_does_not_report_done(tmp_
 
     monkeypatch.setattr(Checkpoint, "save", save)
     with pytest.raises(FileNotFoundError, match="2 of its 4 chunks vanished from the folder while the shard ran") as e:
-        sj.run_shard(sj.paper_scenario("deadzone"), 256, (0, 1), folder, **KW)
+        sj.cluster.run_shard(sj.paper_scenario("deadzone"), 256, (0, 1), folder, **KW)
     assert e.value.filename == str(folder / "chunk_0000000000.npz")
     assert not (folder / "shard.json").exists()  # no manifest says it is complete: merge refuses the folder
 

@@ -66,13 +66,13 @@ def _law(sc, y, state):
 
 def _controller_states(rng, sc):
     wlo = rng.uniform(-30, 30, N)
-    return sj.EngagementInterval(jnp.asarray(wlo), jnp.asarray(wlo + rng.uniform(0, 1, N)))
+    return sj.maths.EngagementInterval(jnp.asarray(wlo), jnp.asarray(wlo + rng.uniform(0, 1, N)))
 
 
 def _engaged_output(sc, v, a):
     """The true actuator output on the line the law commands (the engagement Theorem 4 requires)."""
     if sc.actuator.name == "deadzone":
-        return np.asarray(sj.dead_zone(jnp.asarray(v), a["mu_r"], a["mu_l"], a["beta_r"], a["beta_l"]))
+        return np.asarray(sj.maths.dead_zone(jnp.asarray(v), a["mu_r"], a["mu_l"], a["beta_r"], a["beta_l"]))
     return np.where(v > 0, a["nu"] * (v - a["c_r"]), np.where(v < 0, a["nu"] * (v - a["c_l"]), 0.0))
 
 
@@ -124,11 +124,11 @@ def test_reaching_condition_holds_at_the_worst_corner_for_the_derived_gain_and_f
         sc = sj.paper_scenario("backlash", gain=gain, theta=(1.0, 1.0))
         x_meas = np.array([-0.9, 0.4])  # both sensors out of their dead zones, s_min > 0, h > 0
         with jax.enable_x64(True):
-            y = np.asarray(sj.dead_zone(jnp.asarray(x_meas), 1.0, 0.7, 0.1, 0.1))
+            y = np.asarray(sj.maths.dead_zone(jnp.asarray(x_meas), 1.0, 0.7, 0.1, 0.1))
             state = sc.controller.init(sc, jnp.float64)
             v, _ = sc.controller.step(state, jnp.asarray(y), sc)
-            s_min = sj.sliding_bounds(*sj.measured_box(sc, jnp.asarray(y)), sc.c)[0]
-            lo, hi = map(np.asarray, sj.state_box(jnp.asarray(y), 1.0, 0.7, 0.1, 0.1, 0.015, 0.015))
+            s_min = sj.maths.sliding_bounds(*sj.maths.measured_box(sc, jnp.asarray(y)), sc.c)[0]
+            lo, hi = map(np.asarray, sj.maths.state_box(jnp.asarray(y), 1.0, 0.7, 0.1, 0.1, 0.015, 0.015))
         v = float(v)
         assert v < 0 and float(s_min) > 0
         best = -np.inf
@@ -175,12 +175,12 @@ def test_engagement_observer_contains_the_true_engagement_point(seed):
         u, state = carry
         w_true = u / a["nu"] + a["c_r"]  # (4.3): v_r, the right engagement point
         inside = (state.wlo <= w_true + 1e-9) & (w_true <= state.whi + 1e-9)
-        u = sj.backlash(u, v, a["nu"], a["c_r"], a["c_l"])
+        u = sj.maths.backlash(u, v, a["nu"], a["c_r"], a["c_l"])
         return (u, observe_engagement(state, v, d_min, d_max)), inside
 
     with jax.enable_x64(True):
         st0 = sc.controller.init(sc, jnp.float64)
-        st0 = sj.EngagementInterval(jnp.full(n_seq, st0.wlo), jnp.full(n_seq, st0.whi))
+        st0 = sj.maths.EngagementInterval(jnp.full(n_seq, st0.wlo), jnp.full(n_seq, st0.whi))
         _, inside = jax.lax.scan(step, (jnp.zeros(n_seq), st0), jnp.asarray(v_seq))
     assert bool(np.all(np.asarray(inside)))
 
@@ -191,7 +191,7 @@ def test_adaptive_theta_reaches_the_engagement_point_and_constant_theta_does_not
     sc_const = sj.paper_scenario("backlash", theta_rule="constant")
     with jax.enable_x64(True):
         y = jnp.asarray([-0.5, -0.4])  # s_max < 0: the right branch
-        state = sj.EngagementInterval(jnp.float64(80.0), jnp.float64(80.5))  # the backlash was driven far right
+        state = sj.maths.EngagementInterval(jnp.float64(80.0), jnp.float64(80.5))  # the backlash was driven far right
         v_adapt, _ = sc.controller.step(state, y, sc)
         v_const, _ = sc_const.controller.step(state, y, sc_const)
     assert float(v_adapt) >= 80.5

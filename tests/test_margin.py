@@ -143,7 +143,7 @@ def test_float32_gains_stay_within_the_certificates_widening():
     x = np.stack([x1, rng.uniform(-0.7, 0.7, m)], 1)  # the layer grid reaches |x1| = 4.14
     for act in ("deadzone", "backlash"):
         sc = sj.paper_scenario(act)
-        y = np.asarray(sj.dead_zone(jnp.asarray(x, jnp.float32), 1.0, 0.7, 0.1, 0.1))
+        y = np.asarray(sj.maths.dead_zone(jnp.asarray(x, jnp.float32), 1.0, 0.7, 0.1, 0.1))
         gains = jax.jit(jax.vmap(lambda yy, sc=sc: law_gains(measured_box(sc, yy), sc)))
         g32 = gains(jnp.asarray(y))
         with jax.enable_x64(True):
@@ -171,7 +171,7 @@ def test_a_start_in_a_corner_of_the_regions_box_leaves_the_box(deadzone_cert):
     assert deadzone_cert.summary()["region_shape"].startswith("parallelogram")
     lo, hi = deadzone_cert.region
     nominal = {k: np.array([u.nominal]) for k, u in sc.uncertain_params().items()}
-    m = sj.simulate_draws(sc, sj.SimConfig(t_final=2.0, dt=1e-3), nominal, np.array([[hi[0], hi[1]]]))
+    m = sj.maths.simulate_draws(sc, sj.SimConfig(t_final=2.0, dt=1e-3), nominal, np.array([[hi[0], hi[1]]]))
     assert m.x_max[0, 0] > hi[0]
 
 
@@ -213,7 +213,7 @@ def test_runs_from_the_layer_stay_inside_the_layer_certificates_bound(layer_cert
     assert layer_cert.lam1 <= layer_cert.eps1_max and layer_cert.lam2 <= layer_cert.eps2_max
     flat, x0, falsifier = _layer_draws(sc, 1.0, 512, 2)
     cfg = falsifier.config(1e-3)
-    m = sj.simulate_draws(sc, cfg, M.structure(sc.uncertain_params(), flat), x0)
+    m = sj.maths.simulate_draws(sc, cfg, M.structure(sc.uncertain_params(), flat), x0)
     arrays = M.per_draw_arrays(m, cfg.n_steps, cfg.dt)
     assert arrays["reached"].all() and not arrays["nonfinite"].any()
     tol = 1e-4  # float32 simulation against the real loop
@@ -494,7 +494,7 @@ def test_adaptive_backlash_layer_certificate_and_runs_from_the_layer():
     assert cert.status == "certified", cert.reason
     flat, x0, falsifier = _layer_draws(sc, 1.0, 512, 3)
     cfg = falsifier.config(1e-3)
-    arrays = M.per_draw_arrays(sj.simulate_draws(sc, cfg, M.structure(sc.uncertain_params(), flat), x0), cfg.n_steps, cfg.dt)
+    arrays = M.per_draw_arrays(sj.maths.simulate_draws(sc, cfg, M.structure(sc.uncertain_params(), flat), x0), cfg.n_steps, cfg.dt)
     assert np.all(np.maximum(arrays["width_upper"], arrays["width_lower"]) <= max(cert.lam1, cert.lam2) + 1e-4)
 
 

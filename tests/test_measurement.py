@@ -56,7 +56,7 @@ def test_eps1_and_eps2_equal_the_width_of_Q_along_c():
         _, lo, hi = _box(*case)
         c = rng.uniform(0.05, 3.0, n)
         with jax.enable_x64(True):
-            s_min, s_max, eps1, eps2 = map(np.asarray, sj.sliding_bounds(jnp.asarray(lo), jnp.asarray(hi), c))
+            s_min, s_max, eps1, eps2 = map(np.asarray, sj.maths.sliding_bounds(jnp.asarray(lo), jnp.asarray(hi), c))
         np.testing.assert_allclose(eps1, ((hi - lo) * c).sum(-1), rtol=1e-12)
         np.testing.assert_allclose(eps2, ((hi - lo) * c).sum(-1), rtol=1e-12)
         np.testing.assert_allclose(s_min, (lo * c).sum(-1), rtol=1e-12, atol=1e-12)
@@ -72,7 +72,7 @@ def test_lemma2_outside_the_band_the_sign_of_s_is_known_from_y():
         _, lo, hi = _box(*case)
         c = rng.uniform(0.05, 3.0, n)
         with jax.enable_x64(True):
-            s_min, s_max, eps1, eps2 = map(np.asarray, sj.sliding_bounds(jnp.asarray(lo), jnp.asarray(hi), c))
+            s_min, s_max, eps1, eps2 = map(np.asarray, sj.maths.sliding_bounds(jnp.asarray(lo), jnp.asarray(hi), c))
         s = (c * x).sum(-1)
         assert np.all((s_min <= s + 1e-12) & (s <= s_max + 1e-12))
         above, below = s > eps1, s < -eps2

@@ -29,7 +29,7 @@ SETS = sj.paper_scenario("backlash").uncertain_params()
 
 @functools.partial(jax.jit, static_argnames="sampling")  # as in the engine: spread and the indices are traced
 def _sample(indices, spread, sampling):
-    return sj.sample_true(jax.random.key(3), indices, SETS, spread=spread, sampling=sampling)
+    return sj.maths.sample_true(jax.random.key(3), indices, SETS, spread=spread, sampling=sampling)
 
 
 def _draw(indices, spread=1.0, sampling="uniform"):

@@ -139,7 +139,7 @@ WORK = {  # what each script computes: forbidden in the refusal rows
     "worstcase": (search, "worst_case_search"),
     "certify": (sj, "certify"),
     "margin": (sj, "margin"),
-    "merge": (sj, "merge_shards"),
+    "merge": (sj.cluster, "merge_shards"),
 }
 
 
