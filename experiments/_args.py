@@ -21,6 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # the options are parsed before JAX is imported.
 ACTUATORS = ("backlash", "deadzone")
 
+KNOBS = ("spread", "dt", "theta")  # the margin's built-in knobs (sandwich_jax.knobs.KNOBS, tested equal)
+
 
 def actuators(choice: str) -> tuple[str, ...]:
     """The actuators of an --actuator choice: one of ACTUATORS, or "both"."""

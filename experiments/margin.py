@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 
-from _args import ACTUATORS, ROOT, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in, shown
+from _args import ACTUATORS, KNOBS, ROOT, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in, shown
 
 PROG = "margin.py"
 
@@ -28,7 +28,7 @@ def main(argv=None) -> int:
 def _main(argv) -> int:
     ap = parser(PROG, __doc__)
     ap.add_argument("--actuator", choices=ACTUATORS, default="backlash")
-    ap.add_argument("--knob", choices=("spread", "dt", "theta"), default="spread")
+    ap.add_argument("--knob", choices=KNOBS, default="spread")
     ap.add_argument("--x0-set", choices=("layer", "paper"), default="layer", help="X0: anywhere in the layer (default) or the paper's x(0)")
     ap.add_argument(
         "--dt", type=number(float, "--dt", 0), default=1e-3, help="control period in s (default 1e-3; the knob's start when --knob dt)"

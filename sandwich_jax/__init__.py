@@ -21,7 +21,7 @@ this and that there is no import cycle). The data path reads down the list:
                memory, disk and time of a run), _montecarlo (draws ->
                sharded chunks -> Report, replay), _shards (job
                arrays: shard runs and their merge), cluster (jax.distributed), search, sweeps,
-               _margin (certified, falsified and sampled on one scale)
+               knobs (what a margin varies), _margin (certified, falsified and sampled on one scale)
 7. outputs     results (files), plotting (figures), rerun_log (Rerun), and the two faces of the
                package besides this one: maths (the paper's functions), io (files)
 
@@ -42,7 +42,7 @@ TIERS = (
     ("_scenario",),
     ("_config", "_limitcycle", "_engine"),
     ("_envelope", "_report", "_period", "_certify", "_reach"),
-    ("_devices", "_io", "_fingerprint", "_cost", "_montecarlo", "_shards", "_peers", "cluster", "search", "sweeps", "_margin"),
+    ("_devices", "_io", "_fingerprint", "_cost", "_montecarlo", "_shards", "_peers", "cluster", "search", "sweeps", "knobs", "_margin"),
     ("results", "plotting", "rerun_log", "maths", "io"),
 )
 

@@ -47,10 +47,9 @@ from ._reach import GRID, MAX_ITEMS, REFINE, certify_layer, refinements
 from ._report import clopper_pearson_upper, per_draw_arrays
 from ._scenario import Scenario, SetsError, check_positive_sets
 from ._uncertain import flat_names, flat_nominal_radius, is_real, structure
+from .knobs import Knob, knob_of
 
-KNOBS = ("spread", "dt", "theta")
 X0_SETS = ("layer", "paper")
-LIMITS = {"spread": 4.0, "dt": 0.05, "theta": 20.0}  # the search stops here: upper = inf beyond
 HORIZON = 5.0  # s simulated per falsification draw
 REPLAY_SUBSTEPS = 8  # RK4 substeps per period of the float64 replay of a counterexample
 EXCESS_RTOL = 1e-6  # a counterexample leaves the band by more than this, relative (float64 replay)
@@ -90,7 +89,7 @@ class Margin:
     ``probability``: rows {knob value, n, violations, fraction, cp95, per-run violations}.
     """
 
-    knob: str
+    knob: str | Knob  # a knob's name or the Knob itself (summaries hold its name)
     x0_set: str
     lower: float
     upper: float
@@ -113,10 +112,10 @@ class Margin:
 
     def headline(self) -> str:
         """The result in the form engineers know."""
-        what = {"spread": "times the modelled uncertainty", "dt": "s control period", "theta": "for theta1 = theta2"}[self.knob]
-        low = f"certified up to {outward(self.lower, -1)} {what}" if math.isfinite(self.lower) else "not certified at any value tried"
+        kn = knob_of(self.knob)
+        low = f"certified up to {outward(self.lower, -1)} {kn.words}" if math.isfinite(self.lower) else "not certified at any value tried"
         if self.counterexample is None:
-            return f"{low}; no trajectory left the layer up to {LIMITS[self.knob]:g}"
+            return f"{low}; no trajectory left the layer up to {kn.limit:g}"
         c = self.counterexample
         return (
             f"{low}; a trajectory leaves the layer at {outward(self.upper, 1)} "
@@ -127,7 +126,8 @@ class Margin:
     def summary(self) -> dict:
         num = lambda v: float(v) if math.isfinite(v) else None
         return {
-            "knob": self.knob,
+            "knob": knob_of(self.knob).name,
+            "knob_label": knob_of(self.knob).label,
             "x0_set": self.x0_set,
             "lower": num(self.lower),
             "upper": num(self.upper),
@@ -164,12 +164,8 @@ class _Point:
         return np.concatenate([np.full(u.size, own.get(name, self.spread)) for name, u in self.sc.uncertain_params().items()])
 
 
-def _point(sc: Scenario, knob: str, k: float, dt: float, only: str | None) -> _Point:
-    if knob == "spread":
-        return _Point(sc, dt, 1.0, ((only, k),)) if only else _Point(sc, dt, k, ())
-    if knob == "dt":
-        return _Point(sc, k, 1.0, ())
-    return _Point(dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, theta=(k, k))), dt, 1.0, ())
+def _point(sc: Scenario, knob: str | Knob, k: float, dt: float, only: str | None) -> _Point:
+    return _Point(*knob_of(knob).at(sc, k, dt, only))
 
 
 def _band(sc: Scenario) -> float:
@@ -293,8 +289,8 @@ def _layer_x0(sc: Scenario, flat: np.ndarray, rng, band: float) -> np.ndarray:
 class _Falsifier:
     """Batched searches for a trajectory from X0 that leaves the band after entering the layer."""
 
-    def __init__(self, knob: str, x0_set: str, seed: int, budget: int, horizon: float):
-        self.knob, self.x0_set, self.seed, self.budget, self.horizon = knob, x0_set, seed, budget, horizon
+    def __init__(self, x0_set: str, seed: int, budget: int, horizon: float):
+        self.x0_set, self.seed, self.budget, self.horizon = x0_set, seed, budget, horizon
 
     def config(self, dt: float) -> SimConfig:
         return SimConfig(t_final=dt * max(1, round(self.horizon / dt)), dt=dt)
@@ -430,8 +426,8 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
     """(lower, certificate, upper, counterexample) for one knob (only: a single parameter's
     spread); ``goal``: (gap_goal, boxes), the main search's branch and bound over P (``_at_goal``);
     ``side``: an executor that runs the consistency check beside it (``_beside``)."""
-    k0 = {"spread": 1.0, "dt": dt, "theta": float(sc.theta[0])}[knob]
-    limit = LIMITS[knob]
+    knob = knob_of(knob)
+    k0, limit = knob.start(sc, dt), knob.limit
     at = lambda k: _point(sc, knob, k, dt, only)
 
     def falsified(k):
@@ -586,7 +582,7 @@ def _probability(sc, knob, x0_set, dt, values, n, seed, falsifier) -> list:
 def margin(
     scenario: Scenario,
     *,
-    knob: str = "spread",
+    knob: str | Knob = "spread",
     dt: float = 1e-3,
     x0_set: str = "layer",
     tol: float = 0.01,
@@ -602,7 +598,9 @@ def margin(
     check_process: bool = False,
     progress=None,
 ) -> Margin:
-    """The robustness margin of ``scenario`` along ``knob`` (docs/design.md section 11).
+    """The robustness margin of ``scenario`` along ``knob`` (docs/design.md section 11): "spread",
+    "dt" or "theta", or a knob object (``sandwich_jax.knobs``: Spread, Period, Theta, a user's own
+    subclass of Knob).
 
     ``tol``: relative width of the brackets of both bisections; ``budget``: simulations per
     falsification (half vertices and uniform draws, half CMA-ES); ``horizon``: seconds simulated
@@ -620,8 +618,7 @@ def margin(
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario (sj.paper_scenario or sj.make_scenario)")
-    if knob not in KNOBS:
-        raise ValueError(f"knob={knob!r} is invalid: use one of {KNOBS}")
+    knob = knob_of(knob)
     if x0_set not in X0_SETS:
         raise ValueError(f"x0_set={x0_set!r} is invalid: use one of {X0_SETS}")
     if x0_set == "layer" and scenario.order != 2:
@@ -653,22 +650,22 @@ def margin(
             progress(line)
 
     log(
-        f"the {knob} margin of {scenario.name!r} at dt = {dt:g}: falsifications up from the design value, then certificates "
+        f"the {knob.name} margin of {scenario.name!r} at dt = {dt:g}: falsifications up from the design value, then certificates "
         f"below the first failure (the first of each compiles its program) ..."
     )
-    falsifier = _Falsifier(knob, x0_set, seed, budget, horizon)
+    falsifier = _Falsifier(x0_set, seed, budget, horizon)
     goal = (gap_goal, boxes) if boxes > 1 else None
     with _beside(boxes, check_process) as side:
         lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log, goal=goal, side=side)
     sens = {}
-    if sensitivity and knob == "spread":
-        quick = _Falsifier(knob, x0_set, seed, budget // SENSITIVITY_BUDGET, horizon)
+    if sensitivity and knob.per_parameter:
+        quick = _Falsifier(x0_set, seed, budget // SENSITIVITY_BUDGET, horizon)
         for name in scenario.uncertain_params():
             lo_p, _, up_p, _ = _search(
                 scenario, knob, x0_set, dt, sensitivity_tol, name, quick, lambda line, n=name: log(f"[{n}] {line}"), SENSITIVITY
             )
             sens[name] = (lo_p, up_p)
-    top = upper if math.isfinite(upper) else LIMITS[knob]
+    top = upper if math.isfinite(upper) else knob.limit
     base = lower if math.isfinite(lower) else 0.5 * top
     values = np.linspace(min(base, top) * 0.9, top * 1.15, probability_points) if probability_points else []
     prob = _probability(scenario, knob, x0_set, dt, values, probability_draws, seed, falsifier)
@@ -684,7 +681,7 @@ def margin(
         "sensitivity_max_cells": SENSITIVITY.cells,
         "sensitivity_max_items": SENSITIVITY.items,
         "replay_substeps": REPLAY_SUBSTEPS,
-        "limit": LIMITS[knob],
+        "limit": knob.limit,
         "boxes": boxes,
         "gap_goal": gap_goal,
     }

@@ -17,6 +17,7 @@ from ._controllers import law_title
 from ._io import atomic_write_with
 from ._margin import outward
 from ._report import Report
+from .knobs import knob_of
 from .results import diverged_note, drawable
 
 
@@ -316,14 +317,9 @@ def figure_margin(summary: dict, path) -> Path:
     rows = summary["probability"]
     k = np.array([r["knob_value"] for r in rows])
     x_max = max([*(k.tolist() or [1.0]), up or 0.0, lo or 0.0]) * 1.05
+    left = 0.9 * min([*k.tolist(), *(v for v in (lo, up) if v is not None)] or [1.0])  # the certified range runs off the axis
     if lo is not None:
-        ax1.axvspan(
-            0.0 if knob != "theta" else min(k.min(initial=lo), lo) * 0.9,
-            lo,
-            color="tab:green",
-            alpha=0.25,
-            label=f"certified (<= {outward(lo, -1)})",
-        )
+        ax1.axvspan(left, lo, color="tab:green", alpha=0.25, label=f"certified (<= {outward(lo, -1)})")
     if up is not None:
         ax1.axvspan(lo if lo is not None else 0.0, up, color="0.7", alpha=0.4, label="undecided")
         ax1.axvspan(up, x_max, color="tab:red", alpha=0.2, label=f"falsified (>= {outward(up, 1)}, replayed trajectory)")
@@ -332,10 +328,9 @@ def figure_margin(summary: dict, path) -> Path:
         cp = np.array([r["cp95"] for r in rows])
         ax1.plot(k, frac, "o-", color="k", label="Monte Carlo violation fraction (X0 x P(k))")
         ax1.fill_between(k, frac, cp, color="k", alpha=0.15, label="up to its CP95 bound")
-    ax1.set_xlim(left=min(k.min(initial=1.0), lo or 1.0) * 0.9 if knob != "spread" else 0.8, right=x_max)
+    ax1.set_xlim(left=left, right=x_max)
     ax1.set_ylim(-0.02, 1.02)
-    unit = {"spread": "parameter spread k (1 = the design sets)", "dt": "control period Ts [s]", "theta": "theta1 = theta2"}[knob]
-    ax1.set_xlabel(unit)
+    ax1.set_xlabel(summary.get("knob_label") or knob_of(knob).label)
     ax1.set_ylabel("P(s leaves the band after entering) [-]")
     ax1.set_title(
         f"One scale: proven / undecided / falsified (gap {100 * summary['gap']:.3g}%)" if summary["gap"] is not None else "One scale"

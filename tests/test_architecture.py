@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import sandwich_jax as sj
+from sandwich_jax.knobs import KNOBS
 from sandwich_jax.search import worst_case_search
 from sandwich_jax.sweeps import sweep_point
 
@@ -76,7 +77,7 @@ def test_the_public_face_is_all_and_docs_python_md_names_every_name_of_it():
     import re
 
     faces = {"": sj, "maths.": sj.maths, "io.": sj.io}
-    public = {n for n in dir(sj) if not n.startswith("_")} - {"TIERS", "results", "plotting", "search", "sweeps", "rerun_log"}
+    public = {n for n in dir(sj) if not n.startswith("_")} - {"TIERS", "results", "plotting", "search", "sweeps", "rerun_log", "knobs"}
     assert public == set(sj.__all__), public ^ set(sj.__all__)
     text = (ROOT / "docs" / "python.md").read_text()
     for prefix, face in faces.items():
@@ -103,7 +104,7 @@ def test_no_script_uses_a_private_name_of_the_package_and_the_actuator_choices_a
             elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in ("sj", "sandwich_jax"):
                 used = [node.attr] if node.attr.startswith("_") and node.attr != "__version__" else []
             assert not used, f"{path.name}:{node.lineno} uses the private {used}"
-    assert _args.ACTUATORS == sj.ACTUATORS
+    assert _args.ACTUATORS == sj.ACTUATORS and _args.KNOBS == tuple(KNOBS)
 
 
 @dataclasses.dataclass(frozen=True)

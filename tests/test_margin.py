@@ -26,6 +26,7 @@ import sandwich_jax as sj
 from sandwich_jax import _certify as C, _margin as M, _period as Pd, _reach as R
 from sandwich_jax._laws import law_gains, law_v, measured_box
 from sandwich_jax._measurement import sliding_bounds
+from sandwich_jax.knobs import KNOBS
 
 DT = 2e-3  # a coarse period keeps the certificates of this file fast (both still certify)
 
@@ -194,7 +195,7 @@ def layer_cert():
 
 
 def _layer_draws(sc, spread, n, seed):
-    falsifier = M._Falsifier("spread", "layer", seed, 256, 3.0)
+    falsifier = M._Falsifier("layer", seed, 256, 3.0)
     pt = M._point(sc, "spread", spread, 1e-3, None)
     sets = sc.uncertain_params()
     nom, rad = M.flat_nominal_radius(sets)
@@ -466,7 +467,7 @@ def test_mutant_image_without_the_motion_is_caught_by_the_margins_consistency_ch
     once and 'certifies' a spread at which the falsifier finds a replayed trajectory that leaves the
     band: the margin's consistency check must refuse to report it."""
     sc = sj.paper_scenario("deadzone")
-    cex = M._Falsifier("spread", "layer", 0, 1024, 5.0).search(M._point(sc, "spread", 1.6, 1e-3, None))
+    cex = M._Falsifier("layer", 0, 1024, 5.0).search(M._point(sc, "spread", 1.6, 1e-3, None))
     assert cex is not None and cex["width"] > cex["band"]
     real = R._step_bounds
 
@@ -872,7 +873,7 @@ def test_down_commands_of_runs_from_the_layer_stay_under_their_columns_bound(mon
 def test_counterexample_replays_in_the_independent_numpy_loop():
     sc = sj.paper_scenario("deadzone")
     pt = M._point(sc, "spread", 1.5, 1e-3, None)
-    cex = M._Falsifier("spread", "layer", 0, 1024, 5.0).search(pt)
+    cex = M._Falsifier("layer", 0, 1024, 5.0).search(pt)
     assert cex is not None
     steps = cex["sample"] + 1
     ref = simulate_reference(
@@ -890,7 +891,7 @@ def test_counterexample_replays_in_the_independent_numpy_loop():
 def test_no_trajectory_leaves_where_the_layer_is_certified(layer_cert):
     sc = sj.paper_scenario("deadzone")
     assert layer_cert.status == "certified"
-    assert M._Falsifier("spread", "layer", 1, 1024, 5.0).search(M._point(sc, "spread", 1.0, 1e-3, None)) is None
+    assert M._Falsifier("layer", 1, 1024, 5.0).search(M._point(sc, "spread", 1.0, 1e-3, None)) is None
 
 
 # ------------------------------------------------------------------ the search along the knob
@@ -1065,6 +1066,43 @@ def test_margin_refuses_bad_input(kwargs, match):
         sj.margin(sj.paper_scenario("deadzone"), **kwargs)
 
 
+def test_a_knob_is_one_class_and_the_margin_reads_its_words_label_and_limit():
+    """A user's knob (here the eta of the reaching condition) gives the closed loop at each value
+    and names itself in the headline and the summary; a subclass without ``at`` cannot be made."""
+    from sandwich_jax.knobs import Knob, knob_of
+
+    class Eta(Knob):
+        name, words, label, limit = "eta", "for the reaching rate eta", "eta [1/s]", 1.0
+
+        def start(self, sc, dt):
+            return sc.eta
+
+        def at(self, sc, k, dt, only=None):
+            return dataclasses.replace(sc, eta=k), dt, 1.0, ()
+
+    sc = sj.paper_scenario("deadzone")
+    pt = M._point(sc, Eta(), 0.5, 1e-3, None)
+    assert pt.sc.eta == 0.5 and pt.dt == 1e-3 and pt.spread == 1.0 and Eta().start(sc, 1e-3) == sc.eta == 0.01
+    assert knob_of("dt").at(sc, 2e-3, 1e-3) == (sc, 2e-3, 1.0, ()) and knob_of("spread").at(sc, 1.3, 1e-3, "a1")[3] == (("a1", 1.3),)
+    m = sj.Margin(
+        knob=Eta(), x0_set="layer", lower=0.025, upper=float("inf"), lower_certificate=None, counterexample=None,
+        sensitivity={}, probability=[], band=0.368, dt=1e-3, tol=0.01, seconds=0.0, settings={},
+    )  # fmt: skip
+    assert m.headline() == "certified up to 0.025 for the reaching rate eta; no trajectory left the layer up to 1"
+    assert (m.summary()["knob"], m.summary()["knob_label"]) == ("eta", "eta [1/s]")
+
+    class NoAt(Knob):
+        name, words, label, limit = "none", "", "", 1.0
+
+        def start(self, sc, dt):
+            return 1.0
+
+    with pytest.raises(TypeError, match="abstract"):
+        NoAt()
+    with pytest.raises(ValueError, match=r"knob='rho' is invalid: use one of \('spread', 'dt', 'theta'\) or an instance of a Knob"):
+        knob_of("rho")
+
+
 def test_margin_summary_is_strict_json_when_nothing_was_certified_or_falsified():
     m = sj.Margin(
         knob="spread", x0_set="layer", lower=float("nan"), upper=float("inf"), lower_certificate=None, counterexample=None,
@@ -1087,7 +1125,7 @@ def test_margin_along_dt_brackets_a_certified_and_a_falsified_period():
 
 def test_each_knob_moves_only_its_own_setting():
     sc = sj.paper_scenario("backlash")
-    spread, dt, theta = (M._point(sc, knob, 1.5 if knob != "dt" else 2e-3, 1e-3, None) for knob in M.KNOBS)
+    spread, dt, theta = (M._point(sc, knob, 1.5 if knob != "dt" else 2e-3, 1e-3, None) for knob in KNOBS)
     assert (spread.spread, spread.dt, spread.sc.theta) == (1.5, 1e-3, sc.theta)
     assert (dt.spread, dt.dt, dt.sc.theta) == (1.0, 2e-3, sc.theta)
     assert (theta.spread, theta.dt, theta.sc.theta) == (1.0, 1e-3, (1.5, 1.5))
