@@ -20,8 +20,8 @@ def kernel(sc, n_steps: int, dt: float):
     P = sc.plant.param_sets
     a1M, a2M, a3M = (float(P[k].hi) for k in ("a1", "a2", "a3"))
     c1, c2 = sc.c
-    A_r, A_l, D_r, D_l = sc.actuator.allowances(c2, sc.gain)
-    th1, th2 = sc.theta
+    A_r, A_l, D_r, D_l = sc.actuator.allowances(c2)
+    th1, th2 = sc.controller.theta
     sen = sc.sensors
     m_r, m_l = sen.m_r[0], sen.m_l[0]
     br_hat, bl_hat, rbr, rbl = float(sen.b_r.nominal[0]), float(sen.b_l.nominal[0]), float(sen.b_r.radius[0]), float(sen.b_l.radius[0])

@@ -6,7 +6,7 @@ An actuator owns everything the rest of the package needs to know about it:
 - ``params()``: its uncertain parameters by name (the Monte Carlo draws them; ``param_names()``);
 - ``actuate(u_prev, v, p)``: the sampled map, ``(u, mode)`` for the command v held after the
   output u_prev, with the TRUE values ``p[name]`` of this draw;
-- ``allowances(c_n, gain)``: its terms in the gains of (3.15)/(4.4), from the sets only;
+- ``allowances(c_n)``: its terms in the gains of (3.15)/(4.4), from the sets only;
 - ``input_set(sets, case, va, vb)``: every output for a held command in [va, vb] (the certificate);
 - ``check(spread)``: its sets, scaled, must stay inside the model (a ``SetsError`` otherwise);
 - ``line(up)``, ``engaged_input(...)``, ``engagement_reach()``: what the certificate's diagnostics
@@ -64,7 +64,7 @@ class Actuator(abc.ABC):
         """``(u, mode)``: the output for the command v held after u_prev, true values ``p[name]``."""
 
     @abc.abstractmethod
-    def allowances(self, c_n: float, gain: str) -> tuple[float, float, float, float]:
+    def allowances(self, c_n: float) -> tuple[float, float, float, float]:
         """(A_r, A_l, D_r, D_l): the actuator's terms in the gains of (3.15)/(4.4), from the sets."""
 
     @abc.abstractmethod
@@ -114,7 +114,7 @@ class DeadZone(Actuator):
         mode = jnp.where(v >= p["beta_r"], RIGHT, jnp.where(v <= -p["beta_l"], LEFT, GAP)).astype(jnp.int8)
         return u, mode
 
-    def allowances(self, c_n: float, gain: str) -> tuple[float, float, float, float]:
+    def allowances(self, c_n: float) -> tuple[float, float, float, float]:
         """(3.15): A = c_n mu^max beta^max, D = c_n mu^min on each side."""
         A_r = c_n * float(self.mu_r.hi) * float(self.beta_r.hi)
         A_l = c_n * float(self.mu_l.hi) * float(self.beta_l.hi)
@@ -170,18 +170,19 @@ class Backlash(Actuator):
     def actuate(self, u_prev, v, p):
         return backlash_mode(u_prev, v, p["nu"], p["c_r"], p["c_l"])
 
-    def allowances(self, c_n: float, gain: str) -> tuple[float, float, float, float]:
-        """(4.4): A_r = c_n nu^max |c_r|^max; A_l = c_n nu^max |c_l|^max ("derived", from the
-        reaching condition on the left line, docs/design.md section 3) or c_n nu^max (c^_l + rho_cl)
-        ("as_printed" in (4.4b), too small for a negative c^_l); D = c_n nu^min. |c_r|^max equals
+    def allowances(self, c_n: float) -> tuple[float, float, float, float]:
+        """(4.4): A_r = c_n nu^max |c_r|^max; A_l = c_n nu^max |c_l|^max (derived from the reaching
+        condition on the left line, docs/design.md section 3); D = c_n nu^min. |c_r|^max equals
         the printed c^_r + rho_cr whenever c^_r > 0 (Section 5)."""
         nu_max, nu_min = float(self.nu.hi), float(self.nu.lo)
         A_r = c_n * nu_max * float(self.c_r.abs_max)
-        if gain == "derived":
-            A_l = c_n * nu_max * float(self.c_l.abs_max)
-        else:
-            A_l = c_n * nu_max * (self.c_l.nominal + float(self.c_l.radius))
+        A_l = c_n * nu_max * float(self.c_l.abs_max)
         return A_r, A_l, c_n * nu_min, c_n * nu_min
+
+    def printed_left_allowance(self, c_n: float) -> float:
+        """A_l as printed in (4.4b): c_n nu^max (c^_l + rho_cl), too small for a negative c^_l
+        (Theorem 4's ``gain="as_printed"`` reads it)."""
+        return c_n * float(self.nu.hi) * (self.c_l.nominal + float(self.c_l.radius))
 
     def input_set(self, sets: dict, case, va, vb):
         """nu (v - c_r) <= u <= nu (v - c_l) whatever the history, over the boxes ``sets``."""

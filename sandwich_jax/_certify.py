@@ -253,8 +253,8 @@ def _point_sdot(sts: Setup, y, x, pv, a1, a2, case):
     nearest) and S with the TRUE plant and actuator values (a1, a2 = nu, c_r / c_l or mu, beta)."""
     sc = sts.sc
     s_min, s_max, _, _ = sliding_bounds(*measured_box(sc, y), sc.c)
-    gains = law_gains(measured_box(sc, y), sc)
-    theta1, theta2 = sc.theta
+    gains = law_gains(measured_box(sc, y), sc, sc.controller)
+    theta1, theta2 = sc.controller.theta
     v = jnp.where(case == UP, theta1 * gains.K_r, -theta2 * gains.K_l)
     u = sc.actuator.engaged_input(a1, a2, v, case)
     in_case = jnp.where(case == UP, s_max < 0, s_min > 0)
@@ -290,9 +290,9 @@ def _diagnostic_points(sts: Setup, true: dict, ylo, yhi, cls, case, region: Regi
         choices = []
         for i in range(n):
             if y[i] > 0:
-                choices.append([y[i] / sc.m_r[i] + br.lo[i], y[i] / sc.m_r[i] + br.hi[i]])
+                choices.append([y[i] / sc.sensors.m_r[i] + br.lo[i], y[i] / sc.sensors.m_r[i] + br.hi[i]])
             elif y[i] < 0:
-                choices.append([y[i] / sc.m_l[i] - bl.lo[i], y[i] / sc.m_l[i] - bl.hi[i]])
+                choices.append([y[i] / sc.sensors.m_l[i] - bl.lo[i], y[i] / sc.sensors.m_l[i] - bl.hi[i]])
             else:
                 choices.append([-bl.hi[i], br.hi[i]])
         for x in itertools.product(*choices):
@@ -345,8 +345,8 @@ def _initial_cells(sts: Setup, sets: Sets, region: Region, width: float) -> dict
     (br_lo, _), (bl_lo, _) = sets.b_r, sets.b_l
     per_channel = []
     for i in range(sc.order):
-        y_min = min(0.0, sc.m_l[i] * (region.lo[i] + bl_lo[i]))
-        y_max = max(0.0, sc.m_r[i] * (region.hi[i] - br_lo[i]))
+        y_min = min(0.0, sc.sensors.m_l[i] * (region.lo[i] + bl_lo[i]))
+        y_max = max(0.0, sc.sensors.m_r[i] * (region.hi[i] - br_lo[i]))
         pieces = [(0.0, 0.0, 0)]
         for lo, hi, cls in ((y_min, 0.0, -1), (0.0, y_max, 1)):
             if hi > lo:
@@ -651,8 +651,8 @@ def command_bounds(sts: Setup, sets: Sets, region: Region, width0: float) -> tup
     sc = sts.sc
     up, _, delta = sc.actuator.engagement_reach()
     K_r_max, K_l_max = _gain_sup(sts, _initial_cells(sts, sets, region, width0))
-    vup_hi = max(sc.theta[0] * K_r_max, up) * (1 + GAIN_RTOL)
-    base = max(sc.theta[1] * K_l_max * (1 + GAIN_RTOL), streak_start(sc))
+    vup_hi = max(sc.controller.theta[0] * K_r_max, up) * (1 + GAIN_RTOL)
+    base = max(sc.controller.theta[1] * K_l_max * (1 + GAIN_RTOL), streak_start(sc))
     return vup_hi, base, delta
 
 
@@ -740,7 +740,9 @@ def _gain_kernel(sts: Setup):
     ce = sts.ctrl_ends
 
     def gains(ylo, yhi, cls):
-        g = jax.vmap(lambda a, b, k: law_gains((ce.lo(a, k, _dn), ce.hi(b, k, _up)), sts.sc, rounding="outward"))(ylo, yhi, cls)
+        g = jax.vmap(lambda a, b, k: law_gains((ce.lo(a, k, _dn), ce.hi(b, k, _up)), sts.sc, sts.sc.controller, rounding="outward"))(
+            ylo, yhi, cls
+        )
         return jnp.max(g.K_r), jnp.max(g.K_l)
 
     return _JIT(gains)

@@ -86,7 +86,7 @@ class _PaperLaw:
     switching rule) and their settings."""
 
     def step(self, state, y, sc: Design):
-        return paper_step(state, y, sc)
+        return paper_step(state, y, sc, self)
 
     def settings(self) -> dict:
         return _settings(self.theta, self.theta_rule, self.gain)

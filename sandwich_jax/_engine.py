@@ -98,7 +98,7 @@ def init_metrics(n: int, dtype) -> Metrics:
 def sensor_outputs(sc: Scenario, x, p):
     """y = phi(x) (2.2) with the TRUE breakpoints of this draw."""
     dtype = x.dtype
-    return dead_zone(x, jnp.asarray(sc.m_r, dtype), jnp.asarray(sc.m_l, dtype), p["b_r"], p["b_l"])
+    return dead_zone(x, jnp.asarray(sc.sensors.m_r, dtype), jnp.asarray(sc.sensors.m_l, dtype), p["b_r"], p["b_l"])
 
 
 def actuate(sc: Scenario, u_prev, v, p):

@@ -176,7 +176,7 @@ def _band(sc: Scenario) -> float:
 @functools.lru_cache(maxsize=8)
 def _eps_kernel(sc: Scenario):
     def eps(x, b_r, b_l):
-        y = dead_zone(x, jnp.asarray(sc.m_r), jnp.asarray(sc.m_l), b_r, b_l)
+        y = dead_zone(x, jnp.asarray(sc.sensors.m_r), jnp.asarray(sc.sensors.m_l), b_r, b_l)
         return sliding_bounds(*measured_box(sc, y), sc.c)[2]
 
     return jax.jit(eps)
@@ -257,7 +257,7 @@ def _paper_x0_in_layer(pt: _Point) -> bool:
     sc = pt.sc
     x0 = np.asarray(sc.x0, float)
     own = dict(pt.spreads)
-    br, bl = sc.b_r.scaled(own.get("b_r", pt.spread)), sc.b_l.scaled(own.get("b_l", pt.spread))
+    br, bl = sc.sensors.b_r.scaled(own.get("b_r", pt.spread)), sc.sensors.b_l.scaled(own.get("b_l", pt.spread))
     # the smallest dead zones read zero least often: the smallest eps over the breakpoint sets
     eps = float(_eps(sc, x0[None], br.lo, bl.lo)[0])
     return abs(float(np.dot(sc.c, x0))) <= eps and abs(x0[0]) <= _band(sc) / sc.c[0]
@@ -398,7 +398,7 @@ class _Falsifier:
             "dtype": "float64",
             "t_final": cfg.t_final,
             "s": s.tolist() if len(s) <= 20000 else s[:: math.ceil(len(s) / 20000)].tolist(),
-            "scenario_theta": list(pt.sc.theta),
+            "scenario_theta": list(pt.sc.controller.theta),
         }
 
 

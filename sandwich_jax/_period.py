@@ -104,7 +104,12 @@ def state_ends(sc: Scenario, br, bl) -> Ends:
     (br_lo, br_hi), (bl_lo, bl_hi) = br, bl
     enc = lambda v: np.stack(_enclose(v))
     return Ends(
-        np.asarray(sc.m_r, float), np.asarray(sc.m_l, float), enc(br_lo), enc(-np.asarray(bl_hi)), enc(br_hi), enc(-np.asarray(bl_lo))
+        np.asarray(sc.sensors.m_r, float),
+        np.asarray(sc.sensors.m_l, float),
+        enc(br_lo),
+        enc(-np.asarray(bl_hi)),
+        enc(br_hi),
+        enc(-np.asarray(bl_lo)),
     )
 
 
@@ -132,7 +137,9 @@ def true_sets(sc: Scenario, spread: float, spreads=()) -> Sets:
     out = lambda name: (np.nextafter(np.asarray(sets[name].lo, float), -np.inf), np.nextafter(np.asarray(sets[name].hi, float), np.inf))
     p = [out(k) for k in sc.plant.param_sets]
     br, bl = out("b_r"), out("b_l")
-    return Sets(np.array([a for a, _ in p]), np.array([b for _, b in p]), {k: out(k) for k in sc.act}, br, bl, state_ends(sc, br, bl))
+    return Sets(
+        np.array([a for a, _ in p]), np.array([b for _, b in p]), {k: out(k) for k in sc.actuator.params()}, br, bl, state_ends(sc, br, bl)
+    )
 
 
 class Region(NamedTuple):
@@ -162,15 +169,15 @@ class Setup:
     def ctrl_ends(self) -> Ends:
         """The controller's Q(y): breakpoints b^ +- rho (the law knows only these)."""
         sc = self.sc
-        br = (np.asarray(sc.b_r.nominal) - sc.b_r.radius, np.asarray(sc.b_r.nominal) + sc.b_r.radius)
-        bl = (np.asarray(sc.b_l.nominal) - sc.b_l.radius, np.asarray(sc.b_l.nominal) + sc.b_l.radius)
+        br = (np.asarray(sc.sensors.b_r.nominal) - sc.sensors.b_r.radius, np.asarray(sc.sensors.b_r.nominal) + sc.sensors.b_r.radius)
+        bl = (np.asarray(sc.sensors.b_l.nominal) - sc.sensors.b_l.radius, np.asarray(sc.sensors.b_l.nominal) + sc.sensors.b_l.radius)
         return state_ends(sc, br, bl)
 
     @functools.cached_property
     def eps_max(self) -> float:
         """eps^max = sum_i c_i (width of the widest Q_i, the y = 0 box) (3.9)-(3.11), rounded up."""
         sc = self.sc
-        w = (np.asarray(sc.b_r.nominal) + sc.b_r.radius) + (np.asarray(sc.b_l.nominal) + sc.b_l.radius)
+        w = (np.asarray(sc.sensors.b_r.nominal) + sc.sensors.b_r.radius) + (np.asarray(sc.sensors.b_l.nominal) + sc.sensors.b_l.radius)
         return float(np.nextafter(np.sum(np.asarray(sc.c) * np.nextafter(w, np.inf)), np.inf) * (1 + 1e-14))
 
 
@@ -256,8 +263,8 @@ def one_period(sts: Setup, sets: Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, 
     x_lo, x_hi = _region_clip(c, x_lo, x_hi, s_a, s_b)
     nonempty = jnp.all(x_lo <= x_hi)
     # the law's own gains: K(Q_in) <= K(Q(y)) <= K(Q_out) for every y in the cell (isotonicity)
-    g_in, g_out = law_gains(q_in, sc, rounding="inward"), law_gains(q_out, sc, rounding="outward")
-    theta1, theta2 = sc.theta
+    g_in, g_out = law_gains(q_in, sc, sc.controller, rounding="inward"), law_gains(q_out, sc, sc.controller, rounding="outward")
+    theta1, theta2 = sc.controller.theta
     lo_r, lo_l = _dn(_dn(theta1 * g_in.K_r) * (1 - GAIN_RTOL)), _dn(_dn(theta2 * g_in.K_l) * (1 - GAIN_RTOL))
     hi_r, hi_l = _up(_up(theta1 * g_out.K_r) * (1 + GAIN_RTOL)), _up(_up(theta2 * g_out.K_l) * (1 + GAIN_RTOL))
     gain_hi = jnp.where(case == UP, hi_r, hi_l)  # theta K from the gains alone
@@ -298,7 +305,7 @@ def one_period(sts: Setup, sets: Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, 
     # where to split: the y direction along which S changes most over the cell (a heuristic only)
     centre = lambda lo, hi: jnp.where(jnp.isfinite(lo) & jnp.isfinite(hi), 0.5 * (lo + hi), 0.0)
     grad = jax.grad(sdot(sc))(centre(x_lo, x_hi), jnp.asarray(0.5 * (p_lo + p_hi)), centre(u_lo, u_hi))
-    score = jnp.where(cls != 0, jnp.abs(grad) * (yhi - ylo) / np.minimum(sc.m_r, sc.m_l), -1.0)
+    score = jnp.where(cls != 0, jnp.abs(grad) * (yhi - ylo) / np.minimum(sc.sensors.m_r, sc.sensors.m_l), -1.0)
     return {
         "status": status,
         "S_lo": S.lo,
@@ -325,4 +332,4 @@ def one_period(sts: Setup, sets: Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, 
 def is_adaptive(sc: Scenario) -> bool:
     """The law of an actuator with memory (the backlash) under the adaptive rule (4.5): its command
     is a running max, not a function of y."""
-    return sc.actuator.memory and sc.theta_rule == "adaptive"
+    return sc.actuator.memory and sc.controller.theta_rule == "adaptive"

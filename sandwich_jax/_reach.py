@@ -131,11 +131,13 @@ def _items(sc: Scenario, sets, grid: _Grid, idx) -> dict:
     x2a, x2b = _x2_range(sc.c, x1a, x1b, sa, sb)
     lo, hi = np.stack([x1a, x2a], 1), np.stack([x1b, x2b], 1)
     per = [
-        _classes(lo[:, i], hi[:, i], sc.m_r[i], sc.m_l[i], (sets.b_r[0][i], sets.b_r[1][i]), (sets.b_l[0][i], sets.b_l[1][i]))
+        _classes(
+            lo[:, i], hi[:, i], sc.sensors.m_r[i], sc.sensors.m_l[i], (sets.b_r[0][i], sets.b_r[1][i]), (sets.b_l[0][i], sets.b_l[1][i])
+        )
         for i in range(2)
     ]
-    rho = np.minimum(np.asarray(sc.b_r.radius, float), np.asarray(sc.b_l.radius, float))
-    width = [Y_PIECE * 2.0 * rho[i] * min(sc.m_r[i], sc.m_l[i]) for i in range(2)]
+    rho = np.minimum(np.asarray(sc.sensors.b_r.radius, float), np.asarray(sc.sensors.b_l.radius, float))
+    width = [Y_PIECE * 2.0 * rho[i] * min(sc.sensors.m_r[i], sc.sensors.m_l[i]) for i in range(2)]
     parts = []
     for k1, k2 in itertools.product((-1, 0, 1), repeat=2):
         (a1, b1, ok1), (a2, b2, ok2) = per[0][k1], per[1][k2]
@@ -166,7 +168,7 @@ def _items(sc: Scenario, sets, grid: _Grid, idx) -> dict:
         "s_b": sb[at],
         "v_a": np.full(n, FULL_PIECE[0]),
         "v_b": np.full(n, FULL_PIECE[1]),
-        "_m": np.tile(np.minimum(np.asarray(sc.m_r), np.asarray(sc.m_l)), (n, 1)),
+        "_m": np.tile(np.minimum(np.asarray(sc.sensors.m_r), np.asarray(sc.sensors.m_l)), (n, 1)),
     }
 
 
@@ -182,11 +184,13 @@ def _entered(sc: Scenario, sts: Setup, sets, grid: _Grid, b1: float) -> np.ndarr
     x1a, x1b, sa, sb = grid.boxes(idx)
     x2a, x2b = _x2_range(sc.c, x1a, x1b, sa, sb)
     lo, hi = (x1a, x2a), (x1b, x2b)
-    rho_r, rho_l = np.asarray(sc.b_r.radius, float), np.asarray(sc.b_l.radius, float)
-    wide = np.asarray(sc.b_r.nominal) + rho_r + np.asarray(sc.b_l.nominal) + rho_l  # width of Q_i at y_i = 0
+    rho_r, rho_l = np.asarray(sc.sensors.b_r.radius, float), np.asarray(sc.sensors.b_l.radius, float)
+    wide = np.asarray(sc.sensors.b_r.nominal) + rho_r + np.asarray(sc.sensors.b_l.nominal) + rho_l  # width of Q_i at y_i = 0
     eps = np.zeros(len(idx))
     for i in range(2):
-        cl = _classes(lo[i], hi[i], sc.m_r[i], sc.m_l[i], (sets.b_r[0][i], sets.b_r[1][i]), (sets.b_l[0][i], sets.b_l[1][i]))
+        cl = _classes(
+            lo[i], hi[i], sc.sensors.m_r[i], sc.sensors.m_l[i], (sets.b_r[0][i], sets.b_r[1][i]), (sets.b_l[0][i], sets.b_l[1][i])
+        )
         width = np.where(cl[0][2], wide[i], 2.0 * max(rho_r[i], rho_l[i]))  # the widest class possible in the cell
         eps = eps + sc.c[i] * width
     s_abs = np.where((sa <= 0) & (sb >= 0), 0.0, np.minimum(np.abs(sa), np.abs(sb)))

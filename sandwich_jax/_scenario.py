@@ -21,7 +21,7 @@ import numpy as np
 from ._actuators import BUILT_IN as BUILT_IN_ACTUATORS, Actuator
 from ._bounds import plant_bounds
 from ._controllers import BUILT_IN, PAPER_LAWS, PD, THEOREM4, NaiveSMC, _settings, is_controller, paper_law, resolve_controller
-from ._laws import measured_box
+from ._laws import Design, measured_box
 from ._measurement import Sensors
 from ._nonlinearities import dead_zone
 from ._plant import Plant, robot_arm
@@ -38,14 +38,10 @@ def _tuple(x, n=None, what="value"):
 
 
 @dataclasses.dataclass(frozen=True)
-class Scenario:
-    """Everything the closed loop needs; build it with :func:`make_scenario` or :func:`paper_scenario`."""
+class Scenario(Design):
+    """Everything the closed loop needs: the design (plant, actuator, sensors, c, eta), the initial
+    state and the controller; build it with :func:`make_scenario` or :func:`paper_scenario`."""
 
-    plant: Plant
-    actuator: Actuator  # its fields are its uncertain parameters (sj.DeadZone, sj.Backlash, a user's own)
-    sensors: Sensors  # the sensor dead zones (2.2): exact slopes, uncertain breakpoints
-    c: tuple  # sliding surface (2.5)
-    eta: float
     x0: tuple
     controller: object = THEOREM4  # of the family (_controllers); make_scenario resolves a name ("paper", "pd", ...)
     name: str = ""
@@ -54,22 +50,9 @@ class Scenario:
     def order(self) -> int:
         return self.plant.order
 
-    m_r = property(lambda self: self.sensors.m_r)
-    m_l = property(lambda self: self.sensors.m_l)
-    b_r = property(lambda self: self.sensors.b_r)
-    b_l = property(lambda self: self.sensors.b_l)
-    # the paper's law's own settings, read by the laws and the certificate (Theorem3, Theorem4)
-    theta = property(lambda self: self.controller.theta)  # (theta1, theta2), or the minimum of (4.5)
-    theta_rule = property(lambda self: self.controller.theta_rule)
-    gain = property(lambda self: self.controller.gain)
-
-    @property
-    def act(self) -> dict[str, Uncertain]:
-        return self.actuator.params()
-
     def uncertain_params(self) -> dict[str, Uncertain]:
         """Every uncertain coefficient the Monte Carlo draws: plant, actuator, sensor breakpoints."""
-        return {**self.plant.param_sets, **self.act, "b_r": self.b_r, "b_l": self.b_l}
+        return {**self.plant.param_sets, **self.actuator.params(), "b_r": self.sensors.b_r, "b_l": self.sensors.b_l}
 
     def describe(self) -> dict:
         """Every number of the scenario, JSON-serialisable (for summaries)."""
@@ -83,8 +66,8 @@ class Scenario:
             "actuator": self.actuator.name,
             "controller": self.controller.name,
             "uncertain": unc,
-            "m_r": list(self.m_r),
-            "m_l": list(self.m_l),
+            "m_r": list(self.sensors.m_r),
+            "m_l": list(self.sensors.m_l),
             "c": list(self.c),
             "eta": self.eta,
             **_controller_settings(self.controller),
@@ -259,7 +242,13 @@ class _Shape(str):
 
 def _check_g_m(sc: Scenario) -> None:
     """g_m > 0 over P and the box of the first measurement (Assumption 2.1 as the law sees it)."""
-    y0 = dead_zone(np.asarray(sc.x0), np.asarray(sc.m_r), np.asarray(sc.m_l), np.asarray(sc.b_r.nominal), np.asarray(sc.b_l.nominal))
+    y0 = dead_zone(
+        np.asarray(sc.x0),
+        np.asarray(sc.sensors.m_r),
+        np.asarray(sc.sensors.m_l),
+        np.asarray(sc.sensors.b_r.nominal),
+        np.asarray(sc.sensors.b_l.nominal),
+    )
     lo, hi = measured_box(sc, y0)
     p = sc.plant.param_sets
     p_lo = np.array([float(u.lo) for u in p.values()])

@@ -188,7 +188,7 @@ def figure_phase_portrait(report: Report, path) -> Path:
     c1, c2 = sc.c[0], sc.c[1]
     eps = float(np.max(report.eps1_max, where=np.isfinite(report.eps1_max), initial=0.0))
     lim2 = max(lim2, 1.15 * (eps + c1 * lim1) / c2)
-    bl, br = np.asarray(sc.b_l.hi), np.asarray(sc.b_r.hi)
+    bl, br = np.asarray(sc.sensors.b_l.hi), np.asarray(sc.sensors.b_r.hi)
     ax.axhspan(-bl[1], br[1], color="0.92", label="sensor dead zones (largest)")
     ax.axvspan(-bl[0], br[0], color="0.92")
     x1 = np.linspace(-lim1, lim1, 3)

@@ -58,13 +58,13 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
     N = len(params["a1"])
     c1, c2 = sc.c
     eta = sc.eta
-    th1_min, th2_min = sc.theta
+    th1_min, th2_min = sc.controller.theta
     unc = sc.uncertain_params()
     p_lo = np.array([float(unc[k].nominal) - float(unc[k].radius) for k in ("a1", "a2", "a3")])
     p_hi = np.array([float(unc[k].nominal) + float(unc[k].radius) for k in ("a1", "a2", "a3")])
-    m_r, m_l = np.array(sc.m_r), np.array(sc.m_l)
-    br_hat, bl_hat = np.array(sc.b_r.nominal), np.array(sc.b_l.nominal)
-    rbr, rbl = np.abs(br_hat) * sc.b_r.rho, np.abs(bl_hat) * sc.b_l.rho
+    m_r, m_l = np.array(sc.sensors.m_r), np.array(sc.sensors.m_l)
+    br_hat, bl_hat = np.array(sc.sensors.b_r.nominal), np.array(sc.sensors.b_l.nominal)
+    rbr, rbl = np.abs(br_hat) * sc.sensors.b_r.rho, np.abs(bl_hat) * sc.sensors.b_l.rho
     b_r = np.stack([params["b_r1"], params["b_r2"]])
     b_l = np.stack([params["b_l1"], params["b_l2"]])
 
@@ -80,7 +80,7 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
     else:
         nu, cr, cl = bounds_of("nu"), bounds_of("c_r"), bounds_of("c_l")
         A_r = c2 * nu[1] * max(abs(cr[0]), abs(cr[1]))  # (4.4a)
-        if sc.gain == "derived":  # (4.4b) derived from the reaching condition: |c_l|^max
+        if sc.controller.gain == "derived":  # (4.4b) derived from the reaching condition: |c_l|^max
             A_l = c2 * nu[1] * max(abs(cl[0]), abs(cl[1]))
         else:  # (4.4b) as printed: (c^_l + rho_cl)
             A_l = c2 * nu[1] * cl[1]
@@ -124,7 +124,7 @@ def simulate_reference(sc, params: dict, t_final: float, dt: float, substeps: in
         rho_M = c1 * np.maximum(np.abs(lo[1]), np.abs(hi[1])) + c2 * h_M  # (3.13)-(3.14), g = 1
         K_r = (eta + rho_M + A_r) / D_r
         K_l = (eta + rho_M + A_l) / D_l
-        if sc.actuator.name == "backlash" and sc.theta_rule == "adaptive":
+        if sc.actuator.name == "backlash" and sc.controller.theta_rule == "adaptive":
             th1, th2 = np.maximum(th1_min, whi / K_r), np.maximum(th2_min, -(wlo - d_max) / K_l)
         else:
             th1, th2 = th1_min, th2_min

@@ -86,14 +86,18 @@ def test_random_points_of_proven_cells_satisfy_their_lemma_over_one_rk4_period(c
     ylo, yhi, cls, case = cells["ylo"][pick], cells["yhi"][pick], cells["cls"][pick], cells["case"][pick]
     n = sc.order
     y = np.where(cls == 0, 0.0, ylo + rng.random((m, n)) * (yhi - ylo))
-    br = np.asarray(sc.b_r.nominal) + SPREAD * np.asarray(sc.b_r.radius) * unit_deviations(rng, (m, n))
-    bl = np.asarray(sc.b_l.nominal) + SPREAD * np.asarray(sc.b_l.radius) * unit_deviations(rng, (m, n))
-    x = np.where(y > 0, y / np.asarray(sc.m_r) + br, np.where(y < 0, y / np.asarray(sc.m_l) - bl, -bl + rng.random((m, n)) * (br + bl)))
+    br = np.asarray(sc.sensors.b_r.nominal) + SPREAD * np.asarray(sc.sensors.b_r.radius) * unit_deviations(rng, (m, n))
+    bl = np.asarray(sc.sensors.b_l.nominal) + SPREAD * np.asarray(sc.sensors.b_l.radius) * unit_deviations(rng, (m, n))
+    x = np.where(
+        y > 0,
+        y / np.asarray(sc.sensors.m_r) + br,
+        np.where(y < 0, y / np.asarray(sc.sensors.m_l) - bl, -bl + rng.random((m, n)) * (br + bl)),
+    )
     keep = np.all((x >= SMALL_REGION[0]) & (x <= SMALL_REGION[1]), axis=1)
     # |v| anywhere in the cell's command piece, the actuator output anywhere it can be for that v
     mag = cells["v_lo"][pick] + rng.random(m) * (cells["v_hi"][pick] - cells["v_lo"][pick])
     v = np.where(case == 1, mag, np.where(case == -1, -mag, 0.0))
-    a = {k: u.scaled(SPREAD) for k, u in sc.act.items()}
+    a = {k: u.scaled(SPREAD) for k, u in sc.actuator.params().items()}
     at = _true_sample(rng, a, (m,))
     if act == "backlash":
         lo, hi = at["nu"] * (v - at["c_r"]), at["nu"] * (v - at["c_l"])
@@ -273,7 +277,15 @@ def test_gains_inner_box_below_outer_box_and_the_law_at_every_y(act):
             q_out = (ce.lo(a, k, Pd._dn), ce.hi(b, k, Pd._up))
             q_in = (ce.lo(b, k, Pd._up), ce.hi(a, k, Pd._dn))
             box = measured_box(sc, yy)
-            return law_gains(q_in, sc, "inward").K_r, law_gains(box, sc).K_r, law_gains(q_out, sc, "outward").K_r, q_in, box, q_out
+            law = sc.controller
+            return (
+                law_gains(q_in, sc, law, "inward").K_r,
+                law_gains(box, sc, law).K_r,
+                law_gains(q_out, sc, law, "outward").K_r,
+                q_in,
+                box,
+                q_out,
+            )
 
         k_in, k_y, k_out, q_in, box, q_out = jax.jit(jax.vmap(three))(ylo, yhi, cls, y)
         k_in, k_y, k_out = map(np.asarray, (k_in, k_y, k_out))
@@ -298,7 +310,7 @@ def test_input_set_contains_every_actuator_output_and_is_isotone(act):
     shrink = rng.random((2, m))
     va_in, vb_in = va + shrink[0] * (vb - va) / 2, vb - shrink[1] * (vb - va) / 2
     v = va_in + rng.random(m) * (vb_in - va_in)
-    at = _true_sample(rng, sc.act, (m,))
+    at = _true_sample(rng, sc.actuator.params(), (m,))
     if act == "backlash":
         u = np.asarray(sj.maths.backlash(rng.uniform(-60, 60, m), v, at["nu"], at["c_r"], at["c_l"]))
     else:
@@ -332,13 +344,13 @@ def test_printed_gain_undecided_at_theta_one_with_a_real_diagnostic_point():
         box = measured_box(sc, y)
         assert np.all(np.asarray(box[0]) <= np.asarray(x)) and np.all(np.asarray(x) <= np.asarray(box[1]))  # consistent with y
         s_min, s_max, _, _ = sliding_bounds(*box, sc.c)
-        gains = law_gains(box, sc)
-        v = float(gains.K_r) * sc.theta[0] if w["case"] == "UP" else -float(gains.K_l) * sc.theta[1]
+        gains = law_gains(box, sc, sc.controller)
+        v = float(gains.K_r) * sc.controller.theta[0] if w["case"] == "UP" else -float(gains.K_l) * sc.controller.theta[1]
         line = "c_r" if w["case"] == "UP" else "c_l"
         u = w["p"]["nu"] * (v - w["p"][line])  # engaged on the commanded line
         s_dot = float(sum(sc.c[i] * x[i + 1] for i in range(sc.order - 1)) + sc.c[-1] * (sc.plant.h(x, p) + sc.plant.g(x, p) * u))
     assert abs(u - w["u"]) <= 1e-9 * (1 + abs(u))
-    for k, u_set in {**sc.plant.param_sets, **sc.act}.items():
+    for k, u_set in {**sc.plant.param_sets, **sc.actuator.params()}.items():
         if k in w["p"]:
             assert float(u_set.lo) <= w["p"][k] <= float(u_set.hi)
     if w["case"] == "DOWN":
@@ -387,14 +399,14 @@ def test_law_v_never_commands_less_than_theta_K_whatever_the_observer_state():
         def one(yy, a, b):
             box = measured_box(sc, yy)
             s_min, s_max, _, _ = sliding_bounds(*box, sc.c)
-            g = law_gains(box, sc)
-            v, _ = law_v(s_min, s_max, g, sj.maths.EngagementInterval(a, b), sc)
+            g = law_gains(box, sc, sc.controller)
+            v, _ = law_v(s_min, s_max, g, sj.maths.EngagementInterval(a, b), sc, sc.controller)
             return v, s_min, s_max, g.K_r, g.K_l
 
         v, s_min, s_max, K_r, K_l = map(np.asarray, jax.jit(jax.vmap(one))(jnp.asarray(y), jnp.asarray(wlo), jnp.asarray(whi)))
     up, down = s_max < 0, s_min > 0
-    assert np.all(v[up] >= sc.theta[0] * K_r[up] * (1 - 1e-12))
-    assert np.all(-v[down] >= sc.theta[1] * K_l[down] * (1 - 1e-12))
+    assert np.all(v[up] >= sc.controller.theta[0] * K_r[up] * (1 - 1e-12))
+    assert np.all(-v[down] >= sc.controller.theta[1] * K_l[down] * (1 - 1e-12))
 
 
 # ------------------------------------------------------------------ unsound bounds, n = 3, bad input

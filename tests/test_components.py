@@ -41,7 +41,7 @@ def test_an_actuator_names_its_parameters_and_the_scenario_draws_them():
     assert bl.param_names() == ("nu", "c_r", "c_l") and list(bl.params()) == ["nu", "c_r", "c_l"]
     sc = sj.make_scenario(sj.robot_arm(), bl, c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
     assert list(sc.uncertain_params()) == ["a1", "a2", "a3", "nu", "c_r", "c_l", "b_r", "b_l"]
-    assert sc.describe()["actuator"] == "backlash" and sc.theta_rule == "adaptive"
+    assert sc.describe()["actuator"] == "backlash" and sc.controller.theta_rule == "adaptive"
     assert bl.scaled(2.0).nu.rho == 0.3 and bl.scaled(2.0, {"c_r": 1.0}).c_r.rho == 0.15
 
 
@@ -66,7 +66,7 @@ def test_invalid_actuators_raise_a_value_error_naming_the_value(make, message):
 def test_sensors_are_one_object_the_scenario_reads_and_checks():
     sensors = sj.Sensors((1.0, 1.0), (0.7, 0.7), U((0.1, 0.1), 0.15), U((0.1, 0.1), 0.15))
     given = sj.paper_scenario("deadzone", sensors=sensors)
-    assert given == sj.paper_scenario("deadzone") and given.m_l == (0.7, 0.7) and given.b_r is sensors.b_r
+    assert given == sj.paper_scenario("deadzone") and given.sensors.m_l == (0.7, 0.7) and given.sensors.b_r is sensors.b_r
     y = np.array([0.3, -0.2])
     np.testing.assert_array_equal(sensors.box(y), sj.maths.state_box(y, 1.0, 0.7, 0.1, 0.1, 0.015, 0.015))
     wider = sj.paper_scenario("deadzone", sensors=sj.Sensors((1.0, 1.0), (0.7, 0.7), U((0.1, 0.1), 0.3), U((0.1, 0.1), 0.3)))
@@ -148,7 +148,7 @@ def test_controllers_carry_their_parameters_and_the_shorthands_build_the_same_on
     titles = [law_title(c) for c in (sj.paper_scenario("deadzone").controller, sj.paper_scenario("backlash").controller, pd)]
     assert titles == ["Theorem 3", "Theorem 4", "pd"]
     sc = sj.paper_scenario("backlash", controller=sj.Theorem4(theta_rule="constant"))
-    assert (sc.theta, sc.theta_rule, sc.gain) == ((1.1, 1.1), "constant", "derived")
+    assert (sc.controller.theta, sc.controller.theta_rule, sc.controller.gain) == ((1.1, 1.1), "constant", "derived")
     assert sc.describe()["theta_rule"] == "constant" and sc.describe()["baseline_gains"] == []
     q = dict(t_final=1.0, spread=1.5, **QUIET)
     a = sj.run_montecarlo(sj.paper_scenario("backlash", theta_rule="constant"), 64, **q)

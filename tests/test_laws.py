@@ -36,17 +36,17 @@ def _states_consistent_with_y(rng, sc):
     """Random outputs y and, for each, states anywhere in Q(y): corners of Q and random points."""
     n = sc.order
     x_meas = rng.uniform(-1.2, 1.2, (N, n)) * rng.choice([0.08, 0.4, 1.0], (N, n))
-    b_r = np.asarray(sc.b_r.nominal) + np.asarray(sc.b_r.radius) * unit_deviations(rng, (N, n))
-    b_l = np.asarray(sc.b_l.nominal) + np.asarray(sc.b_l.radius) * unit_deviations(rng, (N, n))
+    b_r = np.asarray(sc.sensors.b_r.nominal) + np.asarray(sc.sensors.b_r.radius) * unit_deviations(rng, (N, n))
+    b_l = np.asarray(sc.sensors.b_l.nominal) + np.asarray(sc.sensors.b_l.radius) * unit_deviations(rng, (N, n))
     y, lo, hi = measure(
         x_meas,
-        np.array(sc.m_r),
-        np.array(sc.m_l),
+        np.array(sc.sensors.m_r),
+        np.array(sc.sensors.m_l),
         b_r,
         b_l,
-        *(np.asarray(u.nominal) for u in (sc.b_r, sc.b_l)),
-        sc.b_r.radius,
-        sc.b_l.radius,
+        *(np.asarray(u.nominal) for u in (sc.sensors.b_r, sc.sensors.b_l)),
+        sc.sensors.b_r.radius,
+        sc.sensors.b_l.radius,
     )
     # Any x in Q is produced by some breakpoints in the sets: the true state may be anywhere in Q.
     x = lo + (0.5 + 0.5 * unit_deviations(rng, (N, n), vertex_share=0.5)) * (hi - lo)
@@ -96,7 +96,7 @@ def _reaching_margin(sc, seed):
     state = _controller_states(rng, sc)
     v = _law(sc, y, state)
     p = _true_values(rng, sc.plant.param_sets, (N,))
-    a = _true_values(rng, sc.act, (N,))
+    a = _true_values(rng, sc.actuator.params(), (N,))
     u = _engaged_output(sc, v, a)
     s = x @ np.asarray(sc.c)
     ds = _s_dot(sc, x, {k: jnp.asarray(val) for k, val in p.items()}, u)
@@ -135,10 +135,10 @@ def test_reaching_condition_holds_at_the_worst_corner_for_the_derived_gain_and_f
         sets = sc.plant.param_sets
         for corner in itertools.product(*zip(lo, hi)):
             for vertex in itertools.product(*[(float(u.lo), float(u.hi)) for u in sets.values()]):
-                for nu in (float(sc.act["nu"].lo), float(sc.act["nu"].hi)):
+                for nu in (float(sc.actuator.params()["nu"].lo), float(sc.actuator.params()["nu"].hi)):
                     x = np.array([corner])
                     p = {k: jnp.asarray([val]) for k, val in zip(sets, vertex)}
-                    a = {"nu": nu, "c_r": 0.1, "c_l": float(sc.act["c_l"].lo)}
+                    a = {"nu": nu, "c_r": 0.1, "c_l": float(sc.actuator.params()["c_l"].lo)}
                     ds = _s_dot(sc, x, p, _engaged_output(sc, np.array([v]), a))
                     best = max(best, float(ds[0]) + sc.eta)  # s > 0 here: need s' <= -eta
         results[gain] = best
@@ -151,7 +151,7 @@ def test_dead_zone_law_never_commands_inside_the_forbidden_region():
     rng = np.random.default_rng(12)
     y, _ = _states_consistent_with_y(rng, sc)
     v = _law(sc, y, _controller_states(rng, sc))
-    lo_f, hi_f = -float(sc.act["beta_l"].hi), float(sc.act["beta_r"].hi)
+    lo_f, hi_f = -float(sc.actuator.params()["beta_l"].hi), float(sc.actuator.params()["beta_r"].hi)
     nonzero = v != 0
     assert nonzero.sum() > N // 4
     assert np.all((v[nonzero] > hi_f) | (v[nonzero] < lo_f)), "a nonzero command inside [-beta_l^max, beta_r^max]"
@@ -163,7 +163,7 @@ def test_engagement_observer_contains_the_true_engagement_point(seed):
     rng = np.random.default_rng(seed)
     d_min, d_max = sc.actuator.gap()
     n_seq, n_steps = 500, 300
-    a = _true_values(rng, sc.act, (n_seq,))
+    a = _true_values(rng, sc.actuator.params(), (n_seq,))
     kind = rng.integers(0, 4, (n_steps, n_seq))
     v_seq = np.select(
         [kind == 0, kind == 1, kind == 2],

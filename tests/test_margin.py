@@ -46,7 +46,7 @@ def _law_commands(sc, y):
     def one(yy):
         box = measured_box(sc, yy)
         s_min, s_max, _, _ = sliding_bounds(*box, sc.c)
-        v, _ = law_v(s_min, s_max, law_gains(box, sc), (), sc)
+        v, _ = law_v(s_min, s_max, law_gains(box, sc, sc.controller), (), sc, sc.controller)
         return v, s_min, s_max
 
     v, s_min, s_max = map(np.asarray, jax.jit(jax.vmap(one))(jnp.asarray(y, jnp.float32)))
@@ -90,9 +90,9 @@ def _probe_measurements(sc, cert, rng, m):
         x = np.stack([x1, (s - sc.c[0] * x1) / sc.c[1]], 1)
     else:  # a user box
         x = rng.uniform(lo, hi, (m, 2))
-    br = np.asarray(sc.b_r.nominal) + np.asarray(sc.b_r.radius) * rng.uniform(-1, 1, (m, 2))
-    bl = np.asarray(sc.b_l.nominal) + np.asarray(sc.b_l.radius) * rng.uniform(-1, 1, (m, 2))
-    m_r, m_l = np.asarray(sc.m_r), np.asarray(sc.m_l)
+    br = np.asarray(sc.sensors.b_r.nominal) + np.asarray(sc.sensors.b_r.radius) * rng.uniform(-1, 1, (m, 2))
+    bl = np.asarray(sc.sensors.b_l.nominal) + np.asarray(sc.sensors.b_l.radius) * rng.uniform(-1, 1, (m, 2))
+    m_r, m_l = np.asarray(sc.sensors.m_r), np.asarray(sc.sensors.m_l)
     y_states = np.where(x >= br, m_r * (x - br), np.where(x <= -bl, m_l * (x + bl), 0.0))  # (2.2)
     cells = cert.cell_boxes["proven"]
     pick = rng.integers(0, len(cells["case"]), m)
@@ -145,10 +145,10 @@ def test_float32_gains_stay_within_the_certificates_widening():
     for act in ("deadzone", "backlash"):
         sc = sj.paper_scenario(act)
         y = np.asarray(sj.maths.dead_zone(jnp.asarray(x, jnp.float32), 1.0, 0.7, 0.1, 0.1))
-        gains = jax.jit(jax.vmap(lambda yy, sc=sc: law_gains(measured_box(sc, yy), sc)))
+        gains = jax.jit(jax.vmap(lambda yy, sc=sc: law_gains(measured_box(sc, yy), sc, sc.controller)))
         g32 = gains(jnp.asarray(y))
         with jax.enable_x64(True):
-            g64 = jax.jit(jax.vmap(lambda yy, sc=sc: law_gains(measured_box(sc, yy), sc)))(jnp.asarray(y, jnp.float64))
+            g64 = jax.jit(jax.vmap(lambda yy, sc=sc: law_gains(measured_box(sc, yy), sc, sc.controller)))(jnp.asarray(y, jnp.float64))
             for k in ("K_r", "K_l"):
                 a, b = np.asarray(getattr(g32, k), float), np.asarray(getattr(g64, k))
                 rel = np.abs(a - b) / b
@@ -1126,9 +1126,9 @@ def test_margin_along_dt_brackets_a_certified_and_a_falsified_period():
 def test_each_knob_moves_only_its_own_setting():
     sc = sj.paper_scenario("backlash")
     spread, dt, theta = (M._point(sc, knob, 1.5 if knob != "dt" else 2e-3, 1e-3, None) for knob in KNOBS)
-    assert (spread.spread, spread.dt, spread.sc.theta) == (1.5, 1e-3, sc.theta)
-    assert (dt.spread, dt.dt, dt.sc.theta) == (1.0, 2e-3, sc.theta)
-    assert (theta.spread, theta.dt, theta.sc.theta) == (1.0, 1e-3, (1.5, 1.5))
+    assert (spread.spread, spread.dt, spread.sc.controller.theta) == (1.5, 1e-3, sc.controller.theta)
+    assert (dt.spread, dt.dt, dt.sc.controller.theta) == (1.0, 2e-3, sc.controller.theta)
+    assert (theta.spread, theta.dt, theta.sc.controller.theta) == (1.0, 1e-3, (1.5, 1.5))
     single = M._point(sc, "spread", 2.0, 1e-3, "b_r")
     nom, rad = M.flat_nominal_radius(sc.uncertain_params())
     scale = single.scale()

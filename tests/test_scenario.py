@@ -79,16 +79,20 @@ def test_draw_i_is_the_same_whatever_batch_it_is_drawn_in():
 def test_paper_scenario_holds_the_section5_numbers():
     sc = sj.paper_scenario("backlash")
     assert sc.c == (0.1, 1.5) and sc.x0 == (0.5, 0.0) and sc.eta == 0.01
-    assert sc.theta_rule == "adaptive" and sc.gain == "derived"
+    assert sc.controller.theta_rule == "adaptive" and sc.controller.gain == "derived"
     p = sc.plant.param_sets
     assert p["a1"].nominal == 1.0 and p["a2"].nominal == 3.5 and p["a3"].nominal == pytest.approx(3.5 * 9.81)
     assert all(u.rho == 0.15 for u in sc.uncertain_params().values())
-    assert sc.act["nu"].nominal == 1.0 and sc.act["c_r"].nominal == 0.1 and sc.act["c_l"].nominal == -0.1
-    assert sc.m_r == (1.0, 1.0) and sc.m_l == (0.7, 0.7) and sc.b_r.nominal == (0.1, 0.1)
+    assert (
+        sc.actuator.params()["nu"].nominal == 1.0
+        and sc.actuator.params()["c_r"].nominal == 0.1
+        and sc.actuator.params()["c_l"].nominal == -0.1
+    )
+    assert sc.sensors.m_r == (1.0, 1.0) and sc.sensors.m_l == (0.7, 0.7) and sc.sensors.b_r.nominal == (0.1, 0.1)
     dz = sj.paper_scenario("deadzone")
-    assert dz.theta_rule == "constant"
-    assert {k: u.nominal for k, u in dz.act.items()} == {"mu_r": 1.0, "mu_l": 0.7, "beta_r": 0.1, "beta_l": 0.1}
-    assert sj.paper_scenario("backlash", theta=(1.5, 2.0), gain="as_printed").theta == (1.5, 2.0)
+    assert dz.controller.theta_rule == "constant"
+    assert {k: u.nominal for k, u in dz.actuator.params().items()} == {"mu_r": 1.0, "mu_l": 0.7, "beta_r": 0.1, "beta_l": 0.1}
+    assert sj.paper_scenario("backlash", theta=(1.5, 2.0), gain="as_printed").controller.theta == (1.5, 2.0)
 
 
 ROBOT = dict(c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
