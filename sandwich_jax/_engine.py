@@ -21,7 +21,7 @@ from ._config import SimConfig
 from ._laws import measured_box, plant_set_arrays
 from ._limitcycle import CycleStats, init_cycle_stats, update_cycle_stats
 from ._measurement import sliding_bounds
-from ._nonlinearities import LEFT, RIGHT, dead_zone
+from ._nonlinearities import LEFT, RIGHT
 from ._scenario import Scenario
 
 X_LIMIT = 1e6  # |x_i| above this counts as divergence: the draw is reported as failed (nonfinite)
@@ -97,8 +97,7 @@ def init_metrics(n: int, dtype) -> Metrics:
 
 def sensor_outputs(sc: Scenario, x, p):
     """y = phi(x) (2.2) with the TRUE breakpoints of this draw."""
-    dtype = x.dtype
-    return dead_zone(x, jnp.asarray(sc.sensors.m_r, dtype), jnp.asarray(sc.sensors.m_l, dtype), p["b_r"], p["b_l"])
+    return sc.sensors.output(x, p["b_r"], p["b_l"])
 
 
 def actuate(sc: Scenario, u_prev, v, p):

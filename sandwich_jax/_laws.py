@@ -70,8 +70,8 @@ def measured_box(sc: Design, y):
 
 def plant_set_arrays(sc: Design, dtype):
     """``(p_lo, p_hi)``: the box P of the plant parameters, in the order of ``plant.params``."""
-    sets = sc.plant.param_sets.values()
-    return jnp.asarray([float(u.lo) for u in sets], dtype), jnp.asarray([float(u.hi) for u in sets], dtype)
+    p_lo, p_hi = sc.plant.param_box()
+    return jnp.asarray(p_lo, dtype), jnp.asarray(p_hi, dtype)
 
 
 def allowances(sc: Design, law: Law) -> tuple[float, float, float, float]:

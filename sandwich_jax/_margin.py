@@ -33,7 +33,6 @@ import pickle
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ._certify import Certificate, certify
@@ -41,7 +40,6 @@ from ._config import SimConfig
 from ._laws import measured_box
 from ._measurement import sliding_bounds
 from ._montecarlo import simulate_draws, trace_draws
-from ._nonlinearities import dead_zone
 from ._period import Setup
 from ._reach import GRID, MAX_ITEMS, REFINE, certify_layer, refinements
 from ._report import clopper_pearson_upper, per_draw_arrays
@@ -176,7 +174,7 @@ def _band(sc: Scenario) -> float:
 @functools.lru_cache(maxsize=8)
 def _eps_kernel(sc: Scenario):
     def eps(x, b_r, b_l):
-        y = dead_zone(x, jnp.asarray(sc.sensors.m_r), jnp.asarray(sc.sensors.m_l), b_r, b_l)
+        y = sc.sensors.output(x, b_r, b_l)
         return sliding_bounds(*measured_box(sc, y), sc.c)[2]
 
     return jax.jit(eps)

@@ -11,6 +11,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from ._nonlinearities import dead_zone
 from ._uncertain import SetsError, Uncertain, spread_words
 
 
@@ -97,6 +98,12 @@ class Sensors:
                 rho, where = spread_words(u, spreads.get(what, spread))
                 i = int(bad[0])
                 raise SetsError(f"{rho} makes {what}{i + 1}^min = {lows[i]:g} < 0{where}: sensor breakpoints (2.2) must stay >= 0")
+
+    def output(self, x, b_r, b_l):
+        """y = phi(x) (2.2): the sensor dead zones with breakpoints ``b_r``, ``b_l`` (a draw's true
+        ones, or the nominals), in the dtype of x."""
+        dtype = jnp.result_type(x)
+        return dead_zone(x, jnp.asarray(self.m_r, dtype), jnp.asarray(self.m_l, dtype), b_r, b_l)
 
     def box(self, y):
         """The box Q (3.6) of the states consistent with y, from the KNOWN sensor data: ``(lo, hi)``."""

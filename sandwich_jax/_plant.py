@@ -10,6 +10,7 @@ import dataclasses
 from collections.abc import Callable, Mapping
 
 import jax.numpy as jnp
+import numpy as np
 
 from ._uncertain import Uncertain
 
@@ -71,6 +72,11 @@ class Plant:
     @property
     def param_sets(self) -> dict[str, Uncertain]:
         return dict(self.params)
+
+    def param_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(p_lo, p_hi)``: the box P of the plant parameters, in the order of ``params`` (float64)."""
+        sets = self.param_sets.values()
+        return np.array([float(u.lo) for u in sets]), np.array([float(u.hi) for u in sets])
 
     def xdot(self, x, u, p):
         """Right-hand side of (2.1) for a held input u."""

@@ -23,7 +23,6 @@ from ._bounds import plant_bounds
 from ._controllers import BUILT_IN, PAPER_LAWS, PD, THEOREM4, NaiveSMC, _settings, is_controller, paper_law, resolve_controller
 from ._laws import Design, measured_box
 from ._measurement import Sensors
-from ._nonlinearities import dead_zone
 from ._plant import Plant, robot_arm
 from ._uncertain import SetsError as SetsError, Uncertain, is_real
 
@@ -242,17 +241,9 @@ class _Shape(str):
 
 def _check_g_m(sc: Scenario) -> None:
     """g_m > 0 over P and the box of the first measurement (Assumption 2.1 as the law sees it)."""
-    y0 = dead_zone(
-        np.asarray(sc.x0),
-        np.asarray(sc.sensors.m_r),
-        np.asarray(sc.sensors.m_l),
-        np.asarray(sc.sensors.b_r.nominal),
-        np.asarray(sc.sensors.b_l.nominal),
-    )
+    y0 = sc.sensors.output(np.asarray(sc.x0), np.asarray(sc.sensors.b_r.nominal), np.asarray(sc.sensors.b_l.nominal))
     lo, hi = measured_box(sc, y0)
-    p = sc.plant.param_sets
-    p_lo = np.array([float(u.lo) for u in p.values()])
-    p_hi = np.array([float(u.hi) for u in p.values()])
+    p_lo, p_hi = sc.plant.param_box()
     g_m = float(plant_bounds(sc.plant, lo, hi, sc.c, p_lo, p_hi).g_m)
     if not g_m > 0:
         raise ValueError(f"g_m = {g_m:g} <= 0 over Q x P at x0: the uncertainty on the plant (rho) is too large for Assumption 2.1")
