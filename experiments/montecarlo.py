@@ -20,15 +20,11 @@ Ctrl-C stops it with exit code 130 and keeps every finished chunk; the same comm
 from __future__ import annotations
 
 import argparse
-import errno
 import functools
 import json
-import os
 import shutil
-import socket
 import sys
 import time
-import urllib.parse
 import warnings
 from pathlib import Path
 
@@ -48,23 +44,25 @@ from _args import (
     in_worker,
     newline,
     number as _number,
-    shown,
     start_cluster,
+)
+from _run import (
+    STAGE_NAMES,
+    Progress,
+    Stage,
+    cache_words,
+    check_resources,
+    default_cache_folder,
+    open_sinks,
+    parse_viewer_url,
+    print_table,
+    tilde,
+    timed,
+    use_compile_cache,
 )
 
 MAX_TRACES = 256  # each traced draw is recorded in full
 PROGRESS_CHUNK = 4096  # draws per chunk by default (balanced, as the library's), so that the progress bar moves
-LONG_RUN_S = 60.0  # warn with an estimate beyond this
-REFUSE_RUN_S = 3600.0  # refuse without --yes beyond this
-STAGE_NAMES = {
-    "certificate": "certificate",
-    "compile": "compile",
-    "simulate": "simulate",
-    "traces": "traced draws",
-    "rerun": "Rerun recording",
-    "figures": "figures",
-    "files": "writing",
-}
 
 
 def _rho(text):
@@ -163,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-compile-cache",
         action="store_true",
-        help=f"compile every program afresh instead of reusing XLA's compiled programs from {_tilde(default_cache_folder())} "
+        help=f"compile every program afresh instead of reusing XLA's compiled programs from {tilde(default_cache_folder())} "
         "(or $JAX_COMPILATION_CACHE_DIR)",
     )
     p.add_argument(
@@ -194,45 +192,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def default_cache_folder() -> Path:
-    """Where the compiled programs are kept between runs: $XDG_CACHE_HOME/sandwich_jax/xla, by
-    default ~/.cache/sandwich_jax/xla (outside the repository; delete it at any time)."""
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "sandwich_jax" / "xla"
-
-
-def _tilde(path: Path) -> str:
-    home = str(Path.home())
-    return "~" + str(path)[len(home) :] if str(path).startswith(home + os.sep) else str(path)
-
-
-def use_compile_cache(args, jax) -> None:
-    """XLA's persistent compilation cache, before anything is compiled: a rerun (another --n, seed,
-    spread or output folder) loads the compiled programs instead of compiling them again. It holds
-    executables only, keyed on the program, the XLA version and its flags, so a hit runs the same
-    program as a fresh compile and gives the same results. $JAX_COMPILATION_CACHE_DIR, when set, is
-    used as it is; a folder that cannot be made only costs the cache (a note says so)."""
-    if args.no_compile_cache:
-        jax.config.update("jax_enable_compilation_cache", False)
-        args.cache = None
-        return
-    args.cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
-    if args.cache:
-        return
-    folder = default_cache_folder()
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        _err(f"montecarlo.py: note: no compilation cache ({folder}: {e.strerror or e}); every program is compiled afresh")
-        return
-    args.cache = str(folder)
-    jax.config.update("jax_compilation_cache_dir", args.cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # the small programs of the tracing too
-
-
-def _cache_words(args) -> str:
-    return f"compilation cache {_tilde(Path(args.cache))}" if getattr(args, "cache", None) else "no compilation cache"
-
-
 # ---- checks that need no JAX ------------------------------------------------------------------
 
 
@@ -249,183 +208,10 @@ def check_arguments(args) -> None:
         parse_viewer_url(args.rerun_connect)
 
 
-def parse_viewer_url(url: str) -> tuple[str, int]:
-    """(host, port) of a Rerun viewer URL such as rerun+http://127.0.0.1:9876/proxy."""
-    bad = f"--rerun-connect {url!r} is invalid: use rerun+http://HOST:PORT/proxy, e.g. rerun+http://127.0.0.1:9876/proxy"
-    try:
-        parts = urllib.parse.urlsplit(url)
-        port = parts.port
-    except ValueError:
-        raise UsageError(bad) from None
-    if parts.scheme not in ("rerun+http", "rerun+https", "rerun") or not parts.hostname or port is None or parts.path != "/proxy":
-        raise UsageError(bad)
-    return parts.hostname, port
-
-
-def _reachable(host: str, port: int, timeout: float = 2.0) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=timeout):
-            return True
-    except OSError:
-        return False
-
-
-def display_problem() -> str | None:
-    """Why no viewer window can open here (no display, a stale one, no viewer program), or None."""
-    wayland, x11 = os.environ.get("WAYLAND_DISPLAY"), os.environ.get("DISPLAY")
-    if not (wayland or x11):
-        return "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
-    if shutil.which("rerun") is None and not (Path(sys.executable).parent / "rerun").exists():
-        return "the rerun viewer program is not installed"
-    if wayland:
-        sock = Path(wayland if wayland.startswith("/") else Path(os.environ.get("XDG_RUNTIME_DIR", "/run/user/0")) / wayland)
-        if sock.exists():
-            return None
-    if x11:
-        host, _, rest = x11.rpartition(":")
-        number = rest.split(".")[0]
-        if number.isdigit():
-            if host in ("", "unix"):
-                path = f"/tmp/.X11-unix/X{number}"
-                try:
-                    with socket.socket(socket.AF_UNIX) as s:
-                        s.settimeout(2.0)
-                        s.connect(path)
-                        return None
-                except OSError:
-                    pass
-            elif _reachable(host, 6000 + int(number)):
-                return None
-    return f"the display {x11 or wayland!r} does not answer (a stale DISPLAY?)"
-
-
-def _fmt_bytes(b: float) -> str:
-    return f"{b / 1e9:.3g} GB" if b >= 1e9 else f"{b / 1e6:.3g} MB"
-
-
-def _fmt_time(s: float) -> str:
-    return f"{s / 3600:.3g} h" if s >= 3600 else f"{s / 60:.3g} min" if s >= 60 else f"{s:.2g} s"
-
-
-def check_resources(proj: dict, args, out: Path) -> list[str]:
-    """Refuse (UsageError) what would not fit on the disk or take over an hour, unless --yes; the
-    warnings to print (the memory is the library's check, sj.plan_montecarlo)."""
-    problems, warnings = [], []
-    free = shutil.disk_usage(out if out.exists() else next(p for p in out.resolve().parents if p.exists())).free
-    if proj["disk"] > 0.9 * free:
-        problems.append(f"needs about {_fmt_bytes(proj['disk'])} of disk under {out} and {_fmt_bytes(free)} is free: lower --n")
-    if proj["time"] > REFUSE_RUN_S:
-        problems.append(f"would take about {_fmt_time(proj['time'])} (estimate): lower --n or --t-final")
-    elif proj["time"] > LONG_RUN_S:
-        warnings.append(f"this run will take about {_fmt_time(proj['time'])} (estimate; the progress line refines it)")
-    if problems and not args.yes:
-        raise UsageError(f"--n={args.n} {'; '.join(problems)}; or pass --yes to run it anyway")
-    return warnings + [f"going ahead (--yes): {p}" for p in problems]
-
-
 # ---- output -----------------------------------------------------------------------------------
 
 
-class Progress:
-    """Progress over chunks on stderr with the time left: the first chunk calibrates it (before
-    that, the projection's estimate). On a terminal one line redrawn; otherwise a line every 5 s."""
-
-    def __init__(self, label: str, projected_s: float):
-        self.label, self.projected_s, self.tty = label, projected_s, sys.stderr.isatty()
-        self.first: tuple[float, int] | None = None
-        self.last_line = 0.0
-        self.open = False
-
-    def __call__(self, done: int, total: int) -> None:
-        now = time.perf_counter()
-        if self.first is None:
-            self.first = (now, done)
-            left = f"about {_fmt_time(self.projected_s * (total - done) / total)} left (estimate)" if done < total else "done"
-        else:
-            t0, d0 = self.first
-            rate = (done - d0) / max(now - t0, 1e-9)
-            left = f"about {_fmt_time((total - done) / rate)} left" if done < total and rate > 0 else "done"
-        if not self.tty and done < total and now - self.last_line < 5.0 and self.last_line:
-            return
-        self.last_line = now
-        frac = done / total
-        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        line = f"{self.label:9s} [{bar}] {done}/{total} draws, {left}"
-        self.open = self.tty and done < total
-        print(("\r" + line.ljust(90)) if self.tty else line, end="" if self.open else "\n", file=sys.stderr, flush=True)
-
-
-def print_table(rows, total_s: float, setup_s: float, folders) -> None:
-    head = (
-        f"{'actuator':9s} {'draws':>7s} {'violations':>13s} {'CP95 bound':>10s} {'worst w/eps':>11s} {'forbidden':>9s} "
-        f"{'diverged':>8s} {'g_m<=0':>6s} {'not reached':>11s} {'any failure':>11s} {'CP95':>8s} {'draw-steps/s':>12s} {'time':>8s}"
-    )
-    print(head)
-    print("-" * len(head))
-    for act, s, t in rows:
-        c = s["counts"]
-        rate = s["timing"].get("draw_steps_per_s")
-        worst = s["width_ratio"].get("max")
-        violations = f"{c['violated']}/{c['finite_reached']}"
-        print(
-            f"{act:9s} {c['draws']:7d} {violations:>13s} {s['violation_probability_upper95']:10.2e} "
-            f"{'n/a' if worst is None else f'{worst:.4f}':>11s} {c['forbidden_draws']:9d} {c['nonfinite']:8d} "
-            f"{c.get('g_assumption_failed', 0):6d} {c['not_reached']:11d} "
-            f"{c['failed_any']:11d} {s['failure_probability_upper95']:8.2e} {(rate or 0):12.3g} {t:>8s}"
-        )
-    print("violations: k/m, k of the m draws that reached the layer and stayed finite left [-eps2_max, eps1_max]; forbidden:")
-    print("draws that entered the forbidden region; diverged: NaN, inf or |x| > 1e6; g_m<=0: draws where Assumption 2.1 failed")
-    print("(g_m <= 0 over Q x P at some sample); any failure: any of these or the layer never reached; CP95 bound: exact 95%")
-    print("upper bound on the probability that a draw that reached the layer and stayed finite violates it (over those m")
-    print("draws; 1 if m = 0); CP95: the same on the probability that a draw fails in any way (over all draws)")
-    for act, s, _ in rows:
-        if cert := s.get("certificate"):
-            widest = max((w for w in (s["width_upper"].get("max"), s["width_lower"].get("max")) if w is not None), default=None)
-            lam = f"[-{cert['lam2']:.4g}, {cert['lam1']:.4g}]" if cert["lam1"] is not None else "none"
-            print(
-                f"{act:9s} certificate {cert['status']}: Lam = {lam} for every p (eps^max {cert['eps1_max']:.4g}); "
-                f"widest draw {'n/a' if widest is None else f'{widest:.4g}'}; "
-                f"draws wider than Lam: {s['counts'].get('wider_than_certified', 0)}"
-            )
-    print(f"total {total_s:.1f} s (setup {setup_s:.1f} s); results in {', '.join(shown(f) for f in folders)}")
-
-
 # ---- the run ----------------------------------------------------------------------------------
-
-
-def open_sinks(args, jobs, sj) -> dict:
-    """One Rerun recording per actuator to run, opened now so that a bad sink fails before any work."""
-    if not (args.rerun or args.rerun_save or args.rerun_connect):
-        return {}
-    from sandwich_jax.rerun_log import open_recording
-
-    sinks = {}
-    for job in jobs:
-        act, sc, folder = job["act"], job["sc"], job["folder"]
-        if args.rerun_save is not None:
-            path = args.rerun_save if args.rerun_save.suffix else args.rerun_save.with_suffix(".rrd")
-            if args.actuator == "both":
-                path = path.with_name(f"{path.stem}_{act}.rrd")
-            check_writable(path.parent, "--rerun-save folder")
-            sink, note = {"save": path}, f"Rerun recording: {path} (open it with: rerun {path})"
-        elif args.rerun_connect:
-            host, port = parse_viewer_url(args.rerun_connect)
-            if not _reachable(host, port):
-                raise UsageError(
-                    f"--rerun-connect {args.rerun_connect}: no Rerun viewer answers at {host}:{port}; start one with `rerun`, or use --rerun-save"
-                )
-            sink, note = {"connect": args.rerun_connect}, None
-        elif problem := display_problem():
-            path = folder / "run.rrd"
-            sink, note = {"save": path}, f"{problem}: saved {path} instead; open it with: rerun {path}"
-        else:
-            sink, note = {"spawn": True}, None
-        try:
-            rec = open_recording(sc, seed=args.seed, **sink)
-        except Exception as e:  # rerun raises RuntimeError on a file it cannot create or a viewer it cannot start
-            raise UsageError(f"Rerun sink {next(iter(sink.values()))}: {e}") from None
-        sinks[act] = (rec, note, sink)
-    return sinks
 
 
 def plan(args, sj) -> tuple[list, list]:
@@ -543,7 +329,7 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
     if not args.no_figures:
         from sandwich_jax.plotting import figures_for
 
-        figures = {name: _timed(fn, drawing) for name, fn in figures_for(report).items()}
+        figures = {name: timed(fn, drawing) for name, fn in figures_for(report).items()}
     written = write_run(report, folder, figures=figures, keep=keep, extra=extra)
     if figures:
         times["figures"] = drawing[0]
@@ -553,42 +339,6 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
     resumed = f" ({t['chunks_resumed']} of {t['chunks']} chunks resumed)" if t["chunks_resumed"] else ""
     _err(f"{act}: " + ", ".join(f"{k} {v:.2g} s" for k, v in times.items()) + f"{resumed} -> {folder}")
     return json.loads(written["summary"].read_text()), times
-
-
-def _timed(fn, total: list):
-    """``fn``, adding the seconds each call takes to ``total[0]``."""
-
-    def call(*args, **kw):
-        t0 = time.perf_counter()
-        try:
-            return fn(*args, **kw)
-        finally:
-            total[0] += time.perf_counter() - t0
-
-    return call
-
-
-class Stage:
-    """What the run is doing now, for the line an interruption prints."""
-
-    def __init__(self):
-        self.text, self.partial = "", None
-
-    def kept(self) -> str:
-        if self.partial is None:
-            return ""
-        kept = len(list(self.partial.glob("chunk_*.npz"))) if self.partial.exists() else 0
-        return f"; {kept} finished chunks kept in {self.partial}"
-
-    def interrupted(self) -> str:
-        if not self.text:
-            return "interrupted before any simulation: nothing was simulated"
-        return f"interrupted during {self.text}{self.kept()}; rerun the same command to resume"
-
-    def write_failed(self, e: OSError) -> str:
-        """A file that could not be written (a full disk, a folder gone read-only), in one line."""
-        todo = "free some space there or choose another --out" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "check that folder"
-        return f"could not write {e.filename} ({e.strerror or e}) during {self.text}: {todo}, then rerun the same command{self.kept()}"
 
 
 def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
@@ -684,7 +434,7 @@ def _main(argv, stage: Stage) -> int:
             *(f"{STAGE_NAMES[k]} {v:.1f} s" for k, v in stages.items()),
             f"other {other:.1f} s",
         ]
-        print(f"time by stage: {', '.join(parts)} ({_cache_words(args)})")
+        print(f"time by stage: {', '.join(parts)} ({cache_words(args)})")
     wider = {a: rows[a][0]["counts"].get("wider_than_certified", 0) for a in order}
     for act, k in wider.items():
         if k:

@@ -12,6 +12,7 @@ import re
 import signal
 import subprocess
 
+import _run
 import montecarlo
 import numpy as np
 import pytest
@@ -70,7 +71,7 @@ def test_the_compilation_cache_is_outside_the_repository_and_can_be_turned_off(t
             monkeypatch.setenv(k, v)
         args = montecarlo.build_parser().parse_args(list(argv))
         jax = type("jax", (), {"config": Config()})()
-        montecarlo.use_compile_cache(args, jax)
+        _run.use_compile_cache(args, jax)
         return args, jax.config.values
 
     args, values = use(env={"XDG_CACHE_HOME": str(tmp_path / "xdg")})
@@ -89,7 +90,7 @@ def test_the_compilation_cache_is_outside_the_repository_and_can_be_turned_off(t
 def test_the_table_names_folders_in_the_repository_relative_to_its_root(tmp_path, capsys):
     """The committed sample table must not carry the machine's own paths: the default folders are
     absolute, the line prints them from the repository root; a folder elsewhere stays as given."""
-    montecarlo.print_table([], 1.0, 0.5, [ROOT / "results" / "backlash", ROOT / "experiments" / ".." / "results" / "deadzone", tmp_path])
+    _run.print_table([], 1.0, 0.5, [ROOT / "results" / "backlash", ROOT / "experiments" / ".." / "results" / "deadzone", tmp_path])
     last = capsys.readouterr().out.splitlines()[-1]
     assert last.endswith(f"results in results/backlash, results/deadzone, {tmp_path}"), last
 
@@ -161,14 +162,14 @@ def _interrupt(args, pattern: str):
 def _interrupt_in_process(monkeypatch, act: str):
     """The KeyboardInterrupt a Ctrl-C raises, once ``act`` has saved its first chunk (in order,
     with no race against the run's end)."""
-    report_progress = montecarlo.Progress.__call__
+    report_progress = _run.Progress.__call__
 
     def progress(self, done, total):
         report_progress(self, done, total)
         if self.label == act:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(montecarlo.Progress, "__call__", progress)
+    monkeypatch.setattr(_run.Progress, "__call__", progress)
 
 
 def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_numbers(tmp_path, capsys, monkeypatch):

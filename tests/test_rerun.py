@@ -1,15 +1,15 @@
 """Rerun logging: the recording read back from an .rrd, the CLI flags, the no-display fallback."""
 
-import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import _run
 import montecarlo
 import numpy as np
 import pytest
-from cli_helpers import CLI, ROOT, cli_env, run_main
+from cli_helpers import ROOT, cli_env, run_main
 
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
@@ -101,14 +101,11 @@ def test_cli_rerun_with_a_stale_display_falls_back_to_a_file(tmp_path, capsys, m
 
 
 def test_display_problem_names_a_missing_display(monkeypatch):
-    spec = importlib.util.spec_from_file_location("montecarlo_cli", CLI)
-    mc = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mc)
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    assert mc.display_problem() == "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
+    assert _run.display_problem() == "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
     monkeypatch.setenv("DISPLAY", "localhost:987.0")  # TCP port 6987: nothing listens
-    assert "does not answer" in mc.display_problem()
+    assert "does not answer" in _run.display_problem()
 
 
 def test_only_rerun_log_imports_rerun_and_the_cli_imports_it_only_for_a_rerun_flag():
