@@ -220,6 +220,11 @@ def _run(args, sj) -> int:
                 f"{act:9s} certified spread {margin:.3f} (tol {args.spread_tol})   Monte Carlo first violation {mc}   worst-case search {ws}",
                 flush=True,
             )
+            print(
+                f"{act:9s} (the one-step lemmas over the whole region; margin.py's layer fixpoint, over the states reached "
+                "from the layer, certifies further: docs/certificate.md)",
+                flush=True,
+            )
         out["cases"][act] = entry
         rows = []
         for dt in args.dt_sweep:

@@ -756,9 +756,14 @@ def _gain_sup(sts: Setup, cells: dict) -> tuple[float, float]:
 
 
 def certified_spread(scenario: Scenario, *, dt: float, tol: float = 0.01, hi: float = 4.0, **options) -> float:
-    """The largest spread (to ``tol``) whose enlarged parameter sets still certify: the certified
-    robustness margin (bisection; 0.0 if even the smallest spread tried does not certify).
-    ``options`` go to :func:`certify` (min_width, max_cells, ...)."""
+    """The largest spread (to ``tol``) whose enlarged parameter sets still certify by the one-step
+    lemmas (bisection; 0.0 if even the smallest spread tried does not certify). ``options`` go
+    to :func:`certify` (min_width, max_cells, ...).
+
+    Why it is smaller than ``sj.margin(...).lower``: the one-step lemmas must hold at EVERY state
+    of the region once it is in the layer, also at states no trajectory from the layer reaches;
+    the margin's layer fixpoint (``certify_layer``) proves the band only over the states reached
+    from the layer, with its barriers, so it certifies further on the same property."""
     if not (isinstance(tol, (int, float)) and 0 < tol < 1):
         raise ValueError(f"tol={tol!r} is invalid: give a number in (0, 1)")
 
