@@ -262,8 +262,14 @@ def check_run_options(args) -> None:
 
 def check_draws(n: int):
     """``launch(check=...)`` of a script that runs Monte Carlos of ``n`` draws: the library's own
-    limits (``sj.plan_montecarlo``), before anything is compiled."""
-    return lambda sj: sj.plan_montecarlo(sj.paper_scenario("backlash"), n)
+    limits (``sj.plan_montecarlo``: the int32 draw index; the memory of the run), before anything
+    is compiled."""
+
+    def check(sj):
+        if problem := sj.plan_montecarlo(sj.paper_scenario("backlash"), n).memory_problem():
+            raise ValueError(problem)
+
+    return check
 
 
 def _shard(text: str) -> tuple[int, int]:

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+import sandwich_jax as sj
+
 
 def kernel(sc, n_steps: int, dt: float):
     """``(params, x0) -> max |s|`` per draw for the backlash scenario ``sc`` (params as
@@ -20,7 +22,7 @@ def kernel(sc, n_steps: int, dt: float):
     P = sc.plant.param_sets
     a1M, a2M, a3M = (float(P[k].hi) for k in ("a1", "a2", "a3"))
     c1, c2 = sc.c
-    A_r, A_l, D_r, D_l = sc.actuator.allowances(c2)
+    A_r, A_l, D_r, D_l = sj.maths.allowances(sc, sc.controller)
     th1, th2 = sc.controller.theta
     sen = sc.sensors
     m_r, m_l = sen.m_r[0], sen.m_l[0]

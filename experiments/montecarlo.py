@@ -243,6 +243,8 @@ def plan(args, sj) -> tuple[list, list]:
             s = sj.plan_montecarlo(sc, args.n, **kw)
             if args.shard:
                 sj.cluster.check_shard(s, args.shard)
+            elif problem := s.memory_problem(args.devices):  # a job-array task holds only its own chunks
+                raise ValueError(problem)
             folder = (args.out / act).resolve()
             # traced only where a finished run may be reused, and to record it
             prov = functools.cache(functools.partial(sj.results.run_provenance, s, sc, figures=not args.no_figures))

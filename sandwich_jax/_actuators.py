@@ -87,6 +87,12 @@ class Actuator(abc.ABC):
     def engagement_reach(self) -> tuple[float, float, float]:
         """What the command may reach beyond theta K: (right, left, growth per DOWN sample)."""
 
+    def printed_left_allowance(self, c_n: float) -> float:
+        """A_l as printed in (4.4b), which only the backlash has (Theorem 4's ``gain="as_printed"``)."""
+        raise ValueError(
+            f"gain='as_printed' is invalid for the {self.label or self.name} actuator: (4.4b) as printed is the backlash's; use gain='derived'"
+        )
+
     def _check_slopes(self, slopes, spread: float) -> None:
         for slope in slopes:
             u = getattr(self, slope)

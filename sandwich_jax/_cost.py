@@ -1,6 +1,6 @@
 """What a Monte Carlo run will cost, projected before it starts: peak memory, disk (its chunk
-checkpoints and its files) and time (docs/cli.md). ``plan_montecarlo`` refuses a run whose
-memory is not there (``memory_problem``), for every entry point; the scripts also refuse or warn
+checkpoints and its files) and time (docs/cli.md). ``run_montecarlo`` refuses a run whose
+memory is not there (``MonteCarloSettings.memory_problem``), and so does every script first; the scripts also refuse or warn
 on disk and time; a Python user can ask the same before a long run.
 
 The constants were measured on the project's 2-core machine: draw-steps/s per device, resident
@@ -65,4 +65,7 @@ def memory_problem(n: int, chunk: int, n_steps: int, substeps: int, dtype: str, 
     need, avail = projected_cost(n, chunk, n_steps, substeps, dtype, devices)["memory"], memory_available()
     if avail is None or need <= MEMORY_SHARE * avail:
         return None
-    return f"n={n} needs about {fmt_bytes(need)} of memory and {fmt_bytes(avail)} is available: lower n or chunk_size"
+    return (
+        f"n={n} needs about {fmt_bytes(need)} of memory and {fmt_bytes(avail)} is available (a run may plan "
+        f"{MEMORY_SHARE:.0%} of it): lower n or chunk_size"
+    )

@@ -45,7 +45,7 @@ from ._reach import GRID, MAX_ITEMS, REFINE, certify_layer, refinements
 from ._report import clopper_pearson_upper, per_draw_arrays
 from ._scenario import Scenario, SetsError, check_positive_sets
 from ._uncertain import flat_names, flat_nominal_radius, is_real, structure
-from .knobs import Knob, knob_of
+from .knobs import KNOBS, Knob, knob_of
 
 X0_SETS = ("layer", "paper")
 HORIZON = 5.0  # s simulated per falsification draw
@@ -684,7 +684,7 @@ def margin(
         "gap_goal": gap_goal,
     }
     return Margin(
-        knob=knob,
+        knob=knob.name if isinstance(KNOBS.get(knob.name), type(knob)) else knob,  # a built-in by its name
         x0_set=x0_set,
         lower=float(lower),
         upper=float(upper),

@@ -101,8 +101,8 @@ class Sensors:
 
     def output(self, x, b_r, b_l):
         """y = phi(x) (2.2): the sensor dead zones with breakpoints ``b_r``, ``b_l`` (a draw's true
-        ones, or the nominals), in the dtype of x."""
-        dtype = jnp.result_type(x)
+        ones, or the nominals), in the float dtype of x."""
+        dtype = jnp.result_type(x, 1.0)
         return dead_zone(x, jnp.asarray(self.m_r, dtype), jnp.asarray(self.m_l, dtype), b_r, b_l)
 
     def box(self, y):

@@ -64,6 +64,12 @@ class MonteCarloSettings:
         fewest balanced chunks of at most ``cpu_cap`` draws on CPUs, or of the accelerators' cap."""
         return balanced_chunk(n, chunk_cap(draw_devices(devices), cpu_cap))
 
+    def memory_problem(self, devices=None) -> str | None:
+        """Why a run of these settings that holds all its n draws (``run_montecarlo``, not one
+        job-array task) does not fit in the memory available now, or None."""
+        c = self.config
+        return memory_problem(self.n, min(self.n, self.chunk_size), c.n_steps, c.substeps, c.dtype, len(draw_devices(devices)))
+
     def as_dict(self) -> dict:
         """Flat and JSON-safe: n, seed, the SimConfig fields, spread, sampling, chunk size, recording."""
         c, r = self.config, self.recording
@@ -155,8 +161,6 @@ def plan_montecarlo(
     ndev = len(devs)
     chunk_size = -(-chunk_size // (LANES * ndev)) * (LANES * ndev)
     config = config or SimConfig()
-    if problem := memory_problem(int(n), min(int(n), chunk_size), config.n_steps, config.substeps, config.dtype, ndev):
-        raise ValueError(problem)
     return MonteCarloSettings(
         n=int(n),
         seed=int(seed),
@@ -420,6 +424,8 @@ def run_montecarlo(
         worst=worst,
     )
     _check_certificate(certificate, scenario, s.config, s.spread)
+    if problem := s.memory_problem(devs):
+        raise ValueError(problem)
     wall0 = time.perf_counter()
     ckpt = Checkpoint(checkpoint_dir, s.provenance(scenario)) if checkpoint_dir is not None else None
     timing = new_timing(s)

@@ -28,8 +28,19 @@ def spread_words(u: Uncertain, spread: float) -> tuple[str, str]:
 
 
 def is_real(value) -> bool:
-    """A real number (a Python or NumPy int or float), not a bool, a string or an array."""
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+    """A real number: a Python or NumPy int or float, or a 0-d int or float array (NumPy or JAX);
+    not a bool, a string or a larger array."""
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    if isinstance(value, numbers.Real):
+        return True
+    dtype = getattr(value, "dtype", None)
+    return (
+        getattr(value, "shape", None) == ()
+        and dtype is not None
+        and np.issubdtype(dtype, np.number)
+        and not np.issubdtype(dtype, np.complexfloating)
+    )
 
 
 def _as_tuple(value) -> float | tuple[float, ...]:

@@ -128,6 +128,8 @@ def rerun_reason(folder, provenance: dict) -> str:
         return ""
     if INCOMPLETE in summary or "figure_errors" in summary:
         return "it is incomplete (a file did not fit)"
+    if missing := [f for f in summary.get("files", []) if not (Path(folder) / f).exists()]:
+        return f"{missing[0]} is missing"
     old = summary.get("cli", {}).get("provenance")
     if not isinstance(old, dict):
         return "its summary.json records no provenance (an earlier version wrote it)"

@@ -75,6 +75,10 @@ def test_sensors_are_one_object_the_scenario_reads_and_checks():
         sj.paper_scenario("deadzone", sensors=sj.Sensors((1.0, 1.0, 1.0), (0.7, 0.7), sensors.b_r, sensors.b_l))
     with pytest.raises(ValueError, match=r"Sensors b_l=0.1 is invalid: give an sj.Uncertain"):
         sj.Sensors((1.0, 1.0), (0.7, 0.7), sensors.b_r, 0.1)
+    # the map y = phi(x) (2.2) in a float dtype whatever x is; a 0-d array is a number (rho, spread)
+    y = given.sensors.output(np.array([1, -1]), np.array([0.1, 0.1]), np.array([0.1, 0.1]))
+    np.testing.assert_allclose(np.asarray(y), [0.9, -0.63], rtol=1e-6)
+    assert U(1.0, np.array(0.05)).rho == 0.05 and U(1.0, 0.1).scaled(np.float32(2.0)).rho == pytest.approx(0.2)
     # breakpoints below zero leave the dead zone (2.2), in the design set or scaled by a spread
     negative = sj.Sensors((1.0, 1.0), (0.7, 0.7), U((-0.1, -0.1), 0.1), sensors.b_l)
     with pytest.raises(sj.SetsError, match=r"^rho=0.1 makes b_r1\^min = -0.11 < 0: sensor breakpoints \(2.2\) must stay >= 0"):

@@ -117,12 +117,13 @@ def test_the_committed_main_job_results_are_what_this_code_writes():
     must regenerate and commit them, or a fresh clone's first command rewrites them."""
     import json
 
+    import jax
     import montecarlo
     from _args import ROOT
 
-    recorded = json.loads((ROOT / "results" / "deadzone" / "summary.json").read_text())["environment"]["device_count"]
-    if len(sj.draw_devices()) != recorded:
-        pytest.skip(f"the committed results were made on {recorded} devices (the default chunk size depends on them)")
+    env = json.loads((ROOT / "results" / "deadzone" / "summary.json").read_text())["environment"]
+    if len(sj.draw_devices()) != env["device_count"] or jax.__version__ != env["jax"]:
+        pytest.skip(f"the committed results were made on {env['device_count']} devices with jax {env['jax']}: another run's numbers")
     args = montecarlo.build_parser().parse_args(["--n", "10000", "--out", str(ROOT / "results")])
     montecarlo.check_arguments(args)
     todo, reused = montecarlo.plan(args, sj)

@@ -112,6 +112,7 @@ def _user(h=ROBOT_H, g=ROBOT_G, params=None, rho=0.15):
         (lambda: sj.paper_scenario("deadzone", rho="0.1"), r"^rho='0.1' is invalid: the relative uncertainty must be a finite number >= 0"),
         (lambda: sj.paper_scenario("deadzone", rho=None), r"^rho=None is invalid"),
         (lambda: sj.Uncertain(1.0, True), r"^rho=True is invalid"),
+        (lambda: sj.Uncertain(1.0, np.array([0.1])), r"^rho=array\(\[0.1\]\) is invalid"),
         (lambda: sj.paper_scenario("backlash", rho=1.2), r"rho=1.2 makes nu\^min = -0.2 <= 0"),
         (lambda: sj.make_scenario(sj.jerk_duffing(rho=1.0), "deadzone", c=(1, 2, 1), x0=(0, 0, 0), eta=0.1), r"g_m = 0 <= 0"),
         (lambda: sj.paper_scenario("backlash", c=(0.1, -1.5)), r"c2=-1.5 is invalid: .* every c_i > 0"),
