@@ -8,7 +8,9 @@ import argparse
 import fcntl
 import functools
 import os
+import pickle
 import re
+import shutil
 import signal
 import sys
 import tempfile
@@ -199,10 +201,57 @@ def in_worker(fn):
     return result[0]
 
 
+class Steps:
+    """The finished steps of a long script, kept in ``folder/partial/`` (one pickle each, written
+    atomically) for one stamp (the options, the package's code and JAX): an interrupted run keeps
+    them and the same command resumes them; another stamp starts over. ``step(key, compute)``
+    returns the kept value of ``key`` or computes and keeps it; ``finished()`` removes the folder
+    once the results are written."""
+
+    def __init__(self, folder: Path, options: dict, sj):
+        import jax
+
+        self.dir, self.sj, self.resumed = Path(folder) / "partial", sj, 0
+        self.stamp = {"options": options, "code": sj.io.code_version(), "jax": jax.__version__}
+        stamp = self.dir / "stamp.pkl"
+        try:
+            same = pickle.loads(stamp.read_bytes()) == self.stamp
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+            same = False
+        if not same:
+            shutil.rmtree(self.dir, ignore_errors=True)
+
+    def kept(self) -> int:
+        return len(list(self.dir.glob("step_*.pkl"))) if self.dir.is_dir() else 0
+
+    def __call__(self, key: str, compute):
+        path = self.dir / f"step_{key}.pkl"
+        try:
+            value = pickle.loads(path.read_bytes())
+            self.resumed += 1
+            return value
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+            pass
+        value = compute()
+        if not (self.dir / "stamp.pkl").exists():
+            self.sj.io.atomic_write_bytes(self.dir / "stamp.pkl", pickle.dumps(self.stamp))
+        self.sj.io.atomic_write_bytes(path, pickle.dumps(value))
+        return value
+
+    def interrupted(self, prog: str) -> str | None:
+        """The line an interruption prints, None when no step was kept (``guarded``'s default)."""
+        n = self.kept()
+        return f"{prog}: interrupted: {n} finished step(s) kept in {shown(self.dir)}; rerun the same command to resume them" if n else None
+
+    def finished(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
 def guarded(prog: str, body, interrupted=None) -> int:
     """Run ``body()`` (its exit code) with the exits every script shares: a UsageError is one line
-    and exit code 2; Ctrl-C exits 130 and SIGTERM 143, each with one line (``interrupted()``, by
-    default: nothing written); the folders held are released, and those made for a refused run removed."""
+    and exit code 2; Ctrl-C exits 130 and SIGTERM 143, each with one line (``interrupted()``, or
+    where it gives None the default: what was written); the folders held are released, and those
+    made for a refused run removed."""
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
     refused = False
@@ -213,13 +262,14 @@ def guarded(prog: str, body, interrupted=None) -> int:
         refused = True
         return 2
     except KeyboardInterrupt as e:
-        if interrupted is None:
-            interrupted = lambda: (
+        line = interrupted() if interrupted is not None else None
+        if line is None:
+            line = (
                 f"{prog}: interrupted after its results were written to {shown(_results[-1])} (a figure may be missing)"
                 if _results
                 else f"{prog}: interrupted before its results were written: nothing written; rerun the same command"
             )
-        err(newline() + interrupted())
+        err(newline() + line)
         return 143 if isinstance(e, Terminated) else 130
     finally:
         if main_thread:

@@ -22,14 +22,31 @@ import platform
 import time
 from pathlib import Path
 
-from _args import ACTUATORS, ROOT, actuators, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in
+from _args import (
+    ACTUATORS,
+    ROOT,
+    Steps,
+    actuators,
+    check_writable,
+    exit_process,
+    figure,
+    folder,
+    guarded,
+    launch,
+    number,
+    parser,
+    results_in,
+)
 
 PROG = "certify.py"
 SWEEP_DT = (0.0, 1e-3, 2e-3, 5e-3)
 
 
+_steps: list = []  # this run's Steps: what an interruption keeps
+
+
 def main(argv=None) -> int:
-    return guarded(PROG, lambda: _main(argv))
+    return guarded(PROG, lambda: _main(argv), interrupted=lambda: _steps[-1].interrupted(PROG) if _steps else None)
 
 
 def _main(argv) -> int:
@@ -180,6 +197,9 @@ def _lam_figure(sweep: dict, path: Path) -> None:
 
 def _run(args, sj) -> int:
     chosen = actuators(args.actuator)
+    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    step = Steps(args.out, options, sj)  # finished certificates are kept: Ctrl-C, then the same command resumes
+    _steps.append(step)
     out = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "processor": platform.processor()},
         "dt": args.dt,
@@ -191,7 +211,7 @@ def _run(args, sj) -> int:
     figures = []
     for act in chosen:
         sc = sj.paper_scenario(act)
-        cert = sj.certify(sc, dt=args.dt, max_cells=args.max_cells)
+        cert = step(f"certificate_{act}", lambda sc=sc: sj.certify(sc, dt=args.dt, max_cells=args.max_cells))
         proven = cert.status == "certified"  # nothing below is printed as proven otherwise
         fmt = lambda v, f="7.4f", proven=proven: f"{v:{f}}" if proven else f"{'-':>{f.split('.')[0]}}"
         print(
@@ -206,7 +226,9 @@ def _run(args, sj) -> int:
         entry = {"scenario": sc.describe(), "certificate": cert.summary(), "figure": f"cells_{act}.png"}
         if not args.no_spread:
             t0 = time.perf_counter()
-            margin = sj.certified_spread(sc, dt=args.dt, tol=args.spread_tol, hi=2.0, max_cells=args.spread_cells)
+            margin = step(
+                f"spread_{act}", lambda sc=sc: sj.certified_spread(sc, dt=args.dt, tol=args.spread_tol, hi=2.0, max_cells=args.spread_cells)
+            )
             mc, ws, note = _first_violations(act)
             entry["spread"] = {
                 "certified_spread": margin,
@@ -228,7 +250,11 @@ def _run(args, sj) -> int:
         out["cases"][act] = entry
         rows = []
         for dt in args.dt_sweep:
-            c = cert if dt == args.dt else sj.certify(sc, dt=dt, max_cells=args.sweep_cells)
+            c = (
+                cert
+                if dt == args.dt
+                else step(f"sweep_{act}_{dt!r}", lambda sc=sc, dt=dt: sj.certify(sc, dt=dt, max_cells=args.sweep_cells))
+            )
             s = c.summary()
             rows.append({k: s[k] for k in ("dt", "status", "lam1", "lam2", "eps1_max", "eta_up", "eta_down", "cells", "seconds", "reason")})
             lam = f"Lam1={s['lam1']:.4g} Lam2={s['lam2']:.4g}" if c.status == "certified" else f"({c.reason})"
@@ -236,12 +262,16 @@ def _run(args, sj) -> int:
         out["sweep_dt"][act] = rows
     if "backlash" in chosen:  # the gain as printed in (4.4b), with the paper's theta = 1.1
         sc = sj.paper_scenario("backlash", gain="as_printed")
-        cert = sj.certify(sc, dt=args.dt, max_cells=args.max_cells)
+        cert = step("printed_gain_backlash", lambda sc=sc: sj.certify(sc, dt=args.dt, max_cells=args.max_cells))
         out["printed_gain_backlash"] = cert.summary()
         print(f"backlash, gain as printed (4.4b): {cert.claim()}", flush=True)
         if (w := cert.witness()) is not None:
             print(f"backlash, gain as printed (4.4b): witness: {w}", flush=True)
+    if step.resumed:
+        out["resumed_steps"] = step.resumed
+        print(f"{step.resumed} finished step(s) resumed from {step.dir}", flush=True)
     sj.io.atomic_write_json(args.out / "summary.json", out)
+    step.finished()
     results_in(args.out)
     if args.dt_sweep:
         figures.append(("lam_vs_dt.png", lambda path: _lam_figure(out["sweep_dt"], path)))

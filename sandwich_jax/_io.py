@@ -37,6 +37,10 @@ def atomic_write_with(path, write) -> Path:
     return path
 
 
+def atomic_write_bytes(path, data: bytes) -> Path:
+    return atomic_write_with(path, lambda f: f.write(data))
+
+
 def atomic_write_text(path, text: str) -> Path:
     return atomic_write_with(path, lambda f: f.write(text.encode()))
 

@@ -289,3 +289,40 @@ def test_a_figure_that_fails_costs_no_results(tmp_path, capsys, monkeypatch):
         "the results are complete without it"
     )
     assert {p.name for p in tmp_path.iterdir()} == {"sweeps.json", "sweeps.md"} and "spread: 2 points" in out
+
+
+def test_ctrl_c_in_certify_py_keeps_the_finished_certificates_and_the_same_command_resumes_them(tmp, capsys, monkeypatch):
+    """The first certificate is finished when Ctrl-C comes in the second: exit 130, one line that
+    says what is kept; the same command then computes only the second, and writes what an
+    uninterrupted run writes."""
+    import json
+
+    import certify
+
+    argv = ["--actuator", "deadzone", "--no-spread", "--max-cells", "20000", "--dt-sweep", "0.002", "--out", str(tmp / "out")]
+    real, calls = sj.certify, []
+
+    def interrupted_second(*args, **kwargs):
+        calls.append(kwargs.get("dt"))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(sj, "certify", interrupted_second)
+        code, _, err = run_main(certify.main, *argv, capsys=capsys)
+    partial = tmp / "out" / "partial"
+    assert code == 130 and err.strip().splitlines()[-1].startswith("certify.py: interrupted: 1 finished step(s) kept in "), err
+    assert sorted(p.name for p in partial.iterdir()) == ["stamp.pkl", "step_certificate_deadzone.pkl"]
+    calls.clear()
+    with monkeypatch.context() as m:
+        m.setattr(sj, "certify", lambda *a, **k: calls.append(k.get("dt")) or real(*a, **k))
+        code, out, err = run_main(certify.main, *argv, capsys=capsys)
+    assert code == 0 and calls == [0.002] and "1 finished step(s) resumed" in out, (out, err)
+    resumed = json.loads((tmp / "out" / "summary.json").read_text())
+    assert not partial.exists() and resumed["resumed_steps"] == 1
+    code, _, _ = run_main(certify.main, *argv[:-1], str(tmp / "again"), capsys=capsys)  # uninterrupted, elsewhere
+    again = json.loads((tmp / "again" / "summary.json").read_text())
+    for key in ("status", "lam1", "cells", "reason"):
+        assert resumed["cases"]["deadzone"]["certificate"][key] == again["cases"]["deadzone"]["certificate"][key]
+    assert [r["cells"] for r in resumed["sweep_dt"]["deadzone"]] == [r["cells"] for r in again["sweep_dt"]["deadzone"]]
