@@ -127,7 +127,7 @@ def _fmt_time(s: float) -> str:
 
 def check_resources(proj: dict, args, out: Path) -> list[str]:
     """Refuse (UsageError) what would not fit on the disk or take over an hour, unless --yes; the
-    warnings to print (the memory is the library's check, sj.plan_montecarlo)."""
+    warnings to print (the memory is the library's check, MonteCarloSettings.memory_problem)."""
     problems, warnings = [], []
     free = shutil.disk_usage(out if out.exists() else next(p for p in out.resolve().parents if p.exists())).free
     if proj["disk"] > 0.9 * free:

@@ -254,26 +254,19 @@ def plan(args, sj) -> tuple[list, list]:
     todo, reused = [], []
     alone = sj.cluster.process_count() == 1  # with several processes all must take the same decision: no reuse
     for job in jobs:
+        summary, why = None, ""
         try:
-            summary = None if args.force or not alone else sj.results.finished_run(job["folder"], lambda j=job: fingerprint(j))
-            why = "" if summary is not None or args.force or not alone else sj.results.rerun_reason(job["folder"], job["prov"]())
-            if why:
-                _err(f"montecarlo.py: note: the run in {job['folder']} is not reused: {why}; it is simulated again")
+            if alone and not args.force:
+                summary, why = sj.results.finished_run(job["folder"], job["prov"])
         except sj.results.DamagedRun as e:
-            _err(f"montecarlo.py: note: the finished run in {job['folder']} is not reused: {e.problem}; it is simulated again")
-            summary = None
+            why = e.problem
+        if why:
+            _err(f"montecarlo.py: note: the run in {job['folder']} is not reused: {why}; it is simulated again")
         if summary is None:
             todo.append(job)
         else:
             reused.append((job, summary))
     return todo, reused
-
-
-def fingerprint(job) -> str:
-    """The hash of a job's run provenance (what its folder's files depend on)."""
-    import sandwich_jax as sj
-
-    return sj.results.run_fingerprint(job["prov"]())
 
 
 def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
@@ -325,8 +318,7 @@ def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
         times["rerun"] = time.perf_counter() - t0
     stage.text = f"{act}: writing results"
     t0 = time.perf_counter()
-    cli = {"fingerprint": fingerprint(job), "argv": sys.argv[1:], "chunks_resumed": t["chunks_resumed"], "provenance": job["prov"]()}
-    extra = {"cli": cli}
+    extra = {"cli": {"argv": sys.argv[1:], "chunks_resumed": t["chunks_resumed"], "provenance": job["prov"]()}}
     figures, drawing = {}, [0.0]
     if not args.no_figures:
         from sandwich_jax.plotting import figures_for

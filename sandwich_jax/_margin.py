@@ -45,7 +45,7 @@ from ._reach import GRID, MAX_ITEMS, REFINE, certify_layer, refinements
 from ._report import clopper_pearson_upper, per_draw_arrays
 from ._scenario import Scenario, SetsError, check_positive_sets
 from ._uncertain import flat_names, flat_nominal_radius, is_real, structure
-from .knobs import KNOBS, Knob, knob_of
+from .knobs import Knob, knob_of
 
 X0_SETS = ("layer", "paper")
 HORIZON = 5.0  # s simulated per falsification draw
@@ -87,7 +87,7 @@ class Margin:
     ``probability``: rows {knob value, n, violations, fraction, cp95, per-run violations}.
     """
 
-    knob: str | Knob  # a knob's name or the Knob itself (summaries hold its name)
+    knob: str | Knob  # as the caller gave it: a knob's name or the Knob itself (summaries hold its name)
     x0_set: str
     lower: float
     upper: float
@@ -616,7 +616,7 @@ def margin(
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario (sj.paper_scenario or sj.make_scenario)")
-    knob = knob_of(knob)
+    given, knob = knob, knob_of(knob)
     if x0_set not in X0_SETS:
         raise ValueError(f"x0_set={x0_set!r} is invalid: use one of {X0_SETS}")
     if x0_set == "layer" and scenario.order != 2:
@@ -684,7 +684,7 @@ def margin(
         "gap_goal": gap_goal,
     }
     return Margin(
-        knob=knob.name if isinstance(KNOBS.get(knob.name), type(knob)) else knob,  # a built-in by its name
+        knob=given,
         x0_set=x0_set,
         lower=float(lower),
         upper=float(upper),

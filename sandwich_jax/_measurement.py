@@ -92,10 +92,11 @@ class Sensors:
         stay >= 0 (2.2): a ``SetsError`` naming the channel otherwise."""
         spreads = spreads or {}
         for what in ("b_r", "b_l"):
-            u = getattr(self, what).scaled(spreads.get(what, spread))
+            k = spreads.get(what, spread)
+            u = getattr(self, what).scaled(k)
             lows = np.atleast_1d(u.lo)
             if (bad := np.flatnonzero(~(lows >= 0))).size:
-                rho, where = spread_words(u, spreads.get(what, spread))
+                rho, where = spread_words(u, k)
                 i = int(bad[0])
                 raise SetsError(f"{rho} makes {what}{i + 1}^min = {lows[i]:g} < 0{where}: sensor breakpoints (2.2) must stay >= 0")
 

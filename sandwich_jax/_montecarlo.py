@@ -160,14 +160,13 @@ def plan_montecarlo(
     check_int("chunk_size", chunk_size)
     ndev = len(devs)
     chunk_size = -(-chunk_size // (LANES * ndev)) * (LANES * ndev)
-    config = config or SimConfig()
     return MonteCarloSettings(
         n=int(n),
         seed=int(seed),
         spread=float(spread),
         sampling=sampling,
         chunk_size=int(chunk_size),
-        config=config,
+        config=config or SimConfig(),
         recording=recording or Recording(),
     )
 

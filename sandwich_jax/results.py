@@ -27,7 +27,7 @@ import numpy as np
 from ._actuators import BUILT_IN as BUILT_IN_ACTUATORS, Actuator
 from ._controllers import Controller, from_settings, law_title
 from ._envelope import Envelope
-from ._fingerprint import differences, fingerprint
+from ._fingerprint import differences
 from ._io import atomic_savez, atomic_write_json, atomic_write_text, remove_stale
 from ._measurement import Sensors
 from ._montecarlo import MonteCarloSettings, trace_draws, traced_params, worst_traced
@@ -107,57 +107,36 @@ def check_files(folder, summary: dict, names=None) -> None:
 
 def run_provenance(settings: MonteCarloSettings, scenario: Scenario, *, figures: bool = True) -> dict:
     """What the files of one run folder depend on: the simulation's provenance (settings,
-    scenario, traced program, package code, JAX), what is recorded, and whether figures are drawn."""
-    rec = settings.recording
-    files = {"traces": rec.traces, "worst": rec.worst, "envelope_points": rec.envelope_points, "figures": bool(figures)}
-    return {**settings.provenance(scenario), "files": files}
+    scenario, traced program, package code, JAX), with what is recorded besides the chunks (the
+    traces and worst draws) and whether figures are drawn among its settings."""
+    prov, rec = settings.provenance(scenario), settings.recording
+    return {**prov, "settings": {**prov["settings"], "traces": rec.traces, "worst": rec.worst, "figures": bool(figures)}}
 
 
-def run_fingerprint(provenance: dict) -> str:
-    """The hash of a :func:`run_provenance`: equal for two runs that write the same files."""
-    return fingerprint(provenance)
-
-
-def rerun_reason(folder, provenance: dict) -> str:
-    """Why the run in ``folder`` is not the one ``provenance`` (:func:`run_provenance`) would
-    write, in words: what differs from the provenance its summary records, or that it is
-    incomplete; "" when there is no readable summary."""
-    try:
-        summary = read_summary(folder)
-    except (OSError, ValueError):
-        return ""
-    if INCOMPLETE in summary or "figure_errors" in summary:
-        return "it is incomplete (a file did not fit)"
-    if missing := [f for f in summary.get("files", []) if not (Path(folder) / f).exists()]:
-        return f"{missing[0]} is missing"
-    old = summary.get("cli", {}).get("provenance")
-    if not isinstance(old, dict):
-        return "its summary.json records no provenance (an earlier version wrote it)"
-    if why := differences(old, provenance):
-        return why
-    files = {k: (old.get("files", {}).get(k), v) for k, v in provenance["files"].items() if old.get("files", {}).get(k) != v}
-    return ("other recording: " + ", ".join(f"{k} {a!r} vs {b!r}" for k, (a, b) in files.items())) if files else ""
-
-
-def finished_run(folder, fingerprint) -> dict | None:
-    """The summary of the complete, intact run in ``folder`` whose recorded fingerprint
-    (``summary["cli"]["fingerprint"]``, from :func:`run_fingerprint`) equals ``fingerprint()``
-    (called only when a summary is there), or None. Raises DamagedRun when a file it lists is
-    damaged, so that the caller can say why the run is not reused."""
+def finished_run(folder, provenance) -> tuple[dict | None, str]:
+    """``(summary, "")`` of the complete, intact run in ``folder`` that ``provenance()`` (a
+    :func:`run_provenance`, called only when the run is otherwise reusable) describes, which its
+    summary records under ``cli.provenance``; else ``(None, why not in words)``, the reason "" when
+    the folder holds no summary. Raises DamagedRun when the summary or a file it lists is damaged,
+    so that the caller can say why the run is not reused."""
     folder = Path(folder)
-    if not (folder / SUMMARY).exists():
-        return None
     try:
         summary = read_summary(folder)
-        if summary.get("cli", {}).get("fingerprint") != fingerprint():
-            return None
-        check_files(folder, summary)
     except DamagedRun:
         raise
     except (OSError, ValueError):
-        return None
-    complete = all((folder / f).exists() for f in summary.get("files", ["-"])) and not {"figure_errors", INCOMPLETE} & summary.keys()
-    return summary if complete else None
+        return None, ""
+    if {"figure_errors", INCOMPLETE} & summary.keys():
+        return None, "it is incomplete (a file did not fit)"
+    if missing := [f for f in summary.get("files", ["-"]) if not (folder / f).exists()]:
+        return None, f"{missing[0]} is missing"
+    old = summary.get("cli", {}).get("provenance")
+    if not isinstance(old, dict):
+        return None, "its summary.json records no provenance (an earlier version wrote it)"
+    if old != (new := provenance()):
+        return None, differences(old, new) or "another provenance"
+    check_files(folder, summary)
+    return summary, ""
 
 
 def _fmt(x, digits=4):
@@ -302,8 +281,8 @@ def write_run(report: Report, folder, *, figures: Mapping | None = None, keep=()
     summary = report.summary()
     notes = {"traces_diverged": note} if (note := diverged_note(report)) else {}
     draws = atomic_savez(folder / "draws.npz", _draw_arrays(report))
-    first = {**summary, **(extra or {})}
-    _write_summary(folder, first, [draws], notes={**notes, INCOMPLETE: "the figures and report.md were not written"})
+    first, digests = {**summary, **(extra or {})}, {draws.name: _sha256(draws)}
+    _write_summary(folder, first, digests, notes={**notes, INCOMPLETE: "the figures and report.md were not written"})
     paths, failed = [], {}
     for name, fn in (figures or {}).items():
         try:
@@ -320,21 +299,22 @@ def write_run(report: Report, folder, *, figures: Mapping | None = None, keep=()
         )
     md = atomic_write_text(folder / "report.md", render_markdown(report, summary, [p.name for p in paths]))
     notes = {"figure_errors": errors, **notes} if errors else notes
-    kept = [folder / k for k in keep if (folder / k).exists()]
+    digests.update({p.name: _sha256(p) for p in (*paths, md)})
+    kept = [k for k in keep if (folder / k).exists()]
     return {
         "draws": draws,
         "figures": paths,
         "report": md,
-        "summary": _write_summary(folder, first, [draws, *paths, md], kept, notes),
+        "summary": _write_summary(folder, first, digests, kept, notes),
         "removed": removed,
     }
 
 
-def _write_summary(folder: Path, summary: dict, hashed: list[Path], kept=(), notes=None) -> Path:
-    """summary.json: ``summary``, the files (``hashed``, ``kept``, itself), ``notes``, the sha256
-    of each ``hashed`` file and of its own content."""
-    summary = {**summary, "files": [p.name for p in (*hashed, *kept)] + [SUMMARY], **(notes or {})}
-    summary["sha256"] = {p.name: _sha256(p) for p in hashed}
+def _write_summary(folder: Path, summary: dict, digests: dict, kept=(), notes=None) -> Path:
+    """summary.json: ``summary``, the files (those of ``digests``, ``kept``, itself), ``notes``,
+    the sha256 of each file of ``digests`` ({name: sha256}) and of its own content."""
+    summary = {**summary, "files": [*digests, *kept, SUMMARY], **(notes or {})}
+    summary["sha256"] = digests
     summary["summary_sha256"] = _summary_hash(summary)
     return atomic_write_json(folder / SUMMARY, summary)
 

@@ -248,7 +248,7 @@ def test_three_shards_merged_equal_one_run_file_by_file(tmp_path, capsys):
     a, b = (json.loads((f / "summary.json").read_text()) for f in (one, merged))
     for s in (a, b):
         del s["timing"], s["environment"]
-        s.pop("cli", None)  # how the CLI was called (argv, its reuse fingerprint): not a result
+        s.pop("cli", None)  # how the CLI was called (argv, its reuse provenance): not a result
         del s["sha256"], s["summary_sha256"]  # of the files, whose zip entries carry their write time
     assert a == b  # counts, Clopper-Pearson bounds, quantiles, worst draws, settings
     run_section = lambda f: (f / "report.md").read_text().split("## Run")[0]

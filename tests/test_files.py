@@ -211,10 +211,7 @@ def test_a_damaged_finished_run_is_not_reused(tmp_path, capsys):
     _truncate(tmp_path / "deadzone" / "draws.npz")
     code, _, err = run_main(mc.main, *args, capsys=capsys)
     assert code == 0 and "deadzone: compile" in err, err
-    assert (
-        f"montecarlo.py: note: the finished run in {tmp_path / 'deadzone'} is not reused: {tmp_path / 'deadzone' / 'draws.npz'} is damaged"
-        in err
-    )
+    assert f"montecarlo.py: note: the run in {tmp_path / 'deadzone'} is not reused: {tmp_path / 'deadzone' / 'draws.npz'} is damaged" in err
 
 
 def test_a_shard_whose_folder_is_deleted_while_it_runs_does_not_report_done(tmp_path, monkeypatch):
@@ -237,15 +234,23 @@ def test_a_shard_whose_folder_is_deleted_while_it_runs_does_not_report_done(tmp_
     assert not (folder / "shard.json").exists()  # no manifest says it is complete: merge refuses the folder
 
 
-def test_finished_run_returns_a_run_only_with_its_own_fingerprint_and_names_a_damaged_one(tmp_path, capsys):
+def test_finished_run_returns_a_run_only_with_its_own_provenance_and_names_a_damaged_one(tmp_path, capsys):
+    import copy
+
     from sandwich_jax.results import DamagedRun, finished_run
 
     assert run_main(mc.main, "--n", 64, *DEADZONE, "--no-figures", "--out", tmp_path, capsys=capsys)[0] == 0
     folder = tmp_path / "deadzone"
-    recorded = json.loads((folder / "summary.json").read_text())["cli"]["fingerprint"]
-    assert finished_run(folder, lambda: recorded) == json.loads((folder / "summary.json").read_text())
-    assert finished_run(folder, lambda: "another") is None
-    assert finished_run(tmp_path / "nothing", lambda: recorded) is None
+    summary = json.loads((folder / "summary.json").read_text())
+    recorded = summary["cli"]["provenance"]
+    assert finished_run(folder, lambda: recorded) == (summary, "")
+    other = copy.deepcopy(recorded)
+    other["settings"]["seed"] = 7
+    assert finished_run(folder, lambda: other) == (None, "other settings: seed 0 vs 7")
+    assert finished_run(tmp_path / "nothing", lambda: recorded) == (None, "")
+    (folder / "report.md").rename(folder / "report.old")
+    assert finished_run(folder, lambda: recorded) == (None, "report.md is missing")
+    (folder / "report.old").rename(folder / "report.md")
     _truncate(folder / "draws.npz")
     with pytest.raises(DamagedRun, match="draws.npz"):
         finished_run(folder, lambda: recorded)

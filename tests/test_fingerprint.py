@@ -108,7 +108,7 @@ def test_the_cli_reuses_a_finished_run_only_with_the_same_code_and_says_how_to_f
     )
     assert note in err, err
     code, _, err = run_main(montecarlo.main, *args, "--traces", 2, capsys=capsys)  # another recording: said so too
-    assert code == 0 and simulated(err) and f"the run in {folder} is not reused: other recording: traces 0 vs 2" in err, err
+    assert code == 0 and simulated(err) and f"the run in {folder} is not reused: other settings: traces 0 vs 2" in err, err
 
 
 def test_the_committed_main_job_results_are_what_this_code_writes():
@@ -127,5 +127,5 @@ def test_the_committed_main_job_results_are_what_this_code_writes():
     args = montecarlo.build_parser().parse_args(["--n", "10000", "--out", str(ROOT / "results")])
     montecarlo.check_arguments(args)
     todo, reused = montecarlo.plan(args, sj)
-    stale = {job["act"]: sj.results.rerun_reason(job["folder"], job["prov"]()) or "no finished run there" for job in todo}
+    stale = {job["act"]: sj.results.finished_run(job["folder"], job["prov"])[1] or "no finished run there" for job in todo}
     assert not stale and len(reused) == 2, f"{stale}: run `python experiments/montecarlo.py --n 10000` and commit results/"

@@ -281,7 +281,7 @@ def test_a_run_owns_its_folder(diverged, tmp_path, monkeypatch):
     first = json.loads((tmp_path / "summary.json").read_text())
     assert first["files"] == ["draws.npz", "summary.json"] and list(first["sha256"]) == ["draws.npz"] and first["incomplete"]
     assert {p.name for p in tmp_path.iterdir()} == {"draws.npz", "summary.json", "notes.txt"}
-    assert results.finished_run(tmp_path, lambda: first.get("cli", {}).get("fingerprint")) is None
+    assert results.finished_run(tmp_path, lambda: {}) == (None, "it is incomplete (a file did not fit)")
 
 
 # ---- projected cost ----------------------------------------------------------------------------
