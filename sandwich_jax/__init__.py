@@ -16,12 +16,14 @@ this and that there is no import cycle). The data path reads down the list:
 4. closed loop _config (SimConfig, Recording), _limitcycle, _engine (one draw: step, scan, Metrics)
 5. analysis    _envelope, _report (per-draw arrays, frozen Report, summary), _period (the one-period
                enclosure of a cell, shared by both certificates), _certify (the certificate of the
-               one-step lemmas), _reach (the certificate of the layer by a reachable-set fixpoint)
+               one-step lemmas), _reach (the certificate of the layer by a reachable-set fixpoint,
+               and its branch and bound over P), _subset (subset simulation of a rare event)
 6. drivers     _devices, _io, _fingerprint (what determines a run's results), _cost (the projected
                memory, disk and time of a run), _montecarlo (draws ->
                sharded chunks -> Report, replay), _shards (job
                arrays: shard runs and their merge), cluster (jax.distributed), search, sweeps,
-               knobs (what a margin varies), _margin (certified, falsified and sampled on one scale)
+               knobs (what a margin varies), _margin (certified, falsified and sampled on one scale),
+               _probability (the probability of failure there: a proven bound and an estimate)
 7. outputs     results (files), plotting (figures), rerun_log (Rerun), and the two faces of the
                package besides this one: maths (the paper's functions), io (files)
 
@@ -41,8 +43,22 @@ TIERS = (
     ("_laws", "_controllers"),
     ("_scenario",),
     ("_config", "_limitcycle", "_engine"),
-    ("_envelope", "_report", "_period", "_certify", "_reach"),
-    ("_devices", "_io", "_fingerprint", "_cost", "_montecarlo", "_shards", "_peers", "cluster", "search", "sweeps", "knobs", "_margin"),
+    ("_envelope", "_report", "_period", "_certify", "_reach", "_subset"),
+    (
+        "_devices",
+        "_io",
+        "_fingerprint",
+        "_cost",
+        "_montecarlo",
+        "_shards",
+        "_peers",
+        "cluster",
+        "search",
+        "sweeps",
+        "knobs",
+        "_margin",
+        "_probability",
+    ),
     ("results", "plotting", "rerun_log", "maths", "io"),
 )
 
@@ -63,9 +79,11 @@ from ._montecarlo import (
     run_montecarlo as run_montecarlo,
 )
 from ._plant import Plant as Plant, jerk_duffing as jerk_duffing, robot_arm as robot_arm
+from ._probability import FailureProbability as FailureProbability, failure_probability as failure_probability
 from ._reach import certify_layer as certify_layer
 from ._report import Report as Report
 from ._scenario import ACTUATORS as ACTUATORS, Scenario as Scenario, make_scenario as make_scenario, paper_scenario as paper_scenario
+from ._subset import SubsetResult as SubsetResult, subset_simulation as subset_simulation
 from ._uncertain import SetsError as SetsError, Uncertain as Uncertain
 from ._version import __version__ as __version__
 from .results import load_report as load_report
@@ -79,6 +97,8 @@ __all__ = [
     "simulate", "Metrics", "Signals", "replay", "Report", "load_report",
     # proving it
     "certify", "certify_layer", "Certificate", "certified_spread", "margin", "Margin",
+    # how likely failure is beyond the margin
+    "failure_probability", "FailureProbability", "subset_simulation", "SubsetResult",
     # the other faces
     "maths", "io", "cluster",
 ]  # fmt: skip

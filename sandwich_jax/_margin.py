@@ -162,7 +162,8 @@ class _Point:
         return np.concatenate([np.full(u.size, own.get(name, self.spread)) for name, u in self.sc.uncertain_params().items()])
 
 
-def _point(sc: Scenario, knob: str | Knob, k: float, dt: float, only: str | None) -> _Point:
+def point(sc: Scenario, knob: str | Knob, k: float, dt: float, only: str | None = None) -> _Point:
+    """The closed loop at knob value ``k`` (``only``: one parameter's set alone)."""
     return _Point(*knob_of(knob).at(sc, k, dt, only))
 
 
@@ -264,6 +265,18 @@ def _paper_x0_in_layer(pt: _Point) -> bool:
 # ------------------------------------------------------------------ from above: falsification
 
 
+def horizon_config(dt: float, horizon: float) -> SimConfig:
+    """The simulation of ``horizon`` seconds (a whole number of periods, at least one) at period dt."""
+    return SimConfig(t_final=dt * max(1, round(horizon / dt)), dt=dt)
+
+
+def _in_layer(sc: Scenario, x1, s, b_r, b_l) -> tuple[np.ndarray, np.ndarray]:
+    """The states (x1, s) (k,) and whether each lies in the layer |s| <= eps(y) for its true
+    breakpoints b_r, b_l (k, n)."""
+    x = np.stack([x1, (s - sc.c[0] * x1) / sc.c[1]], 1)
+    return x, np.abs(s) <= _eps(sc, x, b_r, b_l)
+
+
 def _layer_x0(sc: Scenario, flat: np.ndarray, rng, band: float) -> np.ndarray:
     """One x0 per draw in X0 = the layer |s| <= eps(y) (with the draw's true breakpoints),
     |x1| <= band / c1: uniform in (x1, s) by rejection."""
@@ -275,13 +288,35 @@ def _layer_x0(sc: Scenario, flat: np.ndarray, rng, band: float) -> np.ndarray:
     for _ in range(200):
         if not len(todo):
             break
-        x1 = rng.uniform(-b1, b1, len(todo))
-        s = rng.uniform(-band, band, len(todo))
-        x = np.stack([x1, (s - sc.c[0] * x1) / sc.c[1]], 1)
-        ok = np.abs(s) <= _eps(sc, x, b_r[todo], b_l[todo])
+        x, ok = _in_layer(sc, rng.uniform(-b1, b1, len(todo)), rng.uniform(-band, band, len(todo)), b_r[todo], b_l[todo])
         out[todo[ok]] = x[ok]
         todo = todo[~ok]
     return out
+
+
+def layer_starts(sc: Scenario, flat: np.ndarray, unit: np.ndarray) -> np.ndarray:
+    """x0 in X0 (the layer, |x1| <= eps^max / c1) per draw as a function of uniform numbers: of
+    the candidates unit (k, K, 2) in [0, 1], mapped onto the rectangle |x1| <= eps^max / c1,
+    |s| <= eps^max, the first one in the layer for the draw's true breakpoints (flat (k, P)): so x0 is
+    uniform in X0 (rejection sampling), for every draw with a candidate inside; NaN where none is."""
+    band = _band(sc)
+    k, K = unit.shape[:2]
+    b_r, b_l = (np.repeat(b, K, axis=0) for b in _breakpoints(sc, flat))
+    x, ok = _in_layer(sc, ((2 * unit[..., 0] - 1) * band / sc.c[0]).ravel(), ((2 * unit[..., 1] - 1) * band).ravel(), b_r, b_l)
+    ok = ok.reshape(k, K)
+    first = np.argmax(ok, axis=1)
+    return np.where(ok.any(1)[:, None], x.reshape(k, K, -1)[np.arange(k), first], np.nan)
+
+
+def excursions(pt: _Point, flat: np.ndarray, x0, horizon: float) -> np.ndarray:
+    """max |s| after entering the layer minus eps^max per draw (true parameters flat (k, P), x0 (k,
+    n) or None for the scenario's), over ``horizon`` seconds of the float32 engine: -inf for a draw
+    that never enters, inf for a failed one (NaN, divergence), counted as leaving."""
+    cfg = horizon_config(pt.dt, horizon)
+    m = per_draw_arrays(simulate_draws(pt.sc, cfg, structure(pt.sc.uncertain_params(), flat), x0), cfg.n_steps, cfg.dt)
+    width = np.maximum(m["width_upper"], m["width_lower"])
+    value = np.where(m["reached"], width - _band(pt.sc), -np.inf)
+    return np.where(m["nonfinite"], np.inf, value)
 
 
 class _Falsifier:
@@ -291,18 +326,12 @@ class _Falsifier:
         self.x0_set, self.seed, self.budget, self.horizon = x0_set, seed, budget, horizon
 
     def config(self, dt: float) -> SimConfig:
-        return SimConfig(t_final=dt * max(1, round(self.horizon / dt)), dt=dt)
+        return horizon_config(dt, self.horizon)
 
     def excursion(self, pt: _Point, z: np.ndarray, x0) -> np.ndarray:
         """max |s| after entering minus the band, per draw (inf for a failed draw)."""
-        sets = pt.sc.uncertain_params()
-        nom, rad = flat_nominal_radius(sets)
-        flat = nom + pt.scale() * rad * z
-        cfg = self.config(pt.dt)
-        m = per_draw_arrays(simulate_draws(pt.sc, cfg, structure(sets, flat), x0), cfg.n_steps, cfg.dt)
-        width = np.maximum(m["width_upper"], m["width_lower"])
-        value = np.where(m["reached"], width - _band(pt.sc), -np.inf)
-        return np.where(m["nonfinite"], np.inf, value)
+        nom, rad = flat_nominal_radius(pt.sc.uncertain_params())
+        return excursions(pt, nom + pt.scale() * rad * z, x0, self.horizon)
 
     def in_x0(self, pt: _Point, x0: np.ndarray, flat: np.ndarray) -> bool:
         """x0 in X0, rechecked in float64 with the draw's own true breakpoints."""
@@ -426,7 +455,7 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
     ``side``: an executor that runs the consistency check beside it (``_beside``)."""
     knob = knob_of(knob)
     k0, limit = knob.start(sc, dt), knob.limit
-    at = lambda k: _point(sc, knob, k, dt, only)
+    at = lambda k: point(sc, knob, k, dt, only)
 
     def falsified(k):
         try:
@@ -546,7 +575,7 @@ def _probability(sc, knob, x0_set, dt, values, n, seed, falsifier) -> list:
     """Monte Carlo violation fraction of the band at each knob value, X0 x P(k) uniform."""
     rows = []
     for k in values:
-        pt = _point(sc, knob, k, dt, None)
+        pt = point(sc, knob, k, dt, None)
         try:
             check_positive_sets(pt.sc, pt.spread)
         except SetsError:

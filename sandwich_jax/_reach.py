@@ -31,6 +31,7 @@ fixpoint's own DOWN cells near it (``streak_bounds``), raised until it holds eve
 from __future__ import annotations
 
 import collections
+import fractions
 import functools
 import itertools
 import math
@@ -40,7 +41,7 @@ import jax
 import numpy as np
 
 from ._certify import U_PIECE, Certificate, check_arguments, command_bounds, cut_pieces, streak_bounds, streak_start
-from ._period import DOWN, FULL_PIECE, UP, ZERO, Region, Setup, is_adaptive, one_period, state_ends, true_sets
+from ._period import DOWN, FULL_PIECE, UP, ZERO, Region, Setup, is_adaptive, one_period, scaled_sets, state_ends, true_sets
 from ._scenario import Scenario, check_positive_sets, described
 
 GRID = (192, 48)  # cells along x1 and s of the first grid; each refinement doubles both
@@ -657,14 +658,20 @@ def certify_layer(
     return Certificate(**{**cert, "seconds": time.perf_counter() - t_start, "scenario": described(scenario)})
 
 
-def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, boxes, progress=None) -> dict:
+def _setup(sc: Scenario, dt: float, spread: float, spreads) -> tuple:
+    """(the period's setup, the true sets of P, the region of the grids, the layer's |x1| bound b1)."""
     sts, full = Setup(sc, dt), true_sets(sc, spread, spreads)
     band = sts.eps_max
     c1, c2 = sc.c
     b1 = float(_up(_up(band / c1)))
     b1_grid = X1_MARGIN * b1
     x2_max = float(_up((band + c1 * b1_grid) / c2))
-    region = Region(np.array([-b1_grid, -x2_max]), np.array([b1_grid, x2_max]), sc.c, band)
+    return sts, full, Region(np.array([-b1_grid, -x2_max]), np.array([b1_grid, x2_max]), sc.c, band), b1
+
+
+def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, boxes, progress=None) -> dict:
+    sts, full, region, b1 = _setup(sc, dt, spread, spreads)
+    band = sts.eps_max
     names, p_lo, p_hi = _coordinates(sc, full)
     share = lambda box: float(np.prod((box[1] - box[0]) / (p_hi - p_lo)))  # of P's volume (its ends differ: rounded outward)
     # depth first over boxes of P (flat coordinates); the low half of a split first. A half in
@@ -751,6 +758,141 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
         "cell_boxes": cell_boxes,
         "spread": spread,
         "spreads": spreads,
+    }
+
+
+def uncertified_boxes(
+    scenario: Scenario,
+    *,
+    dt: float,
+    spread: float = 1.0,
+    spreads: dict | None = None,
+    budget_s: float = 600.0,
+    target: float = 0.0,
+    max_depth: int = 12,
+    grid: tuple = GRID,
+    refine: int = REFINE,
+    max_items: int = MAX_ITEMS,
+    progress=None,
+) -> dict:
+    """The branch and bound over P as an anytime engine (docs/design.md section 11): a tiling of
+    the box P (the sets scaled by ``spread``, ``spreads``) into boxes that the layer fixpoint
+    certified and boxes it did not. It certifies P, then halves the undecided box of largest mass
+    (along the coordinate ``_split`` picks from the failing cell, or the widest one where a budget
+    ended the fixpoint) and certifies each half with its own fixpoint, until the undecided mass is
+    <= ``target``, ``budget_s`` seconds have passed (checked between fixpoints: one fixpoint may run
+    past it) or every undecided box is ``max_depth`` halvings deep. A half in which the failing
+    cell's image still leaves the band is left undecided without a fixpoint (a heuristic: it
+    would most likely fail there too) and halved when its turn comes. Every state on the way is a
+    valid tiling; ``progress`` gets a line per fixpoint.
+
+    The mass of a box is its share of P under the uniform distribution of independent coordinates,
+    exact (``fractions.Fraction`` of the float ends), so the masses sum to 1 exactly (checked)."""
+    check_arguments(scenario, dt, spread, spreads, None, 1.0, 1, 1.0)
+    if not dt > 0:
+        raise ValueError(f"dt={dt!r} is invalid: the layer fixpoint is about the sampled loop, give dt > 0")
+    spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
+    check_positive_sets(scenario, spread, dict(spreads))
+    shape = tuple(int(g) for g in np.broadcast_to(np.asarray(grid), (2,)))
+    t0 = time.perf_counter()
+    with jax.enable_x64(True):
+        sts, full, region, b1 = _setup(scenario, float(dt), float(spread), spreads)
+        names, lo0, hi0 = _coordinates(scenario, full)
+        exact = scaled_sets(scenario, spread, spreads)
+        p_lo = np.concatenate([np.atleast_1d(np.asarray(u.lo, float)) for u in exact.values()])
+        p_hi = np.concatenate([np.atleast_1d(np.asarray(u.hi, float)) for u in exact.values()])
+        width = np.where(hi0 > lo0, hi0 - lo0, 1.0)
+
+        def mass(lo, hi):
+            m = fractions.Fraction(1)
+            for a, b, pa, pb in zip(lo, hi, p_lo, p_hi):
+                pa, pb = fractions.Fraction(pa), fractions.Fraction(pb)
+                a, b = max(fractions.Fraction(a), pa), min(fractions.Fraction(b), pb)
+                m *= (b - a) / (pb - pa) if pb > pa else fractions.Fraction(int(a <= pa <= b))
+                if m <= 0:
+                    return fractions.Fraction(0)
+            return m
+
+        spent = {"fixpoints": 0, "cells": 0}
+
+        def certify(lo, hi, depth, level):
+            spent["fixpoints"] += 1
+            out = _one_box(sts, _box_sets(scenario, full, lo, hi), region, b1, shape, refine, max_items, level)
+            spent["cells"] += out["cells"]
+            item = (out["diagnostic"] or {}).pop("_item", None)
+            box = {"lo": lo, "hi": hi, "mass": mass(lo, hi), "depth": depth, "status": out["status"], "reason": out["reason"]}
+            box["level"] = refinements(out["cell_boxes"]["x1_edges"], shape[0])
+            box["fixpoint"] = {k: out[k] for k in ("cells", "lam1", "lam2", "v_bounds")}
+            box["hint"] = None if item is None else (item, out["v_bounds"][0])
+            return box
+
+        tiles = [certify(lo0, hi0, 0, 0)]
+        stopped = "every box of P is certified"
+        while True:
+            open_ = [t for t in tiles if t["status"] != "certified"]
+            upper = sum((t["mass"] for t in open_), fractions.Fraction(0))
+            if progress:
+                progress(
+                    f"{spent['fixpoints']} fixpoints, {len(tiles)} boxes: undecided mass {float(upper):.3g} ({time.perf_counter() - t0:.0f} s)"
+                )
+            if not open_:
+                break
+            splittable = [t for t in open_ if t["depth"] < max_depth]
+            if upper <= target:
+                stopped = f"the undecided mass is at most the target {target:g}"
+                break
+            if not splittable:
+                stopped = f"every undecided box is {max_depth} halvings of P deep (max_depth)"
+                break
+            if time.perf_counter() - t0 >= budget_s:
+                stopped = f"the budget of {budget_s:g} s ran out"
+                break
+            box = max(splittable, key=lambda t: t["mass"])
+            lo, hi = box["lo"], box["hi"]
+            if box["hint"] is not None:
+                k, excess = _split(sts, scenario, full, lo, hi, width, *box["hint"], sts.eps_max, region.hi[0])
+            else:  # the fixpoint's budget ended it: halve the widest coordinate against P
+                k, excess = int(np.argmax((hi - lo) / width)), (0.0, 0.0)
+            halves = _halves(lo, hi, k)
+            if not _cover(lo, hi, *halves):
+                raise RuntimeError(f"the halves of a box of P along {names[k]} do not cover it: report this as a bug")
+            tiles = [t for t in tiles if t is not box]
+            for (a, b), e in zip(halves, excess):
+                if e > 0:  # the parent's failing image leaves here too: undecided, no fixpoint
+                    tiles.append(
+                        {
+                            **box,
+                            "lo": a,
+                            "hi": b,
+                            "mass": mass(a, b),
+                            "depth": box["depth"] + 1,
+                            "fixpoint": None,
+                            "status": "undecided",
+                            "reason": "the failing cell's image of the box it was halved from leaves the band here too",
+                        }
+                    )
+                else:
+                    tiles.append(certify(a, b, box["depth"] + 1, box["level"]))
+        total = sum((t["mass"] for t in tiles), fractions.Fraction(0))
+        if total != 1:
+            raise RuntimeError(f"the boxes of P have mass {float(total)!r}, not 1: report this as a bug")
+        for t in tiles:
+            if t["status"] == "certified" and not (
+                t["fixpoint"] and t["fixpoint"]["lam1"] <= sts.eps_max and t["fixpoint"]["lam2"] <= sts.eps_max
+            ):
+                raise RuntimeError(
+                    f"a box of P is reported certified without a certified fixpoint of its own: report this as a bug ({t['lo']}, {t['hi']})"
+                )
+    return {
+        "names": names,
+        "p_lo": p_lo,
+        "p_hi": p_hi,
+        "boxes": [{k: v for k, v in t.items() if k != "hint"} for t in tiles],
+        "upper": sum((t["mass"] for t in tiles if t["status"] != "certified"), fractions.Fraction(0)),
+        **spent,
+        "band": sts.eps_max,
+        "stopped": stopped,
+        "seconds": time.perf_counter() - t0,
     }
 
 

@@ -196,7 +196,7 @@ def layer_cert():
 
 def _layer_draws(sc, spread, n, seed):
     falsifier = M._Falsifier("layer", seed, 256, 3.0)
-    pt = M._point(sc, "spread", spread, 1e-3, None)
+    pt = M.point(sc, "spread", spread, 1e-3, None)
     sets = sc.uncertain_params()
     nom, rad = M.flat_nominal_radius(sets)
     rng = np.random.default_rng(seed)
@@ -467,7 +467,7 @@ def test_mutant_image_without_the_motion_is_caught_by_the_margins_consistency_ch
     once and 'certifies' a spread at which the falsifier finds a replayed trajectory that leaves the
     band: the margin's consistency check must refuse to report it."""
     sc = sj.paper_scenario("deadzone")
-    cex = M._Falsifier("layer", 0, 1024, 5.0).search(M._point(sc, "spread", 1.6, 1e-3, None))
+    cex = M._Falsifier("layer", 0, 1024, 5.0).search(M.point(sc, "spread", 1.6, 1e-3, None))
     assert cex is not None and cex["width"] > cex["band"]
     real = R._step_bounds
 
@@ -477,7 +477,7 @@ def test_mutant_image_without_the_motion_is_caught_by_the_margins_consistency_ch
 
     monkeypatch.setattr(R, "_step_bounds", frozen)
     monkeypatch.setattr(R, "REFINE_DEPTH", 0)
-    cert_of = lambda k: M._certified(M._point(sc, "spread", k, 1e-3, None), "layer")
+    cert_of = lambda k: M._certified(M.point(sc, "spread", k, 1e-3, None), "layer")
     with pytest.raises(M.InconsistentMargin, match="certified .* and falsified"):
         M.check_consistent(cert_of, 1.6, cex)
 
@@ -683,7 +683,7 @@ def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit(monkeypat
 
 
 def test_the_goal_is_not_tried_at_or_below_the_design_value_and_a_failed_check_process_falls_back():
-    at = lambda k: M._point(sj.paper_scenario("deadzone"), "spread", k, 1e-3, None)
+    at = lambda k: M.point(sj.paper_scenario("deadzone"), "spread", k, 1e-3, None)
     never = lambda *a: pytest.fail("no certificate")
     assert M._at_goal(at, "layer", 1.0, 1.05, (0.05, 64), never, never) is None  # 1.05 x 0.95 < 1
 
@@ -872,7 +872,7 @@ def test_down_commands_of_runs_from_the_layer_stay_under_their_columns_bound(mon
 
 def test_counterexample_replays_in_the_independent_numpy_loop():
     sc = sj.paper_scenario("deadzone")
-    pt = M._point(sc, "spread", 1.5, 1e-3, None)
+    pt = M.point(sc, "spread", 1.5, 1e-3, None)
     cex = M._Falsifier("layer", 0, 1024, 5.0).search(pt)
     assert cex is not None
     steps = cex["sample"] + 1
@@ -891,7 +891,7 @@ def test_counterexample_replays_in_the_independent_numpy_loop():
 def test_no_trajectory_leaves_where_the_layer_is_certified(layer_cert):
     sc = sj.paper_scenario("deadzone")
     assert layer_cert.status == "certified"
-    assert M._Falsifier("layer", 1, 1024, 5.0).search(M._point(sc, "spread", 1.0, 1e-3, None)) is None
+    assert M._Falsifier("layer", 1, 1024, 5.0).search(M.point(sc, "spread", 1.0, 1e-3, None)) is None
 
 
 # ------------------------------------------------------------------ the search along the knob
@@ -1029,7 +1029,7 @@ def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bu
 def test_a_certificate_in_the_second_process_is_the_one_computed_here():
     """The consistency check's process (spawned: its own JAX) gets the knob value by pickle and
     returns the same certificate as this process."""
-    pt = M._point(sj.paper_scenario("deadzone"), "spread", 1.0, DT, None)
+    pt = M.point(sj.paper_scenario("deadzone"), "spread", 1.0, DT, None)
     with M._beside(64, True) as side:
         there = side.submit(M._certified, pt, "layer", M.MAIN, 0).result()
     here = M._certified(pt, "layer", M.MAIN, 0)
@@ -1081,7 +1081,7 @@ def test_a_knob_is_one_class_and_the_margin_reads_its_words_label_and_limit():
             return dataclasses.replace(sc, eta=k), dt, 1.0, ()
 
     sc = sj.paper_scenario("deadzone")
-    pt = M._point(sc, Eta(), 0.5, 1e-3, None)
+    pt = M.point(sc, Eta(), 0.5, 1e-3, None)
     assert pt.sc.eta == 0.5 and pt.dt == 1e-3 and pt.spread == 1.0 and Eta().start(sc, 1e-3) == sc.eta == 0.01
     assert knob_of("dt").at(sc, 2e-3, 1e-3) == (sc, 2e-3, 1.0, ()) and knob_of("spread").at(sc, 1.3, 1e-3, "a1")[3] == (("a1", 1.3),)
     m = sj.Margin(
@@ -1125,11 +1125,11 @@ def test_margin_along_dt_brackets_a_certified_and_a_falsified_period():
 
 def test_each_knob_moves_only_its_own_setting():
     sc = sj.paper_scenario("backlash")
-    spread, dt, theta = (M._point(sc, knob, 1.5 if knob != "dt" else 2e-3, 1e-3, None) for knob in KNOBS)
+    spread, dt, theta = (M.point(sc, knob, 1.5 if knob != "dt" else 2e-3, 1e-3, None) for knob in KNOBS)
     assert (spread.spread, spread.dt, spread.sc.controller.theta) == (1.5, 1e-3, sc.controller.theta)
     assert (dt.spread, dt.dt, dt.sc.controller.theta) == (1.0, 2e-3, sc.controller.theta)
     assert (theta.spread, theta.dt, theta.sc.controller.theta) == (1.0, 1e-3, (1.5, 1.5))
-    single = M._point(sc, "spread", 2.0, 1e-3, "b_r")
+    single = M.point(sc, "spread", 2.0, 1e-3, "b_r")
     nom, rad = M.flat_nominal_radius(sc.uncertain_params())
     scale = single.scale()
     names = M.flat_names(sc.uncertain_params())

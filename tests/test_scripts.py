@@ -112,6 +112,11 @@ EXIT_2 = [
     ("margin.py --out {file}/sub", "--out {file}/sub is not writable (Not a directory)"),
     ("margin.py --x0-set box", "invalid choice: 'box'"),
     ("margin.py --coordinator h:1", "unrecognized arguments: --coordinator h:1"),
+    ("probability.py --values 1.3 0", "--values must be > 0, got 0"),
+    ("probability.py --budget 0", "--budget must be > 0, got 0"),
+    ("probability.py --draws 0", "--draws must be >= 1, got 0"),
+    ("probability.py --knob speed", "invalid choice: 'speed'"),
+    ("probability.py --out {file}", "--out {file} is not writable (a file, not a folder)"),
     ("bench.py --n 0", "--n must be > 0, got 0"),
     ("bench.py --reps 1.5", "--reps must be an integer > 0, got '1.5'"),
     ("bench.py --cluster-timeout 0", "--cluster-timeout must be > 0, got 0"),
@@ -139,6 +144,7 @@ WORK = {  # what each script computes: forbidden in the refusal rows
     "worstcase": (search, "worst_case_search"),
     "certify": (sj, "certify"),
     "margin": (sj, "margin"),
+    "probability": (sj, "failure_probability"),
     "merge": (sj.cluster, "merge_shards"),
 }
 

@@ -1,0 +1,247 @@
+"""The probability of failure on the margin's scale (docs/design.md section 11): at a knob value,
+a PROVEN upper bound and an estimate, about the margin's property and its band.
+
+Draws: p uniform in the box P(k) (independent coordinates, the Monte Carlo's "uniform" sampling)
+and x0 uniform in X0 = the layer |s(x0)| <= eps(y(x0)), |x1| <= eps^max / c1. Failure: after s
+has entered the layer, |s_k| > eps^max at a later sample within the horizon. Two probabilities:
+
+- P_exists = P_p(some x0 in X0 fails) <= ``upper``: the mass of the boxes of P that the layer
+  fixpoint did not certify (``_reach.uncertified_boxes``; an undecided box counts as failing), for
+  every horizon;
+- P_joint = P_(p, x0)(fail) <= P_exists: the ``estimate``, drawn only inside the undecided boxes
+  (certified ones contribute exactly 0): P_joint = M_u P(fail | p in U), with U the undecided
+  boxes and M_u their mass. First stratified sampling (p in U with each box's share of M_u, so the
+  count of failures is binomial and its Clopper-Pearson interval exact); where it sees fewer than
+  ``FEW`` failures, subset simulation (``_subset``) of the same conditional probability, used only
+  where every replica reached the threshold and its estimate lies inside the stratified interval
+  (else the result says why it was set aside: g = max |s| / eps^max can plateau below 1 over most
+  of P, and chains held there never reach the failures of another corner).
+
+The estimate's draws are a function of uniform numbers u in (0, 1)^(1 + P + 2K): u_0 picks the box
+(by mass), the next P place p in it, and K candidate states x0 in the rectangle around X0 of which
+the first one in the layer is taken (rejection sampling, so x0 is uniform in X0). A draw whose K
+candidates all miss X0 (about 0.57^K for the paper's scenario) is counted as failing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from ._margin import HORIZON, excursions, layer_starts, point
+from ._reach import GRID, MAX_ITEMS, REFINE, uncertified_boxes
+from ._report import clopper_pearson_interval
+from ._scenario import Scenario
+from ._subset import subset_simulation
+from ._uncertain import SetsError, is_real
+from .knobs import Knob, knob_of
+
+X0_CANDIDATES = 64  # K: candidate x0 per draw, of which the first in the layer is taken
+FEW = 10  # stratified sampling with fewer failures than this hands over to subset simulation
+CHUNK = 8192  # draws simulated per call of the engine
+
+
+@dataclasses.dataclass(frozen=True)
+class FailureProbability:
+    """A proven bound and an estimate of the probability of failure at one knob value.
+
+    ``upper``: proven, P_exists <= upper (the undecided boxes' mass, rounded up). ``boxes``: the
+    tiling of P, each {"lo", "hi"} (by flat parameter name), "mass", "status" ("certified" or
+    "undecided") and "depth" (halvings of P). ``estimate``, ``ci95``: of P_joint (<= upper), by
+    ``method`` ("proven: every box certified", "stratified" or "subset simulation") from
+    ``simulations`` closed-loop runs; ``cov``: the estimate's coefficient of variation (subset
+    simulation: from its replicas). ``failures``: the failing draws the stratified sampling saw;
+    ``x0_missed``: draws without an x0 candidate in X0, counted as failing."""
+
+    knob: str
+    value: float
+    dt: float
+    horizon: float
+    upper: float
+    boxes: list
+    estimate: float
+    ci95: tuple
+    method: str
+    simulations: int
+    cov: float
+    seconds: float
+    fixpoints: int
+    stopped: str
+    seed: int
+    failures: int
+    x0_missed: int
+
+    def summary(self) -> str:
+        """The answer in one sentence, with its X0, its horizon and which probability is which."""
+        undecided = sum(b["status"] != "certified" for b in self.boxes)
+        return (
+            f"At {self.knob} = {self.value:g} (Ts = {self.dt:g} s, x0 uniform in the layer, p uniform in P): "
+            f"P(some x0 fails) <= {self.upper:.3g}, proven ({undecided} of {len(self.boxes)} boxes of P undecided after "
+            f"{self.fixpoints} fixpoints, every horizon); P(p, x0 fails within {self.horizon:g} s) estimated "
+            f"{self.estimate:.3g}, 95% interval [{self.ci95[0]:.3g}, {self.ci95[1]:.3g}] ({self.method}, "
+            f"{self.simulations} loop simulations)."
+        )
+
+    def to_dict(self) -> dict:
+        """The result as JSON numbers and strings."""
+        return {**dataclasses.asdict(self), "ci95": list(self.ci95), "summary": self.summary()}
+
+
+def _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon) -> Knob:
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario")
+    if scenario.order != 2:
+        raise ValueError(
+            f"order={scenario.order} is invalid: the proven bound needs the layer fixpoint, which grids the plane (x1, s) of an "
+            "order-2 plant; for this plant use sj.run_montecarlo for a sampled violation probability"
+        )
+    kn = knob_of(knob)
+    for name, v, ok, words in (
+        ("value", value, lambda v: 0 < v < kn.limit, f"a knob value in (0, {kn.limit:g})"),
+        ("dt", dt, lambda v: v > 0, "the control period, a number > 0"),
+        ("budget_s", budget_s, lambda v: v > 0, "seconds for the branch and bound, a number > 0"),
+        ("target", target, lambda v: 0 <= v < 1, "the undecided mass to stop at, in [0, 1)"),
+        ("horizon", horizon, lambda v: v > 0, "seconds simulated per draw, a number > 0"),
+    ):
+        if not (is_real(v) and math.isfinite(float(v)) and ok(float(v))):
+            raise ValueError(f"{name}={v!r} is invalid: give {words}")
+    for name, v, least in (("draws", draws, 1), ("replicas", replicas, 2)):
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= least):
+            raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
+    return kn
+
+
+def failure_probability(
+    scenario: Scenario,
+    value: float,
+    *,
+    knob: str | Knob = "spread",
+    dt: float = 1e-3,
+    budget_s: float = 600.0,
+    target: float = 0.0,
+    max_depth: int = 12,
+    draws: int = 20_000,
+    subset_n: int = 2000,
+    replicas: int = 4,
+    seed: int = 0,
+    horizon: float = HORIZON,
+    grid: tuple = GRID,
+    refine: int = REFINE,
+    max_items: int = MAX_ITEMS,
+    progress=None,
+) -> FailureProbability:
+    """The proven upper bound and the estimate of the probability of failure at knob value
+    ``value`` (module docstring): a branch and bound over P for ``budget_s`` seconds (or until the
+    undecided mass is <= ``target``, or ``max_depth`` halvings), then ``draws`` stratified draws
+    in the undecided boxes and, where they see fewer than FEW failures, subset simulation with
+    ``subset_n`` points per level and ``replicas`` replicas. ``seed`` fixes every draw; ``horizon``:
+    seconds simulated per draw; ``grid``, ``refine``, ``max_items``: each fixpoint's, as in
+    ``certify_layer``; ``progress``: called with a line per fixpoint and per stage."""
+    kn = _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon)
+    t0 = time.perf_counter()
+    say = progress or (lambda line: None)
+    pt = point(scenario, kn, float(value), float(dt))
+    try:
+        tiling = uncertified_boxes(
+            pt.sc,
+            dt=pt.dt,
+            spread=pt.spread,
+            spreads=dict(pt.spreads) or None,
+            budget_s=float(budget_s),
+            target=float(target),
+            max_depth=max_depth,
+            grid=grid,
+            refine=refine,
+            max_items=max_items,
+            progress=say,
+        )
+    except SetsError as e:
+        raise ValueError(f"value={value!r} is invalid for the knob {kn.name}: {e}") from None
+    names, open_ = tiling["names"], [b for b in tiling["boxes"] if b["status"] != "certified" and b["mass"] > 0]
+    m_u = float(np.nextafter(float(tiling["upper"]), np.inf)) if tiling["upper"] > 0 else 0.0
+    boxes = [
+        {
+            "lo": dict(zip(names, map(float, b["lo"]))),
+            "hi": dict(zip(names, map(float, b["hi"]))),
+            "mass": float(b["mass"]),
+            "status": b["status"],
+            "depth": b["depth"],
+        }
+        for b in tiling["boxes"]
+    ]
+    out = {"estimate": 0.0, "ci95": (0.0, 0.0), "method": "proven: every box certified", "simulations": 0, "cov": 0.0}
+    failures = missed = 0
+    if open_:
+        g = _performance(pt, open_, tiling["p_lo"], tiling["p_hi"], tiling["band"], horizon)
+        u = np.random.default_rng(seed).uniform(size=(draws, g.dim))
+        say(f"stratified sampling: {draws} draws in the undecided {m_u:.3g} of P")
+        values = g(u)
+        failures = int((values > 1).sum())
+        lo, hi = clopper_pearson_interval(failures, draws)
+        out = {"estimate": m_u * failures / draws, "ci95": (m_u * lo, m_u * hi), "method": "stratified", "simulations": draws}
+        p = failures / draws
+        out["cov"] = math.sqrt((1 - p) / (p * draws)) if failures else math.nan
+        if failures < FEW:
+            say(f"stratified sampling saw {failures} failures (< {FEW}): subset simulation")
+            sus = subset_simulation(g, g.dim, n=subset_n, replicas=replicas, seed=seed, progress=say)
+            stalled = sum(not r for r in sus.reached)
+            if stalled or not lo <= sus.estimate <= hi:  # a guard: it must agree with the exact interval
+                why = (
+                    f"{stalled} of {replicas} replicas stalled below the threshold (g's levels do not lead to the failures)"
+                    if stalled
+                    else f"its estimate {m_u * sus.estimate:.3g} lies outside the stratified 95% interval"
+                )
+                out = {**out, "method": f"stratified (subset simulation set aside: {why})", "simulations": draws + sus.simulations}
+            else:
+                out = {
+                    "estimate": m_u * sus.estimate,
+                    "ci95": (m_u * sus.ci95[0], m_u * sus.ci95[1]),
+                    "method": "subset simulation",
+                    "simulations": draws + sus.simulations,
+                    "cov": sus.cov,
+                }
+        missed = g.missed
+    return FailureProbability(
+        knob=kn.name,
+        value=float(value),
+        dt=float(pt.dt),
+        horizon=float(horizon),
+        upper=m_u,
+        boxes=boxes,
+        seconds=time.perf_counter() - t0,
+        fixpoints=tiling["fixpoints"],
+        stopped=tiling["stopped"],
+        seed=seed,
+        failures=failures,
+        x0_missed=missed,
+        **out,
+    )
+
+
+class _performance:
+    """g(u) = max |s| after entering / eps^max (> 1: failure) of the draw that the uniform numbers
+    u (k, 1 + P + 2K) make in the undecided boxes ``open_`` (module docstring), clipped to P."""
+
+    def __init__(self, pt, open_, p_lo, p_hi, band: float, horizon: float):
+        self.pt, self.band, self.horizon, self.missed = pt, band, horizon, 0
+        self.lo = np.array([np.maximum(b["lo"], p_lo) for b in open_])
+        self.hi = np.array([np.minimum(b["hi"], p_hi) for b in open_])
+        mass = np.array([float(b["mass"]) for b in open_])
+        self.cum = np.cumsum(mass) / mass.sum()
+        self.dim = 1 + len(p_lo) + 2 * X0_CANDIDATES
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        return np.concatenate([self._chunk(u[i : i + CHUNK]) for i in range(0, len(u), CHUNK)])
+
+    def _chunk(self, u):
+        k, P = len(u), self.lo.shape[1]
+        box = np.minimum(np.searchsorted(self.cum, u[:, 0], "right"), len(self.cum) - 1)
+        flat = self.lo[box] + u[:, 1 : 1 + P] * (self.hi[box] - self.lo[box])
+        x0 = layer_starts(self.pt.sc, flat, u[:, 1 + P :].reshape(k, X0_CANDIDATES, 2))
+        none = ~np.all(np.isfinite(x0), axis=1)
+        self.missed += int(none.sum())
+        exc = excursions(self.pt, flat, np.where(none[:, None], 0.0, x0), self.horizon)
+        return np.where(none, np.inf, 1.0 + exc / self.band)

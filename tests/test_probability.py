@@ -1,0 +1,207 @@
+"""The probability of failure: subset simulation against exact probabilities, the branch and bound's
+tiling of P (planted fixpoints), and the bound and the estimate together (planted failures)."""
+
+import inspect
+import math
+import textwrap
+
+import numpy as np
+import pytest
+
+import sandwich_jax as sj
+from sandwich_jax import _probability as Pr, _reach as R
+from sandwich_jax._subset import subset_simulation
+
+P_TRUE = 1e-6
+CORNER = math.sqrt(2 * P_TRUE)  # P(u1 + u2 > 2 - t) = t^2 / 2 for u uniform, t <= 1
+
+
+def _linear(u):
+    """A linear limit state of uniform coordinates with P(g > 1) = 1e-6 exactly (the other
+    coordinates do not matter)."""
+    return (u[:, 0] + u[:, 1]) / (2 - CORNER)
+
+
+def _mutant(fn, old: str, new: str):
+    """``fn`` with one line of its source changed (a planted bug), in its own module's namespace."""
+    src = textwrap.dedent(inspect.getsource(fn))
+    assert old in src
+    space = dict(vars(inspect.getmodule(fn)))
+    exec(src.replace(old, new), space)
+    return space[fn.__name__]
+
+
+def _within_three_errors(sus):
+    se = np.std(sus.replicas, ddof=1) / math.sqrt(len(sus.replicas))
+    return abs(sus.estimate - P_TRUE) <= 3 * se, se
+
+
+def test_subset_simulation_finds_a_probability_of_1e_6_within_three_standard_errors():
+    sus = subset_simulation(_linear, 6, n=1000, replicas=20, seed=1)
+    ok, se = _within_three_errors(sus)
+    assert ok, (sus.estimate, se)
+    assert all(sus.reached) and 4 <= min(sus.levels) and max(sus.levels) <= 7  # about log10(1e-6) levels of p0 = 0.1
+    assert 0 < sus.cov < 1 and sus.ci95[0] <= P_TRUE <= sus.ci95[1]
+    # every level's sample: n at level 0, then n (1 - p0) new ones per level (the seeds are kept)
+    assert sus.simulations == sum(1000 + 900 * k for k in sus.levels)
+    assert sus.simulations < 20 * 7000  # crude sampling would need about 1e7 per replica
+
+
+def test_subset_simulation_is_fixed_by_its_seed_and_its_replicas_differ():
+    a, b = (subset_simulation(_linear, 3, n=200, replicas=3, seed=5, max_levels=3) for _ in range(2))
+    c = subset_simulation(_linear, 3, n=200, replicas=3, seed=6, max_levels=3)
+    assert a == b and a.thresholds != c.thresholds
+    assert len(set(a.thresholds)) == 3
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("ok = cand_g >= b[:, None]", "ok = np.ones_like(cand_g, bool)"),  # chains leave the level's event
+        ("(values[rows] >= b[:, None]).sum(1) / n", "seeds / n * 0.5"),  # a level's fraction miscounted
+    ],
+)
+def test_mutants_of_subset_simulation_miss_the_exact_probability(old, new):
+    sus = _mutant(subset_simulation, old, new)(_linear, 6, n=1000, replicas=20, seed=1)
+    assert not _within_three_errors(sus)[0], sus.estimate
+
+
+def test_subset_simulation_on_a_plateau_stops_and_says_so():
+    flat = lambda u: np.where(u[:, 0] > 1 - 1e-9, 2.0, 0.5)  # no level leads to the failures
+    sus = subset_simulation(flat, 2, n=100, replicas=2, seed=0)
+    assert sus.reached == (False, False) and sus.levels == (1, 1) and sus.estimate == 0.0
+
+
+@pytest.mark.parametrize(
+    "kw, words",
+    [({"p0": 0.3}, "p0=0.3"), ({"n": 105}, "n=105"), ({"replicas": 0}, "replicas=0"), ({"sigma": -1.0}, "sigma=-1.0")],
+)
+def test_subset_simulation_refuses_bad_settings_by_name(kw, words):
+    with pytest.raises(ValueError, match=words):
+        subset_simulation(_linear, 2, **kw)
+
+
+# ------------------------------------------------------------------ the tiling of P
+
+
+def _planted(monkeypatch, sc, hit, excess=(0.0, 0.0), along=None):
+    """Fixpoints that certify a box of P unless it meets the flat box ``hit`` (lo, hi) (a planted
+    failing region); a split along ``along`` (None: the widest coordinate against P)."""
+    calls = []
+
+    def one_box(sts, sets, region, b1, shape, refine, max_items, start):
+        _, a, b = R._coordinates(sc, sets)
+        ok = not bool(np.all((a <= hit[1]) & (hit[0] <= b)))
+        calls.append(ok)
+        out = {"status": "certified" if ok else "undecided", "cells": 1, "lam1": 0.3, "lam2": 0.3, "reason": "" if ok else "leaves"}
+        out |= {"v_bounds": (1.0, 2.0), "diagnostic": None if ok else {"_item": {}}, "cell_boxes": {"x1_edges": np.zeros(shape[0] + 1)}}
+        return out
+
+    def split(sts, sc, full, lo, hi, width, *a):
+        return (int(np.argmax((hi - lo) / width)) if along is None else along), excess
+
+    monkeypatch.setattr(R, "_one_box", one_box)
+    monkeypatch.setattr(R, "_split", split)
+    return calls
+
+
+def test_the_boxes_tile_p_and_the_planted_failure_holds_the_undecided_mass(monkeypatch):
+    sc = sj.paper_scenario("deadzone")
+    names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    hit = lo + 0.9 * (hi - lo)  # inside P, off every midpoint
+    _planted(monkeypatch, sc, (hit, hit))
+    uppers = []
+    for depth in (2, 6, 10):
+        out = R.uncertified_boxes(sc, dt=1e-3, spread=1.3, max_depth=depth)
+        boxes = out["boxes"]
+        width = out["p_hi"] - out["p_lo"]
+        share = [np.prod((np.minimum(b["hi"], out["p_hi"]) - np.maximum(b["lo"], out["p_lo"])) / width) for b in boxes]
+        assert abs(sum(share) - 1) < 1e-12 and sum(b["mass"] for b in boxes) == 1  # exact in fractions
+        # every point of P in some box, and in the interior of at most one
+        pts = out["p_lo"] + np.random.default_rng(depth).uniform(size=(4000, len(names))) * width
+        inside = np.array([np.all((b["lo"] <= pts) & (pts <= b["hi"]), axis=1) for b in boxes])
+        interior = np.array([np.all((b["lo"] < pts) & (pts < b["hi"]), axis=1) for b in boxes])
+        assert inside.any(0).all() and (interior.sum(0) <= 1).all()
+        undecided = [b for b in boxes if b["status"] != "certified"]
+        assert len(undecided) == 1 and np.all((undecided[0]["lo"] <= hit) & (hit <= undecided[0]["hi"]))
+        assert out["upper"] == undecided[0]["mass"] and undecided[0]["depth"] == depth
+        assert "max_depth" in out["stopped"]
+        uppers.append(float(out["upper"]))
+    assert uppers[0] > uppers[1] > uppers[2] > 0
+
+
+def test_the_branch_and_bound_stops_at_its_target_and_every_state_is_a_bound(monkeypatch):
+    sc = sj.paper_scenario("deadzone")
+    _, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    calls = _planted(monkeypatch, sc, (lo + 0.3 * (hi - lo),) * 2)
+    lines = []
+    out = R.uncertified_boxes(sc, dt=1e-3, spread=1.3, target=0.1, progress=lines.append)
+    assert float(out["upper"]) <= 0.1 < 2 * float(out["upper"]) and "target" in out["stopped"]
+    assert out["fixpoints"] == len(calls) == 1 + 2 * (len(lines) - 1)  # P, then two halves per split
+    masses = [float(line.split("undecided mass ")[1].split(" ")[0]) for line in lines]
+    assert masses == sorted(masses, reverse=True)
+
+
+def test_mutant_a_half_reported_certified_without_its_own_fixpoint_is_caught(monkeypatch):
+    sc = sj.paper_scenario("deadzone")
+    _, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    _planted(monkeypatch, sc, (lo + 0.3 * (hi - lo),) * 2, excess=(1.0, 1.0))
+    clean = R.uncertified_boxes(sc, dt=1e-3, spread=1.3, max_depth=3)
+    assert clean["fixpoints"] == 1 and all(b["status"] == "undecided" for b in clean["boxes"]) and clean["upper"] == 1
+    bad = _mutant(R.uncertified_boxes, '"status": "undecided",\n', '"status": "certified",\n')
+    with pytest.raises(RuntimeError, match="certified without a certified fixpoint"):
+        bad(sc, dt=1e-3, spread=1.3, max_depth=3)
+
+
+# ------------------------------------------------------------------ the bound and the estimate
+
+
+def test_the_estimate_counts_a_planted_failure_inside_the_bound(monkeypatch):
+    """The loop fails where a3 lies in the top 0.5% of its range, and the fixpoints fail on the boxes
+    that meet that region: the proven bound holds the region, and the stratified estimate finds
+    its true mass inside its interval, below the bound."""
+    sc = sj.paper_scenario("deadzone")
+    names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    k = names.index("a3")
+    exact = R.scaled_sets(sc, 1.3, ())["a3"]
+    edge = float(exact.hi) - 0.005 * (float(exact.hi) - float(exact.lo))
+    _planted(monkeypatch, sc, (np.where(np.arange(len(lo)) == k, edge, lo), hi), along=k)
+    monkeypatch.setattr(Pr, "excursions", lambda pt, flat, x0, horizon: np.where(flat[:, k] > edge, 1.0, -0.1))
+    res = sj.failure_probability(sc, 1.3, budget_s=60, max_depth=6, draws=4000, seed=3)
+    assert res.method == "stratified" and res.failures >= Pr.FEW and res.x0_missed == 0
+    assert res.ci95[0] <= 0.005 <= res.ci95[1] and res.estimate <= res.upper
+    assert res.upper == pytest.approx(2**-6, rel=1e-9)  # the top 1/64 of a3, six halvings deep
+    assert sum(b["mass"] for b in res.boxes) == pytest.approx(1.0, abs=1e-12)
+    assert "P(some x0 fails) <=" in res.summary() and "within 5 s" in res.summary()
+
+
+def test_a_certified_value_has_a_proven_zero():
+    res = sj.failure_probability(sj.paper_scenario("deadzone"), 1.0)
+    assert res.upper == 0.0 and res.estimate == 0.0 and res.simulations == 0 and res.fixpoints == 1
+    assert res.method.startswith("proven") and res.boxes[0]["status"] == "certified"
+
+
+@pytest.mark.parametrize(
+    "kw, words",
+    [
+        ({"value": -1.0}, "value=-1.0 is invalid"),
+        ({"value": 0.1, "knob": "dt"}, r"value=0.1 is invalid: give a knob value in \(0, 0.05\)"),
+        ({"budget_s": 0}, "budget_s=0 is invalid"),
+        ({"draws": 0}, "draws=0 is invalid"),
+        ({"replicas": 1}, "replicas=1 is invalid"),
+        ({"value": 3.5, "rho": 0.3}, "value=3.5 is invalid for the knob spread: rho\\*spread=1.05 makes mu_r"),
+        ({"knob": "speed"}, "knob='speed' is invalid"),
+    ],
+)
+def test_failure_probability_refuses_bad_input_in_one_line(kw, words):
+    args = {"value": 1.3, "rho": 0.15, **kw}
+    sc = sj.paper_scenario("deadzone", rho=args.pop("rho"))
+    with pytest.raises(ValueError, match=words) as info:
+        sj.failure_probability(sc, args.pop("value"), **args)
+    assert "\n" not in str(info.value)
+
+
+def test_an_order_3_plant_is_told_what_it_can_have_instead():
+    sc = sj.make_scenario(sj.jerk_duffing(), "deadzone", c=(1.0, 2.0, 1.0), x0=(0.1, 0.0, 0.0), eta=0.01)
+    with pytest.raises(ValueError, match="order=3 is invalid: .*sj.run_montecarlo"):
+        sj.failure_probability(sc, 1.0)
