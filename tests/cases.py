@@ -1,5 +1,8 @@
 """Random test cases and compiled helpers shared by the property tests."""
 
+import inspect
+import textwrap
+
 import jax
 import numpy as np
 
@@ -24,3 +27,12 @@ def measure(x, m_r, m_l, b_r, b_l, b_r_hat, b_l_hat, rho_br, rho_bl):
     b_r, b_l) and the box Q(y) = (lo, hi) the law computes from the known data (3.4)-(3.5)."""
     with jax.enable_x64(True):
         return tuple(np.asarray(a) for a in _measure(x, m_r, m_l, b_r, b_l, b_r_hat, b_l_hat, rho_br, rho_bl))
+
+
+def mutant(fn, old: str, new: str):
+    """``fn`` with one line of its source changed (a planted bug), in its own module's namespace."""
+    src = textwrap.dedent(inspect.getsource(fn))
+    assert old in src
+    space = dict(vars(inspect.getmodule(fn)))
+    exec(src.replace(old, new), space)
+    return space[fn.__name__]

@@ -7,19 +7,18 @@ falsifier's counterexamples against the independent NumPy reference of the close
 import concurrent.futures
 import dataclasses
 import functools
-import inspect
 import json
 import os
 import pickle
 import subprocess
 import sys
-import textwrap
 import threading
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cases import mutant
 from reference import simulate_reference
 
 import sandwich_jax as sj
@@ -605,7 +604,7 @@ def test_the_flat_coordinates_of_p_are_the_scenarios_own_sets():
 )
 def test_mutants_of_the_box_sets_are_caught(old, new):
     """Planted bugs: a box of P certified with the sets of another box."""
-    assert _coordinate_misses(_mutant(R._box_sets, old, new)) > 0
+    assert _coordinate_misses(mutant(R._box_sets, old, new)) > 0
 
 
 def test_the_halves_of_a_box_cover_it():
@@ -814,15 +813,6 @@ def test_the_down_streak_bound_per_column_equals_its_definition(monkeypatch):
     assert _streak_misses(monkeypatch, C.streak_bounds) == 0
 
 
-def _mutant(fn, old: str, new: str):
-    """``fn`` with one line of its source changed (a planted bug), in its own module's namespace."""
-    src = textwrap.dedent(inspect.getsource(fn))
-    assert old in src
-    space = dict(vars(inspect.getmodule(fn)))
-    exec(src.replace(old, new), space)
-    return space[fn.__name__]
-
-
 @pytest.mark.parametrize(
     "old, new",
     [
@@ -832,7 +822,7 @@ def _mutant(fn, old: str, new: str):
     ],
 )
 def test_mutants_of_the_down_streak_bound_disagree_with_its_definition(monkeypatch, old, new):
-    assert _streak_misses(monkeypatch, _mutant(C.streak_bounds, old, new)) > 0
+    assert _streak_misses(monkeypatch, mutant(C.streak_bounds, old, new)) > 0
 
 
 def _down_commands_over_bound(cert, sc, dt, n, seed):
@@ -861,10 +851,10 @@ def test_down_commands_of_runs_from_the_layer_stay_under_their_columns_bound(mon
     cert = sj.certify_layer(sc, dt=dt, refine=0)
     assert cert.status == "certified", cert.reason
     assert 0.9 < _down_commands_over_bound(cert, sc, dt, 128, 5) <= 1.0
-    no_drift = _mutant(C.streak_bounds, "return top + longest_j * d_hi", "return gain")  # the column's gains alone
+    no_drift = mutant(C.streak_bounds, "return top + longest_j * d_hi", "return gain")  # the column's gains alone
     monkeypatch.setattr(R, "streak_bounds", no_drift)
-    mutant = sj.certify_layer(sc, dt=dt, refine=0)
-    assert mutant.status == "certified" and _down_commands_over_bound(mutant, sc, dt, 128, 5) > 1.0
+    planted = sj.certify_layer(sc, dt=dt, refine=0)
+    assert planted.status == "certified" and _down_commands_over_bound(planted, sc, dt, 128, 5) > 1.0
 
 
 # ------------------------------------------------------------------ the falsifier against the NumPy reference

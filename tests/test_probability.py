@@ -1,12 +1,11 @@
 """The probability of failure: subset simulation against exact probabilities, the branch and bound's
 tiling of P (planted fixpoints), and the bound and the estimate together (planted failures)."""
 
-import inspect
 import math
-import textwrap
 
 import numpy as np
 import pytest
+from cases import mutant
 
 import sandwich_jax as sj
 from sandwich_jax import _probability as Pr, _reach as R
@@ -20,15 +19,6 @@ def _linear(u):
     """A linear limit state of uniform coordinates with P(g > 1) = 1e-6 exactly (the other
     coordinates do not matter)."""
     return (u[:, 0] + u[:, 1]) / (2 - CORNER)
-
-
-def _mutant(fn, old: str, new: str):
-    """``fn`` with one line of its source changed (a planted bug), in its own module's namespace."""
-    src = textwrap.dedent(inspect.getsource(fn))
-    assert old in src
-    space = dict(vars(inspect.getmodule(fn)))
-    exec(src.replace(old, new), space)
-    return space[fn.__name__]
 
 
 def _within_three_errors(sus):
@@ -62,7 +52,7 @@ def test_subset_simulation_is_fixed_by_its_seed_and_its_replicas_differ():
     ],
 )
 def test_mutants_of_subset_simulation_miss_the_exact_probability(old, new):
-    sus = _mutant(subset_simulation, old, new)(_linear, 6, n=1000, replicas=20, seed=1)
+    sus = mutant(subset_simulation, old, new)(_linear, 6, n=1000, replicas=20, seed=1)
     assert not _within_three_errors(sus)[0], sus.estimate
 
 
@@ -148,7 +138,7 @@ def test_mutant_a_half_reported_certified_without_its_own_fixpoint_is_caught(mon
     _planted(monkeypatch, sc, (lo + 0.3 * (hi - lo),) * 2, excess=(1.0, 1.0))
     clean = R.uncertified_boxes(sc, dt=1e-3, spread=1.3, max_depth=3)
     assert clean["fixpoints"] == 1 and all(b["status"] == "undecided" for b in clean["boxes"]) and clean["upper"] == 1
-    bad = _mutant(R.uncertified_boxes, '"status": "undecided",\n', '"status": "certified",\n')
+    bad = mutant(R.uncertified_boxes, '"status": "undecided",\n', '"status": "certified",\n')
     with pytest.raises(RuntimeError, match="certified without a certified fixpoint"):
         bad(sc, dt=1e-3, spread=1.3, max_depth=3)
 
