@@ -73,7 +73,7 @@ def _figure(rows: list, marks: dict, title: str, label: str, path: Path) -> None
     ax.plot(k, [at(r["upper"]) for r in rows], "v-", color="tab:red", label="proven upper bound on P(some x0 in X0 fails)")
     est = [at(r["estimate"]) for r in rows]
     err = [[e - at(r["ci95"][0]) for e, r in zip(est, rows)], [at(r["ci95"][1]) - e for e, r in zip(est, rows)]]
-    ax.errorbar(k, est, yerr=err, fmt="o", color="tab:blue", capsize=3, label="estimate of P(p, x0 fails), 95% interval")
+    ax.errorbar(k, est, yerr=err, fmt="o", color="tab:blue", capsize=3, label="estimate of P(p, x0 fails), 95% interval (0: drawn at 1e-9)")
     for name, colour in (("lower", "tab:green"), ("upper", "k")):
         if name in marks:
             words = "certified (margin's lower)" if name == "lower" else "falsified (margin's upper)"

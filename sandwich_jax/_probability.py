@@ -86,8 +86,9 @@ class FailureProbability:
         )
 
     def to_dict(self) -> dict:
-        """The result as JSON numbers and strings."""
-        return {**dataclasses.asdict(self), "ci95": list(self.ci95), "summary": self.summary()}
+        """The result as JSON numbers and strings (a NaN, such as an unknown cov, as None)."""
+        out = {**dataclasses.asdict(self), "ci95": list(self.ci95), "summary": self.summary()}
+        return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in out.items()}
 
 
 def _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon) -> Knob:
@@ -161,7 +162,7 @@ def failure_probability(
     except SetsError as e:
         raise ValueError(f"value={value!r} is invalid for the knob {kn.name}: {e}") from None
     names, open_ = tiling["names"], [b for b in tiling["boxes"] if b["status"] != "certified" and b["mass"] > 0]
-    m_u = float(np.nextafter(float(tiling["upper"]), np.inf)) if tiling["upper"] > 0 else 0.0
+    m_u = min(1.0, float(np.nextafter(float(tiling["upper"]), np.inf))) if tiling["upper"] > 0 else 0.0  # rounded up
     boxes = [
         {
             "lo": dict(zip(names, map(float, b["lo"]))),

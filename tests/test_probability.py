@@ -195,3 +195,15 @@ def test_an_order_3_plant_is_told_what_it_can_have_instead():
     sc = sj.make_scenario(sj.jerk_duffing(), "deadzone", c=(1.0, 2.0, 1.0), x0=(0.1, 0.0, 0.0), eta=0.01)
     with pytest.raises(ValueError, match="order=3 is invalid: .*sj.run_montecarlo"):
         sj.failure_probability(sc, 1.0)
+
+
+def test_a_result_writes_as_json_with_its_unknowns_as_null(monkeypatch):
+    import json
+
+    sc = sj.paper_scenario("deadzone")
+    _, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    _planted(monkeypatch, sc, (lo, hi), along=0)  # nothing certifies
+    monkeypatch.setattr(Pr, "excursions", lambda pt, flat, x0, horizon: np.full(len(flat), -0.1))  # and nothing fails
+    res = sj.failure_probability(sc, 1.3, max_depth=1, draws=200, subset_n=100, replicas=2)
+    back = json.loads(json.dumps(res.to_dict(), allow_nan=False))
+    assert back["cov"] is None and back["estimate"] == 0.0 and back["upper"] == 1.0 and "set aside" in back["method"]
