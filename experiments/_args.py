@@ -205,8 +205,8 @@ class Steps:
     """The finished steps of a long script, kept in ``folder/partial/`` (one pickle each, written
     atomically) for one stamp (the options, the package's code and JAX): an interrupted run keeps
     them and the same command resumes them; another stamp starts over. ``step(key, compute)``
-    returns the kept value of ``key`` or computes and keeps it; ``finished()`` removes the folder
-    once the results are written."""
+    returns the kept value of ``key`` or computes and keeps it; ``part(key)`` keeps the state of a
+    step on the way; ``finished()`` removes the folder once the results are written."""
 
     def __init__(self, folder: Path, options: dict, sj):
         import jax
@@ -222,7 +222,8 @@ class Steps:
             shutil.rmtree(self.dir, ignore_errors=True)
 
     def kept(self) -> int:
-        return len(list(self.dir.glob("step_*.pkl"))) if self.dir.is_dir() else 0
+        """The finished steps and the unfinished ones with a state kept (``part``)."""
+        return len(list(self.dir.glob("step_*.pkl"))) + len(list(self.dir.glob("part_*.pkl"))) if self.dir.is_dir() else 0
 
     def __call__(self, key: str, compute):
         path = self.dir / f"step_{key}.pkl"
@@ -238,10 +239,29 @@ class Steps:
         self.sj.io.atomic_write_bytes(path, pickle.dumps(value))
         return value
 
+    def part(self, key: str):
+        """(the state kept of the unfinished step ``key``, or None; a function that keeps a newer one)."""
+        path = self.dir / f"part_{key}.pkl"
+        try:
+            state = pickle.loads(path.read_bytes())
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+            state = None
+
+        def keep(value):
+            if not (self.dir / "stamp.pkl").exists():
+                self.sj.io.atomic_write_bytes(self.dir / "stamp.pkl", pickle.dumps(self.stamp))
+            self.sj.io.atomic_write_bytes(path, pickle.dumps(value))
+
+        return state, keep
+
     def interrupted(self, prog: str) -> str | None:
         """The line an interruption prints, None when no step was kept (``guarded``'s default)."""
         n = self.kept()
-        return f"{prog}: interrupted: {n} finished step(s) kept in {shown(self.dir)}; rerun the same command to resume them" if n else None
+        return (
+            f"{prog}: interrupted: {n} finished or partial step(s) kept in {shown(self.dir)}; rerun the same command to resume them"
+            if n
+            else None
+        )
 
     def finished(self) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)

@@ -114,9 +114,12 @@ def _run(args, sj) -> int:
     rows = []
     for v in args.values:
         print(f"{args.knob} {v:g}: branch and bound for up to {args.budget:g} s, then {args.draws} draws", flush=True)
+        state, keep = step.part(f"value_{v!r}")  # the boxes decided before an interruption
+        if state is not None:
+            print(f"resuming {len(state['tiles'])} boxes of P decided in {state['spent']['seconds']:.0f} s", flush=True)
         res = step(
             f"value_{v!r}",
-            lambda v=v: sj.failure_probability(
+            lambda v=v, state=state, keep=keep: sj.failure_probability(
                 sc,
                 v,
                 knob=args.knob,
@@ -125,6 +128,8 @@ def _run(args, sj) -> int:
                 draws=args.draws,
                 seed=args.seed,
                 progress=lambda line: print(line, flush=True),
+                keep=keep,
+                resume=state,
             ),
         )
         print(res.summary(), flush=True)

@@ -133,6 +133,8 @@ def failure_probability(
     refine: int = REFINE,
     max_items: int = MAX_ITEMS,
     progress=None,
+    keep=None,
+    resume: dict | None = None,
 ) -> FailureProbability:
     """The proven upper bound and the estimate of the probability of failure at knob value
     ``value`` (module docstring): a branch and bound over P for ``budget_s`` seconds (or until the
@@ -140,7 +142,9 @@ def failure_probability(
     in the undecided boxes and, where they see fewer than FEW failures, subset simulation with
     ``subset_n`` points per level and ``replicas`` replicas. ``seed`` fixes every draw; ``horizon``:
     seconds simulated per draw; ``grid``, ``refine``, ``max_items``: each fixpoint's, as in
-    ``certify_layer``; ``progress``: called with a line per fixpoint and per stage."""
+    ``certify_layer``; ``progress``: called with a line per fixpoint and per stage; ``keep``: called
+    with the branch and bound's state after each fixpoint, which ``resume`` goes on from (the boxes
+    already decided are kept; the same scenario and settings are the caller's to check)."""
     kn = _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon)
     t0 = time.perf_counter()
     say = progress or (lambda line: None)
@@ -158,6 +162,8 @@ def failure_probability(
             refine=refine,
             max_items=max_items,
             progress=say,
+            keep=keep,
+            resume=resume,
         )
     except SetsError as e:
         raise ValueError(f"value={value!r} is invalid for the knob {kn.name}: {e}") from None

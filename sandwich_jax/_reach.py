@@ -774,6 +774,8 @@ def uncertified_boxes(
     refine: int = REFINE,
     max_items: int = MAX_ITEMS,
     progress=None,
+    keep=None,
+    resume: dict | None = None,
 ) -> dict:
     """The branch and bound over P as an anytime engine (docs/design.md section 11): a tiling of
     the box P (the sets scaled by ``spread``, ``spreads``) into boxes that the layer fixpoint
@@ -784,7 +786,9 @@ def uncertified_boxes(
     past it) or every undecided box is ``max_depth`` halvings deep. A half in which the failing
     cell's image still leaves the band is left undecided without a fixpoint (a heuristic: it
     would most likely fail there too) and halved when its turn comes. Every state on the way is a
-    valid tiling; ``progress`` gets a line per fixpoint.
+    valid tiling; ``progress`` gets a line per fixpoint, and ``keep`` (if given) the state after
+    each (picklable), which ``resume`` goes on from: the same boxes, and the budget less the
+    seconds already spent (for the same scenario and settings: the caller's to check).
 
     The mass of a box is its share of P under the uniform distribution of independent coordinates,
     exact (``fractions.Fraction`` of the float ends), so the masses sum to 1 exactly (checked)."""
@@ -813,7 +817,8 @@ def uncertified_boxes(
                     return fractions.Fraction(0)
             return m
 
-        spent = {"fixpoints": 0, "cells": 0}
+        spent = dict(resume["spent"]) if resume else {"fixpoints": 0, "cells": 0, "seconds": 0.0}
+        t0 -= spent["seconds"]
 
         def certify(lo, hi, depth, level):
             spent["fixpoints"] += 1
@@ -826,11 +831,14 @@ def uncertified_boxes(
             box["hint"] = None if item is None else (item, out["v_bounds"][0])
             return box
 
-        tiles = [certify(lo0, hi0, 0, 0)]
+        tiles = list(resume["tiles"]) if resume else [certify(lo0, hi0, 0, 0)]
         stopped = "every box of P is certified"
         while True:
             open_ = [t for t in tiles if t["status"] != "certified"]
             upper = sum((t["mass"] for t in open_), fractions.Fraction(0))
+            spent["seconds"] = time.perf_counter() - t0
+            if keep:
+                keep({"tiles": tiles, "spent": dict(spent)})
             if progress:
                 progress(
                     f"{spent['fixpoints']} fixpoints, {len(tiles)} boxes: undecided mass {float(upper):.3g} ({time.perf_counter() - t0:.0f} s)"

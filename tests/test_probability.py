@@ -143,6 +143,28 @@ def test_mutant_a_half_reported_certified_without_its_own_fixpoint_is_caught(mon
         bad(sc, dt=1e-3, spread=1.3, max_depth=3)
 
 
+def test_an_interrupted_branch_and_bound_resumes_the_boxes_it_decided(monkeypatch):
+    sc = sj.paper_scenario("deadzone")
+    _, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    calls = _planted(monkeypatch, sc, (lo + 0.3 * (hi - lo),) * 2)
+    whole = R.uncertified_boxes(sc, dt=1e-3, spread=1.3, max_depth=5)
+    states = []
+
+    def keep(state):
+        states.append(state)
+        if len(states) == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        R.uncertified_boxes(sc, dt=1e-3, spread=1.3, max_depth=5, keep=keep)
+    before = len(calls)
+    again = R.uncertified_boxes(sc, dt=1e-3, spread=1.3, max_depth=5, resume=states[-1])
+    assert len(calls) - before == whole["fixpoints"] - states[-1]["spent"]["fixpoints"]  # only the rest is computed
+    assert again["fixpoints"] == whole["fixpoints"] and again["upper"] == whole["upper"]
+    key = lambda out: sorted((tuple(b["lo"]), tuple(b["hi"]), b["status"]) for b in out["boxes"])
+    assert key(again) == key(whole)
+
+
 # ------------------------------------------------------------------ the bound and the estimate
 
 

@@ -127,6 +127,7 @@ EXIT_2 = [
 OTHER = {
     "Ctrl-C or SIGTERM in any script": "test_ctrl_c_and_sigterm_end_every_script_with_one_line",
     "certify.py, Ctrl-C during a certificate": "test_a_real_signal_ends_a_script_inside_its_work",
+    "probability.py, Ctrl-C during the branch and bound": "test_probability_py_interrupted_keeps_the_boxes_decided_and_resumes_them",
     "a second run into a folder in use": "test_a_second_run_into_a_folder_in_use_is_refused_and_sigterm_ends_the_first",
     "montecarlo.py, SIGTERM during a simulation": "test_a_second_run_into_a_folder_in_use_is_refused_and_sigterm_ends_the_first",
     "a figure that fails after the work": "test_a_figure_that_fails_costs_no_results",
@@ -332,3 +333,31 @@ def test_ctrl_c_in_certify_py_keeps_the_finished_certificates_and_the_same_comma
     for key in ("status", "lam1", "cells", "reason"):
         assert resumed["cases"]["deadzone"]["certificate"][key] == again["cases"]["deadzone"]["certificate"][key]
     assert [r["cells"] for r in resumed["sweep_dt"]["deadzone"]] == [r["cells"] for r in again["sweep_dt"]["deadzone"]]
+
+
+def test_probability_py_interrupted_keeps_the_boxes_decided_and_resumes_them(tmp, capsys, monkeypatch):
+    """Ctrl-C during the branch and bound: one line naming what is kept; the same command hands the
+    kept state back to the library and writes the results."""
+    import probability
+
+    seen = []
+
+    def failure_probability(sc, value, *, keep, resume, **kw):
+        seen.append(resume)
+        if resume is None:
+            keep({"tiles": ["a box"], "spent": {"fixpoints": 1, "cells": 10, "seconds": 5.0}})
+            raise KeyboardInterrupt
+        box = {"lo": {"a3": 0.0}, "hi": {"a3": 1.0}, "mass": 1.0, "status": "undecided", "depth": 0}
+        fields = dict(knob="spread", value=value, dt=1e-3, horizon=5.0, upper=1.0, boxes=[box], estimate=0.0, ci95=(0.0, 1e-4))
+        fields |= dict(method="stratified", simulations=100, cov=float("nan"), seconds=6.0, fixpoints=1, stopped="budget")
+        return sj.FailureProbability(**fields, seed=0, failures=0, x0_missed=0)
+
+    monkeypatch.setattr(sj, "failure_probability", failure_probability)
+    out = tmp / "out"
+    code, _, err = run_main(probability.main, "--values", "1.3", "--out", out, capsys=capsys)
+    assert code == 130 and "1 finished or partial step(s) kept" in err, err
+    code, stdout, err = run_main(probability.main, "--values", "1.3", "--out", out, capsys=capsys)
+    assert code == 0, err
+    assert seen == [None, {"tiles": ["a box"], "spent": {"fixpoints": 1, "cells": 10, "seconds": 5.0}}]
+    assert "resuming 1 boxes of P decided in 5 s" in stdout
+    assert (out / "summary.json").exists() and (out / "report.md").exists() and not (out / "partial").exists()
