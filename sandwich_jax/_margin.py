@@ -49,6 +49,7 @@ from .knobs import Knob, knob_of
 
 X0_SETS = ("layer", "paper")
 HORIZON = 5.0  # s simulated per falsification draw
+LATE = 1.0  # s after which the samples grade a draw that does not fail (``performance``)
 REPLAY_SUBSTEPS = 8  # RK4 substeps per period of the float64 replay of a counterexample
 EXCESS_RTOL = 1e-6  # a counterexample leaves the band by more than this, relative (float64 replay)
 
@@ -306,6 +307,25 @@ def layer_starts(sc: Scenario, flat: np.ndarray, unit: np.ndarray) -> np.ndarray
     ok = ok.reshape(k, K)
     first = np.argmax(ok, axis=1)
     return np.where(ok.any(1)[:, None], x.reshape(k, K, -1)[np.arange(k), first], np.nan)
+
+
+def performance(pt: _Point, flat: np.ndarray, x0, horizon: float, late: float = LATE) -> np.ndarray:
+    """The margin's property as one number per draw (true parameters flat (k, P), x0 (k, n)), over
+    ``horizon`` seconds of the float32 engine: g = max |s| after entering the layer / eps^max where
+    that is > 1 (the draw fails; inf for a failed draw, NaN or divergence), else the largest |s|
+    of every 10th sample from ``late`` seconds on / eps^max, <= 1. So g > 1 is exactly the failure,
+    and below it g grades how close the trajectory comes once the start has settled (the start
+    itself, |s(x0)| up to eps(y(x0)), says nothing of a later failure: graded by it, the levels of
+    subset simulation rise only to the layer's edge)."""
+    cfg = horizon_config(pt.dt, horizon)
+    every = 10
+    m, rec, t = trace_draws(pt.sc, cfg, structure(pt.sc.uncertain_params(), flat), x0, points=max(1, cfg.n_steps // every))
+    band = _band(pt.sc)
+    width = np.maximum(m["width_upper"], m["width_lower"])
+    s = np.abs(np.asarray(rec["s"], float))
+    settled = np.where(t[None, :] >= late, np.where(np.isfinite(s), s, 0.0), 0.0).max(1) / band
+    g = np.where(m["reached"] & (width > band), width / band, np.minimum(settled, 1.0))
+    return np.where(m["nonfinite"], np.inf, g)
 
 
 def excursions(pt: _Point, flat: np.ndarray, x0, horizon: float) -> np.ndarray:

@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from ._margin import HORIZON, excursions, layer_starts, point
+from ._margin import HORIZON, layer_starts, performance, point
 from ._reach import GRID, MAX_ITEMS, REFINE, uncertified_boxes
 from ._report import clopper_pearson_interval
 from ._scenario import Scenario
@@ -182,7 +182,7 @@ def failure_probability(
     out = {"estimate": 0.0, "ci95": (0.0, 0.0), "method": "proven: every box certified", "simulations": 0, "cov": 0.0}
     failures = missed = 0
     if open_:
-        g = _performance(pt, open_, tiling["p_lo"], tiling["p_hi"], tiling["band"], horizon)
+        g = _performance(pt, open_, tiling["p_lo"], tiling["p_hi"], horizon)
         u = np.random.default_rng(seed).uniform(size=(draws, g.dim))
         say(f"stratified sampling: {draws} draws in the undecided {m_u:.3g} of P")
         values = g(u)
@@ -229,11 +229,11 @@ def failure_probability(
 
 
 class _performance:
-    """g(u) = max |s| after entering / eps^max (> 1: failure) of the draw that the uniform numbers
-    u (k, 1 + P + 2K) make in the undecided boxes ``open_`` (module docstring), clipped to P."""
+    """g(u) (``_margin.performance``: > 1 exactly where the draw fails) of the draw that the uniform
+    numbers u (k, 1 + P + 2K) make in the undecided boxes ``open_`` (module docstring), clipped to P."""
 
-    def __init__(self, pt, open_, p_lo, p_hi, band: float, horizon: float):
-        self.pt, self.band, self.horizon, self.missed = pt, band, horizon, 0
+    def __init__(self, pt, open_, p_lo, p_hi, horizon: float):
+        self.pt, self.horizon, self.missed = pt, horizon, 0
         self.lo = np.array([np.maximum(b["lo"], p_lo) for b in open_])
         self.hi = np.array([np.minimum(b["hi"], p_hi) for b in open_])
         mass = np.array([float(b["mass"]) for b in open_])
@@ -250,5 +250,4 @@ class _performance:
         x0 = layer_starts(self.pt.sc, flat, u[:, 1 + P :].reshape(k, X0_CANDIDATES, 2))
         none = ~np.all(np.isfinite(x0), axis=1)
         self.missed += int(none.sum())
-        exc = excursions(self.pt, flat, np.where(none[:, None], 0.0, x0), self.horizon)
-        return np.where(none, np.inf, 1.0 + exc / self.band)
+        return np.where(none, np.inf, performance(self.pt, flat, np.where(none[:, None], 0.0, x0), self.horizon))

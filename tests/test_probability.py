@@ -178,7 +178,7 @@ def test_the_estimate_counts_a_planted_failure_inside_the_bound(monkeypatch):
     exact = R.scaled_sets(sc, 1.3, ())["a3"]
     edge = float(exact.hi) - 0.005 * (float(exact.hi) - float(exact.lo))
     _planted(monkeypatch, sc, (np.where(np.arange(len(lo)) == k, edge, lo), hi), along=k)
-    monkeypatch.setattr(Pr, "excursions", lambda pt, flat, x0, horizon: np.where(flat[:, k] > edge, 1.0, -0.1))
+    monkeypatch.setattr(Pr, "performance", lambda pt, flat, x0, horizon: np.where(flat[:, k] > edge, 2.0, 0.5))
     res = sj.failure_probability(sc, 1.3, budget_s=60, max_depth=6, draws=4000, seed=3)
     assert res.method == "stratified" and res.failures >= Pr.FEW and res.x0_missed == 0
     assert res.ci95[0] <= 0.005 <= res.ci95[1] and res.estimate <= res.upper
@@ -225,7 +225,28 @@ def test_a_result_writes_as_json_with_its_unknowns_as_null(monkeypatch):
     sc = sj.paper_scenario("deadzone")
     _, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
     _planted(monkeypatch, sc, (lo, hi), along=0)  # nothing certifies
-    monkeypatch.setattr(Pr, "excursions", lambda pt, flat, x0, horizon: np.full(len(flat), -0.1))  # and nothing fails
+    monkeypatch.setattr(Pr, "performance", lambda pt, flat, x0, horizon: np.full(len(flat), 0.5))  # and nothing fails
     res = sj.failure_probability(sc, 1.3, max_depth=1, draws=200, subset_n=100, replicas=2)
     back = json.loads(json.dumps(res.to_dict(), allow_nan=False))
     assert back["cov"] is None and back["estimate"] == 0.0 and back["upper"] == 1.0 and "set aside" in back["method"]
+
+
+def test_the_performance_function_is_above_one_exactly_where_a_draw_leaves_the_band():
+    """g > 1 on the draws whose max |s| after entering exceeds eps^max (the falsifier's own
+    measure), g <= 1 elsewhere; and the layer's x0 of the uniform numbers lie in the layer."""
+    from sandwich_jax import _margin as M
+    from sandwich_jax._uncertain import flat_nominal_radius
+
+    sc = sj.paper_scenario("deadzone")
+    pt = M.point(sc, "spread", 1.6, 1e-3)
+    nom, rad = flat_nominal_radius(pt.sc.uncertain_params())
+    rng = np.random.default_rng(0)
+    flat = nom + pt.scale() * rad * rng.uniform(-1, 1, (256, len(nom)))
+    x0 = M.layer_starts(pt.sc, flat, rng.uniform(size=(256, Pr.X0_CANDIDATES, 2)))
+    assert np.all(np.isfinite(x0))
+    s0 = x0 @ np.asarray(sc.c)
+    assert np.all(np.abs(s0) <= M._eps(pt.sc, x0, *M._breakpoints(pt.sc, flat))) and np.all(np.abs(x0[:, 0]) <= M._band(sc) / sc.c[0])
+    g = M.performance(pt, flat, x0, 2.0)
+    leaves = M.excursions(pt, flat, x0, 2.0) > 0
+    assert 0 < leaves.sum() < len(leaves)  # both kinds of draw are there
+    assert np.array_equal(g > 1, leaves) and np.all(g[~leaves] >= 0)
