@@ -18,9 +18,25 @@ Ctrl-C keeps every knob value already finished; the same command resumes them.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
-from _args import ACTUATORS, KNOBS, ROOT, Steps, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in
+from _args import (
+    ACTUATORS,
+    KNOBS,
+    ROOT,
+    Steps,
+    UsageError,
+    check_writable,
+    exit_process,
+    figure,
+    folder,
+    guarded,
+    launch,
+    number,
+    parser,
+    results_in,
+)
 
 PROG = "probability.py"
 _steps: list = []
@@ -37,12 +53,21 @@ def _main(argv) -> int:
     ap.add_argument("--values", type=number(float, "--values", 0), nargs="+", default=[1.3], help="knob values (default 1.3)")
     ap.add_argument("--dt", type=number(float, "--dt", 0), default=1e-3, help="control period in s (default 1e-3)")
     ap.add_argument(
-        "--budget", type=number(float, "--budget", 0), default=600.0, help="seconds of branch and bound per value (default 600)"
+        "--budget",
+        type=number(float, "--budget", 0),
+        nargs="+",
+        default=[600.0],
+        help="seconds of branch and bound per value: one for all, or one per --values (default 600)",
     )
     ap.add_argument("--draws", type=number(int, "--draws", 1, exclusive=False), default=20_000, help="stratified draws (default 20000)")
+    ap.add_argument(
+        "--crude", type=number(int, "--crude", 0, exclusive=False), default=20_000, help="crude draws over P for comparison (default 20000)"
+    )
     ap.add_argument("--seed", type=number(int, "--seed", 0, exclusive=False), default=0, help="seed of every draw (default 0)")
     ap.add_argument("--out", type=folder("--out"), default=None, help="output folder (default results/probability/<actuator>_<knob>/)")
     args = ap.parse_args(argv)
+    if len(args.budget) not in (1, len(args.values)):
+        raise UsageError(f"--budget gives {len(args.budget)} values for {len(args.values)} --values: give one, or one per value")
     args.out = args.out or ROOT / "results" / "probability" / f"{args.actuator}_{args.knob}"
     check_writable(args.out)
     return launch(PROG, args, lambda sj, writer: _run(args, sj), args.out, cluster=False)
@@ -74,6 +99,21 @@ def _figure(rows: list, marks: dict, title: str, label: str, path: Path) -> None
     est = [at(r["estimate"]) for r in rows]
     err = [[e - at(r["ci95"][0]) for e, r in zip(est, rows)], [at(r["ci95"][1]) - e for e, r in zip(est, rows)]]
     ax.errorbar(k, est, yerr=err, fmt="o", color="tab:blue", capsize=3, label="estimate of P(p, x0 fails), 95% interval (0: drawn at 1e-9)")
+    crude = [r for r in rows if r.get("crude")]
+    if crude:
+        c_at = [at(r["crude"]["fraction"]) for r in crude]
+        c_err = [[c - at(r["crude"]["ci95"][0]) for c, r in zip(c_at, crude)], [at(r["crude"]["ci95"][1]) - c for c, r in zip(c_at, crude)]]
+        n = crude[0]["crude"]["n"]
+        ax.errorbar(
+            [r["value"] for r in crude],
+            c_at,
+            yerr=c_err,
+            fmt="s",
+            mfc="none",
+            color="0.4",
+            capsize=3,
+            label=f"crude Monte Carlo, {n} draws over P, CP95",
+        )
     for name, colour in (("lower", "tab:green"), ("upper", "k")):
         if name in marks:
             words = "certified (margin's lower)" if name == "lower" else "falsified (margin's upper)"
@@ -89,6 +129,26 @@ def _figure(rows: list, marks: dict, title: str, label: str, path: Path) -> None
     save_figure(fig, path)
 
 
+def crossings(rows: list) -> dict:
+    """The "probabilistic margins": where the estimate crosses 1e-6, 1e-4 and 1e-2 and where the
+    proven bound crosses 1e-2 along the knob values, each as [last value below, first value at or
+    above] (log-linear between them where both are > 0), or None where the values do not bracket it."""
+    out = {}
+    for key, levels in (("estimate", (1e-6, 1e-4, 1e-2)), ("upper", (1e-2,))):
+        for level in levels:
+            hit = None
+            for a, b in zip(rows, rows[1:]):
+                if a[key] < level <= b[key]:
+                    x = None
+                    if a[key] > 0:
+                        w = (math.log(level) - math.log(a[key])) / (math.log(b[key]) - math.log(a[key]))
+                        x = a["value"] + w * (b["value"] - a["value"])
+                    hit = {"between": [a["value"], b["value"]], "log_linear": x}
+                    break
+            out[f"{key}_{level:g}"] = hit
+    return out
+
+
 def _report(rows: list, head: str) -> str:
     lines = [
         f"# {head}",
@@ -98,11 +158,21 @@ def _report(rows: list, head: str) -> str:
     lines.append("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         undecided = sum(b["status"] != "certified" for b in r["boxes"])
+        c = r.get("crude")
+        crude = f"{c['failures']}/{c['n']} [{c['ci95'][0]:.3g}, {c['ci95'][1]:.3g}]" if c else "-"
         lines.append(
             f"| {r['value']:g} | {r['upper']:.3g} | {r['estimate']:.3g} | [{r['ci95'][0]:.3g}, {r['ci95'][1]:.3g}] | {r['method']} "
-            f"| {r['simulations']} | {len(r['boxes'])} ({undecided}) | {r['fixpoints']} | {r['seconds']:.0f} |"
+            f"| {r['simulations']} | {crude} | {len(r['boxes'])} ({undecided}) | {r['fixpoints']} | {r['seconds']:.0f} |"
         )
     lines += ["", *(f"- {r['summary']}" for r in rows), ""]
+    for key, hit in crossings(rows).items():
+        what, level = key.split("_")
+        words = "the estimate of P(p, x0 fails)" if what == "estimate" else "the proven bound on P(some x0 fails)"
+        where = "not bracketed by these values" if hit is None else f"between {hit['between'][0]:g} and {hit['between'][1]:g}"
+        if hit and hit["log_linear"] is not None:
+            where += f" (about {hit['log_linear']:.4g}, log-linear)"
+        lines.append(f"- {words} crosses {level}: {where}")
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -112,20 +182,21 @@ def _run(args, sj) -> int:
     _steps.append(step)
     sc = sj.paper_scenario(args.actuator)
     rows = []
-    for v in args.values:
-        print(f"{args.knob} {v:g}: branch and bound for up to {args.budget:g} s, then {args.draws} draws", flush=True)
+    for v, budget in zip(args.values, args.budget * len(args.values) if len(args.budget) == 1 else args.budget):
+        print(f"{args.knob} {v:g}: branch and bound for up to {budget:g} s, then {args.draws} draws", flush=True)
         state, keep = step.part(f"value_{v!r}")  # the boxes decided before an interruption
         if state is not None:
             print(f"resuming {len(state['tiles'])} boxes of P decided in {state['spent']['seconds']:.0f} s", flush=True)
         res = step(
             f"value_{v!r}",
-            lambda v=v, state=state, keep=keep: sj.failure_probability(
+            lambda v=v, budget=budget, state=state, keep=keep: sj.failure_probability(
                 sc,
                 v,
                 knob=args.knob,
                 dt=args.dt,
-                budget_s=args.budget,
+                budget_s=budget,
                 draws=args.draws,
+                crude=args.crude,
                 seed=args.seed,
                 progress=lambda line: print(line, flush=True),
                 keep=keep,
@@ -135,7 +206,8 @@ def _run(args, sj) -> int:
         print(res.summary(), flush=True)
         rows.append(res.to_dict())
     head = f"{args.actuator}: the probability of failure along {args.knob} (Ts = {args.dt:g} s, x0 uniform in the layer)"
-    out = {"head": head, "scenario": sc.describe(), "options": options, "results": rows, "environment": sj.results.environment()}
+    out = {"head": head, "scenario": sc.describe(), "options": options, "results": rows, "crossings": crossings(rows)}
+    out["environment"] = sj.results.environment()
     sj.io.atomic_write_json(args.out / "summary.json", out)
     sj.io.atomic_write_text(args.out / "report.md", _report(rows, head))
     step.finished()

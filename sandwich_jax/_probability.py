@@ -54,7 +54,9 @@ class FailureProbability:
     ``method`` ("proven: every box certified", "stratified" or "subset simulation") from
     ``simulations`` closed-loop runs; ``cov``: the estimate's coefficient of variation (subset
     simulation: from its replicas). ``failures``: the failing draws the stratified sampling saw;
-    ``x0_missed``: draws without an x0 candidate in X0, counted as failing."""
+    ``x0_missed``: draws without an x0 candidate in X0, counted as failing. ``crude``: where asked
+    for, crude Monte Carlo over all of P for comparison, {"n", "failures", "fraction", "ci95"}
+    (Clopper-Pearson) of P(p, x0 fails)."""
 
     knob: str
     value: float
@@ -73,6 +75,7 @@ class FailureProbability:
     seed: int
     failures: int
     x0_missed: int
+    crude: dict | None = None
 
     def summary(self) -> str:
         """The answer in one sentence, with its X0, its horizon and which probability is which."""
@@ -91,7 +94,7 @@ class FailureProbability:
         return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in out.items()}
 
 
-def _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon) -> Knob:
+def _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon, crude) -> Knob:
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario")
     if scenario.order != 2:
@@ -109,7 +112,7 @@ def _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon
     ):
         if not (is_real(v) and math.isfinite(float(v)) and ok(float(v))):
             raise ValueError(f"{name}={v!r} is invalid: give {words}")
-    for name, v, least in (("draws", draws, 1), ("replicas", replicas, 2)):
+    for name, v, least in (("draws", draws, 1), ("replicas", replicas, 2), ("crude", crude, 0)):
         if not (isinstance(v, int) and not isinstance(v, bool) and v >= least):
             raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
     return kn
@@ -125,6 +128,7 @@ def failure_probability(
     target: float = 0.0,
     max_depth: int = 12,
     draws: int = 20_000,
+    crude: int = 0,
     subset_n: int = 2000,
     replicas: int = 4,
     seed: int = 0,
@@ -140,12 +144,13 @@ def failure_probability(
     ``value`` (module docstring): a branch and bound over P for ``budget_s`` seconds (or until the
     undecided mass is <= ``target``, or ``max_depth`` halvings), then ``draws`` stratified draws
     in the undecided boxes and, where they see fewer than FEW failures, subset simulation with
-    ``subset_n`` points per level and ``replicas`` replicas. ``seed`` fixes every draw; ``horizon``:
+    ``subset_n`` points per level and ``replicas`` replicas; ``crude`` > 0: that many crude draws
+    over all of P as well, for comparison (``FailureProbability.crude``). ``seed`` fixes every draw; ``horizon``:
     seconds simulated per draw; ``grid``, ``refine``, ``max_items``: each fixpoint's, as in
     ``certify_layer``; ``progress``: called with a line per fixpoint and per stage; ``keep``: called
     with the branch and bound's state after each fixpoint, which ``resume`` goes on from (the boxes
     already decided are kept; the same scenario and settings are the caller's to check)."""
-    kn = _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon)
+    kn = _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon, crude)
     t0 = time.perf_counter()
     say = progress or (lambda line: None)
     pt = point(scenario, kn, float(value), float(dt))
@@ -211,7 +216,13 @@ def failure_probability(
                     "cov": sus.cov,
                 }
         missed = g.missed
+    if crude:
+        g = _performance(pt, [{"lo": tiling["p_lo"], "hi": tiling["p_hi"], "mass": 1}], tiling["p_lo"], tiling["p_hi"], horizon)
+        say(f"crude Monte Carlo for comparison: {crude} draws over all of P")
+        k = int((g(np.random.default_rng([seed, 1]).uniform(size=(crude, g.dim))) > 1).sum())
+        crude_row = {"n": crude, "failures": k, "fraction": k / crude, "ci95": list(clopper_pearson_interval(k, crude))}
     return FailureProbability(
+        crude=crude_row if crude else None,
         knob=kn.name,
         value=float(value),
         dt=float(pt.dt),

@@ -179,10 +179,13 @@ def test_the_estimate_counts_a_planted_failure_inside_the_bound(monkeypatch):
     edge = float(exact.hi) - 0.005 * (float(exact.hi) - float(exact.lo))
     _planted(monkeypatch, sc, (np.where(np.arange(len(lo)) == k, edge, lo), hi), along=k)
     monkeypatch.setattr(Pr, "performance", lambda pt, flat, x0, horizon: np.where(flat[:, k] > edge, 2.0, 0.5))
-    res = sj.failure_probability(sc, 1.3, budget_s=60, max_depth=6, draws=4000, seed=3)
+    res = sj.failure_probability(sc, 1.3, budget_s=60, max_depth=6, draws=4000, seed=3, crude=8000)
     assert res.method == "stratified" and res.failures >= Pr.FEW and res.x0_missed == 0
     assert res.ci95[0] <= 0.005 <= res.ci95[1] and res.estimate <= res.upper
     assert res.upper == pytest.approx(2**-6, rel=1e-9)  # the top 1/64 of a3, six halvings deep
+    # crude sampling over all of P sees the same region, with 8000 draws a far wider interval
+    assert res.crude["n"] == 8000 and res.crude["ci95"][0] <= 0.005 <= res.crude["ci95"][1]
+    assert res.crude["ci95"][1] - res.crude["ci95"][0] > 4 * (res.ci95[1] - res.ci95[0])
     assert sum(b["mass"] for b in res.boxes) == pytest.approx(1.0, abs=1e-12)
     assert "P(some x0 fails) <=" in res.summary() and "within 5 s" in res.summary()
 

@@ -5,6 +5,7 @@ a figure that fails after the work costs no results. The table of bad inputs in 
 exactly the rows here (test_reliability.py keeps them equal)."""
 
 import importlib
+import math
 import shlex
 import signal
 import subprocess
@@ -116,6 +117,7 @@ EXIT_2 = [
     ("probability.py --budget 0", "--budget must be > 0, got 0"),
     ("probability.py --draws 0", "--draws must be >= 1, got 0"),
     ("probability.py --knob speed", "invalid choice: 'speed'"),
+    ("probability.py --values 1.3 1.4 --budget 1 2 3", "--budget gives 3 values for 2 --values: give one, or one per value"),
     ("probability.py --out {file}", "--out {file} is not writable (a file, not a folder)"),
     ("bench.py --n 0", "--n must be > 0, got 0"),
     ("bench.py --reps 1.5", "--reps must be an integer > 0, got '1.5'"),
@@ -361,3 +363,15 @@ def test_probability_py_interrupted_keeps_the_boxes_decided_and_resumes_them(tmp
     assert seen == [None, {"tiles": ["a box"], "spent": {"fixpoints": 1, "cells": 10, "seconds": 5.0}}]
     assert "resuming 1 boxes of P decided in 5 s" in stdout
     assert (out / "summary.json").exists() and (out / "report.md").exists() and not (out / "partial").exists()
+
+
+def test_probability_py_finds_where_the_probability_crosses_each_level():
+    from probability import crossings
+
+    rows = [{"value": v, "estimate": e, "upper": u} for v, e, u in ((1.3, 0.0, 0.016), (1.35, 2e-5, 0.05), (1.4, 4e-4, 0.3))]
+    hits = crossings(rows)
+    assert hits["estimate_1e-06"] == {"between": [1.3, 1.35], "log_linear": None}  # from a zero: no interpolation
+    x = hits["estimate_0.0001"]["log_linear"]
+    assert hits["estimate_0.0001"]["between"] == [1.35, 1.4] and 1.35 < x < 1.4
+    assert abs(math.log(1e-4 / 2e-5) / math.log(4e-4 / 2e-5) - (x - 1.35) / 0.05) < 1e-12
+    assert hits["estimate_0.01"] is None and hits["upper_0.01"] is None  # the bound starts above 1e-2
