@@ -14,6 +14,7 @@ report.md and one_scale.png.
 
 from __future__ import annotations
 
+import json
 import time
 
 from _args import ACTUATORS, KNOBS, ROOT, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in, shown
@@ -139,7 +140,9 @@ def _run(args, sj) -> int:
     sj.io.atomic_write_json(args.out / "summary.json", summary)
     sj.io.atomic_write_text(args.out / "report.md", _report_md(summary, args.actuator))
     results_in(args.out)
-    figure(PROG, args.out / "one_scale.png", lambda path: figure_margin(summary, path))
+    prob = ROOT / "results" / "probability" / f"{args.actuator}_{args.knob}" / "summary.json"  # probability.py's, where it ran
+    rows = json.loads(prob.read_text())["results"] if prob.exists() else None
+    figure(PROG, args.out / "one_scale.png", lambda path: figure_margin(summary, path, rows))
     print(m.headline())
     print(f"results in {shown(args.out)}")
     return 0

@@ -153,9 +153,9 @@ def _report(rows: list, head: str) -> str:
     lines = [
         f"# {head}",
         "",
-        "| value | proven upper | estimate | 95% interval | method | simulations | boxes (undecided) | fixpoints | s |",
+        "| value | proven upper | estimate | 95% interval | method | simulations | crude MC (CP95) | boxes (undecided) | fixpoints | s |",
     ]
-    lines.append("|---|---|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         undecided = sum(b["status"] != "certified" for b in r["boxes"])
         c = r.get("crude")

@@ -308,10 +308,12 @@ def figure_sweep(rows: list, what: str, path, note: str = "") -> Path:
     return save_figure(fig, path)
 
 
-def figure_margin(summary: dict, path) -> Path:
+def figure_margin(summary: dict, path, probability: list | None = None) -> Path:
     """The margin on one scale (docs/design.md section 11): the knob axis with the certified range,
     the undecided band and the falsified range, the Monte Carlo violation probability with its
-    Clopper-Pearson 95% bound; and the counterexample's s(t) against the band."""
+    Clopper-Pearson 95% bound; and the counterexample's s(t) against the band. ``probability``:
+    the results of ``sj.failure_probability`` along the same knob (``FailureProbability.to_dict``),
+    drawn on a second, logarithmic axis: the proven bound and the estimate with its 95% interval."""
     fig, (ax1, ax2) = _subplots(1, 2, figsize=(12, 4.2))
     knob, lo, up = summary["knob"], summary["lower"], summary["upper"]
     rows = summary["probability"]
@@ -337,6 +339,24 @@ def figure_margin(summary: dict, path) -> Path:
     )
     ax1.legend(fontsize=7, loc="upper left")
     ax1.grid(alpha=0.3)
+    if probability:
+        floor = 1e-9  # a zero is drawn on the axis' floor
+        ax3 = ax1.twinx()
+        v = [r["value"] for r in probability]
+        up_p = [max(r["upper"], floor) for r in probability]
+        est = [max(r["estimate"], floor) for r in probability]
+        err = [
+            [e - max(r["ci95"][0], floor) for e, r in zip(est, probability)],
+            [max(r["ci95"][1], floor) - e for e, r in zip(est, probability)],
+        ]
+        ax3.plot(v, up_p, "v--", color="tab:red", label="proven bound on P(some x0 fails) (right axis)")
+        ax3.errorbar(
+            v, est, yerr=err, fmt="o", color="tab:blue", capsize=3, label="estimate of P(p, x0 fails), 95% (right axis; 0 at 1e-9)"
+        )
+        ax3.set_yscale("log")
+        ax3.set_ylim(floor, 1.5)
+        ax3.set_ylabel("probability of failure, log [-]")
+        ax3.legend(fontsize=7, loc="center left")
     cex = summary["counterexample"]
     band = summary["band"]
     if cex is not None:

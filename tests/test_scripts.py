@@ -375,3 +375,13 @@ def test_probability_py_finds_where_the_probability_crosses_each_level():
     assert hits["estimate_0.0001"]["between"] == [1.35, 1.4] and 1.35 < x < 1.4
     assert abs(math.log(1e-4 / 2e-5) / math.log(4e-4 / 2e-5) - (x - 1.35) / 0.05) < 1e-12
     assert hits["estimate_0.01"] is None and hits["upper_0.01"] is None  # the bound starts above 1e-2
+
+
+def test_probability_py_report_rows_have_the_columns_of_its_header():
+    import json
+
+    from probability import _report
+
+    rows = json.loads((ROOT / "results" / "probability" / "deadzone_spread" / "summary.json").read_text())["results"]
+    table = [line for line in _report(rows, "head").splitlines() if line.startswith("|")]
+    assert len(table) == 2 + len(rows) and len({line.count(" | ") for line in table if "---" not in line}) == 1
