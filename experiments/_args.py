@@ -221,9 +221,12 @@ class Steps:
         if not same:
             shutil.rmtree(self.dir, ignore_errors=True)
 
-    def kept(self) -> int:
-        """The finished steps and the unfinished ones with a state kept (``part``)."""
-        return len(list(self.dir.glob("step_*.pkl"))) + len(list(self.dir.glob("part_*.pkl"))) if self.dir.is_dir() else 0
+    def kept(self) -> tuple[int, int]:
+        """(the finished steps kept, the unfinished ones with their work so far kept (``part``))."""
+        if not self.dir.is_dir():
+            return 0, 0
+        done = {p.name.removeprefix("step_") for p in self.dir.glob("step_*.pkl")}
+        return len(done), sum(p.name.removeprefix("part_") not in done for p in self.dir.glob("part_*.pkl"))
 
     def __call__(self, key: str, compute):
         path = self.dir / f"step_{key}.pkl"
@@ -255,13 +258,12 @@ class Steps:
         return state, keep
 
     def interrupted(self, prog: str) -> str | None:
-        """The line an interruption prints, None when no step was kept (``guarded``'s default)."""
-        n = self.kept()
-        return (
-            f"{prog}: interrupted: {n} finished or partial step(s) kept in {shown(self.dir)}; rerun the same command to resume them"
-            if n
-            else None
-        )
+        """The line an interruption prints, None when nothing was kept (``guarded``'s default)."""
+        done, parts = self.kept()
+        if not done + parts:
+            return None
+        more = f" and the work so far of {parts} unfinished one(s)" if parts else ""
+        return f"{prog}: interrupted: {done} finished step(s){more} kept in {shown(self.dir)}; rerun the same command to resume them"
 
     def finished(self) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)

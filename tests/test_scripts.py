@@ -357,7 +357,7 @@ def test_probability_py_interrupted_keeps_the_boxes_decided_and_resumes_them(tmp
     monkeypatch.setattr(sj, "failure_probability", failure_probability)
     out = tmp / "out"
     code, _, err = run_main(probability.main, "--values", "1.3", "--out", out, capsys=capsys)
-    assert code == 130 and "1 finished or partial step(s) kept" in err, err
+    assert code == 130 and "0 finished step(s) and the work so far of 1 unfinished one(s) kept" in err, err
     code, stdout, err = run_main(probability.main, "--values", "1.3", "--out", out, capsys=capsys)
     assert code == 0, err
     assert seen == [None, {"tiles": ["a box"], "spent": {"fixpoints": 1, "cells": 10, "seconds": 5.0}}]
