@@ -806,6 +806,7 @@ def uncertified_boxes(
         p_lo = np.concatenate([np.atleast_1d(np.asarray(u.lo, float)) for u in exact.values()])
         p_hi = np.concatenate([np.atleast_1d(np.asarray(u.hi, float)) for u in exact.values()])
         width = np.where(hi0 > lo0, hi0 - lo0, 1.0)
+        free = p_hi > p_lo  # a coordinate with a set of one value is never halved: both halves would hold all its mass
 
         def mass(lo, hi):
             m = fractions.Fraction(1)
@@ -845,22 +846,27 @@ def uncertified_boxes(
                 )
             if not open_:
                 break
-            splittable = [t for t in open_ if t["depth"] < max_depth]
+            splittable = [t for t in open_ if t["depth"] < max_depth] if free.any() else []
             if upper <= target:
                 stopped = f"the undecided mass is at most the target {target:g}"
                 break
             if not splittable:
-                stopped = f"every undecided box is {max_depth} halvings of P deep (max_depth)"
+                stopped = (
+                    f"every undecided box is {max_depth} halvings of P deep (max_depth)"
+                    if free.any()
+                    else "P is a single point: nothing to halve"
+                )
                 break
             if time.perf_counter() - t0 >= budget_s:
                 stopped = f"the budget of {budget_s:g} s ran out"
                 break
             box = max(splittable, key=lambda t: t["mass"])
             lo, hi = box["lo"], box["hi"]
-            if box["hint"] is not None:
-                k, excess = _split(sts, scenario, full, lo, hi, width, *box["hint"], sts.eps_max, region.hi[0])
-            else:  # the fixpoint's budget ended it: halve the widest coordinate against P
-                k, excess = int(np.argmax((hi - lo) / width)), (0.0, 0.0)
+            k, excess = (
+                (-1, None) if box["hint"] is None else _split(sts, scenario, full, lo, hi, width, *box["hint"], sts.eps_max, region.hi[0])
+            )
+            if k < 0 or not free[k]:  # a budget ended the fixpoint, or a set of one value was picked: the widest coordinate against P
+                k, excess = int(np.argmax(np.where(free, (hi - lo) / width, -1.0))), (0.0, 0.0)
             halves = _halves(lo, hi, k)
             if not _cover(lo, hi, *halves):
                 raise RuntimeError(f"the halves of a box of P along {names[k]} do not cover it: report this as a bug")

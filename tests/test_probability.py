@@ -1,6 +1,8 @@
 """The probability of failure: subset simulation against exact probabilities, the branch and bound's
 tiling of P (planted fixpoints), and the bound and the estimate together (planted failures)."""
 
+import dataclasses
+import fractions
 import math
 
 import numpy as np
@@ -253,3 +255,14 @@ def test_the_performance_function_is_above_one_exactly_where_a_draw_leaves_the_b
     leaves = M.excursions(pt, flat, x0, 2.0) > 0
     assert 0 < leaves.sum() < len(leaves)  # both kinds of draw are there
     assert np.array_equal(g > 1, leaves) and np.all(g[~leaves] >= 0)
+
+
+def test_a_parameter_known_exactly_is_never_halved(monkeypatch):
+    """A set of one value (rho = 0) along which P would be halved gives two halves with all its
+    mass each; the engine halves only the other coordinates, so the masses still sum to 1."""
+    sc = dataclasses.replace(sj.paper_scenario("deadzone"), plant=sj.robot_arm(rho=0.0))
+    names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    _planted(monkeypatch, sc, (lo + 0.3 * (hi - lo),) * 2, along=names.index("a3"))  # _split picks a3, a point
+    out = R.uncertified_boxes(sc, dt=1e-3, spread=1.3, max_depth=4)
+    assert out["upper"] == fractions.Fraction(1, 16) and sum(b["mass"] for b in out["boxes"]) == 1
+    assert all(b["lo"][names.index("a3")] == lo[names.index("a3")] for b in out["boxes"])
