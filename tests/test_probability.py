@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 from cases import mutant
+from cli_helpers import ROOT
 
 import sandwich_jax as sj
 from sandwich_jax import _probability as Pr, _reach as R
@@ -266,3 +267,39 @@ def test_a_parameter_known_exactly_is_never_halved(monkeypatch):
     out = R.uncertified_boxes(sc, dt=1e-3, spread=1.3, max_depth=4)
     assert out["upper"] == fractions.Fraction(1, 16) and sum(b["mass"] for b in out["boxes"]) == 1
     assert all(b["lo"][names.index("a3")] == lo[names.index("a3")] for b in out["boxes"])
+
+
+def test_the_probability_along_the_period_knob_scales_the_period_not_the_sets(monkeypatch):
+    """knob="dt": the branch and bound runs at the value's period on the design sets (spread 1)."""
+    seen = []
+    real = R.uncertified_boxes
+
+    def spy(sc, *, dt, spread, spreads, **kw):
+        seen.append((dt, spread, spreads))
+        return real(sc, dt=dt, spread=spread, spreads=spreads, **kw)
+
+    sc = sj.paper_scenario("deadzone")
+    _, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.0, ()))
+    _planted(monkeypatch, sc, (lo + 0.3 * (hi - lo),) * 2)
+    monkeypatch.setattr(Pr, "uncertified_boxes", spy)
+    monkeypatch.setattr(Pr, "performance", lambda pt, flat, x0, horizon: np.full(len(flat), 0.5))
+    res = sj.failure_probability(sc, 2e-3, knob="dt", max_depth=2, draws=100, subset_n=100, replicas=2)
+    assert seen == [(2e-3, 1.0, None)] and res.knob == "dt" and res.dt == 2e-3 and res.upper == pytest.approx(0.25, rel=1e-12)
+    assert "At dt = 0.002" in res.summary()
+
+
+def test_the_margin_figure_draws_the_probability_on_a_second_log_axis(monkeypatch, tmp_path):
+    import json
+
+    from sandwich_jax import plotting
+
+    summary = json.loads((ROOT / "results" / "margin" / "deadzone_spread" / "summary.json").read_text())
+    rows = json.loads((ROOT / "results" / "probability" / "deadzone_spread" / "summary.json").read_text())["results"]
+    figs = []
+    monkeypatch.setattr(plotting, "save_figure", lambda fig, path: figs.append(fig) or path)
+    plotting.figure_margin(summary, tmp_path / "a.png")
+    plotting.figure_margin(summary, tmp_path / "b.png", rows)
+    plain, with_p = (len(f.axes) for f in figs)
+    right = figs[1].axes[-1]
+    assert with_p == plain + 1 and right.get_yscale() == "log" and "probability of failure" in right.get_ylabel()
+    assert [tuple(line.get_xdata()) for line in right.get_lines()][0] == tuple(r["value"] for r in rows)
