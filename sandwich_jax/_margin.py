@@ -324,7 +324,8 @@ def performance(pt: _Point, flat: np.ndarray, x0, horizon: float, late: float = 
     width = np.maximum(m["width_upper"], m["width_lower"])
     s = np.abs(np.asarray(rec["s"], float))
     settled = np.where(t[None, :] >= late, np.where(np.isfinite(s), s, 0.0), 0.0).max(1) / band
-    g = np.where(m["reached"] & (width > band), width / band, np.minimum(settled, 1.0))
+    fails = np.maximum(width / band, np.nextafter(1.0, 2.0))  # > 1 even where width / band rounds to 1
+    g = np.where(m["reached"] & (width > band), fails, np.minimum(settled, 1.0))
     return np.where(m["nonfinite"], np.inf, g)
 
 

@@ -1,4 +1,4 @@
-"""The probability of failure on the margin's scale (docs/design.md section 11): at a knob value,
+"""The probability of failure on the margin's scale (docs/design.md section 12): at a knob value,
 a PROVEN upper bound and an estimate, about the margin's property and its band.
 
 Draws: p uniform in the box P(k) (independent coordinates, the Monte Carlo's "uniform" sampling)
@@ -198,6 +198,7 @@ def failure_probability(
         out["cov"] = math.sqrt((1 - p) / (p * draws)) if failures else math.nan
         if failures < FEW:
             say(f"stratified sampling saw {failures} failures (< {FEW}): subset simulation")
+            missed = g.missed  # of the draws above; subset simulation's own misses are counted as failing too
             sus = subset_simulation(g, g.dim, n=subset_n, replicas=replicas, seed=seed, progress=say)
             stalled = sum(not r for r in sus.reached)
             if stalled or not lo <= sus.estimate <= hi:  # a guard: it must agree with the exact interval
@@ -215,7 +216,7 @@ def failure_probability(
                     "simulations": draws + sus.simulations,
                     "cov": sus.cov,
                 }
-        missed = g.missed
+        missed = missed if failures < FEW else g.missed
     if crude:
         g = _performance(pt, [{"lo": tiling["p_lo"], "hi": tiling["p_hi"], "mass": 1}], tiling["p_lo"], tiling["p_hi"], horizon)
         say(f"crude Monte Carlo for comparison: {crude} draws over all of P")

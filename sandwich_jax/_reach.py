@@ -777,7 +777,7 @@ def uncertified_boxes(
     keep=None,
     resume: dict | None = None,
 ) -> dict:
-    """The branch and bound over P as an anytime engine (docs/design.md section 11): a tiling of
+    """The branch and bound over P as an anytime engine (docs/design.md section 12): a tiling of
     the box P (the sets scaled by ``spread``, ``spreads``) into boxes that the layer fixpoint
     certified and boxes it did not. It certifies P, then halves the undecided box of largest mass
     (along the coordinate ``_split`` picks from the failing cell, or the widest one where a budget
@@ -798,6 +798,8 @@ def uncertified_boxes(
     spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
     check_positive_sets(scenario, spread, dict(spreads))
     shape = tuple(int(g) for g in np.broadcast_to(np.asarray(grid), (2,)))
+    if not (isinstance(max_depth, int) and not isinstance(max_depth, bool) and max_depth >= 0):
+        raise ValueError(f"max_depth={max_depth!r} is invalid: give the most halvings of P, an integer >= 0")
     t0 = time.perf_counter()
     with jax.enable_x64(True):
         sts, full, region, b1 = _setup(scenario, float(dt), float(spread), spreads)

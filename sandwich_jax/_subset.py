@@ -1,5 +1,5 @@
 """Subset simulation (Au & Beck 2001) of a small probability P(g(u) > threshold), u uniform in the
-unit hypercube (docs/design.md section 11), for any batched performance function g.
+unit hypercube (docs/design.md section 12), for any batched performance function g.
 
 The rare event is reached through nested events F_0 ⊃ F_1 ⊃ ... with F_i = {g >= b_i}: level 0
 draws n points; each level keeps the n p0 points of largest g as seeds (b_i: the smallest of
@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.special import ndtr
+from scipy.stats import t as student_t
 
 STALL = 1e-3  # a level that rises by less than this, relative, ends the replica
 
@@ -34,7 +35,8 @@ STALL = 1e-3  # a level that rises by less than this, relative, ends the replica
 class SubsetResult:
     """The estimate of P(g > threshold): ``estimate`` (the replicas' mean), ``replicas`` (each one's
     estimate), ``cov`` (the coefficient of variation of the mean, from the replicas' spread; NaN for
-    one replica or a zero mean), ``ci95`` (the mean +- 1.96 standard errors, clipped to [0, 1]),
+    one replica or a zero mean), ``ci95`` (approximate: the mean +- Student's t_{0.975, R-1} standard
+    errors of the R replicas, clipped to [0, 1]),
     ``simulations`` (calls of g, summed over the rows), ``levels`` (per replica, the conditional
     levels above level 0), ``thresholds`` (per replica, b_1, b_2, ...), ``reached`` (per replica:
     n p0 samples passed the threshold within ``max_levels``; where not, the levels stopped rising
@@ -102,6 +104,7 @@ def subset_simulation(
         raise ValueError(f"dim={dim!r} is invalid: give the number of coordinates, an integer >= 1")
     chain = round(1 / p0)
     key = jax.random.PRNGKey(seed)
+    ties = jax.random.fold_in(key, 2**31 - 1)
     evaluate = lambda xi: np.asarray(g(ndtr(xi).reshape(-1, dim)), np.float64)
     with jax.enable_x64(True):
         key, k0 = jax.random.split(key)
@@ -138,7 +141,9 @@ def subset_simulation(
             for r, v in zip(rows, b):
                 thresholds[r].append(float(v))
             factor[rows] *= (values[rows] >= b[:, None]).sum(1) / n
-            order = np.argsort(-values[rows], axis=1, kind="stable")[:, :seeds]
+            # ties at b broken at random, not by index (a key of their own: the moves' keys stay as they are)
+            tie = np.asarray(jax.random.uniform(jax.random.fold_in(ties, level), values[rows].shape))
+            order = np.lexsort((tie, -values[rows]), axis=1)[:, :seeds]
             state = np.take_along_axis(xi[rows], order[..., None], axis=1)
             state_g = np.take_along_axis(values[rows], order, axis=1)
             grown, grown_g = [state], [state_g]
@@ -157,12 +162,13 @@ def subset_simulation(
             xi[rows] = np.concatenate(grown, axis=1)
             values[rows] = np.concatenate(grown_g, axis=1)
     mean = float(estimate.mean())
+    half = float(student_t.ppf(0.975, replicas - 1)) if replicas > 1 else math.nan  # the replicas' mean: Student's t
     se = float(estimate.std(ddof=1) / math.sqrt(replicas)) if replicas > 1 else math.nan
     return SubsetResult(
         estimate=mean,
         replicas=tuple(float(v) for v in estimate),
         cov=se / mean if mean > 0 and replicas > 1 else math.nan,
-        ci95=(max(0.0, mean - 1.96 * se), min(1.0, mean + 1.96 * se)) if replicas > 1 else (math.nan, math.nan),
+        ci95=(max(0.0, mean - half * se), min(1.0, mean + half * se)) if replicas > 1 else (math.nan, math.nan),
         simulations=int(sims),
         levels=tuple(len(t) for t in thresholds),
         thresholds=tuple(tuple(t) for t in thresholds),
