@@ -240,12 +240,15 @@ class Steps:
         if not (self.dir / "stamp.pkl").exists():
             self.sj.io.atomic_write_bytes(self.dir / "stamp.pkl", pickle.dumps(self.stamp))
         self.sj.io.atomic_write_bytes(path, pickle.dumps(value))
+        (self.dir / f"part_{key}.pkl").unlink(missing_ok=True)  # the step is done: its work on the way is not needed
         return value
 
     def part(self, key: str):
         """(the state kept of the unfinished step ``key``, or None; a function that keeps a newer one)."""
         path = self.dir / f"part_{key}.pkl"
         try:
+            if (self.dir / f"step_{key}.pkl").exists():  # finished: nothing on the way to resume
+                raise FileNotFoundError
             state = pickle.loads(path.read_bytes())
         except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
             state = None

@@ -385,3 +385,18 @@ def test_probability_py_report_rows_have_the_columns_of_its_header():
     rows = json.loads((ROOT / "results" / "probability" / "deadzone_spread" / "summary.json").read_text())["results"]
     table = [line for line in _report(rows, "head").splitlines() if line.startswith("|")]
     assert len(table) == 2 + len(rows) and len({line.count(" | ") for line in table if "---" not in line}) == 1
+
+
+def test_a_finished_step_drops_its_work_on_the_way(tmp):
+    """Steps.part's state serves only an unfinished step: once the step is kept, the state is gone
+    and part() offers nothing to resume."""
+    from _args import Steps
+
+    steps = Steps(tmp / "out", {"a": 1}, sj)
+    state, keep = steps.part("v")
+    assert state is None
+    keep({"tiles": [1]})
+    assert Steps(tmp / "out", {"a": 1}, sj).part("v")[0] == {"tiles": [1]} and steps.kept() == (0, 1)
+    assert steps("v", lambda: 42) == 42 and steps.kept() == (1, 0)
+    assert steps.part("v")[0] is None and not (tmp / "out" / "partial" / "part_v.pkl").exists()
+    assert Steps(tmp / "out", {"a": 2}, sj).kept() == (0, 0)  # other options: nothing kept
