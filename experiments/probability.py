@@ -82,53 +82,6 @@ def _margin_marks(actuator: str, knob: str) -> dict:
     return {k: s[k] for k in ("lower", "upper") if isinstance(s.get(k), (int, float))}
 
 
-def _figure(rows: list, marks: dict, title: str, label: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
-    from sandwich_jax.plotting import save_figure
-
-    floor = 1e-9  # a zero is drawn on the axis' floor
-    at = lambda v: max(v, floor)
-    fig = Figure(figsize=(7.5, 4.8))
-    ax = fig.subplots()
-    k = [r["value"] for r in rows]
-    ax.plot(k, [at(r["upper"]) for r in rows], "v-", color="tab:red", label="proven upper bound on P(some x0 in X0 fails)")
-    est = [at(r["estimate"]) for r in rows]
-    err = [[e - at(r["ci95"][0]) for e, r in zip(est, rows)], [at(r["ci95"][1]) - e for e, r in zip(est, rows)]]
-    ax.errorbar(k, est, yerr=err, fmt="o", color="tab:blue", capsize=3, label="estimate of P(p, x0 fails), 95% interval (0: drawn at 1e-9)")
-    crude = [r for r in rows if r.get("crude")]
-    if crude:
-        c_at = [at(r["crude"]["fraction"]) for r in crude]
-        c_err = [[c - at(r["crude"]["ci95"][0]) for c, r in zip(c_at, crude)], [at(r["crude"]["ci95"][1]) - c for c, r in zip(c_at, crude)]]
-        n = crude[0]["crude"]["n"]
-        ax.errorbar(
-            [r["value"] for r in crude],
-            c_at,
-            yerr=c_err,
-            fmt="s",
-            mfc="none",
-            color="0.4",
-            capsize=3,
-            label=f"crude Monte Carlo, {n} draws over P, CP95",
-        )
-    for name, colour in (("lower", "tab:green"), ("upper", "k")):
-        if name in marks:
-            words = "certified (margin's lower)" if name == "lower" else "falsified (margin's upper)"
-            ax.axvline(marks[name], color=colour, ls="--", lw=0.9, label=f"{words}: {marks[name]:.4g}")
-    ax.set_yscale("log")
-    ax.set_ylim(floor, 1.5)
-    ax.set_xlabel(label)
-    ax.set_ylabel("probability of leaving the band |s| <= eps^max [-]")
-    ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    save_figure(fig, path)
-
-
 def crossings(rows: list) -> dict:
     """The "probabilistic margins": where the estimate crosses 1e-6, 1e-4 and 1e-2 and where the
     proven bound crosses 1e-2 along the knob values, each as [last value below, first value at or
@@ -177,6 +130,8 @@ def _report(rows: list, head: str) -> str:
 
 
 def _run(args, sj) -> int:
+    from sandwich_jax.plotting import figure_probability
+
     options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     step = Steps(args.out, options, sj)
     _steps.append(step)
@@ -213,7 +168,8 @@ def _run(args, sj) -> int:
     step.finished()
     results_in(args.out)
     label = sj.knobs.KNOBS[args.knob].label
-    figure(PROG, args.out / "probability.png", lambda path: _figure(rows, _margin_marks(args.actuator, args.knob), head, label, path))
+    marks = _margin_marks(args.actuator, args.knob)
+    figure(PROG, args.out / "probability.png", lambda path: figure_probability(rows, marks, head, label, path))
     return 0
 
 

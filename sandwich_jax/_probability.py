@@ -187,18 +187,16 @@ def failure_probability(
     out = {"estimate": 0.0, "ci95": (0.0, 0.0), "method": "proven: every box certified", "simulations": 0, "cov": 0.0}
     failures = missed = 0
     if open_:
-        g = _performance(pt, open_, tiling["p_lo"], tiling["p_hi"], horizon)
+        g = _Draws(pt, open_, tiling["p_lo"], tiling["p_hi"], horizon)
         u = np.random.default_rng(seed).uniform(size=(draws, g.dim))
         say(f"stratified sampling: {draws} draws in the undecided {m_u:.3g} of P")
-        values = g(u)
-        failures = int((values > 1).sum())
+        failures, missed = int((g(u) > 1).sum()), g.missed  # misses of these draws (those of subset simulation fail too, uncounted)
         lo, hi = clopper_pearson_interval(failures, draws)
         out = {"estimate": m_u * failures / draws, "ci95": (m_u * lo, m_u * hi), "method": "stratified", "simulations": draws}
         p = failures / draws
         out["cov"] = math.sqrt((1 - p) / (p * draws)) if failures else math.nan
         if failures < FEW:
             say(f"stratified sampling saw {failures} failures (< {FEW}): subset simulation")
-            missed = g.missed  # of the draws above; subset simulation's own misses are counted as failing too
             sus = subset_simulation(g, g.dim, n=subset_n, replicas=replicas, seed=seed, progress=say)
             stalled = sum(not r for r in sus.reached)
             if stalled or not lo <= sus.estimate <= hi:  # a guard: it must agree with the exact interval
@@ -216,9 +214,8 @@ def failure_probability(
                     "simulations": draws + sus.simulations,
                     "cov": sus.cov,
                 }
-        missed = missed if failures < FEW else g.missed
     if crude:
-        g = _performance(pt, [{"lo": tiling["p_lo"], "hi": tiling["p_hi"], "mass": 1}], tiling["p_lo"], tiling["p_hi"], horizon)
+        g = _Draws(pt, [{"lo": tiling["p_lo"], "hi": tiling["p_hi"], "mass": 1}], tiling["p_lo"], tiling["p_hi"], horizon)
         say(f"crude Monte Carlo for comparison: {crude} draws over all of P")
         k = int((g(np.random.default_rng([seed, 1]).uniform(size=(crude, g.dim))) > 1).sum())
         crude_row = {"n": crude, "failures": k, "fraction": k / crude, "ci95": list(clopper_pearson_interval(k, crude))}
@@ -240,7 +237,7 @@ def failure_probability(
     )
 
 
-class _performance:
+class _Draws:
     """g(u) (``_margin.performance``: > 1 exactly where the draw fails) of the draw that the uniform
     numbers u (k, 1 + P + 2K) make in the undecided boxes ``open_`` (module docstring), clipped to P."""
 

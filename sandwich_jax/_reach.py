@@ -904,11 +904,10 @@ def uncertified_boxes(
         "p_lo": p_lo,
         "p_hi": p_hi,
         "boxes": [{k: v for k, v in t.items() if k != "hint"} for t in tiles],
-        "upper": sum((t["mass"] for t in tiles if t["status"] != "certified"), fractions.Fraction(0)),
+        "upper": upper,  # the last round's: the tiles have not changed since
         **spent,
         "band": sts.eps_max,
         "stopped": stopped,
-        "seconds": time.perf_counter() - t0,
     }
 
 

@@ -308,6 +308,64 @@ def figure_sweep(rows: list, what: str, path, note: str = "") -> Path:
     return save_figure(fig, path)
 
 
+PROBABILITY_FLOOR = 1e-9  # the log axis of the probabilities starts here; a zero is drawn on it
+
+
+def _probability_points(ax, rows: list, words: str = "", crude: bool = True) -> None:
+    """``sj.failure_probability`` results (``to_dict``) along a knob on a log axis from
+    PROBABILITY_FLOOR to 1: the proven bound, the estimate with its 95% interval and, with
+    ``crude``, the crude Monte Carlo points with their Clopper-Pearson 95% interval."""
+    at = lambda v: max(v, PROBABILITY_FLOOR)
+
+    def bars(k, mid, ci, **kw):
+        mid = [at(m) for m in mid]
+        ax.errorbar(k, mid, yerr=[[m - at(a) for m, (a, _) in zip(mid, ci)], [at(b) - m for m, (_, b) in zip(mid, ci)]], capsize=3, **kw)
+
+    k = [r["value"] for r in rows]
+    ax.plot(k, [at(r["upper"]) for r in rows], "v-", color="tab:red", label=f"proven upper bound on P(some x0 in X0 fails){words}")
+    bars(
+        k,
+        [r["estimate"] for r in rows],
+        [r["ci95"] for r in rows],
+        fmt="o",
+        color="tab:blue",
+        label=f"estimate of P(p, x0 fails), 95% interval{words} (0: drawn at {PROBABILITY_FLOOR:g})",
+    )
+    seen = [r for r in rows if crude and r.get("crude")]
+    if seen:
+        n = seen[0]["crude"]["n"]
+        bars(
+            [r["value"] for r in seen],
+            [r["crude"]["fraction"] for r in seen],
+            [r["crude"]["ci95"] for r in seen],
+            fmt="s",
+            mfc="none",
+            color="0.4",
+            label=f"crude Monte Carlo, {n} draws over P, CP95{words}",
+        )
+    ax.set_yscale("log")
+    ax.set_ylim(PROBABILITY_FLOOR, 1.5)
+
+
+def figure_probability(rows: list, marks: dict, title: str, label: str, path) -> Path:
+    """The probability of failure along a knob (docs/design.md section 12): the proven bound, the
+    estimate and the crude points (``_probability_points``), with the margin's certified and
+    falsified values ``marks`` ({"lower", "upper"}, where known); ``label``: the knob axis."""
+    fig, ax = _subplots(1, 1, figsize=(7.5, 4.8))
+    _probability_points(ax, rows)
+    for name, colour in (("lower", "tab:green"), ("upper", "k")):
+        if name in marks:
+            words, way = ("certified (margin's lower): <=", -1) if name == "lower" else ("falsified (margin's upper): >=", 1)
+            ax.axvline(marks[name], color=colour, ls="--", lw=0.9, label=f"{words} {outward(marks[name], way)}")  # never past the proof
+    ax.set_xlabel(label)
+    ax.set_ylabel("probability of leaving the band |s| <= eps^max [-]")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def figure_margin(summary: dict, path, probability: list | None = None) -> Path:
     """The margin on one scale (docs/design.md section 11): the knob axis with the certified range,
     the undecided band and the falsified range, the Monte Carlo violation probability with its
@@ -340,21 +398,8 @@ def figure_margin(summary: dict, path, probability: list | None = None) -> Path:
     ax1.legend(fontsize=7, loc="upper left")
     ax1.grid(alpha=0.3)
     if probability:
-        floor = 1e-9  # a zero is drawn on the axis' floor
         ax3 = ax1.twinx()
-        v = [r["value"] for r in probability]
-        up_p = [max(r["upper"], floor) for r in probability]
-        est = [max(r["estimate"], floor) for r in probability]
-        err = [
-            [e - max(r["ci95"][0], floor) for e, r in zip(est, probability)],
-            [max(r["ci95"][1], floor) - e for e, r in zip(est, probability)],
-        ]
-        ax3.plot(v, up_p, "v--", color="tab:red", label="proven bound on P(some x0 fails) (right axis)")
-        ax3.errorbar(
-            v, est, yerr=err, fmt="o", color="tab:blue", capsize=3, label="estimate of P(p, x0 fails), 95% (right axis; 0 at 1e-9)"
-        )
-        ax3.set_yscale("log")
-        ax3.set_ylim(floor, 1.5)
+        _probability_points(ax3, probability, " (right axis)", crude=False)
         ax3.set_ylabel("probability of failure, log [-]")
         ax3.legend(fontsize=7, loc="center left")
     cex = summary["counterexample"]

@@ -303,3 +303,15 @@ def test_the_margin_figure_draws_the_probability_on_a_second_log_axis(monkeypatc
     right = figs[1].axes[-1]
     assert with_p == plain + 1 and right.get_yscale() == "log" and "probability of failure" in right.get_ylabel()
     assert [tuple(line.get_xdata()) for line in right.get_lines()][0] == tuple(r["value"] for r in rows)
+
+
+def test_the_probability_figure_marks_the_margin_without_moving_it_past_the_proof(monkeypatch, tmp_path):
+    from sandwich_jax import plotting
+
+    figs = []
+    monkeypatch.setattr(plotting, "save_figure", lambda fig, path: figs.append(fig) or path)
+    rows = [{"value": 1.3, "upper": 0.01, "estimate": 0.0, "ci95": [0.0, 1e-6], "crude": {"n": 10, "fraction": 0.0, "ci95": [0.0, 0.3]}}]
+    plotting.figure_probability(rows, {"lower": 1.24801, "upper": 1.31347}, "t", "k", tmp_path / "p.png")
+    labels = figs[0].axes[0].get_legend_handles_labels()[1]
+    assert "certified (margin's lower): <= 1.248" in labels and "falsified (margin's upper): >= 1.314" in labels
+    assert figs[0].axes[0].get_yscale() == "log" and any("crude Monte Carlo, 10 draws" in w for w in labels)
