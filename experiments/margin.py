@@ -6,7 +6,8 @@ the largest value CERTIFIED (sj.certify_layer / sj.certify), the smallest FALSIF
 trajectory from X0 that leaves the band after entering the layer, replayed in float64), the gap
 between them, the Monte Carlo violation probability along the knob, and (knob spread) the same
 for each uncertain parameter alone. Writes results/margin/<actuator>_<knob>/: summary.json,
-report.md and one_scale.png.
+report.md, one_scale.png and, for a layer certificate, its file certificate.json and
+certificate.npz (check it with python experiments/check.py FOLDER).
 
     python experiments/margin.py --actuator backlash --knob spread
     python experiments/margin.py --actuator deadzone --knob dt --no-sensitivity
@@ -137,6 +138,9 @@ def _run(args, sj) -> int:
         progress=progress,
     )
     summary = {**m.summary(), "actuator": args.actuator, "environment": sj.results.environment()}
+    if m.certificate is not None and m.certificate.inputs:  # the layer certificate's file, for experiments/check.py
+        m.certificate.save(args.out)
+        summary["certificate_file"] = "certificate.json"
     sj.io.atomic_write_json(args.out / "summary.json", summary)
     sj.io.atomic_write_text(args.out / "report.md", _report_md(summary, args.actuator))
     results_in(args.out)

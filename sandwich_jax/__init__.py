@@ -39,14 +39,13 @@ from ._devices import request_cpu_devices as _request_cpu_devices
 _request_cpu_devices()
 
 TIERS = (
-    ("_version", "_uncertain", "_nonlinearities", "_interval", "_actuators", "_measurement", "_plant", "_bounds"),
+    ("_version", "_io", "_uncertain", "_nonlinearities", "_interval", "_actuators", "_measurement", "_plant", "_bounds"),
     ("_laws", "_controllers"),
     ("_scenario",),
     ("_config", "_limitcycle", "_engine"),
-    ("_envelope", "_report", "_period", "_certify", "_reach", "_subset"),
+    ("_envelope", "_report", "_period", "_certfile", "_certify", "_reach", "_subset"),
     (
         "_devices",
-        "_io",
         "_fingerprint",
         "_cost",
         "_montecarlo",

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _certfile
 from ._bounds import flat_params
 from ._interval import Interval, NoRuleError, inclusion, round_down as _dn, round_up as _up
 from ._laws import law_gains, measured_box
@@ -120,6 +121,14 @@ class Certificate:
     cell_boxes: dict = dataclasses.field(default_factory=dict, repr=False)
     boxes: int = 1  # certify_layer: the boxes of P a fixpoint ran on (a branch and bound over P; 1: P at once)
     scenario: dict = dataclasses.field(default_factory=dict, repr=False)  # the certified scenario's describe(), as JSON reads it
+    inputs: dict = dataclasses.field(default_factory=dict, repr=False)  # certify_layer: every input of the claim, for its file
+
+    def save(self, folder) -> tuple:
+        """Write ``certificate.json`` and ``certificate.npz`` (docs/design.md section 12) of a
+        certified ``certify_layer`` certificate into ``folder``: the claim with its inputs and
+        the invariant, for ``sj.check_certificate`` or ``python experiments/check.py FOLDER``.
+        Returns the two paths."""
+        return _certfile.write(self, folder)
 
     @property
     def allowance(self) -> tuple[float, float]:

@@ -86,6 +86,8 @@ class Margin:
     entering), ``band``, ``knob_value``, ``dt``, ``substeps`` of the float64 replay.
     ``sensitivity``: {parameter: (lower, upper)} with only that parameter's set scaled.
     ``probability``: rows {knob value, n, violations, fraction, cp95, per-run violations}.
+    ``certificate``: the lower value's ``Certificate`` (its ``save`` writes the file that
+    ``sj.check_certificate`` checks); not part of ``summary()``.
     """
 
     knob: str | Knob  # as the caller gave it: a knob's name or the Knob itself (summaries hold its name)
@@ -102,6 +104,7 @@ class Margin:
     seconds: float
     settings: dict
     log: tuple = ()
+    certificate: object = dataclasses.field(default=None, repr=False, compare=False)  # the lower Certificate, for its file (.save)
 
     @property
     def gap(self) -> float:
@@ -748,4 +751,5 @@ def margin(
         seconds=time.perf_counter() - t_start,
         settings=settings,
         log=tuple(lines),
+        certificate=cert,
     )

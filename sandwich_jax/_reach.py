@@ -40,6 +40,7 @@ import time
 import jax
 import numpy as np
 
+from ._certfile import claim_inputs
 from ._certify import U_PIECE, Certificate, check_arguments, command_bounds, cut_pieces, streak_bounds, streak_start
 from ._period import DOWN, FULL_PIECE, UP, ZERO, Region, Setup, is_adaptive, one_period, scaled_sets, state_ends, true_sets
 from ._scenario import Scenario, check_positive_sets, described
@@ -595,8 +596,10 @@ class _Fixpoint:
         )
 
     def ended(self, out: dict) -> dict:
-        """A run's end ``out`` with the enclosures used, the visited cells and the rounds."""
-        return {"evaluated": self.evaluated_n, **out, "visited": self.visited, "rounds": self.rounds}
+        """A run's end ``out`` with the enclosures used, the visited cells, the barrier lines of
+        the columns (``_line``: per side k, d, base, anchor) and the rounds."""
+        lines = {side: {k: v.copy() for k, v in bar.items()} for side, bar in self.barriers.items()}
+        return {"evaluated": self.evaluated_n, **out, "visited": self.visited, "barriers": lines, "rounds": self.rounds}
 
 
 def _enter(grid: _Grid, entry, source, i0, i1, sa, sb) -> None:
@@ -750,6 +753,7 @@ def _certify_layer(sc: Scenario, dt, spread, spreads, shape, refine, max_items, 
         ]
     return {
         **{k: v for k, v in finest.items() if k != "box"},
+        "inputs": claim_inputs(sts, region, b1, names, p_lo, p_hi, spread, spreads),
         "lam1": max(lf["lam1"] for lf in leaves),  # every leaf's <= band
         "lam2": max(lf["lam2"] for lf in leaves),
         "v_bounds": tuple(max(lf["v_bounds"][i] for lf in leaves) for i in range(2)),
@@ -1063,5 +1067,12 @@ def _one_box(sts: Setup, sets, region: Region, b1: float, shape, refine, max_ite
         "reason": reason,
         "v_bounds": (float(vup_hi), float(vdn.max())),
         "region_s": band,
-        "cell_boxes": {"reach": result["visited"], "x1_edges": g.e1, "s_edges": g.es, "v_down": vdn},
+        "cell_boxes": {
+            "reach": result["visited"],
+            "x1_edges": g.e1,
+            "s_edges": g.es,
+            "v_down": vdn,
+            "v_up": float(vup_hi),
+            "barriers": result["barriers"],
+        },
     }

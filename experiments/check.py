@@ -1,0 +1,36 @@
+"""Check a certificate file with the independent checker (docs/design.md section 12).
+
+    python experiments/check.py FOLDER
+
+FOLDER holds certificate.json and certificate.npz (``Certificate.save``, ``experiments/margin.py``)
+and, for a margin, its summary.json with the counterexample. Prints "holds: ..." (exit 0), or the
+first check that fails or "cannot check: ..." (exit 1); a folder it cannot read exits 2. Imports
+neither JAX nor sandwich_jax: it runs in a Python with only NumPy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the checker from this checkout, installed or not
+
+import sandwich_check  # noqa: E402
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("folder", help="the folder with certificate.json and certificate.npz")
+    args = parser.parse_args(argv)
+    try:
+        verdict = sandwich_check.check(args.folder)
+    except sandwich_check.BadInput as e:
+        print(f"check.py: error: {e}", file=sys.stderr)
+        return 2
+    print(verdict.message)
+    return 0 if verdict.holds else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

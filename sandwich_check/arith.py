@@ -1,0 +1,135 @@
+"""Intervals in NumPy float64 with the checker's own directed rounding (no code shared with
+sandwich_jax). Every operation returns an interval that contains (mode OUT) or lies inside (mode
+IN) the exact image of its real arguments, whatever the FPU does near zero: a result closer to
+zero than the smallest normal number moves past +-that number (so a flushed subnormal cannot end
+on the wrong side), and every result at least one ulp outward (inward). sin and cos are trusted to 1 ulp.
+Intervals are pairs (lo, hi) of arrays; an IN interval that would invert is (nan, nan).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+TINY = np.finfo(float).tiny
+_ULP = 2.0**-52  # |x| 2^-52 >= one ulp of a normal x
+OUT, IN = 1, -1
+PI_LO = math.pi  # below pi by 1.2e-16
+
+
+def _pad(x):
+    a = np.minimum(np.abs(x), 1e300)
+    a *= _ULP
+    a += TINY
+    return a
+
+
+def up(x):
+    """An upper bound of the real number whose float64 rounding (or flush to zero) is x: x plus
+    |x| 2^-52 (at least one ulp of x, so the sum, rounded to nearest, is at least x's successor)
+    plus the smallest normal number (for an x near zero, flushed or subnormal); inf stays inf."""
+    x = np.asarray(x, float)
+    return x + _pad(x)
+
+
+def dn(x):
+    x = np.asarray(x, float)
+    return x - _pad(x)
+
+
+def _ends(lo, hi, mode):
+    """Round an exact image's computed ends outward (OUT) or inward (IN, NaN where empty)."""
+    if mode == OUT:
+        return dn(lo), up(hi)
+    lo, hi = up(lo), dn(hi)
+    bad = ~(lo <= hi)
+    return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
+
+
+def point(v):
+    v = np.asarray(v, float)
+    return v, v
+
+
+def add(a, b, mode=OUT):
+    return _ends(a[0] + b[0], a[1] + b[1], mode)
+
+
+def sub(a, b, mode=OUT):
+    return _ends(a[0] - b[1], a[1] - b[0], mode)
+
+
+def neg(a):
+    return -a[1], -a[0]
+
+
+def _prod(x, y):
+    with np.errstate(invalid="ignore"):
+        return np.where((x == 0) | (y == 0), 0.0, x * y)  # 0 * inf = 0 for interval ends
+
+
+def mul(a, b, mode=OUT):
+    p = [_prod(x, y) for x in a for y in b]
+    return _ends(
+        np.minimum(np.minimum(p[0], p[1]), np.minimum(p[2], p[3])), np.maximum(np.maximum(p[0], p[1]), np.maximum(p[2], p[3])), mode
+    )
+
+
+def div(a, b, mode=OUT):
+    """a / b for b > 0 (every divisor here is a positive constant interval)."""
+    if not np.all(b[0] > 0):
+        raise ValueError("division by an interval that is not > 0")
+    q = [x / y for x in a for y in b]
+    return _ends(
+        np.minimum(np.minimum(q[0], q[1]), np.minimum(q[2], q[3])), np.maximum(np.maximum(q[0], q[1]), np.maximum(q[2], q[3])), mode
+    )
+
+
+def sqr(a, mode=OUT):
+    """x^2 over [lo, hi] (its exact image: 0 where the interval holds 0)."""
+    lo2, hi2 = a[0] * a[0], a[1] * a[1]
+    straddles = (a[0] <= 0) & (a[1] >= 0)
+    return _ends(np.where(straddles, 0.0, np.minimum(lo2, hi2)), np.maximum(lo2, hi2), mode)
+
+
+def _holds(lo, hi, phase, mode):
+    """Whether [lo, hi] holds (phase + 2k) pi for an integer k: possibly (OUT) or surely (IN).
+    The divisions by pi err by about 1e-16 relative, far inside the slack of 1e-9 half-turns
+    for the |x| < 1e6 of a grid."""
+    d = 1e-9 if mode == OUT else -1e-9
+    with np.errstate(invalid="ignore"):
+        k_lo = np.ceil((lo / PI_LO - phase) / 2 - d)
+        k_hi = np.floor((hi / PI_LO - phase) / 2 + d)
+    return k_lo <= k_hi
+
+
+def sin(a, mode=OUT):
+    """The image of sin over [lo, hi]: the ends' values, 1 where pi/2 + 2k pi may lie inside
+    (OUT) or surely lies inside (IN), -1 likewise at -pi/2; the ends' sin widened by 2 ulps."""
+    return _trig(a, mode, np.sin, 0.5, -0.5)
+
+
+def cos(a, mode=OUT):
+    return _trig(a, mode, np.cos, 0.0, 1.0)
+
+
+def _trig(a, mode, fn, top, bottom):
+    fa, fb = fn(a[0]), fn(a[1])
+    lo, hi = np.minimum(fa, fb), np.maximum(fa, fb)
+    lo, hi = (dn(dn(lo)), up(up(hi))) if mode == OUT else (up(up(lo)), dn(dn(hi)))
+    hi = np.where(_holds(a[0], a[1], top, mode), 1.0, np.minimum(hi, 1.0))
+    lo = np.where(_holds(a[0], a[1], bottom, mode), -1.0, np.maximum(lo, -1.0))
+    if mode == IN:
+        bad = ~(lo <= hi)
+        return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
+    return lo, hi
+
+
+def hull(a, b):
+    return np.minimum(a[0], b[0]), np.maximum(a[1], b[1])
+
+
+def mag(a):
+    """max |x| over the interval."""
+    return np.maximum(np.abs(a[0]), np.abs(a[1]))

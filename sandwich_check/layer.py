@@ -1,0 +1,487 @@
+"""The layer invariant of one box of P, re-derived and checked (docs/design.md section 12).
+
+The file gives, on a grid of the plane (x1, s) (s = c1 x1 + c2 x2, (2.5)), the kept cells and per
+column an upper and a lower barrier line L(x1) = base +- k d (x1 - anchor). The claim: every
+sample x_k after entering the layer lies in a kept cell and, for every column holding x1_k, within
+that column's lines. This module derives each kept cell's one-period enclosure with its own
+arithmetic and checks, cell by cell:
+
+1. X0 is covered: every cell that meets {|x1| <= b1, |s| <= eps(y)} (3.9)-(3.11) is kept, and its s
+   range lies within its column's lines;
+2. every kept cell keeps s in [-band, band] over its whole period, and its next sample on the grid;
+3. the lines' lemma: a sample of a kept cell within a line stays within it at the next sample,
+   min(0, s_top - min L) + Ts (sup S - k inf d x2) <= 0 (upper; the lower one mirrored), with
+   S = s' (2.5) over the period and x1 moving by Ts x2;
+4. every image: its s range cut to its own column's lines lies within the lines of each other
+   column it reaches, and every cell it meets there within those lines is kept.
+
+The enclosure of a kept cell (the items: sign classes of y per channel, y pieces, the law's three
+cases, pieces of the held command): the controller's boxes Q(y) over the y piece (outer hull,
+inner intersection), the law's gains over them (the command lies in [theta K_in (1 - rtol),
+theta K_out (1 + rtol)]), the actuator's input set U, the a-priori enclosure R of the period
+(R' = X + [0, Ts] F(R, P, U) inside R), and S over R x P x U. An item whose image leaves the band
+is halved along its widest y channel, up to six times.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+import os
+
+import numpy as np
+
+from .arith import IN, OUT, add, dn, mul, point, up
+from .model import Claim, h_robot, input_set, state_end
+
+Y_PIECE = 0.5  # y pieces per channel, in units of 2 m rho (the width of one Q_i)
+U_PIECE = 5.0  # pieces of the held command's magnitude
+DEPTH = 6  # halvings of an item's y box
+ROUNDS = 8  # rounds of the a-priori enclosure
+PARALLEL_CELLS = 20_000  # kept cells from which the enclosures run in a process per core
+
+
+class Failed(Exception):
+    """A check that fails: the message names the cell, the box of P and the inequality."""
+
+
+def _strip(c, lo, hi, sa, sb):
+    """The box [lo, hi] (x1, x2) cut to sa <= c1 x1 + c2 x2 <= sb, rounded outward."""
+    c1, c2 = c
+    x2_lo = np.maximum(lo[1], dn(dn(sa - up(c1 * hi[0])) / c2))
+    x2_hi = np.minimum(hi[1], up(up(sb - dn(c1 * lo[0])) / c2))
+    x1_lo = np.maximum(lo[0], dn(dn(sa - up(c2 * x2_hi)) / c1))
+    x1_hi = np.minimum(hi[0], up(up(sb - dn(c2 * x2_lo)) / c1))
+    return (x1_lo, x2_lo), (x1_hi, x2_hi)
+
+
+def _s_of(c, x1, x2, r):
+    return r(r(c[0] * x1) + r(c[1] * x2))
+
+
+def _classes(lo, hi, m_r, m_l, b_r, b_l):
+    """Per sign class of y = phi(x) (2.2) on one channel: (possible, y_lo, y_hi) over x in [lo, hi]
+    and breakpoints in the boxes b_r, b_l."""
+    (br_lo, br_hi), (bl_lo, bl_hi) = b_r, b_l
+    return {
+        1: (hi > br_lo, np.maximum(0.0, dn(m_r * dn(lo - br_hi))), up(m_r * up(hi - br_lo))),
+        -1: (lo < -bl_lo, dn(m_l * dn(lo + bl_lo)), np.minimum(0.0, up(m_l * up(hi + bl_hi)))),
+        0: ((hi >= -bl_hi) & (lo <= br_hi), np.zeros_like(lo), np.zeros_like(lo)),
+    }
+
+
+def _pieces(rows, lo, hi, width):
+    """[lo, hi] per row cut in ceil(width) pieces: (row, piece lo, piece hi), the ends exact."""
+    n = np.maximum(1, np.where(hi > lo, np.ceil((hi - lo) / width), 1)).astype(int)
+    rep = np.repeat(np.arange(len(rows)), n)
+    k = np.arange(len(rep)) - np.repeat(np.cumsum(n) - n, n)
+    a, b, m = lo[rep], hi[rep], n[rep]
+    edge = lambda j: np.where(j <= 0, a, np.where(j >= m, b, a + (b - a) * j / np.maximum(m, 1)))
+    return rows[rep], edge(k), edge(k + 1)
+
+
+class Box:
+    """One box of P with its grid, kept cells and lines."""
+
+    def __init__(self, claim: Claim, box: dict, arrays, name: str):
+        self.claim, self.name = claim, name
+        get = lambda key: np.asarray(arrays[f"{box['arrays']}_{key}"])
+        self.e1, self.es, self.kept = get("x1_edges").astype(float), get("s_edges").astype(float), get("kept").astype(bool)
+        self.lines = {
+            side: {p: get(f"{word}_{p}").astype(float) for p in ("k", "d", "base", "anchor")}
+            for side, word in ((1, "upper"), (-1, "lower"))
+        }
+        n1, ns = len(self.e1) - 1, len(self.es) - 1
+        if self.kept.shape != (n1, ns) or any(v.shape != (n1,) for side in self.lines.values() for v in side.values()):
+            raise Failed(f"{name}: the arrays' shapes do not match its grid of {n1} x {ns} cells")
+        if not (np.all(np.diff(self.e1) > 0) and np.all(np.diff(self.es) > 0)):
+            raise Failed(f"{name}: the grid's edges are not increasing")
+        for side in self.lines.values():
+            if not (np.all(np.isin(side["d"], (-1.0, 1.0))) and np.all(~np.isnan(side["k"]) & (side["k"] >= 0))):
+                raise Failed(f"{name}: a barrier line has a slope k < 0 or NaN, or a direction d other than +-1")
+        band, b1 = claim.band, claim.b1
+        if not (self.e1[0] <= -b1 and self.e1[-1] >= b1 and self.es[0] <= -band and self.es[-1] >= band):
+            raise Failed(
+                f"{name}: the grid [{self.e1[0]:.6g}, {self.e1[-1]:.6g}] x [{self.es[0]:.6g}, {self.es[-1]:.6g}] does not hold X0 (|x1| <= {b1:.6g}, |s| <= {band:.6g})"
+            )
+        lo, hi = box["lo"], box["hi"]
+        pair = lambda k: (np.float64(lo[k]), np.float64(hi[k]))
+        vec = lambda k: (np.array([lo[f"{k}1"], lo[f"{k}2"]]), np.array([hi[f"{k}1"], hi[f"{k}2"]]))
+        self.p = {k: pair(k) for k in ("a1", "a2", "a3")}
+        acts = ("mu_r", "mu_l", "beta_r", "beta_l") if claim.inputs["actuator"] == "deadzone" else ("nu", "c_r", "c_l")
+        self.act = {k: pair(k) for k in acts}
+        self.b_r, self.b_l = vec("b_r"), vec("b_l")
+        rho = np.minimum(claim.radius["b_r"], claim.radius["b_l"])
+        self.y_width = Y_PIECE * 2.0 * rho * np.minimum(claim.m_r, claim.m_l)
+
+    # ------------------------------------------------------------------ the enclosure of one period
+
+    def true_end(self, y, cls, end, ch):
+        """An end of the TRUE states consistent with y on channel ch (breakpoints in the box), outward."""
+        cl = self.claim
+        pick = lambda b: (b[0][ch], b[1][ch])
+        return state_end(y, cls, end, OUT, cl.m_r[ch], cl.m_l[ch], pick(self.b_r), pick(self.b_l))
+
+    def items(self, cells):
+        """Every (cell, sign classes, y piece, case) of the cells (flat indices), as arrays."""
+        c, cl = self.claim.c, self.claim
+        ns = len(self.es) - 1
+        i, j = cells // ns, cells % ns
+        x1a, x1b, sa, sb = self.e1[i], self.e1[i + 1], self.es[j], self.es[j + 1]
+        x2a, x2b = dn(dn(sa - up(c[0] * x1b)) / c[1]), up(up(sb - dn(c[0] * x1a)) / c[1])
+        lo, hi = (x1a, x2a), (x1b, x2b)
+        per = [
+            _classes(lo[ch], hi[ch], cl.m_r[ch], cl.m_l[ch], (self.b_r[0][ch], self.b_r[1][ch]), (self.b_l[0][ch], self.b_l[1][ch]))
+            for ch in (0, 1)
+        ]
+        out = []
+        for k1 in (-1, 0, 1):
+            for k2 in (-1, 0, 1):
+                (ok1, a1, b1), (ok2, a2, b2) = per[0][k1], per[1][k2]
+                rows = np.flatnonzero(ok1 & ok2)
+                r1, p1a, p1b = self._cut(rows, a1, b1, 0, k1)
+                r2, p2a, p2b = self._cut(rows, a2, b2, 1, k2)
+                count2 = np.bincount(r2, minlength=len(rows))
+                start2 = np.cumsum(count2) - count2
+                take1 = np.repeat(np.arange(len(r1)), count2[r1])
+                take2 = start2[r1[take1]] + (np.arange(len(take1)) - np.repeat(np.cumsum(count2[r1]) - count2[r1], count2[r1]))
+                at = rows[r1[take1]]
+                for case in (1, 0, -1):
+                    out.append(
+                        {
+                            "cell": cells[at],
+                            "x1a": x1a[at],
+                            "x1b": x1b[at],
+                            "x2a": x2a[at],
+                            "x2b": x2b[at],
+                            "sa": sa[at],
+                            "sb": sb[at],
+                            "ylo": np.stack([p1a[take1], p2a[take2]], 1),
+                            "yhi": np.stack([p1b[take1], p2b[take2]], 1),
+                            "cls": np.tile([k1, k2], (len(at), 1)),
+                            "case": np.full(len(at), case),
+                            "v_a": np.zeros(len(at)),
+                            "v_b": np.full(len(at), np.inf),
+                        }
+                    )
+        return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
+
+    def _cut(self, rows, a, b, ch, cls):
+        """The y pieces of one channel on the rows (a single y = 0 on class 0)."""
+        at = np.arange(len(rows))
+        return _pieces(at, a[rows], b[rows], self.y_width[ch]) if cls else (at, a[rows], b[rows])
+
+    def period(self, it):
+        """The one-period bounds of the items ``it``: which the law can take (``valid``), whether the
+        enclosure is found and the gains bound the command (``ok``), the command's |v| range, S,
+        s and x1 at the sample, x2 over the period."""
+        cl, c = self.claim, self.claim.c
+        cls, case, ylo, yhi = it["cls"], it["case"], it["ylo"], it["yhi"]
+        q = lambda y, end, mode: np.stack([cl.q_box(y[:, ch], cls[:, ch], end, mode, ch) for ch in (0, 1)], 1)
+        q_out = (q(ylo, 0, OUT), q(yhi, 1, OUT))
+        q_in = (q(yhi, 0, IN), q(ylo, 1, IN))
+        in_ok = np.all(q_in[0] <= q_in[1], axis=1)
+        dot = lambda x, r: r(r(c[0] * x[:, 0]) + r(c[1] * x[:, 1]))
+        smax_lo, smax_hi = dot(q_in[1], dn), dot(q_out[1], up)
+        smin_lo, smin_hi = dot(q_out[0], dn), dot(q_in[0], up)
+        tol = cl.case_tol
+        possible = np.where(case > 0, smax_lo < tol, np.where(case < 0, smin_hi > -tol, (smin_lo <= tol) & (smax_hi >= -tol)))
+        # the true states of the item: breakpoints in the box's sets, inside the cell
+        te = lambda y, end: np.stack([self.true_end(y[:, ch], cls[:, ch], end, ch) for ch in (0, 1)], 1)
+        lo = (np.maximum(te(ylo, 0)[:, 0], it["x1a"]), np.maximum(te(ylo, 0)[:, 1], it["x2a"]))
+        hi = (np.minimum(te(yhi, 1)[:, 0], it["x1b"]), np.minimum(te(yhi, 1)[:, 1], it["x2b"]))
+        lo, hi = _strip(c, lo, hi, it["sa"], it["sb"])
+        nonempty = (lo[0] <= hi[0]) & (lo[1] <= hi[1])
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            K_in, K_out = cl.gains(*q_in, IN), cl.gains(*q_out, OUT)
+            up_case = case > 0
+            t1, t2 = cl.theta
+            mag_lo = np.where(up_case, dn(dn(t1 * K_in[0]) * (1 - cl.gain_rtol)), dn(dn(t2 * K_in[1]) * (1 - cl.gain_rtol)))
+            mag_hi = np.where(up_case, up(up(t1 * K_out[0]) * (1 + cl.gain_rtol)), up(up(t2 * K_out[1]) * (1 + cl.gain_rtol)))
+            gains_ok = (case == 0) | (in_ok & (mag_lo > 0) & np.isfinite(mag_lo) & np.isfinite(mag_hi) & (mag_hi >= mag_lo))
+            a, b = np.maximum(mag_lo, it["v_a"]), np.minimum(mag_hi, it["v_b"])
+            in_piece = (case == 0) | ~gains_ok | (a <= b)
+            a, b = np.where(gains_ok, a, 0.0), np.where(gains_ok, b, 0.0)
+            va = np.where(case > 0, a, np.where(case < 0, -b, 0.0))
+            vb = np.where(case > 0, b, np.where(case < 0, -a, 0.0))
+            u = input_set(cl.inputs["actuator"], self.act, case, va, vb)
+            (r_lo, r_hi), found = self.enclose(lo, hi, u)
+            x1r, x2r = (r_lo[0], r_hi[0]), (r_lo[1], r_hi[1])
+            S = add(mul(point(c[0]), x2r), mul(point(c[1]), add(h_robot(x1r, x2r, self.p), u)))
+            ok = found & gains_ok & np.isfinite(S[0]) & np.isfinite(S[1])
+        return {
+            "valid": possible & nonempty & in_piece,
+            "ok": ok,
+            "gains_ok": gains_ok,
+            "mag_lo": a,
+            "mag_hi": b,
+            "S_lo": S[0],
+            "S_hi": S[1],
+            "s_lo": np.maximum(_s_of(c, lo[0], lo[1], dn), it["sa"]),
+            "s_hi": np.minimum(_s_of(c, hi[0], hi[1], up), it["sb"]),
+            "x1_lo": lo[0],
+            "x1_hi": hi[0],
+            "r2_lo": r_lo[1],
+            "r2_hi": r_hi[1],
+        }
+
+    def enclose(self, lo, hi, u):
+        """R with X + [0, Ts] F(R) inside R (then x stays in it over the period): ((lo, hi), found)."""
+        dt = self.claim.dt
+
+        def image(r_lo, r_hi):
+            f1 = (r_lo[1], r_hi[1])
+            f2 = add(h_robot((r_lo[0], r_hi[0]), (r_lo[1], r_hi[1]), self.p), u)
+            step = lambda x_lo, x_hi, f: (dn(x_lo + dn(dt * np.minimum(f[0], 0.0))), up(x_hi + up(dt * np.maximum(f[1], 0.0))))
+            (a1, b1), (a2, b2) = step(lo[0], hi[0], f1), step(lo[1], hi[1], f2)
+            return (a1, a2), (b1, b2)
+
+        def widen(r_lo, r_hi):
+            w = [0.1 * (b - a) + 1e-12 * (1.0 + np.abs(a) + np.abs(b)) for a, b in zip(r_lo, r_hi)]
+            return tuple(a - x for a, x in zip(r_lo, w)), tuple(b + x for b, x in zip(r_hi, w))
+
+        r = widen(*image(lo, hi))
+        best, done = r, np.zeros(len(lo[0]), bool)
+        for _ in range(ROUNDS):
+            n = image(*r)
+            inside = np.all([(n[0][i] >= r[0][i]) & (n[1][i] <= r[1][i]) for i in (0, 1)], axis=0) & ~done
+            best = tuple(tuple(np.where(inside, n[e][i], best[e][i]) for i in (0, 1)) for e in (0, 1))
+            done |= inside
+            g = widen(tuple(np.minimum(n[0][i], r[0][i]) for i in (0, 1)), tuple(np.maximum(n[1][i], r[1][i]) for i in (0, 1)))
+            r = tuple(tuple(np.where(done, r[e][i], g[e][i]) for i in (0, 1)) for e in (0, 1))
+        return best, done
+
+    # ------------------------------------------------------------------ the kept cells' images
+
+    def images(self, cells):
+        """Per kept cell, the hull over its items of S, x2 over the period, s over the period and
+        the next sample's (x1, s) box; raises ``Failed`` where an item's image leaves the band or
+        the grid after every halving (checks 2)."""
+        n = len(self.e1) - 1
+        ns = len(self.es) - 1
+        H = {
+            k: np.full(n * ns, v)
+            for k, v in (
+                ("S_lo", np.inf),
+                ("S_hi", -np.inf),
+                ("r2_lo", np.inf),
+                ("r2_hi", -np.inf),
+                ("x1n_lo", np.inf),
+                ("x1n_hi", -np.inf),
+                ("sn_lo", np.inf),
+                ("sn_hi", -np.inf),
+            )
+        }
+        dt, band = self.claim.dt, self.claim.band
+        todo = self.items(cells)
+        for depth in range(DEPTH + 1):
+            out = self.period(todo)
+            width = out["mag_hi"] - out["mag_lo"]
+            wide = out["valid"] & out["gains_ok"] & (todo["case"] != 0) & np.isfinite(width) & (width > U_PIECE)
+            parts = [({k: v[~wide & out["valid"]] for k, v in todo.items()}, {k: v[~wide & out["valid"]] for k, v in out.items()})]
+            if wide.any():
+                w = np.flatnonzero(wide)
+                rows, a, b = _pieces(w, out["mag_lo"][w], out["mag_hi"][w], U_PIECE * np.ones(1))
+                sub = {k: v[rows] for k, v in todo.items()}
+                sub["v_a"], sub["v_b"] = a, b
+                o2 = self.period(sub)
+                parts.append(({k: v[o2["valid"]] for k, v in sub.items()}, {k: v[o2["valid"]] for k, v in o2.items()}))
+            it = {k: np.concatenate([p[0][k] for p in parts]) for k in todo}
+            o = {k: np.concatenate([p[1][k] for p in parts]) for k in out}
+            with np.errstate(invalid="ignore"):
+                t_lo = np.where(o["S_lo"] >= 0, o["s_lo"], dn(o["s_lo"] + dn(dt * o["S_lo"])))
+                t_hi = np.where(o["S_hi"] <= 0, o["s_hi"], up(o["s_hi"] + up(dt * o["S_hi"])))
+                nxt = {
+                    "sn_lo": dn(o["s_lo"] + dn(dt * o["S_lo"])),
+                    "sn_hi": up(o["s_hi"] + up(dt * o["S_hi"])),
+                    "x1n_lo": dn(o["x1_lo"] + dn(dt * o["r2_lo"])),
+                    "x1n_hi": up(o["x1_hi"] + up(dt * o["r2_hi"])),
+                }
+                bad = ~o["ok"] | ~(t_hi <= band) | ~(t_lo >= -band) | ~(nxt["x1n_lo"] >= self.e1[0]) | ~(nxt["x1n_hi"] <= self.e1[-1])
+            splittable = (depth < DEPTH) & np.any(it["cls"] != 0, axis=1)
+            wrong_way = ((it["case"] > 0) & (o["S_lo"] <= 0)) | ((it["case"] < 0) & (o["S_hi"] >= 0))
+            loose = ~bad & splittable & wrong_way
+            keep = ~bad & ~loose
+            for key, src, op in (
+                ("S_lo", o["S_lo"], np.minimum),
+                ("S_hi", o["S_hi"], np.maximum),
+                ("r2_lo", o["r2_lo"], np.minimum),
+                ("r2_hi", o["r2_hi"], np.maximum),
+            ):
+                op.at(H[key], it["cell"][keep], src[keep])
+            for key, op in (("x1n_lo", np.minimum), ("x1n_hi", np.maximum), ("sn_lo", np.minimum), ("sn_hi", np.maximum)):
+                op.at(H[key], it["cell"][keep], nxt[key][keep])
+            stuck = bad & ~splittable
+            if stuck.any():
+                j = int(np.flatnonzero(stuck)[0])
+                i1, i2 = divmod(int(it["cell"][j]), ns)
+                what = (
+                    "its enclosure is not found or its gains do not bound the command"
+                    if not o["ok"][j]
+                    else (
+                        f"s over the period in [{t_lo[j]:.6g}, {t_hi[j]:.6g}] leaves the band {band:.6g}, or the next x1 in [{nxt['x1n_lo'][j]:.6g}, {nxt['x1n_hi'][j]:.6g}] leaves the grid"
+                    )
+                )
+                case = {1: "UP", 0: "ZERO", -1: "DOWN"}[int(it["case"][j])]
+                raise Failed(
+                    f"{self.name}: kept cell ({i1}, {i2}) (x1 in [{self.e1[i1]:.6g}, {self.e1[i1 + 1]:.6g}], s in [{self.es[i2]:.6g}, {self.es[i2 + 1]:.6g}]), a {case} item: {what} (check 2)"
+                )
+            if not (bad | loose).any():
+                break
+            todo = _halve({k: v[bad | loose] for k, v in it.items()}, self.claim)
+        return {k: v.reshape(n, ns) for k, v in H.items()}
+
+    def _hulls(self, cells):
+        """``images`` of the cells, in parts on every core (each part alone, then their hulls)."""
+        workers = min(os.cpu_count() or 1, 8)
+        if workers == 1 or len(cells) < PARALLEL_CELLS:
+            return self.images(cells)
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            parts = list(pool.map(self.images, np.array_split(cells, 2 * workers)))
+        return {k: (np.minimum if k.endswith("_lo") else np.maximum).reduce([p[k] for p in parts]) for k in parts[0]}
+
+    # ------------------------------------------------------------------ the invariant on the grid
+
+    def line(self, side, cols, x):
+        """An enclosure (lo, hi) of the real value at x1 = x of the columns' ``cols`` upper (side +1)
+        or lower (-1) line, base + side k d (x - anchor) with k >= 0; +-inf (no bound) where a column
+        has no line (k = inf). Exact where the line's term is 0, so a line at its anchor is its base."""
+        L = self.lines[side]
+        k, d, base, anchor = (L[p][cols] for p in ("k", "d", "base", "anchor"))
+        diff = np.asarray(x, float) - anchor  # its sign is exact, and 0 only where x = anchor
+        a, b = np.where(diff == 0, 0.0, dn(diff)), np.where(diff == 0, 0.0, up(diff))
+        t_lo, t_hi = np.where(d > 0, a, -b), np.where(d > 0, b, -a)  # d (x - anchor)
+        held = np.isfinite(k)
+        kk = np.where(held, k, 0.0)
+        with np.errstate(invalid="ignore"):  # k t >= m_lo, with the sign of t (k >= 0): an underflow stays 0
+            m_lo = np.where(t_lo >= 0, np.maximum(0.0, dn(kk * t_lo)), dn(kk * t_lo))
+            m_hi = np.where(t_hi <= 0, np.minimum(0.0, up(kk * t_hi)), up(kk * t_hi))
+        exact_lo, exact_hi = m_lo == 0, m_hi == 0  # the term's bound is 0: the base itself, no rounding
+        if side > 0:
+            lo = np.where(exact_lo, base, dn(base + m_lo))
+            hi = np.where(exact_hi, base, up(base + m_hi))
+        else:
+            lo = np.where(exact_hi, base, dn(base - m_hi))
+            hi = np.where(exact_lo, base, up(base - m_lo))
+        far = side * np.inf
+        return np.where(held, lo, far), np.where(held, hi, far)
+
+    def check(self) -> int:
+        """Checks 1-4 on this box; returns the number of kept cells."""
+        cl, dt = self.claim, self.claim.dt
+        n1, ns = self.kept.shape
+        H = self._hulls(np.flatnonzero(self.kept.reshape(-1)))
+        live = self.kept & np.isfinite(H["sn_lo"])
+        cols = np.arange(n1)
+        ends = [self.line(side, cols, self.e1[:-1]) for side in (1, -1)] + [self.line(side, cols, self.e1[1:]) for side in (1, -1)]
+        up_min, up_max = np.minimum(ends[0][0], ends[2][0]), np.maximum(ends[0][1], ends[2][1])  # the upper line over the column
+        lo_min, lo_max = np.minimum(ends[1][0], ends[3][0]), np.maximum(ends[1][1], ends[3][1])
+        bottom, top = self.es[:-1][None, :], self.es[1:][None, :]
+        # 1. X0: the cells that meet |s| <= eps(y), |x1| <= b1 are kept, inside their column's lines
+        x0 = self._x0_cells()
+        lost = x0 & ~self.kept
+        if lost.any():
+            i, j = np.argwhere(lost)[0]
+            raise Failed(
+                f"{self.name}: cell ({i}, {j}) meets X0 (|s| <= eps(y) (3.9)-(3.11), |x1| <= {cl.b1:.6g}) and is not kept (check 1)"
+            )
+        out = x0 & ((top > up_min[:, None]) | (bottom < lo_max[:, None]))
+        if out.any():
+            i, j = np.argwhere(out)[0]
+            raise Failed(
+                f"{self.name}: cell ({i}, {j}) meets X0 but its s range [{self.es[j]:.6g}, {self.es[j + 1]:.6g}] is not inside column {i}'s lines (check 1)"
+            )
+        # 3. the lines' lemma on every live cell that can hold a sample within them
+        for side, word in ((1, "upper"), (-1, "lower")):
+            L = self.lines[side]
+            held = np.isfinite(L["k"])
+            d = L["d"][:, None]
+            move = np.where(d > 0, H["r2_lo"], -H["r2_hi"])  # inf of d x2 over the period
+            k = np.where(held, L["k"], 0.0)[:, None]
+            kdt_lo, kdt_hi = dn(k * dt), up(k * dt)
+            with np.errstate(invalid="ignore", over="ignore"):  # the cells without items hold +-inf hulls: masked
+                push = np.where(move >= 0, dn(kdt_lo * move), dn(kdt_hi * move))  # a lower bound of k Ts inf(d x2)
+                if side > 0:
+                    near = live & (bottom <= up_max[:, None]) & held[:, None]
+                    gap = np.minimum(0.0, up(top - up_min[:, None]))
+                    worst = up(up(gap + up(dt * H["S_hi"])) - push)
+                    fails = near & ~(worst <= 0)
+                else:
+                    near = live & (top >= lo_min[:, None]) & held[:, None]
+                    gap = np.maximum(0.0, dn(bottom - lo_max[:, None]))
+                    worst = dn(dn(gap + dn(dt * H["S_lo"])) + push)
+                    fails = near & ~(worst >= 0)
+            if fails.any():
+                i, j = np.argwhere(fails)[0]
+                raise Failed(
+                    f"{self.name}: column {i}'s {word} line (k = {L['k'][i]:.6g}, base {L['base'][i]:.6g}) does not hold on cell ({i}, {j}): "
+                    f"a sample within it may cross it at the next sample ({'<= 0' if side > 0 else '>= 0'} fails: {worst[i, j]:.3g}) (check 3)"
+                )
+        # 4. the images: inside the lines of every other column they reach, their cells kept
+        src = np.flatnonzero(live.reshape(-1))
+        si = src // ns
+        a, b = H["x1n_lo"].reshape(-1)[src], H["x1n_hi"].reshape(-1)[src]
+        s_hi = np.minimum(H["sn_hi"].reshape(-1)[src], np.maximum(self.line(1, si, a)[1], self.line(1, si, b)[1]))
+        s_lo = np.maximum(H["sn_lo"].reshape(-1)[src], np.minimum(self.line(-1, si, a)[0], self.line(-1, si, b)[0]))
+        some = s_lo <= s_hi
+        src, si, a, b, s_lo, s_hi = src[some], si[some], a[some], b[some], s_lo[some], s_hi[some]
+        c0 = np.searchsorted(self.e1[1:], a, "left")  # the first column whose right edge is >= a
+        c1 = np.searchsorted(self.e1[:-1], b, "right") - 1
+        missing = np.concatenate([np.zeros((n1, 1), int), np.cumsum(~self.kept, axis=1)], axis=1)
+        for off in range(int(np.max(c1 - c0, initial=-1)) + 1):
+            j = c0 + off
+            on = j <= c1
+            jj = np.where(on, j, 0)
+            other = on & (jj != si)
+            bad_entry = other & ((s_hi > up_min[jj]) | (s_lo < lo_max[jj]))
+            if bad_entry.any():
+                r = int(np.flatnonzero(bad_entry)[0])
+                raise Failed(
+                    f"{self.name}: the image of kept cell {divmod(int(src[r]), ns)} (s in [{s_lo[r]:.6g}, {s_hi[r]:.6g}] at the next sample) enters column {jj[r]} "
+                    f"outside its lines [{lo_max[jj[r]]:.6g}, {up_min[jj[r]]:.6g}] (check 4)"
+                )
+            lo, hi = np.maximum(s_lo, lo_min[jj]), np.minimum(s_hi, up_max[jj])
+            some = on & (lo <= hi)
+            k0 = np.clip(np.searchsorted(self.es[1:], lo, "left"), 0, ns - 1)
+            k1 = np.clip(np.searchsorted(self.es[:-1], hi, "right") - 1, 0, ns - 1)
+            holes = some & (missing[jj, k1 + 1] - missing[jj, k0] > 0)
+            if holes.any():
+                r = int(np.flatnonzero(holes)[0])
+                row = ~self.kept[jj[r], k0[r] : k1[r] + 1]
+                raise Failed(
+                    f"{self.name}: the image of kept cell {divmod(int(src[r]), ns)} meets cell ({jj[r]}, {k0[r] + int(np.argmax(row))}), "
+                    f"which is not kept (check 4)"
+                )
+        return int(self.kept.sum())
+
+    def _x0_cells(self):
+        """The cells that may meet X0 = {|x1| <= b1, |s| <= eps(y)}: for the widest Q_i of the
+        classes possible in the cell, eps = sum c_i width_i (3.9)-(3.11), rounded up."""
+        cl, c = self.claim, self.claim.c
+        n1, ns = self.kept.shape
+        i, j = np.divmod(np.arange(n1 * ns), ns)
+        x1a, x1b, sa, sb = self.e1[i], self.e1[i + 1], self.es[j], self.es[j + 1]
+        x2a, x2b = dn(dn(sa - up(c[0] * x1b)) / c[1]), up(up(sb - dn(c[0] * x1a)) / c[1])
+        brd_hi, bld_hi = cl.design["b_r"][1], cl.design["b_l"][1]
+        eps = np.zeros(len(i))
+        for ch, (lo, hi) in enumerate(((x1a, x1b), (x2a, x2b))):
+            k = _classes(lo, hi, cl.m_r[ch], cl.m_l[ch], (self.b_r[0][ch], self.b_r[1][ch]), (self.b_l[0][ch], self.b_l[1][ch]))
+            zero_w = up(brd_hi[ch] + bld_hi[ch])
+            side_w = up(2.0 * max(cl.radius["b_r"][ch], cl.radius["b_l"][ch]))
+            eps = up(eps + up(c[ch] * np.where(k[0][0], zero_w, side_w)))
+        s_abs = np.where((sa <= 0) & (sb >= 0), 0.0, np.minimum(np.abs(sa), np.abs(sb)))
+        return ((s_abs <= eps) & (x1a <= cl.b1) & (x1b >= -cl.b1)).reshape(n1, ns)
+
+
+def _halve(it, claim):
+    """Both halves of each item's y box along its widest channel (in units of x)."""
+    m = np.minimum(np.minimum(claim.m_r, claim.m_l), 1.0)
+    w = np.where(it["cls"] != 0, (it["yhi"] - it["ylo"]) / m, -1.0)
+    ch = np.argmax(w, axis=1)
+    rows = np.arange(len(ch))
+    mid = 0.5 * (it["ylo"][rows, ch] + it["yhi"][rows, ch])
+    low = {k: v.copy() for k, v in it.items()}
+    high = {k: v.copy() for k, v in it.items()}
+    low["yhi"][rows, ch] = mid
+    high["ylo"][rows, ch] = mid
+    return {k: np.concatenate([low[k], high[k]]) for k in it}

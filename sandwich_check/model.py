@@ -1,0 +1,135 @@
+"""The paper's closed loop as the checker knows it, written from the paper, not from sandwich_jax:
+the Section 5 robot (h of (2.1)), the controller's box Q(y) (3.6) and its width eps(y)
+(3.9)-(3.11), the gains of Theorem 3 (3.12)-(3.15) and Theorem 4 (4.4) with a constant theta,
+and the actuators' input sets (2.3) dead zone, (2.4) backlash.
+
+A ``Claim`` is read from the certificate's inputs; anything else (another plant, the adaptive
+theta of (4.5), the as-printed gain (4.4b)) raises ``CannotCheck``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .arith import OUT, add, cos, dn, mag, mul, neg, point, sin, sqr, sub, up
+
+
+class CannotCheck(Exception):
+    """The claim is outside what this checker has equations for: never "holds"."""
+
+
+def h_robot(x1, x2, p, mode=OUT):
+    """h = -a1 x2 + a2 x2^2 cos(x1) - a3 sin(x1) (Section 5, g = 1), by interval operations in this
+    order: the natural interval extension the law itself evaluates for h_M (3.12)."""
+    t1 = mul(neg(p["a1"]), x2, mode)
+    t2 = mul(mul(p["a2"], sqr(x2, mode), mode), cos(x1, mode), mode)
+    return sub(add(t1, t2, mode), mul(p["a3"], sin(x1, mode), mode), mode)
+
+
+class Claim:
+    """The claim's numbers: the law's (design) sets, the sensors, c, eta, theta, dt, the band."""
+
+    def __init__(self, inputs: dict):
+        self.inputs = inputs
+        ctrl = inputs["controller"]
+        if inputs["plant"] != "robot_arm" or inputs["order"] != 2:
+            raise CannotCheck(f"the plant {inputs['plant']!r}: this checker has the equations of the Section 5 robot only")
+        if inputs["actuator"] not in ("deadzone", "backlash"):
+            raise CannotCheck(f"the actuator {inputs['actuator']!r}: this checker has the dead zone (2.3) and the backlash (2.4)")
+        if ctrl["theta_rule"] != "constant":
+            raise CannotCheck(
+                "the adaptive theta of (4.5): its DOWN command bounds per column rest on a lemma this checker does not re-prove yet"
+            )
+        if ctrl["gain"] != "derived":
+            raise CannotCheck(f"the gain rule {ctrl['gain']!r}: this checker has the derived gains of (3.15)/(4.4) only")
+        self.c = [float(v) for v in inputs["c"]]
+        self.eta, self.dt = float(inputs["eta"]), float(inputs["dt"])
+        self.theta = [float(v) for v in ctrl["theta"]]
+        self.band, self.b1 = float(inputs["band"]), float(inputs["b1"])
+        self.m_r, self.m_l = np.asarray(inputs["m_r"], float), np.asarray(inputs["m_l"], float)
+        self.gain_rtol, self.case_tol = float(inputs["model"]["gain_rtol"]), float(inputs["model"]["case_tol"])
+        d = inputs["design"]
+        self.design = {k: (np.asarray(v["lo"], float), np.asarray(v["hi"], float)) for k, v in d.items()}
+        self.radius = {k: np.asarray(v["radius"], float) for k, v in d.items()}
+        self.nominal = {k: np.asarray(v["nominal"], float) for k, v in d.items()}
+        if not (self.dt > 0 and all(v > 0 for v in self.c) and self.eta > 0 and np.all(self.m_r > 0) and np.all(self.m_l > 0)):
+            raise ValueError("dt, c, eta and the sensor slopes must be > 0")
+        self.allow = self._allowances()
+
+    def eps_max(self):
+        """eps^max = sum_i c_i (b_r^max + b_l^max)_i, the widest Q_i (the y = 0 box) (3.9)-(3.11),
+        as an interval of the real number."""
+        (_, br), (_, bl) = self.design["b_r"], self.design["b_l"]
+        lo = hi = 0.0
+        for i, ci in enumerate(self.c):
+            lo, hi = add((lo, hi), mul(point(ci), add(point(br[i]), point(bl[i]))))
+        return float(lo), float(hi)
+
+    def _allowances(self):
+        """(A_r, A_l, D_r, D_l) as intervals: (3.15) A = c_n mu^max beta^max, D = c_n mu^min; (4.4)
+        A = c_n nu^max |c|^max, D = c_n nu^min."""
+        cn, d = point(self.c[-1]), self.design
+        hi = lambda k: point(d[k][1])
+        if self.inputs["actuator"] == "deadzone":
+            A_r, A_l = mul(mul(cn, hi("mu_r")), hi("beta_r")), mul(mul(cn, hi("mu_l")), hi("beta_l"))
+            return A_r, A_l, mul(cn, point(d["mu_r"][0])), mul(cn, point(d["mu_l"][0]))
+        absmax = lambda k: add(point(np.abs(self.nominal[k])), point(self.radius[k]))
+        A_r, A_l = mul(mul(cn, hi("nu")), absmax("c_r")), mul(mul(cn, hi("nu")), absmax("c_l"))
+        D = mul(cn, point(d["nu"][0]))
+        return A_r, A_l, D, D
+
+    def q_box(self, y, cls, end, mode, ch):
+        """One end (``end`` 0: lower, 1: upper) of the controller's Q(y) (3.6) per channel, rounded
+        so that OUT makes the box larger and IN smaller. y > 0: y/m_r + b_r; y < 0: y/m_l - b_l;
+        y = 0: [-b_l^max, b_r^max], with b^ +- rho, the sets the controller knows."""
+        pick = lambda b: (b[0][ch], b[1][ch])
+        return state_end(y, cls, end, mode, self.m_r[ch], self.m_l[ch], pick(self.design["b_r"]), pick(self.design["b_l"]))
+
+    def gains(self, lo, hi, mode):
+        """K_r, K_l of (3.15)/(4.4) over Q = [lo, hi] (arrays (N, 2)) and P: upper bounds (OUT) or
+        lower bounds (IN) of their real values. (3.12) h_M = max |h| by ``h_robot``, g = 1;
+        (3.13) sigma_M = c1 max |x2|; (3.14) rho_M = sigma_M + c2 h_M; K = (eta + rho_M + g_M A)/(g_m D)."""
+        r = up if mode == OUT else dn
+        p = {k: self.design[k] for k in ("a1", "a2", "a3")}
+        H = h_robot((lo[:, 0], hi[:, 0]), (lo[:, 1], hi[:, 1]), p, mode)
+        h_M = mag(H)
+        sigma = r(self.c[0] * np.maximum(np.abs(lo[:, 1]), np.abs(hi[:, 1])))
+        rho = r(sigma + r(self.c[1] * h_M))
+        end = 1 if mode == OUT else 0
+        out = []
+        for A, D in ((self.allow[0], self.allow[2]), (self.allow[1], self.allow[3])):
+            out.append(r(r(r(self.eta + rho) + A[end]) / D[1 - end]))
+        return out
+
+
+def state_end(y, cls, end, mode, m_r, m_l, b_r, b_l):
+    """An end of the box of x consistent with y for breakpoints in the boxes b_r, b_l (2.2),
+    increasing in y on each class: rounded down for a lower end with OUT or an upper end with IN,
+    else up."""
+    down = (end == 0) == (mode == OUT)
+    r = dn if down else up
+    (br_lo, br_hi), (bl_lo, bl_hi) = b_r, b_l
+    pos = r(r(y / m_r) + (br_lo if end == 0 else br_hi))
+    neg_ = r(r(y / m_l) - (bl_hi if end == 0 else bl_lo))
+    zero = -bl_hi if end == 0 else br_hi  # floats: exact
+    return np.where(cls > 0, pos, np.where(cls < 0, neg_, zero))
+
+
+def input_set(actuator: str, act: dict, case, va, vb):
+    """Every actuator output for a held command v in [va, vb], over the true sets ``act``:
+    dead zone (2.3) u = mu_r (v - beta_r) beyond beta_r, mu_l (v + beta_l) below -beta_l, else 0;
+    backlash (2.4), whatever its history: nu (v - c_r) <= u <= nu (v - c_l)."""
+
+    def times(z_lo, z_hi, k):  # [min, max] of a z over a in the set k and z in [z_lo, z_hi]
+        return mul(act[k], (z_lo, z_hi))
+
+    if actuator == "backlash":
+        lo = times(dn(va - act["c_r"][1]), dn(va - act["c_r"][1]), "nu")[0]
+        hi = times(up(vb - act["c_l"][0]), up(vb - act["c_l"][0]), "nu")[1]
+        return lo, hi
+    up_lo = np.maximum(0.0, times(dn(va - act["beta_r"][1]), dn(va - act["beta_r"][1]), "mu_r")[0])
+    up_hi = np.maximum(0.0, times(up(vb - act["beta_r"][0]), up(vb - act["beta_r"][0]), "mu_r")[1])
+    dn_lo = np.minimum(0.0, times(dn(va + act["beta_l"][0]), dn(va + act["beta_l"][0]), "mu_l")[0])
+    dn_hi = np.minimum(0.0, times(up(vb + act["beta_l"][1]), up(vb + act["beta_l"][1]), "mu_l")[1])
+    zero = np.zeros_like(va)
+    return np.where(case > 0, up_lo, np.where(case < 0, dn_lo, zero)), np.where(case > 0, up_hi, np.where(case < 0, dn_hi, zero))

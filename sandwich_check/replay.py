@@ -1,0 +1,88 @@
+"""A margin's counterexample replayed in float64 with the checker's own loop: the sensors' dead
+zones (2.2), the controller's box Q(y) (3.6) and its bounds s_min, s_max (3.9), Theorem 3's law
+(3.15) with a constant theta, the actuator's dead zone (2.3) and RK4 with substeps over each
+period of the Section 5 robot (2.1). Check 6 of ``sandwich_check``."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .arith import OUT
+from .layer import Failed
+from .model import CannotCheck, Claim
+
+
+def _phi(x, m_r, m_l, b_r, b_l):
+    return np.where(x > b_r, m_r * (x - b_r), np.where(x < -b_l, m_l * (x + b_l), 0.0))
+
+
+def _q(claim: Claim, y):
+    """The controller's box Q(y) (3.6), from the sets it knows."""
+    (brl, brh), (bll, blh) = claim.design["b_r"], claim.design["b_l"]
+    lo = np.where(y > 0, y / claim.m_r + brl, np.where(y < 0, y / claim.m_l - blh, -blh))
+    hi = np.where(y > 0, y / claim.m_r + brh, np.where(y < 0, y / claim.m_l - bll, brh))
+    return lo, hi
+
+
+def replay(claim: Claim, margin: dict) -> str:
+    """Where the counterexample leaves the band, in words; ``Failed`` if it does not or if its
+    parameters or x0 are outside the claim's sets at its knob value."""
+    if claim.inputs["actuator"] != "deadzone":
+        raise CannotCheck("the replay of a counterexample covers the dead zone's memoryless law (Theorem 3) only")
+    cex, knob = margin["counterexample"], margin["knob"]
+    value, dt = float(cex["knob_value"]), float(cex["dt"])
+    if knob == "spread":
+        spread = value
+    elif knob == "period":
+        spread = 1.0
+        if not math.isclose(dt, value, rel_tol=1e-12):
+            raise Failed(f"the counterexample's dt {dt!r} is not its knob value {value!r} (check 6)")
+    else:
+        raise CannotCheck(f"the knob {knob!r}: the replay knows the spread and the period")
+    p = {k: float(v) for k, v in cex["params"].items()}
+    for name in claim.design:
+        nom, rad = claim.nominal[name], claim.radius[name]
+        flat = [name] if np.ndim(nom) == 0 else [f"{name}{i + 1}" for i in range(np.size(nom))]
+        for i, n in enumerate(flat):
+            a, b = np.atleast_1d(nom)[i], np.atleast_1d(rad)[i] * spread
+            if not abs(p[n] - a) <= b * (1 + 1e-12):
+                raise Failed(
+                    f"the counterexample's {n} = {p[n]!r} lies outside its set [{a - b!r}, {a + b!r}] at {knob} {value:g} (check 6)"
+                )
+    b_r, b_l = np.array([p["b_r1"], p["b_r2"]]), np.array([p["b_l1"], p["b_l2"]])
+    c = np.asarray(claim.c)
+    t1, t2 = claim.theta
+
+    def law(x):
+        y = _phi(x, claim.m_r, claim.m_l, b_r, b_l)
+        lo, hi = _q(claim, y)
+        s_min, s_max = c @ lo, c @ hi
+        K_r, K_l = claim.gains(lo[None, :], hi[None, :], OUT)
+        v = t1 * K_r[0] if s_max < 0 else (-t2 * K_l[0] if s_min > 0 else 0.0)
+        u = p["mu_r"] * (v - p["beta_r"]) if v >= p["beta_r"] else (p["mu_l"] * (v + p["beta_l"]) if v <= -p["beta_l"] else 0.0)
+        return u, s_max - s_min
+
+    def f(x, u):
+        return np.array([x[1], -p["a1"] * x[1] + p["a2"] * x[1] ** 2 * math.cos(x[0]) - p["a3"] * math.sin(x[0]) + u])
+
+    x = np.asarray(cex["x0"], float)
+    n_sub, band = int(cex["substeps"]), claim.band
+    steps = int(round(float(cex.get("t_final", (cex["sample"] + 1) * dt)) / dt))
+    u, eps = law(x)
+    if not (abs(float(c @ x)) <= eps and abs(x[0]) <= claim.b1):
+        raise Failed(f"the counterexample's x0 = {list(x)} is not in X0 (|s(x0)| <= eps(y(x0)), |x1| <= {claim.b1:.6g}) (check 6)")
+    for k in range(steps + 1):
+        u, _ = law(x)
+        s = float(c @ x)
+        if abs(s) > band:
+            return f"the counterexample leaves the band at sample {k} (|s| = {abs(s):.6g} > {band:.6g}; recorded: sample {cex['sample']})"
+        h = dt / n_sub
+        for _ in range(n_sub):
+            k1 = f(x, u)
+            k2 = f(x + 0.5 * h * k1, u)
+            k3 = f(x + 0.5 * h * k2, u)
+            k4 = f(x + h * k3, u)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    raise Failed(f"the counterexample does not leave the band within {steps} samples in the checker's replay (check 6)")

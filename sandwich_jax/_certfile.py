@@ -1,0 +1,121 @@
+"""The certificate file of a layer certificate (docs/design.md section 12): what is claimed, with
+every input of the claim, and the invariant that proves it, and nothing about how it was found.
+
+``certificate.json`` holds the claim in words, its inputs (the plant, every set at the knob value
+and as the controller knows it, the law's settings, dt, the band, X0 and the region) and per box
+of P its status and the names of its arrays; ``certificate.npz`` holds the arrays: per box the grid
+(edges along x1 and s), the kept cells, the barrier lines per column (``_reach._line``: per side k,
+d, base, anchor) and, for the adaptive law (4.5), the command's bounds (on UP samples; on DOWN
+samples per column). The JSON records the sha256 of the npz and
+of its own canonical text. ``sandwich_check`` (a separate package: no JAX, no code of this one)
+checks the pair.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ._io import atomic_write_bytes, atomic_write_json
+from ._period import CASE_TOL, GAIN_RTOL, Setup, is_adaptive, scaled_sets
+from ._version import __version__
+
+FORMAT = "sandwich_jax layer certificate"
+VERSION = 1
+JSON, NPZ = "certificate.json", "certificate.npz"
+
+
+def _num(v):
+    a = np.asarray(v, float)
+    return a.tolist() if a.ndim else float(a)
+
+
+def claim_inputs(sts: Setup, region, b1: float, names, p_lo, p_hi, spread: float, spreads) -> dict:
+    """Every input of a layer certificate's claim, JSON-ready: the controller's (design) sets, the
+    true sets at the knob value, the law, the sensors' slopes, dt, the band eps^max, X0's |x1|
+    bound b1, the grid's region and the flat coordinates of P (``_reach._coordinates``, rounded
+    outward), with the law's float32 model (gains within ``gain_rtol``, cases within ``case_tol``)."""
+    sc, law = sts.sc, sts.sc.controller
+    unc = sc.uncertain_params()
+    return {
+        "plant": sc.plant.name,
+        "order": sc.order,
+        "actuator": sc.actuator.name,
+        "controller": {"name": law.name, "theta": _num(law.theta), "theta_rule": law.theta_rule, "gain": law.gain},
+        "c": _num(sc.c),
+        "eta": float(sc.eta),
+        "dt": float(sts.dt),
+        "band": float(sts.eps_max),
+        "b1": float(b1),
+        "region": {"x1": [float(region.lo[0]), float(region.hi[0])], "x2": [float(region.lo[1]), float(region.hi[1])]},
+        "m_r": _num(sc.sensors.m_r),
+        "m_l": _num(sc.sensors.m_l),
+        "design": {k: {"nominal": _num(u.nominal), "radius": _num(u.radius), "lo": _num(u.lo), "hi": _num(u.hi)} for k, u in unc.items()},
+        "sets": {k: {"lo": _num(u.lo), "hi": _num(u.hi)} for k, u in scaled_sets(sc, spread, dict(spreads)).items()},
+        "spread": float(spread),
+        "spreads": dict(spreads),
+        "coordinates": {"names": list(names), "lo": _num(p_lo), "hi": _num(p_hi)},
+        "adaptive": is_adaptive(sc),  # the command bounds per column (v_down, v_up) are part of the invariant
+        "model": {"gain_rtol": GAIN_RTOL, "case_tol": CASE_TOL},
+    }
+
+
+def digest(doc: dict) -> str:
+    """The sha256 of the JSON document without its own ``sha256`` key (sorted keys, no spaces)."""
+    body = {k: v for k, v in doc.items() if k != "sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def write(cert, folder) -> tuple[Path, Path]:
+    """Write ``certificate.npz`` and then ``certificate.json`` of a certified layer certificate
+    into ``folder`` (created; each file atomically): returns their paths."""
+    if not cert.inputs or "reach" not in cert.cell_boxes:
+        raise ValueError("only a certify_layer certificate has an invariant to write: sj.certify's one-step certificate has no file")
+    if cert.status != "certified":
+        raise ValueError(f"status={cert.status!r}: an undecided certificate proves nothing, so it has no file ({cert.reason})")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    coords = cert.inputs["coordinates"]
+    leaves = cert.cell_boxes.get("boxes") or [
+        {"box": {n: [a, b] for n, a, b in zip(coords["names"], coords["lo"], coords["hi"])}, **cert.cell_boxes}
+    ]
+    arrays, boxes = {}, []
+    for i, leaf in enumerate(leaves):
+        key = f"box{i}"
+        arrays[f"{key}_x1_edges"], arrays[f"{key}_s_edges"] = np.asarray(leaf["x1_edges"], float), np.asarray(leaf["s_edges"], float)
+        arrays[f"{key}_kept"] = np.asarray(leaf["reach"], bool)
+        if cert.inputs["adaptive"]:  # (4.5): the command's bound on DOWN samples per column; a constant theta needs none
+            arrays[f"{key}_v_down"] = np.asarray(leaf["v_down"], float)
+        for side, name in ((1, "upper"), (-1, "lower")):
+            for part in ("k", "d", "base", "anchor"):
+                arrays[f"{key}_{name}_{part}"] = np.asarray(leaf["barriers"][side][part], float)
+        boxes.append(
+            {
+                "lo": {n: float(v[0]) for n, v in leaf["box"].items()},
+                "hi": {n: float(v[1]) for n, v in leaf["box"].items()},
+                "status": "certified",
+                **({"v_up": float(leaf["v_up"])} if cert.inputs["adaptive"] else {}),
+                "arrays": key,
+            }
+        )
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    data = buf.getvalue()
+    doc = {
+        "format": FORMAT,
+        "version": VERSION,
+        "package": __version__,
+        "claim": cert.claim(),
+        "status": cert.status,
+        "inputs": cert.inputs,
+        "boxes": boxes,
+        "files": {NPZ: hashlib.sha256(data).hexdigest()},
+    }
+    doc["sha256"] = digest(doc)
+    atomic_write_bytes(folder / NPZ, data)
+    atomic_write_json(folder / JSON, doc)
+    return folder / JSON, folder / NPZ
