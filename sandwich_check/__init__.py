@@ -152,7 +152,9 @@ def check(folder) -> Verdict:
                 )
         names = list(want)
         boxes = doc["boxes"]
-        if not boxes or any(b.get("status") != "certified" for b in boxes):
+        if not boxes:
+            raise Failed("the certificate has no box of P (check 5)")
+        if any(b.get("status") != "certified" for b in boxes):
             raise Failed("a box of P is not certified: the claim needs every box")
         if not _covers(boxes, {n: v[0] for n, v in sets.items()}, {n: v[1] for n, v in sets.items()}, names):
             raise Failed("the boxes do not cover P(value): some true parameter lies in no box (check 5)")

@@ -19,10 +19,7 @@ PI_LO = math.pi  # below pi by 1.2e-16
 
 
 def _pad(x):
-    a = np.minimum(np.abs(x), 1e300)
-    a *= _ULP
-    a += TINY
-    return a
+    return np.minimum(np.abs(x) * _ULP, 1e300) + TINY  # finite for an infinite x: -inf + pad stays -inf
 
 
 def up(x):

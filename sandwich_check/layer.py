@@ -26,7 +26,6 @@ is halved along its widest y channel, up to six times.
 from __future__ import annotations
 
 import concurrent.futures
-import multiprocessing
 import os
 
 import numpy as np
@@ -336,7 +335,7 @@ class Box:
         workers = min(os.cpu_count() or 1, 8)
         if workers == 1 or len(cells) < PARALLEL_CELLS:
             return self.images(cells)
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with concurrent.futures.ThreadPoolExecutor(workers) as pool:  # NumPy's loops run without the GIL
             parts = list(pool.map(self.images, np.array_split(cells, 2 * workers)))
         return {k: (np.minimum if k.endswith("_lo") else np.maximum).reduce([p[k] for p in parts]) for k in parts[0]}
 

@@ -32,7 +32,7 @@ def replay(claim: Claim, margin: dict) -> str:
     if claim.inputs["actuator"] != "deadzone":
         raise CannotCheck("the replay of a counterexample covers the dead zone's memoryless law (Theorem 3) only")
     cex, knob = margin["counterexample"], margin["knob"]
-    value, dt = float(cex["knob_value"]), float(cex["dt"])
+    value, dt = float(margin["upper"]), float(cex["dt"])  # the smallest knob value falsified: this one
     if knob == "spread":
         spread = value
     elif knob == "period":

@@ -61,6 +61,8 @@ TIERS = (
     ("results", "plotting", "rerun_log", "maths", "io"),
 )
 
+from sandwich_check import Verdict as Verdict, check as check_certificate  # the independent checker: no code of this package
+
 from . import cluster as cluster, io as io, maths as maths
 from ._actuators import Actuator as Actuator, Backlash as Backlash, DeadZone as DeadZone
 from ._certify import Certificate as Certificate, certified_spread as certified_spread, certify as certify
@@ -95,7 +97,7 @@ __all__ = [
     "SimConfig", "Recording", "MonteCarloSettings", "plan_montecarlo", "run_montecarlo", "projected_cost", "draw_devices",
     "simulate", "Metrics", "Signals", "replay", "Report", "load_report",
     # proving it
-    "certify", "certify_layer", "Certificate", "certified_spread", "margin", "Margin",
+    "certify", "certify_layer", "Certificate", "certified_spread", "margin", "Margin", "check_certificate", "Verdict",
     # how likely failure is beyond the margin
     "failure_probability", "FailureProbability", "subset_simulation", "SubsetResult",
     # the other faces

@@ -1,0 +1,379 @@
+"""The certificate file and its independent checker (sandwich_check, docs/design.md section 12):
+the checker holds where the prover certified, rejects deliberately broken files naming what
+fails, runs where JAX cannot be imported, and its own arithmetic is sound (against exact
+rationals and mpmath)."""
+
+import dataclasses
+import hashlib
+import io
+import json
+import math
+import re
+import shutil
+import subprocess
+import sys
+from fractions import Fraction
+from pathlib import Path
+
+import mpmath
+import numpy as np
+import pytest
+
+import sandwich_check
+import sandwich_jax as sj
+from sandwich_check import arith
+from sandwich_check.layer import Box
+from sandwich_check.model import Claim
+from sandwich_jax._certfile import digest
+
+ROOT = Path(__file__).resolve().parent.parent
+MARGIN = ROOT / "results" / "margin" / "deadzone_spread" / "summary.json"
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    """A dead-zone layer certificate at spread 1.0 and its folder (the prover's own certificate)."""
+    cert = sj.certify_layer(sj.paper_scenario("deadzone"), dt=1e-3, spread=1.0)
+    assert cert.status == "certified"
+    out = tmp_path_factory.mktemp("deadzone")
+    cert.save(out)
+    return out, cert
+
+
+@pytest.fixture(scope="module")
+def folder(made):
+    return made[0]
+
+
+def _edit(src: Path, dst: Path, doc_edit=None, arrays_edit=None, rehash=True) -> Path:
+    """A copy of the certificate in src with its JSON and/or arrays edited; the sha256s recomputed
+    (rehash) so that the mathematics, not the hash, has to catch the edit."""
+    shutil.copytree(src, dst)
+    doc = json.loads((dst / "certificate.json").read_text())
+    if arrays_edit is not None:
+        arrays = dict(np.load(dst / "certificate.npz"))
+        arrays_edit(arrays, doc)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        (dst / "certificate.npz").write_bytes(buf.getvalue())
+        if rehash:
+            doc["files"]["certificate.npz"] = hashlib.sha256(buf.getvalue()).hexdigest()
+    if doc_edit is not None:
+        doc_edit(doc)
+    if rehash:
+        doc["sha256"] = digest(doc)
+    (dst / "certificate.json").write_text(json.dumps(doc))
+    return dst
+
+
+def _box(folder):
+    doc = json.loads((folder / "certificate.json").read_text())
+    return Box(Claim(doc["inputs"]), doc["boxes"][0], dict(np.load(folder / "certificate.npz")), "box")
+
+
+def test_the_checker_holds_on_the_provers_certificates(folder, tmp_path):
+    """Every certificate made here checks as holding: the dead zone, and the backlash with a
+    constant theta; the adaptive backlash (4.5) is "cannot check", never "holds"."""
+    v = sj.check_certificate(folder)
+    assert v.holds and v.message.startswith("holds: ") and "1 box(es)" in v.message, v.message
+    assert f"{int(np.load(folder / 'certificate.npz')['box0_kept'].sum())} kept cells" in v.message
+    for theta_rule, holds in (("constant", True), ("adaptive", False)):
+        cert = sj.certify_layer(sj.paper_scenario("backlash", theta_rule=theta_rule), dt=1e-3, spread=1.0)
+        cert.save(tmp_path / theta_rule)
+        v = sandwich_check.check(tmp_path / theta_rule)
+        assert v.holds is holds, v.message
+        if not holds:
+            assert v.message.startswith("cannot check: the adaptive theta of (4.5)"), v.message
+
+
+def test_the_file_holds_the_claims_inputs_and_only_a_certified_layer_certificate_has_one(made):
+    folder, cert = made
+    doc = json.loads((folder / "certificate.json").read_text())
+    assert doc["format"] == "sandwich_jax layer certificate" and doc["version"] == 1
+    assert doc["sha256"] == digest(doc)
+    assert doc["files"]["certificate.npz"] == hashlib.sha256((folder / "certificate.npz").read_bytes()).hexdigest()
+    inp = doc["inputs"]
+    assert (
+        inp["dt"] == 1e-3 and inp["spread"] == 1.0 and inp["band"] == pytest.approx((0.1 + 1.5) * 2 * 0.115, rel=1e-12)
+    )  # eps^max of Section 5
+    assert set(inp["sets"]) == set(sj.paper_scenario("deadzone").uncertain_params())
+    assert "Proven for every parameter" in doc["claim"]
+    one_step = dataclasses.replace(cert, cell_boxes={"proven": {}}, inputs={})  # what sj.certify returns
+    with pytest.raises(ValueError, match="only a certify_layer certificate"):
+        one_step.save(folder / "one_step")
+    with pytest.raises(ValueError, match="an undecided certificate proves nothing"):
+        dataclasses.replace(cert, status="undecided").save(folder / "undecided")
+
+
+# Each broken file and what the checker must name. The edits keep the sha256s right (rehash), so
+# the checks of the mathematics must catch them; the two hash rows edit without rehashing.
+def _cell(box, which):
+    x0 = box._x0_cells()
+    pick = {"x0": x0 & box.kept, "image": box.kept & ~x0}[which]
+    i, j = np.argwhere(pick)[len(np.argwhere(pick)) // 2]
+    return int(i), int(j)
+
+
+def _drop(which):
+    def edit(a, doc, which=which):
+        box = _BOX[0]
+        i, j = _cell(box, which)
+        a["box0_kept"][i, j] = False
+
+    return edit
+
+
+def _shift(a, doc):
+    """The topmost kept cell of a column that holds no X0 cell above it, moved up by one."""
+    box = _BOX[0]
+    kept, x0 = box.kept, box._x0_cells()
+    for i in range(kept.shape[0]):
+        js = np.flatnonzero(kept[i])
+        if len(js) and not x0[i, js[-1]] and js[-1] + 1 < kept.shape[1]:
+            a["box0_kept"][i, js[-1]], a["box0_kept"][i, js[-1] + 1] = False, True
+            return
+    raise AssertionError("no column to shift")
+
+
+def _set(path, f):
+    def edit(doc):
+        *head, last = path
+        d = doc
+        for k in head:
+            d = d[k]
+        d[last] = f(d[last])
+
+    return edit
+
+
+def _line(side, part, f):
+    def edit(a, doc):
+        k = a[f"box0_{side}_k"]
+        cols = np.flatnonzero(np.isfinite(k) & (k > 0)) if part == "k" else np.flatnonzero(np.isfinite(k))
+        a[f"box0_{side}_{part}"][cols] = f(a[f"box0_{side}_{part}"][cols], a)
+
+    return edit
+
+
+_BOX = []  # the valid certificate's Box, for the edits that pick cells
+BROKEN = {
+    "an X0 cell removed": (None, _drop("x0"), r"\(check 1\)"),
+    "an image cell removed": (None, _drop("image"), r"\(check 4\)"),
+    "an image cell shifted by one": (None, _shift, r"\(check [124]\)"),
+    "every cell kept": (None, lambda a, doc: a["box0_kept"].fill(True), r"\(check [24]\)"),
+    "the upper lines moved down": (None, _line("upper", "base", lambda v, a: v - 0.05), r"\(check 1\)"),
+    "the lower lines moved up": (None, _line("lower", "base", lambda v, a: v + 0.05), r"\(check 1\)"),
+    "the s edges narrowed": (None, lambda a, doc: a.__setitem__("box0_s_edges", a["box0_s_edges"] * 0.99), "does not hold X0"),
+    "the x1 edges shifted": (
+        None,
+        lambda a, doc: a.__setitem__("box0_x1_edges", a["box0_x1_edges"] + 0.01),
+        r"does not hold X0|\(check [1234]\)",
+    ),
+    "a box shrunk (a gap in P)": (_set(("boxes", 0, "hi", "a3"), lambda v: v - 1.0), None, r"\(check 5\)"),
+    "the box removed": (_set(("boxes",), lambda v: []), None, "no box of P"),
+    "a parameter set narrowed": (_set(("inputs", "sets", "a3", "hi"), lambda v: v - 1.0), None, "is not the design set scaled"),
+    "a sensor set narrowed": (_set(("inputs", "sets", "b_r", "hi"), lambda v: [x - 0.01 for x in v]), None, "is not the design set scaled"),
+    "the spread edited": (_set(("inputs", "spread"), lambda v: 1.1), None, "is not the design set scaled"),
+    "the band narrowed": (_set(("inputs", "band"), lambda v: v * 0.95), None, r"is not eps\^max"),
+    "the design's breakpoints narrowed": (
+        _set(("inputs", "design", "b_r", "hi"), lambda v: [x - 0.01 for x in v]),
+        None,
+        r"is not eps\^max",
+    ),
+    "dt doubled": (_set(("inputs", "dt"), lambda v: 2 * v), None, r"\(check [234]\)"),
+    "X0 shrunk": (_set(("inputs", "b1"), lambda v: 0.5 * v), None, "below the layer's eps"),
+    "another plant": (_set(("inputs", "plant"), lambda v: "spring"), None, "cannot check: the plant 'spring'"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BROKEN))
+def test_a_broken_certificate_is_rejected_naming_what_fails(folder, tmp_path, name):
+    if not _BOX:
+        _BOX.append(_box(folder))
+    doc_edit, arrays_edit, expected = BROKEN[name]
+    v = sandwich_check.check(_edit(folder, tmp_path / "broken", doc_edit, arrays_edit))
+    assert not v.holds, name
+    assert re.search(expected, v.message), (name, v.message)
+
+
+# On this certificate the lines bind: without them the fixpoint would not close at spread 1.2
+BINDING = {
+    "the lines removed": lambda a, doc: (a["box0_upper_k"].fill(np.inf), a["box0_lower_k"].fill(np.inf)),
+    "the upper lines moved up": _line("upper", "base", lambda v, a: v + 0.08),
+    "the lower lines moved down": _line("lower", "base", lambda v, a: v - 0.08),
+    "the upper lines flattened": _line("upper", "k", lambda v, a: 0 * v),
+    "the lower lines turned round": _line("lower", "d", lambda v, a: -v),
+}
+
+
+def test_a_barrier_that_binds_moved_or_removed_is_rejected(tmp_path):
+    cert = sj.certify_layer(sj.paper_scenario("deadzone"), dt=1e-3, spread=1.2)
+    cert.save(tmp_path / "tight")
+    assert sandwich_check.check(tmp_path / "tight").holds
+    for name, edit in BINDING.items():
+        v = sandwich_check.check(_edit(tmp_path / "tight", tmp_path / name.replace(" ", "_"), None, edit))
+        assert not v.holds and re.search(r"\(check [134]\)", v.message), (name, v.message)
+
+
+def test_an_edit_without_a_new_hash_is_caught_by_the_hash(folder, tmp_path):
+    v = sandwich_check.check(_edit(folder, tmp_path / "json", _set(("inputs", "eta"), lambda v: 2 * v), rehash=False))
+    assert not v.holds and "certificate.json's sha256 does not match" in v.message
+    v = sandwich_check.check(_edit(folder, tmp_path / "npz", None, _drop("image"), rehash=False))
+    assert not v.holds and "certificate.npz's sha256" in v.message
+
+
+def test_the_boxes_of_p_cover_it_and_a_missing_half_is_a_gap(folder, tmp_path):
+    """P halved along a3 into two boxes with the same invariant (valid: each is inside P) holds;
+    without one half, or with the halves pulled apart, P is not covered."""
+
+    def halves(doc, gap=0.0, drop=False):
+        box = doc["boxes"][0]
+        mid = 0.5 * (box["lo"]["a3"] + box["hi"]["a3"])
+        low = {**box, "hi": {**box["hi"], "a3": mid - gap}}
+        high = {**box, "lo": {**box["lo"], "a3": mid}}
+        doc["boxes"] = [low] if drop else [low, high]
+
+    v = sandwich_check.check(_edit(folder, tmp_path / "two", halves))
+    assert v.holds and "2 box(es)" in v.message, v.message
+    for name, kw in (("one", {"drop": True}), ("apart", {"gap": 1e-9})):
+        v = sandwich_check.check(_edit(folder, tmp_path / name, lambda d, kw=kw: halves(d, **kw)))
+        assert not v.holds and "(check 5)" in v.message, v.message
+
+
+@pytest.mark.skipif(not MARGIN.exists(), reason="the committed dead-zone margin")
+def test_a_margins_counterexample_replays_and_an_edited_one_is_rejected(folder, tmp_path):
+    """The committed dead-zone margin's counterexample leaves the band in the checker's own
+    replay at its recorded sample; moved out of P(upper), out of X0, or to the nominal plant
+    (where it stays in the band), it is rejected."""
+    margin = json.loads(MARGIN.read_text())
+
+    def with_cex(name, f=None):
+        dst = _edit(folder, tmp_path / name)
+        m = json.loads(json.dumps(margin))
+        if f:
+            f(m["counterexample"])
+        (dst / "summary.json").write_text(json.dumps(m))
+        return sandwich_check.check(dst)
+
+    v = with_cex("cex")
+    assert v.holds and f"leaves the band at sample {margin['counterexample']['sample']}" in v.message, v.message
+    nominal = {k: float(np.ravel(u.nominal)[0]) for k, u in sj.paper_scenario("deadzone").uncertain_params().items()}
+    rows = {
+        "outside P": (lambda c: c["params"].__setitem__("a3", c["params"]["a3"] * 1.5), "lies outside its set"),
+        "outside X0": (lambda c: c.__setitem__("x0", [0.0, 1.0]), "is not in X0"),
+        "nominal": (
+            lambda c: c["params"].update({k: nominal[k if k in nominal else k[:-1]] for k in c["params"]}),
+            "does not leave the band",
+        ),
+    }
+    for name, (f, words) in rows.items():
+        v = with_cex(name, f)
+        assert not v.holds and words in v.message and "(check 6)" in v.message, (name, v.message)
+
+
+def _run_blocked(*args):
+    """experiments/check.py in a Python where jax and jaxlib cannot be imported."""
+    code = (
+        "import sys, runpy; sys.modules['jax'] = None; sys.modules['jaxlib'] = None; "
+        f"sys.argv = ['check.py', *{list(map(str, args))!r}]; runpy.run_path({str(ROOT / 'experiments' / 'check.py')!r}, run_name='__main__')"
+    )
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+
+
+def test_the_script_runs_without_jax_and_bad_input_exits_2(folder, tmp_path):
+    r = _run_blocked(folder)
+    assert r.returncode == 0 and r.stdout.startswith("holds: "), r.stdout + r.stderr
+    broken = _edit(folder, tmp_path / "b", _set(("inputs", "dt"), lambda v: 2 * v))
+    r = _run_blocked(broken)
+    assert r.returncode == 1 and r.stdout.startswith("fails: "), r.stdout + r.stderr
+    (tmp_path / "trunc").mkdir()
+    shutil.copy(folder / "certificate.npz", tmp_path / "trunc")
+    (tmp_path / "trunc" / "certificate.json").write_text((folder / "certificate.json").read_text()[:500])
+    (tmp_path / "short").mkdir()
+    shutil.copy(folder / "certificate.json", tmp_path / "short")
+    (tmp_path / "short" / "certificate.npz").write_bytes((folder / "certificate.npz").read_bytes()[:300])
+    other = _edit(folder, tmp_path / "v2", _set(("version",), lambda v: 2))
+    for path, words in (
+        (tmp_path / "none", "is not a folder"),
+        (tmp_path / "short" / "certificate.json", "is not a folder"),
+        (tmp_path / "trunc", "is not JSON"),
+        (tmp_path / "short", "cannot be read"),
+        (other, "format version 2"),
+    ):
+        r = _run_blocked(path)
+        assert r.returncode == 2 and words in r.stderr and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, (path, r.stderr)
+    shutil.copytree(folder, tmp_path / "nonpz")
+    (tmp_path / "nonpz" / "certificate.npz").unlink()
+    r = _run_blocked(tmp_path / "nonpz")
+    assert r.returncode == 2 and "certificate.npz is missing" in r.stderr
+
+
+def test_the_checker_imports_no_code_of_sandwich_jax():
+    """Every import of sandwich_check is the standard library, NumPy or its own modules."""
+    import ast
+
+    for path in (ROOT / "sandwich_check").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or "."]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
+            for name in names:
+                top = name.split(".")[0]
+                assert getattr(node, "level", 0) > 0 or top in sys.stdlib_module_names or top == "numpy", (path.name, name)
+
+
+# ------------------------------------------------------------------ the checker's own arithmetic
+
+
+def _floats(rng, n=4000):
+    """Floats of every scale: normal, near powers of two, subnormal, zero, both signs."""
+    v = np.concatenate(
+        [
+            rng.standard_normal(n) * 10.0 ** rng.integers(-300, 300, n),
+            2.0 ** rng.integers(-1074, 1023, n),
+            [0.0, 5e-324, 2.2250738585072014e-308],
+        ]
+    )
+    return v * rng.choice([-1.0, 1.0], len(v))
+
+
+def test_directed_rounding_bounds_exact_results_even_when_flushed():
+    """up/dn of a product or sum rounded to nearest bound the exact rational result; a result
+    that reads 0 (an FPU that flushes subnormals) is bounded too: up(0) >= the smallest normal."""
+    rng = np.random.default_rng(0)
+    a, b = _floats(rng), _floats(rng)
+    with np.errstate(over="ignore"):
+        for op, exact in ((np.multiply, lambda x, y: x * y), (np.add, lambda x, y: x + y)):
+            r = op(a, b)
+            hi, lo = arith.up(r), arith.dn(r)
+            for i in np.flatnonzero(np.isfinite(r)):
+                e = exact(Fraction(a[i]), Fraction(b[i]))
+                assert Fraction(lo[i]) <= e <= Fraction(hi[i]), (a[i], b[i])
+    tiny = np.finfo(float).tiny
+    assert arith.up(0.0) >= tiny and arith.dn(0.0) <= -tiny and arith.up(-np.inf) == -np.inf and arith.dn(np.inf) == np.inf
+
+
+@pytest.mark.parametrize("name", ["sin", "cos"])
+def test_interval_sin_and_cos_enclose_outward_and_lie_inside_inward(name):
+    """OUT contains the exact image of the interval (mpmath at the ends and every extremum in it);
+    IN lies inside it."""
+    rng = np.random.default_rng(1)
+    lo = rng.uniform(-8, 8, 400)
+    hi = lo + rng.choice([0.0, 1e-12, 1e-3, 0.5, 3.0, 7.0], 400)
+    out = getattr(arith, name)((lo, hi), arith.OUT)
+    inn = getattr(arith, name)((lo, hi), arith.IN)
+    fn = getattr(mpmath, name)
+    mpmath.mp.prec = 120
+    phase = 0.5 if name == "sin" else 0.0
+    for i in range(len(lo)):
+        a, b = mpmath.mpf(lo[i]), mpmath.mpf(hi[i])
+        vals = [fn(a), fn(b)]
+        k0, k1 = math.ceil((lo[i] / math.pi - phase) - 1e-6), math.floor((hi[i] / math.pi - phase) + 1e-6)
+        vals += [fn((phase + k) * mpmath.pi) for k in range(k0, k1 + 1) if a <= (phase + k) * mpmath.pi <= b]
+        true_lo, true_hi = min(vals), max(vals)
+        assert out[0][i] <= true_lo and true_hi <= out[1][i], (lo[i], hi[i])
+        assert math.isnan(inn[0][i]) or (true_lo <= inn[0][i] <= inn[1][i] <= true_hi), (lo[i], hi[i])
