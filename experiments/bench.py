@@ -20,7 +20,10 @@ a warm-up certificate that compiles the fixpoint's kernel (a margin's Monte Carl
 compile inside its time). ``--baseline DIR`` (a checkout of other code, such as
 ``git worktree add /tmp/base HEAD~5``) runs every proof row under that code too, the two taking
 turns, and prints the ratio; the throughput is in enclosures (the certificate's kept one-period
-enclosures, its ``cells``) per wall-clock second and per CPU second.
+enclosures, its ``cells``) per wall-clock second and per CPU second. ``--rows checks`` times the
+independent checker (``sj.check_certificate``) on the file of the dead zone's certificate at
+spread 1.2 and 1.248 (the margin's lower bound), with the prover's own time in the same process;
+its enclosures per second count the prover's enclosures.
 
     python experiments/bench.py --rows certificates --baseline /tmp/base
 """
@@ -174,6 +177,7 @@ def _timed_rows(rows: dict, n: int, steps: int, reps: int) -> list[dict]:
 PROOF_ROWS = {  # table: rows (label, "certificate" or "margin", actuator, spread or the margin's boxes)
     "certificates": [(f"certify_layer {act}, spread {k}", "certificate", act, k) for act in sorted(ACTUATORS) for k in (1.0, 1.2)],
     "margins": [("margin deadzone, spread", "margin", "deadzone", 1), ("margin backlash, spread, boxes=64", "margin", "backlash", 64)],
+    "checks": [(f"check deadzone, spread {k}", "check", "deadzone", k) for k in (1.2, 1.248)],
 }
 _PROOF = """
 import json, sys, time
@@ -185,6 +189,15 @@ t, c = time.perf_counter(), time.process_time()
 if what == "certificate":
     cert = sj.certify_layer(sc, dt=1e-3, spread=arg)
     out = {"status": cert.status, "cells": cert.cells}
+elif what == "check":  # the prover's certificate, then the independent checker on its file
+    import tempfile
+    cert = sj.certify_layer(sc, dt=1e-3, spread=arg)
+    prover = time.perf_counter() - t
+    folder = tempfile.mkdtemp()
+    cert.save(folder)
+    t, c = time.perf_counter(), time.process_time()
+    v = sj.check_certificate(folder)
+    out = {"status": f"{'holds' if v.holds else 'fails'}, prover {prover:.1f} s", "cells": cert.cells}
 else:
     m = sj.margin(sc, knob="spread", sensitivity=False, boxes=int(arg))
     out = {"status": f"{m.lower:.4g} .. {m.upper:.4g}", "cells": None}
@@ -281,7 +294,7 @@ def _main(argv) -> int:
         "--rows",
         type=_rows,
         default=("engine",),
-        help="comma-separated tables: engine (the Monte Carlo rows), certificates, margins (default engine)",
+        help="comma-separated tables: engine (the Monte Carlo rows), certificates, margins, checks (default engine)",
     )
     ap.add_argument("--baseline", type=Path, help="a checkout of other code: every proof row also runs on it, taking turns")
     add_cluster_options(ap)
@@ -289,6 +302,8 @@ def _main(argv) -> int:
     check_horizon(args.t_final, PAPER_DT, dt_option=False)
     if args.baseline is not None and args.rows == ("engine",):
         raise UsageError("--baseline compares the proof rows: give --rows certificates, margins or both")
+    if args.baseline is not None and "checks" in args.rows:
+        raise UsageError("--rows checks times the checker against the prover in one process: leave out --baseline")
     if args.baseline is not None and not (args.baseline / "sandwich_jax" / "__init__.py").is_file():
         raise UsageError(
             f"--baseline {args.baseline} holds no sandwich_jax package: give a checkout such as `git worktree add /tmp/base HEAD~1`"

@@ -13,19 +13,23 @@ import math
 import numpy as np
 
 TINY = np.finfo(float).tiny
-_ULP = 2.0**-52  # |x| 2^-52 >= one ulp of a normal x
+_EXPONENT = np.int64(0x7FF0000000000000)  # the exponent bits of a float64
 OUT, IN = 1, -1
 PI_LO = math.pi  # below pi by 1.2e-16
 
 
 def _pad(x):
-    return np.minimum(np.abs(x) * _ULP, 1e300) + TINY  # finite for an infinite x: -inf + pad stays -inf
+    """One ulp of a normal x (2^(exponent - 52), read off its bits), at least the smallest normal
+    number, at most 1e300 (so that -inf + pad stays -inf)."""
+    e = (np.ascontiguousarray(x).view(np.int64) & _EXPONENT).view(np.float64).reshape(np.shape(x))
+    e *= 2.0**-52
+    return np.clip(e, TINY, 1e300, out=e)
 
 
 def up(x):
     """An upper bound of the real number whose float64 rounding (or flush to zero) is x: x plus
-    |x| 2^-52 (at least one ulp of x, so the sum, rounded to nearest, is at least x's successor)
-    plus the smallest normal number (for an x near zero, flushed or subnormal); inf stays inf."""
+    one ulp (its successor, for a normal x), or plus the smallest normal number near zero (where a
+    flushed or subnormal result may stand for anything closer to zero); inf stays inf."""
     x = np.asarray(x, float)
     return x + _pad(x)
 
@@ -62,8 +66,13 @@ def neg(a):
 
 
 def _prod(x, y):
+    """x * y with 0 * inf = 0 for interval ends (NaN stays NaN otherwise)."""
     with np.errstate(invalid="ignore"):
-        return np.where((x == 0) | (y == 0), 0.0, x * y)  # 0 * inf = 0 for interval ends
+        p = np.multiply(x, y)
+    nan = np.isnan(p)
+    if nan.any():
+        p = np.where(nan & ((np.asarray(x) == 0) | (np.asarray(y) == 0)), 0.0, p)
+    return p
 
 
 def mul(a, b, mode=OUT):

@@ -37,6 +37,8 @@ Y_PIECE = 0.5  # y pieces per channel, in units of 2 m rho (the width of one Q_i
 U_PIECE = 5.0  # pieces of the held command's magnitude
 DEPTH = 6  # halvings of an item's y box
 ROUNDS = 8  # rounds of the a-priori enclosure
+ITEM = ("cell", "x1a", "x1b", "x2a", "x2b", "sa", "sb", "ylo", "yhi", "cls", "case", "v_a", "v_b")  # v: the |v| piece
+HULL = ("S_lo", "S_hi", "r2_lo", "r2_hi", "x1n_lo", "x1n_hi", "sn_lo", "sn_hi")  # per cell, over its items
 PARALLEL_CELLS = 20_000  # kept cells from which the enclosures run in a process per core
 
 
@@ -145,24 +147,10 @@ class Box:
                 take1 = np.repeat(np.arange(len(r1)), count2[r1])
                 take2 = start2[r1[take1]] + (np.arange(len(take1)) - np.repeat(np.cumsum(count2[r1]) - count2[r1], count2[r1]))
                 at = rows[r1[take1]]
+                y = (np.stack([p1a[take1], p2a[take2]], 1), np.stack([p1b[take1], p2b[take2]], 1))
+                cell = (cells[at], x1a[at], x1b[at], x2a[at], x2b[at], sa[at], sb[at], *y, np.tile([k1, k2], (len(at), 1)))
                 for case in (1, 0, -1):
-                    out.append(
-                        {
-                            "cell": cells[at],
-                            "x1a": x1a[at],
-                            "x1b": x1b[at],
-                            "x2a": x2a[at],
-                            "x2b": x2b[at],
-                            "sa": sa[at],
-                            "sb": sb[at],
-                            "ylo": np.stack([p1a[take1], p2a[take2]], 1),
-                            "yhi": np.stack([p1b[take1], p2b[take2]], 1),
-                            "cls": np.tile([k1, k2], (len(at), 1)),
-                            "case": np.full(len(at), case),
-                            "v_a": np.zeros(len(at)),
-                            "v_b": np.full(len(at), np.inf),
-                        }
-                    )
+                    out.append(dict(zip(ITEM, (*cell, np.full(len(at), case), np.zeros(len(at)), np.full(len(at), np.inf)))))
         return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
 
     def _cut(self, rows, a, b, ch, cls):
@@ -258,19 +246,7 @@ class Box:
         the grid after every halving (checks 2)."""
         n = len(self.e1) - 1
         ns = len(self.es) - 1
-        H = {
-            k: np.full(n * ns, v)
-            for k, v in (
-                ("S_lo", np.inf),
-                ("S_hi", -np.inf),
-                ("r2_lo", np.inf),
-                ("r2_hi", -np.inf),
-                ("x1n_lo", np.inf),
-                ("x1n_hi", -np.inf),
-                ("sn_lo", np.inf),
-                ("sn_hi", -np.inf),
-            )
-        }
+        H = {k: np.full(n * ns, np.inf if k.endswith("_lo") else -np.inf) for k in HULL}  # empty hulls
         dt, band = self.claim.dt, self.claim.band
         todo = self.items(cells)
         for depth in range(DEPTH + 1):
@@ -301,15 +277,8 @@ class Box:
             wrong_way = ((it["case"] > 0) & (o["S_lo"] <= 0)) | ((it["case"] < 0) & (o["S_hi"] >= 0))
             loose = ~bad & splittable & wrong_way
             keep = ~bad & ~loose
-            for key, src, op in (
-                ("S_lo", o["S_lo"], np.minimum),
-                ("S_hi", o["S_hi"], np.maximum),
-                ("r2_lo", o["r2_lo"], np.minimum),
-                ("r2_hi", o["r2_hi"], np.maximum),
-            ):
-                op.at(H[key], it["cell"][keep], src[keep])
-            for key, op in (("x1n_lo", np.minimum), ("x1n_hi", np.maximum), ("sn_lo", np.minimum), ("sn_hi", np.maximum)):
-                op.at(H[key], it["cell"][keep], nxt[key][keep])
+            for key in HULL:
+                (np.minimum if key.endswith("_lo") else np.maximum).at(H[key], it["cell"][keep], (nxt if key in nxt else o)[key][keep])
             stuck = bad & ~splittable
             if stuck.any():
                 j = int(np.flatnonzero(stuck)[0])

@@ -35,12 +35,12 @@ def replay(claim: Claim, margin: dict) -> str:
     value, dt = float(margin["upper"]), float(cex["dt"])  # the smallest knob value falsified: this one
     if knob == "spread":
         spread = value
-    elif knob == "period":
+    elif knob == "dt":
         spread = 1.0
         if not math.isclose(dt, value, rel_tol=1e-12):
             raise Failed(f"the counterexample's dt {dt!r} is not its knob value {value!r} (check 6)")
     else:
-        raise CannotCheck(f"the knob {knob!r}: the replay knows the spread and the period")
+        raise CannotCheck(f"the knob {knob!r}: the replay knows the spread and the period dt")
     p = {k: float(v) for k, v in cex["params"].items()}
     for name in claim.design:
         nom, rad = claim.nominal[name], claim.radius[name]

@@ -377,3 +377,52 @@ def test_interval_sin_and_cos_enclose_outward_and_lie_inside_inward(name):
         true_lo, true_hi = min(vals), max(vals)
         assert out[0][i] <= true_lo and true_hi <= out[1][i], (lo[i], hi[i])
         assert math.isnan(inn[0][i]) or (true_lo <= inn[0][i] <= inn[1][i] <= true_hi), (lo[i], hi[i])
+
+
+COMMITTED = sorted((ROOT / "results" / "margin").glob("*/certificate.json"))
+
+
+@pytest.mark.parametrize("path", COMMITTED, ids=[p.parent.name for p in COMMITTED])
+def test_the_committed_certificate_files_are_whole_and_their_boxes_cover_p(path):
+    """Every committed margin folder's file: its hashes match, its boxes cover P (check 5 alone,
+    fast); the full check of the dead zone's is the slow test below."""
+    doc = json.loads(path.read_text())
+    assert doc["sha256"] == digest(doc)
+    assert doc["files"]["certificate.npz"] == hashlib.sha256((path.parent / "certificate.npz").read_bytes()).hexdigest()
+    sets = sandwich_check._flat(doc["inputs"]["sets"])
+    lo, hi = {n: v[0] for n, v in sets.items()}, {n: v[1] for n, v in sets.items()}
+    assert sandwich_check._covers(doc["boxes"], lo, hi, list(sets))
+    if len(doc["boxes"]) > 1:  # without its largest box P is not covered
+        biggest = max(range(len(doc["boxes"])), key=lambda i: math.prod(doc["boxes"][i]["hi"][n] - doc["boxes"][i]["lo"][n] for n in sets))
+        assert not sandwich_check._covers(doc["boxes"][:biggest] + doc["boxes"][biggest + 1 :], lo, hi, list(sets))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", [p for p in COMMITTED if "deadzone" in p.parent.name], ids=lambda p: p.parent.name)
+def test_the_committed_dead_zone_margins_check_in_full(path):
+    """The fast twin: test_the_checker_holds_on_the_provers_certificates (the same checks on a
+    certificate made in the test)."""
+    v = sandwich_check.check(path.parent)
+    assert v.holds and "the counterexample leaves the band" in v.message, v.message
+
+
+@pytest.mark.slow
+def test_the_checker_agrees_with_the_prover_on_random_settings(tmp_path):
+    """Random spreads and periods, both actuators with a constant theta: every certificate the
+    prover certifies, the checker holds (0 disagreements). Fast twin: the dead zone and the
+    constant-theta backlash at spread 1 in test_the_checker_holds_on_the_provers_certificates."""
+    rng = np.random.default_rng(7)
+    done = 0
+    for i in range(6):
+        act = ("deadzone", "backlash")[i % 2]
+        spread, dt = float(rng.uniform(0.8, 1.2)), float(rng.choice([5e-4, 1e-3, 1.5e-3]))
+        cert = sj.certify_layer(
+            sj.paper_scenario(act, theta_rule="constant") if act == "backlash" else sj.paper_scenario(act), dt=dt, spread=spread
+        )
+        if cert.status != "certified":
+            continue
+        cert.save(tmp_path / str(i))
+        v = sandwich_check.check(tmp_path / str(i))
+        assert v.holds, (act, spread, dt, v.message)
+        done += 1
+    assert done >= 3

@@ -80,6 +80,9 @@ EXIT_2 = [
     ("bench.py --rows engine,proofs", "--rows 'engine,proofs' is invalid: give a comma-separated choice of engine, certificates, margins"),
     ("bench.py --rows certificates --baseline {tmp}", "--baseline {tmp} holds no sandwich_jax package"),
     ("bench.py --baseline {tmp}", "--baseline compares the proof rows: give --rows certificates, margins or both"),
+    ("bench.py --rows checks --baseline {tmp}", "--rows checks times the checker against the prover in one process: leave out --baseline"),
+    ("check.py {tmp}/none", "{tmp}/none is not a folder: give the folder that holds certificate.json and certificate.npz"),
+    ("check.py {tmp}", "{tmp}/certificate.json is missing: Certificate.save(folder) writes certificate.json and certificate.npz"),
     ("merge.py --out {file} {tmp}", "--out {file} is not writable (a file, not a folder)"),
     ("merge.py --out '' {tmp}", "--out must name a folder, got ''"),
     ("merge.py --out {tmp}/out {tmp}", "{tmp} holds no shard (no <actuator>/shard.json)"),
@@ -155,7 +158,7 @@ WORK = {  # what each script computes: forbidden in the refusal rows
 def _argv(row: str, tmp) -> tuple[str, list[str]]:
     script, *args = shlex.split(row.format(tmp=tmp, file=tmp / "a_file"))
     own = "--json" if script == "bench.py" else "--out"
-    if own not in args:
+    if own not in args and script != "check.py":  # the checker writes nothing
         args += [own, str(tmp / "out" / ("b.json" if script == "bench.py" else ""))]
     return script.removesuffix(".py"), args
 
@@ -177,7 +180,7 @@ def _forbid(monkeypatch, exc=None):
 @pytest.mark.parametrize("row, message", EXIT_2, ids=[r for r, _ in EXIT_2])
 def test_each_bad_input_exits_2_with_one_line_before_any_work(tmp, capsys, monkeypatch, row, message):
     script, argv = _argv(row, tmp)
-    if script != "merge":
+    if script not in ("merge", "check"):  # their work reads the input itself (a folder of shards, of a certificate)
         _forbid(monkeypatch)
     code, out, err = run_main(importlib.import_module(script).main, *argv, capsys=capsys)
     lines = err.strip().splitlines()
