@@ -137,6 +137,8 @@ OTHER = {
     "montecarlo.py, SIGTERM during a simulation": "test_a_second_run_into_a_folder_in_use_is_refused_and_sigterm_ends_the_first",
     "a figure that fails after the work": "test_a_figure_that_fails_costs_no_results",
     "certify.py, an undecided certificate": "test_undecided_says_which_limit_stopped_it_where_and_what_to_try",
+    "check.py, a folder it cannot read": "test_the_script_runs_without_jax_and_bad_input_exits_2",
+    "check.py, a broken proof": "test_a_broken_certificate_is_rejected_naming_what_fails",
     "montecarlo.py --certify": "test_monte_carlo_widths_stay_inside_the_certified_layer",
     "sweep.py --n 1e3": "test_counts_may_be_written_like_1e3",
     "baselines.py --n 2_000": "test_counts_may_be_written_like_1e3",
