@@ -1,5 +1,5 @@
 """sandwich_check: an independent checker of sandwich_jax's layer certificates (docs/design.md
-section 12). It imports neither JAX nor any module of sandwich_jax; its arithmetic is its own
+section 13). It imports neither JAX nor any module of sandwich_jax; its arithmetic is its own
 (``arith``: NumPy float64 with directed rounding, subnormals floored), its equations are the
 paper's (``model``), and it re-derives every kept cell's one-period enclosure (``layer``).
 
@@ -28,12 +28,14 @@ import hashlib
 import json
 import time
 import zipfile
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
-from .layer import Box, Failed
-from .model import CannotCheck, Claim
+from .arith import up
+from .layer import Box
+from .model import CannotCheck, Claim, Failed
 from .replay import replay
 
 FORMAT, VERSION = "sandwich_jax layer certificate", 1
@@ -92,19 +94,29 @@ def _flat(sets: dict) -> dict:
     return out
 
 
+def _outward(fr: Fraction, up: bool) -> float:
+    """The float nearest the rational fr on its far side (at least fr for ``up``, at most otherwise)."""
+    f = float(fr)
+    if (Fraction(f) < fr) if up else (Fraction(f) > fr):
+        f = float(np.nextafter(f, np.inf if up else -np.inf))
+    return f
+
+
 def _scaled(claim: Claim, spread: dict) -> dict:
-    """The true sets nominal +- spread * radius, as intervals of their real ends (flat names)."""
-    out = {}
+    """P(value): each set nominal +- spread * radius, by flat name: (lo, hi) rounded outward from
+    the exact rational ends (what the boxes must cover), and the window (lo, hi, lo_in, hi_in) of
+    floats the file's own rounding of them may take (4 ulps)."""
+    cover, window = {}, {}
     for name in claim.design:
-        nom, rad, k = claim.nominal[name], claim.radius[name], spread.get(name, spread[""])
-        a, b = nom - rad * k, nom + rad * k
-        err = 4 * np.spacing(np.abs(nom) + np.abs(rad * k))  # two roundings apart from the prover's own order of operations
-        lo, hi = np.atleast_1d(a - err), np.atleast_1d(b + err)
-        inner = np.atleast_1d(a + err), np.atleast_1d(b - err)
-        names = [name] if np.ndim(nom) == 0 else [f"{name}{i + 1}" for i in range(len(lo))]
+        nom, rad, k = np.atleast_1d(claim.nominal[name]), np.atleast_1d(claim.radius[name]), spread.get(name, spread[""])
+        names = [name] if np.ndim(claim.nominal[name]) == 0 else [f"{name}{i + 1}" for i in range(len(nom))]
         for i, n in enumerate(names):
-            out[n] = (float(lo[i]), float(hi[i]), float(inner[0][i]), float(inner[1][i]))
-    return out
+            r = Fraction(float(rad[i])) * Fraction(k)
+            a, b = Fraction(float(nom[i])) - r, Fraction(float(nom[i])) + r
+            cover[n] = (_outward(a, False), _outward(b, True))
+            err = 4 * float(np.spacing(abs(nom[i]) + abs(float(r))))
+            window[n] = (float(a) - err, float(b) + err, float(a) + err, float(b) - err)
+    return cover, window
 
 
 def _covers(boxes, lo: dict, hi: dict, names) -> bool:
@@ -137,32 +149,37 @@ def check(folder) -> Verdict:
         inputs = doc["inputs"]
         claim = Claim(inputs)
         lo, hi = claim.eps_max()
-        if not (lo <= claim.band <= hi * (1 + 1e-12)):
+        if not (hi <= claim.band <= hi * (1 + 1e-12)):  # at least eps^max, and no wider than its rounding
             raise Failed(
-                f"the band {claim.band!r} is not eps^max = sum c_i (b_r^max + b_l^max)_i (3.9)-(3.11) = [{lo!r}, {hi!r}] of the sensors' sets"
+                f"the band {claim.band!r} is not eps^max = sum c_i (b_r^max + b_l^max)_i (3.9)-(3.11) = [{lo!r}, {hi!r}] of the sensors' sets (check 0)"
             )
-        if not claim.b1 >= claim.band / claim.c[0] * (1 - 1e-12):
-            raise Failed(f"X0's |x1| bound b1 = {claim.b1!r} is below the layer's eps^max / c1 = {claim.band / claim.c[0]!r}")
+        if not claim.b1 >= float(up(hi / claim.c[0])):
+            raise Failed(f"X0's |x1| bound b1 = {claim.b1!r} is below the layer's eps^max / c1 = {hi / claim.c[0]!r} (check 0)")
         spread = {"": float(inputs["spread"]), **{k: float(v) for k, v in inputs["spreads"].items()}}
-        want, sets = _scaled(claim, spread), _flat(inputs["sets"])
-        for n, (a, b, a_in, b_in) in want.items():
+        (target, window), sets = _scaled(claim, spread), _flat(inputs["sets"])
+        for n, (a, b, a_in, b_in) in window.items():
             if n not in sets or not (a <= sets[n][0] <= a_in and b_in <= sets[n][1] <= b):
                 raise Failed(
                     f"the set of {n}, {list(sets.get(n, ()))}, is not the design set scaled by {spread.get(n.rstrip('12'), spread[''])} (check 0)"
                 )
-        names = list(want)
+        names = list(target)
         boxes = doc["boxes"]
         if not boxes:
             raise Failed("the certificate has no box of P (check 5)")
         if any(b.get("status") != "certified" for b in boxes):
             raise Failed("a box of P is not certified: the claim needs every box")
-        if not _covers(boxes, {n: v[0] for n, v in sets.items()}, {n: v[1] for n, v in sets.items()}, names):
+        if not _covers(boxes, {n: v[0] for n, v in target.items()}, {n: v[1] for n, v in target.items()}, names):
             raise Failed("the boxes do not cover P(value): some true parameter lies in no box (check 5)")
         cells = 0
         for i, box in enumerate(boxes):
             cells += Box(claim, box, arrays, f"box {i + 1} of {len(boxes)}").check()
         levels = len({len(arrays[f"{b['arrays']}_x1_edges"]) for b in boxes})
-        text = f"holds: {cells} kept cells on {levels} grid level(s), {len(boxes)} box(es) of P"
+        scale = f"scaled by {spread['']:g}" + "".join(f", {k}'s by {v:g}" for k, v in inputs["spreads"].items())
+        text = (
+            f"holds: {cells} kept cells on {levels} grid level(s), {len(boxes)} box(es) of P: for every parameter in the design sets "
+            f"{scale} and every x0 with |x1| <= {claim.b1:.6g} and |s(x0)| <= eps(y(x0)), s stays in [-{claim.band:.6g}, {claim.band:.6g}] "
+            f"at every later sample and between samples (dt = {claim.dt:g} s)"
+        )
         summary = folder / "summary.json"
         if summary.is_file():
             margin = json.loads(summary.read_text())
@@ -172,6 +189,6 @@ def check(folder) -> Verdict:
         return say(False, f"cannot check: {e}")
     except Failed as e:
         return say(False, f"fails: {e}")
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, IndexError, ZeroDivisionError) as e:
         return say(False, f"fails: the certificate's inputs are malformed ({type(e).__name__}: {e})")
     return say(True, f"{text} ({time.perf_counter() - t0:.1f} s)")

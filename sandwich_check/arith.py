@@ -2,7 +2,8 @@
 sandwich_jax). Every operation returns an interval that contains (mode OUT) or lies inside (mode
 IN) the exact image of its real arguments, whatever the FPU does near zero: a result closer to
 zero than the smallest normal number moves past +-that number (so a flushed subnormal cannot end
-on the wrong side), and every result at least one ulp outward (inward). sin and cos are trusted to 1 ulp.
+on the wrong side), and every result at least one ulp outward (inward). sin and cos are widened by
+4 ulps (libm is within 1; some SIMD builds of NumPy within 4).
 Intervals are pairs (lo, hi) of arrays; an IN interval that would invert is (nan, nan).
 """
 
@@ -12,7 +13,7 @@ import math
 
 import numpy as np
 
-TINY = np.finfo(float).tiny
+TINY, _MAX = np.finfo(float).tiny, np.finfo(float).max
 _EXPONENT = np.int64(0x7FF0000000000000)  # the exponent bits of a float64
 OUT, IN = 1, -1
 PI_LO = math.pi  # below pi by 1.2e-16
@@ -31,12 +32,12 @@ def up(x):
     one ulp (its successor, for a normal x), or plus the smallest normal number near zero (where a
     flushed or subnormal result may stand for anything closer to zero); inf stays inf."""
     x = np.asarray(x, float)
-    return x + _pad(x)
+    return np.maximum(x + _pad(x), -_MAX)  # a finite result that overflowed to -inf: its bound is -max, not -inf
 
 
 def dn(x):
     x = np.asarray(x, float)
-    return x - _pad(x)
+    return np.minimum(x - _pad(x), _MAX)
 
 
 def _ends(lo, hi, mode):
@@ -107,12 +108,13 @@ def _holds(lo, hi, phase, mode):
     with np.errstate(invalid="ignore"):
         k_lo = np.ceil((lo / PI_LO - phase) / 2 - d)
         k_hi = np.floor((hi / PI_LO - phase) / 2 + d)
-    return k_lo <= k_hi
+        far = ~((np.abs(lo) < 1e6) & (np.abs(hi) < 1e6))  # beyond the slack's reach (or NaN): possibly, never surely
+    return (k_lo <= k_hi) | far if mode == OUT else (k_lo <= k_hi) & ~far
 
 
 def sin(a, mode=OUT):
     """The image of sin over [lo, hi]: the ends' values, 1 where pi/2 + 2k pi may lie inside
-    (OUT) or surely lies inside (IN), -1 likewise at -pi/2; the ends' sin widened by 2 ulps."""
+    (OUT) or surely lies inside (IN), -1 likewise at -pi/2; the ends' sin widened by 4 ulps."""
     return _trig(a, mode, np.sin, 0.5, -0.5)
 
 
@@ -123,7 +125,8 @@ def cos(a, mode=OUT):
 def _trig(a, mode, fn, top, bottom):
     fa, fb = fn(a[0]), fn(a[1])
     lo, hi = np.minimum(fa, fb), np.maximum(fa, fb)
-    lo, hi = (dn(dn(lo)), up(up(hi))) if mode == OUT else (up(up(lo)), dn(dn(hi)))
+    for _ in range(4):  # libm's sin/cos err by at most 1 ulp; SIMD builds by up to 4
+        lo, hi = (dn(lo), up(hi)) if mode == OUT else (up(lo), dn(hi))
     hi = np.where(_holds(a[0], a[1], top, mode), 1.0, np.minimum(hi, 1.0))
     lo = np.where(_holds(a[0], a[1], bottom, mode), -1.0, np.maximum(lo, -1.0))
     if mode == IN:

@@ -1,4 +1,4 @@
-"""The layer invariant of one box of P, re-derived and checked (docs/design.md section 12).
+"""The layer invariant of one box of P, re-derived and checked (docs/design.md section 13).
 
 The file gives, on a grid of the plane (x1, s) (s = c1 x1 + c2 x2, (2.5)), the kept cells and per
 column an upper and a lower barrier line L(x1) = base +- k d (x1 - anchor). The claim: every
@@ -31,7 +31,7 @@ import os
 import numpy as np
 
 from .arith import IN, OUT, add, dn, mul, point, up
-from .model import Claim, h_robot, input_set, state_end
+from .model import Claim, Failed, check_signs, h_robot, input_set, state_end
 
 Y_PIECE = 0.5  # y pieces per channel, in units of 2 m rho (the width of one Q_i)
 U_PIECE = 5.0  # pieces of the held command's magnitude
@@ -40,10 +40,6 @@ ROUNDS = 8  # rounds of the a-priori enclosure
 ITEM = ("cell", "x1a", "x1b", "x2a", "x2b", "sa", "sb", "ylo", "yhi", "cls", "case", "v_a", "v_b")  # v: the |v| piece
 HULL = ("S_lo", "S_hi", "r2_lo", "r2_hi", "x1n_lo", "x1n_hi", "sn_lo", "sn_hi")  # per cell, over its items
 PARALLEL_CELLS = 20_000  # kept cells from which the enclosures run in a process per core
-
-
-class Failed(Exception):
-    """A check that fails: the message names the cell, the box of P and the inequality."""
 
 
 def _strip(c, lo, hi, sa, sb):
@@ -97,9 +93,14 @@ class Box:
             raise Failed(f"{name}: the arrays' shapes do not match its grid of {n1} x {ns} cells")
         if not (np.all(np.diff(self.e1) > 0) and np.all(np.diff(self.es) > 0)):
             raise Failed(f"{name}: the grid's edges are not increasing")
+        if not (np.all(np.abs(self.e1) < 1e6) and np.all(np.abs(self.es) < 1e6)):  # finite, and in the reach of sin's slack
+            raise Failed(f"{name}: the grid's edges are not finite numbers below 1e6")
         for side in self.lines.values():
-            if not (np.all(np.isin(side["d"], (-1.0, 1.0))) and np.all(~np.isnan(side["k"]) & (side["k"] >= 0))):
-                raise Failed(f"{name}: a barrier line has a slope k < 0 or NaN, or a direction d other than +-1")
+            held = np.isfinite(side["k"])
+            if not (np.all(np.isin(side["d"], (-1.0, 1.0))) and np.all((side["k"] >= 0) & (np.abs(side["anchor"]) < 1e6))):
+                raise Failed(f"{name}: a barrier line has a slope k < 0 or NaN, a direction d other than +-1 or an anchor not below 1e6")
+            if not np.all(np.abs(side["base"][held]) < 1e6):
+                raise Failed(f"{name}: a barrier line has a base that is not a finite number below 1e6")
         band, b1 = claim.band, claim.b1
         if not (self.e1[0] <= -b1 and self.e1[-1] >= b1 and self.es[0] <= -band and self.es[-1] >= band):
             raise Failed(
@@ -112,6 +113,7 @@ class Box:
         acts = ("mu_r", "mu_l", "beta_r", "beta_l") if claim.inputs["actuator"] == "deadzone" else ("nu", "c_r", "c_l")
         self.act = {k: pair(k) for k in acts}
         self.b_r, self.b_l = vec("b_r"), vec("b_l")
+        check_signs(claim.inputs["actuator"], {**self.p, **self.act, "b_r": self.b_r, "b_l": self.b_l}, name)
         rho = np.minimum(claim.radius["b_r"], claim.radius["b_l"])
         self.y_width = Y_PIECE * 2.0 * rho * np.minimum(claim.m_r, claim.m_l)
 
@@ -172,7 +174,8 @@ class Box:
         smax_lo, smax_hi = dot(q_in[1], dn), dot(q_out[1], up)
         smin_lo, smin_hi = dot(q_out[0], dn), dot(q_in[0], up)
         tol = cl.case_tol
-        possible = np.where(case > 0, smax_lo < tol, np.where(case < 0, smin_hi > -tol, (smin_lo <= tol) & (smax_hi >= -tol)))
+        # NaN counts as possible: a case is left out only where its sign test surely fails
+        possible = np.where(case > 0, ~(smax_lo >= tol), np.where(case < 0, ~(smin_hi <= -tol), ~(smin_lo > tol) & ~(smax_hi < -tol)))
         # the true states of the item: breakpoints in the box's sets, inside the cell
         te = lambda y, end: np.stack([self.true_end(y[:, ch], cls[:, ch], end, ch) for ch in (0, 1)], 1)
         lo = (np.maximum(te(ylo, 0)[:, 0], it["x1a"]), np.maximum(te(ylo, 0)[:, 1], it["x2a"]))
@@ -183,8 +186,8 @@ class Box:
             K_in, K_out = cl.gains(*q_in, IN), cl.gains(*q_out, OUT)
             up_case = case > 0
             t1, t2 = cl.theta
-            mag_lo = np.where(up_case, dn(dn(t1 * K_in[0]) * (1 - cl.gain_rtol)), dn(dn(t2 * K_in[1]) * (1 - cl.gain_rtol)))
-            mag_hi = np.where(up_case, up(up(t1 * K_out[0]) * (1 + cl.gain_rtol)), up(up(t2 * K_out[1]) * (1 + cl.gain_rtol)))
+            mag_lo = np.where(up_case, dn(dn(t1 * K_in[0]) * dn(1 - cl.gain_rtol)), dn(dn(t2 * K_in[1]) * dn(1 - cl.gain_rtol)))
+            mag_hi = np.where(up_case, up(up(t1 * K_out[0]) * up(1 + cl.gain_rtol)), up(up(t2 * K_out[1]) * up(1 + cl.gain_rtol)))
             gains_ok = (case == 0) | (in_ok & (mag_lo > 0) & np.isfinite(mag_lo) & np.isfinite(mag_hi) & (mag_hi >= mag_lo))
             a, b = np.maximum(mag_lo, it["v_a"]), np.minimum(mag_hi, it["v_b"])
             in_piece = (case == 0) | ~gains_ok | (a <= b)
@@ -344,6 +347,8 @@ class Box:
         ends = [self.line(side, cols, self.e1[:-1]) for side in (1, -1)] + [self.line(side, cols, self.e1[1:]) for side in (1, -1)]
         up_min, up_max = np.minimum(ends[0][0], ends[2][0]), np.maximum(ends[0][1], ends[2][1])  # the upper line over the column
         lo_min, lo_max = np.minimum(ends[1][0], ends[3][0]), np.maximum(ends[1][1], ends[3][1])
+        if any(np.isnan(v).any() for v in (up_min, up_max, lo_min, lo_max)):
+            raise Failed(f"{self.name}: a barrier line's value is not a number (check 3)")
         bottom, top = self.es[:-1][None, :], self.es[1:][None, :]
         # 1. X0: the cells that meet |s| <= eps(y), |x1| <= b1 are kept, inside their column's lines
         x0 = self._x0_cells()
@@ -353,7 +358,7 @@ class Box:
             raise Failed(
                 f"{self.name}: cell ({i}, {j}) meets X0 (|s| <= eps(y) (3.9)-(3.11), |x1| <= {cl.b1:.6g}) and is not kept (check 1)"
             )
-        out = x0 & ((top > up_min[:, None]) | (bottom < lo_max[:, None]))
+        out = x0 & ~((top <= up_min[:, None]) & (bottom >= lo_max[:, None]))  # every test below fails on NaN
         if out.any():
             i, j = np.argwhere(out)[0]
             raise Failed(
@@ -370,12 +375,12 @@ class Box:
             with np.errstate(invalid="ignore", over="ignore"):  # the cells without items hold +-inf hulls: masked
                 push = np.where(move >= 0, dn(kdt_lo * move), dn(kdt_hi * move))  # a lower bound of k Ts inf(d x2)
                 if side > 0:
-                    near = live & (bottom <= up_max[:, None]) & held[:, None]
+                    near = live & ~(bottom > up_max[:, None]) & held[:, None]
                     gap = np.minimum(0.0, up(top - up_min[:, None]))
                     worst = up(up(gap + up(dt * H["S_hi"])) - push)
                     fails = near & ~(worst <= 0)
                 else:
-                    near = live & (top >= lo_min[:, None]) & held[:, None]
+                    near = live & ~(top < lo_min[:, None]) & held[:, None]
                     gap = np.maximum(0.0, dn(bottom - lo_max[:, None]))
                     worst = dn(dn(gap + dn(dt * H["S_lo"])) + push)
                     fails = near & ~(worst >= 0)
@@ -391,7 +396,7 @@ class Box:
         a, b = H["x1n_lo"].reshape(-1)[src], H["x1n_hi"].reshape(-1)[src]
         s_hi = np.minimum(H["sn_hi"].reshape(-1)[src], np.maximum(self.line(1, si, a)[1], self.line(1, si, b)[1]))
         s_lo = np.maximum(H["sn_lo"].reshape(-1)[src], np.minimum(self.line(-1, si, a)[0], self.line(-1, si, b)[0]))
-        some = s_lo <= s_hi
+        some = ~(s_lo > s_hi)
         src, si, a, b, s_lo, s_hi = src[some], si[some], a[some], b[some], s_lo[some], s_hi[some]
         c0 = np.searchsorted(self.e1[1:], a, "left")  # the first column whose right edge is >= a
         c1 = np.searchsorted(self.e1[:-1], b, "right") - 1
@@ -401,7 +406,7 @@ class Box:
             on = j <= c1
             jj = np.where(on, j, 0)
             other = on & (jj != si)
-            bad_entry = other & ((s_hi > up_min[jj]) | (s_lo < lo_max[jj]))
+            bad_entry = other & ~((s_hi <= up_min[jj]) & (s_lo >= lo_max[jj]))
             if bad_entry.any():
                 r = int(np.flatnonzero(bad_entry)[0])
                 raise Failed(
@@ -409,7 +414,7 @@ class Box:
                     f"outside its lines [{lo_max[jj[r]]:.6g}, {up_min[jj[r]]:.6g}] (check 4)"
                 )
             lo, hi = np.maximum(s_lo, lo_min[jj]), np.minimum(s_hi, up_max[jj])
-            some = on & (lo <= hi)
+            some = on & ~(lo > hi)
             k0 = np.clip(np.searchsorted(self.es[1:], lo, "left"), 0, ns - 1)
             k1 = np.clip(np.searchsorted(self.es[:-1], hi, "right") - 1, 0, ns - 1)
             holes = some & (missing[jj, k1 + 1] - missing[jj, k0] > 0)
@@ -430,13 +435,14 @@ class Box:
         i, j = np.divmod(np.arange(n1 * ns), ns)
         x1a, x1b, sa, sb = self.e1[i], self.e1[i + 1], self.es[j], self.es[j + 1]
         x2a, x2b = dn(dn(sa - up(c[0] * x1b)) / c[1]), up(up(sb - dn(c[0] * x1a)) / c[1])
-        brd_hi, bld_hi = cl.design["b_r"][1], cl.design["b_l"][1]
+        (brd_lo, brd_hi), (bld_lo, bld_hi) = cl.design["b_r"], cl.design["b_l"]
         eps = np.zeros(len(i))
         for ch, (lo, hi) in enumerate(((x1a, x1b), (x2a, x2b))):
             k = _classes(lo, hi, cl.m_r[ch], cl.m_l[ch], (self.b_r[0][ch], self.b_r[1][ch]), (self.b_l[0][ch], self.b_l[1][ch]))
-            zero_w = up(brd_hi[ch] + bld_hi[ch])
-            side_w = up(2.0 * max(cl.radius["b_r"][ch], cl.radius["b_l"][ch]))
-            eps = up(eps + up(c[ch] * np.where(k[0][0], zero_w, side_w)))
+            # the width of Q_i (3.6) on each class possible in the cell: y > 0 b_r's, y < 0 b_l's, y = 0 [-b_l^max, b_r^max]
+            widths = [np.where(k[1][0], up(brd_hi[ch] - brd_lo[ch]), 0.0), np.where(k[-1][0], up(bld_hi[ch] - bld_lo[ch]), 0.0)]
+            widths.append(np.where(k[0][0], up(brd_hi[ch] + bld_hi[ch]), 0.0))
+            eps = up(eps + up(c[ch] * np.maximum.reduce(widths)))
         s_abs = np.where((sa <= 0) & (sb >= 0), 0.0, np.minimum(np.abs(sa), np.abs(sb)))
         return ((s_abs <= eps) & (x1a <= cl.b1) & (x1b >= -cl.b1)).reshape(n1, ns)
 

@@ -13,6 +13,12 @@ import numpy as np
 
 from .arith import OUT, add, cos, dn, mag, mul, neg, point, sin, sqr, sub, up
 
+GAIN_RTOL, CASE_TOL = 3e-5, 1e-5  # the float32 law against the real one: measured (docs/design.md section 8)
+
+
+class Failed(Exception):
+    """A check that fails: the message names the cell, the box of P or the input, and the check."""
+
 
 class CannotCheck(Exception):
     """The claim is outside what this checker has equations for: never "holds"."""
@@ -48,10 +54,24 @@ class Claim:
         self.band, self.b1 = float(inputs["band"]), float(inputs["b1"])
         self.m_r, self.m_l = np.asarray(inputs["m_r"], float), np.asarray(inputs["m_l"], float)
         self.gain_rtol, self.case_tol = float(inputs["model"]["gain_rtol"]), float(inputs["model"]["case_tol"])
+        if not (self.gain_rtol >= GAIN_RTOL and self.case_tol >= CASE_TOL):  # NaN fails too
+            raise Failed(
+                f"the law's float32 model (gain_rtol {self.gain_rtol!r}, case_tol {self.case_tol!r}) is narrower than the measured "
+                f"{GAIN_RTOL:g} and {CASE_TOL:g} (check 0)"
+            )
+        law = {"deadzone": "theorem3", "backlash": "theorem4"}[inputs["actuator"]]
+        if ctrl["name"] != law:
+            raise CannotCheck(f"the controller {ctrl['name']!r}: this checker has the law of the {inputs['actuator']}, {law}")
         d = inputs["design"]
         self.design = {k: (np.asarray(v["lo"], float), np.asarray(v["hi"], float)) for k, v in d.items()}
         self.radius = {k: np.asarray(v["radius"], float) for k, v in d.items()}
         self.nominal = {k: np.asarray(v["nominal"], float) for k, v in d.items()}
+        for k, (lo, hi) in self.design.items():  # the controller's sets are nominal +- radius (to rounding)
+            nom, rad = self.nominal[k], self.radius[k]
+            err = 4 * np.spacing(np.abs(nom) + rad)
+            if not (np.all(rad >= 0) and np.all(np.abs(lo - (nom - rad)) <= err) and np.all(np.abs(hi - (nom + rad)) <= err)):
+                raise Failed(f"the design set of {k} is not nominal +- radius with radius >= 0 (check 0)")
+        check_signs(inputs["actuator"], {k: v for k, v in self.design.items()}, "the design")
         if not (self.dt > 0 and all(v > 0 for v in self.c) and self.eta > 0 and np.all(self.m_r > 0) and np.all(self.m_l > 0)):
             raise ValueError("dt, c, eta and the sensor slopes must be > 0")
         self.allow = self._allowances()
@@ -100,6 +120,20 @@ class Claim:
         for A, D in ((self.allow[0], self.allow[2]), (self.allow[1], self.allow[3])):
             out.append(r(r(r(self.eta + rho) + A[end]) / D[1 - end]))
         return out
+
+
+def check_signs(actuator: str, sets: dict, where: str) -> None:
+    """The signs the equations assume, over every value of the sets ({name: (lo, hi)}): slopes > 0,
+    breakpoints >= 0 (dead zones), c_l < c_r (backlash), lo <= hi."""
+    lo = lambda k: np.min(sets[k][0])
+    for k, (a, b) in sets.items():
+        if not np.all(np.asarray(a) <= np.asarray(b)):
+            raise Failed(f"{where}: the set of {k} has lo > hi (check 0)")
+    slopes, gaps = (("mu_r", "mu_l"), ("beta_r", "beta_l", "b_r", "b_l")) if actuator == "deadzone" else (("nu",), ("b_r", "b_l"))
+    if not (all(lo(k) > 0 for k in slopes) and all(lo(k) >= 0 for k in gaps)):
+        raise Failed(f"{where}: a slope {slopes} is not > 0 or a breakpoint {gaps} not >= 0 over its set (check 0)")
+    if actuator == "backlash" and not np.max(sets["c_l"][1]) < np.min(sets["c_r"][0]):
+        raise Failed(f"{where}: c_l^max >= c_r^min (the backlash needs c_l < c_r) (check 0)")
 
 
 def state_end(y, cls, end, mode, m_r, m_l, b_r, b_l):

@@ -10,8 +10,9 @@ import math
 import numpy as np
 
 from .arith import OUT
-from .layer import Failed
-from .model import CannotCheck, Claim
+from .model import CannotCheck, Claim, Failed
+
+EXCESS = 1e-6  # a counterexample leaves the band by more than this, relative
 
 
 def _phi(x, m_r, m_l, b_r, b_l):
@@ -33,12 +34,20 @@ def replay(claim: Claim, margin: dict) -> str:
         raise CannotCheck("the replay of a counterexample covers the dead zone's memoryless law (Theorem 3) only")
     cex, knob = margin["counterexample"], margin["knob"]
     value, dt = float(margin["upper"]), float(cex["dt"])  # the smallest knob value falsified: this one
+    if claim.inputs["spreads"]:
+        raise CannotCheck("the replay of a counterexample beside a certificate with sets scaled apart (spreads)")
     if knob == "spread":
         spread = value
+        if not dt == claim.dt:
+            raise Failed(f"the counterexample's dt {dt!r} is not the certificate's {claim.dt!r} (check 6)")
+        if not value > float(claim.inputs["spread"]):
+            raise Failed(f"the counterexample at spread {value!r} lies inside the certified spread {claim.inputs['spread']!r} (check 6)")
     elif knob == "dt":
         spread = 1.0
         if not math.isclose(dt, value, rel_tol=1e-12):
             raise Failed(f"the counterexample's dt {dt!r} is not its knob value {value!r} (check 6)")
+        if not (value > claim.dt and float(claim.inputs["spread"]) == 1.0):
+            raise Failed(f"the counterexample at dt {value!r} lies inside the certified period {claim.dt!r} (check 6)")
     else:
         raise CannotCheck(f"the knob {knob!r}: the replay knows the spread and the period dt")
     p = {k: float(v) for k, v in cex["params"].items()}
@@ -76,7 +85,7 @@ def replay(claim: Claim, margin: dict) -> str:
     for k in range(steps + 1):
         u, _ = law(x)
         s = float(c @ x)
-        if abs(s) > band:
+        if abs(s) > band * (1 + EXCESS):
             return f"the counterexample leaves the band at sample {k} (|s| = {abs(s):.6g} > {band:.6g}; recorded: sample {cex['sample']})"
         h = dt / n_sub
         for _ in range(n_sub):

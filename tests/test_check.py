@@ -155,6 +155,17 @@ def _line(side, part, f):
     return edit
 
 
+def _narrowed(name, by):
+    """The design set of ``name`` narrowed by ``by`` on each side, consistently (nominal +- radius)."""
+
+    def edit(doc):
+        d = doc["inputs"]["design"][name]
+        d["radius"] = [r - by for r in d["radius"]]
+        d["lo"], d["hi"] = [x + by for x in d["lo"]], [x - by for x in d["hi"]]
+
+    return edit
+
+
 _BOX = []  # the valid certificate's Box, for the edits that pick cells
 BROKEN = {
     "an X0 cell removed": (None, _drop("x0"), r"\(check 1\)"),
@@ -175,14 +186,19 @@ BROKEN = {
     "a sensor set narrowed": (_set(("inputs", "sets", "b_r", "hi"), lambda v: [x - 0.01 for x in v]), None, "is not the design set scaled"),
     "the spread edited": (_set(("inputs", "spread"), lambda v: 1.1), None, "is not the design set scaled"),
     "the band narrowed": (_set(("inputs", "band"), lambda v: v * 0.95), None, r"is not eps\^max"),
-    "the design's breakpoints narrowed": (
-        _set(("inputs", "design", "b_r", "hi"), lambda v: [x - 0.01 for x in v]),
-        None,
-        r"is not eps\^max",
-    ),
+    "the design's breakpoints narrowed": (_narrowed("b_r", 0.01), None, r"is not eps\^max"),
     "dt doubled": (_set(("inputs", "dt"), lambda v: 2 * v), None, r"\(check [234]\)"),
     "X0 shrunk": (_set(("inputs", "b1"), lambda v: 0.5 * v), None, "below the layer's eps"),
     "another plant": (_set(("inputs", "plant"), lambda v: "spring"), None, "cannot check: the plant 'spring'"),
+    "another controller": (_set(("inputs", "controller", "name"), lambda v: "pd"), None, "cannot check: the controller 'pd'"),
+    # a review's forgeries: values that would switch checks off
+    "a line's base NaN": (None, _line("upper", "base", lambda v, a: v * np.nan), "has a base that is not a finite number"),
+    "a line's anchor infinite": (None, _line("lower", "anchor", lambda v, a: np.full_like(v, np.inf)), "an anchor not below 1e6"),
+    "the case tolerance NaN": (_set(("inputs", "model", "case_tol"), lambda v: float("nan")), None, "narrower than the measured"),
+    "the case tolerance below -band": (_set(("inputs", "model", "case_tol"), lambda v: -1.0), None, "narrower than the measured"),
+    "the gain tolerance 0": (_set(("inputs", "model", "gain_rtol"), lambda v: 0.0), None, "narrower than the measured"),
+    "a design radius negative": (_set(("inputs", "design", "a3", "radius"), lambda v: -v), None, r"nominal \+- radius"),
+    "a true slope <= 0": (_set(("boxes", 0, "lo", "mu_r"), lambda v: -0.1), None, r"a slope .* is not > 0"),
 }
 
 
@@ -251,7 +267,7 @@ def test_a_margins_counterexample_replays_and_an_edited_one_is_rejected(folder, 
         dst = _edit(folder, tmp_path / name)
         m = json.loads(json.dumps(margin))
         if f:
-            f(m["counterexample"])
+            f(m if name in ("inside the certified set", "another dt") else m["counterexample"])
         (dst / "summary.json").write_text(json.dumps(m))
         return sandwich_check.check(dst)
 
@@ -259,6 +275,8 @@ def test_a_margins_counterexample_replays_and_an_edited_one_is_rejected(folder, 
     assert v.holds and f"leaves the band at sample {margin['counterexample']['sample']}" in v.message, v.message
     nominal = {k: float(np.ravel(u.nominal)[0]) for k, u in sj.paper_scenario("deadzone").uncertain_params().items()}
     rows = {
+        "inside the certified set": (lambda m: m.__setitem__("upper", 0.9), "lies inside the certified spread"),
+        "another dt": (lambda m: m["counterexample"].__setitem__("dt", 2e-3), "is not the certificate's"),
         "outside P": (lambda c: c["params"].__setitem__("a3", c["params"]["a3"] * 1.5), "lies outside its set"),
         "outside X0": (lambda c: c.__setitem__("x0", [0.0, 1.0]), "is not in X0"),
         "nominal": (
@@ -354,7 +372,9 @@ def test_directed_rounding_bounds_exact_results_even_when_flushed():
                 e = exact(Fraction(a[i]), Fraction(b[i]))
                 assert Fraction(lo[i]) <= e <= Fraction(hi[i]), (a[i], b[i])
     tiny = np.finfo(float).tiny
-    assert arith.up(0.0) >= tiny and arith.dn(0.0) <= -tiny and arith.up(-np.inf) == -np.inf and arith.dn(np.inf) == np.inf
+    assert arith.up(0.0) >= tiny and arith.dn(0.0) <= -tiny
+    big = np.finfo(float).max  # a finite result that overflowed: bounded by the largest float, not past it
+    assert arith.up(-np.inf) == -big and arith.dn(np.inf) == big and arith.up(np.inf) == np.inf and arith.dn(-np.inf) == -np.inf
 
 
 @pytest.mark.parametrize("name", ["sin", "cos"])
