@@ -1,4 +1,4 @@
-"""Check a certificate file with the independent checker (docs/design.md section 12).
+"""Check a certificate file with the independent checker (docs/design.md section 13).
 
     python experiments/check.py FOLDER
 

@@ -1,4 +1,4 @@
-"""The certificate file of a layer certificate (docs/design.md section 12): what is claimed, with
+"""The certificate file of a layer certificate (docs/design.md section 13): what is claimed, with
 every input of the claim, and the invariant that proves it, and nothing about how it was found.
 
 ``certificate.json`` holds the claim in words, its inputs (the plant, every set at the knob value
