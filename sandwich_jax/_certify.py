@@ -153,7 +153,9 @@ class Certificate:
         when = f"at every later sample (dt = {self.dt:g} s)" if self.dt > 0 else "for all later t (the continuous-time theorem, dt = 0)"
         if layer:
             x1 = f", |x1(0)| <= {self.inputs['b1']:.4g}" if "b1" in self.inputs else ""  # X0: the layer within the grid's reach
-            what = f"every trajectory that starts in the layer (|s(x0)| <= eps(y(x0)){x1}) stays in the band [-{band:.4g}, {band:.4g}] {when}"
+            what = (
+                f"every trajectory that starts in the layer (|s(x0)| <= eps(y(x0)){x1}) stays in the band [-{band:.4g}, {band:.4g}] {when}"
+            )
         else:
             bound = f"[-{self.lam2:.4g}, {self.lam1:.4g}]" if self.status == "certified" else "some band [-Lam2, Lam1]"
             lo, hi = self.region

@@ -176,7 +176,9 @@ def test_the_readme_table_lists_exactly_the_inputs_tested_here():
     assert len(readme) >= 150
     assert sorted(readme) == sorted(tested), set(readme) ^ set(tested)
     names = set(OTHER.values()) | set(test_scripts.OTHER.values())
-    here = set(globals()) | {n for m in ("test_cli.py", "test_rerun.py", "test_scripts.py", "test_certify.py", "test_check.py") for n in _names_in(m)}
+    here = set(globals()) | {
+        n for m in ("test_cli.py", "test_rerun.py", "test_scripts.py", "test_certify.py", "test_check.py") for n in _names_in(m)
+    }
     assert names <= here, names - here
 
 
