@@ -3,7 +3,7 @@ sandwich_jax). Every operation returns an interval that contains (mode OUT) or l
 IN) the exact image of its real arguments, whatever the FPU does near zero: a result closer to
 zero than the smallest normal number moves past +-that number (so a flushed subnormal cannot end
 on the wrong side), and every result at least one ulp outward (inward). sin and cos are widened by
-4 ulps (libm is within 1; some SIMD builds of NumPy within 4).
+``TRIG_ULPS`` (the C library's 1 ulp plus what NumPy's differ from it, probed at import).
 Intervals are pairs (lo, hi) of arrays; an IN interval that would invert is (nan, nan).
 """
 
@@ -17,6 +17,20 @@ TINY, _MAX = np.finfo(float).tiny, np.finfo(float).max
 _EXPONENT = np.int64(0x7FF0000000000000)  # the exponent bits of a float64
 OUT, IN = 1, -1
 PI_LO = math.pi  # below pi by 1.2e-16
+
+
+def _trig_ulps() -> int:
+    """How far sin and cos are widened: the C library's 1 ulp plus the most NumPy's differ from it
+    on a probe of 20,000 points (0 here; some SIMD builds of NumPy differ by up to 4), at least 2."""
+    x = np.concatenate([np.linspace(-8.0, 8.0, 10_000), np.random.default_rng(0).uniform(-1e3, 1e3, 10_000)])
+    worst = 0.0
+    for fn, ref in ((np.sin, math.sin), (np.cos, math.cos)):
+        r = np.array([ref(v) for v in x])
+        worst = max(worst, float(np.max(np.abs(fn(x) - r) / np.spacing(np.abs(r)))))
+    return max(2, 1 + math.ceil(worst))
+
+
+TRIG_ULPS = _trig_ulps()
 
 
 def _pad(x):
@@ -114,7 +128,7 @@ def _holds(lo, hi, phase, mode):
 
 def sin(a, mode=OUT):
     """The image of sin over [lo, hi]: the ends' values, 1 where pi/2 + 2k pi may lie inside
-    (OUT) or surely lies inside (IN), -1 likewise at -pi/2; the ends' sin widened by 4 ulps."""
+    (OUT) or surely lies inside (IN), -1 likewise at -pi/2; the ends' sin widened by TRIG_ULPS."""
     return _trig(a, mode, np.sin, 0.5, -0.5)
 
 
@@ -125,7 +139,7 @@ def cos(a, mode=OUT):
 def _trig(a, mode, fn, top, bottom):
     fa, fb = fn(a[0]), fn(a[1])
     lo, hi = np.minimum(fa, fb), np.maximum(fa, fb)
-    for _ in range(4):  # libm's sin/cos err by at most 1 ulp; SIMD builds by up to 4
+    for _ in range(TRIG_ULPS):
         lo, hi = (dn(lo), up(hi)) if mode == OUT else (up(lo), dn(hi))
     hi = np.where(_holds(a[0], a[1], top, mode), 1.0, np.minimum(hi, 1.0))
     lo = np.where(_holds(a[0], a[1], bottom, mode), -1.0, np.maximum(lo, -1.0))

@@ -31,7 +31,7 @@ import os
 import numpy as np
 
 from .arith import IN, OUT, add, dn, mul, point, up
-from .model import Claim, Failed, check_signs, h_robot, input_set, state_end
+from .model import Claim, Failed, check_signs, h_robot, input_set
 
 Y_PIECE = 0.5  # y pieces per channel, in units of 2 m rho (the width of one Q_i)
 U_PIECE = 5.0  # pieces of the held command's magnitude
@@ -39,7 +39,7 @@ DEPTH = 6  # halvings of an item's y box
 ROUNDS = 8  # rounds of the a-priori enclosure
 ITEM = ("cell", "x1a", "x1b", "x2a", "x2b", "sa", "sb", "ylo", "yhi", "cls", "case", "v_a", "v_b")  # v: the |v| piece
 HULL = ("S_lo", "S_hi", "r2_lo", "r2_hi", "x1n_lo", "x1n_hi", "sn_lo", "sn_hi")  # per cell, over its items
-PARALLEL_CELLS = 20_000  # kept cells from which the enclosures run in a process per core
+PARALLEL_CELLS = 20_000  # kept cells from which the enclosures run on a thread per core
 
 
 def _strip(c, lo, hi, sa, sb):
@@ -56,6 +56,11 @@ def _s_of(c, x1, x2, r):
     return r(r(c[0] * x1) + r(c[1] * x2))
 
 
+def _x2_range(c, x1a, x1b, sa, sb):
+    """The x2 range of the cell [x1a, x1b] x [sa, sb] of the plane (x1, s), rounded outward."""
+    return dn(dn(sa - up(c[0] * x1b)) / c[1]), up(up(sb - dn(c[0] * x1a)) / c[1])
+
+
 def _classes(lo, hi, m_r, m_l, b_r, b_l):
     """Per sign class of y = phi(x) (2.2) on one channel: (possible, y_lo, y_hi) over x in [lo, hi]
     and breakpoints in the boxes b_r, b_l."""
@@ -69,11 +74,12 @@ def _classes(lo, hi, m_r, m_l, b_r, b_l):
 
 def _pieces(rows, lo, hi, width):
     """[lo, hi] per row cut in ceil(width) pieces: (row, piece lo, piece hi), the ends exact."""
-    n = np.maximum(1, np.where(hi > lo, np.ceil((hi - lo) / width), 1)).astype(int)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a width of 0 (a set of one value): one piece
+        n = np.where((hi > lo) & (width > 0), np.ceil((hi - lo) / width), 1).astype(int)
     rep = np.repeat(np.arange(len(rows)), n)
     k = np.arange(len(rep)) - np.repeat(np.cumsum(n) - n, n)
     a, b, m = lo[rep], hi[rep], n[rep]
-    edge = lambda j: np.where(j <= 0, a, np.where(j >= m, b, a + (b - a) * j / np.maximum(m, 1)))
+    edge = lambda j: np.where(j <= 0, a, np.where(j >= m, b, a + (b - a) * j / m))
     return rows[rep], edge(k), edge(k + 1)
 
 
@@ -119,24 +125,19 @@ class Box:
 
     # ------------------------------------------------------------------ the enclosure of one period
 
-    def true_end(self, y, cls, end, ch):
-        """An end of the TRUE states consistent with y on channel ch (breakpoints in the box), outward."""
+    def classes(self, lo, hi, ch):
+        """``_classes`` of channel ch over x in [lo, hi], with the box's true breakpoints."""
         cl = self.claim
-        pick = lambda b: (b[0][ch], b[1][ch])
-        return state_end(y, cls, end, OUT, cl.m_r[ch], cl.m_l[ch], pick(self.b_r), pick(self.b_l))
+        return _classes(lo, hi, cl.m_r[ch], cl.m_l[ch], (self.b_r[0][ch], self.b_r[1][ch]), (self.b_l[0][ch], self.b_l[1][ch]))
 
     def items(self, cells):
         """Every (cell, sign classes, y piece, case) of the cells (flat indices), as arrays."""
-        c, cl = self.claim.c, self.claim
+        c = self.claim.c
         ns = len(self.es) - 1
         i, j = cells // ns, cells % ns
         x1a, x1b, sa, sb = self.e1[i], self.e1[i + 1], self.es[j], self.es[j + 1]
-        x2a, x2b = dn(dn(sa - up(c[0] * x1b)) / c[1]), up(up(sb - dn(c[0] * x1a)) / c[1])
-        lo, hi = (x1a, x2a), (x1b, x2b)
-        per = [
-            _classes(lo[ch], hi[ch], cl.m_r[ch], cl.m_l[ch], (self.b_r[0][ch], self.b_r[1][ch]), (self.b_l[0][ch], self.b_l[1][ch]))
-            for ch in (0, 1)
-        ]
+        x2a, x2b = _x2_range(c, x1a, x1b, sa, sb)
+        per = [self.classes(lo, hi, ch) for ch, (lo, hi) in enumerate(((x1a, x1b), (x2a, x2b)))]
         out = []
         for k1 in (-1, 0, 1):
             for k2 in (-1, 0, 1):
@@ -166,20 +167,20 @@ class Box:
         s and x1 at the sample, x2 over the period."""
         cl, c = self.claim, self.claim.c
         cls, case, ylo, yhi = it["cls"], it["case"], it["ylo"], it["yhi"]
-        q = lambda y, end, mode: np.stack([cl.q_box(y[:, ch], cls[:, ch], end, mode, ch) for ch in (0, 1)], 1)
+        q = lambda y, end, mode, sets=(): np.stack([cl.x_end(y[:, ch], cls[:, ch], end, mode, ch, *sets) for ch in (0, 1)], 1)
         q_out = (q(ylo, 0, OUT), q(yhi, 1, OUT))
         q_in = (q(yhi, 0, IN), q(ylo, 1, IN))
         in_ok = np.all(q_in[0] <= q_in[1], axis=1)
-        dot = lambda x, r: r(r(c[0] * x[:, 0]) + r(c[1] * x[:, 1]))
+        dot = lambda x, r: _s_of(c, x[:, 0], x[:, 1], r)
         smax_lo, smax_hi = dot(q_in[1], dn), dot(q_out[1], up)
         smin_lo, smin_hi = dot(q_out[0], dn), dot(q_in[0], up)
         tol = cl.case_tol
         # NaN counts as possible: a case is left out only where its sign test surely fails
         possible = np.where(case > 0, ~(smax_lo >= tol), np.where(case < 0, ~(smin_hi <= -tol), ~(smin_lo > tol) & ~(smax_hi < -tol)))
         # the true states of the item: breakpoints in the box's sets, inside the cell
-        te = lambda y, end: np.stack([self.true_end(y[:, ch], cls[:, ch], end, ch) for ch in (0, 1)], 1)
-        lo = (np.maximum(te(ylo, 0)[:, 0], it["x1a"]), np.maximum(te(ylo, 0)[:, 1], it["x2a"]))
-        hi = (np.minimum(te(yhi, 1)[:, 0], it["x1b"]), np.minimum(te(yhi, 1)[:, 1], it["x2b"]))
+        true_lo, true_hi = q(ylo, 0, OUT, (self.b_r, self.b_l)), q(yhi, 1, OUT, (self.b_r, self.b_l))
+        lo = (np.maximum(true_lo[:, 0], it["x1a"]), np.maximum(true_lo[:, 1], it["x2a"]))
+        hi = (np.minimum(true_hi[:, 0], it["x1b"]), np.minimum(true_hi[:, 1], it["x2b"]))
         lo, hi = _strip(c, lo, hi, it["sa"], it["sb"])
         nonempty = (lo[0] <= hi[0]) & (lo[1] <= hi[1])
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
@@ -246,7 +247,7 @@ class Box:
     def images(self, cells):
         """Per kept cell, the hull over its items of S, x2 over the period, s over the period and
         the next sample's (x1, s) box; raises ``Failed`` where an item's image leaves the band or
-        the grid after every halving (checks 2)."""
+        the grid after every halving (check 2)."""
         n = len(self.e1) - 1
         ns = len(self.es) - 1
         H = {k: np.full(n * ns, np.inf if k.endswith("_lo") else -np.inf) for k in HULL}  # empty hulls
@@ -259,7 +260,7 @@ class Box:
             parts = [({k: v[~wide & out["valid"]] for k, v in todo.items()}, {k: v[~wide & out["valid"]] for k, v in out.items()})]
             if wide.any():
                 w = np.flatnonzero(wide)
-                rows, a, b = _pieces(w, out["mag_lo"][w], out["mag_hi"][w], U_PIECE * np.ones(1))
+                rows, a, b = _pieces(w, out["mag_lo"][w], out["mag_hi"][w], U_PIECE)
                 sub = {k: v[rows] for k, v in todo.items()}
                 sub["v_a"], sub["v_b"] = a, b
                 o2 = self.period(sub)
@@ -267,14 +268,15 @@ class Box:
             it = {k: np.concatenate([p[0][k] for p in parts]) for k in todo}
             o = {k: np.concatenate([p[1][k] for p in parts]) for k in out}
             with np.errstate(invalid="ignore"):
-                t_lo = np.where(o["S_lo"] >= 0, o["s_lo"], dn(o["s_lo"] + dn(dt * o["S_lo"])))
-                t_hi = np.where(o["S_hi"] <= 0, o["s_hi"], up(o["s_hi"] + up(dt * o["S_hi"])))
                 nxt = {
                     "sn_lo": dn(o["s_lo"] + dn(dt * o["S_lo"])),
                     "sn_hi": up(o["s_hi"] + up(dt * o["S_hi"])),
                     "x1n_lo": dn(o["x1_lo"] + dn(dt * o["r2_lo"])),
                     "x1n_hi": up(o["x1_hi"] + up(dt * o["r2_hi"])),
                 }
+                # s over the period: between the sample's and the next sample's (s moves one way: S has a sign or not)
+                t_lo = np.where(o["S_lo"] >= 0, o["s_lo"], nxt["sn_lo"])
+                t_hi = np.where(o["S_hi"] <= 0, o["s_hi"], nxt["sn_hi"])
                 bad = ~o["ok"] | ~(t_hi <= band) | ~(t_lo >= -band) | ~(nxt["x1n_lo"] >= self.e1[0]) | ~(nxt["x1n_hi"] <= self.e1[-1])
             splittable = (depth < DEPTH) & np.any(it["cls"] != 0, axis=1)
             wrong_way = ((it["case"] > 0) & (o["S_lo"] <= 0)) | ((it["case"] < 0) & (o["S_hi"] >= 0))
@@ -434,11 +436,11 @@ class Box:
         n1, ns = self.kept.shape
         i, j = np.divmod(np.arange(n1 * ns), ns)
         x1a, x1b, sa, sb = self.e1[i], self.e1[i + 1], self.es[j], self.es[j + 1]
-        x2a, x2b = dn(dn(sa - up(c[0] * x1b)) / c[1]), up(up(sb - dn(c[0] * x1a)) / c[1])
+        x2a, x2b = _x2_range(c, x1a, x1b, sa, sb)
         (brd_lo, brd_hi), (bld_lo, bld_hi) = cl.design["b_r"], cl.design["b_l"]
         eps = np.zeros(len(i))
         for ch, (lo, hi) in enumerate(((x1a, x1b), (x2a, x2b))):
-            k = _classes(lo, hi, cl.m_r[ch], cl.m_l[ch], (self.b_r[0][ch], self.b_r[1][ch]), (self.b_l[0][ch], self.b_l[1][ch]))
+            k = self.classes(lo, hi, ch)
             # the width of Q_i (3.6) on each class possible in the cell: y > 0 b_r's, y < 0 b_l's, y = 0 [-b_l^max, b_r^max]
             widths = [np.where(k[1][0], up(brd_hi[ch] - brd_lo[ch]), 0.0), np.where(k[-1][0], up(bld_hi[ch] - bld_lo[ch]), 0.0)]
             widths.append(np.where(k[0][0], up(brd_hi[ch] + bld_hi[ch]), 0.0))

@@ -98,12 +98,14 @@ class Claim:
         D = mul(cn, point(d["nu"][0]))
         return A_r, A_l, D, D
 
-    def q_box(self, y, cls, end, mode, ch):
-        """One end (``end`` 0: lower, 1: upper) of the controller's Q(y) (3.6) per channel, rounded
-        so that OUT makes the box larger and IN smaller. y > 0: y/m_r + b_r; y < 0: y/m_l - b_l;
-        y = 0: [-b_l^max, b_r^max], with b^ +- rho, the sets the controller knows."""
+    def x_end(self, y, cls, end, mode, ch, b_r=None, b_l=None):
+        """One end (``end`` 0: lower, 1: upper) on channel ch of the box of states consistent with y
+        for breakpoints in b_r, b_l, by default the sets the controller knows (b^ +- rho): then the
+        box is Q(y) (3.6). y > 0: y/m_r + b_r; y < 0: y/m_l - b_l; y = 0: [-b_l^max, b_r^max].
+        Rounded so that OUT makes the box larger and IN smaller."""
+        b_r, b_l = (self.design["b_r"] if b_r is None else b_r), (self.design["b_l"] if b_l is None else b_l)
         pick = lambda b: (b[0][ch], b[1][ch])
-        return state_end(y, cls, end, mode, self.m_r[ch], self.m_l[ch], pick(self.design["b_r"]), pick(self.design["b_l"]))
+        return state_end(y, cls, end, mode, self.m_r[ch], self.m_l[ch], pick(b_r), pick(b_l))
 
     def gains(self, lo, hi, mode):
         """K_r, K_l of (3.15)/(4.4) over Q = [lo, hi] (arrays (N, 2)) and P: upper bounds (OUT) or

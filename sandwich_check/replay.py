@@ -1,5 +1,5 @@
 """A margin's counterexample replayed in float64 with the checker's own loop: the sensors' dead
-zones (2.2), the controller's box Q(y) (3.6) and its bounds s_min, s_max (3.9), Theorem 3's law
+zones (2.2), the controller's box Q(y) (3.6, ``Claim.x_end``) and its bounds s_min, s_max (3.9), Theorem 3's law
 (3.15) with a constant theta, the actuator's dead zone (2.3) and RK4 with substeps over each
 period of the Section 5 robot (2.1). Check 6 of ``sandwich_check``."""
 
@@ -17,14 +17,6 @@ EXCESS = 1e-6  # a counterexample leaves the band by more than this, relative
 
 def _phi(x, m_r, m_l, b_r, b_l):
     return np.where(x > b_r, m_r * (x - b_r), np.where(x < -b_l, m_l * (x + b_l), 0.0))
-
-
-def _q(claim: Claim, y):
-    """The controller's box Q(y) (3.6), from the sets it knows."""
-    (brl, brh), (bll, blh) = claim.design["b_r"], claim.design["b_l"]
-    lo = np.where(y > 0, y / claim.m_r + brl, np.where(y < 0, y / claim.m_l - blh, -blh))
-    hi = np.where(y > 0, y / claim.m_r + brh, np.where(y < 0, y / claim.m_l - bll, brh))
-    return lo, hi
 
 
 def replay(claim: Claim, margin: dict) -> str:
@@ -66,7 +58,9 @@ def replay(claim: Claim, margin: dict) -> str:
 
     def law(x):
         y = _phi(x, claim.m_r, claim.m_l, b_r, b_l)
-        lo, hi = _q(claim, y)
+        cls = np.sign(y)
+        lo = np.array([claim.x_end(y[ch : ch + 1], cls[ch : ch + 1], 0, OUT, ch)[0] for ch in (0, 1)])  # Q(y) (3.6)
+        hi = np.array([claim.x_end(y[ch : ch + 1], cls[ch : ch + 1], 1, OUT, ch)[0] for ch in (0, 1)])
         s_min, s_max = c @ lo, c @ hi
         K_r, K_l = claim.gains(lo[None, :], hi[None, :], OUT)
         v = t1 * K_r[0] if s_max < 0 else (-t2 * K_l[0] if s_min > 0 else 0.0)

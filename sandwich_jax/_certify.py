@@ -124,7 +124,7 @@ class Certificate:
     inputs: dict = dataclasses.field(default_factory=dict, repr=False)  # certify_layer: every input of the claim, for its file
 
     def save(self, folder) -> tuple:
-        """Write ``certificate.json`` and ``certificate.npz`` (docs/design.md section 12) of a
+        """Write ``certificate.json`` and ``certificate.npz`` (docs/design.md section 13) of a
         certified ``certify_layer`` certificate into ``folder``: the claim with its inputs and
         the invariant, for ``sj.check_certificate`` or ``python experiments/check.py FOLDER``.
         Returns the two paths."""
