@@ -5,6 +5,7 @@ those that run many Monte Carlos, and the multi-process and job-array options of
 from __future__ import annotations
 
 import argparse
+import collections.abc
 import fcntl
 import functools
 import os
@@ -201,12 +202,13 @@ def in_worker(fn):
     return result[0]
 
 
-class Steps:
+class Steps(collections.abc.MutableMapping):
     """The finished steps of a long script, kept in ``folder/partial/`` (one pickle each, written
     atomically) for one stamp (the options, the package's code and JAX): an interrupted run keeps
     them and the same command resumes them; another stamp starts over. ``step(key, compute)``
-    returns the kept value of ``key`` or computes and keeps it; ``part(key)`` keeps the state of a
-    step on the way; ``finished()`` removes the folder once the results are written."""
+    returns the kept value of ``key`` or computes and keeps it; as a mapping (``key in step``,
+    ``step[key]``, ``step[key] = value``) it is ``sj.margin``'s ``keep``; ``part(key)`` keeps the
+    state of a step on the way; ``finished()`` removes the folder once the results are written."""
 
     def __init__(self, folder: Path, options: dict, sj):
         import jax
@@ -228,20 +230,45 @@ class Steps:
         done = {p.name.removeprefix("step_") for p in self.dir.glob("step_*.pkl")}
         return len(done), sum(p.name.removeprefix("part_") not in done for p in self.dir.glob("part_*.pkl"))
 
-    def __call__(self, key: str, compute):
-        path = self.dir / f"step_{key}.pkl"
+    def __contains__(self, key: str) -> bool:
+        return (self.dir / f"step_{key}.pkl").is_file()
+
+    def __getitem__(self, key: str):
         try:
-            value = pickle.loads(path.read_bytes())
-            self.resumed += 1
-            return value
+            value = pickle.loads((self.dir / f"step_{key}.pkl").read_bytes())
         except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
-            pass
-        value = compute()
-        if not (self.dir / "stamp.pkl").exists():
-            self.sj.io.atomic_write_bytes(self.dir / "stamp.pkl", pickle.dumps(self.stamp))
-        self.sj.io.atomic_write_bytes(path, pickle.dumps(value))
-        (self.dir / f"part_{key}.pkl").unlink(missing_ok=True)  # the step is done: its work on the way is not needed
+            raise KeyError(key) from None
+        self.resumed += 1
         return value
+
+    def __setitem__(self, key: str, value) -> None:
+        self._write("stamp", self.stamp, only_new=True)
+        self._write(f"step_{key}", value)
+        (self.dir / f"part_{key}.pkl").unlink(missing_ok=True)  # the step is done: its work on the way is not needed
+
+    def __delitem__(self, key: str) -> None:
+        if key not in self:
+            raise KeyError(key)
+        (self.dir / f"step_{key}.pkl").unlink()
+
+    def __iter__(self):
+        return (p.stem.removeprefix("step_") for p in sorted(self.dir.glob("step_*.pkl")))
+
+    def __len__(self) -> int:
+        return self.kept()[0]
+
+    def __call__(self, key: str, compute):
+        try:
+            return self[key]
+        except KeyError:
+            pass
+        self[key] = value = compute()
+        return value
+
+    def _write(self, name: str, value, only_new: bool = False) -> None:
+        path = self.dir / f"{name}.pkl"
+        if not (only_new and path.exists()):
+            self.sj.io.atomic_write_bytes(path, pickle.dumps(value))
 
     def part(self, key: str):
         """(the state kept of the unfinished step ``key``, or None; a function that keeps a newer one)."""
@@ -254,9 +281,8 @@ class Steps:
             state = None
 
         def keep(value):
-            if not (self.dir / "stamp.pkl").exists():
-                self.sj.io.atomic_write_bytes(self.dir / "stamp.pkl", pickle.dumps(self.stamp))
-            self.sj.io.atomic_write_bytes(path, pickle.dumps(value))
+            self._write("stamp", self.stamp, only_new=True)
+            self._write(f"part_{key}", value)
 
         return state, keep
 

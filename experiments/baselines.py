@@ -59,7 +59,7 @@ def _run(args, sj, writer: bool) -> int:
         for ctrl, extra in CONTROLLERS.items():
             t0 = time.perf_counter()
             sc = sj.paper_scenario(act, controller=ctrl, name=f"{act}-{ctrl}", **extra)
-            r = sj.run_montecarlo(sc, args.n, seed=args.seed, t_final=args.t_final, worst=0, traces=0, envelope_points=0)
+            r = sj.run_montecarlo(sc, args.n, seed=args.seed, t_final=args.t_final, recording=sj.Recording(0, 0, 0))
             s, c = r.summary(), r.counts()
             n_steps = int(round(args.t_final / 1e-3))
             rows.append(

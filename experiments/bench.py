@@ -71,7 +71,7 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def _engine(sc, n, t_final, dtype="float32", **kw):
+def _engine(sc, n, t_final, dtype="float32", envelope_points=0, **kw):
     """A timed call of the engine (``run_montecarlo``'s own simulation time and the CPU time of all
     its threads, the host's envelope statistics included when it records), warmed up:
     ``(call, compile seconds)``, ``call() -> (wall s, CPU s)``."""
@@ -79,17 +79,16 @@ def _engine(sc, n, t_final, dtype="float32", **kw):
 
     import sandwich_jax as sj
 
-    quiet = dict(worst=0, traces=0, envelope_points=0, dtype=dtype)
-    quiet.update(kw)
+    quiet = dict(config=sj.SimConfig(t_final=t_final, dtype=dtype), recording=sj.Recording(envelope_points, 0, 0), **kw)
     x64 = jax.enable_x64(True) if dtype == "float64" else contextlib.nullcontext()
 
     def call():
         with x64:
-            timing = sj.run_montecarlo(sc, n, t_final=t_final, **quiet).timing
+            timing = sj.run_montecarlo(sc, n, **quiet).timing
             return timing["simulate_s"], timing["simulate_cpu_s"]
 
     with x64:
-        first = sj.run_montecarlo(sc, n, t_final=t_final, **quiet)  # compiles and warms up
+        first = sj.run_montecarlo(sc, n, **quiet)  # compiles and warms up
     return call, first.timing["compile_s"]
 
 
@@ -128,7 +127,7 @@ def _reference_row(sc, n, t_final):
 
     import sandwich_jax as sj
 
-    params = sj.run_montecarlo(sc, n, t_final=1e-3, worst=0, traces=0, envelope_points=0).params
+    params = sj.run_montecarlo(sc, n, t_final=1e-3, recording=sj.Recording(0, 0, 0)).params
     t, c = time.perf_counter(), time.process_time()
     simulate_reference(sc, {k: v.astype(np.float64) for k, v in params.items()}, t_final=t_final, dt=1e-3)
     dt, cpu = time.perf_counter() - t, time.process_time() - c
@@ -199,7 +198,11 @@ elif what == "check":  # the prover's certificate, then the independent checker 
     v = sj.check_certificate(folder)
     out = {"status": f"{'holds' if v.holds else 'fails'}, prover {prover:.1f} s", "cells": cert.cells}
 else:
-    m = sj.margin(sc, knob="spread", sensitivity=False, boxes=int(arg))
+    if hasattr(sj, "MarginSettings"):
+        settings = {"settings": sj.MarginSettings(sensitivity=False, boxes=int(arg))}
+    else:  # a --baseline checkout from before the margin's settings object
+        settings = {"sensitivity": False, "boxes": int(arg)}
+    m = sj.margin(sc, knob="spread", **settings)
     out = {"status": f"{m.lower:.4g} .. {m.upper:.4g}", "cells": None}
 print(json.dumps({**out, "wall_s": time.perf_counter() - t, "cpu_s": time.process_time() - c}))
 """
@@ -270,7 +273,7 @@ def _million(n: int) -> dict:
     code = (
         "import resource, time, sandwich_jax as sj\n"
         "t = time.perf_counter()\n"
-        f"r = sj.run_montecarlo(sj.paper_scenario('backlash'), {n}, traces=0, worst=3)\n"
+        f"r = sj.run_montecarlo(sj.paper_scenario('backlash'), {n}, recording=sj.Recording(traces=0, worst=3))\n"
         "print(r.timing['draw_steps_per_s'], time.perf_counter() - t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, r.counts()['violated'])\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()

@@ -3,14 +3,14 @@
 
 For each actuator: sj.certify at the control period --dt (status, the certified layer [-Lam2, Lam1]
 against eps^max, the certified sampling allowance Lam - eps^max, the proven reaching margins
-eta_up/eta_down, cells, time), the certified layer against the control period over --dt-sweep, and
-the certified robustness margin (sj.certified_spread) beside the Monte Carlo's first violating
-spread (results/sweeps/sweeps.json) and the worst-case search's (results/worstcase/summary.json).
-Writes results/certificate/: summary.json, cells_<actuator>.png (the measurement plane, every cell
-coloured by case and by proven / undecided), lam_vs_dt.png.
+eta_up/eta_down, cells, time) and the certified layer against the control period over --dt-sweep.
+How far the uncertainty may grow is margin.py's question (sj.margin: the layer fixpoint over the
+states reached from the layer, with a falsified bound beside it). Writes results/certificate/:
+summary.json, cells_<actuator>.png (the measurement plane, every cell coloured by case and by
+proven / undecided), lam_vs_dt.png.
 
     python experiments/certify.py                          # both actuators, dt = 1e-3
-    python experiments/certify.py --actuator backlash --dt 2e-3 --no-spread
+    python experiments/certify.py --actuator backlash --dt 2e-3 --dt-sweep
 
 Also certifies the backlash law with the gain as printed in (4.4b) (theta = 1.1) at --dt.
 """
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import os
 import platform
-import time
 from pathlib import Path
 
 from _args import (
@@ -65,42 +64,11 @@ def _main(argv) -> int:
     ap.add_argument("--max-cells", type=cells("--max-cells"), default=2_000_000, help="cell budget of the main certificate (default 2e6)")
     ap.add_argument("--sweep-cells", type=cells("--sweep-cells"), default=800_000, help="cell budget per period of the sweep (default 8e5)")
     ap.add_argument(
-        "--spread-cells", type=cells("--spread-cells"), default=300_000, help="cell budget per spread of the bisection (default 3e5)"
-    )
-    ap.add_argument(
-        "--spread-tol",
-        type=number(float, "--spread-tol", 0, below=1),
-        default=0.05,
-        help="bisection tolerance of the certified spread (default 0.05)",
-    )
-    ap.add_argument("--no-spread", action="store_true", help="skip the certified spread (bisection)")
-    ap.add_argument(
         "--out", type=folder("--out"), default=ROOT / "results" / "certificate", help="output folder (default results/certificate/)"
     )
     args = ap.parse_args(argv)
     check_writable(args.out)
     return launch(PROG, args, lambda sj, writer: _run(args, sj), args.out, cluster=False)
-
-
-def _first_violations(actuator: str) -> tuple[float | None, float | None, str]:
-    """The Monte Carlo's first spread with a violation and the worst-case search's, from the committed results."""
-    import json
-
-    mc = ws = None
-    note = ""
-    sweeps = ROOT / "results" / "sweeps" / "sweeps.json"
-    if sweeps.exists():
-        rows = [r for r in json.loads(sweeps.read_text())["spread"] if r["actuator"] == actuator and r["violated"] > 0]
-        mc = min((r["value"] for r in rows), default=None)
-        note += f"Monte Carlo: {rows[0]['n']} draws per spread" if rows else ""
-    worst = ROOT / "results" / "worstcase" / "summary.json"
-    if worst.exists():
-        rows = [r for r in json.loads(worst.read_text()) if r["case"].startswith(f"{actuator}_width_spread")]
-        bad = [float(r["case"].rsplit("spread", 1)[1]) for r in rows if r["search_best"] > 1.0]
-        ws = min(bad, default=None)
-        searched = sorted(float(r["case"].rsplit("spread", 1)[1]) for r in rows)
-        note += f"; worst-case search at spreads {searched}"
-    return mc, ws, note
 
 
 def _cells_figure(cert, actuator: str, path: Path) -> None:
@@ -224,29 +192,6 @@ def _run(args, sj) -> int:
             print(f"{act:9s} witness: {w}", flush=True)
         figures.append((f"cells_{act}.png", lambda path, cert=cert, act=act: _cells_figure(cert, act, path)))
         entry = {"scenario": sc.describe(), "certificate": cert.summary(), "figure": f"cells_{act}.png"}
-        if not args.no_spread:
-            t0 = time.perf_counter()
-            margin = step(
-                f"spread_{act}", lambda sc=sc: sj.certified_spread(sc, dt=args.dt, tol=args.spread_tol, hi=2.0, max_cells=args.spread_cells)
-            )
-            mc, ws, note = _first_violations(act)
-            entry["spread"] = {
-                "certified_spread": margin,
-                "tol": args.spread_tol,
-                "seconds": time.perf_counter() - t0,
-                "monte_carlo_first_violation": mc,
-                "worst_case_search_first_violation": ws,
-                "note": note,
-            }
-            print(
-                f"{act:9s} certified spread {margin:.3f} (tol {args.spread_tol})   Monte Carlo first violation {mc}   worst-case search {ws}",
-                flush=True,
-            )
-            print(
-                f"{act:9s} (the one-step lemmas over the whole region; margin.py's layer fixpoint, over the states reached "
-                "from the layer, certifies further: docs/certificate.md)",
-                flush=True,
-            )
         out["cases"][act] = entry
         rows = []
         for dt in args.dt_sweep:

@@ -17,14 +17,31 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
-from _args import ACTUATORS, KNOBS, ROOT, check_writable, exit_process, figure, folder, guarded, launch, number, parser, results_in, shown
+from _args import (
+    ACTUATORS,
+    KNOBS,
+    ROOT,
+    Steps,
+    check_writable,
+    exit_process,
+    figure,
+    folder,
+    guarded,
+    launch,
+    number,
+    parser,
+    results_in,
+    shown,
+)
 
 PROG = "margin.py"
+_steps: list = []  # this run's Steps: what an interruption keeps
 
 
 def main(argv=None) -> int:
-    return guarded(PROG, lambda: _main(argv))
+    return guarded(PROG, lambda: _main(argv), interrupted=lambda: _steps[-1].interrupted(PROG) if _steps else None)
 
 
 def _main(argv) -> int:
@@ -123,26 +140,37 @@ def _run(args, sj) -> int:
 
     t0 = time.perf_counter()
     progress = lambda line: print(f"[{time.perf_counter() - t0:6.0f} s] {line}", flush=True)
-    m = sj.margin(
-        sj.paper_scenario(args.actuator),
-        knob=args.knob,
-        dt=args.dt,
-        x0_set=args.x0_set,
-        tol=args.tol,
+    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    step = Steps(args.out, options, sj)  # every finished step of the search is kept: Ctrl-C, then the same command resumes
+    _steps.append(step)
+    settings = sj.MarginSettings(
         seed=args.seed,
         budget=args.budget,
         sensitivity=not args.no_sensitivity,
         boxes=args.boxes,
         gap_goal=args.gap_goal,
         check_process=True,  # with --boxes, the consistency check on the other core (this script has the __main__ guard)
+    )
+    m = sj.margin(
+        sj.paper_scenario(args.actuator),
+        knob=args.knob,
+        dt=args.dt,
+        x0_set=args.x0_set,
+        tol=args.tol,
+        settings=settings,
         progress=progress,
+        keep=step,
     )
     summary = {**m.summary(), "actuator": args.actuator, "environment": sj.results.environment()}
+    if step.resumed:
+        summary["resumed_steps"] = step.resumed
+        print(f"{step.resumed} finished step(s) resumed from {shown(step.dir)}", flush=True)
     if m.certificate is not None and m.certificate.inputs:  # the layer certificate's file, for experiments/check.py
         m.certificate.save(args.out)
         summary["certificate_file"] = "certificate.json"
     sj.io.atomic_write_json(args.out / "summary.json", summary)
     sj.io.atomic_write_text(args.out / "report.md", _report_md(summary, args.actuator))
+    step.finished()
     results_in(args.out)
     prob = ROOT / "results" / "probability" / f"{args.actuator}_{args.knob}" / "summary.json"  # probability.py's, where it ran
     rows = json.loads(prob.read_text())["results"] if prob.exists() else None

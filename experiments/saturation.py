@@ -81,7 +81,7 @@ def _main(argv) -> int:
     for u_max in args.u_max:
         t0 = time.perf_counter()
         sc = sj.paper_scenario(SaturatedDeadZone(**base.params(), u_max=u_max), name=f"saturated_{u_max:g}")
-        r = sj.run_montecarlo(sc, args.n, t_final=args.t_final, dt=args.dt, worst=0, traces=0, envelope_points=0)
+        r = sj.run_montecarlo(sc, args.n, t_final=args.t_final, dt=args.dt, recording=sj.Recording(0, 0, 0))
         c = r.counts()
         ws = worst_case_search(sc, budget=args.budget, popsize=32, t_final=args.t_final, dt=args.dt)
         cert = sj.certify(sc, dt=args.dt)

@@ -65,13 +65,13 @@ from sandwich_check import Verdict as Verdict, check as check_certificate  # the
 
 from . import cluster as cluster, io as io, maths as maths
 from ._actuators import Actuator as Actuator, Backlash as Backlash, DeadZone as DeadZone
-from ._certify import Certificate as Certificate, certified_spread as certified_spread, certify as certify
+from ._certify import Certificate as Certificate, certify as certify
 from ._config import Recording as Recording, SimConfig as SimConfig
 from ._controllers import PD as PD, Controller as Controller, NaiveSMC as NaiveSMC, Theorem3 as Theorem3, Theorem4 as Theorem4
 from ._cost import projected_cost as projected_cost
 from ._devices import draw_devices as draw_devices
 from ._engine import Metrics as Metrics, Signals as Signals, simulate as simulate
-from ._margin import Margin as Margin, margin as margin
+from ._margin import Margin as Margin, MarginSettings as MarginSettings, margin as margin
 from ._measurement import Sensors as Sensors
 from ._montecarlo import (
     MonteCarloSettings as MonteCarloSettings,
@@ -97,7 +97,7 @@ __all__ = [
     "SimConfig", "Recording", "MonteCarloSettings", "plan_montecarlo", "run_montecarlo", "projected_cost", "draw_devices",
     "simulate", "Metrics", "Signals", "replay", "Report", "load_report",
     # proving it
-    "certify", "certify_layer", "Certificate", "certified_spread", "margin", "Margin", "check_certificate", "Verdict",
+    "certify", "certify_layer", "Certificate", "margin", "MarginSettings", "Margin", "check_certificate", "Verdict",
     # how likely failure is beyond the margin
     "failure_probability", "FailureProbability", "subset_simulation", "SubsetResult",
     # the other faces

@@ -58,7 +58,7 @@ from ._period import (
     sdot,
     true_sets,
 )
-from ._scenario import Scenario, SetsError, check_positive_sets, described
+from ._scenario import Scenario, check_positive_sets, described
 
 CASE_NAMES = {UP: "UP", ZERO: "ZERO", DOWN: "DOWN"}
 STATUSES = ("certified", "falsified", "undecided")  # certify() itself never falsifies: see _margin
@@ -765,35 +765,3 @@ def _gain_sup(sts: Setup, cells: dict) -> tuple[float, float]:
     one = cells["case"] == UP  # each y-cell once
     K_r, K_l = _gain_kernel(sts)(cells["ylo"][one], cells["yhi"][one], cells["cls"][one])
     return float(K_r), float(K_l)
-
-
-def certified_spread(scenario: Scenario, *, dt: float, tol: float = 0.01, hi: float = 4.0, **options) -> float:
-    """The largest spread (to ``tol``) whose enlarged parameter sets still certify by the one-step
-    lemmas (bisection; 0.0 if even the smallest spread tried does not certify). ``options`` go
-    to :func:`certify` (min_width, max_cells, ...).
-
-    Why it is smaller than ``sj.margin(...).lower``: the one-step lemmas must hold at EVERY state
-    of the region once it is in the layer, also at states no trajectory from the layer reaches;
-    the margin's layer fixpoint (``certify_layer``) proves the band only over the states reached
-    from the layer, with its barriers, so it certifies further on the same property."""
-    if not (isinstance(tol, (int, float)) and 0 < tol < 1):
-        raise ValueError(f"tol={tol!r} is invalid: give a number in (0, 1)")
-
-    def ok(s):
-        try:
-            return certify(scenario, dt=dt, spread=s, **options).status == "certified"
-        except SetsError:  # the enlarged sets leave the model (slopes <= 0)
-            return False
-
-    lo, up = 0.0, hi
-    if ok(1.0):
-        lo = 1.0
-    else:
-        up = 1.0
-    while up - lo > tol:
-        mid = 0.5 * (lo + up)
-        if ok(mid):
-            lo = mid
-        else:
-            up = mid
-    return lo

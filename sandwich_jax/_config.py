@@ -118,7 +118,16 @@ class Recording:
             object.__setattr__(self, name, int(getattr(self, name)))
 
 
-def with_overrides(base, **overrides):
-    """``base`` with every override that is not None (the keyword forms of the run functions)."""
-    given = {k: v for k, v in overrides.items() if v is not None}
-    return dataclasses.replace(base, **given) if given else base
+def sim_config(config: SimConfig | None, t_final=None, dt=None) -> SimConfig:
+    """The run functions' one way to say how a draw is simulated: ``config`` (an ``SimConfig``),
+    or ``t_final`` and ``dt`` (s), the short form for the other fields at their defaults; both
+    at once are refused."""
+    if config is not None and (t_final is not None or dt is not None):
+        raise ValueError(
+            f"t_final={t_final!r}, dt={dt!r} and config={config!r} are two spellings of one setting: "
+            "give t_final and dt in config (sj.SimConfig(t_final=..., dt=...)) or as keywords, not both"
+        )
+    if config is not None:
+        return config
+    given = {k: v for k, v in (("t_final", t_final), ("dt", dt)) if v is not None}
+    return SimConfig(**given)

@@ -21,6 +21,7 @@ X0 = "paper": the scenario's x(0).
 
 from __future__ import annotations
 
+import collections.abc
 import concurrent.futures
 import concurrent.futures.process
 import contextlib
@@ -456,6 +457,41 @@ class _Falsifier:
 # ------------------------------------------------------------------ the search along the knob
 
 
+class _Steps:
+    """The search's finished steps (falsifications, certificates, Monte Carlo rows) in the caller's
+    ``keep`` mapping (:func:`margin`'s): a step found there is not computed again, and the lines
+    it logged are logged again, so a resumed margin says and returns what an uninterrupted one
+    does."""
+
+    def __init__(self, keep):
+        self.keep, self.resumed = keep, 0
+
+    def __contains__(self, key: str) -> bool:
+        return self.keep is not None and key in self.keep
+
+    def __call__(self, key: str, compute, log):
+        """``compute(say)``'s value, ``say`` logging a line of the step."""
+        if self.keep is None:
+            return compute(log)
+        try:
+            value, said = self.keep[key]
+        except KeyError:
+            pass
+        else:
+            for line in said:
+                log(line)
+            self.resumed += 1
+            return value
+        said = []
+        value = compute(lambda line: (said.append(line), log(line)))
+        self.keep[key] = (value, said)
+        return value
+
+
+def _cert_key(only, k: float, level: int, effort: _Effort) -> str:
+    return f"certify_{only or 'all'}_{k!r}_level{level}_cells{effort.cells}_items{effort.items}_boxes{effort.boxes}"
+
+
 def _bisect(test, lo: float, hi: float, tol: float, log, what: str, found_at: str, floor: float = 0.0) -> tuple[float, float, object]:
     """Shrink (lo, hi) until (hi - lo) <= tol * hi (or hi <= floor); ``test(k)`` gives a result or
     None, and a result moves the end named by ``found_at`` ("lo": certified below, "hi": falsified
@@ -473,19 +509,23 @@ def _bisect(test, lo: float, hi: float, tol: float, log, what: str, found_at: st
     return lo, hi, best
 
 
-def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=None, side=None):
+def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=None, side=None, steps=None):
     """(lower, certificate, upper, counterexample) for one knob (only: a single parameter's
     spread); ``goal``: (gap_goal, boxes), the main search's branch and bound over P (``_at_goal``);
-    ``side``: an executor that runs the consistency check beside it (``_beside``)."""
-    knob = knob_of(knob)
+    ``side``: an executor that runs the consistency check beside it (``_beside``); ``steps``: the
+    finished steps kept (``_Steps``)."""
+    knob, steps = knob_of(knob), steps or _Steps(None)
     k0, limit = knob.start(sc, dt), knob.limit
     at = lambda k: point(sc, knob, k, dt, only)
 
     def falsified(k):
-        try:
-            return falsifier.search(at(k))
-        except SetsError:
-            return None
+        def compute(say):
+            try:
+                return falsifier.search(at(k))
+            except SetsError:
+                return None
+
+        return steps(f"falsify_{only or 'all'}_{k!r}", compute, log)
 
     # from above: walk up from the design value until a trajectory leaves the band, then bisect
     upper, cex, k, below = math.inf, None, k0, k0
@@ -503,15 +543,18 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
     # starts on the finest grid a smaller one needed (the coarser ones failed there)
     level = 0
 
-    def cert_of(k, effort=effort, progress=None, start=None):  # start: this grid, not the search's
+    def cert_of(k, effort=effort, indent=None, start=None):  # start: this grid, not the search's; indent: its progress lines
         nonlocal level
-        cert = _certified(at(k), x0_set, effort, level if start is None else start, progress)
+        first = level if start is None else start
+        say_lines = lambda say: None if indent is None else lambda line: say(indent + line)
+        cert = steps(_cert_key(only, k, first, effort), lambda say: _certified(at(k), x0_set, effort, first, say_lines(say)), log)
         level = max(level, _grid_level(cert)) if start is None else level
         return cert
 
     top = upper if math.isfinite(upper) else limit
-    check = None
-    if goal is not None and side is not None and cex is not None:  # the consistency check, every grid in turn
+    check, check_key = None, _cert_key(only, upper, 0, effort)
+    beside = goal is not None and side is not None and cex is not None
+    if beside and check_key not in steps:  # the consistency check, every grid in turn
         check = side.submit(_certified, at(upper), x0_set, effort, 0)
     tried = _at_goal(at, x0_set, k0, upper, goal, cert_of, log) if goal is not None else None
     if tried is not None and tried[1] is not None and len(tried[1].cell_boxes.get("boxes", ())) > 1:
@@ -530,7 +573,8 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
         lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
         cert = found or cert
     if cex is not None:
-        check_consistent(cert_of if check is None else functools.partial(_result, check, cert_of), upper, cex)
+        beside_of = lambda k: steps(check_key, lambda say: _result(check, cert_of, k), log)
+        check_consistent(beside_of if beside else cert_of, upper, cex)
     return (lo if cert is not None else math.nan), cert, upper, cex
 
 
@@ -573,7 +617,7 @@ def _at_goal(at, x0_set, k0, upper, goal, cert_of, log):
     if not (math.isfinite(k) and k0 < k < upper and _layer_applies(at(k), x0_set)):
         return None
     log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} fixpoints) ...")
-    found = cert_of(k, dataclasses.replace(MAIN, boxes=boxes), lambda line: log(f"  {line}"), REFINE)
+    found = cert_of(k, dataclasses.replace(MAIN, boxes=boxes), "  ", REFINE)
     n = len(found.cell_boxes.get("boxes", ())) if found else 0
     said = "no" if not found else f"yes, {n} boxes cover P ({found.boxes} fixpoints)" if n > 1 else "yes, P at once"
     log(f"certify {k:.4g} by a branch and bound over P: {said}")
@@ -595,39 +639,94 @@ def check_consistent(cert_of, upper: float, cex: dict) -> None:
         )
 
 
-def _probability(sc, knob, x0_set, dt, values, n, seed, falsifier) -> list:
-    """Monte Carlo violation fraction of the band at each knob value, X0 x P(k) uniform."""
-    rows = []
-    for k in values:
-        pt = point(sc, knob, k, dt, None)
-        try:
-            check_positive_sets(pt.sc, pt.spread)
-        except SetsError:
-            continue
-        rng = np.random.default_rng(seed + 7)
-        sets = pt.sc.uncertain_params()
-        nom, rad = flat_nominal_radius(sets)
-        z = rng.uniform(-1, 1, (n, len(nom)))
-        x0 = falsifier.initial(pt, nom + pt.scale() * rad * z, rng)
-        keep = np.ones(n, bool) if x0 is None else np.all(np.isfinite(x0), axis=1)
-        cfg = falsifier.config(pt.dt)
-        flat = nom + pt.scale() * rad * z[keep]
-        m = per_draw_arrays(simulate_draws(pt.sc, cfg, structure(sets, flat), None if x0 is None else x0[keep]), cfg.n_steps, cfg.dt)
-        width = np.maximum(m["width_upper"], m["width_lower"])
-        bad = m["nonfinite"] | (m["reached"] & (width > _band(pt.sc)))
-        kk, nn = int(bad.sum()), int(keep.sum())
-        rows.append(
-            {
-                "knob_value": float(k),
-                "n": nn,
-                "violations": kk,
-                "fraction": kk / nn if nn else None,
-                "cp95": clopper_pearson_upper(kk, nn),
-                "per_run_violations": int(m["violated"].sum()),
-                "failed": int(m["nonfinite"].sum()),
-            }
-        )
-    return rows
+def _probability(sc, knob, x0_set, dt, values, n, seed, falsifier, steps, log) -> list:
+    """Monte Carlo violation fraction of the band at each knob value, X0 x P(k) uniform (a value
+    whose sets leave the model gives no row)."""
+    rows = (steps(f"probability_{k!r}_{n}", lambda say, k=k: _probability_row(sc, knob, dt, k, n, seed, falsifier), log) for k in values)
+    return [r for r in rows if r is not None]
+
+
+def _probability_row(sc, knob, dt, k, n, seed, falsifier) -> dict | None:
+    pt = point(sc, knob, k, dt, None)
+    try:
+        check_positive_sets(pt.sc, pt.spread)
+    except SetsError:
+        return None
+    rng = np.random.default_rng(seed + 7)
+    sets = pt.sc.uncertain_params()
+    nom, rad = flat_nominal_radius(sets)
+    z = rng.uniform(-1, 1, (n, len(nom)))
+    x0 = falsifier.initial(pt, nom + pt.scale() * rad * z, rng)
+    keep = np.ones(n, bool) if x0 is None else np.all(np.isfinite(x0), axis=1)
+    cfg = falsifier.config(pt.dt)
+    flat = nom + pt.scale() * rad * z[keep]
+    m = per_draw_arrays(simulate_draws(pt.sc, cfg, structure(sets, flat), None if x0 is None else x0[keep]), cfg.n_steps, cfg.dt)
+    width = np.maximum(m["width_upper"], m["width_lower"])
+    bad = m["nonfinite"] | (m["reached"] & (width > _band(pt.sc)))
+    kk, nn = int(bad.sum()), int(keep.sum())
+    return {
+        "knob_value": float(k),
+        "n": nn,
+        "violations": kk,
+        "fraction": kk / nn if nn else None,
+        "cp95": clopper_pearson_upper(kk, nn),
+        "per_run_violations": int(m["violated"].sum()),
+        "failed": int(m["nonfinite"].sum()),
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class MarginSettings:
+    """How hard :func:`margin` searches, and what it adds beside the bounds.
+
+    ``budget``: simulations per falsification (half vertices and uniform draws, half CMA-ES);
+    ``horizon``: seconds simulated per draw; ``seed``: fixes the falsifications and the Monte
+    Carlo rows; ``sensitivity``: also the (lower, upper) of each uncertain parameter alone (spread
+    knob only, at ``sensitivity_tol``, with a quarter of the budget); ``probability_points``
+    knob values of ``probability_draws`` uniform draws each; ``boxes`` > 1: first a certificate
+    at the knob value where the gap is ``gap_goal`` (rounded up to 4 digits) by a branch and
+    bound over P of at most ``boxes`` layer fixpoints (layer certificates only; its time grows
+    with ``boxes``): where boxes of P certify it the search stops there (where the plain search
+    would have gone past the goal, as on the dead zone, ``boxes`` = 1 gives the larger lower
+    bound), where P at once does the bisection goes on above it, else the search is the plain
+    one; ``check_process``: with ``boxes`` > 1 and two cores, the consistency check runs in a
+    second, spawned process beside the branch and bound (the calling script needs an ``if
+    __name__ == "__main__":`` guard; a scenario that does not pickle is checked here, after the
+    search)."""
+
+    budget: int = 4096
+    horizon: float = HORIZON
+    seed: int = 0
+    sensitivity: bool = True
+    sensitivity_tol: float = 0.05
+    probability_points: int = 8
+    probability_draws: int = 2000
+    boxes: int = 1
+    gap_goal: float = 0.05
+    check_process: bool = False
+
+    def __post_init__(self):
+        for name, v, lo, hi in (("sensitivity_tol", self.sensitivity_tol, 0, 1), ("gap_goal", self.gap_goal, 0.001, 1)):
+            if not (is_real(v) and lo < v < hi):
+                raise ValueError(f"{name}={v!r} is invalid: give a number in ({lo}, {hi})")
+        for name, v, least in (
+            ("budget", self.budget, 128),
+            ("seed", self.seed, 0),
+            ("probability_draws", self.probability_draws, 1),
+            ("probability_points", self.probability_points, 0),
+            ("boxes", self.boxes, 1),
+        ):
+            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least):
+                raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
+        for name in ("sensitivity", "check_process"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}={getattr(self, name)!r} is invalid: give True or False")
+        if not (is_real(self.horizon) and math.isfinite(self.horizon) and self.horizon > 0):
+            raise ValueError(f"horizon={self.horizon!r} is invalid: give the simulated time in s, a number > 0")
+        for name in ("sensitivity_tol", "gap_goal", "horizon"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        for name in ("budget", "seed", "probability_draws", "probability_points", "boxes"):
+            object.__setattr__(self, name, int(getattr(self, name)))
 
 
 def margin(
@@ -637,63 +736,47 @@ def margin(
     dt: float = 1e-3,
     x0_set: str = "layer",
     tol: float = 0.01,
-    seed: int = 0,
-    budget: int = 4096,
-    horizon: float = HORIZON,
-    sensitivity: bool = True,
-    sensitivity_tol: float = 0.05,
-    probability_points: int = 8,
-    probability_draws: int = 2000,
-    boxes: int = 1,
-    gap_goal: float = 0.05,
-    check_process: bool = False,
+    settings: MarginSettings | None = None,
     progress=None,
+    keep=None,
 ) -> Margin:
     """The robustness margin of ``scenario`` along ``knob`` (docs/design.md section 11): "spread",
     "dt" or "theta", or a knob object (``sandwich_jax.knobs``: Spread, Period, Theta, a user's own
     subclass of Knob).
 
-    ``tol``: relative width of the brackets of both bisections; ``budget``: simulations per
-    falsification (half vertices and uniform draws, half CMA-ES); ``horizon``: seconds simulated
-    per draw; ``sensitivity``: also the (lower, upper) of each uncertain parameter alone (spread
-    knob only, at ``sensitivity_tol``); ``boxes`` > 1: first a certificate at the knob value
-    where the gap is ``gap_goal`` (rounded up to 4 digits) by a branch and bound over P of at
-    most ``boxes`` layer fixpoints (layer certificates only; its time grows with ``boxes``): where
-    boxes of P certify it the search stops there (where the plain search would have gone past
-    the goal, as on the dead zone, ``boxes`` = 1 gives the larger lower bound), where P at once
-    does the bisection goes on above it, else the search is the plain one; ``check_process``:
-    with ``boxes`` > 1 and two cores, the consistency check runs in a second, spawned process
-    beside the branch and bound (the calling script needs an ``if __name__ == "__main__":`` guard;
-    a scenario that does not pickle is checked here, after the search); ``progress``: called
-    with one line per step.
+    ``dt``: the control period (the knob's start when the knob is the period); ``x0_set``:
+    "layer" or "paper"; ``tol``: relative width of the brackets of both bisections; ``settings``:
+    an ``sj.MarginSettings`` (its defaults when None); ``progress``: called with one line per
+    step; ``keep``: a mapping (a dict, or one kept on disk) in which every finished
+    falsification, certificate and Monte Carlo row is stored under a key naming it: steps found
+    there are not computed again, so a margin interrupted with the same ``keep`` resumes where it
+    stopped and returns what an uninterrupted one does (margin.py keeps them in its output
+    folder). The keys are file-name safe; ``keep`` must hold values for one scenario, dt, x0_set
+    and settings only.
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario (sj.paper_scenario or sj.make_scenario)")
     given, knob = knob, knob_of(knob)
+    settings = MarginSettings() if settings is None else settings
+    if not isinstance(settings, MarginSettings):
+        raise ValueError(f"settings={settings!r} is invalid: give an sj.MarginSettings")
     if x0_set not in X0_SETS:
         raise ValueError(f"x0_set={x0_set!r} is invalid: use one of {X0_SETS}")
     if x0_set == "layer" and scenario.order != 2:
         raise ValueError(f"x0_set='layer' is invalid for an order-{scenario.order} plant: use x0_set='paper'")
-    for name, v, lo, hi in (("tol", tol, 0, 1), ("sensitivity_tol", sensitivity_tol, 0, 1), ("gap_goal", gap_goal, 0.001, 1)):
-        if not (is_real(v) and lo < v < hi):
-            raise ValueError(f"{name}={v!r} is invalid: give a number in ({lo}, {hi})")
+    if not (is_real(tol) and 0 < tol < 1):
+        raise ValueError(f"tol={tol!r} is invalid: give a number in (0, 1)")
     if not (is_real(dt) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt={dt!r} is invalid: give the control period, a number > 0")
-    for name, v, least in (
-        ("budget", budget, 128),
-        ("probability_draws", probability_draws, 1),
-        ("probability_points", probability_points, 0),
-        ("boxes", boxes, 1),
-    ):
-        if not (isinstance(v, int) and not isinstance(v, bool) and v >= least):
-            raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
-    if not isinstance(check_process, bool):
-        raise ValueError(f"check_process={check_process!r} is invalid: give True or False")
-    if not (is_real(horizon) and math.isfinite(horizon) and horizon >= dt):
-        raise ValueError(f"horizon={horizon!r} is invalid: give the simulated time in s, at least dt")
-    dt, tol, horizon, sensitivity_tol, gap_goal = (float(v) for v in (dt, tol, horizon, sensitivity_tol, gap_goal))
+    if settings.horizon < dt:
+        raise ValueError(f"horizon={settings.horizon:g} is invalid: give the simulated time in s, at least dt = {float(dt):g}")
+    if not (keep is None or isinstance(keep, collections.abc.MutableMapping)):
+        raise ValueError(f"keep={keep!r} is invalid: give a mapping (a dict, or experiments/_args.Steps) or None")
+    dt, tol = float(dt), float(tol)
+    st = settings
     t_start = time.perf_counter()
     lines = []
+    steps = _Steps(keep)
 
     def log(line):
         lines.append(line)
@@ -704,37 +787,36 @@ def margin(
         f"the {knob.name} margin of {scenario.name!r} at dt = {dt:g}: falsifications up from the design value, then certificates "
         f"below the first failure (the first of each compiles its program) ..."
     )
-    falsifier = _Falsifier(x0_set, seed, budget, horizon)
-    goal = (gap_goal, boxes) if boxes > 1 else None
-    with _beside(boxes, check_process) as side:
-        lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log, goal=goal, side=side)
+    falsifier = _Falsifier(x0_set, st.seed, st.budget, st.horizon)
+    goal = (st.gap_goal, st.boxes) if st.boxes > 1 else None
+    with _beside(st.boxes, st.check_process) as side:
+        lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log, goal=goal, side=side, steps=steps)
     sens = {}
-    if sensitivity and knob.per_parameter:
-        quick = _Falsifier(x0_set, seed, budget // SENSITIVITY_BUDGET, horizon)
+    if st.sensitivity and knob.per_parameter:
+        quick = _Falsifier(x0_set, st.seed, st.budget // SENSITIVITY_BUDGET, st.horizon)
         for name in scenario.uncertain_params():
-            lo_p, _, up_p, _ = _search(
-                scenario, knob, x0_set, dt, sensitivity_tol, name, quick, lambda line, n=name: log(f"[{n}] {line}"), SENSITIVITY
-            )
+            say = lambda line, n=name: log(f"[{n}] {line}")
+            lo_p, _, up_p, _ = _search(scenario, knob, x0_set, dt, st.sensitivity_tol, name, quick, say, SENSITIVITY, steps=steps)
             sens[name] = (lo_p, up_p)
     top = upper if math.isfinite(upper) else knob.limit
     base = lower if math.isfinite(lower) else 0.5 * top
-    values = np.linspace(min(base, top) * 0.9, top * 1.15, probability_points) if probability_points else []
-    prob = _probability(scenario, knob, x0_set, dt, values, probability_draws, seed, falsifier)
-    settings = {
-        "budget": budget,
-        "horizon": horizon,
-        "seed": seed,
-        "sensitivity_tol": sensitivity_tol,
-        "probability_draws": probability_draws,
+    values = np.linspace(min(base, top) * 0.9, top * 1.15, st.probability_points) if st.probability_points else []
+    prob = _probability(scenario, knob, x0_set, dt, values, st.probability_draws, st.seed, falsifier, steps, log)
+    recorded = {
+        "budget": st.budget,
+        "horizon": st.horizon,
+        "seed": st.seed,
+        "sensitivity_tol": st.sensitivity_tol,
+        "probability_draws": st.probability_draws,
         "certify_max_cells": MAIN.cells,
         "certify_max_items": MAIN.items,
-        "sensitivity_budget": budget // SENSITIVITY_BUDGET,
+        "sensitivity_budget": st.budget // SENSITIVITY_BUDGET,
         "sensitivity_max_cells": SENSITIVITY.cells,
         "sensitivity_max_items": SENSITIVITY.items,
         "replay_substeps": REPLAY_SUBSTEPS,
         "limit": knob.limit,
-        "boxes": boxes,
-        "gap_goal": gap_goal,
+        "boxes": st.boxes,
+        "gap_goal": st.gap_goal,
     }
     return Margin(
         knob=given,
@@ -749,7 +831,7 @@ def margin(
         dt=dt,
         tol=tol,
         seconds=time.perf_counter() - t_start,
-        settings=settings,
+        settings=recorded,
         log=tuple(lines),
         certificate=cert,
     )

@@ -30,7 +30,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 from . import _envelope
-from ._config import Recording, SimConfig, check_int, check_positive, with_overrides
+from ._config import Recording, SimConfig, check_int, check_positive, sim_config
 from ._cost import memory_problem
 from ._devices import DRAWS, draw_devices, draw_mesh, gather, gathered, is_writer, row_blocks, share_from_writer, to_global
 from ._engine import run_batch
@@ -361,13 +361,8 @@ def run_montecarlo(
     seed: int = 0,
     t_final: float | None = None,
     dt: float | None = None,
-    substeps: int | None = None,
-    dtype=None,
     spread: float = 1.0,
     sampling: str = "uniform",
-    envelope_points: int | None = None,
-    traces: int | None = None,
-    worst: int | None = None,
     devices=None,
     chunk_size: int | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -379,11 +374,13 @@ def run_montecarlo(
     Args:
       scenario: from ``sj.paper_scenario`` or ``sj.make_scenario``.
       n: number of draws. seed: fixes every draw (draw i uses ``fold_in(key(seed), i)``).
-      config: an ``sj.SimConfig`` (t_final, dt, substeps, dtype); the keywords ``t_final``, ``dt``
-        (s), ``substeps``, ``dtype`` override its fields. Default: 10 s at dt = 1e-3, RK4 one
-        substep, float32 (float64 under jax_enable_x64).
-      recording: an ``sj.Recording`` (envelope_points, traces, worst); the keywords of the same
-        names override it. Default: envelopes on 250 points, the nominal and 3 worst draws traced.
+      config: an ``sj.SimConfig`` (t_final, dt, substeps, dtype). Default: 10 s at dt = 1e-3, RK4
+        one substep, float32 (float64 under jax_enable_x64).
+      t_final, dt: seconds simulated and the control period, the short form of
+        ``config=sj.SimConfig(t_final, dt)`` for the other fields at their defaults (give them
+        here or in ``config``, not both).
+      recording: an ``sj.Recording`` (envelope_points, traces, worst). Default: envelopes on 250
+        points, the nominal and 3 worst draws traced.
       spread: 1.0 draws inside the design sets, > 1 further out (stress test).
       sampling: "uniform" inside the box, or "vertices" (random corners).
       devices: None (every device of every process; on a CPU one per core), an int (the first k
@@ -416,11 +413,6 @@ def run_montecarlo(
         chunk_size=chunk_size,
         t_final=t_final,
         dt=dt,
-        substeps=substeps,
-        dtype=dtype,
-        envelope_points=envelope_points,
-        traces=traces,
-        worst=worst,
     )
     _check_certificate(certificate, scenario, s.config, s.spread)
     if problem := s.memory_problem(devs):
@@ -441,17 +433,12 @@ def resolve_run(
     recording=None,
     t_final=None,
     dt=None,
-    substeps=None,
-    dtype=None,
-    envelope_points=None,
-    traces=None,
-    worst=None,
     **kw,
 ):
-    """The keyword forms of :func:`run_montecarlo` resolved and checked: (settings, devices). The
+    """The keywords of :func:`run_montecarlo` resolved and checked: (settings, devices). The
     drivers that run part of a Monte Carlo (job-array shards) start from it too."""
-    config = with_overrides(config or SimConfig(), t_final=t_final, dt=dt, substeps=substeps, dtype=dtype)
-    recording = with_overrides(recording or Recording(), envelope_points=envelope_points, traces=traces, worst=worst)
+    config = sim_config(config, t_final, dt)
+    recording = recording or Recording()
     devs = tuple(draw_devices(devices))
     return plan_montecarlo(scenario, n, config=config, recording=recording, devices=devs, **kw), devs
 

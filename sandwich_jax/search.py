@@ -15,7 +15,7 @@ import dataclasses
 
 import numpy as np
 
-from ._config import SimConfig, check_int, check_positive, with_overrides
+from ._config import SimConfig, check_int, check_positive, sim_config
 from ._montecarlo import simulate_draws, trace_draws
 from ._report import finite_reached, per_draw_arrays
 from ._scenario import Scenario, check_positive_sets
@@ -116,7 +116,6 @@ def worst_case_search(
     config: SimConfig | None = None,
     t_final: float | None = None,
     dt: float | None = None,
-    substeps: int | None = None,
     sigma0: float = 1.0,
     devices=None,
     progress=None,
@@ -143,7 +142,7 @@ def worst_case_search(
         raise ValueError(f"x0_box={x0_box!r} is invalid: give (lo, hi), each with {scenario.order} entries, lo <= hi")
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
-    config = with_overrides(config or SimConfig(), t_final=t_final, dt=dt, substeps=substeps)
+    config = sim_config(config, t_final, dt)
     check_positive("spread", spread)
     check_int("seed", seed, minimum=0, maximum=2**32 - 2)
     check_positive_sets(scenario, spread)

@@ -9,9 +9,11 @@ Every point is one ``run_montecarlo`` call with the same seed, so the same unit 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
-from ._config import SimConfig, with_overrides
+from ._config import Recording, SimConfig, sim_config
 from ._montecarlo import run_montecarlo
 from ._report import clopper_pearson_interval
 from ._scenario import Scenario, paper_scenario
@@ -61,11 +63,11 @@ def sweep_point(
     """
     if what not in SWEEPS:
         raise ValueError(f"what={what!r} is invalid: use one of {SWEEPS}")
-    config = with_overrides(config or SimConfig(), t_final=t_final, dt=dt)
+    config = sim_config(config, t_final, dt)
     settings = {"spread": spread, "rho": rho, "dt": config.dt, what: value}
     sc = _scenario_for(design, settings["rho"], what)
-    config = with_overrides(config, dt=settings["dt"])
-    r = run_montecarlo(sc, n, seed=seed, config=config, spread=settings["spread"], worst=0, traces=0, envelope_points=0)
+    config = dataclasses.replace(config, dt=settings["dt"])
+    r = run_montecarlo(sc, n, seed=seed, config=config, spread=settings["spread"], recording=Recording(0, 0, 0))
     c = r.counts()
     lo, hi = clopper_pearson_interval(c["violated"], n)
     ratio = r.width_ratio[np.isfinite(r.width_ratio)]

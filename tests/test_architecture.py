@@ -18,7 +18,7 @@ from sandwich_jax.sweeps import sweep_point
 
 PACKAGE = Path(sj.__file__).parent
 ROOT = PACKAGE.parent
-QUIET = dict(worst=0, traces=0, envelope_points=0)
+QUIET = dict(recording=sj.Recording(0, 0, 0))  # no envelopes, no traces
 
 
 def _imports() -> dict[str, set[str]]:
@@ -146,7 +146,7 @@ BANG_BANG = sj.Controller("bang_bang", lambda scenario, dtype: jnp.zeros((), dty
 
 def test_a_user_controller_runs_through_the_monte_carlo_the_search_and_the_sweeps():
     sc = sj.paper_scenario("backlash", controller=BANG_BANG)
-    r = sj.run_montecarlo(sc, 64, t_final=1.0, traces=1, worst=1)  # with the default envelopes
+    r = sj.run_montecarlo(sc, 64, t_final=1.0, recording=sj.Recording(traces=1, worst=1))  # with the default envelopes
     assert r.n == 64 and r.traces is not None and r.envelope is not None and np.all(r.active_steps > 0)
     assert r.summary()["scenario"]["controller"] == "bang_bang"
     res = worst_case_search(sc, budget=64, popsize=64, t_final=1.0)  # one batch of 64, as the random baseline
@@ -184,7 +184,7 @@ def test_the_report_is_frozen_and_replay_is_a_function_of_it():
         sj.replay(r, 32)
 
 
-def test_settings_objects_validate_themselves_and_the_keywords_override_them():
+def test_settings_objects_validate_themselves_and_each_setting_is_said_one_way():
     for kwargs, message in [
         (dict(t_final=-1.0), "t_final=-1.0 is invalid"),
         (dict(dt=0.0), "dt=0.0 is invalid"),
@@ -192,6 +192,7 @@ def test_settings_objects_validate_themselves_and_the_keywords_override_them():
         (dict(t_final=10.0, dt=1e-3, substeps=10**6), "is 1e\\+10 integration steps: at most 2147483647"),
         (dict(substeps=0), "substeps=0 is invalid"),
         (dict(dtype="int8"), "dtype='int8' is invalid"),
+        (dict(dtype="float16"), "dtype='float16' is invalid"),
         (dict(dt=2.0, t_final=1.0), "must not exceed t_final"),
     ]:
         with pytest.raises(ValueError, match=message):
@@ -200,7 +201,9 @@ def test_settings_objects_validate_themselves_and_the_keywords_override_them():
         sj.Recording(traces=-1)
     sc = sj.paper_scenario("deadzone")
     base = sj.SimConfig(t_final=5.0, dt=1e-3)
-    a = sj.run_montecarlo(sc, 32, config=base, t_final=0.5, **QUIET)
+    with pytest.raises(ValueError, match=r"^t_final=0.5, dt=None and config=SimConfig\(.*\) are two spellings of one setting"):
+        sj.run_montecarlo(sc, 32, config=base, t_final=0.5, **QUIET)  # one way to say each thing: refused before any work
+    a = sj.run_montecarlo(sc, 32, t_final=0.5, **QUIET)
     b = sj.run_montecarlo(sc, 32, config=sj.SimConfig(t_final=0.5), **QUIET)
     assert a.settings.config == b.settings.config and a.summary()["settings"]["t_final"] == 0.5
     np.testing.assert_array_equal(a.width_ratio, b.width_ratio)

@@ -43,7 +43,7 @@ def test_monte_carlo_widths_stay_inside_the_certified_layer(certified, act, tmp_
     sc, cert = certified[act]
     assert cert.status == "certified", cert.summary()
     assert not cert.region_proven  # the region was given
-    rep = sj.run_montecarlo(sc, 256, t_final=2.0, dt=COARSE_DT, spread=SPREAD, worst=0, traces=0, envelope_points=0, certificate=cert)
+    rep = sj.run_montecarlo(sc, 256, t_final=2.0, dt=COARSE_DT, spread=SPREAD, recording=sj.Recording(0, 0, 0), certificate=cert)
     report = write_run(rep, tmp_path)["report"].read_text()
     assert f"## Certificate (sj.certify)\n\n{cert.claim()}\n" in report and "Witness" not in report
     inside = np.all(rep.x_max <= np.asarray(SMALL_REGION[1]), axis=1) & ~rep.nonfinite
@@ -459,8 +459,6 @@ def test_bad_scenario_type_and_controller_are_refused():
         sj.certify(sj.paper_scenario("backlash", controller="pd", baseline_gains=(10.0, 5.0)), dt=1e-3)
     with pytest.raises(ValueError, match="region=None"):
         sj.certify(sj.make_scenario(sj.jerk_duffing(), "backlash", c=(1.0, 2.0, 1.0), x0=(0.5, 0.0, 0.0), eta=0.05), dt=1e-3)
-    with pytest.raises(ValueError, match="tol="):
-        sj.certified_spread(sj.paper_scenario("backlash"), dt=1e-3, tol=0.0)
 
 
 def test_undecided_says_which_limit_stopped_it_where_and_what_to_try(certified):
@@ -494,21 +492,10 @@ def _erf_inv_bound(lo, hi, p_lo, p_hi):  # |erf_inv(t)| <= 0.48 for |t| <= 0.5
 def test_a_plant_with_only_a_hand_written_bound_runs_its_monte_carlo_and_the_certificate_says_what_it_needs():
     plant = sj.Plant(2, _erf_inv_h, sj.robot_arm().g, sj.robot_arm().param_sets, bound=_erf_inv_bound, name="mine")
     sc = sj.make_scenario(plant, "deadzone", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
-    assert sj.run_montecarlo(sc, 16, t_final=0.05, worst=0, traces=0, envelope_points=0).n == 16
+    assert sj.run_montecarlo(sc, 16, t_final=0.05, recording=sj.Recording(0, 0, 0)).n == 16
     with pytest.raises(ValueError) as e:
         sj.certify(sc, dt=1e-3)
     assert str(e.value).startswith(
         "plant 'mine': h(x, p) uses the primitive 'erf_inv', which has no interval rule, and the certificate needs one"
     )
     assert "bound= serves the Monte Carlo's law only" in str(e.value)
-
-
-def test_certified_spread_brackets_the_largest_certified_spread():
-    sc = sj.paper_scenario("deadzone")
-    opts = {"region": ([-0.3, -0.2], [0.3, 0.2]), "max_cells": 30_000}
-    tol, hi = 0.25, 2.0
-    margin = sj.certified_spread(sc, dt=0.0, tol=tol, hi=hi, **opts)
-    assert margin > 0
-    assert sj.certify(sc, dt=0.0, spread=margin, **opts).status == "certified"
-    if margin + tol < hi:  # the bisection's upper end did not certify
-        assert sj.certify(sc, dt=0.0, spread=margin + tol, **opts).status != "certified"

@@ -205,7 +205,7 @@ def test_ctrl_c_at_any_stage_exits_130_and_a_rerun_resumes_with_identical_number
     assert "(1 of 16 chunks resumed)" in stderr.split("deadzone: compile")[1].splitlines()[0]
     assert backlash.stat().st_mtime_ns == before and not (tmp_path / "deadzone" / "partial").exists()
     for act in ("backlash", "deadzone"):
-        ref = sj.run_montecarlo(sj.paper_scenario(act), n, t_final=0.5, chunk_size=64, traces=0, worst=0)
+        ref = sj.run_montecarlo(sj.paper_scenario(act), n, t_final=0.5, chunk_size=64, recording=sj.Recording(traces=0, worst=0))
         with np.load(tmp_path / act / "draws.npz") as z:
             for name, arr in ref.arrays().items():
                 np.testing.assert_array_equal(z[name], arr.astype(np.float32) if arr.dtype.kind == "f" else arr, err_msg=name)

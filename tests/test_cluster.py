@@ -92,7 +92,9 @@ def test_two_processes_give_the_per_draw_results_of_one_and_only_process_0_write
     """Two processes on 127.0.0.1 (gloo), one device each, resuming two chunks that process 0 finds
     saved: per-draw arrays bit-identical to one process with two devices and to the default run."""
     sc = sj.paper_scenario("deadzone")
-    kw = dict(t_final=0.5, chunk_size=64, traces=0, worst=0)  # traces do not enter the chunks, nor their fingerprint
+    kw = dict(
+        t_final=0.5, chunk_size=64, recording=sj.Recording(traces=0, worst=0)
+    )  # traces do not enter the chunks, nor their fingerprint
     partial = tmp_path / "p0" / "deadzone" / "partial"
     default = sj.run_montecarlo(sc, 300, checkpoint_dir=partial, **kw)  # an earlier, interrupted run of the same job
     for chunk in sorted(partial.glob("chunk_*.npz"))[2:]:

@@ -15,7 +15,7 @@ SECTION5 = {
     "backlash": sj.Backlash(nu=U(1.0, 0.15), c_r=U(0.1, 0.15), c_l=U(-0.1, 0.15)),
     "deadzone": sj.DeadZone(mu_r=U(1.0, 0.15), mu_l=U(0.7, 0.15), beta_r=U(0.1, 0.15), beta_l=U(0.1, 0.15)),
 }
-QUIET = dict(worst=0, traces=0, envelope_points=0)
+QUIET = dict(recording=sj.Recording(0, 0, 0))  # no envelopes, no traces
 
 
 @pytest.mark.parametrize("name", ["backlash", "deadzone"])

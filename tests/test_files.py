@@ -37,7 +37,9 @@ def test_the_disk_projection_covers_what_a_run_writes(tmp_path):
     n, chunk = 1024, 64
     for act in ("backlash", "deadzone"):
         partial, out = tmp_path / act / "partial", tmp_path / act / "out"
-        r = sj.run_montecarlo(sj.paper_scenario(act), n, t_final=0.5, chunk_size=chunk, traces=0, worst=0, checkpoint_dir=partial)
+        r = sj.run_montecarlo(
+            sj.paper_scenario(act), n, t_final=0.5, chunk_size=chunk, recording=sj.Recording(traces=0, worst=0), checkpoint_dir=partial
+        )
         write_run(r, out)
         written = sum(p.stat().st_size for folder in (partial, out) for p in folder.iterdir())
         projected = sj.projected_cost(n, chunk, 500, 1, "float32", 2, 1)["disk"]
@@ -129,7 +131,7 @@ def test_a_full_disk_at_the_summary_leaves_a_run_that_loads_or_none_and_the_reru
 
 # ---- damaged or edited files -------------------------------------------------------------------
 
-KW = dict(t_final=0.5, chunk_size=64, traces=0, worst=0)
+KW = dict(t_final=0.5, chunk_size=64, recording=sj.Recording(traces=0, worst=0))
 
 
 def _truncate(path, keep=0.5):

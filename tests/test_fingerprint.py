@@ -10,7 +10,7 @@ import pytest
 import sandwich_jax as sj
 from sandwich_jax import _fingerprint
 
-KW = dict(t_final=0.2, chunk_size=32, worst=0, traces=0, envelope_points=0)
+KW = dict(t_final=0.2, chunk_size=32, recording=sj.Recording(0, 0, 0))
 
 
 def _plant(h):

@@ -62,7 +62,7 @@ def test_envelopes_are_the_same_on_one_device_and_on_all():
     """The recorded signals are read from each device's shard in place: the envelope of a run on
     one device and on every device (the same chunks) must be the same numbers."""
     sc = sj.paper_scenario("backlash")
-    kw = dict(t_final=0.5, chunk_size=64, traces=0, worst=0)
+    kw = dict(t_final=0.5, chunk_size=64, recording=sj.Recording(traces=0, worst=0))
     one, every = sj.run_montecarlo(sc, 100, devices=1, **kw), sj.run_montecarlo(sc, 100, **kw)
     assert one.envelope.draws == every.envelope.draws == 100
     for signal, stats in every.envelope.bands.items():
@@ -76,9 +76,9 @@ def test_recording_changes_no_per_draw_result(dtype):
     array identical, and each traced draw's values equal to its row of the run."""
     with jax.enable_x64(dtype == "float64"):
         sc = sj.paper_scenario("backlash")
-        kw = dict(t_final=0.5, chunk_size=64, dtype=dtype)
-        recorded = sj.run_montecarlo(sc, 64, traces=2, **kw)
-        plain = sj.run_montecarlo(sc, 64, worst=0, traces=0, envelope_points=0, **kw)
+        kw = dict(config=sj.SimConfig(t_final=0.5, dtype=dtype), chunk_size=64)
+        recorded = sj.run_montecarlo(sc, 64, recording=sj.Recording(traces=2), **kw)
+        plain = sj.run_montecarlo(sc, 64, recording=sj.Recording(0, 0, 0), **kw)
     a, b = recorded.arrays(), plain.arrays()
     assert a.keys() == b.keys()
     for k in a:

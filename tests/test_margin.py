@@ -1015,6 +1015,51 @@ def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bu
     assert 1.3 <= checks[0][0] <= 1.3 * 1.02
 
 
+@pytest.mark.parametrize("stop_at", [1, 3, 6])
+def test_a_search_interrupted_resumes_from_its_kept_steps_and_ends_as_an_uninterrupted_one(monkeypatch, stop_at):
+    """Ctrl-C after ``stop_at`` certificates: every falsification and certificate finished is in
+    ``keep``; the same search with that ``keep`` computes only the rest (no step twice) and returns
+    the same bounds, certificate and log lines, the branch and bound's progress lines included."""
+    calls, falsified = [], []
+
+    class Cert:
+        boxes, status, lam1 = 5, "certified", 0.3
+        cell_boxes = {"x1_edges": np.zeros(R.GRID[0] + 1), "boxes": [{}] * 3}
+
+    def certified(pt, x0_set, effort, level, progress=None):
+        calls.append((pt.spread, effort.boxes, level))
+        if stop_at is not None and len(calls) == stop_at:
+            raise KeyboardInterrupt
+        if progress is not None:
+            progress(f"box of mass 0.5 at {pt.spread:.4g}: certified")
+        return Cert() if pt.spread <= (1.26 if effort.boxes > 1 else 1.2) else None
+
+    class Falsifier:
+        def search(self, pt):
+            falsified.append(pt.spread)
+            return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.37 else None
+
+    monkeypatch.setattr(M, "_certified", certified)
+    search = lambda keep, log: M._search(
+        sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, 0.02, None, Falsifier(), log, goal=(0.01, 64), steps=M._Steps(keep)
+    )
+    keep, first, resumed, plain = {}, [], [], []
+    with pytest.raises(KeyboardInterrupt):
+        search(keep, first.append)
+    assert len(keep) == stop_at - 1 + len(falsified) and all("/" not in k and " " not in k for k in keep)  # file-name safe
+    done = set(calls[: stop_at - 1])
+    calls.clear(), falsified.clear()
+    stop_at_was, stop_at = stop_at, None
+    result = search(keep, resumed.append)
+    assert not done & set(calls)  # nothing finished is computed again
+    again = calls.copy()
+    calls.clear(), falsified.clear()
+    expected = search({}, plain.append)
+    assert result[0] == expected[0] and result[2:] == expected[2:] and result[1] is not None
+    assert resumed == plain and any(line.startswith("  box of mass") for line in plain)
+    assert len(again) == len(calls) - (stop_at_was - 1)
+
+
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: the check runs after the search")
 def test_a_certificate_in_the_second_process_is_the_one_computed_here():
     """The consistency check's process (spawned: its own JAX) gets the knob value by pickle and
@@ -1037,23 +1082,44 @@ def test_a_certificate_in_the_second_process_is_the_one_computed_here():
         ({"knob": "rho"}, "knob="),
         ({"x0_set": "box"}, "x0_set="),
         ({"tol": 0}, "tol="),
-        ({"budget": 10}, "budget="),
         ({"dt": -1.0}, "dt="),
-        ({"boxes": 0}, "boxes="),
-        ({"gap_goal": 0.0}, "gap_goal="),
         ({"dt": "1e-3"}, "dt="),
         ({"dt": True}, "dt="),
+        ({"settings": {"budget": 512}}, r"^settings=\{'budget': 512\} is invalid: give an sj.MarginSettings"),
+        ({"keep": [1]}, r"^keep=\[1\] is invalid: give a mapping"),
         # NumPy scalars are numbers (as sj.certify takes them): the first bad input named is the next one
-        ({"dt": np.float32(1e-3), "tol": np.float64(0.01), "budget": 10}, "^budget=10 is invalid"),
+        ({"dt": np.float32(1e-3), "tol": np.float64(0.01), "x0_set": "box"}, "^x0_set='box' is invalid"),
         (
-            {"dt": np.float32(1e-3), "horizon": np.float32(1e-4)},
-            r"^horizon=np.float32\(1e-04\) is invalid: give the simulated time in s, at least dt",
+            {"dt": np.float32(2e-3), "settings": sj.MarginSettings(horizon=np.float32(1e-3))},
+            r"^horizon=0.001 is invalid: give the simulated time in s, at least dt = 0.002",
         ),
     ],
 )
 def test_margin_refuses_bad_input(kwargs, match):
     with pytest.raises(ValueError, match=match):
         sj.margin(sj.paper_scenario("deadzone"), **kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"budget": 10}, "^budget=10 is invalid: give an integer >= 128"),
+        ({"boxes": 0}, "^boxes=0 is invalid"),
+        ({"boxes": 2.0}, "^boxes=2.0 is invalid"),
+        ({"gap_goal": 0.0}, "^gap_goal=0.0 is invalid"),
+        ({"sensitivity_tol": 1}, "^sensitivity_tol=1 is invalid"),
+        ({"seed": -1}, "^seed=-1 is invalid"),
+        ({"sensitivity": 1}, "^sensitivity=1 is invalid: give True or False"),
+        ({"check_process": "yes"}, "^check_process='yes' is invalid"),
+        ({"horizon": np.inf}, "^horizon=inf is invalid"),
+        ({"probability_draws": 0}, "^probability_draws=0 is invalid"),
+    ],
+)
+def test_margin_settings_refuse_bad_values_when_made(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        sj.MarginSettings(**kwargs)
+    ok = sj.MarginSettings(budget=np.int64(512), horizon=np.float32(2.0))  # NumPy numbers, stored as Python's
+    assert (type(ok.budget), type(ok.horizon), ok.budget) == (int, float, 512)
 
 
 def test_a_knob_is_one_class_and_the_margin_reads_its_words_label_and_limit():
@@ -1106,7 +1172,8 @@ def test_margin_summary_is_strict_json_when_nothing_was_certified_or_falsified()
 @pytest.mark.slow  # about 2 min: the whole margin along dt (its parts have fast tests above)
 def test_margin_along_dt_brackets_a_certified_and_a_falsified_period():
     sc = sj.paper_scenario("deadzone")
-    m = sj.margin(sc, knob="dt", tol=0.05, budget=512, sensitivity=False, probability_points=2, probability_draws=200)
+    settings = sj.MarginSettings(budget=512, sensitivity=False, probability_points=2, probability_draws=200)
+    m = sj.margin(sc, knob="dt", tol=0.05, settings=settings)
     assert m.lower < m.upper and m.gap <= 0.1
     assert m.lower_certificate["status"] == "certified" and m.lower_certificate["dt"] == pytest.approx(m.lower)
     assert m.counterexample["dt"] == pytest.approx(m.upper) and m.counterexample["width"] > m.band

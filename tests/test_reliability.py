@@ -193,7 +193,7 @@ def _names_in(module: str) -> set:
 def diverged():
     """theta = 150: a quarter of the draws diverge within 0.3 s (the 3 worst traced ones), the
     nominal one does not."""
-    return sj.run_montecarlo(sj.paper_scenario("backlash", theta=(150.0, 150.0)), 64, t_final=0.3, traces=2)
+    return sj.run_montecarlo(sj.paper_scenario("backlash", theta=(150.0, 150.0)), 64, t_final=0.3, recording=sj.Recording(traces=2))
 
 
 def test_a_diverging_report_gets_every_file_figure_and_rerun_note(diverged, tmp_path):

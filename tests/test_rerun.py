@@ -20,7 +20,9 @@ from sandwich_jax import rerun_log  # noqa: E402
 
 @pytest.fixture(scope="module")
 def report():
-    return sj.run_montecarlo(sj.paper_scenario("backlash"), 64, t_final=0.5, traces=2)  # the programs of the CLI tests
+    return sj.run_montecarlo(
+        sj.paper_scenario("backlash"), 64, t_final=0.5, recording=sj.Recording(traces=2)
+    )  # the programs of the CLI tests
 
 
 def _read(path):

@@ -61,7 +61,6 @@ EXIT_2 = [
     ("certify.py --max-cells 0", "--max-cells must be > 0, got 0"),
     ("certify.py --max-cells 2.5", "--max-cells must be an integer > 0, got '2.5'"),
     ("certify.py --sweep-cells ten", "--sweep-cells must be an integer > 0, got 'ten'"),
-    ("certify.py --spread-tol 1", "--spread-tol must be > 0 and < 1, got 1"),
     ("certify.py --out {file}", "--out {file} is not writable (a file, not a folder)"),
     ("certify.py --out {file}/sub", "--out {file}/sub is not writable (Not a directory)"),
     ("certify.py --coordinator h:1", "unrecognized arguments: --coordinator h:1"),
@@ -104,8 +103,6 @@ EXIT_2 = [
     ("worstcase.py --out {file}/sub", "--out {file}/sub is not writable (Not a directory)"),
     ("worstcase.py --process-id -1", "--process-id must be >= 0, got -1"),
     ("certify.py --dt-sweep=-1e-3", "--dt-sweep must be >= 0, got -1e-3"),
-    ("certify.py --spread-cells 0", "--spread-cells must be > 0, got 0"),
-    ("certify.py --spread-tol 0", "--spread-tol must be > 0 and < 1, got 0"),
     ("certify.py --out ''", "--out must name a folder, got ''"),
     ("certify.py --actuator hysteresis", "invalid choice: 'hysteresis'"),
     ("margin.py --dt inf", "--dt must be a finite number > 0, got inf"),
@@ -245,7 +242,7 @@ def _start(script: str, *args):
 def test_a_real_signal_ends_a_script_inside_its_work(tmp_path):
     """Ctrl-C while certify.py computes its first certificate (the table's header is printed just
     before): exit 130 within a second, one line, no traceback, nothing written."""
-    proc = _start("certify.py", "--actuator", "deadzone", "--no-spread", "--dt-sweep", "--out", tmp_path / "out")
+    proc = _start("certify.py", "--actuator", "deadzone", "--dt-sweep", "--out", tmp_path / "out")
     assert proc.stdout.readline().startswith("actuator  status")
     time.sleep(1.0)  # inside sj.certify (compiling or evaluating cells)
     t0 = time.perf_counter()
@@ -313,7 +310,7 @@ def test_ctrl_c_in_certify_py_keeps_the_finished_certificates_and_the_same_comma
 
     import certify
 
-    argv = ["--actuator", "deadzone", "--no-spread", "--max-cells", "20000", "--dt-sweep", "0.002", "--out", str(tmp / "out")]
+    argv = ["--actuator", "deadzone", "--max-cells", "20000", "--dt-sweep", "0.002", "--out", str(tmp / "out")]
     real, calls = sj.certify, []
 
     def interrupted_second(*args, **kwargs):
@@ -340,6 +337,64 @@ def test_ctrl_c_in_certify_py_keeps_the_finished_certificates_and_the_same_comma
     for key in ("status", "lam1", "cells", "reason"):
         assert resumed["cases"]["deadzone"]["certificate"][key] == again["cases"]["deadzone"]["certificate"][key]
     assert [r["cells"] for r in resumed["sweep_dt"]["deadzone"]] == [r["cells"] for r in again["sweep_dt"]["deadzone"]]
+
+
+class _FakeCertificate:  # margin.py's test: what a certificate is to the margin (module level, so that it pickles)
+    status, lam1, lam2, cells, seconds, boxes, inputs, cell_boxes = "certified", 0.3, 0.3, 10, 0.0, 1, None, None
+
+    def __init__(self, spread):
+        self.spread = spread
+
+    def summary(self):
+        return {"status": self.status, "lam1": self.lam1, "lam2": self.lam2, "cells": self.cells, "seconds": 0.0, "spread": self.spread}
+
+
+def test_ctrl_c_in_margin_py_keeps_the_finished_steps_and_the_same_command_resumes_them(tmp, capsys, monkeypatch):
+    """Ctrl-C in the search's fourth certificate: exit 130, one line that says what is kept; the
+    same command computes only what was not finished and writes the summary an uninterrupted run
+    writes (the certificates and falsifications stand in for the real ones, which take minutes)."""
+    import json
+
+    import margin
+
+    from sandwich_jax import _margin as M
+
+    calls = []
+
+    def certified(pt, x0_set, effort, level, progress=None):
+        calls.append(pt.spread)
+        if interrupt and sum(not isinstance(c, tuple) for c in calls) == 4:
+            raise KeyboardInterrupt
+        return _FakeCertificate(pt.spread) if pt.spread <= 1.2 else None
+
+    def search(self, pt):
+        calls.append(("falsify", pt.spread))
+        if pt.spread < 1.3:
+            return None
+        return {"x0": [0.1, 0.0], "sample": 7, "t": 0.007, "width": 0.5, "band": 0.368, "t_final": 0.01, "s": [0.0] * 10}
+
+    monkeypatch.setattr(M, "_certified", certified)
+    monkeypatch.setattr(M._Falsifier, "search", search)
+    monkeypatch.setattr(M, "_probability_row", lambda sc, knob, dt, k, n, seed, f: calls.append(("mc", k)) or None)
+    argv = ["--actuator", "deadzone", "--no-sensitivity", "--tol", "0.05", "--out", str(tmp / "out")]
+    interrupt = True
+    code, _, err = run_main(margin.main, *argv, capsys=capsys)
+    partial = tmp / "out" / "partial"
+    assert code == 130 and err.strip().splitlines()[-1].startswith("margin.py: interrupted: "), err
+    kept = len(list(partial.glob("step_*.pkl")))
+    assert f"interrupted: {kept} finished step(s) kept in " in err and kept == len(calls) - 1
+    finished = calls[:-1]
+    interrupt, calls[:] = False, []
+    code, out, err = run_main(margin.main, *argv, capsys=capsys)
+    assert code == 0 and f"{kept} finished step(s) resumed" in out, (out, err)
+    assert not set(map(str, finished)) & set(map(str, calls)) and not partial.exists()
+    resumed = json.loads((tmp / "out" / "summary.json").read_text())
+    code, _, _ = run_main(margin.main, *argv[:-1], str(tmp / "again"), capsys=capsys)  # uninterrupted, elsewhere
+    again = json.loads((tmp / "again" / "summary.json").read_text())
+    assert resumed.pop("resumed_steps") == kept and "resumed_steps" not in again
+    for s in (resumed, again):
+        s.pop("seconds"), s.pop("environment")
+    assert resumed == again and again["lower"] is not None and again["upper"] is not None
 
 
 def test_probability_py_interrupted_keeps_the_boxes_decided_and_resumes_them(tmp, capsys, monkeypatch):

@@ -11,7 +11,7 @@ from sandwich_jax._report import clopper_pearson_interval
 from sandwich_jax.search import worst_case_search
 from sandwich_jax.sweeps import sweep_point
 
-QUIET = dict(worst=0, traces=0, envelope_points=0)
+QUIET = dict(recording=sj.Recording(0, 0, 0))  # no envelopes, no traces
 
 
 def test_search_finds_a_failure_that_uniform_sampling_misses_at_equal_budget():
