@@ -38,6 +38,14 @@ class Actuator(abc.ABC):
     name: ClassVar[str] = "actuator"  # in summaries, and the shorthand of a built-in
     label: ClassVar[str] = ""  # in words, "the {label} actuator" (default: the name)
     memory: ClassVar[bool] = False
+    section5: ClassVar[dict | None] = None  # the nominals of Section 5, for a built-in
+
+    @classmethod
+    def paper(cls, rho: float = 0.15) -> Actuator:
+        """The actuator of Section 5: its nominals, each with relative uncertainty ``rho``."""
+        if cls.section5 is None:
+            raise ValueError(f"{cls.__name__} has no Section 5 numbers: give its sets, {cls.__name__}(...)")
+        return cls(**{k: Uncertain(v, rho) for k, v in cls.section5.items()})
 
     def __post_init__(self):
         for k in self.param_names():
@@ -114,6 +122,7 @@ class DeadZone(Actuator):
     beta_l: Uncertain
     name: ClassVar[str] = "deadzone"
     label: ClassVar[str] = "dead-zone"
+    section5: ClassVar[dict] = {"mu_r": 1.0, "mu_l": 0.7, "beta_r": 0.1, "beta_l": 0.1}
 
     def actuate(self, u_prev, v, p):
         u = dead_zone(v, p["mu_r"], p["mu_l"], p["beta_r"], p["beta_l"])
@@ -172,6 +181,7 @@ class Backlash(Actuator):
     name: ClassVar[str] = "backlash"
     label: ClassVar[str] = "backlash"
     memory: ClassVar[bool] = True
+    section5: ClassVar[dict] = {"nu": 1.0, "c_r": 0.1, "c_l": -0.1}
 
     def actuate(self, u_prev, v, p):
         return backlash_mode(u_prev, v, p["nu"], p["c_r"], p["c_l"])

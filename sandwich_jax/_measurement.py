@@ -74,6 +74,12 @@ class Sensors:
                     f"Sensors {what}={getattr(self, what)!r} is invalid: give an sj.Uncertain(nominals, rho), one nominal per channel"
                 )
 
+    @classmethod
+    def paper(cls, n: int = 2, rho: float = 0.15) -> Sensors:
+        """Section 5's sensors on each of ``n`` channels: slopes 1 and 0.7 (exact), breakpoints
+        0.1 with relative uncertainty ``rho``."""
+        return cls((1.0,) * n, (0.7,) * n, Uncertain((0.1,) * n, rho), Uncertain((0.1,) * n, rho))
+
     def check(self, n: int) -> None:
         """Raise ValueError unless there is one channel per state of an order-``n`` plant, slopes > 0."""
         for what, vec in (("m_r", self.m_r), ("m_l", self.m_l)):

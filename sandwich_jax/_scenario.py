@@ -24,7 +24,7 @@ from ._controllers import BUILT_IN, PAPER_LAWS, PD, THEOREM4, NaiveSMC, _setting
 from ._laws import Design, measured_box
 from ._measurement import Sensors
 from ._plant import Plant, robot_arm
-from ._uncertain import SetsError as SetsError, Uncertain, is_real
+from ._uncertain import SetsError as SetsError, Uncertain
 
 ACTUATORS = tuple(sorted(BUILT_IN_ACTUATORS))  # the shorthands: "backlash", "deadzone"
 
@@ -249,86 +249,56 @@ def _check_g_m(sc: Scenario) -> None:
         raise ValueError(f"g_m = {g_m:g} <= 0 over Q x P at x0: the uncertainty on the plant (rho) is too large for Assumption 2.1")
 
 
-_SECTION5_ACTUATOR = {
-    "deadzone": {"mu_r": 1.0, "mu_l": 0.7, "beta_r": 0.1, "beta_l": 0.1},
-    "backlash": {"nu": 1.0, "c_r": 0.1, "c_l": -0.1},
-}
-
-
-def built_in_actuator(spec: str | Actuator, rho: float, nominal: Mapping[str, float] | None = None) -> Actuator:
-    """The actuator of a shorthand ("deadzone" | "backlash"), its sets ``nominal +/- rho`` (Section
-    5's nominals by default); an ``sj.Actuator`` is returned as it is."""
+def built_in_actuator(spec: str | Actuator, rho: float) -> Actuator:
+    """The actuator of a name ("deadzone" | "backlash"): Section 5's, its sets ``nominal +/- rho``;
+    an ``sj.Actuator`` is returned as it is."""
     if isinstance(spec, Actuator):
-        if nominal is not None:
-            raise ValueError(f"actuator_nominal={nominal!r} is invalid with an sj.Actuator: its fields hold its sets")
         return spec
     if spec not in BUILT_IN_ACTUATORS:
         raise ValueError(f"actuator={spec!r} is invalid: use one of {ACTUATORS} or an sj.Actuator (sj.DeadZone, sj.Backlash)")
-    cls = BUILT_IN_ACTUATORS[spec]
-    nominal = dict(nominal or _SECTION5_ACTUATOR[spec])
-    if set(nominal) != set(cls.param_names()):
-        raise ValueError(
-            f"actuator_nominal={nominal!r} is invalid for the {spec!r} actuator: give exactly {', '.join(cls.param_names())}"
-            f" (e.g. {_SECTION5_ACTUATOR[spec]}, Section 5's)"
-        )
-    return cls(**{k: Uncertain(nominal[k], rho) for k in cls.param_names()})
+    return BUILT_IN_ACTUATORS[spec].paper(rho)
 
 
 def make_scenario(
     plant: Plant,
-    actuator: str | Actuator,
+    actuator: Actuator,
     *,
     c,
     x0,
     eta: float,
-    theta=None,
-    theta_rule: str | None = None,
-    gain: str | None = None,
-    rho: float = 0.15,
-    actuator_nominal: Mapping[str, float] | None = None,
-    m_r=1.0,
-    m_l=0.7,
-    b_r_hat=0.1,
-    b_l_hat=0.1,
-    controller="paper",
-    baseline_gains=None,
-    name: str | None = None,
     sensors: Sensors | None = None,
+    controller=None,
+    name: str | None = None,
 ) -> Scenario:
-    """A validated scenario for ``plant``; actuator and sensor numbers default to Section 5's.
-
-    ``actuator``: an ``sj.Actuator`` (``sj.DeadZone(...)``, ``sj.Backlash(...)``, a user's own), or
-    the shorthand "deadzone" | "backlash": that actuator with the nominals ``actuator_nominal``
-    (default Section 5's) and relative uncertainty ``rho``. ``rho`` is also the relative
-    uncertainty of the sensor breakpoints, unless ``sensors`` (an ``sj.Sensors``) is given: it
-    replaces m_r, m_l, b_r_hat, b_l_hat and their rho.
-
-    ``controller``: a controller of the family (``sj.Theorem3(theta)``, ``sj.Theorem4(theta,
-    theta_rule, gain)``, ``sj.PD(gains)``, ``sj.NaiveSMC()``, a user's ``sj.Controller(name, init,
-    step)``), or a shorthand: "paper" (Theorem 3 for a memoryless actuator, Theorem 4 for one with
-    memory) with ``theta`` (default Section 5's (1.1, 1.1)), ``theta_rule`` (default "adaptive"
-    for Theorem 4) and ``gain`` (Theorem 4); "pd" with ``baseline_gains``; "naive_smc".
+    """A validated scenario of components: the ``plant`` (an ``sj.Plant``), its ``actuator`` (an
+    ``sj.Actuator``: ``sj.DeadZone(...)``, ``sj.Backlash(...)``, Section 5's ``sj.DeadZone.paper()``,
+    a user's own), its ``sensors`` (an ``sj.Sensors``; default Section 5's on every channel,
+    ``sj.Sensors.paper(plant.order)``) and its ``controller`` (``sj.Theorem3(theta)``,
+    ``sj.Theorem4(theta, theta_rule, gain)``, ``sj.PD(gains)``, ``sj.NaiveSMC()``, a user's
+    ``sj.Controller(name, init, step)``; default the paper's law for the actuator with its
+    defaults: Theorem 3 for a memoryless one, Theorem 4 for one with memory); the surface ``c``,
+    the initial state ``x0`` and the reaching rate ``eta``. The names and shorthands ("deadzone",
+    rho, theta=..., controller="pd") are :func:`paper_scenario`'s.
     """
-    if not (is_real(rho) and np.isfinite(rho) and 0 <= rho):
-        raise ValueError(f"rho={rho!r} is invalid: the relative uncertainty must be >= 0 (and < 1)")
-    n = plant.order
-    act = built_in_actuator(actuator, rho, actuator_nominal)
-    broadcast = lambda v, what: _tuple(np.broadcast_to(np.asarray(v, float), (n,)), n, what)
+    if not isinstance(actuator, Actuator):
+        raise ValueError(
+            f"actuator={actuator!r} is invalid: give an sj.Actuator (sj.DeadZone.paper(), sj.Backlash(...), a user's own); "
+            "the names are sj.paper_scenario's"
+        )
+    if controller is not None and not is_controller(controller):
+        raise ValueError(
+            f"controller={controller!r} is invalid: give a controller (sj.Theorem3(...), sj.Theorem4(...), sj.PD(...), "
+            "sj.NaiveSMC(), sj.Controller(name, init, step)); the names are sj.paper_scenario's"
+        )
     sc = Scenario(
         plant=plant,
-        actuator=act,
-        sensors=sensors
-        or Sensors(
-            broadcast(m_r, "m_r"),
-            broadcast(m_l, "m_l"),
-            Uncertain(broadcast(b_r_hat, "b_r_hat"), rho),
-            Uncertain(broadcast(b_l_hat, "b_l_hat"), rho),
-        ),
+        actuator=actuator,
+        sensors=Sensors.paper(plant.order) if sensors is None else sensors,
         c=_tuple(c, None, "c"),
         eta=float(eta),
         x0=_tuple(x0, None, "x0"),
-        controller=resolve_controller(controller, act, theta, theta_rule, gain, baseline_gains),
-        name=name or act.name,
+        controller=resolve_controller("paper", actuator) if controller is None else controller,
+        name=name or actuator.name,
     )
     validate(sc)
     return sc
@@ -357,5 +327,10 @@ def paper_scenario(actuator: str | Actuator, rho: float = 0.15, **overrides) -> 
     bad = sorted(set(overrides) - set(_OVERRIDES))
     if bad:
         raise ValueError(f"unknown override {bad[0]!r}: valid overrides are {', '.join(_OVERRIDES)}")
-    settings = {**SECTION5, **overrides}
-    return make_scenario(robot_arm(rho=rho), actuator, rho=rho, **settings)
+    o = {**SECTION5, **overrides}
+    plant = robot_arm(rho=rho)  # its sets check rho
+    act = built_in_actuator(actuator, rho)
+    law = {k: o.pop(k, None) for k in ("theta", "theta_rule", "gain", "baseline_gains")}
+    controller = resolve_controller(o.pop("controller", "paper"), act, **law)
+    sensors = o.pop("sensors", None) or Sensors.paper(plant.order, rho)
+    return make_scenario(plant, act, sensors=sensors, controller=controller, **o)

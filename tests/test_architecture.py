@@ -235,7 +235,7 @@ def test_a_draw_wider_than_a_certified_layer_is_flagged_and_a_mismatched_certifi
     with pytest.raises(ValueError, match="does not cover this run's spread=2"):
         sj.run_montecarlo(sc, 32, t_final=0.5, spread=2.0, certificate=_certificate(1.0), **QUIET)
     # another plant's, another set's or another law's certificate (the same name or not), or one naming none
-    spring = sj.make_scenario(sj.jerk_duffing(), "deadzone", c=(1.0, 2.0, 1.0), x0=(0.1, 0.0, 0.0), eta=0.01, name="deadzone")
+    spring = sj.make_scenario(sj.jerk_duffing(), sj.DeadZone.paper(), c=(1.0, 2.0, 1.0), x0=(0.1, 0.0, 0.0), eta=0.01, name="deadzone")
     for other, differ in (
         (spring, "c, m_l, m_r, order, plant, state_names, state_units, uncertain, x0"),
         (sj.paper_scenario("deadzone", rho=0.1), "uncertain"),

@@ -420,13 +420,13 @@ def _understated_bound(lo, hi, p_lo, p_hi):
 def test_a_planted_unsound_bound_is_never_certified():
     arm = sj.robot_arm()
     plant = sj.Plant(order=2, h=arm.h, g=arm.g, params=dict(arm.params), bound=_understated_bound, name="unsound_arm")
-    sc = sj.make_scenario(plant, "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
+    sc = sj.make_scenario(plant, sj.Backlash.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
     cert = sj.certify(sc, dt=0.0, max_cells=50_000)
     assert cert.status == "undecided", cert.summary()
 
 
 def test_third_order_plant_with_a_user_region():
-    sc = sj.make_scenario(sj.jerk_duffing(), "backlash", c=(1.0, 2.0, 1.0), x0=(0.5, 0.0, 0.0), eta=0.05)
+    sc = sj.make_scenario(sj.jerk_duffing(), sj.Backlash.paper(), c=(1.0, 2.0, 1.0), x0=(0.5, 0.0, 0.0), eta=0.05)
     region = ([-0.6, -0.6, -0.6], [0.6, 0.6, 0.6])
     cert = sj.certify(sc, dt=0.0, region=region, max_cells=20_000, cell_width=0.1)
     assert cert.region_proven is False
@@ -458,7 +458,7 @@ def test_bad_scenario_type_and_controller_are_refused():
     with pytest.raises(ValueError, match="controller="):
         sj.certify(sj.paper_scenario("backlash", controller="pd", baseline_gains=(10.0, 5.0)), dt=1e-3)
     with pytest.raises(ValueError, match="region=None"):
-        sj.certify(sj.make_scenario(sj.jerk_duffing(), "backlash", c=(1.0, 2.0, 1.0), x0=(0.5, 0.0, 0.0), eta=0.05), dt=1e-3)
+        sj.certify(sj.make_scenario(sj.jerk_duffing(), sj.Backlash.paper(), c=(1.0, 2.0, 1.0), x0=(0.5, 0.0, 0.0), eta=0.05), dt=1e-3)
 
 
 def test_undecided_says_which_limit_stopped_it_where_and_what_to_try(certified):
@@ -491,7 +491,7 @@ def _erf_inv_bound(lo, hi, p_lo, p_hi):  # |erf_inv(t)| <= 0.48 for |t| <= 0.5
 
 def test_a_plant_with_only_a_hand_written_bound_runs_its_monte_carlo_and_the_certificate_says_what_it_needs():
     plant = sj.Plant(2, _erf_inv_h, sj.robot_arm().g, sj.robot_arm().param_sets, bound=_erf_inv_bound, name="mine")
-    sc = sj.make_scenario(plant, "deadzone", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
+    sc = sj.make_scenario(plant, sj.DeadZone.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
     assert sj.run_montecarlo(sc, 16, t_final=0.05, recording=sj.Recording(0, 0, 0)).n == 16
     with pytest.raises(ValueError) as e:
         sj.certify(sc, dt=1e-3)

@@ -16,6 +16,7 @@ SECTION5 = {
     "deadzone": sj.DeadZone(mu_r=U(1.0, 0.15), mu_l=U(0.7, 0.15), beta_r=U(0.1, 0.15), beta_l=U(0.1, 0.15)),
 }
 QUIET = dict(recording=sj.Recording(0, 0, 0))  # no envelopes, no traces
+ROBOT = dict(c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
 
 
 @pytest.mark.parametrize("name", ["backlash", "deadzone"])
@@ -43,6 +44,10 @@ def test_an_actuator_names_its_parameters_and_the_scenario_draws_them():
     assert list(sc.uncertain_params()) == ["a1", "a2", "a3", "nu", "c_r", "c_l", "b_r", "b_l"]
     assert sc.describe()["actuator"] == "backlash" and sc.controller.theta_rule == "adaptive"
     assert bl.scaled(2.0).nu.rho == 0.3 and bl.scaled(2.0, {"c_r": 1.0}).c_r.rho == 0.15
+    # Section 5's components, written out above and in (2.2): what make_scenario uses by default
+    assert sj.Backlash.paper() == bl and sj.DeadZone.paper() == SECTION5["deadzone"] and sj.Backlash.paper(0.3) == bl.scaled(2.0)
+    assert sc.sensors == sj.Sensors((1.0, 1.0), (0.7, 0.7), U((0.1, 0.1), 0.15), U((0.1, 0.1), 0.15)) == sj.Sensors.paper()
+    assert sc.controller == sj.Theorem4() and sj.make_scenario(sj.robot_arm(), sj.DeadZone.paper(), **ROBOT).controller == sj.Theorem3()
 
 
 @pytest.mark.parametrize(
@@ -52,8 +57,7 @@ def test_an_actuator_names_its_parameters_and_the_scenario_draws_them():
         (lambda: sj.DeadZone(mu_r=U((1.0, 2.0), 0.1), mu_l=U(1.0, 0.1), beta_r=U(0.1, 0.1), beta_l=U(0.1, 0.1)), r"DeadZone mu_r="),
         (lambda: sj.paper_scenario(dataclasses.replace(SECTION5["backlash"], nu=U(1.0, 1.5))), r"rho=1.5 makes nu\^min = -0.5 <= 0"),
         (lambda: sj.paper_scenario(dataclasses.replace(SECTION5["deadzone"], beta_l=U(-0.1, 0.1))), r"rho=0.1 makes beta_l\^min < 0"),
-        (lambda: sj.make_scenario(sj.robot_arm(), SECTION5["backlash"], actuator_nominal={"nu": 1.0}, c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01), r"actuator_nominal=.* is invalid with an sj.Actuator"),
-        (lambda: sj.make_scenario(sj.robot_arm(), "deadzone", actuator_nominal={"mu_r": 1.0}, c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01), r"is invalid for the 'deadzone' actuator: give exactly mu_r, mu_l, beta_r, beta_l"),
+        (lambda: sj.Actuator.paper(), r"^Actuator has no Section 5 numbers: give its sets, Actuator\(...\)"),
         (lambda: sj.paper_scenario(SECTION5["deadzone"], controller=sj.Theorem4()), r"controller='theorem4' is invalid for the 'deadzone' actuator"),
         (lambda: sj.paper_scenario(object()), r"actuator=<object .*> is invalid: use one of \('backlash', 'deadzone'\) or an sj.Actuator"),
     ],

@@ -17,8 +17,8 @@ def _plant(h):
     return sj.Plant(2, h, lambda x, p: jnp.ones_like(x[0]), {"a": sj.Uncertain(1.0, 0.1)}, name="linear")
 
 
-def _scenario(plant, controller="paper"):
-    return sj.make_scenario(plant, "deadzone", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, controller=controller)
+def _scenario(plant, controller=None):
+    return sj.make_scenario(plant, sj.DeadZone.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, controller=controller)
 
 
 def _pd(gains):

@@ -24,7 +24,7 @@ def _scenario(plant_name, actuator, **kw):
     if plant_name == "robot_arm":
         return sj.paper_scenario(actuator, **kw)
     c, x0 = (1.0, 2.0, 1.0), (0.5, 0.0, 0.0)
-    return sj.make_scenario(sj.jerk_duffing(), actuator, c=c, x0=x0, eta=0.05, **kw)
+    return sj.make_scenario(sj.jerk_duffing(), sj.paper_scenario(actuator).actuator, c=c, x0=x0, eta=0.05, **kw)
 
 
 def _true_values(rng, sets, shape):

@@ -128,7 +128,7 @@ def test_jax_engine_matches_the_numpy_reference(case):
 
 
 def test_the_third_order_plant_runs_through_the_engine():
-    sc = sj.make_scenario(sj.jerk_duffing(), "backlash", c=(1.0, 2.0, 1.0), x0=(1.5, 1.0, -0.5), eta=0.05)
+    sc = sj.make_scenario(sj.jerk_duffing(), sj.Backlash.paper(), c=(1.0, 2.0, 1.0), x0=(1.5, 1.0, -0.5), eta=0.05)
     r = sj.run_montecarlo(sc, 200, t_final=5.0, **QUIET)
     c = r.counts()
     assert r.x_max.shape == (200, 3)
@@ -248,7 +248,7 @@ def _nan_plant(with_nan: bool):
 
 
 def test_a_failed_draw_is_reported_as_nonfinite_and_the_others_are_unaffected():
-    mk = lambda nan: sj.make_scenario(_nan_plant(nan), "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
+    mk = lambda nan: sj.make_scenario(_nan_plant(nan), sj.Backlash.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
     bad = sj.run_montecarlo(mk(True), 300, t_final=2.0, **QUIET)
     good = sj.run_montecarlo(mk(False), 300, t_final=2.0, **QUIET)
     expected_nan = bad.params["q"] < 1.0
@@ -344,7 +344,7 @@ def test_a_gain_that_vanishes_along_the_run_is_named_as_the_failed_assumption():
     sensor's dead zone: every such draw is counted under g_assumption_failed, and only those."""
     robot = sj.robot_arm()
     plant = sj.Plant(2, robot.h, _vanishing_gain, dict(robot.param_sets), name="robot_g_vanishes")
-    sc = sj.make_scenario(plant, "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
+    sc = sj.make_scenario(plant, sj.Backlash.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
     early = sj.run_montecarlo(sc, 32, t_final=1.0, **QUIET)
     late = sj.run_montecarlo(sc, 32, t_final=5.0, **QUIET)
     assert early.counts()["g_assumption_failed"] == 0 and not early.failed.any()

@@ -220,7 +220,7 @@ def test_failure_probability_refuses_bad_input_in_one_line(kw, words):
 
 
 def test_an_order_3_plant_is_told_what_it_can_have_instead():
-    sc = sj.make_scenario(sj.jerk_duffing(), "deadzone", c=(1.0, 2.0, 1.0), x0=(0.1, 0.0, 0.0), eta=0.01)
+    sc = sj.make_scenario(sj.jerk_duffing(), sj.DeadZone.paper(), c=(1.0, 2.0, 1.0), x0=(0.1, 0.0, 0.0), eta=0.01)
     with pytest.raises(ValueError, match="order=3 is invalid: .*sj.run_montecarlo"):
         sj.failure_probability(sc, 1.0)
 

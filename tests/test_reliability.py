@@ -248,7 +248,7 @@ def test_figures_use_the_plants_state_names_and_the_papers_numbers_only_on_its_s
     assert figs["fig_4_5_6_nominal_envelope.png"].axes[0].get_title(loc="left").startswith("Fig. 4: angle x1")
     robot = sj.robot_arm()
     plant = sj.Plant(2, robot.h, robot.g, robot.param_sets, name="cart", state_names=("pos", "vel"), state_units=("m", "m/s"))
-    mine = sj.make_scenario(plant, "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, theta=(150.0, 150.0))
+    mine = sj.make_scenario(plant, sj.Backlash.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, controller=sj.Theorem4((150.0, 150.0)))
     figs = _figures(dataclasses.replace(diverged, scenario=mine), monkeypatch)
     assert set(figs) == {"nominal_envelope.png", "sliding_band.png", "width_ratio_histogram.png", "phase_portrait.png"}
     titles = [ax.get_title(loc=loc) for fig in figs.values() for ax in fig.axes for loc in ("left", "center")]
@@ -346,7 +346,7 @@ def test_load_report_needs_a_users_plant_and_names_a_missing_run(diverged, tmp_p
 
     robot = sj.robot_arm()
     plant = sj.Plant(2, robot.h, robot.g, robot.param_sets, name="cart", state_names=("pos", "vel"), state_units=("m", "m/s"))
-    mine = sj.make_scenario(plant, "backlash", c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, theta=(150.0, 150.0))
+    mine = sj.make_scenario(plant, sj.Backlash.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, controller=sj.Theorem4((150.0, 150.0)))
     write_run(dataclasses.replace(diverged, scenario=mine, traces=None), tmp_path)
     with pytest.raises(ValueError, match=r"plant 'cart' is not built in \(robot_arm, jerk_duffing\): pass plant="):
         load_report(tmp_path)

@@ -99,10 +99,14 @@ ROBOT = dict(c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
 ROBOT_H, ROBOT_G = sj.robot_arm().h, sj.robot_arm().g
 
 
+def _sensors(m_r=(1.0, 1.0), m_l=(0.7, 0.7)):
+    return sj.Sensors(m_r, m_l, sj.Uncertain((0.1, 0.1), 0.15), sj.Uncertain((0.1, 0.1), 0.15))
+
+
 def _user(h=ROBOT_H, g=ROBOT_G, params=None, rho=0.15):
     """The robot's numbers as a user's plant with other h, g or params."""
     plant = sj.Plant(2, h, g, params or sj.robot_arm(rho=rho).param_sets, name="user")
-    return sj.make_scenario(plant, "deadzone", **ROBOT)
+    return sj.make_scenario(plant, sj.DeadZone.paper(), **ROBOT)
 
 
 @pytest.mark.parametrize(
@@ -114,17 +118,33 @@ def _user(h=ROBOT_H, g=ROBOT_G, params=None, rho=0.15):
         (lambda: sj.Uncertain(1.0, True), r"^rho=True is invalid"),
         (lambda: sj.Uncertain(1.0, np.array([0.1])), r"^rho=array\(\[0.1\]\) is invalid"),
         (lambda: sj.paper_scenario("backlash", rho=1.2), r"rho=1.2 makes nu\^min = -0.2 <= 0"),
-        (lambda: sj.make_scenario(sj.jerk_duffing(rho=1.0), "deadzone", c=(1, 2, 1), x0=(0, 0, 0), eta=0.1), r"g_m = 0 <= 0"),
+        (lambda: sj.make_scenario(sj.jerk_duffing(rho=1.0), sj.DeadZone.paper(), c=(1, 2, 1), x0=(0, 0, 0), eta=0.1), r"g_m = 0 <= 0"),
         (lambda: sj.paper_scenario("backlash", c=(0.1, -1.5)), r"c2=-1.5 is invalid: .* every c_i > 0"),
         (lambda: sj.paper_scenario("backlash", eta=0.0), r"eta=0.0 is invalid: .* eta > 0"),
         (lambda: sj.paper_scenario("deadzone", theta=(1.0, 1.2)), r"theta=\(1.0, 1.2\) is invalid: Theorem 3 needs theta1 > 1"),
         (lambda: sj.paper_scenario("backlash", theta=(0.9, 1.0)), r"theta=\(0.9, 1.0\) is invalid: \(4.5\) needs theta1 >= 1"),
         (
-            lambda: sj.make_scenario(sj.robot_arm(), "backlash", actuator_nominal={"nu": 1.0, "c_r": 0.1, "c_l": 0.12}, **ROBOT),
+            lambda: sj.make_scenario(
+                sj.robot_arm(), sj.Backlash(sj.Uncertain(1.0, 0.15), sj.Uncertain(0.1, 0.15), sj.Uncertain(0.12, 0.15)), **ROBOT
+            ),
             r"c_l\^max = 0.138 >= c_r\^min = 0.085: the backlash needs c_l < c_r",
         ),
-        (lambda: sj.make_scenario(sj.robot_arm(), "deadzone", m_r=0.0, **ROBOT), r"m_r1=0.0 is invalid: sensor slopes"),
-        (lambda: sj.make_scenario(sj.robot_arm(), "deadzone", m_l=(0.7, -1.0), **ROBOT), r"m_l2=-1.0 is invalid"),
+        (
+            lambda: sj.make_scenario(sj.robot_arm(), sj.DeadZone.paper(), sensors=_sensors(m_r=(0.0, 1.0)), **ROBOT),
+            r"m_r1=0.0 is invalid: sensor slopes",
+        ),
+        (
+            lambda: sj.make_scenario(sj.robot_arm(), sj.DeadZone.paper(), sensors=_sensors(m_l=(0.7, -1.0)), **ROBOT),
+            r"m_l2=-1.0 is invalid",
+        ),
+        (
+            lambda: sj.make_scenario(sj.robot_arm(), "deadzone", **ROBOT),
+            r"^actuator='deadzone' is invalid: give an sj.Actuator .* the names are sj.paper_scenario's",
+        ),
+        (
+            lambda: sj.make_scenario(sj.robot_arm(), sj.DeadZone.paper(), controller="pd", **ROBOT),
+            r"^controller='pd' is invalid: give a controller",
+        ),
         (lambda: sj.paper_scenario("backlash", x0=(0.5, 0.0, 0.0)), r"x0 has 3 entries but the plant has order 2"),
         (lambda: sj.paper_scenario("backlash", c=(0.1, 1.5, 1.0)), r"c has 3 entries but the plant has order 2"),
         (lambda: sj.paper_scenario("backlash", gain="printed"), r"gain='printed' is invalid: use one of"),
@@ -152,14 +172,6 @@ def _user(h=ROBOT_H, g=ROBOT_G, params=None, rho=0.15):
         (lambda: sj.Plant(2, ROBOT_H, ROBOT_G, {}, state_names=("angle",)), r"state_names=\('angle',\) is invalid: give 2 strings"),
         (lambda: sj.Plant(2, ROBOT_H, ROBOT_G, {}, state_units=("m", 1)), r"state_units=\('m', 1\) is invalid: give 2 strings"),
         (lambda: sj.Plant(2, ROBOT_H, ROBOT_G, {}, state_names=("q", "q")), r"state_names=\('q', 'q'\) is invalid: the names must differ"),
-        (
-            lambda: sj.make_scenario(sj.robot_arm(), "deadzone", actuator_nominal={"mu_r": 1.0, "mu_l": 0.7, "beta_r": 0.1}, **ROBOT),
-            r"actuator_nominal=\{'mu_r': 1.0, 'mu_l': 0.7, 'beta_r': 0.1\} is invalid for the 'deadzone' actuator: give exactly mu_r, mu_l, beta_r, beta_l",
-        ),
-        (
-            lambda: sj.make_scenario(sj.robot_arm(), "backlash", actuator_nominal={"nu": 1.0, "c_r": 0.1, "c_L": -0.1}, **ROBOT),
-            r"give exactly nu, c_r, c_l",
-        ),
         (lambda: _controlled(lambda st, y, sc: (-3.0 * y, st)), r"controller 'mine': .* returned v = float32\[2\]: v must be a scalar"),
         (lambda: _controlled(lambda st, y, sc: -3.0 * y[0]), r"returned float32\[\]: it must return a pair \(v, state\)"),
         (
