@@ -207,8 +207,8 @@ class Steps(collections.abc.MutableMapping):
     atomically) for one stamp (the options, the package's code and JAX): an interrupted run keeps
     them and the same command resumes them; another stamp starts over. ``step(key, compute)``
     returns the kept value of ``key`` or computes and keeps it; as a mapping (``key in step``,
-    ``step[key]``, ``step[key] = value``) it is ``sj.margin``'s ``keep``; ``part(key)`` keeps the
-    state of a step on the way; ``finished()`` removes the folder once the results are written."""
+    ``step[key]``, ``step[key] = value``) it is the ``keep`` of ``sj.margin`` and
+    ``sj.failure_probability``; ``finished()`` removes the folder once the results are written."""
 
     def __init__(self, folder: Path, options: dict, sj):
         import jax
@@ -223,12 +223,9 @@ class Steps(collections.abc.MutableMapping):
         if not same:
             shutil.rmtree(self.dir, ignore_errors=True)
 
-    def kept(self) -> tuple[int, int]:
-        """(the finished steps kept, the unfinished ones with their work so far kept (``part``))."""
-        if not self.dir.is_dir():
-            return 0, 0
-        done = {p.name.removeprefix("step_") for p in self.dir.glob("step_*.pkl")}
-        return len(done), sum(p.name.removeprefix("part_") not in done for p in self.dir.glob("part_*.pkl"))
+    def kept(self) -> int:
+        """The finished steps kept."""
+        return len(list(self.dir.glob("step_*.pkl"))) if self.dir.is_dir() else 0
 
     def __contains__(self, key: str) -> bool:
         return (self.dir / f"step_{key}.pkl").is_file()
@@ -242,9 +239,9 @@ class Steps(collections.abc.MutableMapping):
         return value
 
     def __setitem__(self, key: str, value) -> None:
-        self._write("stamp", self.stamp, only_new=True)
+        if not (self.dir / "stamp.pkl").exists():
+            self._write("stamp", self.stamp)
         self._write(f"step_{key}", value)
-        (self.dir / f"part_{key}.pkl").unlink(missing_ok=True)  # the step is done: its work on the way is not needed
 
     def __delitem__(self, key: str) -> None:
         if key not in self:
@@ -255,7 +252,7 @@ class Steps(collections.abc.MutableMapping):
         return (p.stem.removeprefix("step_") for p in sorted(self.dir.glob("step_*.pkl")))
 
     def __len__(self) -> int:
-        return self.kept()[0]
+        return self.kept()
 
     def __call__(self, key: str, compute):
         try:
@@ -265,34 +262,14 @@ class Steps(collections.abc.MutableMapping):
         self[key] = value = compute()
         return value
 
-    def _write(self, name: str, value, only_new: bool = False) -> None:
-        path = self.dir / f"{name}.pkl"
-        if not (only_new and path.exists()):
-            self.sj.io.atomic_write_bytes(path, pickle.dumps(value))
-
-    def part(self, key: str):
-        """(the state kept of the unfinished step ``key``, or None; a function that keeps a newer one)."""
-        path = self.dir / f"part_{key}.pkl"
-        try:
-            if (self.dir / f"step_{key}.pkl").exists():  # finished: nothing on the way to resume
-                raise FileNotFoundError
-            state = pickle.loads(path.read_bytes())
-        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
-            state = None
-
-        def keep(value):
-            self._write("stamp", self.stamp, only_new=True)
-            self._write(f"part_{key}", value)
-
-        return state, keep
+    def _write(self, name: str, value) -> None:
+        self.sj.io.atomic_write_bytes(self.dir / f"{name}.pkl", pickle.dumps(value))
 
     def interrupted(self, prog: str) -> str | None:
         """The line an interruption prints, None when nothing was kept (``guarded``'s default)."""
-        done, parts = self.kept()
-        if not done + parts:
+        if not (done := self.kept()):
             return None
-        more = f" and the work so far of {parts} unfinished one(s)" if parts else ""
-        return f"{prog}: interrupted: {done} finished step(s){more} kept in {shown(self.dir)}; rerun the same command to resume them"
+        return f"{prog}: interrupted: {done} finished step(s) kept in {shown(self.dir)}; rerun the same command to resume them"
 
     def finished(self) -> None:
         shutil.rmtree(self.dir, ignore_errors=True)

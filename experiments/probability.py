@@ -139,12 +139,9 @@ def _run(args, sj) -> int:
     rows = []
     for v, budget in zip(args.values, args.budget * len(args.values) if len(args.budget) == 1 else args.budget):
         print(f"{args.knob} {v:g}: branch and bound for up to {budget:g} s, then {args.draws} draws", flush=True)
-        state, keep = step.part(f"value_{v!r}")  # the boxes decided before an interruption
-        if state is not None:
-            print(f"resuming {len(state['tiles'])} boxes of P decided in {state['spent']['seconds']:.0f} s", flush=True)
         res = step(
             f"value_{v!r}",
-            lambda v=v, budget=budget, state=state, keep=keep: sj.failure_probability(
+            lambda v=v, budget=budget: sj.failure_probability(
                 sc,
                 v,
                 knob=args.knob,
@@ -154,8 +151,7 @@ def _run(args, sj) -> int:
                 crude=args.crude,
                 seed=args.seed,
                 progress=lambda line: print(line, flush=True),
-                keep=keep,
-                resume=state,
+                keep=step,  # the boxes decided before an interruption are not decided again
             ),
         )
         print(res.summary(), flush=True)

@@ -488,6 +488,12 @@ class _Steps:
         return value
 
 
+def check_keep(keep) -> None:
+    """``keep`` of the long proofs (:func:`margin`, ``failure_probability``): None or a mapping."""
+    if not (keep is None or isinstance(keep, collections.abc.MutableMapping)):
+        raise ValueError(f"keep={keep!r} is invalid: give a mapping (a dict, or experiments/_args.Steps) or None")
+
+
 def _cert_key(only, k: float, level: int, effort: _Effort) -> str:
     return f"certify_{only or 'all'}_{k!r}_level{level}_cells{effort.cells}_items{effort.items}_boxes{effort.boxes}"
 
@@ -770,8 +776,7 @@ def margin(
         raise ValueError(f"dt={dt!r} is invalid: give the control period, a number > 0")
     if settings.horizon < dt:
         raise ValueError(f"horizon={settings.horizon:g} is invalid: give the simulated time in s, at least dt = {float(dt):g}")
-    if not (keep is None or isinstance(keep, collections.abc.MutableMapping)):
-        raise ValueError(f"keep={keep!r} is invalid: give a mapping (a dict, or experiments/_args.Steps) or None")
+    check_keep(keep)
     dt, tol = float(dt), float(tol)
     st = settings
     t_start = time.perf_counter()

@@ -26,12 +26,13 @@ candidates all miss X0 (about 0.57^K for the paper's scenario) is counted as fai
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 
 import numpy as np
 
-from ._margin import HORIZON, layer_starts, performance, point
+from ._margin import HORIZON, check_keep, layer_starts, performance, point
 from ._reach import GRID, MAX_ITEMS, REFINE, uncertified_boxes
 from ._report import clopper_pearson_interval
 from ._scenario import Scenario
@@ -138,7 +139,6 @@ def failure_probability(
     max_items: int = MAX_ITEMS,
     progress=None,
     keep=None,
-    resume: dict | None = None,
 ) -> FailureProbability:
     """The proven upper bound and the estimate of the probability of failure at knob value
     ``value`` (module docstring): a branch and bound over P for ``budget_s`` seconds (or until the
@@ -147,13 +147,19 @@ def failure_probability(
     ``subset_n`` points per level and ``replicas`` replicas; ``crude`` > 0: that many crude draws
     over all of P as well, for comparison (``FailureProbability.crude``). ``seed`` fixes every draw; ``horizon``:
     seconds simulated per draw; ``grid``, ``refine``, ``max_items``: each fixpoint's, as in
-    ``certify_layer``; ``progress``: called with a line per fixpoint and per stage; ``keep``: called
-    with the branch and bound's state after each fixpoint, which ``resume`` goes on from (the boxes
-    already decided are kept; the same scenario and settings are the caller's to check)."""
+    ``certify_layer``; ``progress``: called with a line per fixpoint and per stage; ``keep``: a
+    mapping (as :func:`sj.margin`'s) in which the branch and bound's state is stored after each
+    fixpoint, under ``"tiling_<knob>_<value>"``; given again, the boxes already decided there are
+    not decided again (it must hold one scenario and these settings only)."""
     kn = _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon, crude)
+    check_keep(keep)
     t0 = time.perf_counter()
     say = progress or (lambda line: None)
     pt = point(scenario, kn, float(value), float(dt))
+    key = f"tiling_{kn.name}_{float(value)!r}"
+    resume = None if keep is None else keep.get(key)
+    if resume is not None:
+        say(f"resuming {len(resume['tiles'])} boxes of P decided in {resume['spent']['seconds']:.0f} s")
     try:
         tiling = uncertified_boxes(
             pt.sc,
@@ -167,7 +173,7 @@ def failure_probability(
             refine=refine,
             max_items=max_items,
             progress=say,
-            keep=keep,
+            keep=None if keep is None else functools.partial(keep.__setitem__, key),
             resume=resume,
         )
     except SetsError as e:

@@ -168,6 +168,29 @@ def test_an_interrupted_branch_and_bound_resumes_the_boxes_it_decided(monkeypatc
     assert key(again) == key(whole)
 
 
+def test_failure_probability_keeps_its_branch_and_bound_in_the_callers_mapping(monkeypatch):
+    """``keep`` is a mapping, as sj.margin's: the state after each fixpoint is stored there, and a
+    call with the same mapping after Ctrl-C does not decide those boxes again."""
+    sc = sj.paper_scenario("deadzone")
+    _, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    calls = _planted(monkeypatch, sc, (lo - 1.0, lo - 1.0))  # outside P: the first fixpoint certifies it all
+
+    class Interrupted(dict):
+        def __setitem__(self, key, value):
+            super().__setitem__(key, value)
+            raise KeyboardInterrupt
+
+    kept, lines = Interrupted(), []
+    with pytest.raises(KeyboardInterrupt):
+        sj.failure_probability(sc, 1.3, keep=kept)
+    assert list(kept) == ["tiling_spread_1.3"] and len(calls) == 1
+    res = sj.failure_probability(sc, 1.3, keep=dict(kept), progress=lines.append)
+    assert len(calls) == 1 and res.upper == 0.0 and [b["status"] for b in res.boxes] == ["certified"]
+    assert lines[0].startswith("resuming 1 boxes of P decided in ")
+    with pytest.raises(ValueError, match=r"^keep=<function .*> is invalid: give a mapping"):
+        sj.failure_probability(sc, 1.3, keep=lambda state: None)
+
+
 # ------------------------------------------------------------------ the bound and the estimate
 
 

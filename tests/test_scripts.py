@@ -404,10 +404,10 @@ def test_probability_py_interrupted_keeps_the_boxes_decided_and_resumes_them(tmp
 
     seen = []
 
-    def failure_probability(sc, value, *, keep, resume, **kw):
-        seen.append(resume)
-        if resume is None:
-            keep({"tiles": ["a box"], "spent": {"fixpoints": 1, "cells": 10, "seconds": 5.0}})
+    def failure_probability(sc, value, *, keep, **kw):
+        seen.append(keep.get("tiling_spread_1.3"))
+        if seen[-1] is None:
+            keep["tiling_spread_1.3"] = {"tiles": ["a box"], "spent": {"fixpoints": 1, "cells": 10, "seconds": 5.0}}
             raise KeyboardInterrupt
         box = {"lo": {"a3": 0.0}, "hi": {"a3": 1.0}, "mass": 1.0, "status": "undecided", "depth": 0}
         fields = dict(knob="spread", value=value, dt=1e-3, horizon=5.0, upper=1.0, boxes=[box], estimate=0.0, ci95=(0.0, 1e-4))
@@ -417,11 +417,10 @@ def test_probability_py_interrupted_keeps_the_boxes_decided_and_resumes_them(tmp
     monkeypatch.setattr(sj, "failure_probability", failure_probability)
     out = tmp / "out"
     code, _, err = run_main(probability.main, "--values", "1.3", "--out", out, capsys=capsys)
-    assert code == 130 and "0 finished step(s) and the work so far of 1 unfinished one(s) kept" in err, err
+    assert code == 130 and "interrupted: 1 finished step(s) kept in " in err, err
     code, stdout, err = run_main(probability.main, "--values", "1.3", "--out", out, capsys=capsys)
     assert code == 0, err
     assert seen == [None, {"tiles": ["a box"], "spent": {"fixpoints": 1, "cells": 10, "seconds": 5.0}}]
-    assert "resuming 1 boxes of P decided in 5 s" in stdout
     assert (out / "summary.json").exists() and (out / "report.md").exists() and not (out / "partial").exists()
 
 
@@ -447,16 +446,18 @@ def test_probability_py_report_rows_have_the_columns_of_its_header():
     assert len(table) == 2 + len(rows) and len({line.count(" | ") for line in table if "---" not in line}) == 1
 
 
-def test_a_finished_step_drops_its_work_on_the_way(tmp):
-    """Steps.part's state serves only an unfinished step: once the step is kept, the state is gone
-    and part() offers nothing to resume."""
+def test_steps_are_a_mapping_kept_on_disk_for_one_stamp(tmp):
+    """Steps is the ``keep`` mapping of sj.margin and sj.failure_probability: what is stored is read
+    back by a new Steps of the same options (the next run), counted when resumed, and dropped
+    for other options."""
     from _args import Steps
 
     steps = Steps(tmp / "out", {"a": 1}, sj)
-    state, keep = steps.part("v")
-    assert state is None
-    keep({"tiles": [1]})
-    assert Steps(tmp / "out", {"a": 1}, sj).part("v")[0] == {"tiles": [1]} and steps.kept() == (0, 1)
-    assert steps("v", lambda: 42) == 42 and steps.kept() == (1, 0)
-    assert steps.part("v")[0] is None and not (tmp / "out" / "partial" / "part_v.pkl").exists()
-    assert Steps(tmp / "out", {"a": 2}, sj).kept() == (0, 0)  # other options: nothing kept
+    assert "v" not in steps and steps.get("v") is None and len(steps) == 0
+    steps["v"] = {"tiles": [1]}
+    assert steps("w", lambda: 42) == 42 and steps("w", lambda: 0) == 42  # computed once
+    again = Steps(tmp / "out", {"a": 1}, sj)
+    assert "v" in again and again["v"] == {"tiles": [1]} and sorted(again) == ["v", "w"] and again.resumed == 1
+    del again["v"]
+    assert len(again) == again.kept() == 1 and "v" not in Steps(tmp / "out", {"a": 1}, sj)
+    assert Steps(tmp / "out", {"a": 2}, sj).kept() == 0  # other options: nothing kept
