@@ -1,10 +1,13 @@
 """The run machinery of experiments/montecarlo.py: the persistent compilation cache, the Rerun
 sink's checks and connection, the projected resources against this machine, the progress line,
-the stages an interruption names, and the final table."""
+the stages an interruption names, the plan (what to simulate, what finished runs to reuse), one
+actuator's run and its files, and the final table."""
 
 from __future__ import annotations
 
 import errno
+import functools
+import json
 import os
 import shutil
 import socket
@@ -13,8 +16,9 @@ import time
 import urllib.parse
 from pathlib import Path
 
-from _args import UsageError, check_writable, err as _err, shown
+from _args import ACTUATORS, UsageError, actuators, check_writable, err as _err, shown
 
+PROGRESS_CHUNK = 4096  # draws per chunk by default (balanced, as the library's), so that the progress bar moves
 LONG_RUN_S = 60.0  # warn with an estimate beyond this
 REFUSE_RUN_S = 3600.0  # refuse without --yes beyond this
 STAGE_NAMES = {
@@ -274,3 +278,149 @@ class Stage:
         """A file that could not be written (a full disk, a folder gone read-only), in one line."""
         todo = "free some space there or choose another --out" if e.errno in (errno.ENOSPC, errno.EDQUOT) else "check that folder"
         return f"could not write {e.filename} ({e.strerror or e}) during {self.text}: {todo}, then rerun the same command{self.kept()}"
+
+
+# ---- the run: plan it, simulate each actuator, report ------------------------------------------
+
+
+def plan(args, sj) -> tuple[list, list]:
+    """Validate every setting with the library's own checks; return (jobs to run, finished ones)."""
+    chosen = actuators(args.actuator)
+    try:
+        devices = sj.draw_devices(args.devices)
+        ndev = len(devices)
+        args.chunk = (
+            min(args.chunk_size, args.n) if args.chunk_size else sj.MonteCarloSettings.default_chunk(args.n, devices, PROGRESS_CHUNK)
+        )
+        config = sj.SimConfig(t_final=args.t_final, dt=args.dt, substeps=args.substeps)
+        recording = sj.Recording(traces=args.traces)  # the library's envelope points and worst draws
+        jobs = []
+        for act in chosen:
+            overrides = dict(theta=tuple(args.theta), gain=args.gain)
+            if args.theta_rule and act == "backlash":
+                overrides["theta_rule"] = args.theta_rule
+            sc = sj.paper_scenario(act, rho=args.rho, **overrides)
+            kw = dict(
+                config=config,
+                recording=recording,
+                seed=args.seed,
+                spread=args.spread,
+                sampling=args.sampling,
+                chunk_size=args.chunk,
+                devices=args.devices,
+            )
+            s = sj.plan_montecarlo(sc, args.n, **kw)
+            if args.shard:
+                sj.cluster.check_shard(s, args.shard)
+            elif problem := s.memory_problem(args.devices):  # a job-array task holds only its own chunks
+                raise ValueError(problem)
+            folder = (args.out / act).resolve()
+            # traced only where a finished run may be reused, and to record it
+            prov = functools.cache(functools.partial(sj.results.run_provenance, s, sc, figures=not args.no_figures))
+            jobs.append(dict(act=act, sc=sc, kw=kw, folder=folder, prov=prov, dtype=config.dtype, ndev=ndev))
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    todo, reused = [], []
+    alone = sj.cluster.process_count() == 1  # with several processes all must take the same decision: no reuse
+    for job in jobs:
+        summary, why = None, ""
+        try:
+            if alone and not args.force:
+                summary, why = sj.results.finished_run(job["folder"], job["prov"])
+        except sj.results.DamagedRun as e:
+            why = e.problem
+        if why:
+            _err(f"montecarlo.py: note: the run in {job['folder']} is not reused: {why}; it is simulated again")
+        if summary is None:
+            todo.append(job)
+        else:
+            reused.append((job, summary))
+    return todo, reused
+
+
+def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
+    """Simulate one actuator and write its folder; return (summary, stage durations)."""
+    from sandwich_jax.results import claim_folder, remove_stale, render_markdown, write_run
+
+    act, folder = job["act"], job["folder"]
+    certificate = None
+    if args.certify:
+        stage.text = f"{act}: certificate"
+        certificate = sj.certify(job["sc"], dt=args.dt, spread=args.spread)
+        _err(f"{act}: certificate ({certificate.seconds:.1f} s): {certificate.claim()}")
+    if args.shard:  # one job-array task: resumable chunks in OUT/<actuator>/ for experiments/merge.py (docs/design.md section 9)
+        stage.text, stage.partial = f"{act}: shard {args.shard[0]}/{args.shard[1]}", folder
+        sj.cluster.run_shard(
+            job["sc"], args.n, args.shard, folder, progress=Progress(act, projected_s) if sj.cluster.is_writer() else None, **job["kw"]
+        )
+        return None, {}
+    if not sj.cluster.is_writer():  # more than one process: process 0 alone writes files and prints,
+        # and owns the checkpoints; it shares the saved chunks with the others (docs/design.md section 9)
+        sj.run_montecarlo(job["sc"], args.n, checkpoint_dir=job["folder"] / "partial", certificate=certificate, **job["kw"])
+        return None, {}
+    partial = folder / "partial"
+    keep = ("run.rrd",) if sink and sink[2].get("save") == folder / "run.rrd" else ()
+    claim_folder(folder, keep)  # the earlier run's results go before this run writes anything
+    partial.mkdir(parents=True, exist_ok=True)
+    remove_stale(partial, [])  # temporary files of a write that was interrupted
+    stage.text, stage.partial = f"{act}: simulation", partial
+    report = sj.run_montecarlo(
+        job["sc"], args.n, progress=Progress(act, projected_s), checkpoint_dir=partial, certificate=certificate, **job["kw"]
+    )
+    t = report.timing
+    times = {"certificate": certificate.seconds} if certificate else {}
+    times.update(compile=t["compile_s"], simulate=t["simulate_s"], traces=t["traces_s"])
+    if sink is not None:
+        stage.text = f"{act}: Rerun recording"
+        t0 = time.perf_counter()
+        from sandwich_jax.rerun_log import log_report
+
+        rec, note, _ = sink
+        try:
+            log_report(report, rec, render_markdown(report, report.summary(), []))
+            rec.flush()
+            rec.disconnect()
+            if note:
+                _err(note)
+        except Exception as e:  # a viewer that went away must not cost the results
+            _err(f"{act}: the Rerun recording failed ({type(e).__name__}: {e}); the results are written anyway")
+        times["rerun"] = time.perf_counter() - t0
+    stage.text = f"{act}: writing results"
+    t0 = time.perf_counter()
+    extra = {"cli": {"argv": sys.argv[1:], "chunks_resumed": t["chunks_resumed"], "provenance": job["prov"]()}}
+    figures, drawing = {}, [0.0]
+    if not args.no_figures:
+        from sandwich_jax.plotting import figures_for
+
+        figures = {name: timed(fn, drawing) for name, fn in figures_for(report).items()}
+    written = write_run(report, folder, figures=figures, keep=keep, extra=extra)
+    if figures:
+        times["figures"] = drawing[0]
+    times["files"] = time.perf_counter() - t0 - drawing[0]
+    shutil.rmtree(partial)  # the summary is written: the chunks are no longer needed to resume
+    stage.partial = None
+    resumed = f" ({t['chunks_resumed']} of {t['chunks']} chunks resumed)" if t["chunks_resumed"] else ""
+    _err(f"{act}: " + ", ".join(f"{k} {v:.2g} s" for k, v in times.items()) + f"{resumed} -> {folder}")
+    return json.loads(written["summary"].read_text()), times
+
+
+def report_run(rows: dict, stages: dict, args, total_s: float, setup_s: float) -> int:
+    """The final table, the time by stage, and a BUG line per actuator with a draw wider than its
+    certified layer; the exit code (1 for such a draw, else 0)."""
+    order = [a for a in ACTUATORS if a in rows]
+    print_table([(a, *rows[a]) for a in order], total_s, setup_s, [args.out.resolve() / a for a in order])
+    if stages:
+        other = max(0.0, total_s - setup_s - sum(stages.values()))
+        parts = [
+            f"start-up and checks {setup_s:.1f} s",
+            *(f"{STAGE_NAMES[k]} {v:.1f} s" for k, v in stages.items()),
+            f"other {other:.1f} s",
+        ]
+        print(f"time by stage: {', '.join(parts)} ({cache_words(args)})")
+    wider = {a: rows[a][0]["counts"].get("wider_than_certified", 0) for a in order}
+    for act, k in wider.items():
+        if k:
+            _err(
+                f"BUG: {act}: {k} draw(s) wider than the certified layer: the certificate or the engine is wrong; report it with {args.out / act}"
+            )
+    return 1 if any(wider.values()) else 0

@@ -20,10 +20,6 @@ Ctrl-C stops it with exit code 130 and keeps every finished chunk; the same comm
 from __future__ import annotations
 
 import argparse
-import functools
-import json
-import shutil
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -47,22 +43,20 @@ from _args import (
     start_cluster,
 )
 from _run import (
-    STAGE_NAMES,
-    Progress,
+    PROGRESS_CHUNK,
     Stage,
-    cache_words,
     check_resources,
     default_cache_folder,
     open_sinks,
     parse_viewer_url,
-    print_table,
+    plan,
+    report_run,
+    run_job,
     tilde,
-    timed,
     use_compile_cache,
 )
 
 MAX_TRACES = 256  # each traced draw is recorded in full
-PROGRESS_CHUNK = 4096  # draws per chunk by default (balanced, as the library's), so that the progress bar moves
 
 
 def _rho(text):
@@ -208,133 +202,6 @@ def check_arguments(args) -> None:
         parse_viewer_url(args.rerun_connect)
 
 
-# ---- output -----------------------------------------------------------------------------------
-
-
-# ---- the run ----------------------------------------------------------------------------------
-
-
-def plan(args, sj) -> tuple[list, list]:
-    """Validate every setting with the library's own checks; return (jobs to run, finished ones)."""
-    chosen = actuators(args.actuator)
-    try:
-        devices = sj.draw_devices(args.devices)
-        ndev = len(devices)
-        args.chunk = (
-            min(args.chunk_size, args.n) if args.chunk_size else sj.MonteCarloSettings.default_chunk(args.n, devices, PROGRESS_CHUNK)
-        )
-        config = sj.SimConfig(t_final=args.t_final, dt=args.dt, substeps=args.substeps)
-        recording = sj.Recording(traces=args.traces)  # the library's envelope points and worst draws
-        jobs = []
-        for act in chosen:
-            overrides = dict(theta=tuple(args.theta), gain=args.gain)
-            if args.theta_rule and act == "backlash":
-                overrides["theta_rule"] = args.theta_rule
-            sc = sj.paper_scenario(act, rho=args.rho, **overrides)
-            kw = dict(
-                config=config,
-                recording=recording,
-                seed=args.seed,
-                spread=args.spread,
-                sampling=args.sampling,
-                chunk_size=args.chunk,
-                devices=args.devices,
-            )
-            s = sj.plan_montecarlo(sc, args.n, **kw)
-            if args.shard:
-                sj.cluster.check_shard(s, args.shard)
-            elif problem := s.memory_problem(args.devices):  # a job-array task holds only its own chunks
-                raise ValueError(problem)
-            folder = (args.out / act).resolve()
-            # traced only where a finished run may be reused, and to record it
-            prov = functools.cache(functools.partial(sj.results.run_provenance, s, sc, figures=not args.no_figures))
-            jobs.append(dict(act=act, sc=sc, kw=kw, folder=folder, prov=prov, dtype=config.dtype, ndev=ndev))
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    todo, reused = [], []
-    alone = sj.cluster.process_count() == 1  # with several processes all must take the same decision: no reuse
-    for job in jobs:
-        summary, why = None, ""
-        try:
-            if alone and not args.force:
-                summary, why = sj.results.finished_run(job["folder"], job["prov"])
-        except sj.results.DamagedRun as e:
-            why = e.problem
-        if why:
-            _err(f"montecarlo.py: note: the run in {job['folder']} is not reused: {why}; it is simulated again")
-        if summary is None:
-            todo.append(job)
-        else:
-            reused.append((job, summary))
-    return todo, reused
-
-
-def run_job(job, args, sj, sink, stage: Stage, projected_s: float):
-    """Simulate one actuator and write its folder; return (summary, stage durations)."""
-    from sandwich_jax.results import claim_folder, remove_stale, render_markdown, write_run
-
-    act, folder = job["act"], job["folder"]
-    certificate = None
-    if args.certify:
-        stage.text = f"{act}: certificate"
-        certificate = sj.certify(job["sc"], dt=args.dt, spread=args.spread)
-        _err(f"{act}: certificate ({certificate.seconds:.1f} s): {certificate.claim()}")
-    if args.shard:  # one job-array task: resumable chunks in OUT/<actuator>/ for experiments/merge.py (docs/design.md section 9)
-        stage.text, stage.partial = f"{act}: shard {args.shard[0]}/{args.shard[1]}", folder
-        sj.cluster.run_shard(
-            job["sc"], args.n, args.shard, folder, progress=Progress(act, projected_s) if sj.cluster.is_writer() else None, **job["kw"]
-        )
-        return None, {}
-    if not sj.cluster.is_writer():  # more than one process: process 0 alone writes files and prints,
-        # and owns the checkpoints; it shares the saved chunks with the others (docs/design.md section 9)
-        sj.run_montecarlo(job["sc"], args.n, checkpoint_dir=job["folder"] / "partial", certificate=certificate, **job["kw"])
-        return None, {}
-    partial = folder / "partial"
-    keep = ("run.rrd",) if sink and sink[2].get("save") == folder / "run.rrd" else ()
-    claim_folder(folder, keep)  # the earlier run's results go before this run writes anything
-    partial.mkdir(parents=True, exist_ok=True)
-    remove_stale(partial, [])  # temporary files of a write that was interrupted
-    stage.text, stage.partial = f"{act}: simulation", partial
-    report = sj.run_montecarlo(
-        job["sc"], args.n, progress=Progress(act, projected_s), checkpoint_dir=partial, certificate=certificate, **job["kw"]
-    )
-    t = report.timing
-    times = {"certificate": certificate.seconds} if certificate else {}
-    times.update(compile=t["compile_s"], simulate=t["simulate_s"], traces=t["traces_s"])
-    if sink is not None:
-        stage.text = f"{act}: Rerun recording"
-        t0 = time.perf_counter()
-        from sandwich_jax.rerun_log import log_report
-
-        rec, note, _ = sink
-        try:
-            log_report(report, rec, render_markdown(report, report.summary(), []))
-            rec.flush()
-            rec.disconnect()
-            if note:
-                _err(note)
-        except Exception as e:  # a viewer that went away must not cost the results
-            _err(f"{act}: the Rerun recording failed ({type(e).__name__}: {e}); the results are written anyway")
-        times["rerun"] = time.perf_counter() - t0
-    stage.text = f"{act}: writing results"
-    t0 = time.perf_counter()
-    extra = {"cli": {"argv": sys.argv[1:], "chunks_resumed": t["chunks_resumed"], "provenance": job["prov"]()}}
-    figures, drawing = {}, [0.0]
-    if not args.no_figures:
-        from sandwich_jax.plotting import figures_for
-
-        figures = {name: timed(fn, drawing) for name, fn in figures_for(report).items()}
-    written = write_run(report, folder, figures=figures, keep=keep, extra=extra)
-    if figures:
-        times["figures"] = drawing[0]
-    times["files"] = time.perf_counter() - t0 - drawing[0]
-    shutil.rmtree(partial)  # the summary is written: the chunks are no longer needed to resume
-    stage.partial = None
-    resumed = f" ({t['chunks_resumed']} of {t['chunks']} chunks resumed)" if t["chunks_resumed"] else ""
-    _err(f"{act}: " + ", ".join(f"{k} {v:.2g} s" for k, v in times.items()) + f"{resumed} -> {folder}")
-    return json.loads(written["summary"].read_text()), times
-
-
 def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
     _err(newline() + f"montecarlo.py: warning: {message}")
 
@@ -418,24 +285,7 @@ def _main(argv, stage: Stage) -> int:
         )
     if args.shard or not writer:
         return 0
-    order = [a for a in ACTUATORS if a in rows]
-    total_s = time.perf_counter() - t_start
-    print_table([(a, *rows[a]) for a in order], total_s, setup_s, [args.out.resolve() / a for a in order])
-    if stages:
-        other = max(0.0, total_s - setup_s - sum(stages.values()))
-        parts = [
-            f"start-up and checks {setup_s:.1f} s",
-            *(f"{STAGE_NAMES[k]} {v:.1f} s" for k, v in stages.items()),
-            f"other {other:.1f} s",
-        ]
-        print(f"time by stage: {', '.join(parts)} ({cache_words(args)})")
-    wider = {a: rows[a][0]["counts"].get("wider_than_certified", 0) for a in order}
-    for act, k in wider.items():
-        if k:
-            _err(
-                f"BUG: {act}: {k} draw(s) wider than the certified layer: the certificate or the engine is wrong; report it with {args.out / act}"
-            )
-    return 1 if any(wider.values()) else 0
+    return report_run(rows, stages, args, time.perf_counter() - t_start, setup_s)
 
 
 if __name__ == "__main__":
