@@ -17,7 +17,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from _args import UsageError, check_writable, exit_process, folder, guarded, hold, launch, parser
-from montecarlo import print_table
+from _run import print_table
 
 PROG = "merge.py"
 
