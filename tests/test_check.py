@@ -42,6 +42,8 @@ def made(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def folder(made):
+    if not _BOX:  # the valid certificate's Box, for the edits that pick cells (whichever test runs first)
+        _BOX.append(_box(made[0]))
     return made[0]
 
 
@@ -204,8 +206,6 @@ BROKEN = {
 
 @pytest.mark.parametrize("name", sorted(BROKEN))
 def test_a_broken_certificate_is_rejected_naming_what_fails(folder, tmp_path, name):
-    if not _BOX:
-        _BOX.append(_box(folder))
     doc_edit, arrays_edit, expected = BROKEN[name]
     v = sandwich_check.check(_edit(folder, tmp_path / "broken", doc_edit, arrays_edit))
     assert not v.holds, name
