@@ -10,6 +10,7 @@ report.md, one_scale.png and, for a layer certificate, its file certificate.json
 certificate.npz (check it with python experiments/check.py FOLDER).
 
     python experiments/margin.py --actuator backlash --knob spread
+    python experiments/margin.py --actuator backlash --knob spread --boxes 1   # no branch and bound over P
     python experiments/margin.py --actuator deadzone --knob dt --no-sensitivity
 """
 
@@ -65,13 +66,14 @@ def _main(argv) -> int:
         help="random seed of the falsification and the Monte Carlo (default 0)",
     )
     ap.add_argument("--no-sensitivity", action="store_true", help="skip the per-parameter margins")
+    count = number(int, "--boxes", 1, exclusive=False)
     ap.add_argument(
         "--boxes",
-        type=number(int, "--boxes", 1, exclusive=False),
-        default=1,
+        type=lambda text: "auto" if text == "auto" else count(text),
+        default="auto",
         help="first certify the knob value where the gap is --gap-goal by a branch and bound over the parameter box, "
-        "of at most this many layer fixpoints; where it holds, the search stops there (default 1: none, the bisection "
-        "from the design value; a fixpoint takes up to about 1.5 minutes)",
+        "of at most this many layer fixpoints; where it holds, the search stops there (default auto: at most 64; "
+        "1: none, the bisection from the design value; a fixpoint takes up to about 1.5 minutes)",
     )
     ap.add_argument(
         "--gap-goal",

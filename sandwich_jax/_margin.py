@@ -74,6 +74,7 @@ class _Effort:
 MAIN = _Effort(cells=400_000, items=MAX_ITEMS)  # the margin's own search
 SENSITIVITY = _Effort(cells=100_000, items=MAX_ITEMS // 3)  # each per-parameter search (9 or 10 of them)
 SENSITIVITY_BUDGET = 4  # the per-parameter falsifications take budget / 4 simulations
+AUTO_BOXES = 64  # boxes="auto": at most this many fixpoints in the branch and bound at the gap goal
 
 
 @dataclasses.dataclass(frozen=True)
@@ -370,8 +371,26 @@ class _Falsifier:
             return None
         return _layer_x0(pt.sc, flat, rng, _band(pt.sc))
 
-    def search(self, pt: _Point) -> dict | None:
-        """Vertices, uniform draws, then CMA-ES from the best; the worst draw if it leaves the band."""
+    def _continued(self, pt: _Point, cex: dict | None):
+        """(z, x0) of a counterexample found at another knob value, its parameters projected onto
+        P at this one (z clipped to [-1, 1]); None without one, or where its x0 is not in X0 here."""
+        if cex is None:
+            return None
+        sets = pt.sc.uncertain_params()
+        nom, rad = flat_nominal_radius(sets)
+        flat = np.array([cex["params"][k] for k in flat_names(sets)])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.clip(np.where(rad > 0, (flat - nom) / (pt.scale() * rad), 0.0), -1.0, 1.0)
+        if self.x0_set == "paper":
+            return z, None
+        x0 = np.asarray(cex["x0"], float)
+        return (z, x0) if self.in_x0(pt, x0, nom + pt.scale() * rad * z) else None
+
+    def search(self, pt: _Point, previous: dict | None = None) -> dict | None:
+        """Vertices, uniform draws, then CMA-ES from the best; the worst draw if it leaves the band.
+        ``previous``: the counterexample at a larger knob value; projected onto P here it joins the
+        first draws, and where it is the best of them CMA-ES searches near it (a step of 0.05, not
+        0.3), since the exits just above a threshold lie in a small corner of P."""
         import cma
 
         sets = pt.sc.uncertain_params()
@@ -385,13 +404,16 @@ class _Falsifier:
         x0 = self.initial(pt, flat, rng)
         keep = np.ones(n_first, bool) if x0 is None else np.all(np.isfinite(x0), axis=1)
         z, x0 = z[keep], None if x0 is None else x0[keep]
+        if (near := self._continued(pt, previous)) is not None:  # the previous exit, as the first draw
+            z, x0 = np.concatenate([near[0][None], z[1:]]), None if x0 is None else np.concatenate([near[1][None], x0[1:]])
         value = self.excursion(pt, z, x0)
         best = int(np.argmax(value))
         best_value, best_z, best_x0 = float(value[best]), z[best], None if x0 is None else x0[best]
         # CMA-ES over (z, and x0 as (x1, s)) from the best draw; x0 outside the layer scores -inf
         band, b1 = _band(pt.sc), _band(pt.sc) / pt.sc.c[0]
         start = best_z if x0 is None else np.concatenate([best_z, [best_x0[0] / b1, pt.sc.c @ best_x0 / band]])
-        es = cma.CMAEvolutionStrategy(start, 0.3, {"bounds": [-1.0, 1.0], "popsize": 64, "seed": self.seed + 1, "verbose": -9})
+        step = 0.05 if near is not None and best == 0 else 0.3
+        es = cma.CMAEvolutionStrategy(start, step, {"bounds": [-1.0, 1.0], "popsize": 64, "seed": self.seed + 1, "verbose": -9})
         used = len(z)
         while used + 64 <= self.budget and best_value <= 0:
             cand = np.clip(np.asarray(es.ask()), -1.0, 1.0)
@@ -524,14 +546,20 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
     k0, limit = knob.start(sc, dt), knob.limit
     at = lambda k: point(sc, knob, k, dt, only)
 
+    found = None  # the last counterexample: each falsification below it continues from it
+
     def falsified(k):
+        nonlocal found
+
         def compute(say):
             try:
-                return falsifier.search(at(k))
+                return falsifier.search(at(k), found)
             except SetsError:
                 return None
 
-        return steps(f"falsify_{only or 'all'}_{k!r}", compute, log)
+        cex = steps(f"falsify_{only or 'all'}_{k!r}", compute, log)
+        found = cex or found
+        return cex
 
     # from above: walk up from the design value until a trajectory leaves the band, then bisect
     upper, cex, k, below = math.inf, None, k0, k0
@@ -689,7 +717,9 @@ class MarginSettings:
     ``horizon``: seconds simulated per draw; ``seed``: fixes the falsifications and the Monte
     Carlo rows; ``sensitivity``: also the (lower, upper) of each uncertain parameter alone (spread
     knob only, at ``sensitivity_tol``, with a quarter of the budget); ``probability_points``
-    knob values of ``probability_draws`` uniform draws each; ``boxes`` > 1: first a certificate
+    knob values of ``probability_draws`` uniform draws each; ``boxes``: "auto" (the default,
+    ``AUTO_BOXES`` fixpoints: both actuators of Section 5 reach their best gap within minutes with
+    it), or an integer; > 1: first a certificate
     at the knob value where the gap is ``gap_goal`` (rounded up to 4 digits) by a branch and
     bound over P of at most ``boxes`` layer fixpoints (layer certificates only; its time grows
     with ``boxes``): where boxes of P certify it the search stops there (where the plain search
@@ -707,7 +737,7 @@ class MarginSettings:
     sensitivity_tol: float = 0.05
     probability_points: int = 8
     probability_draws: int = 2000
-    boxes: int = 1
+    boxes: int | str = "auto"
     gap_goal: float = 0.05
     check_process: bool = False
 
@@ -720,10 +750,10 @@ class MarginSettings:
             ("seed", self.seed, 0),
             ("probability_draws", self.probability_draws, 1),
             ("probability_points", self.probability_points, 0),
-            ("boxes", self.boxes, 1),
+            ("boxes", AUTO_BOXES if self.boxes == "auto" else self.boxes, 1),
         ):
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least):
-                raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
+                raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}" + (' or "auto"' if name == "boxes" else ""))
         for name in ("sensitivity", "check_process"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} is invalid: give True or False")
@@ -731,8 +761,13 @@ class MarginSettings:
             raise ValueError(f"horizon={self.horizon!r} is invalid: give the simulated time in s, a number > 0")
         for name in ("sensitivity_tol", "gap_goal", "horizon"):
             object.__setattr__(self, name, float(getattr(self, name)))
-        for name in ("budget", "seed", "probability_draws", "probability_points", "boxes"):
+        for name in ("budget", "seed", "probability_draws", "probability_points") + (("boxes",) if self.boxes != "auto" else ()):
             object.__setattr__(self, name, int(getattr(self, name)))
+
+    @property
+    def fixpoints(self) -> int:
+        """The branch and bound's size: ``boxes``, with "auto" resolved."""
+        return AUTO_BOXES if self.boxes == "auto" else self.boxes
 
 
 def margin(
@@ -793,8 +828,8 @@ def margin(
         f"below the first failure (the first of each compiles its program) ..."
     )
     falsifier = _Falsifier(x0_set, st.seed, st.budget, st.horizon)
-    goal = (st.gap_goal, st.boxes) if st.boxes > 1 else None
-    with _beside(st.boxes, st.check_process) as side:
+    goal = (st.gap_goal, st.fixpoints) if st.fixpoints > 1 else None
+    with _beside(st.fixpoints, st.check_process) as side:
         lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log, goal=goal, side=side, steps=steps)
     sens = {}
     if st.sensitivity and knob.per_parameter:
@@ -820,7 +855,8 @@ def margin(
         "sensitivity_max_items": SENSITIVITY.items,
         "replay_substeps": REPLAY_SUBSTEPS,
         "limit": knob.limit,
-        "boxes": st.boxes,
+        "boxes": st.fixpoints,
+        "boxes_setting": st.boxes,
         "gap_goal": st.gap_goal,
     }
     return Margin(

@@ -894,7 +894,7 @@ def test_search_brackets_the_thresholds_within_tol(monkeypatch, certified_to, fa
     upper in [falsified_from, falsified_from (1 + tol)) (inf if none up to the limit)."""
 
     class Falsifier:
-        def search(self, pt):
+        def search(self, pt, previous=None):
             return {"k": pt.spread} if pt.spread >= falsified_from else None
 
     monkeypatch.setattr(M, "_certified", lambda pt, x0_set, *effort: "cert" if pt.spread <= certified_to else None)
@@ -927,7 +927,7 @@ def test_each_certificate_of_a_search_starts_on_the_finest_grid_an_earlier_one_n
         return cert
 
     class Falsifier:
-        def search(self, pt):
+        def search(self, pt, previous=None):
             return {"k": pt.spread} if pt.spread >= 1.5 else None
 
     monkeypatch.setattr(M, "_certified", certified)
@@ -959,7 +959,7 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
         return Cert(3) if effort.boxes > 1 and pt.spread <= boxes_to else None
 
     class Falsifier:
-        def search(self, pt):
+        def search(self, pt, previous=None):
             return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.3 else None
 
     monkeypatch.setattr(M, "_certified", certified)
@@ -997,7 +997,7 @@ def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bu
         return Cert() if pt.spread <= 1.26 else None
 
     class Falsifier:
-        def search(self, pt):
+        def search(self, pt, previous=None):
             return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.3 else None
 
     monkeypatch.setattr(M, "_certified", certified)
@@ -1013,6 +1013,51 @@ def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bu
             assert lower == float(M.outward(upper * 0.95, 1))
     assert len(checks) == 1 and checks[0][1] == 0 and not checks[0][2]  # one check, every grid in turn, in the side thread
     assert 1.3 <= checks[0][0] <= 1.3 * 1.02
+
+
+def test_each_falsification_below_a_failure_continues_from_the_last_counterexample(monkeypatch):
+    """The bisection from above hands every falsification the last counterexample found (None
+    before the first), so a search near the threshold starts where the previous exit was."""
+    seen = []
+
+    class Falsifier:
+        def search(self, pt, previous=None):
+            seen.append((pt.spread, None if previous is None else previous["k"]))
+            return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.3 else None
+
+    monkeypatch.setattr(M, "_certified", lambda pt, x0_set, *effort: None)
+    M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, 0.02, None, Falsifier(), lambda line: None)
+    first = next(i for i, (k, _) in enumerate(seen) if k >= 1.3)
+    assert all(prev is None for _, prev in seen[: first + 1]) and len(seen) > first + 3
+    last = seen[first][0]
+    for k, prev in seen[first + 1 :]:
+        assert prev == last  # the latest exit, not the first
+        last = k if k >= 1.3 else last
+
+
+# The backlash margin's counterexample at spread 1.3135 before the falsifier continued from its
+# previous exits (a vertex of P(1.3135), its start on the layer): the input of the test below.
+EXIT_1_3135 = {
+    "x0": [2.5840667567927618, -0.04429850639691746],
+    "params": {
+        "a1": 0.802978515625, "a2": 4.1895751953125, "a3": 41.099732666015626, "nu": 0.802978515625, "c_r": 0.1197021484375,
+        "c_l": -0.1197021484375, "b_r1": 0.0802978515625, "b_r2": 0.1197021484375, "b_l1": 0.0802978515625, "b_l2": 0.1197021484375,
+    },
+}  # fmt: skip
+
+
+def test_the_continuation_finds_the_backlash_exit_the_plain_search_missed():
+    """That exit projected onto P(1.31): a search of 256 runs near it finds a trajectory that
+    leaves the band at 1.31, replayed in float64 with its parameters inside P(1.31) and its start
+    in the layer (the audit's miss: 4,096 runs without the continuation said no at 1.309)."""
+    sc = sj.paper_scenario("backlash")
+    pt = M.point(sc, "spread", 1.31, 1e-3)
+    cex = M._Falsifier("layer", 0, 256, M.HORIZON).search(pt, EXIT_1_3135)
+    assert cex is not None and cex["width"] > cex["band"] * (1 + M.EXCESS_RTOL)
+    nom, rad = M.flat_nominal_radius(sc.uncertain_params())
+    flat = np.array([cex["params"][k] for k in M.flat_names(sc.uncertain_params())])
+    assert np.all(np.abs(flat - nom) <= 1.31 * rad * (1 + 1e-12))
+    assert M._Falsifier("layer", 0, 256, M.HORIZON).in_x0(pt, np.asarray(cex["x0"]), flat)
 
 
 @pytest.mark.parametrize("stop_at", [1, 3, 6])
@@ -1035,7 +1080,7 @@ def test_a_search_interrupted_resumes_from_its_kept_steps_and_ends_as_an_uninter
         return Cert() if pt.spread <= (1.26 if effort.boxes > 1 else 1.2) else None
 
     class Falsifier:
-        def search(self, pt):
+        def search(self, pt, previous=None):
             falsified.append(pt.spread)
             return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.37 else None
 
@@ -1106,6 +1151,7 @@ def test_margin_refuses_bad_input(kwargs, match):
         ({"budget": 10}, "^budget=10 is invalid: give an integer >= 128"),
         ({"boxes": 0}, "^boxes=0 is invalid"),
         ({"boxes": 2.0}, "^boxes=2.0 is invalid"),
+        ({"boxes": "many"}, r"^boxes='many' is invalid: give an integer >= 1 or \"auto\""),
         ({"gap_goal": 0.0}, "^gap_goal=0.0 is invalid"),
         ({"sensitivity_tol": 1}, "^sensitivity_tol=1 is invalid"),
         ({"seed": -1}, "^seed=-1 is invalid"),
@@ -1120,6 +1166,7 @@ def test_margin_settings_refuse_bad_values_when_made(kwargs, match):
         sj.MarginSettings(**kwargs)
     ok = sj.MarginSettings(budget=np.int64(512), horizon=np.float32(2.0))  # NumPy numbers, stored as Python's
     assert (type(ok.budget), type(ok.horizon), ok.budget) == (int, float, 512)
+    assert (ok.boxes, ok.fixpoints, sj.MarginSettings(boxes=np.int64(1)).fixpoints) == ("auto", M.AUTO_BOXES, 1)
 
 
 def test_a_knob_is_one_class_and_the_margin_reads_its_words_label_and_limit():

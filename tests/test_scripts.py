@@ -367,7 +367,7 @@ def test_ctrl_c_in_margin_py_keeps_the_finished_steps_and_the_same_command_resum
             raise KeyboardInterrupt
         return _FakeCertificate(pt.spread) if pt.spread <= 1.2 else None
 
-    def search(self, pt):
+    def search(self, pt, previous=None):
         calls.append(("falsify", pt.spread))
         if pt.spread < 1.3:
             return None
