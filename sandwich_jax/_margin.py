@@ -42,7 +42,7 @@ from ._laws import measured_box
 from ._measurement import sliding_bounds
 from ._montecarlo import simulate_draws, trace_draws
 from ._period import Setup
-from ._reach import GRID, MAX_ITEMS, REFINE, certify_layer, refinements
+from ._reach import GRID, MAX_ITEMS, REFINE, boxes_toward, certify_layer, refinements
 from ._report import clopper_pearson_upper, per_draw_arrays
 from ._scenario import Scenario, SetsError, check_positive_sets
 from ._uncertain import flat_names, flat_nominal_radius, is_real, structure
@@ -75,6 +75,7 @@ MAIN = _Effort(cells=400_000, items=MAX_ITEMS)  # the margin's own search
 SENSITIVITY = _Effort(cells=100_000, items=MAX_ITEMS // 3)  # each per-parameter search (9 or 10 of them)
 SENSITIVITY_BUDGET = 4  # the per-parameter falsifications take budget / 4 simulations
 AUTO_BOXES = 64  # boxes="auto": at most this many fixpoints in the branch and bound at the gap goal
+CHECK_DEPTH = 2  # with a goal, the consistency check walks P and its halves toward the counterexample this deep
 
 
 @dataclasses.dataclass(frozen=True)
@@ -586,10 +587,12 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
         return cert
 
     top = upper if math.isfinite(upper) else limit
-    check, check_key = None, _cert_key(only, upper, 0, effort)
-    beside = goal is not None and side is not None and cex is not None
-    if beside and check_key not in steps:  # the consistency check, every grid in turn
-        check = side.submit(_certified, at(upper), x0_set, effort, 0)
+    # the consistency check: with a goal the lower bound may come from boxes of P, so the check
+    # walks the boxes that hold the counterexample's parameters, with the branch and bound's pieces
+    toward, check = goal is not None and cex is not None, None
+    check_key = f"check_{only or 'all'}_{upper!r}_depth{CHECK_DEPTH}"
+    if toward and side is not None and check_key not in steps:  # beside the goal's branch and bound
+        check = side.submit(_boxes_check, at(upper), x0_set, cex, effort)
     tried = _at_goal(at, x0_set, k0, upper, goal, cert_of, log) if goal is not None else None
     if tried is not None and tried[1] is not None and len(tried[1].cell_boxes.get("boxes", ())) > 1:
         lo, cert = tried  # the gap is at most the goal, by boxes of P: the search stops there
@@ -607,8 +610,9 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
         lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
         cert = found or cert
     if cex is not None:
-        beside_of = lambda k: steps(check_key, lambda say: _result(check, cert_of, k), log)
-        check_consistent(beside_of if beside else cert_of, upper, cex)
+        here = lambda: _boxes_check(at(upper), x0_set, cex, effort)
+        walked = lambda k: steps(check_key, lambda say: here() if check is None else _result(check, here), log)
+        check_consistent(walked if toward else cert_of, upper, cex)
     return (lo if cert is not None else math.nan), cert, upper, cex
 
 
@@ -630,28 +634,42 @@ def _beside(boxes: int, wanted: bool):
     pool.shutdown()
 
 
-def _result(check, cert_of, k):
-    """The certificate of the second process, or this process's own where that one could not
-    run (a scenario that does not pickle, a worker that died)."""
+def _result(check, here):
+    """The check's answer from the second process, or ``here()``'s where that one could not run
+    (a scenario that does not pickle, a worker that died)."""
     try:
         return check.result()
     except (pickle.PicklingError, AttributeError, TypeError, concurrent.futures.process.BrokenProcessPool):
-        return cert_of(k)
+        return here()
+
+
+def _boxes_check(pt: _Point, x0_set: str, cex: dict, effort: _Effort = MAIN) -> dict | Certificate | None:
+    """The first box of P that holds the counterexample's parameters and certifies, from P down
+    ``CHECK_DEPTH`` halvings as the branch and bound over P halves (``_reach.boxes_toward``), or
+    None as it must be; where the layer fixpoint does not apply, the plain certificate's."""
+    if not _layer_applies(pt, x0_set):
+        return _certified(pt, x0_set, effort, 0)
+    point = [cex["params"][k] for k in flat_names(pt.sc.uncertain_params())]
+    spreads = dict(pt.spreads) or None
+    boxes = boxes_toward(pt.sc, point, dt=pt.dt, spread=pt.spread, spreads=spreads, depth=CHECK_DEPTH, max_items=effort.items)
+    return boxes[-1] if boxes[-1]["status"] == "certified" else None
 
 
 def _at_goal(at, x0_set, k0, upper, goal, cert_of, log):
     """(k, certificate or None) at the knob value k where the gap is ``gap_goal`` (upper times
     (1 - gap_goal), rounded up to 4 digits, so the gap is at most the goal), by a branch and
-    bound over P of at most ``boxes`` fixpoints, each on the finest grid (the goal is where the
-    plain fixpoint is expected to fail: its coarser grids, 26 s of the backlash's 103 s for P,
-    would fail first); None where it is not tried (no falsified value, or where the layer
-    fixpoint does not apply, or the goal is not above the design value ``k0``)."""
+    bound over P of at most ``boxes`` fixpoints: P at once from the coarsest grid, as every
+    certificate of the plain search (where it certifies, as on the dead zone, the bisection goes
+    on above the goal; on the finest grid alone the dead zone's P fails at 1.23, below the 1.248
+    the refinements reach), each half from the grid its parent failed on; None where it is not
+    tried (no falsified value, or where the layer fixpoint does not apply, or the goal is not above
+    the design value ``k0``)."""
     gap_goal, boxes = goal
     k = float(outward(upper * (1 - gap_goal), 1)) if math.isfinite(upper) else math.nan
     if not (math.isfinite(k) and k0 < k < upper and _layer_applies(at(k), x0_set)):
         return None
     log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} fixpoints) ...")
-    found = cert_of(k, dataclasses.replace(MAIN, boxes=boxes), "  ", REFINE)
+    found = cert_of(k, dataclasses.replace(MAIN, boxes=boxes), "  ", 0)
     n = len(found.cell_boxes.get("boxes", ())) if found else 0
     said = "no" if not found else f"yes, {n} boxes cover P ({found.boxes} fixpoints)" if n > 1 else "yes, P at once"
     log(f"certify {k:.4g} by a branch and bound over P: {said}")
@@ -664,11 +682,14 @@ class InconsistentMargin(RuntimeError):
 
 def check_consistent(cert_of, upper: float, cex: dict) -> None:
     """The certificates must fail where a replayed trajectory leaves the band (a guard against an
-    unsound certificate, at the cost of one more certificate per search)."""
+    unsound certificate, at the cost of one more certificate per search, or of the boxes of P
+    that hold the counterexample's parameters where the branch and bound may give the bound)."""
     cert = cert_of(upper)
     if cert is not None:
+        what = f"a box of P {cert['depth']} halvings deep that holds its parameters" if isinstance(cert, dict) else "it"
+        lam1 = cert["lam1"] if isinstance(cert, dict) else cert.lam1
         raise InconsistentMargin(
-            f"knob value {upper:g} is certified ({cert.status}, Lam {cert.lam1:.4g}) and falsified (x0 {cex['x0']}, "
+            f"knob value {upper:g} is certified ({what}: Lam {lam1:.4g}) and falsified (x0 {cex['x0']}, "
             f"sample {cex['sample']}, |s| {cex['width']:.4g} > {cex['band']:.4g}): report this as a bug"
         )
 

@@ -915,6 +915,50 @@ def uncertified_boxes(
     }
 
 
+def boxes_toward(
+    scenario: Scenario,
+    point,
+    *,
+    dt: float,
+    spread: float = 1.0,
+    spreads: dict | None = None,
+    depth: int = 1,
+    grid: tuple = GRID,
+    refine: int = REFINE,
+    max_items: int = MAX_ITEMS,
+) -> list[dict]:
+    """The boxes of P that the branch and bound over P visits toward the flat parameters
+    ``point`` (``_coordinates``' order, inside P): P, then at each halving (along the coordinate
+    ``_split`` picks from the failing cell, the widest one where a budget ended the fixpoint, as
+    the branch and bound picks it) the half that holds ``point``, down to ``depth`` halvings, each
+    with its own fixpoint (``_box_sets``, ``_one_box``: the branch and bound's own pieces). The
+    list ends at the first box that certifies. A margin's consistency check: where a trajectory
+    with these parameters leaves the band, no box that holds them may certify."""
+    shape = tuple(int(g) for g in np.broadcast_to(np.asarray(grid), (2,)))
+    spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
+    out = []
+    with jax.enable_x64(True):
+        sts, full, region, b1 = _setup(scenario, float(dt), float(spread), spreads)
+        names, lo, hi = _coordinates(scenario, full)
+        point = np.asarray(point, float)
+        if point.shape != lo.shape or not np.all((lo <= point) & (point <= hi)):
+            raise ValueError(f"point={point.tolist()} is invalid: give the flat parameters {names}, inside P")
+        width, level = np.where(hi > lo, hi - lo, 1.0), 0
+        for d in range(depth + 1):
+            res = _one_box(sts, _box_sets(scenario, full, lo, hi), region, b1, shape, refine, max_items, level)
+            level = refinements(res["cell_boxes"]["x1_edges"], shape[0])
+            out.append({"lo": lo, "hi": hi, "depth": d, **{k: res[k] for k in ("status", "lam1", "lam2", "cells", "reason")}})
+            if res["status"] == "certified" or d == depth:
+                break
+            item = (res["diagnostic"] or {}).pop("_item", None)
+            k = -1 if item is None else _split(sts, scenario, full, lo, hi, width, item, res["v_bounds"][0], sts.eps_max, region.hi[0])[0]
+            if k < 0 or not hi[k] > lo[k]:
+                k = int(np.argmax((hi - lo) / width))
+            (a1, b1_), (a2, b2) = _halves(lo, hi, k)
+            lo, hi = (a1, b1_) if point[k] <= b1_[k] else (a2, b2)
+    return out
+
+
 def _coordinates(sc: Scenario, sets):
     """The true parameter box P as flat coordinates (names as in ``Report.params``): (names, lo, hi)."""
     names, lo, hi = [], [], []

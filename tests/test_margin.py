@@ -690,7 +690,7 @@ def test_the_goal_is_not_tried_at_or_below_the_design_value_and_a_failed_check_p
         def result(self):
             raise pickle.PicklingError("a lambda in the scenario")
 
-    assert M._result(Unpicklable(), lambda k: ("here", k), 1.3) == ("here", 1.3)
+    assert M._result(Unpicklable(), lambda: "here") == "here"
 
 
 def test_a_half_starts_on_the_grid_its_parent_failed_on(monkeypatch):
@@ -943,9 +943,11 @@ def test_each_certificate_of_a_search_starts_on_the_finest_grid_an_earlier_one_n
 )
 def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, boxes_to):
     """With ``goal`` (gap_goal, boxes) the first certificate is tried at the knob value whose gap
-    is the goal, rounded up to 4 digits, with the branch and bound's budget on the finest grid.
-    Where boxes of P certify it the search stops there (the gap at most the goal); where P at
-    once does, the bisection goes on above it; where it fails, the plain search follows."""
+    is the goal, rounded up to 4 digits, with the branch and bound's budget from the coarsest
+    grid. Where boxes of P certify it the search stops there (the gap at most the goal); where P
+    at once does, the bisection goes on above it; where it fails, the plain search follows. The
+    consistency check then walks the boxes toward the counterexample (the plain search's: one
+    certificate at the falsified value)."""
     calls = []
 
     class Cert:
@@ -963,27 +965,29 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
             return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.3 else None
 
     monkeypatch.setattr(M, "_certified", certified)
+    monkeypatch.setattr(M, "_boxes_check", lambda pt, x0_set, cex, effort=M.MAIN: calls.append((pt.spread, "walk")) or None)
     tol, lines = 0.02, []
     search = lambda goal: M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lines.append, goal=goal)
     lower, cert, upper, cex = search((0.05, 64))
     goal = float(M.outward(upper * 0.95, 1))
-    assert 1.3 <= upper <= 1.3 * (1 + tol) and calls[0] == (goal, 64, R.REFINE) and (upper - goal) / upper <= 0.05
-    assert all(b == 1 for _, b in calls[1:]) and calls[-1] == (upper, 1)  # then plain ones; the last: the consistency check
+    assert 1.3 <= upper <= 1.3 * (1 + tol) and calls[0] == (goal, 64, 0) and (upper - goal) / upper <= 0.05
+    assert all(b == 1 for _, b in calls[1:-1]) and calls[-1] == (upper, "walk")  # then plain ones; the last: the consistency check
     if boxes_to >= goal > plain_to:
         assert lower == goal and len(calls) == 2 and "yes, 3 boxes cover P (5 fixpoints)" in lines[-1]
     elif plain_to >= goal:
         assert plain_to * (1 - tol) <= lower <= plain_to and "yes, P at once" in " ".join(lines)
     else:
-        after = calls[1:]
+        after = calls[1:-1]
         calls.clear()
-        assert search(None)[0] == lower and calls == after  # the plain search, call for call
+        assert search(None)[0] == lower and calls[:-1] == after and calls[-1] == (upper, 1)  # the plain search, call for call
 
 
 @pytest.mark.parametrize("bug", [False, True], ids=["sound", "a certificate at the falsified value"])
 def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bug):
-    """With an executor ``side`` the consistency check runs there, from the coarsest grid, while the
-    goal's branch and bound runs here (a thread pool stands in for the second process): its
-    answer still decides, and a certificate at the falsified value stops the search."""
+    """With an executor ``side`` the consistency check (the walk of the boxes toward the
+    counterexample) runs there while the goal's branch and bound runs here (a thread pool stands
+    in for the second process): its answer still decides, and a box certified at the falsified
+    value stops the search."""
     checks = []
 
     class Cert:
@@ -991,28 +995,74 @@ def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bu
         cell_boxes = {"x1_edges": np.zeros(R.GRID[0] + 1), "boxes": [{}] * 3}
 
     def certified(pt, x0_set, effort, level, progress=None):
-        if effort.boxes == 1:
-            checks.append((pt.spread, level, threading.current_thread() is threading.main_thread()))
-            return Cert() if bug else None
+        assert effort.boxes > 1, "the check walks boxes: no plain certificate at the falsified value"
         return Cert() if pt.spread <= 1.26 else None
+
+    def walk(pt, x0_set, cex, effort=M.MAIN):
+        checks.append((pt.spread, 0, threading.current_thread() is threading.main_thread()))
+        return {"depth": 1, "status": "certified", "lam1": 0.3} if bug else None
 
     class Falsifier:
         def search(self, pt, previous=None):
             return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.3 else None
 
     monkeypatch.setattr(M, "_certified", certified)
+    monkeypatch.setattr(M, "_boxes_check", walk)
     search = lambda side: M._search(
         sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, 0.02, None, Falsifier(), lambda line: None, goal=(0.05, 64), side=side
     )
     with concurrent.futures.ThreadPoolExecutor(1) as side:
         if bug:
-            with pytest.raises(M.InconsistentMargin, match="certified .* and falsified"):
+            with pytest.raises(M.InconsistentMargin, match="certified \\(a box of P 1 halvings deep .* and falsified"):
                 search(side)
         else:
             lower, _, upper, _ = search(side)
             assert lower == float(M.outward(upper * 0.95, 1))
     assert len(checks) == 1 and checks[0][1] == 0 and not checks[0][2]  # one check, every grid in turn, in the side thread
     assert 1.3 <= checks[0][0] <= 1.3 * 1.02
+
+
+def test_the_walk_toward_a_point_halves_boxes_that_hold_it_with_the_branch_and_bounds_own_pieces():
+    """boxes_toward on a coarse grid where every fixpoint fails: P, then halves, each inside its
+    parent, half its volume along one coordinate, holding the point; a point outside P is refused."""
+    sc = sj.paper_scenario("deadzone")
+    names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    point = lo + 0.3 * (hi - lo)
+    walk = R.boxes_toward(sc, point, dt=1e-3, spread=1.3, depth=2, grid=(48, 12), refine=0)
+    assert [b["depth"] for b in walk] == [0, 1, 2] and all(b["status"] == "undecided" for b in walk)
+    assert np.array_equal(walk[0]["lo"], lo) and np.array_equal(walk[0]["hi"], hi)
+    for parent, child in zip(walk, walk[1:]):
+        cut = np.flatnonzero((child["lo"] != parent["lo"]) | (child["hi"] != parent["hi"]))
+        assert len(cut) == 1 and np.all(child["lo"] <= point) and np.all(point <= child["hi"])
+        k = cut[0]
+        assert (child["hi"][k] - child["lo"][k]) == pytest.approx(0.5 * (parent["hi"][k] - parent["lo"][k]))
+    with pytest.raises(ValueError, match=r"^point=\[.*\] is invalid: give the flat parameters"):
+        R.boxes_toward(sc, hi + 1.0, dt=1e-3, spread=1.3, depth=0, grid=(48, 12), refine=0)
+
+
+def test_a_box_that_holds_the_counterexample_and_certifies_is_an_inconsistent_margin(monkeypatch):
+    """A planted bug specific to the branch and bound (a box smaller than P certifies where P
+    fails): the walk of the boxes that hold the counterexample's parameters finds it and the
+    margin stops; the plain check (P at once) would not have met it."""
+    sc = sj.paper_scenario("deadzone")
+    pt = M.point(sc, "spread", 1.3, 1e-3, None)
+    names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    cex = {"params": dict(zip(names, lo + 0.3 * (hi - lo))), "x0": [0.0, 0.0], "sample": 9, "width": 0.5, "band": 0.368}
+    real = R._one_box
+
+    def one_box(sts, sets, region, b1, shape, refine, max_items, start=0):
+        out = real(sts, sets, region, b1, (48, 12), 0, max_items, 0)
+        _, a, b = R._coordinates(sc, sets)
+        if np.any((b - a) < 0.99 * (hi - lo)):  # the bug: any box smaller than P certifies
+            out = {**out, "status": "certified", "lam1": 0.3, "lam2": 0.3}
+        return out
+
+    monkeypatch.setattr(R, "_one_box", one_box)
+    found = M._boxes_check(pt, "layer", cex)
+    assert found is not None and found["depth"] == 1 and found["status"] == "certified"
+    with pytest.raises(M.InconsistentMargin, match=r"certified \(a box of P 1 halvings deep that holds its parameters"):
+        M.check_consistent(lambda k: M._boxes_check(M.point(sc, "spread", k, 1e-3, None), "layer", cex), 1.3, cex)
+    assert R.boxes_toward(sc, lo + 0.3 * (hi - lo), dt=1e-3, spread=1.3, depth=0)[-1]["status"] == "undecided"  # P itself
 
 
 def test_each_falsification_below_a_failure_continues_from_the_last_counterexample(monkeypatch):
@@ -1085,6 +1135,7 @@ def test_a_search_interrupted_resumes_from_its_kept_steps_and_ends_as_an_uninter
             return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.37 else None
 
     monkeypatch.setattr(M, "_certified", certified)
+    monkeypatch.setattr(M, "_boxes_check", lambda pt, x0_set, cex, effort=M.MAIN: calls.append((pt.spread, "walk", 0)) or None)
     search = lambda keep, log: M._search(
         sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, 0.02, None, Falsifier(), log, goal=(0.01, 64), steps=M._Steps(keep)
     )

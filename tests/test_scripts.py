@@ -376,7 +376,8 @@ def test_ctrl_c_in_margin_py_keeps_the_finished_steps_and_the_same_command_resum
     monkeypatch.setattr(M, "_certified", certified)
     monkeypatch.setattr(M._Falsifier, "search", search)
     monkeypatch.setattr(M, "_probability_row", lambda sc, knob, dt, k, n, seed, f: calls.append(("mc", k)) or None)
-    argv = ["--actuator", "deadzone", "--no-sensitivity", "--tol", "0.05", "--out", str(tmp / "out")]
+    # --boxes 1: no branch and bound, whose consistency check runs in a spawned process the fakes do not reach
+    argv = ["--actuator", "deadzone", "--no-sensitivity", "--tol", "0.05", "--boxes", "1", "--out", str(tmp / "out")]
     interrupt = True
     code, _, err = run_main(margin.main, *argv, capsys=capsys)
     partial = tmp / "out" / "partial"
