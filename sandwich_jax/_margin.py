@@ -41,7 +41,7 @@ from ._config import SimConfig
 from ._laws import measured_box
 from ._measurement import sliding_bounds
 from ._montecarlo import simulate_draws, trace_draws
-from ._period import Setup
+from ._period import Setup, is_adaptive
 from ._reach import GRID, MAX_ITEMS, REFINE, boxes_toward, certify_layer, refinements
 from ._report import clopper_pearson_upper, per_draw_arrays
 from ._scenario import Scenario, SetsError, check_positive_sets
@@ -74,7 +74,7 @@ class _Effort:
 MAIN = _Effort(cells=400_000, items=MAX_ITEMS)  # the margin's own search
 SENSITIVITY = _Effort(cells=100_000, items=MAX_ITEMS // 3)  # each per-parameter search (9 or 10 of them)
 SENSITIVITY_BUDGET = 4  # the per-parameter falsifications take budget / 4 simulations
-AUTO_BOXES = 64  # boxes="auto": at most this many fixpoints in the branch and bound at the gap goal
+AUTO_BOXES = 64  # boxes="auto", adaptive law: at most this many fixpoints in the branch and bound at the gap goal
 CHECK_DEPTH = 2  # with a goal, the consistency check walks P and its halves toward the counterexample this deep
 
 
@@ -658,18 +658,17 @@ def _boxes_check(pt: _Point, x0_set: str, cex: dict, effort: _Effort = MAIN) -> 
 def _at_goal(at, x0_set, k0, upper, goal, cert_of, log):
     """(k, certificate or None) at the knob value k where the gap is ``gap_goal`` (upper times
     (1 - gap_goal), rounded up to 4 digits, so the gap is at most the goal), by a branch and
-    bound over P of at most ``boxes`` fixpoints: P at once from the coarsest grid, as every
-    certificate of the plain search (where it certifies, as on the dead zone, the bisection goes
-    on above the goal; on the finest grid alone the dead zone's P fails at 1.23, below the 1.248
-    the refinements reach), each half from the grid its parent failed on; None where it is not
-    tried (no falsified value, or where the layer fixpoint does not apply, or the goal is not above
-    the design value ``k0``)."""
+    bound over P of at most ``boxes`` fixpoints, each on the finest grid (the goal is where the
+    plain fixpoint is expected to fail: its coarser grids would fail first, and the halves of a
+    P that failed from the coarsest grid start where it stopped refining and fail too: measured
+    on the backlash at 1.239); None where it is not tried (no falsified value, or where the layer
+    fixpoint does not apply, or the goal is not above the design value ``k0``)."""
     gap_goal, boxes = goal
     k = float(outward(upper * (1 - gap_goal), 1)) if math.isfinite(upper) else math.nan
     if not (math.isfinite(k) and k0 < k < upper and _layer_applies(at(k), x0_set)):
         return None
     log(f"certify {k:.4g} by a branch and bound over P (at most {boxes} fixpoints) ...")
-    found = cert_of(k, dataclasses.replace(MAIN, boxes=boxes), "  ", 0)
+    found = cert_of(k, dataclasses.replace(MAIN, boxes=boxes), "  ", REFINE)
     n = len(found.cell_boxes.get("boxes", ())) if found else 0
     said = "no" if not found else f"yes, {n} boxes cover P ({found.boxes} fixpoints)" if n > 1 else "yes, P at once"
     log(f"certify {k:.4g} by a branch and bound over P: {said}")
@@ -738,9 +737,11 @@ class MarginSettings:
     ``horizon``: seconds simulated per draw; ``seed``: fixes the falsifications and the Monte
     Carlo rows; ``sensitivity``: also the (lower, upper) of each uncertain parameter alone (spread
     knob only, at ``sensitivity_tol``, with a quarter of the budget); ``probability_points``
-    knob values of ``probability_draws`` uniform draws each; ``boxes``: "auto" (the default,
-    ``AUTO_BOXES`` fixpoints: both actuators of Section 5 reach their best gap within minutes with
-    it), or an integer; > 1: first a certificate
+    knob values of ``probability_draws`` uniform draws each; ``boxes``: "auto" (the default:
+    ``AUTO_BOXES`` fixpoints for the adaptive law (4.5) of an actuator with memory, whose plain
+    fixpoint falls short (the backlash: 1.209 against 1.248 by boxes), 1 otherwise, where the
+    plain search reaches past the goal (the dead zone: 1.248 against a goal of 1.23)), or an
+    integer; > 1: first a certificate
     at the knob value where the gap is ``gap_goal`` (rounded up to 4 digits) by a branch and
     bound over P of at most ``boxes`` layer fixpoints (layer certificates only; its time grows
     with ``boxes``): where boxes of P certify it the search stops there (where the plain search
@@ -785,10 +786,11 @@ class MarginSettings:
         for name in ("budget", "seed", "probability_draws", "probability_points") + (("boxes",) if self.boxes != "auto" else ()):
             object.__setattr__(self, name, int(getattr(self, name)))
 
-    @property
-    def fixpoints(self) -> int:
-        """The branch and bound's size: ``boxes``, with "auto" resolved."""
-        return AUTO_BOXES if self.boxes == "auto" else self.boxes
+    def fixpoints(self, scenario: Scenario) -> int:
+        """The branch and bound's size for ``scenario``: ``boxes``, with "auto" resolved."""
+        if self.boxes != "auto":
+            return self.boxes
+        return AUTO_BOXES if is_adaptive(scenario) else 1
 
 
 def margin(
@@ -849,8 +851,9 @@ def margin(
         f"below the first failure (the first of each compiles its program) ..."
     )
     falsifier = _Falsifier(x0_set, st.seed, st.budget, st.horizon)
-    goal = (st.gap_goal, st.fixpoints) if st.fixpoints > 1 else None
-    with _beside(st.fixpoints, st.check_process) as side:
+    boxes = st.fixpoints(scenario)
+    goal = (st.gap_goal, boxes) if boxes > 1 else None
+    with _beside(boxes, st.check_process) as side:
         lower, cert, upper, cex = _search(scenario, knob, x0_set, dt, tol, None, falsifier, log, goal=goal, side=side, steps=steps)
     sens = {}
     if st.sensitivity and knob.per_parameter:
@@ -876,7 +879,7 @@ def margin(
         "sensitivity_max_items": SENSITIVITY.items,
         "replay_substeps": REPLAY_SUBSTEPS,
         "limit": knob.limit,
-        "boxes": st.fixpoints,
+        "boxes": boxes,
         "boxes_setting": st.boxes,
         "gap_goal": st.gap_goal,
     }

@@ -970,7 +970,7 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
     search = lambda goal: M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lines.append, goal=goal)
     lower, cert, upper, cex = search((0.05, 64))
     goal = float(M.outward(upper * 0.95, 1))
-    assert 1.3 <= upper <= 1.3 * (1 + tol) and calls[0] == (goal, 64, 0) and (upper - goal) / upper <= 0.05
+    assert 1.3 <= upper <= 1.3 * (1 + tol) and calls[0] == (goal, 64, R.REFINE) and (upper - goal) / upper <= 0.05
     assert all(b == 1 for _, b in calls[1:-1]) and calls[-1] == (upper, "walk")  # then plain ones; the last: the consistency check
     if boxes_to >= goal > plain_to:
         assert lower == goal and len(calls) == 2 and "yes, 3 boxes cover P (5 fixpoints)" in lines[-1]
@@ -1217,7 +1217,14 @@ def test_margin_settings_refuse_bad_values_when_made(kwargs, match):
         sj.MarginSettings(**kwargs)
     ok = sj.MarginSettings(budget=np.int64(512), horizon=np.float32(2.0))  # NumPy numbers, stored as Python's
     assert (type(ok.budget), type(ok.horizon), ok.budget) == (int, float, 512)
-    assert (ok.boxes, ok.fixpoints, sj.MarginSettings(boxes=np.int64(1)).fixpoints) == ("auto", M.AUTO_BOXES, 1)
+    dz, bl = sj.paper_scenario("deadzone"), sj.paper_scenario("backlash")
+    assert (ok.boxes, ok.fixpoints(bl), ok.fixpoints(dz), sj.MarginSettings(boxes=np.int64(8)).fixpoints(dz)) == (
+        "auto",
+        M.AUTO_BOXES,
+        1,
+        8,
+    )
+    assert ok.fixpoints(sj.paper_scenario("backlash", theta_rule="constant")) == 1  # constant theta: no adaptive DOWN bound
 
 
 def test_a_knob_is_one_class_and_the_margin_reads_its_words_label_and_limit():
