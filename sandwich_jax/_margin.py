@@ -547,20 +547,14 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
     k0, limit = knob.start(sc, dt), knob.limit
     at = lambda k: point(sc, knob, k, dt, only)
 
-    found = None  # the last counterexample: each falsification below it continues from it
-
-    def falsified(k):
-        nonlocal found
-
+    def falsified(k, previous=None, what="falsify"):  # previous: the last exit, to continue from
         def compute(say):
             try:
-                return falsifier.search(at(k), found)
+                return falsifier.search(at(k), previous)
             except SetsError:
                 return None
 
-        cex = steps(f"falsify_{only or 'all'}_{k!r}", compute, log)
-        found = cex or found
-        return cex
+        return steps(f"{what}_{only or 'all'}_{k!r}", compute, log)
 
     # from above: walk up from the design value until a trajectory leaves the band, then bisect
     upper, cex, k, below = math.inf, None, k0, k0
@@ -613,7 +607,27 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
         here = lambda: _boxes_check(at(upper), x0_set, cex, effort)
         walked = lambda k: steps(check_key, lambda say: here() if check is None else _result(check, here), log)
         check_consistent(walked if toward else cert_of, upper, cex)
+        upper, cex = _tighten(falsified, lo if cert is not None else below, upper, cex, tol, log)
     return (lo if cert is not None else math.nan), cert, upper, cex
+
+
+def _tighten(falsified, lo: float, upper: float, cex: dict, tol: float, log) -> tuple[float, dict]:
+    """The falsified bound brought down from ``upper`` towards ``lo`` (certified, or the largest
+    value the first bisection did not falsify), each falsification continuing from the last exit
+    (its parameters projected onto P there, CMA-ES near it), to the same relative width: the
+    exits just above a threshold lie in a small corner of P, which plain searches miss. It comes
+    last, after the certificates, so that their bisection, and with it every certified bound, is
+    the plain search's."""
+    last = cex
+
+    def test(k):
+        nonlocal last
+        found = falsified(k, last, "continue")
+        last = found or last
+        return found
+
+    _, hi, found = _bisect(test, lo, upper, tol / 2, log, "falsify from the last exit", "hi")
+    return (hi, found) if found is not None and hi < upper else (upper, cex)
 
 
 @contextlib.contextmanager

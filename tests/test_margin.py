@@ -969,17 +969,17 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
     tol, lines = 0.02, []
     search = lambda goal: M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lines.append, goal=goal)
     lower, cert, upper, cex = search((0.05, 64))
-    goal = float(M.outward(upper * 0.95, 1))
-    assert 1.3 <= upper <= 1.3 * (1 + tol) and calls[0] == (goal, 64, R.REFINE) and (upper - goal) / upper <= 0.05
-    assert all(b == 1 for _, b in calls[1:-1]) and calls[-1] == (upper, "walk")  # then plain ones; the last: the consistency check
+    goal, checked = calls[0][0], calls[-1][0]  # the falsified value before the tightening from the last exit
+    assert 1.3 <= upper <= checked <= 1.3 * (1 + tol) and calls[0] == (goal, 64, R.REFINE) and goal == float(M.outward(checked * 0.95, 1))
+    assert all(b == 1 for _, b in calls[1:-1]) and calls[-1] == (checked, "walk")  # then plain ones; the last: the consistency check
     if boxes_to >= goal > plain_to:
-        assert lower == goal and len(calls) == 2 and "yes, 3 boxes cover P (5 fixpoints)" in lines[-1]
+        assert lower == goal and len(calls) == 2 and any("yes, 3 boxes cover P (5 fixpoints)" in line for line in lines)
     elif plain_to >= goal:
         assert plain_to * (1 - tol) <= lower <= plain_to and "yes, P at once" in " ".join(lines)
     else:
         after = calls[1:-1]
         calls.clear()
-        assert search(None)[0] == lower and calls[:-1] == after and calls[-1] == (upper, 1)  # the plain search, call for call
+        assert search(None)[0] == lower and calls[:-1] == after and calls[-1] == (checked, 1)  # the plain search, call for call
 
 
 @pytest.mark.parametrize("bug", [False, True], ids=["sound", "a certificate at the falsified value"])
@@ -1017,7 +1017,7 @@ def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bu
                 search(side)
         else:
             lower, _, upper, _ = search(side)
-            assert lower == float(M.outward(upper * 0.95, 1))
+            assert lower == float(M.outward(checks[0][0] * 0.95, 1)) and upper <= checks[0][0]
     assert len(checks) == 1 and checks[0][1] == 0 and not checks[0][2]  # one check, every grid in turn, in the side thread
     assert 1.3 <= checks[0][0] <= 1.3 * 1.02
 
@@ -1065,9 +1065,10 @@ def test_a_box_that_holds_the_counterexample_and_certifies_is_an_inconsistent_ma
     assert R.boxes_toward(sc, lo + 0.3 * (hi - lo), dt=1e-3, spread=1.3, depth=0)[-1]["status"] == "undecided"  # P itself
 
 
-def test_each_falsification_below_a_failure_continues_from_the_last_counterexample(monkeypatch):
-    """The bisection from above hands every falsification the last counterexample found (None
-    before the first), so a search near the threshold starts where the previous exit was."""
+def test_the_falsified_bound_is_tightened_last_each_search_continuing_from_the_last_exit(monkeypatch):
+    """The walk up and the first bisection search plainly (no previous exit), so the certificates'
+    bisection is the plain search's; then the falsified bound comes down, every falsification
+    handed the latest exit found, to a bound no higher than the first."""
     seen = []
 
     class Falsifier:
@@ -1075,13 +1076,14 @@ def test_each_falsification_below_a_failure_continues_from_the_last_counterexamp
             seen.append((pt.spread, None if previous is None else previous["k"]))
             return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.3 else None
 
-    monkeypatch.setattr(M, "_certified", lambda pt, x0_set, *effort: None)
-    M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, 0.02, None, Falsifier(), lambda line: None)
-    first = next(i for i, (k, _) in enumerate(seen) if k >= 1.3)
-    assert all(prev is None for _, prev in seen[: first + 1]) and len(seen) > first + 3
-    last = seen[first][0]
-    for k, prev in seen[first + 1 :]:
-        assert prev == last  # the latest exit, not the first
+    monkeypatch.setattr(M, "_certified", lambda pt, x0_set, *effort: "cert" if pt.spread <= 1.2 else None)
+    lower, _, upper, cex = M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, 0.02, None, Falsifier(), lambda line: None)
+    first = next(i for i, (_, prev) in enumerate(seen) if prev is not None)
+    plain = [k for k, _ in seen[:first] if k >= 1.3]
+    assert plain and len(seen) > first + 2 and upper <= min(plain) and cex["k"] == upper and upper >= 1.3
+    last = min(plain)
+    for k, prev in seen[first:]:
+        assert prev == last and lower < k  # the latest exit; above the certified bound
         last = k if k >= 1.3 else last
 
 
