@@ -390,8 +390,8 @@ class _Falsifier:
     def search(self, pt: _Point, previous: dict | None = None) -> dict | None:
         """Vertices, uniform draws, then CMA-ES from the best; the worst draw if it leaves the band.
         ``previous``: the counterexample at a larger knob value; projected onto P here it joins the
-        first draws, and where it is the best of them CMA-ES searches near it (a step of 0.05, not
-        0.3), since the exits just above a threshold lie in a small corner of P."""
+        first draws, and CMA-ES searches near it (a step of 0.05, not 0.3), since the exits just
+        above a threshold lie in a small corner of P."""
         import cma
 
         sets = pt.sc.uncertain_params()
@@ -412,8 +412,9 @@ class _Falsifier:
         best_value, best_z, best_x0 = float(value[best]), z[best], None if x0 is None else x0[best]
         # CMA-ES over (z, and x0 as (x1, s)) from the best draw; x0 outside the layer scores -inf
         band, b1 = _band(pt.sc), _band(pt.sc) / pt.sc.c[0]
-        start = best_z if x0 is None else np.concatenate([best_z, [best_x0[0] / b1, pt.sc.c @ best_x0 / band]])
-        step = 0.05 if near is not None and best == 0 else 0.3
+        # from the previous exit, near it, whatever the first draws found; else from their best
+        (sz, sx0), step = ((z[0], None if x0 is None else x0[0]), 0.05) if near is not None else ((best_z, best_x0), 0.3)
+        start = sz if x0 is None else np.concatenate([sz, [sx0[0] / b1, pt.sc.c @ sx0 / band]])
         es = cma.CMAEvolutionStrategy(start, step, {"bounds": [-1.0, 1.0], "popsize": 64, "seed": self.seed + 1, "verbose": -9})
         used = len(z)
         while used + 64 <= self.budget and best_value <= 0:
