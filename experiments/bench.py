@@ -15,7 +15,7 @@ float64, vectorised over draws).
 
 The proofs: ``--rows certificates`` times the layer certificate (``sj.certify_layer``, Ts = 1e-3)
 at spread 1.0 and 1.2 for each actuator, ``--rows margins`` one spread margin per actuator
-(``sj.margin``, no sensitivity rows; the backlash with boxes = 64), each in a fresh process after
+(``sj.margin`` with its default settings but no sensitivity rows), each in a fresh process after
 a warm-up certificate that compiles the fixpoint's kernel (a margin's Monte Carlo and falsifier
 compile inside its time). ``--baseline DIR`` (a checkout of other code, such as
 ``git worktree add /tmp/base HEAD~5``) runs every proof row under that code too, the two taking
@@ -173,9 +173,9 @@ def _timed_rows(rows: dict, n: int, steps: int, reps: int) -> list[dict]:
     return out
 
 
-PROOF_ROWS = {  # table: rows (label, "certificate" or "margin", actuator, spread or the margin's boxes)
+PROOF_ROWS = {  # table: rows (label, "certificate" or "margin", actuator, spread or the margin's boxes: 0 its default)
     "certificates": [(f"certify_layer {act}, spread {k}", "certificate", act, k) for act in sorted(ACTUATORS) for k in (1.0, 1.2)],
-    "margins": [("margin deadzone, spread", "margin", "deadzone", 1), ("margin backlash, spread, boxes=64", "margin", "backlash", 64)],
+    "margins": [(f"margin {act}, spread", "margin", act, 0) for act in sorted(ACTUATORS)],
     "checks": [(f"check deadzone, spread {k}", "check", "deadzone", k) for k in (1.2, 1.248)],
 }
 _PROOF = """
@@ -198,10 +198,10 @@ elif what == "check":  # the prover's certificate, then the independent checker 
     v = sj.check_certificate(folder)
     out = {"status": f"{'holds' if v.holds else 'fails'}, prover {prover:.1f} s", "cells": cert.cells}
 else:
-    if hasattr(sj, "MarginSettings"):
-        settings = {"settings": sj.MarginSettings(sensitivity=False, boxes=int(arg))}
-    else:  # a --baseline checkout from before the margin's settings object
-        settings = {"sensitivity": False, "boxes": int(arg)}
+    if hasattr(sj, "MarginSettings"):  # boxes: the default ("auto"), or as given
+        settings = {"settings": sj.MarginSettings(sensitivity=False, **({"boxes": int(arg)} if arg else {}))}
+    else:  # a --baseline checkout from before the margin's settings object, whose default was 1 box
+        settings = {"sensitivity": False, "boxes": int(arg) or 64}
     m = sj.margin(sc, knob="spread", **settings)
     out = {"status": f"{m.lower:.4g} .. {m.upper:.4g}", "cells": None}
 print(json.dumps({**out, "wall_s": time.perf_counter() - t, "cpu_s": time.process_time() - c}))
