@@ -202,19 +202,25 @@ def in_worker(fn):
     return result[0]
 
 
-class Steps(collections.abc.MutableMapping):
-    """The finished steps of a long script, kept in ``folder/partial/`` (one pickle each, written
-    atomically) for one stamp (the options, the package's code and JAX): an interrupted run keeps
-    them and the same command resumes them; another stamp starts over. ``step(key, compute)``
-    returns the kept value of ``key`` or computes and keeps it; as a mapping (``key in step``,
-    ``step[key]``, ``step[key] = value``) it is the ``keep`` of ``sj.margin`` and
-    ``sj.failure_probability``; ``finished()`` removes the folder once the results are written."""
+_steps: list = []  # the Steps made by the script guarded() runs: what an interruption names as kept
 
-    def __init__(self, folder: Path, options: dict, sj):
+
+class Steps(collections.abc.MutableMapping):
+    """The finished steps of a long script, kept in ``OUT/partial/`` (one pickle each, written
+    atomically) for one stamp (the options of ``args``, whose ``out`` is OUT; the package's code;
+    JAX): an interrupted run keeps them and the same command resumes them; another stamp starts
+    over. ``step(key, compute)`` returns the kept value of ``key`` or computes and keeps it; as a
+    mapping (``key in step``, ``step[key]``, ``step[key] = value``) it is the ``keep`` of
+    ``sj.margin`` and ``sj.failure_probability``; ``finished()`` removes the folder once the
+    results are written. ``guarded`` names the steps kept when Ctrl-C comes."""
+
+    def __init__(self, args: argparse.Namespace, sj):
         import jax
 
-        self.dir, self.sj, self.resumed = Path(folder) / "partial", sj, 0
-        self.stamp = {"options": options, "code": sj.io.code_version(), "jax": jax.__version__}
+        self.options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+        self.dir, self.sj, self.resumed = Path(args.out) / "partial", sj, 0
+        self.stamp = {"options": self.options, "code": sj.io.code_version(), "jax": jax.__version__}
+        _steps.append(self)
         stamp = self.dir / "stamp.pkl"
         try:
             same = pickle.loads(stamp.read_bytes()) == self.stamp
@@ -277,9 +283,11 @@ class Steps(collections.abc.MutableMapping):
 
 def guarded(prog: str, body, interrupted=None) -> int:
     """Run ``body()`` (its exit code) with the exits every script shares: a UsageError is one line
-    and exit code 2; Ctrl-C exits 130 and SIGTERM 143, each with one line (``interrupted()``, or
-    where it gives None the default: what was written); the folders held are released, and those
-    made for a refused run removed."""
+    and exit code 2; Ctrl-C exits 130 and SIGTERM 143, each with one line (``interrupted()``, by
+    default the finished steps kept by the body's ``Steps``; where it gives None: what was
+    written); the folders held are released, and those made for a refused run removed."""
+    _steps.clear()
+    interrupted = interrupted or (lambda: _steps[-1].interrupted(prog) if _steps else None)
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main_thread else None
     refused = False
@@ -290,7 +298,7 @@ def guarded(prog: str, body, interrupted=None) -> int:
         refused = True
         return 2
     except KeyboardInterrupt as e:
-        line = interrupted() if interrupted is not None else None
+        line = interrupted()
         if line is None:
             line = (
                 f"{prog}: interrupted after its results were written to {shown(_results[-1])} (a figure may be missing)"

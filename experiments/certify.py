@@ -41,11 +41,8 @@ PROG = "certify.py"
 SWEEP_DT = (0.0, 1e-3, 2e-3, 5e-3)
 
 
-_steps: list = []  # this run's Steps: what an interruption keeps
-
-
 def main(argv=None) -> int:
-    return guarded(PROG, lambda: _main(argv), interrupted=lambda: _steps[-1].interrupted(PROG) if _steps else None)
+    return guarded(PROG, lambda: _main(argv))
 
 
 def _main(argv) -> int:
@@ -165,9 +162,7 @@ def _lam_figure(sweep: dict, path: Path) -> None:
 
 def _run(args, sj) -> int:
     chosen = actuators(args.actuator)
-    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    step = Steps(args.out, options, sj)  # finished certificates are kept: Ctrl-C, then the same command resumes
-    _steps.append(step)
+    step = Steps(args, sj)  # finished certificates are kept: Ctrl-C, then the same command resumes
     out = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "processor": platform.processor()},
         "dt": args.dt,

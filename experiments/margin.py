@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
 
 from _args import (
     ACTUATORS,
@@ -38,11 +37,10 @@ from _args import (
 )
 
 PROG = "margin.py"
-_steps: list = []  # this run's Steps: what an interruption keeps
 
 
 def main(argv=None) -> int:
-    return guarded(PROG, lambda: _main(argv), interrupted=lambda: _steps[-1].interrupted(PROG) if _steps else None)
+    return guarded(PROG, lambda: _main(argv))
 
 
 def _main(argv) -> int:
@@ -142,9 +140,7 @@ def _run(args, sj) -> int:
 
     t0 = time.perf_counter()
     progress = lambda line: print(f"[{time.perf_counter() - t0:6.0f} s] {line}", flush=True)
-    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    step = Steps(args.out, options, sj)  # every finished step of the search is kept: Ctrl-C, then the same command resumes
-    _steps.append(step)
+    step = Steps(args, sj)  # every finished step of the search is kept: Ctrl-C, then the same command resumes
     settings = sj.MarginSettings(
         seed=args.seed,
         budget=args.budget,

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 from _args import (
     ACTUATORS,
@@ -39,11 +38,10 @@ from _args import (
 )
 
 PROG = "probability.py"
-_steps: list = []
 
 
 def main(argv=None) -> int:
-    return guarded(PROG, lambda: _main(argv), interrupted=lambda: _steps[-1].interrupted(PROG) if _steps else None)
+    return guarded(PROG, lambda: _main(argv))
 
 
 def _main(argv) -> int:
@@ -132,9 +130,7 @@ def _report(rows: list, head: str) -> str:
 def _run(args, sj) -> int:
     from sandwich_jax.plotting import figure_probability
 
-    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    step = Steps(args.out, options, sj)
-    _steps.append(step)
+    step = Steps(args, sj)  # the knob values finished and the boxes decided: Ctrl-C, then the same command resumes
     sc = sj.paper_scenario(args.actuator)
     rows = []
     for v, budget in zip(args.values, args.budget * len(args.values) if len(args.budget) == 1 else args.budget):
@@ -157,7 +153,7 @@ def _run(args, sj) -> int:
         print(res.summary(), flush=True)
         rows.append(res.to_dict())
     head = f"{args.actuator}: the probability of failure along {args.knob} (Ts = {args.dt:g} s, x0 uniform in the layer)"
-    out = {"head": head, "scenario": sc.describe(), "options": options, "results": rows, "crossings": crossings(rows)}
+    out = {"head": head, "scenario": sc.describe(), "options": step.options, "results": rows, "crossings": crossings(rows)}
     out["environment"] = sj.results.environment()
     sj.io.atomic_write_json(args.out / "summary.json", out)
     sj.io.atomic_write_text(args.out / "report.md", _report(rows, head))

@@ -4,6 +4,7 @@ and SIGTERM end each one with one line (130, 143); a second run into a folder in
 a figure that fails after the work costs no results. The table of bad inputs in docs/cli.md holds
 exactly the rows here (test_reliability.py keeps them equal)."""
 
+import argparse
 import importlib
 import math
 import shlex
@@ -453,12 +454,13 @@ def test_steps_are_a_mapping_kept_on_disk_for_one_stamp(tmp):
     for other options."""
     from _args import Steps
 
-    steps = Steps(tmp / "out", {"a": 1}, sj)
+    steps = Steps(argparse.Namespace(out=tmp / "out", a=1), sj)
     assert "v" not in steps and steps.get("v") is None and len(steps) == 0
     steps["v"] = {"tiles": [1]}
     assert steps("w", lambda: 42) == 42 and steps("w", lambda: 0) == 42  # computed once
-    again = Steps(tmp / "out", {"a": 1}, sj)
+    again = Steps(argparse.Namespace(out=tmp / "out", a=1), sj)
     assert "v" in again and again["v"] == {"tiles": [1]} and sorted(again) == ["v", "w"] and again.resumed == 1
     del again["v"]
-    assert len(again) == again.kept() == 1 and "v" not in Steps(tmp / "out", {"a": 1}, sj)
-    assert Steps(tmp / "out", {"a": 2}, sj).kept() == 0  # other options: nothing kept
+    assert len(again) == again.kept() == 1 and "v" not in Steps(argparse.Namespace(out=tmp / "out", a=1), sj)
+    assert Steps(argparse.Namespace(out=tmp / "out", a=2), sj).kept() == 0  # other options: nothing kept
+    assert steps.options == {"out": str(tmp / "out"), "a": 1}  # paths as text: the stamp pickles the same on any machine
