@@ -488,7 +488,7 @@ class _Steps:
     does."""
 
     def __init__(self, keep):
-        self.keep, self.resumed = keep, 0
+        self.keep = keep
 
     def __contains__(self, key: str) -> bool:
         return self.keep is not None and key in self.keep
@@ -504,7 +504,6 @@ class _Steps:
         else:
             for line in said:
                 log(line)
-            self.resumed += 1
             return value
         said = []
         value = compute(lambda line: (said.append(line), log(line)))
@@ -628,7 +627,7 @@ def _tighten(falsified, lo: float, upper: float, cex: dict, tol: float, log) -> 
         return found
 
     _, hi, found = _bisect(test, lo, upper, tol / 2, log, "falsify from the last exit", "hi")
-    return (hi, found) if found is not None and hi < upper else (upper, cex)
+    return (hi, found) if found is not None else (upper, cex)
 
 
 @contextlib.contextmanager
@@ -752,17 +751,14 @@ class MarginSettings:
     ``horizon``: seconds simulated per draw; ``seed``: fixes the falsifications and the Monte
     Carlo rows; ``sensitivity``: also the (lower, upper) of each uncertain parameter alone (spread
     knob only, at ``sensitivity_tol``, with a quarter of the budget); ``probability_points``
-    knob values of ``probability_draws`` uniform draws each; ``boxes``: "auto" (the default:
-    ``AUTO_BOXES`` fixpoints for the adaptive law (4.5) of an actuator with memory, whose plain
-    fixpoint falls short (the backlash: 1.209 against 1.248 by boxes), 1 otherwise, where the
-    plain search reaches past the goal (the dead zone: 1.248 against a goal of 1.23)), or an
-    integer; > 1: first a certificate
-    at the knob value where the gap is ``gap_goal`` (rounded up to 4 digits) by a branch and
-    bound over P of at most ``boxes`` layer fixpoints (layer certificates only; its time grows
-    with ``boxes``): where boxes of P certify it the search stops there (where the plain search
-    would have gone past the goal, as on the dead zone, ``boxes`` = 1 gives the larger lower
-    bound), where P at once does the bisection goes on above it, else the search is the plain
-    one; ``check_process``: with ``boxes`` > 1 and two cores, the consistency check runs in a
+    knob values of ``probability_draws`` uniform draws each; ``boxes`` > 1: first a certificate at
+    the knob value where the gap is ``gap_goal`` (rounded up to 4 digits) by a branch and bound
+    over P of at most ``boxes`` layer fixpoints (layer certificates only; its time grows with
+    ``boxes``): where boxes of P certify it the search stops there, where P at once does the
+    bisection goes on above it, else the search is the plain one. "auto" (the default) is
+    ``AUTO_BOXES`` for the adaptive law (4.5) of an actuator with memory, whose plain fixpoint
+    falls short (the backlash: 1.209 against 1.248 by boxes), and 1 otherwise, where the plain
+    search reaches past the goal (the dead zone: 1.248 against a goal of 1.23); ``check_process``: with ``boxes`` > 1 and two cores, the consistency check runs in a
     second, spawned process beside the branch and bound (the calling script needs an ``if
     __name__ == "__main__":`` guard; a scenario that does not pickle is checked here, after the
     search)."""
@@ -836,8 +832,8 @@ def margin(
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: give an sj.Scenario (sj.paper_scenario or sj.make_scenario)")
     given, knob = knob, knob_of(knob)
-    settings = MarginSettings() if settings is None else settings
-    if not isinstance(settings, MarginSettings):
+    st = MarginSettings() if settings is None else settings
+    if not isinstance(st, MarginSettings):
         raise ValueError(f"settings={settings!r} is invalid: give an sj.MarginSettings")
     if x0_set not in X0_SETS:
         raise ValueError(f"x0_set={x0_set!r} is invalid: use one of {X0_SETS}")
@@ -847,11 +843,10 @@ def margin(
         raise ValueError(f"tol={tol!r} is invalid: give a number in (0, 1)")
     if not (is_real(dt) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt={dt!r} is invalid: give the control period, a number > 0")
-    if settings.horizon < dt:
-        raise ValueError(f"horizon={settings.horizon:g} is invalid: give the simulated time in s, at least dt = {float(dt):g}")
+    if st.horizon < dt:
+        raise ValueError(f"horizon={st.horizon:g} is invalid: give the simulated time in s, at least dt = {float(dt):g}")
     check_keep(keep)
     dt, tol = float(dt), float(tol)
-    st = settings
     t_start = time.perf_counter()
     lines = []
     steps = _Steps(keep)

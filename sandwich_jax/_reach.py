@@ -954,8 +954,8 @@ def boxes_toward(
             k = -1 if item is None else _split(sts, scenario, full, lo, hi, width, item, res["v_bounds"][0], sts.eps_max, region.hi[0])[0]
             if k < 0 or not hi[k] > lo[k]:
                 k = int(np.argmax((hi - lo) / width))
-            (a1, b1_), (a2, b2) = _halves(lo, hi, k)
-            lo, hi = (a1, b1_) if point[k] <= b1_[k] else (a2, b2)
+            low, high = _halves(lo, hi, k)
+            lo, hi = low if point[k] <= low[1][k] else high
     return out
 
 
