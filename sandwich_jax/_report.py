@@ -8,7 +8,6 @@ import platform
 from typing import Any
 
 import numpy as np
-from scipy.special import betaincinv  # the Beta quantile; scipy.stats takes 0.5 s more to import
 
 from ._envelope import Envelope
 from ._limitcycle import is_limit_cycle
@@ -60,6 +59,8 @@ def environment(devices: list | None = None) -> dict:
 
 def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
     """Exact one-sided upper confidence bound on a probability from k events in n trials."""
+    from scipy.special import betaincinv  # the Beta quantile; imported here, not with the package (0.3 s)
+
     if n <= 0 or k >= n:
         return 1.0
     return float(betaincinv(k + 1, n - k, confidence))
@@ -67,6 +68,8 @@ def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
 
 def clopper_pearson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
     """Exact two-sided confidence interval for a probability from k events in n trials."""
+    from scipy.special import betaincinv
+
     a = (1 - confidence) / 2
     lo = 0.0 if k <= 0 else float(betaincinv(k, n - k + 1, a))
     return lo, clopper_pearson_upper(k, n, 1 - a)

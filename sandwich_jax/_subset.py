@@ -25,8 +25,6 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.special import ndtr
-from scipy.stats import t as student_t
 
 STALL = 1e-3  # a level that rises by less than this, relative, ends the replica
 
@@ -99,6 +97,8 @@ def subset_simulation(
     at most ``max_levels`` conditional levels (the smallest probability reachable is about
     p0^max_levels), proposal spread ``sigma`` in the standard normal space; ``seed`` fixes every
     draw. ``progress``: called with a line per level."""
+    from scipy.special import ndtr  # imported here, not with the package: 0.3 s of every script's start
+
     seeds = _check(n, p0, replicas, max_levels, float(sigma))
     if not (isinstance(dim, int) and dim >= 1):
         raise ValueError(f"dim={dim!r} is invalid: give the number of coordinates, an integer >= 1")
@@ -162,7 +162,7 @@ def subset_simulation(
             xi[rows] = np.concatenate(grown, axis=1)
             values[rows] = np.concatenate(grown_g, axis=1)
     mean = float(estimate.mean())
-    half = float(student_t.ppf(0.975, replicas - 1)) if replicas > 1 else math.nan  # the replicas' mean: Student's t
+    half = student_t_quantile(0.975, replicas - 1) if replicas > 1 else math.nan  # the replicas' mean: Student's t
     se = float(estimate.std(ddof=1) / math.sqrt(replicas)) if replicas > 1 else math.nan
     return SubsetResult(
         estimate=mean,
@@ -177,3 +177,12 @@ def subset_simulation(
         n=n,
         p0=p0,
     )
+
+
+def student_t_quantile(q: float, df: int) -> float:
+    """Student's t quantile for q > 1/2: P(|T| > t) = I_x(df/2, 1/2) with x = df / (df + t^2)
+    (scipy.stats.t would add 0.6 s to the import)."""
+    from scipy.special import betaincinv
+
+    x = float(betaincinv(0.5 * df, 0.5, 2.0 * (1.0 - q)))
+    return math.sqrt(df * (1.0 - x) / x)

@@ -12,7 +12,7 @@ from cli_helpers import ROOT
 
 import sandwich_jax as sj
 from sandwich_jax import _probability as Pr, _reach as R
-from sandwich_jax._subset import subset_simulation
+from sandwich_jax._subset import student_t_quantile, subset_simulation
 
 P_TRUE = 1e-6
 CORNER = math.sqrt(2 * P_TRUE)  # P(u1 + u2 > 2 - t) = t^2 / 2 for u uniform, t <= 1
@@ -38,6 +38,16 @@ def test_subset_simulation_finds_a_probability_of_1e_6_within_three_standard_err
     # every level's sample: n at level 0, then n (1 - p0) new ones per level (the seeds are kept)
     assert sus.simulations == sum(1000 + 900 * k for k in sus.levels)
     assert sus.simulations < 20 * 7000  # crude sampling would need about 1e7 per replica
+
+
+@pytest.mark.parametrize("df", [1, 2, 3, 7, 30, 200])
+def test_the_student_t_quantile_of_the_replicas_interval_is_scipys(df):
+    """The 95% interval's t quantile (from the incomplete Beta, without scipy.stats' import) is
+    scipy.stats.t.ppf's, at the interval's 0.975 and elsewhere."""
+    from scipy.stats import t
+
+    for q in (0.6, 0.975, 0.999):
+        assert student_t_quantile(q, df) == pytest.approx(t.ppf(q, df), rel=1e-12)
 
 
 def test_subset_simulation_is_fixed_by_its_seed_and_its_replicas_differ():
