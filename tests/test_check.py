@@ -75,17 +75,18 @@ def _box(folder):
 
 def test_the_checker_holds_on_the_provers_certificates(folder, tmp_path):
     """Every certificate made here checks as holding: the dead zone, and the backlash with a
-    constant theta; the adaptive backlash (4.5) is "cannot check", never "holds"."""
+    constant theta; the adaptive backlash (4.5) (the committed margin's, made by the same prover)
+    is "cannot check", never "holds"."""
     v = sj.check_certificate(folder)
     assert v.holds and v.message.startswith("holds: ") and "1 box(es)" in v.message, v.message
     assert f"{int(np.load(folder / 'certificate.npz')['box0_kept'].sum())} kept cells" in v.message
-    for theta_rule, holds in (("constant", True), ("adaptive", False)):
-        cert = sj.certify_layer(sj.paper_scenario("backlash", theta_rule=theta_rule), dt=1e-3, spread=1.0)
-        cert.save(tmp_path / theta_rule)
-        v = sandwich_check.check(tmp_path / theta_rule)
-        assert v.holds is holds, v.message
-        if not holds:
-            assert v.message.startswith("cannot check: the adaptive theta of (4.5)"), v.message
+    sj.certify_layer(sj.paper_scenario("backlash", theta_rule="constant"), dt=1e-3, spread=1.0).save(tmp_path / "constant")
+    v = sandwich_check.check(tmp_path / "constant")
+    assert v.holds, v.message
+    adaptive = ROOT / "results" / "margin" / "backlash_spread"
+    assert json.loads((adaptive / "certificate.json").read_text())["inputs"]["controller"]["theta_rule"] == "adaptive"
+    v = sandwich_check.check(adaptive)
+    assert not v.holds and v.message.startswith("cannot check: the adaptive theta of (4.5)"), v.message
 
 
 def test_the_file_holds_the_claims_inputs_and_only_a_certified_layer_certificate_has_one(made):
@@ -223,7 +224,8 @@ BINDING = {
 
 
 def test_a_barrier_that_binds_moved_or_removed_is_rejected(tmp_path):
-    cert = sj.certify_layer(sj.paper_scenario("deadzone"), dt=1e-3, spread=1.2)
+    """At spread 1.1 the barriers bind (at 1.0 the kept cells alone are closed)."""
+    cert = sj.certify_layer(sj.paper_scenario("deadzone"), dt=1e-3, spread=1.1)
     cert.save(tmp_path / "tight")
     assert sandwich_check.check(tmp_path / "tight").holds
     for name, edit in BINDING.items():

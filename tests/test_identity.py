@@ -70,10 +70,11 @@ def test_envelopes_are_the_same_on_one_device_and_on_all():
             np.testing.assert_array_equal(one.envelope.bands[signal][stat], value, err_msg=f"{signal}/{stat}")
 
 
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("dtype", ["float32", pytest.param("float64", marks=pytest.mark.slow)])
 def test_recording_changes_no_per_draw_result(dtype):
     """The default recording (envelopes, traced draws) against none, in one dtype: every per-draw
-    array identical, and each traced draw's values equal to its row of the run."""
+    array identical, and each traced draw's values equal to its row of the run. float64 is the
+    slow twin (its three programs compile in 17-29 s); float32, the main job's, is the fast one."""
     with jax.enable_x64(dtype == "float64"):
         sc = sj.paper_scenario("backlash")
         kw = dict(config=sj.SimConfig(t_final=0.5, dtype=dtype), chunk_size=64)
