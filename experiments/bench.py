@@ -20,7 +20,9 @@ a warm-up certificate that compiles the fixpoint's kernel (a margin's Monte Carl
 compile inside its time). ``--baseline DIR`` (a checkout of other code, such as
 ``git worktree add /tmp/base HEAD~5``) runs every proof row under that code too, the two taking
 turns, and prints the ratio; the throughput is in enclosures (the certificate's kept one-period
-enclosures, its ``cells``) per wall-clock second and per CPU second. ``--rows checks`` times the
+enclosures, its ``cells``) per wall-clock second and per CPU second. ``--rows probability`` times
+``sj.failure_probability`` at spread 1.3 for each actuator (a 120 s branch and bound, then the
+estimate; its loop simulations are counted). ``--rows checks`` times the
 independent checker (``sj.check_certificate``) on the file of the dead zone's certificate at
 spread 1.2 and 1.248 (the margin's lower bound), with the prover's own time in the same process;
 its enclosures per second count the prover's enclosures.
@@ -177,6 +179,7 @@ PROOF_ROWS = {  # table: rows (label, "certificate" or "margin", actuator, sprea
     "certificates": [(f"certify_layer {act}, spread {k}", "certificate", act, k) for act in sorted(ACTUATORS) for k in (1.0, 1.2)],
     "margins": [(f"margin {act}, spread", "margin", act, 0) for act in sorted(ACTUATORS)],
     "checks": [(f"check deadzone, spread {k}", "check", "deadzone", k) for k in (1.2, 1.248)],
+    "probability": [(f"failure_probability {act}, spread 1.3", "probability", act, 1.3) for act in sorted(ACTUATORS)],
 }
 _PROOF = """
 import json, sys, time
@@ -197,6 +200,9 @@ elif what == "check":  # the prover's certificate, then the independent checker 
     t, c = time.perf_counter(), time.process_time()
     v = sj.check_certificate(folder)
     out = {"status": f"{'holds' if v.holds else 'fails'}, prover {prover:.1f} s", "cells": cert.cells}
+elif what == "probability":  # the proven bound after a 120 s branch and bound, then the estimate
+    res = sj.failure_probability(sc, arg, budget_s=120.0)
+    out = {"status": f"upper {res.upper:.2g}, estimate {res.estimate:.2g}", "cells": None, "simulations": res.simulations, "method": res.method}
 else:
     if hasattr(sj, "MarginSettings"):  # boxes: the default ("auto"), or as given
         settings = {"settings": sj.MarginSettings(sensitivity=False, **({"boxes": int(arg)} if arg else {}))}
@@ -251,6 +257,8 @@ def _print_proofs(rows: list[dict]) -> None:
         cells = new["cells"]
         rate = f"{cells / new['wall_s']:9.3g} {cells / new['cpu_s']:11.3g}" if cells else f"{'':9s} {'':11s}"
         line = f"{r['label']:36s} {new['status']:>20s} {cells or '':>11} {new['wall_s']:7.1f} {rate}"
+        if new.get("simulations"):
+            line += f"  ({new['simulations']} loop simulations, {new['simulations'] / new['wall_s']:.3g} per s)"
         if base:
             old = r["baseline"]
             same = (
@@ -297,7 +305,7 @@ def _main(argv) -> int:
         "--rows",
         type=_rows,
         default=("engine",),
-        help="comma-separated tables: engine (the Monte Carlo rows), certificates, margins, checks (default engine)",
+        help="comma-separated tables: engine (the Monte Carlo rows), certificates, margins, checks, probability (default engine)",
     )
     ap.add_argument("--baseline", type=Path, help="a checkout of other code: every proof row also runs on it, taking turns")
     add_cluster_options(ap)
