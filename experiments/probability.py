@@ -7,7 +7,8 @@ interval (stratified sampling in the undecided boxes, subset simulation where th
 
 Writes results/probability/<actuator>_<knob>/: summary.json (every result, its boxes, the seed,
 the versions), report.md, probability.png (log axis from 1e-9 to 1, the margin's certified and
-falsified values marked where results/margin/<actuator>_<knob>/summary.json has them).
+falsified values marked where results/margin/<actuator>_<knob>/summary.json has them), and per
+value bound_<value>/, the proven bound's certificate file (``experiments/check.py`` checks it).
 
     python experiments/probability.py --actuator deadzone --values 1.25 1.3 1.35
     python experiments/probability.py --actuator backlash --values 1.3 --budget 600
@@ -151,6 +152,7 @@ def _run(args, sj) -> int:
             ),
         )
         print(res.summary(), flush=True)
+        res.save(args.out / f"bound_{v:g}")  # the proven bound's certificate file: python experiments/check.py FOLDER
         rows.append(res.to_dict())
     head = f"{args.actuator}: the probability of failure along {args.knob} (Ts = {args.dt:g} s, x0 uniform in the layer)"
     out = {"head": head, "scenario": sc.describe(), "options": step.options, "results": rows, "crossings": crossings(rows)}

@@ -14,7 +14,10 @@ where the folder holds a margin's ``summary.json`` with a counterexample, that t
 5. the boxes cover P(value) (each true parameter lies in some box);
 6. the counterexample: its parameters lie in the sets at its knob value, its x0 in X0, and a
    float64 replay of the sampled loop with this package's own RK4 (Theorem 3 with a constant
-   theta) leaves the band after entering the layer.
+   theta) leaves the band after entering the layer;
+7. for a bound on the probability of failure (status "bound", ``FailureProbability.save``):
+   boxes 1-4 are checked for the certified boxes only, and the bound is at least the undecided
+   boxes' exact mass under the uniform distribution on the true sets.
 
 It answers with a ``Verdict`` (``holds`` True, or the first failure in words), raises
 ``BadInput`` for a folder it cannot read, and says "cannot check" (``holds`` False) for a claim
@@ -136,6 +139,16 @@ def _covers(boxes, lo: dict, hi: dict, names) -> bool:
     return True
 
 
+def _mass(box: dict, sets: dict) -> Fraction:
+    """The share of a box of P (lo, hi by flat name) under the uniform distribution on the true sets
+    (independent coordinates), exact: a set of one value counts 1 where the box holds it."""
+    m = Fraction(1)
+    for n, (a, b) in sets.items():
+        lo, hi = max(Fraction(box["lo"][n]), Fraction(a)), min(Fraction(box["hi"][n]), Fraction(b))
+        m *= max(hi - lo, Fraction(0)) / (Fraction(b) - Fraction(a)) if b > a else Fraction(int(lo <= a <= hi))
+    return m
+
+
 def check(folder) -> Verdict:
     """Check the certificate in ``folder`` (and its margin's counterexample, if any)."""
     t0 = time.perf_counter()
@@ -166,20 +179,32 @@ def check(folder) -> Verdict:
         boxes = doc["boxes"]
         if not boxes:
             raise Failed("the certificate has no box of P (check 5)")
-        if any(b.get("status") != "certified" for b in boxes):
+        bound = doc.get("status") == "bound"  # a probability bound: undecided boxes allowed, their mass is the bound
+        proven = [b for b in boxes if b.get("status") == "certified"]
+        if len(proven) < len(boxes) and not (bound and all(b.get("status") == "undecided" for b in boxes if b not in proven)):
             raise Failed("a box of P is not certified: the claim needs every box")
         if not _covers(boxes, {n: v[0] for n, v in target.items()}, {n: v[1] for n, v in target.items()}, names):
             raise Failed("the boxes do not cover P(value): some true parameter lies in no box (check 5)")
         cells = 0
-        for i, box in enumerate(boxes):
+        for i, box in enumerate(proven):
             cells += Box(claim, box, arrays, f"box {i + 1} of {len(boxes)}").check()
-        levels = len({len(arrays[f"{b['arrays']}_x1_edges"]) for b in boxes})
+        levels = len({len(arrays[f"{b['arrays']}_x1_edges"]) for b in proven})
         scale = f"scaled by {spread['']:g}" + "".join(f", {k}'s by {v:g}" for k, v in inputs["spreads"].items())
-        text = (
-            f"holds: {cells} kept cells on {levels} grid level(s), {len(boxes)} box(es) of P: for every parameter in the design sets "
-            f"{scale} and every x0 with |x1| <= {claim.b1:.6g} and |s(x0)| <= eps(y(x0)), s stays in [-{claim.band:.6g}, {claim.band:.6g}] "
+        layer = (
+            f"and every x0 with |x1| <= {claim.b1:.6g} and |s(x0)| <= eps(y(x0)), s stays in [-{claim.band:.6g}, {claim.band:.6g}] "
             f"at every later sample and between samples (dt = {claim.dt:g} s)"
         )
+        if bound:
+            mass = _outward(sum((_mass(b, sets) for b in boxes if b not in proven), Fraction(0)), True)
+            if not mass <= float(doc["upper"]):
+                raise Failed(f"the file's bound {doc['upper']!r} is below the undecided boxes' mass {mass!r} (check 7)")
+            text = (
+                f"holds: P(some x0 fails) <= {mass:.6g}, the mass of the {len(boxes) - len(proven)} undecided of {len(boxes)} box(es) "
+                f"of P (p uniform in the sets scaled by {spread['']:g}); {cells} kept cells on {levels} grid level(s) prove the other "
+                f"{len(proven)}: for every parameter in them {layer}"
+            )
+        else:
+            text = f"holds: {cells} kept cells on {levels} grid level(s), {len(boxes)} box(es) of P: for every parameter in the design sets {scale} {layer}"
         summary = folder / "summary.json"
         if summary.is_file():
             margin = json.loads(summary.read_text())

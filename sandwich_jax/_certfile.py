@@ -7,7 +7,9 @@ of P its status and the names of its arrays; ``certificate.npz`` holds the array
 (edges along x1 and s), the kept cells, the barrier lines per column (``_reach._line``: per side k,
 d, base, anchor) and, for the adaptive law (4.5), the command's bounds (on UP samples; on DOWN
 samples per column). The JSON records the sha256 of the npz and
-of its own canonical text. ``sandwich_check`` (a separate package: no JAX, no code of this one)
+of its own canonical text. A proven bound on the probability of failure (``write_bound``) is the
+same file with status "bound": its certified boxes as above, its undecided boxes by their ends
+alone, and the bound, at least their mass. ``sandwich_check`` (a separate package: no JAX, no code of this one)
 checks the pair.
 """
 
@@ -77,18 +79,33 @@ def write(cert, folder) -> tuple[Path, Path]:
         raise ValueError("only a certify_layer certificate has an invariant to write: sj.certify's one-step certificate has no file")
     if cert.status != "certified":
         raise ValueError(f"status={cert.status!r}: an undecided certificate proves nothing, so it has no file ({cert.reason})")
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     coords = cert.inputs["coordinates"]
     leaves = cert.cell_boxes.get("boxes") or [
         {"box": {n: [a, b] for n, a, b in zip(coords["names"], coords["lo"], coords["hi"])}, **cert.cell_boxes}
     ]
+    return _write(folder, {"claim": cert.claim(), "status": "certified"}, cert.inputs, leaves, [])
+
+
+def write_bound(tiling: dict, claim: str, upper: float, folder) -> tuple[Path, Path]:
+    """The same two files for a proven bound on the probability of failure (``_reach.uncertified_boxes``'
+    tiling of P): the certified boxes with their invariants, the undecided ones by their ends
+    alone, and ``upper`` (at least the undecided boxes' mass)."""
+    names = tiling["inputs"]["coordinates"]["names"]
+    ends = lambda t: {n: [float(a), float(b)] for n, a, b in zip(names, t["lo"], t["hi"])}
+    leaves = [{"box": ends(t), **t["invariant"]} for t in tiling["boxes"] if t["status"] == "certified"]
+    undecided = [ends(t) for t in tiling["boxes"] if t["status"] != "certified"]
+    return _write(folder, {"claim": claim, "status": "bound", "upper": float(upper)}, tiling["inputs"], leaves, undecided)
+
+
+def _write(folder, head: dict, inputs: dict, leaves: list, undecided: list) -> tuple[Path, Path]:
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
     arrays, boxes = {}, []
     for i, leaf in enumerate(leaves):
         key = f"box{i}"
         arrays[f"{key}_x1_edges"], arrays[f"{key}_s_edges"] = np.asarray(leaf["x1_edges"], float), np.asarray(leaf["s_edges"], float)
         arrays[f"{key}_kept"] = np.asarray(leaf["reach"], bool)
-        if cert.inputs["adaptive"]:  # (4.5): the command's bound on DOWN samples per column; a constant theta needs none
+        if inputs["adaptive"]:  # (4.5): the command's bound on DOWN samples per column; a constant theta needs none
             arrays[f"{key}_v_down"] = np.asarray(leaf["v_down"], float)
         for side, name in ((1, "upper"), (-1, "lower")):
             for part in ("k", "d", "base", "anchor"):
@@ -98,10 +115,13 @@ def write(cert, folder) -> tuple[Path, Path]:
                 "lo": {n: float(v[0]) for n, v in leaf["box"].items()},
                 "hi": {n: float(v[1]) for n, v in leaf["box"].items()},
                 "status": "certified",
-                **({"v_up": float(leaf["v_up"])} if cert.inputs["adaptive"] else {}),
+                **({"v_up": float(leaf["v_up"])} if inputs["adaptive"] else {}),
                 "arrays": key,
             }
         )
+    boxes += [
+        {"lo": {n: v[0] for n, v in box.items()}, "hi": {n: v[1] for n, v in box.items()}, "status": "undecided"} for box in undecided
+    ]
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     data = buf.getvalue()
@@ -109,9 +129,8 @@ def write(cert, folder) -> tuple[Path, Path]:
         "format": FORMAT,
         "version": VERSION,
         "package": __version__,
-        "claim": cert.claim(),
-        "status": cert.status,
-        "inputs": cert.inputs,
+        **head,
+        "inputs": inputs,
         "boxes": boxes,
         "files": {NPZ: hashlib.sha256(data).hexdigest()},
     }

@@ -25,6 +25,7 @@ candidates all miss X0 (about 0.57^K for the paper's scenario) is counted as fai
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import math
@@ -32,6 +33,7 @@ import time
 
 import numpy as np
 
+from ._certfile import write_bound
 from ._margin import HORIZON, check_keep, layer_starts, performance, point
 from ._reach import GRID, MAX_ITEMS, REFINE, uncertified_boxes
 from ._report import clopper_pearson_interval
@@ -77,6 +79,7 @@ class FailureProbability:
     failures: int
     x0_missed: int
     crude: dict | None = None
+    tiling: dict | None = dataclasses.field(default=None, repr=False, compare=False)  # the proof: boxes with invariants
 
     def summary(self) -> str:
         """The answer in one sentence, with its X0, its horizon and which probability is which."""
@@ -90,9 +93,27 @@ class FailureProbability:
         )
 
     def to_dict(self) -> dict:
-        """The result as JSON numbers and strings (a NaN, such as an unknown cov, as None)."""
-        out = {**dataclasses.asdict(self), "ci95": list(self.ci95), "summary": self.summary()}
+        """The result as JSON numbers and strings (a NaN, such as an unknown cov, as None); the
+        proof's invariants are not in it (``save`` writes them)."""
+        fields = {f.name: copy.deepcopy(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "tiling"}
+        out = {**fields, "ci95": list(self.ci95), "summary": self.summary()}
         return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in out.items()}
+
+    def save(self, folder) -> tuple:
+        """Write the proven bound's certificate file into ``folder`` (``certificate.json`` and
+        ``.npz``, as ``Certificate.save``; status "bound"): every certified box of P with its
+        invariant, every undecided box by its ends, and ``upper``. ``sj.check_certificate`` (and
+        ``experiments/check.py``) re-proves each certified box and recomputes the undecided mass."""
+        if self.tiling is None:
+            raise ValueError("this result holds no tiling to write (it was made without its proof): rerun sj.failure_probability")
+        band = self.tiling["inputs"]["band"]
+        claim = (
+            f"P(some x0 in X0 fails) <= {self.upper:.6g} at {self.knob} = {self.value:g} (Ts = {self.dt:g} s) for p uniform in P "
+            f"(independent coordinates): the mass of the undecided boxes of P; in every other box, for every parameter and every "
+            f"x0 with |s(x0)| <= eps(y(x0)), |x1(0)| <= {self.tiling['inputs']['b1']:.6g}, s stays in [-{band:.6g}, {band:.6g}] "
+            "at every later sample and between samples"
+        )
+        return write_bound(self.tiling, claim, self.upper, folder)
 
 
 def _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon, crude) -> Knob:
@@ -239,6 +260,7 @@ def failure_probability(
         seed=seed,
         failures=failures,
         x0_missed=missed,
+        tiling={"inputs": tiling["inputs"], "boxes": tiling["boxes"]},
         **out,
     )
 

@@ -836,6 +836,8 @@ def uncertified_boxes(
             box["level"] = refinements(out["cell_boxes"]["x1_edges"], shape[0])
             box["fixpoint"] = {k: out[k] for k in ("cells", "lam1", "lam2", "v_bounds")}
             box["hint"] = None if item is None else (item, out["v_bounds"][0])
+            if out["status"] == "certified":  # its invariant, for the bound's certificate file (_certfile.write_bound)
+                box["invariant"] = out["cell_boxes"]
             return box
 
         tiles = list(resume["tiles"]) if resume else [certify(lo0, hi0, 0, 0)]
@@ -912,6 +914,7 @@ def uncertified_boxes(
         **spent,
         "band": sts.eps_max,
         "stopped": stopped,
+        "inputs": claim_inputs(sts, region, b1, names, p_lo, p_hi, spread, spreads),
     }
 
 

@@ -24,7 +24,8 @@ import sandwich_jax as sj
 from sandwich_check import arith
 from sandwich_check.layer import Box
 from sandwich_check.model import Claim
-from sandwich_jax._certfile import digest
+from sandwich_jax import _reach as R
+from sandwich_jax._certfile import digest, write_bound
 
 ROOT = Path(__file__).resolve().parent.parent
 MARGIN = ROOT / "results" / "margin" / "deadzone_spread" / "summary.json"
@@ -256,6 +257,75 @@ def test_the_boxes_of_p_cover_it_and_a_missing_half_is_a_gap(folder, tmp_path):
     for name, kw in (("one", {"drop": True}), ("apart", {"gap": 1e-9})):
         v = sandwich_check.check(_edit(folder, tmp_path / name, lambda d, kw=kw: halves(d, **kw)))
         assert not v.holds and "(check 5)" in v.message, v.message
+
+
+@pytest.fixture(scope="module")
+def bound(tmp_path_factory):
+    """The proven bound of sj.failure_probability at spread 1.0 (every box certified: 0) and its file."""
+    res = sj.failure_probability(sj.paper_scenario("deadzone"), 1.0)
+    out = tmp_path_factory.mktemp("bound")
+    res.save(out)
+    return out, res
+
+
+def test_a_probability_bound_is_checked_box_by_box_and_its_undecided_mass_recomputed(bound, tmp_path):
+    """The bound's file (status "bound") holds: 0 where every box is certified. With P halved along
+    a3 and its upper half undecided, the checker proves the certified half and recomputes the
+    undecided half's mass (its share of the a3 set, exact); a bound stated below that mass, a
+    missing half, or an undecided box in a layer certificate is rejected."""
+    folder, res = bound
+    assert res.upper == 0.0 and res.method == "proven: every box certified"
+    v = sandwich_check.check(folder)
+    assert v.holds and v.message.startswith("holds: P(some x0 fails) <= 0, the mass of the 0 undecided of 1 box(es)"), v.message
+    lo, hi = (res.tiling["inputs"]["sets"]["a3"][k] for k in ("lo", "hi"))
+
+    def halves(doc, upper=0.6, drop=False, status="bound"):
+        box = doc["boxes"][0]
+        mid = 0.5 * (box["lo"]["a3"] + box["hi"]["a3"])
+        low, high = {**box, "hi": {**box["hi"], "a3": mid}}, {"lo": {**box["lo"], "a3": mid}, "hi": box["hi"], "status": "undecided"}
+        doc["boxes"] = [low] if drop else [low, high]
+        doc["status"], doc["upper"] = status, upper
+        return (Fraction(hi) - Fraction(mid)) / (Fraction(hi) - Fraction(lo))  # the undecided share of P
+
+    share = []
+    v = sandwich_check.check(_edit(folder, tmp_path / "half", lambda d: share.append(halves(d))))
+    assert v.holds and "the mass of the 1 undecided of 2 box(es)" in v.message, v.message
+    stated = float(re.search(r"P\(some x0 fails\) <= ([0-9.e-]+),", v.message).group(1))
+    assert abs(stated - float(share[0])) <= 1e-6 and 0.4 < stated < 0.6  # the message's 6 digits of the exact share
+    for name, kw, words in (
+        ("below", {"upper": 0.4}, "is below the undecided boxes' mass"),
+        ("gap", {"drop": True}, r"\(check 5\)"),
+        ("layer", {"status": "certified"}, "a box of P is not certified"),
+    ):
+        v = sandwich_check.check(_edit(folder, tmp_path / name, lambda d, kw=kw: halves(d, **kw)))
+        assert not v.holds and re.search(words, v.message), (name, v.message)
+
+
+def test_a_tiling_with_undecided_boxes_writes_a_bound_the_checker_proves(monkeypatch, tmp_path):
+    """The prover's own tiling (real fixpoints, except a planted failure around one point of P,
+    halved twice toward it) written as a bound: the checker re-proves the two certified boxes and
+    finds the undecided box's mass, the tiling's own exact upper bound."""
+    sc, real = sj.paper_scenario("deadzone"), R._one_box
+    _, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.0, ()))
+    hit = lo + 0.9 * (hi - lo)
+
+    def one_box(sts, sets, region, b1, shape, refine, max_items, start=0):
+        _, a, b = R._coordinates(sc, sets)
+        if not np.all((a <= hit) & (hit <= b)):
+            return real(sts, sets, region, b1, shape, refine, max_items, start)
+        out = {"status": "undecided", "cells": 1, "lam1": 9.0, "lam2": 9.0, "reason": "planted", "v_bounds": (1.0, 2.0)}
+        return out | {"diagnostic": {"_item": {}}, "cell_boxes": {"x1_edges": np.zeros(shape[0] + 1)}}
+
+    monkeypatch.setattr(R, "_one_box", one_box)
+    monkeypatch.setattr(R, "_split", lambda sts, sc, full, lo, hi, width, *a: (int(np.argmax((hi - lo) / width)), (0.0, 0.0)))
+    tiling = R.uncertified_boxes(sc, dt=1e-3, spread=1.0, max_depth=2)
+    assert [b["status"] for b in tiling["boxes"]].count("certified") == 2 and 0 < tiling["upper"] < 1
+    upper = float(np.nextafter(float(tiling["upper"]), 1.0))
+    write_bound(tiling, "a planted bound", upper, tmp_path)
+    v = sandwich_check.check(tmp_path)
+    assert v.holds and "the mass of the 1 undecided of 3 box(es)" in v.message, v.message
+    stated = float(re.search(r"P\(some x0 fails\) <= ([0-9.e-]+),", v.message).group(1))
+    assert abs(stated - float(tiling["upper"])) <= 1e-6 * float(tiling["upper"])
 
 
 @pytest.mark.skipif(not MARGIN.exists(), reason="the committed dead-zone margin")

@@ -416,7 +416,9 @@ def test_probability_py_interrupted_keeps_the_boxes_decided_and_resumes_them(tmp
         fields |= dict(method="stratified", simulations=100, cov=float("nan"), seconds=6.0, fixpoints=1, stopped="budget")
         return sj.FailureProbability(**fields, seed=0, failures=0, x0_missed=0)
 
+    saved = []
     monkeypatch.setattr(sj, "failure_probability", failure_probability)
+    monkeypatch.setattr(sj.FailureProbability, "save", lambda self, folder: saved.append(folder))  # a fake result has no proof
     out = tmp / "out"
     code, _, err = run_main(probability.main, "--values", "1.3", "--out", out, capsys=capsys)
     assert code == 130 and "interrupted: 1 finished step(s) kept in " in err, err
@@ -424,6 +426,7 @@ def test_probability_py_interrupted_keeps_the_boxes_decided_and_resumes_them(tmp
     assert code == 0, err
     assert seen == [None, {"tiles": ["a box"], "spent": {"fixpoints": 1, "cells": 10, "seconds": 5.0}}]
     assert (out / "summary.json").exists() and (out / "report.md").exists() and not (out / "partial").exists()
+    assert saved == [out / "bound_1.3"]  # the proven bound's certificate file, once the value is finished
 
 
 def test_probability_py_finds_where_the_probability_crosses_each_level():
