@@ -181,13 +181,15 @@ def check(folder) -> Verdict:
             raise Failed("the certificate has no box of P (check 5)")
         bound = doc.get("status") == "bound"  # a probability bound: undecided boxes allowed, their mass is the bound
         proven = [b for b in boxes if b.get("status") == "certified"]
-        if len(proven) < len(boxes) and not (bound and all(b.get("status") == "undecided" for b in boxes if b not in proven)):
+        undecided = [b for b in boxes if b.get("status") == "undecided"] if bound else []
+        if len(proven) + len(undecided) < len(boxes):
             raise Failed("a box of P is not certified: the claim needs every box")
         if not _covers(boxes, {n: v[0] for n, v in target.items()}, {n: v[1] for n, v in target.items()}, names):
             raise Failed("the boxes do not cover P(value): some true parameter lies in no box (check 5)")
         cells = 0
-        for i, box in enumerate(proven):
-            cells += Box(claim, box, arrays, f"box {i + 1} of {len(boxes)}").check()
+        for i, box in enumerate(boxes):  # numbered as in the file
+            if box.get("status") == "certified":
+                cells += Box(claim, box, arrays, f"box {i + 1} of {len(boxes)}").check()
         levels = len({len(arrays[f"{b['arrays']}_x1_edges"]) for b in proven})
         scale = f"scaled by {spread['']:g}" + "".join(f", {k}'s by {v:g}" for k, v in inputs["spreads"].items())
         layer = (
@@ -195,12 +197,12 @@ def check(folder) -> Verdict:
             f"at every later sample and between samples (dt = {claim.dt:g} s)"
         )
         if bound:
-            mass = _outward(sum((_mass(b, sets) for b in boxes if b not in proven), Fraction(0)), True)
+            mass = _outward(sum((_mass(b, sets) for b in undecided), Fraction(0)), True)
             if not mass <= float(doc["upper"]):
                 raise Failed(f"the file's bound {doc['upper']!r} is below the undecided boxes' mass {mass!r} (check 7)")
             text = (
-                f"holds: P(some x0 fails) <= {mass:.6g}, the mass of the {len(boxes) - len(proven)} undecided of {len(boxes)} box(es) "
-                f"of P (p uniform in the sets scaled by {spread['']:g}); {cells} kept cells on {levels} grid level(s) prove the other "
+                f"holds: P(some x0 fails) <= {mass:.6g}, the mass of the {len(undecided)} undecided of {len(boxes)} box(es) "
+                f"of P (p uniform in the design sets {scale}); {cells} kept cells on {levels} grid level(s) prove the other "
                 f"{len(proven)}: for every parameter in them {layer}"
             )
         else:

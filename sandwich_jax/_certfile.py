@@ -6,11 +6,11 @@ and as the controller knows it, the law's settings, dt, the band, X0 and the reg
 of P its status and the names of its arrays; ``certificate.npz`` holds the arrays: per box the grid
 (edges along x1 and s), the kept cells, the barrier lines per column (``_reach._line``: per side k,
 d, base, anchor) and, for the adaptive law (4.5), the command's bounds (on UP samples; on DOWN
-samples per column). The JSON records the sha256 of the npz and
-of its own canonical text. A proven bound on the probability of failure (``write_bound``) is the
-same file with status "bound": its certified boxes as above, its undecided boxes by their ends
-alone, and the bound, at least their mass. ``sandwich_check`` (a separate package: no JAX, no code of this one)
-checks the pair.
+samples per column). The JSON records the sha256 of the npz and of its own canonical text. A
+proven bound on the probability of failure (``write_bound``) is the same file with status
+"bound": its certified boxes as above, its undecided boxes by their ends alone, and the bound, at
+least their mass. ``sandwich_check`` (a separate package: no JAX, no code of this one) checks the
+pair.
 """
 
 from __future__ import annotations

@@ -25,7 +25,6 @@ candidates all miss X0 (about 0.57^K for the paper's scenario) is counted as fai
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import functools
 import math
@@ -95,8 +94,9 @@ class FailureProbability:
     def to_dict(self) -> dict:
         """The result as JSON numbers and strings (a NaN, such as an unknown cov, as None); the
         proof's invariants are not in it (``save`` writes them)."""
-        fields = {f.name: copy.deepcopy(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name != "tiling"}
-        out = {**fields, "ci95": list(self.ci95), "summary": self.summary()}
+        out = dataclasses.asdict(dataclasses.replace(self, tiling=None))
+        del out["tiling"]
+        out |= {"ci95": list(self.ci95), "summary": self.summary()}
         return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in out.items()}
 
     def save(self, folder) -> tuple:
