@@ -5,7 +5,8 @@ Draw i's true parameters come from ``fold_in(key(seed), i)``, and every draw is 
 independently, so per-draw results do not depend on the chunk size, the number of devices or of
 processes, or how the chunks are split between job-array tasks (docs/design.md section 9).
 
-Data path: settings (:func:`plan_montecarlo`) -> draws (``sample_true``, inside the compiled chunk)
+Data path: settings (:func:`plan_montecarlo`) -> draws (``unit_draws``, one compiled program
+-> ``true_from_unit`` inside the compiled chunk)
 -> closed-loop scan (``_engine``) -> per-draw arrays and envelope statistics per chunk (saved as a
 checkpoint when asked) -> traces of a few draws -> Report.
 """
@@ -38,7 +39,7 @@ from ._fingerprint import differences, fingerprint, program_hash, provenance
 from ._io import atomic_savez, atomic_write_json
 from ._report import PER_DRAW, Report, Traces, environment, per_draw_arrays, trace_kinds
 from ._scenario import Scenario, check_positive_sets
-from ._uncertain import SAMPLINGS, flat_names, flat_nominal_radius, flatten, sample_true, structure
+from ._uncertain import SAMPLINGS, flat_names, flat_nominal_radius, flatten, structure, true_from_unit, unit_draws
 
 DEFAULT_CHUNK = 16384  # draws per chunk on CPUs: large enough to amortise each scan step over the batch
 GPU_CHUNK_PER_DEVICE = 262144  # an accelerator needs far more draws in flight to fill its cores
@@ -175,33 +176,51 @@ def _record_every(config: SimConfig, points: int) -> int:
     return max(1, config.n_steps // points) if points else 1
 
 
-def _chunk_program(sc: Scenario, cfg: SimConfig, record: str | None, every: int, sampling: str):
-    """(seed, spread, draw indices) -> (true params, metrics, recorded signals), on one device."""
+def _chunk_program(sc: Scenario, cfg: SimConfig, record: str | None, every: int):
+    """(unit deviations z, spread) -> (true params, metrics, recorded signals), on one device."""
     dtype = jnp.dtype(cfg.dtype)
     sets = sc.uncertain_params()
 
-    def chunk(seed, spread, indices):
-        p = sample_true(jax.random.key(seed), indices, sets, spread=spread, sampling=sampling, dtype=dtype)
+    def chunk(z, spread):
+        p = true_from_unit(sets, z, spread=spread, dtype=dtype)
         metrics, rec = run_batch(sc, cfg, p, None, record, every)
         return p, metrics, rec
 
     return chunk
 
 
+def _unit_program(n_params: int, sampling: str):
+    """(seed, draw indices) -> unit deviations z of the draws (``unit_draws``), on one device."""
+    return lambda seed, indices: unit_draws(jax.random.key(seed), indices, n_params, sampling)
+
+
 @functools.lru_cache(maxsize=32)
 def _program_hash(sc: Scenario, cfg: SimConfig, record: str | None, every: int, sampling: str) -> str:
-    """The hash of the jaxpr of one chunk of LANES draws (the same program at every chunk size)."""
+    """The hash of the jaxpr of one chunk of LANES draws, its draws included (the same program at
+    every chunk size)."""
     dtype = jnp.dtype(cfg.dtype)
     args = (jnp.uint32(0), jnp.asarray(1.0, dtype), jnp.arange(LANES, dtype=jnp.int32))
-    return program_hash(_chunk_program(sc, cfg, record, every, sampling), *args)
+    unit, chunk = _unit_program(len(flat_names(sc.uncertain_params())), sampling), _chunk_program(sc, cfg, record, every)
+    return program_hash(lambda seed, spread, indices: chunk(unit(seed, indices), spread), *args)
 
 
 @functools.lru_cache(maxsize=32)
-def _chunk_fn(sc: Scenario, cfg: SimConfig, record: str | None, every: int, sampling: str, devices: tuple):
+def _unit_fn(n_params: int, sampling: str, devices: tuple):
+    """Compiled and sharded over ``devices``: :func:`_unit_program`. It is a program of its own
+    (the draws stay on their devices) because it depends on no scenario: threefry took half the
+    compile time of a chunk, and one compiled draw now serves every scenario and setting."""
+    mesh = draw_mesh(list(devices))
+    sharded = jax.shard_map(_unit_program(n_params, sampling), mesh=mesh, in_specs=(P(), P(DRAWS)), out_specs=P(DRAWS), check_vma=False)
+    return jax.jit(sharded)
+
+
+@functools.lru_cache(maxsize=32)
+def _chunk_fn(sc: Scenario, cfg: SimConfig, record: str | None, every: int, devices: tuple):
     """Compiled and sharded over ``devices``: :func:`_chunk_program`."""
     mesh = draw_mesh(list(devices))
-    chunk = _chunk_program(sc, cfg, record, every, sampling)
-    sharded = jax.shard_map(chunk, mesh=mesh, in_specs=(P(), P(), P(DRAWS)), out_specs=P(DRAWS), check_vma=False)
+    sharded = jax.shard_map(
+        _chunk_program(sc, cfg, record, every), mesh=mesh, in_specs=(P(DRAWS), P()), out_specs=P(DRAWS), check_vma=False
+    )
     return jax.jit(sharded, out_shardings=gathered(mesh)), NamedSharding(mesh, P(DRAWS))
 
 
@@ -296,19 +315,22 @@ def _chunks(
     if not todo:
         return
     points = s.recording.envelope_points
-    fn, sharding = _chunk_fn(sc, s.config, "envelope" if points else None, _record_every(s.config, points), s.sampling, devices)
+    fn, sharding = _chunk_fn(sc, s.config, "envelope" if points else None, _record_every(s.config, points), devices)
+    unit_fn = _unit_fn(len(flat_names(sc.uncertain_params())), s.sampling, devices)
     seed = jnp.asarray(s.seed, jnp.uint32)
     spread = jnp.asarray(s.spread, jnp.dtype(s.config.dtype))
     indices = lambda start: to_global(sharding, np.arange(start, start + s.chunk_size, dtype=np.int32))
     t0 = time.perf_counter()
-    compiled = fn.lower(seed, spread, indices(0)).compile()  # once, outside the timed loop
+    unit = unit_fn.lower(seed, indices(0)).compile()  # once, outside the timed loop
+    compiled = fn.lower(unit(seed, indices(0)), spread).compile()
     timing["compile_s"] = time.perf_counter() - t0
+    run = lambda start: compiled(unit(seed, indices(start)), spread)  # asynchronous: returns before the chunk is done
     t0, c0 = time.perf_counter(), time.process_time()
-    pending = compiled(seed, spread, indices(todo[0]))  # asynchronous: returns before the chunk is done
+    pending = run(todo[0])
     for j, start in enumerate(todo):
         out = pending
         if j + 1 < len(todo):
-            pending = compiled(seed, spread, indices(todo[j + 1]))
+            pending = run(todo[j + 1])
         result = _chunk_result(sc, s, out, min(s.chunk_size, s.n - start))
         if ckpt:
             ckpt.save(start, result)

@@ -174,6 +174,16 @@ def sample_true(
     stays inside the sets the controller was designed for (docs/design.md section 7);
     ``spread > 1`` draws outside them.
     """
+    return true_from_unit(params, unit_draws(key, indices, sum(u.size for u in params.values()), sampling), spread=spread, dtype=dtype)
+
+
+def unit_draws(key: jax.Array, indices: jax.Array, n_params: int, sampling: str) -> jax.Array:
+    """:func:`draw_unit` of every draw in ``indices``: float32, shape ``indices.shape + (n_params,)``.
+    It depends on no scenario, so one compiled program draws for every scenario of P coefficients."""
+    return jax.vmap(lambda i: draw_unit(key, i, n_params, sampling))(indices)
+
+
+def true_from_unit(params: Mapping[str, Uncertain], z: jax.Array, *, spread: float = 1.0, dtype=jnp.float32) -> dict[str, jax.Array]:
+    """The true values ``nominal + spread*radius*z`` of unit deviations z (:func:`unit_draws`)."""
     nom, rad = flat_nominal_radius(params)
-    z = jax.vmap(lambda i: draw_unit(key, i, nom.size, sampling))(indices).astype(dtype)
-    return structure(params, jnp.asarray(nom, dtype) + jnp.asarray(spread * rad, dtype) * z)
+    return structure(params, jnp.asarray(nom, dtype) + jnp.asarray(spread * rad, dtype) * z.astype(dtype))
