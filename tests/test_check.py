@@ -214,24 +214,35 @@ def test_a_broken_certificate_is_rejected_naming_what_fails(folder, tmp_path, na
     assert re.search(expected, v.message), (name, v.message)
 
 
-# On this certificate the lines bind: without them the fixpoint would not close at spread 1.2
+# On this certificate the lines bind: without them the fixpoint would not close at spread 1.1.
+# Each edit is a checker run of 5-10 s; the default suite runs one per side and one of the slope
 BINDING = {
     "the lines removed": lambda a, doc: (a["box0_upper_k"].fill(np.inf), a["box0_lower_k"].fill(np.inf)),
     "the upper lines moved up": _line("upper", "base", lambda v, a: v + 0.08),
+    "the lower lines turned round": _line("lower", "d", lambda v, a: -v),
+}
+BINDING_SLOW = {
     "the lower lines moved down": _line("lower", "base", lambda v, a: v - 0.08),
     "the upper lines flattened": _line("upper", "k", lambda v, a: 0 * v),
-    "the lower lines turned round": _line("lower", "d", lambda v, a: -v),
 }
 
 
-def test_a_barrier_that_binds_moved_or_removed_is_rejected(tmp_path):
+def _binding_edits_rejected(tmp_path, edits):
     """At spread 1.1 the barriers bind (at 1.0 the kept cells alone are closed)."""
-    cert = sj.certify_layer(sj.paper_scenario("deadzone"), dt=1e-3, spread=1.1)
-    cert.save(tmp_path / "tight")
+    sj.certify_layer(sj.paper_scenario("deadzone"), dt=1e-3, spread=1.1).save(tmp_path / "tight")
     assert sandwich_check.check(tmp_path / "tight").holds
-    for name, edit in BINDING.items():
+    for name, edit in edits.items():
         v = sandwich_check.check(_edit(tmp_path / "tight", tmp_path / name.replace(" ", "_"), None, edit))
         assert not v.holds and re.search(r"\(check [134]\)", v.message), (name, v.message)
+
+
+def test_a_barrier_that_binds_moved_or_removed_is_rejected(tmp_path):
+    _binding_edits_rejected(tmp_path, BINDING)
+
+
+@pytest.mark.slow  # the fast twin above: the same certificate, one edit per side and one of the slope
+def test_a_barrier_that_binds_moved_down_or_flattened_is_rejected(tmp_path):
+    _binding_edits_rejected(tmp_path, BINDING_SLOW)
 
 
 def test_an_edit_without_a_new_hash_is_caught_by_the_hash(folder, tmp_path):

@@ -160,7 +160,11 @@ def test_a_process_left_alone_stops_within_the_timeout_with_one_line(tmp_path, w
     "extra, message",
     [
         ([[], ["--num-processes", 3]], "process 1 was started for 3 processes and process 0 for 2: give every process the same number"),
-        ([["--num-processes", 3], []], "process 1 was started for 2 processes and process 0 for 3: give every process the same number"),
+        pytest.param(  # the mirror of the case above: slow
+            [["--num-processes", 3], []],
+            "process 1 was started for 2 processes and process 0 for 3: give every process the same number",
+            marks=pytest.mark.slow,
+        ),
         ([[], ["--n", 400]], "process 1 runs other settings than process 0 (--n 400 vs 300)"),
     ],
 )

@@ -658,27 +658,29 @@ def test_the_branch_and_bound_tiles_p_or_says_how_much_it_proved(monkeypatch):
     assert short.diagnostic["box"]["a3"][0] == 0.5 * (a3[0][0] + a3[-1][1])  # the upper half is the box left
 
 
-def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit(monkeypatch):
+@pytest.mark.parametrize(
+    "act", ["deadzone", pytest.param("backlash", marks=pytest.mark.slow)]
+)  # the same outputs dropped: one actuator by default
+def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit(monkeypatch, act):
     """The kernel returns only the outputs the fixpoint reads (XLA drops the rest): each must be
-    the one of the full ``one_period``, bit for bit, on the items of random cells of both actuators,
-    over several batches (the last one padded) read back while the next ones are in flight."""
+    the one of the full ``one_period``, bit for bit, on the items of random cells, over several
+    batches (the last one padded) read back while the next ones are in flight."""
     monkeypatch.setattr(R, "IN_FLIGHT", 1)
     rng = np.random.default_rng(4)
-    for act in ("deadzone", "backlash"):
-        sc = sj.paper_scenario(act)
-        with jax.enable_x64(True):
-            sts, sets = Pd.Setup(sc, 1e-3), Pd.true_sets(sc, 1.2, ())
-            grid = R._Grid(1.1 * sts.eps_max / sc.c[0], sts.eps_max, (96, 24))
-            items = R._items(sc, sets, grid, rng.choice(96 * 24, 200, replace=False))
-            items["vdn"] = rng.uniform(30.0, 60.0, len(items["case"]))
-            part = {k: v[: 3 * R.BATCH + 17] for k, v in items.items()}
-            assert len(part["case"]) == 3 * R.BATCH + 17
-            got = R._evaluate(sts, sets, part, 40.0)
-            full = jax.jit(jax.vmap(functools.partial(Pd.one_period, sts), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
-            want = full(sets, *(part[k] for k in R.INPUTS[:-1]), 40.0, part["vdn"])
-        assert set(got) == set(R.OUTPUTS)
-        for k in R.OUTPUTS:
-            assert np.array_equal(got[k], np.asarray(want[k]), equal_nan=True), (act, k)
+    sc = sj.paper_scenario(act)
+    with jax.enable_x64(True):
+        sts, sets = Pd.Setup(sc, 1e-3), Pd.true_sets(sc, 1.2, ())
+        grid = R._Grid(1.1 * sts.eps_max / sc.c[0], sts.eps_max, (96, 24))
+        items = R._items(sc, sets, grid, rng.choice(96 * 24, 200, replace=False))
+        items["vdn"] = rng.uniform(30.0, 60.0, len(items["case"]))
+        part = {k: v[: 3 * R.BATCH + 17] for k, v in items.items()}
+        assert len(part["case"]) == 3 * R.BATCH + 17
+        got = R._evaluate(sts, sets, part, 40.0)
+        full = jax.jit(jax.vmap(functools.partial(Pd.one_period, sts), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
+        want = full(sets, *(part[k] for k in R.INPUTS[:-1]), 40.0, part["vdn"])
+    assert set(got) == set(R.OUTPUTS)
+    for k in R.OUTPUTS:
+        assert np.array_equal(got[k], np.asarray(want[k]), equal_nan=True), k
 
 
 def test_the_goal_is_not_tried_at_or_below_the_design_value_and_a_failed_check_process_falls_back():
