@@ -16,6 +16,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 # The experiment scripts import their sibling helpers (_args, montecarlo) as running them does.
@@ -38,3 +39,14 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 def pytest_unconfigure(config):
     if _OWN_CACHE and not hasattr(config, "workerinput"):  # the process that made the cache removes it
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The tests of a module that share one of its module-scoped fixtures (a certificate, a run)
+    go to one xdist worker (``--dist loadgroup``), so that the fixture is computed once, not once
+    per worker that happens to draw one of its tests."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        shared = [n for n, defs in (info.name2fixturedefs.items() if info else ()) if defs and defs[-1].scope == "module"]
+        if shared:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
