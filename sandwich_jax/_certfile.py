@@ -92,6 +92,12 @@ def write_bound(tiling: dict, claim: str, upper: float, folder) -> tuple[Path, P
     alone, and ``upper`` (at least the undecided boxes' mass)."""
     names = tiling["inputs"]["coordinates"]["names"]
     ends = lambda t: {n: [float(a), float(b)] for n, a, b in zip(names, t["lo"], t["hi"])}
+    lost = [i + 1 for i, t in enumerate(tiling["boxes"]) if t["status"] == "certified" and "invariant" not in t]
+    if lost:  # certified in a run resumed from a state saved before the states kept their proofs
+        raise ValueError(
+            f"box(es) {lost} of {len(tiling['boxes'])} of P were certified without keeping their invariant (a state saved by an "
+            "older sandwich_jax): rerun sj.failure_probability without that saved state to write a checkable file"
+        )
     leaves = [{"box": ends(t), **t["invariant"]} for t in tiling["boxes"] if t["status"] == "certified"]
     undecided = [ends(t) for t in tiling["boxes"] if t["status"] != "certified"]
     return _write(folder, {"claim": claim, "status": "bound", "upper": float(upper)}, tiling["inputs"], leaves, undecided)

@@ -337,6 +337,12 @@ def test_a_tiling_with_undecided_boxes_writes_a_bound_the_checker_proves(monkeyp
     assert v.holds and "the mass of the 1 undecided of 3 box(es)" in v.message, v.message
     stated = float(re.search(r"P\(some x0 fails\) <= ([0-9.e-]+),", v.message).group(1))
     assert abs(stated - float(tiling["upper"])) <= 1e-6 * float(tiling["upper"])
+    # a certified box without its proof (a state saved by an older version): no file, one line that says why
+    old = {**tiling, "boxes": [{k: v for k, v in b.items() if k != "invariant"} for b in tiling["boxes"]]}
+    first = 1 + [b["status"] for b in tiling["boxes"]].index("certified")
+    with pytest.raises(ValueError, match=rf"box\(es\) \[{first}, \d\] of 3 of P were certified without keeping their invariant"):
+        write_bound(old, "a planted bound", upper, tmp_path / "old")
+    assert not (tmp_path / "old").exists()
 
 
 @pytest.mark.skipif(not MARGIN.exists(), reason="the committed dead-zone margin")
