@@ -68,6 +68,7 @@ U_PIECE = 5.0  # initial width of the pieces of the held command (docs/design.md
 REGION_ROUNDS = 4  # rounds of the n = 2 region iteration X -> Lam -> X
 BATCH = 2048  # cells per vmapped evaluation (larger batches compiled slower on the CPU, no faster to run)
 DIAGNOSTIC_ITEMS = 32  # failed cells searched for a point where the lemma is false, per round
+DIAGNOSTIC_BATCH = 256  # their points are evaluated in batches of a power of two, at least this
 # The kernels are compiled without XLA's backend optimisations: on the 2-core CPU this compiled 3x
 # faster (6 s against 19 s under load) and ran 2x slower (0.026 s per batch), the same results.
 _JIT = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
@@ -334,7 +335,10 @@ def _find_diagnostic(sts: Setup, true: dict, items: dict, order, region: Region)
     y, x, pv, a = (np.concatenate([p[i] for p in pts]) for i in range(4))
     owner = np.concatenate(owner)
     case = items["case"][owner].astype(np.int32)
-    S, in_case, u = map(np.asarray, _diagnostic_kernel(sts)(y, x, pv, a[:, 0], a[:, 1], case))
+    m = len(case)
+    size = max(DIAGNOSTIC_BATCH, 1 << (m - 1).bit_length())  # a few compiled sizes, not one per count of points
+    padded = (np.concatenate([v, np.repeat(v[:1], size - m, axis=0)]) for v in (y, x, pv, a[:, 0], a[:, 1], case))
+    S, in_case, u = (np.asarray(v)[:m] for v in _diagnostic_kernel(sts)(*padded))
     tol = 1e-9 * (1.0 + np.abs(S))
     wrong = np.where(case == UP, margin - S, S + margin)  # > 0: the lemma's sign is wrong
     bad = in_case & (wrong > tol)
