@@ -208,7 +208,8 @@ def _program_hash(sc: Scenario, cfg: SimConfig, record: str | None, every: int, 
 def _unit_fn(n_params: int, sampling: str, devices: tuple):
     """Compiled and sharded over ``devices``: :func:`_unit_program`. It is a program of its own
     (the draws stay on their devices) because it depends on no scenario: threefry took half the
-    compile time of a chunk, and one compiled draw now serves every scenario and setting."""
+    compile time of a chunk, and one compiled draw now serves every scenario with as many
+    coefficients, at every setting."""
     mesh = draw_mesh(list(devices))
     sharded = jax.shard_map(_unit_program(n_params, sampling), mesh=mesh, in_specs=(P(), P(DRAWS)), out_specs=P(DRAWS), check_vma=False)
     return jax.jit(sharded)
