@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 
 from _args import (
     ACTUATORS,
@@ -153,10 +152,7 @@ def _run(args, sj) -> int:
             ),
         )
         print(res.summary(), flush=True)
-        try:
-            res.save(args.out / f"bound_{v:g}")  # the proven bound's certificate file: python experiments/check.py FOLDER
-        except ValueError as e:  # a value finished by an older version, without its proof: the rest of the results stand
-            print(f"{PROG}: no certificate file for {args.knob} {v:g}: {e}", file=sys.stderr, flush=True)
+        res.save(args.out / f"bound_{v:g}")  # the proven bound's certificate file: python experiments/check.py FOLDER
         rows.append(res.to_dict())
     head = f"{args.actuator}: the probability of failure along {args.knob} (Ts = {args.dt:g} s, x0 uniform in the layer)"
     out = {"head": head, "scenario": sc.describe(), "options": step.options, "results": rows, "crossings": crossings(rows)}

@@ -19,8 +19,8 @@ where the folder holds a margin's ``summary.json`` with a counterexample, that t
    boxes 1-4 are checked for the certified boxes only, and the bound is at least the undecided
    boxes' exact mass under the uniform distribution on the true sets.
 
-The checks run in the order 0, 5, 6, then 1-4 and 7 box by box (the cheap ones before the minutes of
-cell enclosures). It answers with a ``Verdict`` (``holds`` True, or the first failure in words), raises
+The checks run in the order 0, 5, 6, then 1-4 box by box, then 7 (the cheap ones before the
+minutes of cell enclosures; a replay it cannot check is said only if nothing fails). It answers with a ``Verdict`` (``holds`` True, or the first failure in words), raises
 ``BadInput`` for a folder it cannot read, and says "cannot check" (``holds`` False) for a claim
 it has no equations for: never "holds".
 """
@@ -189,7 +189,12 @@ def check(folder) -> Verdict:
             raise Failed("the boxes do not cover P(value): some true parameter lies in no box (check 5)")
         summary = folder / "summary.json"
         margin = json.loads(summary.read_text()) if summary.is_file() else {}
-        cex = replay(claim, margin) if margin.get("counterexample") else ""  # check 6 first: seconds, where checks 1-4 take minutes
+        cex, unknown = "", None  # check 6 first: seconds, where checks 1-4 take minutes
+        if margin.get("counterexample"):
+            try:
+                cex = replay(claim, margin)
+            except CannotCheck as e:  # said only if checks 1-4 and 7 find no failure
+                unknown = e
         cells = 0
         for i, box in enumerate(boxes):  # numbered as in the file
             if box.get("status") == "certified":
@@ -211,6 +216,8 @@ def check(folder) -> Verdict:
             )
         else:
             text = f"holds: {cells} kept cells on {levels} grid level(s), {len(boxes)} box(es) of P: for every parameter in the design sets {scale} {layer}"
+        if unknown:
+            raise unknown
         if cex:
             text += ", " + cex
     except CannotCheck as e:

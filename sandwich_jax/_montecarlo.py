@@ -39,7 +39,7 @@ from ._fingerprint import differences, fingerprint, program_hash, provenance
 from ._io import atomic_savez, atomic_write_json
 from ._report import PER_DRAW, Report, Traces, environment, per_draw_arrays, trace_kinds
 from ._scenario import Scenario, check_positive_sets
-from ._uncertain import SAMPLINGS, flat_names, flat_nominal_radius, flatten, structure, true_from_unit, unit_draws
+from ._uncertain import SAMPLINGS, flat_names, flat_nominal_radius, flatten, n_coefficients, structure, true_from_unit, unit_draws
 
 DEFAULT_CHUNK = 16384  # draws per chunk on CPUs: large enough to amortise each scan step over the batch
 GPU_CHUNK_PER_DEVICE = 262144  # an accelerator needs far more draws in flight to fill its cores
@@ -200,7 +200,7 @@ def _program_hash(sc: Scenario, cfg: SimConfig, record: str | None, every: int, 
     every chunk size)."""
     dtype = jnp.dtype(cfg.dtype)
     args = (jnp.uint32(0), jnp.asarray(1.0, dtype), jnp.arange(LANES, dtype=jnp.int32))
-    unit, chunk = _unit_program(len(flat_names(sc.uncertain_params())), sampling), _chunk_program(sc, cfg, record, every)
+    unit, chunk = _unit_program(n_coefficients(sc.uncertain_params()), sampling), _chunk_program(sc, cfg, record, every)
     return program_hash(lambda seed, spread, indices: chunk(unit(seed, indices), spread), *args)
 
 
@@ -317,13 +317,13 @@ def _chunks(
         return
     points = s.recording.envelope_points
     fn, sharding = _chunk_fn(sc, s.config, "envelope" if points else None, _record_every(s.config, points), devices)
-    unit_fn = _unit_fn(len(flat_names(sc.uncertain_params())), s.sampling, devices)
+    n_p = n_coefficients(sc.uncertain_params())
     seed = jnp.asarray(s.seed, jnp.uint32)
     spread = jnp.asarray(s.spread, jnp.dtype(s.config.dtype))
     indices = lambda start: to_global(sharding, np.arange(start, start + s.chunk_size, dtype=np.int32))
     t0 = time.perf_counter()
-    unit = unit_fn.lower(seed, indices(0)).compile()  # once, outside the timed loop
-    compiled = fn.lower(unit(seed, indices(0)), spread).compile()
+    unit = _unit_fn(n_p, s.sampling, devices).lower(seed, indices(0)).compile()  # once, outside the timed loop
+    compiled = fn.lower(jax.ShapeDtypeStruct((s.chunk_size, n_p), jnp.float32, sharding=sharding), spread).compile()
     timing["compile_s"] = time.perf_counter() - t0
     run = lambda start: compiled(unit(seed, indices(start)), spread)  # asynchronous: returns before the chunk is done
     t0, c0 = time.perf_counter(), time.process_time()

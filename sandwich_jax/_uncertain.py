@@ -174,7 +174,12 @@ def sample_true(
     stays inside the sets the controller was designed for (docs/design.md section 7);
     ``spread > 1`` draws outside them.
     """
-    return true_from_unit(params, unit_draws(key, indices, sum(u.size for u in params.values()), sampling), spread=spread, dtype=dtype)
+    return true_from_unit(params, unit_draws(key, indices, n_coefficients(params), sampling), spread=spread, dtype=dtype)
+
+
+def n_coefficients(params: Mapping[str, Uncertain]) -> int:
+    """The number of scalar coefficients (the length of :func:`flat_names`)."""
+    return sum(u.size for u in params.values())
 
 
 def unit_draws(key: jax.Array, indices: jax.Array, n_params: int, sampling: str) -> jax.Array:

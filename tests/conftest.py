@@ -41,10 +41,13 @@ def pytest_unconfigure(config):
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
+@pytest.hookimpl(tryfirst=True)  # before xdist's own hook, which reads the groups in xdist < 3.9
 def pytest_collection_modifyitems(config, items):
     """The tests of a module that share one of its module-scoped fixtures (a certificate, a run)
     go to one xdist worker (``--dist loadgroup``), so that the fixture is computed once, not once
     per worker that happens to draw one of its tests."""
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
     for item in items:
         info = getattr(item, "_fixtureinfo", None)
         shared = [n for n, defs in (info.name2fixturedefs.items() if info else ()) if defs and defs[-1].scope == "module"]

@@ -376,6 +376,18 @@ def test_a_margins_counterexample_replays_and_an_edited_one_is_rejected(folder, 
     for name, (f, words) in rows.items():
         v = with_cex(name, f)
         assert not v.holds and words in v.message and "(check 6)" in v.message, (name, v.message)
+    # a kept cell of X0 dropped as well: the replay (check 6) runs first and names the counterexample;
+    # a replay the checker cannot do (another knob) leaves the word to the cells (check 1)
+    for name, edit, words in (
+        ("outside P", rows["outside P"][0], "(check 6)"),
+        ("knob", lambda m: m.__setitem__("knob", "rho"), "(check 1)"),
+    ):
+        dst = _edit(folder, tmp_path / f"both_{name.replace(' ', '_')}", None, _drop("x0"))
+        m = json.loads(json.dumps(margin))
+        edit(m if name == "knob" else m["counterexample"])
+        (dst / "summary.json").write_text(json.dumps(m))
+        v = sandwich_check.check(dst)
+        assert v.message.startswith("fails: ") and words in v.message, (name, v.message)
 
 
 def _run_blocked(*args):
