@@ -20,9 +20,10 @@ where the folder holds a margin's ``summary.json`` with a counterexample, that t
    boxes' exact mass under the uniform distribution on the true sets.
 
 The checks run in the order 0, 5, 6, then 1-4 box by box, then 7 (the cheap ones before the
-minutes of cell enclosures; a replay it cannot check is said only if nothing fails). It answers with a ``Verdict`` (``holds`` True, or the first failure in words), raises
-``BadInput`` for a folder it cannot read, and says "cannot check" (``holds`` False) for a claim
-it has no equations for: never "holds".
+minutes of cell enclosures; a replay it cannot check is said only if nothing fails). It answers
+with a ``Verdict`` (``holds`` True, or the first failure in words), raises ``BadInput`` for a
+folder it cannot read, and says "cannot check" (``holds`` False) for a claim it has no equations
+for: never "holds".
 """
 
 from __future__ import annotations

@@ -52,6 +52,7 @@ from ._period import (
     Region,
     Sets,
     Setup,
+    batch_rows,
     is_adaptive,
     one_period,
     scaled_sets,
@@ -337,7 +338,7 @@ def _find_diagnostic(sts: Setup, true: dict, items: dict, order, region: Region)
     case = items["case"][owner].astype(np.int32)
     m = len(case)
     size = max(DIAGNOSTIC_BATCH, 1 << (m - 1).bit_length())  # a few compiled sizes, not one per count of points
-    padded = (np.concatenate([v, np.repeat(v[:1], size - m, axis=0)]) for v in (y, x, pv, a[:, 0], a[:, 1], case))
+    padded = (batch_rows(v, size) for v in (y, x, pv, a[:, 0], a[:, 1], case))
     S, in_case, u = (np.asarray(v)[:m] for v in _diagnostic_kernel(sts)(*padded))
     tol = 1e-9 * (1.0 + np.abs(S))
     wrong = np.where(case == UP, margin - S, S + margin)  # > 0: the lemma's sign is wrong
@@ -435,7 +436,7 @@ def _bnb(sts: Setup, sets: Sets, true: dict, region: Region, vup_hi, vdn_hi, wid
     while len(queue["case"]) and evaluated < max_cells and diagnostic is None:
         m = min(len(queue["case"]), BATCH, max_cells - evaluated)
         batch, queue = _take(queue, slice(0, m)), _take(queue, slice(m, None))
-        pad = {k: np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for k, v in batch.items()}
+        pad = {k: batch_rows(v, BATCH) for k, v in batch.items()}
         out = kernel(sets, pad["ylo"], pad["yhi"], pad["cls"], pad["case"], pad["v_a"], pad["v_b"], *reg, -reg_s, reg_s, vup_hi, vdn_hi)
         out = {k: np.asarray(v)[:m] for k, v in out.items()}
         evaluated += m

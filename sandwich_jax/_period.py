@@ -329,6 +329,13 @@ def one_period(sts: Setup, sets: Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, 
     }
 
 
+def batch_rows(v, size: int):
+    """``v`` (a leading axis of at most ``size`` rows) filled up to ``size`` rows with copies of its
+    first: one compiled batch shape for the kernels of :func:`one_period`, whose outputs for the
+    copies the caller drops."""
+    return v if len(v) == size else np.concatenate([v, np.repeat(v[:1], size - len(v), axis=0)])
+
+
 def is_adaptive(sc: Scenario) -> bool:
     """The law of an actuator with memory (the backlash) under the adaptive rule (4.5): its command
     is a running max, not a function of y."""

@@ -42,7 +42,7 @@ import numpy as np
 
 from ._certfile import claim_inputs
 from ._certify import U_PIECE, Certificate, check_arguments, command_bounds, cut_pieces, streak_bounds, streak_start
-from ._period import DOWN, FULL_PIECE, UP, ZERO, Region, Setup, is_adaptive, one_period, scaled_sets, state_ends, true_sets
+from ._period import DOWN, FULL_PIECE, UP, ZERO, Region, Setup, batch_rows, is_adaptive, one_period, scaled_sets, state_ends, true_sets
 from ._scenario import Scenario, check_positive_sets, described
 
 GRID = (192, 48)  # cells along x1 and s of the first grid; each refinement doubles both
@@ -247,8 +247,7 @@ def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
     for start in range(0, n, BATCH):
         part = [items[k][start : start + BATCH] for k in INPUTS]
         m = len(part[0])
-        if m < BATCH:
-            part = [np.concatenate([v, np.repeat(v[:1], BATCH - m, axis=0)]) for v in part]
+        part = [batch_rows(v, BATCH) for v in part]
         running.append((start, m, kernel(sets, *part[:-1], vup_hi, part[-1])))
         if len(running) > IN_FLIGHT:
             collect()
