@@ -10,11 +10,13 @@ where the folder holds a margin's ``summary.json`` with a counterexample, that t
    is eps^max (3.9)-(3.11) of the sensors' sets and each true set is the design set scaled by the
    spread (so a narrowed set or an edited band is caught even under a recomputed hash);
 1-4. per box of P, the layer invariant (``layer``: X0 covered; s in the band over every kept
-   cell's period; the barrier lines' lemma; every image in kept cells, within the lines);
+   cell's period, and for the adaptive theta (4.5) the file's command bounds, re-proven from the
+   kept cells by ``adaptive``; the barrier lines' lemma; every image in kept cells, within the
+   lines);
 5. the boxes cover P(value) (each true parameter lies in some box);
 6. the counterexample: its parameters lie in the sets at its knob value, its x0 in X0, and a
-   float64 replay of the sampled loop with this package's own RK4 (Theorem 3 with a constant
-   theta) leaves the band after entering the layer;
+   float64 replay of the sampled loop with this package's own RK4 (``replay``: Theorem 3 or 4,
+   the dead zone or the backlash) leaves the band after entering the layer;
 7. for a bound on the probability of failure (status "bound", ``FailureProbability.save``):
    boxes 1-4 are checked for the certified boxes only, and the bound is at least the undecided
    boxes' exact mass under the uniform distribution on the true sets.

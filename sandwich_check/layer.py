@@ -30,15 +30,18 @@ import os
 
 import numpy as np
 
+from .adaptive import down_bounds, up_bound
 from .arith import IN, OUT, add, dn, mul, point, up
 from .model import Claim, Failed, check_signs, h_robot, input_set
 
 Y_PIECE = 0.5  # y pieces per channel, in units of 2 m rho (the width of one Q_i)
 U_PIECE = 5.0  # pieces of the held command's magnitude
+RAISE_PIECE = 2.5  # pieces of the adaptive DOWN command beyond the gains (4.5): its streak lemma reads their rates
 DEPTH = 6  # halvings of an item's y box
 ROUNDS = 8  # rounds of the a-priori enclosure
 ITEM = ("cell", "x1a", "x1b", "x2a", "x2b", "sa", "sb", "ylo", "yhi", "cls", "case", "v_a", "v_b")  # v: the |v| piece
 HULL = ("S_lo", "S_hi", "r2_lo", "r2_hi", "x1n_lo", "x1n_hi", "sn_lo", "sn_hi")  # per cell, over its items
+PIECE = ("cell", "case", "mag_hi", "gain_hi", "S_lo", "S_hi", "r2_lo", "r2_hi", "s_lo", "s_hi")  # per kept item, for (4.5)
 PARALLEL_CELLS = 20_000  # kept cells from which the enclosures run on a thread per core
 
 
@@ -107,6 +110,10 @@ class Box:
                 raise Failed(f"{name}: a barrier line has a slope k < 0 or NaN, a direction d other than +-1 or an anchor not below 1e6")
             if not np.all(np.abs(side["base"][held]) < 1e6):
                 raise Failed(f"{name}: a barrier line has a base that is not a finite number below 1e6")
+        if claim.adaptive:  # (4.5): the command's bounds on UP samples and per column on DOWN samples
+            self.v_up, self.v_down = float(box["v_up"]), get("v_down").astype(float)
+            if self.v_down.shape != (n1,) or not (0 <= self.v_up < np.inf and np.all((self.v_down >= 0) & (self.v_down < np.inf))):
+                raise Failed(f"{name}: the command's bounds of (4.5) (v_up and v_down per column) are not finite numbers >= 0")
         band, b1 = claim.band, claim.b1
         if not (self.e1[0] <= -b1 and self.e1[-1] >= b1 and self.es[0] <= -band and self.es[-1] >= band):
             raise Failed(
@@ -188,7 +195,10 @@ class Box:
             up_case = case > 0
             t1, t2 = cl.theta
             mag_lo = np.where(up_case, dn(dn(t1 * K_in[0]) * dn(1 - cl.gain_rtol)), dn(dn(t2 * K_in[1]) * dn(1 - cl.gain_rtol)))
-            mag_hi = np.where(up_case, up(up(t1 * K_out[0]) * up(1 + cl.gain_rtol)), up(up(t2 * K_out[1]) * up(1 + cl.gain_rtol)))
+            mag_hi = gain_hi = np.where(up_case, up(up(t1 * K_out[0]) * up(1 + cl.gain_rtol)), up(up(t2 * K_out[1]) * up(1 + cl.gain_rtol)))
+            if cl.adaptive:  # (4.5) raises the command up to the file's bounds (proven in ``commands``), never below the gains
+                bound = np.where(up_case, self.v_up, self.v_down[it["cell"] // (len(self.es) - 1)])
+                mag_hi = np.where(case == 0, mag_hi, np.maximum(mag_hi, bound))
             gains_ok = (case == 0) | (in_ok & (mag_lo > 0) & np.isfinite(mag_lo) & np.isfinite(mag_hi) & (mag_hi >= mag_lo))
             a, b = np.maximum(mag_lo, it["v_a"]), np.minimum(mag_hi, it["v_b"])
             in_piece = (case == 0) | ~gains_ok | (a <= b)
@@ -206,6 +216,7 @@ class Box:
             "gains_ok": gains_ok,
             "mag_lo": a,
             "mag_hi": b,
+            "gain_hi": gain_hi,
             "S_lo": S[0],
             "S_hi": S[1],
             "s_lo": np.maximum(_s_of(c, lo[0], lo[1], dn), it["sa"]),
@@ -251,16 +262,14 @@ class Box:
         n = len(self.e1) - 1
         ns = len(self.es) - 1
         H = {k: np.full(n * ns, np.inf if k.endswith("_lo") else -np.inf) for k in HULL}  # empty hulls
+        pieces = []
         dt, band = self.claim.dt, self.claim.band
         todo = self.items(cells)
         for depth in range(DEPTH + 1):
             out = self.period(todo)
-            width = out["mag_hi"] - out["mag_lo"]
-            wide = out["valid"] & out["gains_ok"] & (todo["case"] != 0) & np.isfinite(width) & (width > U_PIECE)
+            wide, rows, a, b = _command_cuts(out, todo["case"], self.claim.adaptive)
             parts = [({k: v[~wide & out["valid"]] for k, v in todo.items()}, {k: v[~wide & out["valid"]] for k, v in out.items()})]
             if wide.any():
-                w = np.flatnonzero(wide)
-                rows, a, b = _pieces(w, out["mag_lo"][w], out["mag_hi"][w], U_PIECE)
                 sub = {k: v[rows] for k, v in todo.items()}
                 sub["v_a"], sub["v_b"] = a, b
                 o2 = self.period(sub)
@@ -284,6 +293,8 @@ class Box:
             keep = ~bad & ~loose
             for key in HULL:
                 (np.minimum if key.endswith("_lo") else np.maximum).at(H[key], it["cell"][keep], (nxt if key in nxt else o)[key][keep])
+            if self.claim.adaptive:
+                pieces.append({k: (it if k in it else o)[k][keep & (it["case"] != 0)] for k in PIECE})
             stuck = bad & ~splittable
             if stuck.any():
                 j = int(np.flatnonzero(stuck)[0])
@@ -302,7 +313,7 @@ class Box:
             if not (bad | loose).any():
                 break
             todo = _halve({k: v[bad | loose] for k, v in it.items()}, self.claim)
-        return {k: v.reshape(n, ns) for k, v in H.items()}
+        return {k: v.reshape(n, ns) for k, v in H.items()}, _joined(pieces)
 
     def _hulls(self, cells):
         """``images`` of the cells, in parts on every core (each part alone, then their hulls)."""
@@ -311,7 +322,36 @@ class Box:
             return self.images(cells)
         with concurrent.futures.ThreadPoolExecutor(workers) as pool:  # NumPy's loops run without the GIL
             parts = list(pool.map(self.images, np.array_split(cells, 2 * workers)))
-        return {k: (np.minimum if k.endswith("_lo") else np.maximum).reduce([p[k] for p in parts]) for k in parts[0]}
+        hulls = {k: (np.minimum if k.endswith("_lo") else np.maximum).reduce([p[0][k] for p in parts]) for k in parts[0][0]}
+        return hulls, _joined([p[1] for p in parts])
+
+    def commands(self, pieces):
+        """(4.5): the file's v_down and v_up bound every command after entering (``adaptive``,
+        from the kept items ``pieces``; part of check 2)."""
+        cl, ns = self.claim, len(self.es) - 1
+        ups, downs = pieces["case"] > 0, pieces["case"] < 0
+        if downs.any():
+            col = pieces["cell"][downs] // ns
+            falling = {
+                "col": col,
+                "mag": pieces["mag_hi"][downs],
+                "rate": -pieces["S_hi"][downs],
+                "r2": np.maximum(np.abs(pieces["r2_lo"][downs]), np.abs(pieces["r2_hi"][downs])),
+                "gain": pieces["gain_hi"][downs],
+            }
+            drop = float(up(cl.band - min(0.0, float(pieces["s_lo"][downs].min()))))  # from the band's top to the lowest DOWN sample
+            need = down_bounds(cl.observer, falling, len(self.e1) - 1, float(np.min(dn(np.diff(self.e1)))), cl.dt, drop)
+            short = np.flatnonzero(np.isin(np.arange(len(need)), col) & ~(need <= self.v_down))
+            if short.size:
+                i = int(short[0])
+                raise Failed(
+                    f"{self.name}: column {i}'s DOWN command bound v_down = {self.v_down[i]:.6g} is below the {need[i]:.6g} "
+                    f"the streak lemma of (4.5) proves there (check 2)"
+                )
+        rising = {k: pieces[key][ups] for k, key in (("gain", "gain_hi"), ("mag", "mag_hi"), ("rate", "S_lo"), ("s_hi", "s_hi"))}
+        need = up_bound(cl.observer, cl.gain_rtol, rising, cl.band, cl.dt)
+        if not need <= self.v_up:
+            raise Failed(f"{self.name}: the UP command's bound v_up = {self.v_up:.6g} is below the {need:.6g} (4.5) proves (check 2)")
 
     # ------------------------------------------------------------------ the invariant on the grid
 
@@ -343,7 +383,9 @@ class Box:
         """Checks 1-4 on this box; returns the number of kept cells."""
         cl, dt = self.claim, self.claim.dt
         n1, ns = self.kept.shape
-        H = self._hulls(np.flatnonzero(self.kept.reshape(-1)))
+        H, pieces = self._hulls(np.flatnonzero(self.kept.reshape(-1)))
+        if cl.adaptive:
+            self.commands(pieces)
         live = self.kept & np.isfinite(H["sn_lo"])
         cols = np.arange(n1)
         ends = [self.line(side, cols, self.e1[:-1]) for side in (1, -1)] + [self.line(side, cols, self.e1[1:]) for side in (1, -1)]
@@ -447,6 +489,27 @@ class Box:
             eps = up(eps + up(c[ch] * np.maximum.reduce(widths)))
         s_abs = np.where((sa <= 0) & (sb >= 0), 0.0, np.minimum(np.abs(sa), np.abs(sb)))
         return ((s_abs <= eps) & (x1a <= cl.b1) & (x1b >= -cl.b1)).reshape(n1, ns)
+
+
+def _command_cuts(out, case, adaptive: bool):
+    """The UP/DOWN items whose command range |v| in [mag_lo, mag_hi] is cut, and its pieces (row,
+    v_a, v_b): at most U_PIECE wide, and for (4.5) a DOWN range split where the gains' own range
+    ends, so that the observer's raise beyond theta K is pieces of its own (the least |v| bounds
+    sup s' of a DOWN item)."""
+    lo, hi, gain = out["mag_lo"], out["mag_hi"], out["gain_hi"]
+    some = out["valid"] & out["gains_ok"] & (case != 0) & np.isfinite(hi - lo)
+    mid = np.where(adaptive & some & (case < 0) & (lo < gain) & (gain < hi), gain, hi)
+    wide = some & ((mid < hi) | (hi - lo > U_PIECE))
+    w = np.flatnonzero(wide)
+    raised = w[mid[w] < hi[w]]
+    cuts = [_pieces(w, lo[w], mid[w], U_PIECE), _pieces(raised, mid[raised], hi[raised], RAISE_PIECE)]
+    return (wide, *(np.concatenate(part) for part in zip(*cuts)))
+
+
+def _joined(parts):
+    """One dict of arrays from those of a list (None for none: a constant theta collects none)."""
+    parts = [p for p in parts if p is not None]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else None
 
 
 def _halve(it, claim):

@@ -1,16 +1,18 @@
 """The paper's closed loop as the checker knows it, written from the paper, not from sandwich_jax:
 the Section 5 robot (h of (2.1)), the controller's box Q(y) (3.6) and its width eps(y)
-(3.9)-(3.11), the gains of Theorem 3 (3.12)-(3.15) and Theorem 4 (4.4) with a constant theta,
-and the actuators' input sets (2.3) dead zone, (2.4) backlash.
+(3.9)-(3.11), the gains of Theorem 3 (3.12)-(3.15) and Theorem 4 (4.4) (theta constant, or the
+backlash's adaptive theta of (4.5): ``adaptive``), and the actuators' input sets (2.3) dead zone,
+(2.4) backlash.
 
-A ``Claim`` is read from the certificate's inputs; anything else (another plant, the adaptive
-theta of (4.5), the as-printed gain (4.4b)) raises ``CannotCheck``.
+A ``Claim`` is read from the certificate's inputs; anything else (another plant, the as-printed
+gain (4.4b)) raises ``CannotCheck``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .adaptive import observer
 from .arith import OUT, add, cos, dn, mag, mul, neg, point, sin, sqr, sub, up
 
 GAIN_RTOL, CASE_TOL = 3e-5, 1e-5  # the float32 law against the real one: measured (docs/design.md section 8)
@@ -42,9 +44,10 @@ class Claim:
             raise CannotCheck(f"the plant {inputs['plant']!r}: this checker has the equations of the Section 5 robot only")
         if inputs["actuator"] not in ("deadzone", "backlash"):
             raise CannotCheck(f"the actuator {inputs['actuator']!r}: this checker has the dead zone (2.3) and the backlash (2.4)")
-        if ctrl["theta_rule"] != "constant":
+        self.adaptive = ctrl["theta_rule"] == "adaptive"
+        if not (ctrl["theta_rule"] == "constant" or (self.adaptive and inputs["actuator"] == "backlash")):
             raise CannotCheck(
-                "the adaptive theta of (4.5): its DOWN command bounds per column rest on a lemma this checker does not re-prove yet"
+                f"the theta rule {ctrl['theta_rule']!r} of the {inputs['actuator']}: this checker has a constant theta and the backlash's adaptive (4.5)"
             )
         if ctrl["gain"] != "derived":
             raise CannotCheck(f"the gain rule {ctrl['gain']!r}: this checker has the derived gains of (3.15)/(4.4) only")
@@ -72,6 +75,7 @@ class Claim:
             if not (np.all(rad >= 0) and np.all(np.abs(lo - (nom - rad)) <= err) and np.all(np.abs(hi - (nom + rad)) <= err)):
                 raise Failed(f"the design set of {k} is not nominal +- radius with radius >= 0 (check 0)")
         check_signs(inputs["actuator"], {k: v for k, v in self.design.items()}, "the design")
+        self.observer = observer(self.design) if self.adaptive else None
         if not (self.dt > 0 and all(v > 0 for v in self.c) and self.eta > 0 and np.all(self.m_r > 0) and np.all(self.m_l > 0)):
             raise ValueError("dt, c, eta and the sensor slopes must be > 0")
         self.allow = self._allowances()

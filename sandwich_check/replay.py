@@ -1,7 +1,8 @@
 """A margin's counterexample replayed in float64 with the checker's own loop: the sensors' dead
-zones (2.2), the controller's box Q(y) (3.6, ``Claim.x_end``) and its bounds s_min, s_max (3.9), Theorem 3's law
-(3.15) with a constant theta, the actuator's dead zone (2.3) and RK4 with substeps over each
-period of the Section 5 robot (2.1). Check 6 of ``sandwich_check``."""
+zones (2.2), the controller's box Q(y) (3.6, ``Claim.x_end``) and its bounds s_min, s_max (3.9),
+the law of Theorem 3 (3.15) or Theorem 4 (4.4) (theta constant or raised by the engagement
+observer of (4.5)), the actuator's dead zone (2.3) or sampled backlash (2.4) from u = 0, and RK4
+with substeps over each period of the Section 5 robot (2.1). Check 6 of ``sandwich_check``."""
 
 from __future__ import annotations
 
@@ -22,8 +23,6 @@ def _phi(x, m_r, m_l, b_r, b_l):
 def replay(claim: Claim, margin: dict) -> str:
     """Where the counterexample leaves the band, in words; ``Failed`` if it does not or if its
     parameters or x0 are outside the claim's sets at its knob value."""
-    if claim.inputs["actuator"] != "deadzone":
-        raise CannotCheck("the replay of a counterexample covers the dead zone's memoryless law (Theorem 3) only")
     cex, knob = margin["counterexample"], margin["knob"]
     value, dt = float(margin["upper"]), float(cex["dt"])  # the smallest knob value falsified: this one
     if claim.inputs["spreads"]:
@@ -55,17 +54,29 @@ def replay(claim: Claim, margin: dict) -> str:
     b_r, b_l = np.array([p["b_r1"], p["b_r2"]]), np.array([p["b_l1"], p["b_l2"]])
     c = np.asarray(claim.c)
     t1, t2 = claim.theta
+    backlash = claim.inputs["actuator"] == "backlash"
+    if backlash:  # the gap d = c_r - c_l of the design sets, for the observer of (4.5)
+        (cr_lo, cr_hi), (cl_lo, cl_hi) = claim.design["c_r"], claim.design["c_l"]
+        d_min, d_max = float(cr_lo - cl_hi), float(cr_hi - cl_lo)
 
-    def law(x):
+    def law(x, w):
+        """(v, the observer's [wlo, whi] after it, eps(y) = s_max - s_min) at the state x."""
         y = _phi(x, claim.m_r, claim.m_l, b_r, b_l)
         cls = np.sign(y)
         lo = np.array([claim.x_end(y[ch : ch + 1], cls[ch : ch + 1], 0, OUT, ch)[0] for ch in (0, 1)])  # Q(y) (3.6)
         hi = np.array([claim.x_end(y[ch : ch + 1], cls[ch : ch + 1], 1, OUT, ch)[0] for ch in (0, 1)])
         s_min, s_max = c @ lo, c @ hi
-        K_r, K_l = claim.gains(lo[None, :], hi[None, :], OUT)
-        v = t1 * K_r[0] if s_max < 0 else (-t2 * K_l[0] if s_min > 0 else 0.0)
-        u = p["mu_r"] * (v - p["beta_r"]) if v >= p["beta_r"] else (p["mu_l"] * (v + p["beta_l"]) if v <= -p["beta_l"] else 0.0)
-        return u, s_max - s_min
+        K_r, K_l = (float(K[0]) for K in claim.gains(lo[None, :], hi[None, :], OUT))
+        th1, th2 = (max(t1, w[1] / K_r), max(t2, -(w[0] - d_max) / K_l)) if claim.adaptive else (t1, t2)
+        v = th1 * K_r if s_max < 0 else (-th2 * K_l if s_min > 0 else 0.0)
+        if backlash:
+            w = (min(max(w[0], v), v + d_min), min(max(w[1], v), v + d_max))
+        return v, w, s_max - s_min
+
+    def actuate(v, u_prev):
+        if backlash:  # (2.4): the play operator
+            return min(max(u_prev, p["nu"] * (v - p["c_r"])), p["nu"] * (v - p["c_l"]))
+        return p["mu_r"] * (v - p["beta_r"]) if v >= p["beta_r"] else (p["mu_l"] * (v + p["beta_l"]) if v <= -p["beta_l"] else 0.0)
 
     def f(x, u):
         return np.array([x[1], -p["a1"] * x[1] + p["a2"] * x[1] ** 2 * math.cos(x[0]) - p["a3"] * math.sin(x[0]) + u])
@@ -73,11 +84,13 @@ def replay(claim: Claim, margin: dict) -> str:
     x = np.asarray(cex["x0"], float)
     n_sub, band = int(cex["substeps"]), claim.band
     steps = int(round(float(cex.get("t_final", (cex["sample"] + 1) * dt)) / dt))
-    u, eps = law(x)
+    w = tuple(float(v) for v in claim.design["c_r"]) if backlash else None  # w_0 in [c_r^min, c_r^max]
+    u, eps = 0.0, law(x, w)[2]
     if not (abs(float(c @ x)) <= eps and abs(x[0]) <= claim.b1):
         raise Failed(f"the counterexample's x0 = {list(x)} is not in X0 (|s(x0)| <= eps(y(x0)), |x1| <= {claim.b1:.6g}) (check 6)")
     for k in range(steps + 1):
-        u, _ = law(x)
+        v, w, _ = law(x, w)
+        u = actuate(v, u)
         s = float(c @ x)
         if abs(s) > band * (1 + EXCESS):
             return f"the counterexample leaves the band at sample {k} (|s| = {abs(s):.6g} > {band:.6g}; recorded: sample {cex['sample']})"

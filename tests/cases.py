@@ -36,3 +36,54 @@ def mutant(fn, old: str, new: str):
     space = dict(vars(inspect.getmodule(fn)))
     exec(src.replace(old, new), space)
     return space[fn.__name__]
+
+
+# ------------------------------------------------------------------ the adaptive DOWN command (4.5) per column
+
+
+def streak_reference(dt, pieces, drop, base, delta, n, width):
+    """The per-column bound of the DOWN command by its definition, streak length by streak
+    length: a streak of j earlier DOWN samples ending in column i lies within j Ts sup|x2| of it
+    (the columns i - h .. i + h), its m-th sample commands |v| >= m delta and lowers s by at least
+    Ts times the least rate of the window's pieces reaching m delta, and it exists only if no
+    prefix has fallen by more than ``drop``; its command is at most the window's largest gain (or
+    ``base``) plus j delta."""
+    reach = dt * pieces["r2"].max()
+    need = np.full(n, -np.inf)
+    for i in range(n):
+        for j in range(0, 10_000):
+            h = 0 if j == 0 else int(np.ceil(j * reach / width))
+            win = np.abs(pieces["col"] - i) <= h
+            rates = [pieces["rate"][win & (pieces["mag"] >= m * delta)] for m in range(j)]
+            falls = np.cumsum([dt * r.min() if len(r) else np.inf for r in rates])
+            if np.all(falls <= drop):
+                need[i] = max(need[i], max(base, pieces["gain"][win].max(initial=-np.inf)) + j * delta)
+            if h > n and not np.all(falls <= drop):  # the window holds every column: no longer streak
+                break
+    return need
+
+
+def random_down_pieces(rng, n):
+    m = 40
+    rate = np.where(rng.random(m) < 0.3, rng.uniform(-0.01, 0.02, m), rng.uniform(0.05, 2.0, m))
+    return {
+        "col": rng.integers(0, n, m),
+        "mag": rng.uniform(0.1, 3.0, m),
+        "rate": rate,
+        "gain": rng.uniform(0.1, 1.5, m),
+        "r2": rng.uniform(0.0, rng.uniform(5.0, 60.0), m),
+        "s_lo": np.zeros(m),
+    }
+
+
+def streak_misses(bounds, cases=40):
+    """Random pieces on 8 columns of width 1 (Ts 0.01, delta 0.05): in how many cases ``bounds``
+    (the signature of ``streak_reference``) differs from the definition. The caller sets the
+    controller's float32 allowance to zero."""
+    rng = np.random.default_rng(7)
+    differ = 0
+    for _ in range(cases):
+        pieces, drop, base = random_down_pieces(rng, 8), float(rng.uniform(0.002, 0.05)), float(rng.uniform(0.0, 1.0))
+        got = bounds(0.01, pieces, drop, base, 0.05, 8, 1.0)
+        differ += not np.allclose(got, streak_reference(0.01, pieces, drop, base, 0.05, 8, 1.0), rtol=1e-12)
+    return differ

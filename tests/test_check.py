@@ -18,10 +18,11 @@ from pathlib import Path
 import mpmath
 import numpy as np
 import pytest
+from cases import mutant, streak_misses
 
 import sandwich_check
 import sandwich_jax as sj
-from sandwich_check import arith
+from sandwich_check import adaptive, arith, layer
 from sandwich_check.layer import Box
 from sandwich_check.model import Claim
 from sandwich_jax import _reach as R
@@ -29,6 +30,7 @@ from sandwich_jax._certfile import digest, write_bound
 
 ROOT = Path(__file__).resolve().parent.parent
 MARGIN = ROOT / "results" / "margin" / "deadzone_spread" / "summary.json"
+ADAPTIVE = ROOT / "results" / "margin" / "backlash_dt"  # the adaptive theta (4.5), checked in seconds
 
 
 @pytest.fixture(scope="module")
@@ -74,20 +76,84 @@ def _box(folder):
     return Box(Claim(doc["inputs"]), doc["boxes"][0], dict(np.load(folder / "certificate.npz")), "box")
 
 
-def test_the_checker_holds_on_the_provers_certificates(folder, tmp_path):
+def test_the_checker_holds_on_the_provers_certificates(folder, tmp_path, monkeypatch):
     """Every certificate made here checks as holding: the dead zone, and the backlash with a
-    constant theta; the adaptive backlash (4.5) (the committed margin's, made by the same prover)
-    is "cannot check", never "holds"."""
+    constant theta; and the committed backlash margin over the period, whose adaptive theta (4.5)
+    has its command bounds re-proven and whose counterexample replays with the backlash's memory."""
     v = sj.check_certificate(folder)
     assert v.holds and v.message.startswith("holds: ") and "1 box(es)" in v.message, v.message
     assert f"{int(np.load(folder / 'certificate.npz')['box0_kept'].sum())} kept cells" in v.message
+    monkeypatch.setattr(layer, "PARALLEL_CELLS", 0)  # the cells in parts on every core, as for a large file
+    assert sandwich_check.check(folder).message.split(" (")[0] == v.message.split(" (")[0]
+    monkeypatch.undo()
     sj.certify_layer(sj.paper_scenario("backlash", theta_rule="constant"), dt=1e-3, spread=1.0).save(tmp_path / "constant")
     v = sandwich_check.check(tmp_path / "constant")
     assert v.holds, v.message
-    adaptive = ROOT / "results" / "margin" / "backlash_spread"
-    assert json.loads((adaptive / "certificate.json").read_text())["inputs"]["controller"]["theta_rule"] == "adaptive"
-    v = sandwich_check.check(adaptive)
-    assert not v.holds and v.message.startswith("cannot check: the adaptive theta of (4.5)"), v.message
+    assert json.loads((ADAPTIVE / "certificate.json").read_text())["inputs"]["controller"]["theta_rule"] == "adaptive"
+    v = sandwich_check.check(ADAPTIVE)
+    assert v.holds and "the counterexample leaves the band" in v.message, v.message
+
+
+def _commands_edited(tmp_path, name, f):
+    """The committed adaptive backlash margin's file with its command bounds (4.5) edited by f."""
+    if name == "v_down":
+        return _edit(ADAPTIVE, tmp_path / name, arrays_edit=lambda arrays, doc: arrays.update(box0_v_down=f(arrays["box0_v_down"])))
+    return _edit(ADAPTIVE, tmp_path / name, doc_edit=lambda doc: doc["boxes"][0].update(v_up=f(doc["boxes"][0]["v_up"])))
+
+
+def test_a_down_command_bound_lowered_is_rejected_by_the_streak_lemma(tmp_path):
+    """3% off every column's DOWN bound: some column's streaks (4.5) may command more."""
+    v = sandwich_check.check(_commands_edited(tmp_path, "v_down", lambda a: 0.97 * a))
+    assert not v.holds and re.search(r"column \d+'s DOWN command bound v_down = .* the streak lemma of \(4.5\) .*\(check 2\)", v.message), (
+        v.message
+    )
+
+
+@pytest.mark.slow  # fast twins: the UP lemma on pieces below, the DOWN bound's edit above
+def test_an_up_command_bound_below_the_layers_gains_is_rejected(tmp_path):
+    """v_up 10% lower: below theta1 K_r of the kept UP cells. 1% lower still holds: the prover's
+    v_up is the gains' sup over the whole region, the layer's are lower."""
+    v = sandwich_check.check(_commands_edited(tmp_path, "v_up", lambda a: 0.9 * a))
+    assert not v.holds and "the UP command's bound v_up" in v.message and "(check 2)" in v.message, v.message
+    assert sandwich_check.check(_commands_edited(tmp_path, "v_up_1", lambda a: 0.99 * a)).holds
+
+
+def _checker_streak(dt, pieces, drop, base, delta, n, width):
+    return adaptive.down_bounds({"first": base, "delta": (delta, delta), "w0": 0.0}, pieces, n, width, dt, drop)
+
+
+def test_the_checkers_streak_lemma_equals_its_definition(monkeypatch):
+    """The checker's own DOWN bound per column (4.5) against the lemma's definition, streak length
+    by streak length (tests/cases.py), on random pieces (the float32 allowance set to zero)."""
+    monkeypatch.setattr(adaptive, "OBSERVER_ULPS", 0)
+    assert streak_misses(_checker_streak) == 0
+
+
+@pytest.mark.parametrize(
+    "fn, old, new",
+    [
+        ("down_bounds", "math.floor(dn(dn(h * width) / reach))", "math.floor(dn(dn(2 * h * width) / reach))"),  # x1 moves half as far
+        ("down_bounds", "up(gain_w + up(j * d_hi))", "up(gain + up(j * d_hi))"),  # the column's own gains only
+        ("_longest", "fall <= drop], axis=1)", "fall <= 0.5 * drop], axis=1)"),  # s falls by half of what it can
+    ],
+)
+def test_mutants_of_the_checkers_streak_lemma_disagree_with_its_definition(monkeypatch, fn, old, new):
+    monkeypatch.setattr(adaptive, "OBSERVER_ULPS", 0)
+    monkeypatch.setattr(adaptive, fn, mutant(getattr(adaptive, fn), old, new))
+    assert streak_misses(_checker_streak) > 0
+
+
+def test_the_up_bound_of_the_adaptive_law_needs_a_rising_s_where_the_drift_may_act():
+    """(4.5) UP: with no item reaching the gains' top, the bound is that top; an item there whose
+    s' may be <= 0 leaves the float32 drift of whi unbounded (inf); a slower rise, a larger bound."""
+    obs = adaptive.observer({"c_r": (0.085, 0.115), "c_l": (-0.115, -0.085)})
+    assert obs["w0"] == pytest.approx(0.23) and obs["first"] == pytest.approx(0.23) and obs["delta"][0] <= 0.06 <= obs["delta"][1]
+    pieces = lambda rate, mag: {"gain": np.array([2.0, 1.0]), "mag": np.array(mag), "rate": np.array(rate), "s_hi": np.array([0.0, 0.0])}
+    top = 2.0
+    assert adaptive.up_bound(obs, 3e-5, pieces([-1.0, -1.0], [1.9, 1.0]), 0.37, 1e-3) == top
+    assert adaptive.up_bound(obs, 3e-5, pieces([0.0, 5.0], [2.0, 1.0]), 0.37, 1e-3) == math.inf
+    fast, slow = (adaptive.up_bound(obs, 3e-5, pieces([r, -1.0], [2.5, 1.0]), 0.37, 1e-3) for r in (5.0, 0.05))
+    assert top < fast < slow < top * (1 + 7400 * 2.0**-22 * 1.01)  # 7,400 samples at most, each 2^-22 of drift
 
 
 def test_the_file_holds_the_claims_inputs_and_only_a_certified_layer_certificate_has_one(made):
@@ -519,10 +585,10 @@ def test_the_committed_certificate_files_are_whole_and_their_boxes_cover_p(path)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path", [p for p in COMMITTED if "deadzone" in p.parent.name], ids=lambda p: p.parent.name)
-def test_the_committed_dead_zone_margins_check_in_full(path):
-    """The fast twin: test_the_checker_holds_on_the_provers_certificates (the same checks on a
-    certificate made in the test)."""
+@pytest.mark.parametrize("path", COMMITTED, ids=[p.parent.name for p in COMMITTED])
+def test_the_committed_margins_check_in_full(path):
+    """The fast twin: test_the_checker_holds_on_the_provers_certificates (the same checks on
+    certificates made in the test and on the committed backlash margin over dt)."""
     v = sandwich_check.check(path.parent)
     assert v.holds and "the counterexample leaves the band" in v.message, v.message
 

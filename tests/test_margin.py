@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from cases import mutant
+from cases import mutant, streak_misses
 from reference import simulate_reference
 
 import sandwich_jax as sj
@@ -763,52 +763,11 @@ def test_an_undecided_layer_certificate_says_where_its_image_leaves():
 # ------------------------------------------------------------------ the adaptive DOWN command (4.5) per column
 
 
-def _streak_reference(dt, pieces, drop, base, delta, n, width):
-    """The per-column bound of the DOWN command by its definition, streak length by streak
-    length: a streak of j earlier DOWN samples ending in column i lies within j Ts sup|x2| of it
-    (the columns i - h .. i + h), its m-th sample commands |v| >= m delta and lowers s by at least
-    Ts times the least rate of the window's pieces reaching m delta, and it exists only if no
-    prefix has fallen by more than ``drop``; its command is at most the window's largest gain (or
-    ``base``) plus j delta."""
-    reach = dt * pieces["r2"].max()
-    need = np.full(n, -np.inf)
-    for i in range(n):
-        for j in range(0, 10_000):
-            h = 0 if j == 0 else int(np.ceil(j * reach / width))
-            win = np.abs(pieces["col"] - i) <= h
-            rates = [pieces["rate"][win & (pieces["mag"] >= m * delta)] for m in range(j)]
-            falls = np.cumsum([dt * r.min() if len(r) else np.inf for r in rates])
-            if np.all(falls <= drop):
-                need[i] = max(need[i], max(base, pieces["gain"][win].max(initial=-np.inf)) + j * delta)
-            if h > n and not np.all(falls <= drop):  # the window holds every column: no longer streak
-                break
-    return need
-
-
-def _random_pieces(rng, n):
-    m = 40
-    rate = np.where(rng.random(m) < 0.3, rng.uniform(-0.01, 0.02, m), rng.uniform(0.05, 2.0, m))
-    return {
-        "col": rng.integers(0, n, m),
-        "mag": rng.uniform(0.1, 3.0, m),
-        "rate": rate,
-        "gain": rng.uniform(0.1, 1.5, m),
-        "r2": rng.uniform(0.0, rng.uniform(5.0, 60.0), m),
-        "s_lo": np.zeros(m),
-    }
-
-
 def _streak_misses(monkeypatch, bounds, cases=40):
     """Random pieces on 8 columns of width 1 (Ts 0.01, delta 0.05): how many cases ``bounds``
     differs from the definition (the controller's float32 allowance set to zero)."""
     monkeypatch.setattr(C, "OBSERVER_ULPS", 0)
-    rng = np.random.default_rng(7)
-    differ = 0
-    for _ in range(cases):
-        pieces, drop, base = _random_pieces(rng, 8), float(rng.uniform(0.002, 0.05)), float(rng.uniform(0.0, 1.0))
-        got = bounds(0.01, pieces, drop, base, 0.05, 8, 1.0)
-        differ += not np.allclose(got, _streak_reference(0.01, pieces, drop, base, 0.05, 8, 1.0), rtol=1e-12)
-    return differ
+    return streak_misses(bounds, cases)
 
 
 def test_the_down_streak_bound_per_column_equals_its_definition(monkeypatch):
