@@ -12,8 +12,9 @@ arithmetic and checks, cell by cell:
 3. the lines' lemma: a sample of a kept cell within a line stays within it at the next sample,
    min(0, s_top - min L) + Ts (sup S - k inf d x2) <= 0 (upper; the lower one mirrored), with
    S = s' (2.5) over the period and x1 moving by Ts x2;
-4. every image: its s range cut to its own column's lines lies within the lines of each other
-   column it reaches, and every cell it meets there within those lines is kept.
+4. every image: in each other column it reaches, its s range cut to its own column's lines over
+   the part of its x1 range in that column lies within that column's lines, and every cell it
+   meets there within those lines is kept.
 
 The enclosure of a kept cell (the items: sign classes of y per channel, y pieces, the law's three
 cases, pieces of the held command): the controller's boxes Q(y) over the y piece (outer hull,
@@ -438,10 +439,7 @@ class Box:
         src = np.flatnonzero(live.reshape(-1))
         si = src // ns
         a, b = H["x1n_lo"].reshape(-1)[src], H["x1n_hi"].reshape(-1)[src]
-        s_hi = np.minimum(H["sn_hi"].reshape(-1)[src], np.maximum(self.line(1, si, a)[1], self.line(1, si, b)[1]))
-        s_lo = np.maximum(H["sn_lo"].reshape(-1)[src], np.minimum(self.line(-1, si, a)[0], self.line(-1, si, b)[0]))
-        some = ~(s_lo > s_hi)
-        src, si, a, b, s_lo, s_hi = src[some], si[some], a[some], b[some], s_lo[some], s_hi[some]
+        sn_lo, sn_hi = H["sn_lo"].reshape(-1)[src], H["sn_hi"].reshape(-1)[src]
         c0 = np.searchsorted(self.e1[1:], a, "left")  # the first column whose right edge is >= a
         c1 = np.searchsorted(self.e1[:-1], b, "right") - 1
         missing = np.concatenate([np.zeros((n1, 1), int), np.cumsum(~self.kept, axis=1)], axis=1)
@@ -449,6 +447,11 @@ class Box:
             j = c0 + off
             on = j <= c1
             jj = np.where(on, j, 0)
+            # the part of the image in column jj, its s cut to its own column's lines there (linear in x1: their ends)
+            xa, xb = np.maximum(a, self.e1[jj]), np.minimum(b, self.e1[jj + 1])
+            s_hi = np.minimum(sn_hi, np.maximum(self.line(1, si, xa)[1], self.line(1, si, xb)[1]))
+            s_lo = np.maximum(sn_lo, np.minimum(self.line(-1, si, xa)[0], self.line(-1, si, xb)[0]))
+            on &= ~(s_lo > s_hi)
             other = on & (jj != si)
             bad_entry = other & ~((s_hi <= up_min[jj]) & (s_lo >= lo_max[jj]))
             if bad_entry.any():

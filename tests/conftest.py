@@ -6,6 +6,9 @@ JAX_COMPILATION_CACHE_DIR, so a program that two tests (or two scripts) compile 
 once. The cache holds executables only, so a hit runs the same program as a fresh compile. It is
 removed at the end; a JAX_COMPILATION_CACHE_DIR set by the caller is used and kept.
 
+SANDWICH_CHECK_EVERY=log.jsonl runs every certified layer certificate a test makes through the
+independent checker (tests/check_every.py).
+
 Hypothesis runs derandomized by default, so a CI run is reproducible; HYPOTHESIS_PROFILE=explore
 draws new random examples (and more of them) on every run.
 """
@@ -30,6 +33,11 @@ else:
     _OWN_CACHE = None
 
 import sandwich_jax  # noqa: F401  (device setup before any JAX computation)
+
+if os.environ.get("SANDWICH_CHECK_EVERY"):  # every certified layer certificate through the checker (tests/check_every.py)
+    import check_every
+
+    check_every.install(Path(os.environ["SANDWICH_CHECK_EVERY"]).resolve())
 
 settings.register_profile("default", max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("explore", max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])

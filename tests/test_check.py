@@ -566,13 +566,15 @@ def test_interval_sin_and_cos_enclose_outward_and_lie_inside_inward(name):
         assert math.isnan(inn[0][i]) or (true_lo <= inn[0][i] <= inn[1][i] <= true_hi), (lo[i], hi[i])
 
 
-COMMITTED = sorted((ROOT / "results" / "margin").glob("*/certificate.json"))
+COMMITTED = sorted((ROOT / "results").glob("margin/*/certificate.json")) + sorted(
+    (ROOT / "results").glob("probability/*/bound_*/certificate.json")
+)
 
 
-@pytest.mark.parametrize("path", COMMITTED, ids=[p.parent.name for p in COMMITTED])
+@pytest.mark.parametrize("path", COMMITTED, ids=[f"{p.parent.parent.name}/{p.parent.name}" for p in COMMITTED])
 def test_the_committed_certificate_files_are_whole_and_their_boxes_cover_p(path):
-    """Every committed margin folder's file: its hashes match, its boxes cover P (check 5 alone,
-    fast); the full check of the dead zone's is the slow test below."""
+    """Every committed certificate file (margins and probability bounds): its hashes match, its
+    boxes cover P (check 5 alone, fast); the full checks are the slow test below."""
     doc = json.loads(path.read_text())
     assert doc["sha256"] == digest(doc)
     assert doc["files"]["certificate.npz"] == hashlib.sha256((path.parent / "certificate.npz").read_bytes()).hexdigest()
@@ -585,12 +587,14 @@ def test_the_committed_certificate_files_are_whole_and_their_boxes_cover_p(path)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path", COMMITTED, ids=[p.parent.name for p in COMMITTED])
-def test_the_committed_margins_check_in_full(path):
-    """The fast twin: test_the_checker_holds_on_the_provers_certificates (the same checks on
-    certificates made in the test and on the committed backlash margin over dt)."""
+@pytest.mark.parametrize("path", COMMITTED, ids=[f"{p.parent.parent.name}/{p.parent.name}" for p in COMMITTED])
+def test_the_committed_certificates_check_in_full(path):
+    """Every committed margin and probability bound (the backlash's bound at 1.3: 8 min). The fast
+    twins: test_the_checker_holds_on_the_provers_certificates (the same checks on certificates
+    made in the test and on the committed backlash margin over dt) and the probability bound's
+    test above."""
     v = sandwich_check.check(path.parent)
-    assert v.holds and "the counterexample leaves the band" in v.message, v.message
+    assert v.holds and ("the counterexample leaves the band" in v.message or "P(some x0 fails) <=" in v.message), v.message
 
 
 @pytest.mark.slow
