@@ -22,8 +22,8 @@ samples after entering (each sample lies in a kept item whose range holds its co
   bounds the rest of the run to N samples and |v| to V (1 + 2^-22)^(N + 1).
 - DOWN (the streak lemma): in a streak of DOWN samples 0..j, |v_m| >= |v_{m-1}| + delta >=
   m delta and |v_j| <= max(first, the streak's gains) + j delta (delta = d_max - d_min, first =
-  d_max - min(0, c_r^min); delta widened by OBSERVER_ULPS float32 ulps of the largest command per
-  sample). Sample m lies in a kept DOWN item holding |v_m|, so s falls over its period by at
+  d_max - min(0, c_r^min); delta and first widened by 3 OBSERVER_ULPS float32 ulps (2^-23 each)
+  of the largest command, the controller's rounding per sample). Sample m lies in a kept DOWN item holding |v_m|, so s falls over its period by at
   least Ts psi(m), psi the least rate (-sup s') of the items that reach m delta; s falls by at
   most band - (the lowest DOWN item's s) in a streak, which bounds j. The streak's samples lie
   within j Ts sup|x2| of its last one in x1: a window of columns around i bounds the streaks
@@ -39,7 +39,7 @@ import numpy as np
 from .arith import dn, up
 
 OBSERVER_ULPS = 8  # float32 roundings per DOWN sample (v + d_min, d_max - wlo, / K_l, * K_l), in ulps of the largest command, with room
-LEVELS_MAX = 1_000_000  # multiples of delta followed at most (beyond: no bound proven)
+LEVELS_MAX = 1_000_000  # multiples of delta, or samples of an UP run, followed at most (beyond: no bound proven)
 F32_ULP = 2.0**-23  # the largest relative spacing of float32 numbers
 
 
@@ -64,11 +64,11 @@ def up_bound(obs: dict, gain_rtol: float, pieces: dict, band: float, dt: float) 
     high = pieces["mag"] >= top * (1.0 - F32_ULP)
     if not high.any():
         return top
-    rate = float(np.min(pieces["rate"][high]))
-    if not rate > 0:
+    per = float(dn(dt * float(np.min(pieces["rate"][high]))))  # the least rise of s per sample
+    rise = float(up(max(0.0, float(np.max(pieces["s_hi"]))) + band))  # from above -band to the highest UP sample
+    if not (per > 0 and rise / per < LEVELS_MAX):
         return math.inf
-    rise = up(max(0.0, float(np.max(pieces["s_hi"]))) + band)  # from above -band to the highest UP sample
-    n = math.floor(up(rise / dn(dt * rate))) + 1
+    n = math.floor(up(rise / per)) + 1
     return top * math.exp((n + 1) * 2.0 * F32_ULP) * (1.0 + 1e-12)  # (1 + 2^-22)^(n+1) <= exp((n+1) 2^-22); exp's rounding in the slack
 
 
@@ -87,7 +87,7 @@ def down_bounds(obs: dict, pieces: dict, n: int, width: float, dt: float, drop: 
     at = np.full((n, int(level.max()) + 2), np.inf)
     np.minimum.at(at, (col, level), rate)
     psi = np.minimum.accumulate(at[:, ::-1], axis=1)[:, ::-1]  # psi[i, m]: the least rate in column i at m delta or beyond
-    gain = np.full(n, obs["first"])
+    gain = np.full(n, float(up(obs["first"] + err)))  # the first command's float32 rounding too
     np.maximum.at(gain, col, np.asarray(pieces["gain"], float))
     reach = float(up(dt * float(np.max(pieces["r2"]))))  # x1 moves at most this per period
     j_all = _longest(psi.min(axis=0, keepdims=True), dt, drop)[0]
@@ -99,7 +99,10 @@ def down_bounds(obs: dict, pieces: dict, n: int, width: float, dt: float, drop: 
                 w[h:] = pick(w[h:], own[:-h])  # column i - h
                 w[:-h] = pick(w[:-h], own[h:])  # column i + h
         whole = (np.arange(n) - h <= 0) & (np.arange(n) + h >= n - 1)
-        fits = math.inf if reach == 0 else (math.floor(dn(dn(h * width) / reach)) if math.isfinite(reach) else 0)
+        if reach == 0 or h == 0:  # a streak of j samples lies in its column (reach 0), or j = 0
+            fits = math.inf if reach == 0 else 0
+        else:
+            fits = math.floor(dn(dn(h * width) / reach)) if math.isfinite(reach) else 0
         j = np.minimum(_longest(psi_w, dt, drop), np.where(whole, j_all, min(fits, j_all)))
         grow = ~done & (j > held)  # streaks longer than the earlier windows hold end in this one
         need = np.where(grow, np.maximum(need, up(gain_w + up(j * d_hi))), need)

@@ -380,6 +380,13 @@ class Box:
         far = side * np.inf
         return np.where(held, lo, far), np.where(held, hi, far)
 
+    def cut(self, cols, xa, xb, s_lo, s_hi):
+        """[s_lo, s_hi] of samples at x1 in [xa, xb], cut to the lines of the columns ``cols``
+        (linear in x1: their values at xa and xb bound them)."""
+        hi = np.minimum(s_hi, np.maximum(self.line(1, cols, xa)[1], self.line(1, cols, xb)[1]))
+        lo = np.maximum(s_lo, np.minimum(self.line(-1, cols, xa)[0], self.line(-1, cols, xb)[0]))
+        return lo, hi
+
     def check(self) -> int:
         """Checks 1-4 on this box; returns the number of kept cells."""
         cl, dt = self.claim, self.claim.dt
@@ -448,9 +455,7 @@ class Box:
             on = j <= c1
             jj = np.where(on, j, 0)
             # the part of the image in column jj, its s cut to its own column's lines there (linear in x1: their ends)
-            xa, xb = np.maximum(a, self.e1[jj]), np.minimum(b, self.e1[jj + 1])
-            s_hi = np.minimum(sn_hi, np.maximum(self.line(1, si, xa)[1], self.line(1, si, xb)[1]))
-            s_lo = np.maximum(sn_lo, np.minimum(self.line(-1, si, xa)[0], self.line(-1, si, xb)[0]))
+            s_lo, s_hi = self.cut(si, np.maximum(a, self.e1[jj]), np.minimum(b, self.e1[jj + 1]), sn_lo, sn_hi)
             on &= ~(s_lo > s_hi)
             other = on & (jj != si)
             bad_entry = other & ~((s_hi <= up_min[jj]) & (s_lo >= lo_max[jj]))

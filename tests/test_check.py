@@ -152,6 +152,8 @@ def test_the_up_bound_of_the_adaptive_law_needs_a_rising_s_where_the_drift_may_a
     top = 2.0
     assert adaptive.up_bound(obs, 3e-5, pieces([-1.0, -1.0], [1.9, 1.0]), 0.37, 1e-3) == top
     assert adaptive.up_bound(obs, 3e-5, pieces([0.0, 5.0], [2.0, 1.0]), 0.37, 1e-3) == math.inf
+    assert adaptive.up_bound(obs, 3e-5, pieces([1e-310, 5.0], [2.0, 1.0]), 0.37, 1e-3) == math.inf  # Ts r rounds to <= 0
+    assert adaptive.up_bound(obs, 3e-5, pieces([1e-9, 5.0], [2.0, 1.0]), 0.37, 1e-3) == math.inf  # a run of 3.7e11 samples
     fast, slow = (adaptive.up_bound(obs, 3e-5, pieces([r, -1.0], [2.5, 1.0]), 0.37, 1e-3) for r in (5.0, 0.05))
     assert top < fast < slow < top * (1 + 7400 * 2.0**-22 * 1.01)  # 7,400 samples at most, each 2^-22 of drift
 
@@ -309,6 +311,25 @@ def test_a_barrier_that_binds_moved_or_removed_is_rejected(tmp_path):
 @pytest.mark.slow  # the fast twin above: the same certificate, one edit per side and one of the slope
 def test_a_barrier_that_binds_moved_down_or_flattened_is_rejected(tmp_path):
     _binding_edits_rejected(tmp_path, BINDING_SLOW)
+
+
+def test_an_image_entering_the_next_column_is_cut_by_its_line_over_that_part_only(folder):
+    """Check 4's cut: a line of slope 5e-324 falling toward its column's right edge (as the prover
+    writes a flat one) is exactly its base at that edge and beyond; over the part of an image left
+    of the edge it may be one ulp above. The part in the next column gets the base, so a
+    neighbour whose line is that same base holds it (the committed backlash bound at 1.3 has such
+    columns); cut over the whole image, it would not."""
+    box = _box(folder)
+    e = box.e1
+    for part, v in (("k", 5e-324), ("d", -1.0), ("base", 0.1)):
+        box.lines[1][part][:2] = v
+    box.lines[1]["anchor"][:2] = e[1], e[2]  # each column's right edge
+    a, b = np.array([0.5 * (e[0] + e[1])]), np.array([e[1] + 0.25 * (e[2] - e[1])])  # the image straddles edge 1
+    s_lo, s_hi = np.array([-1.0]), np.array([1.0])
+    col0 = np.array([0])
+    assert box.cut(col0, np.maximum(a, e[1]), b, s_lo, s_hi)[1][0] == 0.1  # the part in column 1: at most the base
+    assert box.cut(col0, a, b, s_lo, s_hi)[1][0] > 0.1  # the whole image: one ulp above, beyond column 1's line
+    assert box.line(1, np.array([1, 1]), np.array([e[1], e[2]]))[0].min() == 0.1  # column 1's line at its ends
 
 
 def test_an_edit_without_a_new_hash_is_caught_by_the_hash(folder, tmp_path):
