@@ -54,6 +54,15 @@ def observer(design: dict) -> dict:
     }
 
 
+def growth(obs: dict, vmax: float) -> tuple[float, float, float]:
+    """(d_lo, d_hi, first) of DOWN streaks whose commands stay below ``vmax``: |v_m| grows by at
+    least d_lo per sample, at most d_hi, from at most max(first, the gains); delta and first
+    widened by the controller's float32 rounding (ulps of any command the bound gives, <= 2 vmax,
+    with room)."""
+    err = OBSERVER_ULPS * F32_ULP * 3.0 * vmax
+    return float(dn(obs["delta"][0] - err)), float(up(obs["delta"][1] + err)), float(up(obs["first"] + err))
+
+
 def up_bound(obs: dict, gain_rtol: float, pieces: dict, band: float, dt: float) -> float:
     """The proven bound of |v| on UP samples from the kept UP items ``pieces`` (gain: their
     theta1 K_r bound with the widening; mag: the largest |v| they hold; rate: inf s'; s_hi: the
@@ -79,15 +88,14 @@ def down_bounds(obs: dict, pieces: dict, n: int, width: float, dt: float, drop: 
     bound); inf where none is proven. ``drop``: the most s falls in a streak."""
     col, mag, rate = (np.asarray(pieces[k]) for k in ("col", "mag", "rate"))
     vmax = max(float(np.max(mag)), obs["first"])
-    err = OBSERVER_ULPS * F32_ULP * 3.0 * vmax  # ulps of any command the bound gives (<= 2 vmax, with room)
-    d_lo, d_hi = float(dn(obs["delta"][0] - err)), float(up(obs["delta"][1] + err))
+    d_lo, d_hi, first = growth(obs, vmax)
     if not (d_lo > 0 and np.all(np.isfinite(mag)) and vmax / d_lo < LEVELS_MAX):
         return np.full(n, math.inf)
     level = np.floor(up(mag / d_lo)).astype(int)  # an item holds each m delta <= its mag (one level more is safe)
     at = np.full((n, int(level.max()) + 2), np.inf)
     np.minimum.at(at, (col, level), rate)
     psi = np.minimum.accumulate(at[:, ::-1], axis=1)[:, ::-1]  # psi[i, m]: the least rate in column i at m delta or beyond
-    gain = np.full(n, float(up(obs["first"] + err)))  # the first command's float32 rounding too
+    gain = np.full(n, first)
     np.maximum.at(gain, col, np.asarray(pieces["gain"], float))
     reach = float(up(dt * float(np.max(pieces["r2"]))))  # x1 moves at most this per period
     j_all = _longest(psi.min(axis=0, keepdims=True), dt, drop)[0]

@@ -15,6 +15,8 @@ import sys
 from fractions import Fraction
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import mpmath
 import numpy as np
 import pytest
@@ -27,6 +29,7 @@ from sandwich_check.layer import Box
 from sandwich_check.model import Claim
 from sandwich_jax import _reach as R
 from sandwich_jax._certfile import digest, write_bound
+from sandwich_jax._laws import EngagementInterval, Gains, law_v
 
 ROOT = Path(__file__).resolve().parent.parent
 MARGIN = ROOT / "results" / "margin" / "deadzone_spread" / "summary.json"
@@ -141,6 +144,37 @@ def test_mutants_of_the_checkers_streak_lemma_disagree_with_its_definition(monke
     monkeypatch.setattr(adaptive, "OBSERVER_ULPS", 0)
     monkeypatch.setattr(adaptive, fn, mutant(getattr(adaptive, fn), old, new))
     assert streak_misses(_checker_streak) > 0
+
+
+def test_the_float32_law_grows_each_down_streak_within_the_checkers_widening(monkeypatch):
+    """The controller's own float32 law (4.5) on 512 random DOWN streaks of 400 samples, its gains
+    drawn per sample (small ones too, where the observer sets the command): |v_m| >= |v_{m-1}| +
+    d_lo and |v_j| <= max(first, theta2 K_l of the streak so far) + j d_hi, with the checker's
+    widening of delta and first (``adaptive.growth``)."""
+    sc = sj.paper_scenario("backlash")
+    act, law = sc.actuator, sc.controller
+    obs = adaptive.observer({k: (float(getattr(act, k).lo), float(getattr(act, k).hi)) for k in ("c_r", "c_l")})
+    rng = np.random.default_rng(3)
+    n, steps = 512, 400
+    K = rng.uniform(0.01, 30.0, (steps, n)).astype(np.float32) * (rng.random((steps, n)) < 0.3)  # 70% of samples: K ~ 0
+    K = np.maximum(K, np.float32(1e-3))
+    wlo = np.where(rng.random(n) < 0.5, np.float32(act.c_r.lo), rng.uniform(0.0, 0.2, n)).astype(np.float32)  # the start, or after a v >= 0
+    state = EngagementInterval(jnp.asarray(wlo), jnp.asarray(np.full(n, act.c_r.hi, np.float32)))
+    one = jnp.ones(n, jnp.float32)
+    step = jax.jit(lambda k, st: law_v(one, 2 * one, Gains(k, k), st, sc, law))
+    mags, gains = [], []
+    for m in range(steps):
+        v, state = step(jnp.asarray(K[m]), state)
+        mags.append(-np.asarray(v, float))
+        gains.append(float(law.theta[1]) * K[m].astype(float) * (1 + 3e-5))
+    mags, gains = np.array(mags), np.maximum.accumulate(np.array(gains), axis=0)
+    within = lambda d_lo, d_hi, first: bool(
+        np.all(mags[1:] >= mags[:-1] + d_lo) and np.all(mags <= np.maximum(first, gains) + np.arange(steps)[:, None] * d_hi)
+    )
+    assert within(*adaptive.growth(obs, float(mags.max())))
+    assert (mags[1:] - mags[:-1]).min() < obs["delta"][0] + 1e-3  # the observer sets some commands: the growth is tight
+    monkeypatch.setattr(adaptive, "OBSERVER_ULPS", 0)  # the real delta and first: the float32 law leaves them
+    assert not within(*adaptive.growth(obs, float(mags.max())))
 
 
 def test_the_up_bound_of_the_adaptive_law_needs_a_rising_s_where_the_drift_may_act():
