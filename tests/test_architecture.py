@@ -169,7 +169,7 @@ def test_simulate_is_the_engine_one_draw_at_a_time_and_is_jit_vmap_and_grad_safe
         np.testing.assert_array_equal(np.asarray(getattr(one, name)), getattr(batch, name), err_msg=name)
     q0 = jax.tree.map(lambda a: a[0], p)
     short = sj.SimConfig(t_final=0.01, dt=1e-3)  # reverse mode through 10 samples: the property, not the length
-    grad = jax.grad(lambda x0: sj.simulate(sc, short, q0, x0).x_max[0])(jnp.asarray(sc.x0, jnp.float32))
+    grad = jax.jit(jax.grad(lambda x0: sj.simulate(sc, short, q0, x0).x_max[0]))(jnp.asarray(sc.x0, jnp.float32))  # one program
     assert grad.shape == (2,) and np.all(np.isfinite(np.asarray(grad)))
 
 
