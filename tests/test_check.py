@@ -121,6 +121,15 @@ def test_an_up_command_bound_below_the_layers_gains_is_rejected(tmp_path):
     assert sandwich_check.check(_commands_edited(tmp_path, "v_up_1", lambda a: 0.99 * a)).holds
 
 
+@pytest.mark.slow  # fast twin: the dead zone's file in one thread and on threads (test_the_checker_holds_on_the_provers_certificates)
+def test_the_adaptive_check_is_the_same_in_one_thread(monkeypatch):
+    """The committed adaptive file's 24,971 cells run on threads by default; in one thread the
+    pieces of (4.5) are collected without joining parts, and the answer is the same."""
+    threads = sandwich_check.check(ADAPTIVE).message.split(" (")[0]
+    monkeypatch.setattr(layer, "PARALLEL_CELLS", 10**9)
+    assert sandwich_check.check(ADAPTIVE).message.split(" (")[0] == threads
+
+
 def _checker_streak(dt, pieces, drop, base, delta, n, width):
     return adaptive.down_bounds({"first": base, "delta": (delta, delta), "w0": 0.0}, pieces, n, width, dt, drop)
 
