@@ -70,7 +70,7 @@ def up_bound(obs: dict, gain_rtol: float, pieces: dict, band: float, dt: float) 
     every command of the run is at least V (1 - 2^-23), held by the items reaching that far, whose
     least rate r > 0 bounds the rest of the run to N samples. inf where r is not > 0."""
     top = max(float(up(obs["w0"] * up(1.0 + gain_rtol))), float(np.max(pieces["gain"], initial=0.0)))
-    high = pieces["mag"] >= top * (1.0 - F32_ULP)
+    high = pieces["mag"] >= dn(top * (1.0 - 2.0 * F32_ULP))  # V (1 - 2^-23), with room for the rounding of (whi / K_r) K_r
     if not high.any():
         return top
     per = float(dn(dt * float(np.min(pieces["rate"][high]))))  # the least rise of s per sample
