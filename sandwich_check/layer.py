@@ -314,17 +314,18 @@ class Box:
             if not (bad | loose).any():
                 break
             todo = _halve({k: v[bad | loose] for k, v in it.items()}, self.claim)
-        return {k: v.reshape(n, ns) for k, v in H.items()}, _joined(pieces)
+        return {k: v.reshape(n, ns) for k, v in H.items()}, pieces
 
     def _hulls(self, cells):
         """``images`` of the cells, in parts on every core (each part alone, then their hulls)."""
         workers = min(os.cpu_count() or 1, 8)
         if workers == 1 or len(cells) < PARALLEL_CELLS:
-            return self.images(cells)
+            hulls, pieces = self.images(cells)
+            return hulls, _joined(pieces)
         with concurrent.futures.ThreadPoolExecutor(workers) as pool:  # NumPy's loops run without the GIL
             parts = list(pool.map(self.images, np.array_split(cells, 2 * workers)))
         hulls = {k: (np.minimum if k.endswith("_lo") else np.maximum).reduce([p[0][k] for p in parts]) for k in parts[0][0]}
-        return hulls, _joined([p[1] for p in parts])
+        return hulls, _joined([piece for p in parts for piece in p[1]])
 
     def commands(self, pieces):
         """(4.5): the file's v_down and v_up bound every command after entering (``adaptive``,
@@ -516,7 +517,6 @@ def _command_cuts(out, case, adaptive: bool):
 
 def _joined(parts):
     """One dict of arrays from those of a list (None for none: a constant theta collects none)."""
-    parts = [p for p in parts if p is not None]
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else None
 
 

@@ -26,7 +26,7 @@ import sandwich_check
 import sandwich_jax as sj
 from sandwich_check import adaptive, arith, layer
 from sandwich_check.layer import Box
-from sandwich_check.model import Claim
+from sandwich_check.model import GAIN_RTOL, Claim
 from sandwich_jax import _reach as R
 from sandwich_jax._certfile import digest, write_bound
 from sandwich_jax._laws import EngagementInterval, Gains, law_v
@@ -175,7 +175,7 @@ def test_the_float32_law_grows_each_down_streak_within_the_checkers_widening(mon
     for m in range(steps):
         v, state = step(jnp.asarray(K[m]), state)
         mags.append(-np.asarray(v, float))
-        gains.append(float(law.theta[1]) * K[m].astype(float) * (1 + 3e-5))
+        gains.append(float(law.theta[1]) * K[m].astype(float) * (1 + GAIN_RTOL))
     mags, gains = np.array(mags), np.maximum.accumulate(np.array(gains), axis=0)
     within = lambda d_lo, d_hi, first: bool(
         np.all(mags[1:] >= mags[:-1] + d_lo) and np.all(mags <= np.maximum(first, gains) + np.arange(steps)[:, None] * d_hi)
@@ -633,9 +633,10 @@ def test_interval_sin_and_cos_enclose_outward_and_lie_inside_inward(name):
 COMMITTED = sorted((ROOT / "results").glob("margin/*/certificate.json")) + sorted(
     (ROOT / "results").glob("probability/*/bound_*/certificate.json")
 )
+COMMITTED_IDS = [f"{p.parent.parent.name}/{p.parent.name}" for p in COMMITTED]
 
 
-@pytest.mark.parametrize("path", COMMITTED, ids=[f"{p.parent.parent.name}/{p.parent.name}" for p in COMMITTED])
+@pytest.mark.parametrize("path", COMMITTED, ids=COMMITTED_IDS)
 def test_the_committed_certificate_files_are_whole_and_their_boxes_cover_p(path):
     """Every committed certificate file (margins and probability bounds): its hashes match, its
     boxes cover P (check 5 alone, fast); the full checks are the slow test below."""
@@ -651,7 +652,7 @@ def test_the_committed_certificate_files_are_whole_and_their_boxes_cover_p(path)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path", COMMITTED, ids=[f"{p.parent.parent.name}/{p.parent.name}" for p in COMMITTED])
+@pytest.mark.parametrize("path", COMMITTED, ids=COMMITTED_IDS)
 def test_the_committed_certificates_check_in_full(path):
     """Every committed margin and probability bound (the backlash's bound at 1.3: 8 min). The fast
     twins: test_the_checker_holds_on_the_provers_certificates (the same checks on certificates
