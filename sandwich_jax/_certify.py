@@ -246,7 +246,7 @@ def cut_pieces(a, b, n):
     """``n`` pieces covering [a, b] (the evaluated piece), as absolute ranges ``(v_a, v_b)``; the
     first starts at a and the last ends at b exactly, and neighbours share their end."""
     rep = np.repeat(np.arange(len(n)), n)
-    k = np.concatenate([np.arange(m) for m in n]) if len(n) else np.zeros(0, int)
+    k = np.arange(len(rep)) - np.repeat(np.cumsum(n) - n, n)  # 0 ... n_r - 1 for each row r
     a, b, m = a[rep], b[rep], n[rep]
     with np.errstate(invalid="ignore"):  # an uncut infinite piece (n = 1) never takes the middle branch
         edge = lambda j: np.where(j <= 0, a, np.where(j >= m, b, a + (b - a) * j / m))

@@ -184,11 +184,13 @@ class Setup:
 # ------------------------------------------------------------------ one cell: the lemma of its case
 
 
-def enclosure(sts: Setup, sets: Sets, x_lo, x_hi, u_lo, u_hi):
+def enclosure(sts: Setup, sets: Sets, x_lo, x_hi, u_lo, u_hi, rounds: int = ENCLOSURE_ROUNDS):
     """The one-period a-priori enclosure R (docs/design.md section 8): ``(R, found)``.
 
     R_{j+1} = X0 + [0, Ts] F(R_j, P, U), from an inflated first guess; once R_{j+1} is inside R_j,
-    every trajectory from X0 with u in U and p in P stays in R_{j+1} over the period.
+    every trajectory from X0 with u in U and p in P stays in R_{j+1} over the period. Up to
+    ``rounds`` rounds; a found R stays as it is in later rounds, so fewer rounds give the same R
+    wherever they find one.
     """
     dt = sts.dt
     p_lo, p_hi = sets.p_lo, sets.p_hi
@@ -214,8 +216,40 @@ def enclosure(sts: Setup, sets: Sets, x_lo, x_hi, u_lo, u_hi):
         return jnp.where(done, r_lo, g_lo), jnp.where(done, r_hi, g_hi), f_lo, f_hi, done
 
     r_lo, r_hi = inflate(*grow(x_lo, x_hi))
-    _, _, f_lo, f_hi, done = jax.lax.fori_loop(0, ENCLOSURE_ROUNDS, round_, (r_lo, r_hi, r_lo, r_hi, jnp.zeros((), bool)))
+    _, _, f_lo, f_hi, done = jax.lax.fori_loop(0, rounds, round_, (r_lo, r_hi, r_lo, r_hi, jnp.zeros((), bool)))
     return (f_lo, f_hi), done
+
+
+def case_possible(c, q_in, q_out, case):
+    """The sign test of the law's case on the controller's boxes over a cell (inner ``q_in``,
+    outer ``q_out``), within CASE_TOL: UP needs s_max < 0 somewhere, DOWN s_min > 0, ZERO
+    s_min <= 0 <= s_max (s = c . x (2.5) at the boxes' ends)."""
+    smax_lo, smax_hi = _dot_c(c, q_in[1], _dn), _dot_c(c, q_out[1], _up)
+    smin_lo, smin_hi = _dot_c(c, q_out[0], _dn), _dot_c(c, q_in[0], _up)
+    zero = (smin_lo <= CASE_TOL) & (smax_hi >= -CASE_TOL)
+    return jnp.where(case == UP, smax_lo < CASE_TOL, jnp.where(case == DOWN, smin_hi > -CASE_TOL, zero))
+
+
+HOST_SLACK = 1e-9  # may_take's slack, relative to the size of a row's terms
+
+
+def may_take(sts: Setup, ylo, yhi, cls, case) -> np.ndarray:
+    """Per row, False only where ``case_possible`` fails by far more than any rounding: NumPy on
+    the host, so that rows no law can take are not sent to the kernel. The kernel stays the judge
+    of every row it gets; a slack of HOST_SLACK of the size of the row's terms (against rounding
+    errors of about 1e-15 of it) keeps every row it could find possible."""
+    ce, c = sts.ctrl_ends, np.asarray(sts.sc.c, float)
+    pos, neg = cls > 0, cls < 0
+    # the ends of Ends.lo and .hi as y k + offset (k = 0 for y = 0)
+    k = np.where(pos, 1.0 / ce.m_r, np.where(neg, 1.0 / ce.m_l, 0.0))
+    off_lo, off_hi = np.where(pos, ce.lo_pos[0], ce.lo_neg[0]), np.where(neg, ce.hi_neg[1], ce.hi_pos[1])
+    yk_lo, yk_hi = ylo * k, yhi * k
+    smax_lo, smax_hi = (yk_lo + off_hi) @ c, (yk_hi + off_hi) @ c  # as case_possible: q_in[1], q_out[1]
+    smin_lo, smin_hi = (yk_lo + off_lo) @ c, (yk_hi + off_lo) @ c
+    offsets = np.max(np.abs(np.stack([ce.lo_pos, ce.lo_neg, ce.hi_pos, ce.hi_neg])), axis=(0, 1)) @ np.abs(c)
+    tol = CASE_TOL + HOST_SLACK * (1.0 + (np.abs(yk_lo) + np.abs(yk_hi)) @ np.abs(c) + offsets)  # per row, from its terms
+    never = np.where(case == UP, smax_lo >= tol, np.where(case == DOWN, smin_hi <= -tol, (smin_lo > tol) | (smax_hi < -tol)))
+    return ~never
 
 
 FULL_PIECE = (0.0, math.inf)  # the first piece of the held command: every |v|
@@ -242,9 +276,12 @@ def _region_clip(c, x_lo, x_hi, s_a, s_b):
     return jnp.stack([x1_lo, x2_lo]), jnp.stack([x1_hi, x2_hi])
 
 
-def one_period(sts: Setup, sets: Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, x_reg_hi, s_a, s_b, vup_hi, vdn_hi):
+def one_period(
+    sts: Setup, sets: Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, x_reg_hi, s_a, s_b, vup_hi, vdn_hi, rounds: int = ENCLOSURE_ROUNDS
+):
     """One cell (y-box x piece [v_a, v_b] of |v|) under one case, for the true states in the box
-    [x_reg_lo, x_reg_hi] with s in [s_a, s_b]: its lemma and its one-period bounds."""
+    [x_reg_lo, x_reg_hi] with s in [s_a, s_b]: its lemma and its one-period bounds (``rounds``:
+    of the a-priori enclosure)."""
     sc, dt = sts.sc, sts.dt
     c = np.asarray(sc.c)
     ce, te = sts.ctrl_ends, sets.ends
@@ -252,11 +289,7 @@ def one_period(sts: Setup, sets: Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, 
     q_out = (ce.lo(ylo, cls, _dn), ce.hi(yhi, cls, _up))
     q_in = (ce.lo(yhi, cls, _up), ce.hi(ylo, cls, _dn))
     in_ok = jnp.all(q_in[0] <= q_in[1])
-    smax_lo, smax_hi = _dot_c(c, q_in[1], _dn), _dot_c(c, q_out[1], _up)
-    smin_lo, smin_hi = _dot_c(c, q_out[0], _dn), _dot_c(c, q_in[0], _up)
-    possible = jnp.where(
-        case == UP, smax_lo < CASE_TOL, jnp.where(case == DOWN, smin_hi > -CASE_TOL, (smin_lo <= CASE_TOL) & (smax_hi >= -CASE_TOL))
-    )
+    possible = case_possible(c, q_in, q_out, case)
     # the TRUE states consistent with the cell (breakpoints in their true sets), inside the region
     x_lo = jnp.maximum(te.lo(ylo, cls, _dn), x_reg_lo)
     x_hi = jnp.minimum(te.hi(yhi, cls, _up), x_reg_hi)
@@ -288,7 +321,7 @@ def one_period(sts: Setup, sets: Sets, ylo, yhi, cls, case, v_a, v_b, x_reg_lo, 
         (r_lo, r_hi), found = (x_lo, x_hi), jnp.ones((), bool)
         g_pos = inclusion(flat_params(sc.plant, sc.plant.g), rounding="outward")(Interval(r_lo, r_hi), P).lo > 0
     else:
-        (r_lo, r_hi), found = enclosure(sts, sets, x_lo, x_hi, u_lo, u_hi)
+        (r_lo, r_hi), found = enclosure(sts, sets, x_lo, x_hi, u_lo, u_hi, rounds)
         g_pos = jnp.ones((), bool)
     S = inclusion(sdot(sc), rounding="outward")(Interval(r_lo, r_hi), P, Interval(u_lo, u_hi))
     margin = sc.eta if dt == 0 else 0.0  # dt = 0: the reaching condition of Theorems 3/4 itself

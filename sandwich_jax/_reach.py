@@ -53,7 +53,22 @@ from ._certify import (
     streak_start,
     up_drift_bound,
 )
-from ._period import DOWN, FULL_PIECE, UP, ZERO, Region, Setup, batch_rows, is_adaptive, one_period, scaled_sets, state_ends, true_sets
+from ._period import (
+    DOWN,
+    ENCLOSURE_ROUNDS,
+    FULL_PIECE,
+    UP,
+    ZERO,
+    Region,
+    Setup,
+    batch_rows,
+    is_adaptive,
+    may_take,
+    one_period,
+    scaled_sets,
+    state_ends,
+    true_sets,
+)
 from ._scenario import Scenario, check_positive_sets, described
 
 GRID = (192, 48)  # cells along x1 and s of the first grid; each refinement doubles both
@@ -69,6 +84,7 @@ REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is gi
 BATCH = 1024  # items per kernel call: most calls are a round's remainder, padded to a full batch
 # (backlash at spread 1.2: 15.7-17.8 s against 19.5-22.4 s with 2048 in alternating runs; 512 no faster)
 IN_FLIGHT = 16  # batches dispatched ahead of the one read back (outputs of about 120 kB each)
+FIRST_ROUNDS = 2  # rounds of the a-priori enclosure in the first kernel: enough for all but a few items
 ENTRY_STEPS = 8  # entry ranges are rounded outward to 1/ENTRY_STEPS of a cell's height
 
 
@@ -230,41 +246,63 @@ INPUTS = ("ylo", "yhi", "cls", "case", "v_a", "v_b", "x_lo", "x_hi", "s_a", "s_b
 
 
 @functools.lru_cache(maxsize=16)
-def _kernel(sts: Setup):
+def _kernel(sts: Setup, rounds: int):
     # only the outputs the fixpoint reads: XLA drops the rest (the one-step lemma's status, the
     # split score's gradient). One device: on the CPU its program already runs on every core
     # (a batch split over one device per core ran no faster, docs/performance.md)
-    cell = lambda sets, *a: {k: v for k, v in one_period(sts, sets, *a).items() if k in OUTPUTS}
+    cell = lambda sets, *a: {k: v for k, v in one_period(sts, sets, *a, rounds=rounds).items() if k in OUTPUTS}
     # fully optimised (the default): 3x the throughput of _certify's level 0 for 3.4 s against 2.7 s to compile
     return jax.jit(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
 
 
 def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
-    """``one_period`` on every item (the fixpoint's OUTPUTS), in batches of BATCH, the last one
-    padded (each item with its column's DOWN command bound ``vdn``). Up to IN_FLIGHT batches are
-    dispatched before the first is read back, so the host prepares the next while the device
-    computes, and the outputs held at once stay bounded."""
-    kernel = _kernel(sts)
+    """``one_period`` on every item (the fixpoint's OUTPUTS), each with its column's DOWN command
+    bound ``vdn``. Items whose case the law cannot take (``may_take``: a third of them at spread
+    1.2) get no enclosure: their outputs are 0 and not valid, as the kernel would find. The others
+    go through the kernel with FIRST_ROUNDS rounds of the a-priori enclosure, and the few valid
+    ones whose bounds it did not find through the kernel with all ENCLOSURE_ROUNDS: a found
+    enclosure stays as it is in later rounds, so every output is the one of the full kernel."""
     n = len(items["case"])
-    res, running = {}, collections.deque()
+    rows = np.flatnonzero(may_take(sts, items["ylo"], items["yhi"], items["cls"], items["case"]))
+    rows = rows if len(rows) else np.arange(min(n, 1))  # one row at least: every output gets its shape
+    got = _batches(_kernel(sts, FIRST_ROUNDS), sets, {k: items[k][rows] for k in INPUTS}, vup_hi)
+    again = np.flatnonzero(got["valid"] & ~got["bounds_ok"])
+    if len(again):
+        more = _batches(_kernel(sts, ENCLOSURE_ROUNDS), sets, {k: items[k][rows[again]] for k in INPUTS}, vup_hi)
+        for k, v in more.items():
+            got[k][again] = v
+    if len(rows) == n:
+        return got
+    res = {k: np.zeros((n,) + v.shape[1:], v.dtype) for k, v in got.items()}
+    for k, v in got.items():
+        res[k][rows] = v
+    return res
+
+
+def _batches(kernel, sets, todo: dict, vup_hi) -> dict:
+    """``kernel`` on the rows of ``todo`` in batches of BATCH, the last one padded. Up to
+    IN_FLIGHT batches are dispatched before the first is read back, so the host prepares the next
+    while the device computes, and the outputs held at once stay bounded."""
+    m = len(todo["case"])
+    got, running = {}, collections.deque()
 
     def collect():
-        start, m, out = running.popleft()
+        start, size, out = running.popleft()
         for k, v in out.items():
-            if k not in res:
-                res[k] = np.empty((n,) + v.shape[1:], v.dtype)
-            res[k][start : start + m] = np.asarray(v)[:m]
+            if k not in got:
+                got[k] = np.empty((m,) + v.shape[1:], v.dtype)
+            got[k][start : start + size] = np.asarray(v)[:size]
 
-    for start in range(0, n, BATCH):
-        part = [items[k][start : start + BATCH] for k in INPUTS]
-        m = len(part[0])
+    for start in range(0, m, BATCH):
+        part = [todo[k][start : start + BATCH] for k in INPUTS]
+        size = len(part[0])
         part = [batch_rows(v, BATCH) for v in part]
-        running.append((start, m, kernel(sets, *part[:-1], vup_hi, part[-1])))
+        running.append((start, size, kernel(sets, *part[:-1], vup_hi, part[-1])))
         if len(running) > IN_FLIGHT:
             collect()
     while running:
         collect()
-    return res
+    return got
 
 
 def _halve_y(items: dict) -> dict:

@@ -23,6 +23,7 @@ from reference import simulate_reference
 
 import sandwich_jax as sj
 from sandwich_jax import _certify as C, _margin as M, _period as Pd, _reach as R
+from sandwich_jax._interval import round_down as _rdn, round_up as _rup
 from sandwich_jax._laws import law_gains, law_v, measured_box
 from sandwich_jax._measurement import sliding_bounds
 from sandwich_jax.knobs import KNOBS
@@ -664,8 +665,10 @@ def test_the_branch_and_bound_tiles_p_or_says_how_much_it_proved(monkeypatch):
 )  # the same outputs dropped: one actuator by default
 def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit(monkeypatch, act):
     """The kernel returns only the outputs the fixpoint reads (XLA drops the rest): each must be
-    the one of the full ``one_period``, bit for bit, on the items of random cells, over several
-    batches (the last one padded) read back while the next ones are in flight."""
+    the one of the full ``one_period``, bit for bit, on the items of random cells that the law can
+    take, over several batches (the last one padded) read back while the next ones are in flight,
+    whether their enclosure is found in the first kernel's FIRST_ROUNDS rounds or in all rounds
+    of the second. The items ``may_take`` sends nowhere are not valid for ``one_period`` either."""
     monkeypatch.setattr(R, "IN_FLIGHT", 1)
     rng = np.random.default_rng(4)
     sc = sj.paper_scenario(act)
@@ -676,12 +679,66 @@ def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit(monkeypat
         items["vdn"] = rng.uniform(30.0, 60.0, len(items["case"]))
         part = {k: v[: 3 * R.BATCH + 17] for k, v in items.items()}
         assert len(part["case"]) == 3 * R.BATCH + 17
-        got = R._evaluate(sts, sets, part, 40.0)
         full = jax.jit(jax.vmap(functools.partial(Pd.one_period, sts), in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
         want = full(sets, *(part[k] for k in R.INPUTS[:-1]), 40.0, part["vdn"])
-    assert set(got) == set(R.OUTPUTS)
-    for k in R.OUTPUTS:
-        assert np.array_equal(got[k], np.asarray(want[k]), equal_nan=True), k
+        valid = np.asarray(want["valid"])
+        assert 0 < valid.sum() < len(valid)
+        for first in (R.FIRST_ROUNDS, 0):  # 0: every valid item through the second kernel, with all rounds
+            monkeypatch.setattr(R, "FIRST_ROUNDS", first)
+            got = R._evaluate(sts, sets, part, 40.0)
+            assert set(got) == set(R.OUTPUTS) and np.array_equal(got["valid"], valid)
+            for k in R.OUTPUTS:
+                assert np.array_equal(got[k][valid], np.asarray(want[k])[valid], equal_nan=True), (first, k)
+
+
+def _boundary_rows(rng, ce, c, n: int) -> tuple:
+    """Random rows (y-boxes, sign classes, cases) of ``case_possible``, half of them placed within
+    a few ulps of one of its thresholds: the last channel's end of the box solved for s_max's
+    inner end = CASE_TOL (UP), s_min's inner end = -CASE_TOL (DOWN), or for ZERO s_min's outer end
+    = CASE_TOL or s_max's outer end = -CASE_TOL, then moved by -8 ... 8 ulps."""
+    cls = rng.integers(-1, 2, (n, 2)).astype(np.int8)
+    cls[:, 1] = rng.choice([-1, 1], n)  # the solved channel has a slope
+    y = np.sort(rng.uniform(-3.0, 3.0, (n, 2, 2)), axis=2)
+    ylo, yhi = np.where(cls != 0, y[..., 0], 0.0), np.where(cls != 0, y[..., 1], 0.0)
+    case = rng.choice([Pd.UP, Pd.ZERO, Pd.DOWN], n).astype(np.int8)
+    k = np.where(cls > 0, 1.0 / ce.m_r, np.where(cls < 0, 1.0 / ce.m_l, 0.0))
+    off_lo, off_hi = np.where(cls > 0, ce.lo_pos[0], ce.lo_neg[0]), np.where(cls < 0, ce.hi_neg[1], ce.hi_pos[1])
+    other = rng.random(n) < 0.5  # ZERO: the threshold of s_max's outer end, else of s_min's
+    at_lo = (case == Pd.UP) | ((case == Pd.ZERO) & ~other)  # the end solved: ylo (hi(ylo) or lo(ylo)), else yhi
+    use_hi = (case == Pd.UP) | ((case == Pd.ZERO) & other)  # through Ends.hi, else Ends.lo
+    off = np.where(use_hi[:, None], off_hi, off_lo)
+    target = np.where(at_lo, Pd.CASE_TOL, -Pd.CASE_TOL)
+    first = (np.where(at_lo, ylo[:, 0], yhi[:, 0]) * k[:, 0] + off[:, 0]) * c[0]
+    solved = ((target - first) / c[1] - off[:, 1]) / k[:, 1]
+    solved = solved + rng.integers(-8, 9, n) * np.spacing(solved)
+    near = rng.random(n) < 0.5
+    lo_end, hi_end = near & at_lo, near & ~at_lo
+    ylo[:, 1], yhi[:, 1] = np.where(lo_end, solved, ylo[:, 1]), np.where(lo_end, np.maximum(yhi[:, 1], solved), yhi[:, 1])
+    yhi[:, 1], ylo[:, 1] = np.where(hi_end, solved, yhi[:, 1]), np.where(hi_end, np.minimum(ylo[:, 1], solved), ylo[:, 1])
+    return ylo, yhi, cls, case, near
+
+
+def test_rows_the_host_sends_nowhere_are_rows_the_kernel_finds_impossible(monkeypatch):
+    """``may_take`` (NumPy, before the kernel) against ``case_possible`` (the kernel's sign test,
+    directed rounding, under jit) on 20,000 rows, half of them within a few ulps of a threshold:
+    every row the kernel finds possible is taken, and away from the thresholds every impossible
+    row is left out. A planted bug,
+    the host's slack removed, sends rows the kernel would take nowhere."""
+    sc = sj.paper_scenario("deadzone")
+    sts = Pd.Setup(sc, 1e-3)
+    ce, c = sts.ctrl_ends, np.asarray(sc.c, float)
+    ylo, yhi, cls, case, near = _boundary_rows(np.random.default_rng(11), ce, c, 20_000)
+    boxes = lambda lo, hi, cl: ((ce.lo(lo, cl, _rdn), ce.hi(hi, cl, _rup)), (ce.lo(hi, cl, _rup), ce.hi(lo, cl, _rdn)))
+    with jax.enable_x64(True):  # q_out = [lo(ylo), hi(yhi)], q_in = [lo(yhi), hi(ylo)] (Ends)
+        test = jax.jit(jax.vmap(lambda lo, hi, cl, k: Pd.case_possible(c, *boxes(lo, hi, cl)[::-1], k)))
+        possible = np.asarray(test(ylo, yhi, cls, case))
+    taken = Pd.may_take(sts, ylo, yhi, cls, case)
+    assert not (possible & ~taken).any()
+    assert np.array_equal(taken[~near], possible[~near]) and (~possible[~near]).sum() > 1000  # away from a threshold: exact
+    for k in (Pd.UP, Pd.ZERO, Pd.DOWN):  # the rows near a threshold lie on both of its sides
+        assert 0.2 < possible[near & (case == k)].mean() < 0.95
+    monkeypatch.setattr(Pd, "HOST_SLACK", 0.0)
+    assert (possible & ~Pd.may_take(sts, ylo, yhi, cls, case)).any()
 
 
 def test_the_goal_is_not_tried_at_or_below_the_design_value_and_a_failed_check_process_falls_back():
