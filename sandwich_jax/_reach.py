@@ -261,7 +261,8 @@ def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
     1.2) get no enclosure: their outputs are 0 and not valid, as the kernel would find. The others
     go through the kernel with FIRST_ROUNDS rounds of the a-priori enclosure, and the few valid
     ones whose bounds it did not find through the kernel with all ENCLOSURE_ROUNDS: a found
-    enclosure stays as it is in later rounds, so every output is the one of the full kernel."""
+    enclosure stays as it is in later rounds, so every output of a valid item is the one of the
+    full kernel. Only the valid items' outputs mean anything: every caller reads no others."""
     n = len(items["case"])
     rows = np.flatnonzero(may_take(sts, items["ylo"], items["yhi"], items["cls"], items["case"]))
     rows = rows if len(rows) else np.arange(min(n, 1))  # one row at least: every output gets its shape

@@ -683,12 +683,29 @@ def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit(monkeypat
         want = full(sets, *(part[k] for k in R.INPUTS[:-1]), 40.0, part["vdn"])
         valid = np.asarray(want["valid"])
         assert 0 < valid.sum() < len(valid)
-        for first in (R.FIRST_ROUNDS, 0):  # 0: every valid item through the second kernel, with all rounds
-            monkeypatch.setattr(R, "FIRST_ROUNDS", first)
+        kernel, again = R._kernel, []
+
+        def first_misses(sts, rounds):  # the first kernel "finds no bounds" on every third item
+            k = kernel(sts, rounds)
+            if rounds == R.ENCLOSURE_ROUNDS:
+                return k
+
+            def run(*a):
+                out = dict(k(*a))
+                miss = np.arange(len(out["valid"])) % 3 == 0
+                again.append(int((np.asarray(out["valid"]) & miss).sum()))
+                return {**out, "bounds_ok": np.asarray(out["bounds_ok"]) & ~miss}
+
+            return run
+
+        for patched in (False, True):  # True: a third of the valid items through the second kernel, with all rounds
+            if patched:
+                monkeypatch.setattr(R, "_kernel", first_misses)
             got = R._evaluate(sts, sets, part, 40.0)
             assert set(got) == set(R.OUTPUTS) and np.array_equal(got["valid"], valid)
             for k in R.OUTPUTS:
-                assert np.array_equal(got[k][valid], np.asarray(want[k])[valid], equal_nan=True), (first, k)
+                assert np.array_equal(got[k][valid], np.asarray(want[k])[valid], equal_nan=True), (patched, k)
+        assert 0 < sum(again) < valid.sum()
 
 
 def _boundary_rows(rng, ce, c, n: int) -> tuple:
