@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._bounds import flat_params
-from ._interval import Interval, inclusion, round_down as _dn, round_up as _up
+from ._interval import Interval, inclusion, round_down as _dn, round_up as _up, toward
 from ._laws import law_gains
 from ._scenario import Scenario
 
@@ -38,6 +38,13 @@ UP, ZERO, DOWN = 1, 0, -1
 GAIN_RTOL = 3e-5
 CASE_TOL = 1e-5  # a cell may take a case if its s_min/s_max is within this of the sign test (float32 decisions)
 ENCLOSURE_ROUNDS = 6  # rounds of the a-priori enclosure iteration before a cell is given up
+
+
+def _quotient(a, b, r):
+    """a / b rounded by r (_dn or _up) for a divisor b that is the same for every item of a batch
+    (a constant, or an argument broadcast over the vmap): XLA then multiplies by the reciprocal of
+    b, two roundings (up to 2 ulps from the quotient, measured 1.41), so the bound moves 3 ulps."""
+    return toward(a / b, up=r is _up, k=3)
 
 
 def _enclose(v):
@@ -91,12 +98,12 @@ class Ends(NamedTuple):
 
     def lo(self, y, cls, r):
         i = 0 if r is _dn else 1
-        pos, neg = r(r(y / self.m_r) + self.lo_pos[i]), r(r(y / self.m_l) + self.lo_neg[i])
+        pos, neg = r(_quotient(y, self.m_r, r) + self.lo_pos[i]), r(_quotient(y, self.m_l, r) + self.lo_neg[i])
         return jnp.where(cls > 0, pos, jnp.where(cls < 0, neg, self.lo_neg[i]))
 
     def hi(self, y, cls, r):
         i = 0 if r is _dn else 1
-        pos, neg = r(r(y / self.m_r) + self.hi_pos[i]), r(r(y / self.m_l) + self.hi_neg[i])
+        pos, neg = r(_quotient(y, self.m_r, r) + self.hi_pos[i]), r(_quotient(y, self.m_l, r) + self.hi_neg[i])
         return jnp.where(cls > 0, pos, jnp.where(cls < 0, neg, self.hi_pos[i]))
 
 
@@ -269,10 +276,10 @@ def _region_clip(c, x_lo, x_hi, s_a, s_b):
     if len(c) != 2:
         return x_lo, x_hi
     c1, c2 = float(c[0]), float(c[1])
-    x2_lo = jnp.maximum(x_lo[1], _dn(_dn(s_a - _up(c1 * x_hi[0])) / c2))
-    x2_hi = jnp.minimum(x_hi[1], _up(_up(s_b - _dn(c1 * x_lo[0])) / c2))
-    x1_lo = jnp.maximum(x_lo[0], _dn(_dn(s_a - _up(c2 * x2_hi)) / c1))
-    x1_hi = jnp.minimum(x_hi[0], _up(_up(s_b - _dn(c2 * x2_lo)) / c1))
+    x2_lo = jnp.maximum(x_lo[1], _quotient(_dn(s_a - _up(c1 * x_hi[0])), c2, _dn))
+    x2_hi = jnp.minimum(x_hi[1], _quotient(_up(s_b - _dn(c1 * x_lo[0])), c2, _up))
+    x1_lo = jnp.maximum(x_lo[0], _quotient(_dn(s_a - _up(c2 * x2_hi)), c1, _dn))
+    x1_hi = jnp.minimum(x_hi[0], _quotient(_up(s_b - _dn(c2 * x2_lo)), c1, _up))
     return jnp.stack([x1_lo, x2_lo]), jnp.stack([x1_hi, x2_hi])
 
 

@@ -13,6 +13,7 @@ import pickle
 import subprocess
 import sys
 import threading
+from fractions import Fraction
 
 import jax
 import jax.numpy as jnp
@@ -756,6 +757,26 @@ def test_rows_the_host_sends_nowhere_are_rows_the_kernel_finds_impossible(monkey
         assert 0.2 < possible[near & (case == k)].mean() < 0.95
     monkeypatch.setattr(Pd, "HOST_SLACK", 0.0)
     assert (possible & ~Pd.may_take(sts, ylo, yhi, cls, case)).any()
+
+
+def _quotient_misses(rng) -> int:
+    """How many of 2,000 quotients y / m (``_period._quotient`` rounded down and up, under jit and
+    vmap, m = 1.95 the same for every item, as a sensor slope or c2 is) miss the exact one."""
+    y = rng.uniform(1.9, 2.0, 2000) * 2.0 ** rng.integers(-5, 5, 2000)  # near the top of a binade
+    with jax.enable_x64(True):
+        lo, hi = (np.asarray(jax.jit(jax.vmap(lambda v, r=r: Pd._quotient(v, np.float64(1.95), r)))(y)) for r in (_rdn, _rup))
+    exact = [Fraction(float(v)) / Fraction(1.95) for v in y]
+    return sum(not (Fraction(float(a)) <= q <= Fraction(float(b))) for a, b, q in zip(lo, hi, exact))
+
+
+def test_a_quotient_by_a_divisor_shared_by_the_batch_is_rounded_outward(monkeypatch):
+    """XLA divides by a value shared by the whole batch (c2 of s = c . x (2.5), a sensor slope of
+    the controller's boxes) as a product with its reciprocal: two roundings, up to 2 ulps from the
+    quotient. ``_quotient``'s bounds still hold the exact quotient; with one ulp of rounding (a
+    planted bug) some miss it."""
+    assert _quotient_misses(np.random.default_rng(3)) == 0
+    monkeypatch.setattr(Pd, "_quotient", mutant(Pd._quotient, "k=3", "k=1"))
+    assert _quotient_misses(np.random.default_rng(3)) > 0
 
 
 def test_the_goal_is_not_tried_at_or_below_the_design_value_and_a_failed_check_process_falls_back():
