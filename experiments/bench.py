@@ -241,7 +241,7 @@ def _proof_rows(kinds, reps: int, baseline: Path | None) -> list[dict]:
         entry = {"label": row[0]}
         for name in codes:
             got = runs[row[0], name]
-            entry[name] = {"wall_s": _median([g["wall_s"] for g in got]), "cpu_s": _median([g["cpu_s"] for g in got]), **got[0]}
+            entry[name] = {**got[0], "wall_s": _median([g["wall_s"] for g in got]), "cpu_s": _median([g["cpu_s"] for g in got])}
         out.append(entry)
     return out
 

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._bounds import flat_params
-from ._interval import Interval, inclusion, round_down as _dn, round_up as _up, toward
+from ._interval import Interval, inclusion, round_down as _dn, round_up as _up
 from ._laws import law_gains
 from ._scenario import Scenario
 
@@ -43,8 +43,12 @@ ENCLOSURE_ROUNDS = 6  # rounds of the a-priori enclosure iteration before a cell
 def _quotient(a, b, r):
     """a / b rounded by r (_dn or _up) for a divisor b that is the same for every item of a batch
     (a constant, or an argument broadcast over the vmap): XLA then multiplies by the reciprocal of
-    b, two roundings (up to 2 ulps from the quotient, measured 1.41), so the bound moves 3 ulps."""
-    return toward(a / b, up=r is _up, k=3)
+    b, two roundings that may put q = a / b up to 2 ulps (2^-52 |q|) off (1.41 measured). So q
+    moves by 2^-50 |q| (exact: a power of two) and 4 times the smallest normal number (where that
+    product would be flushed to zero), then one ulp for the sum's own rounding."""
+    q = a / b
+    wide = jnp.abs(q) * 2.0**-50 + 4 * jnp.finfo(jnp.result_type(q)).tiny
+    return r(q + wide) if r is _up else r(q - wide)
 
 
 def _enclose(v):

@@ -713,7 +713,7 @@ def _boundary_rows(rng, ce, c, n: int) -> tuple:
     """Random rows (y-boxes, sign classes, cases) of ``case_possible``, half of them placed within
     a few ulps of one of its thresholds: the last channel's end of the box solved for s_max's
     inner end = CASE_TOL (UP), s_min's inner end = -CASE_TOL (DOWN), or for ZERO s_min's outer end
-    = CASE_TOL or s_max's outer end = -CASE_TOL, then moved by -8 ... 8 ulps."""
+    = CASE_TOL or s_max's outer end = -CASE_TOL, then moved by -64 ... 64 ulps."""
     cls = rng.integers(-1, 2, (n, 2)).astype(np.int8)
     cls[:, 1] = rng.choice([-1, 1], n)  # the solved channel has a slope
     y = np.sort(rng.uniform(-3.0, 3.0, (n, 2, 2)), axis=2)
@@ -728,7 +728,7 @@ def _boundary_rows(rng, ce, c, n: int) -> tuple:
     target = np.where(at_lo, Pd.CASE_TOL, -Pd.CASE_TOL)
     first = (np.where(at_lo, ylo[:, 0], yhi[:, 0]) * k[:, 0] + off[:, 0]) * c[0]
     solved = ((target - first) / c[1] - off[:, 1]) / k[:, 1]
-    solved = solved + rng.integers(-8, 9, n) * np.spacing(solved)
+    solved = solved + rng.integers(-64, 65, n) * np.spacing(solved)
     near = rng.random(n) < 0.5
     lo_end, hi_end = near & at_lo, near & ~at_lo
     ylo[:, 1], yhi[:, 1] = np.where(lo_end, solved, ylo[:, 1]), np.where(lo_end, np.maximum(yhi[:, 1], solved), yhi[:, 1])
@@ -738,7 +738,7 @@ def _boundary_rows(rng, ce, c, n: int) -> tuple:
 
 def test_rows_the_host_sends_nowhere_are_rows_the_kernel_finds_impossible(monkeypatch):
     """``may_take`` (NumPy, before the kernel) against ``case_possible`` (the kernel's sign test,
-    directed rounding, under jit) on 20,000 rows, half of them within a few ulps of a threshold:
+    directed rounding, under jit) on 20,000 rows, half of them within 64 ulps of a threshold:
     every row the kernel finds possible is taken, and away from the thresholds every impossible
     row is left out. A planted bug,
     the host's slack removed, sends rows the kernel would take nowhere."""
@@ -762,7 +762,8 @@ def test_rows_the_host_sends_nowhere_are_rows_the_kernel_finds_impossible(monkey
 def _quotient_misses(rng) -> int:
     """How many of 2,000 quotients y / m (``_period._quotient`` rounded down and up, under jit and
     vmap, m = 1.95 the same for every item, as a sensor slope or c2 is) miss the exact one."""
-    y = rng.uniform(1.9, 2.0, 2000) * 2.0 ** rng.integers(-5, 5, 2000)  # near the top of a binade
+    scale = np.where(rng.random(2000) < 0.5, rng.integers(-5, 5, 2000), rng.integers(-1015, -995, 2000))  # and near 1e-300
+    y = rng.uniform(1.9, 2.0, 2000) * 2.0**scale  # near the top of a binade
     with jax.enable_x64(True):
         lo, hi = (np.asarray(jax.jit(jax.vmap(lambda v, r=r: Pd._quotient(v, np.float64(1.95), r)))(y)) for r in (_rdn, _rup))
     exact = [Fraction(float(v)) / Fraction(1.95) for v in y]
@@ -772,10 +773,11 @@ def _quotient_misses(rng) -> int:
 def test_a_quotient_by_a_divisor_shared_by_the_batch_is_rounded_outward(monkeypatch):
     """XLA divides by a value shared by the whole batch (c2 of s = c . x (2.5), a sensor slope of
     the controller's boxes) as a product with its reciprocal: two roundings, up to 2 ulps from the
-    quotient. ``_quotient``'s bounds still hold the exact quotient; with one ulp of rounding (a
-    planted bug) some miss it."""
+    quotient. ``_quotient``'s bounds still hold the exact quotient, near 1 and near 1e-300 (where
+    the widening's product is flushed to zero); with one ulp of rounding (a planted bug) some miss
+    it."""
     assert _quotient_misses(np.random.default_rng(3)) == 0
-    monkeypatch.setattr(Pd, "_quotient", mutant(Pd._quotient, "k=3", "k=1"))
+    monkeypatch.setattr(Pd, "_quotient", mutant(Pd._quotient, "return r(q + wide) if r is _up else r(q - wide)", "return r(q)"))
     assert _quotient_misses(np.random.default_rng(3)) > 0
 
 

@@ -467,3 +467,14 @@ def test_steps_are_a_mapping_kept_on_disk_for_one_stamp(tmp):
     assert len(again) == again.kept() == 1 and "v" not in Steps(argparse.Namespace(out=tmp / "out", a=1), sj)
     assert Steps(argparse.Namespace(out=tmp / "out", a=2), sj).kept() == 0  # other options: nothing kept
     assert steps.options == {"out": str(tmp / "out"), "a": 1}  # paths as text: the stamp pickles the same on any machine
+
+
+def test_bench_proof_rows_report_the_median_of_their_turns(monkeypatch):
+    """A proof row of bench.py gives the median wall and CPU time of its turns (the status and
+    enclosures of the first), whichever turn was first."""
+    bench = importlib.import_module("bench")
+    turns = iter([(3.0, 30.0), (1.0, 10.0), (2.0, 20.0)])
+    monkeypatch.setattr(bench, "_proof_run", lambda code, row: dict(zip(("wall_s", "cpu_s"), next(turns)), status="certified", cells=5))
+    monkeypatch.setitem(bench.PROOF_ROWS, "certificates", bench.PROOF_ROWS["certificates"][:1])
+    (row,) = bench._proof_rows(["certificates"], 3, None)
+    assert row["this code"] == {"wall_s": 2.0, "cpu_s": 20.0, "status": "certified", "cells": 5}
