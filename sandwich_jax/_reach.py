@@ -251,7 +251,7 @@ def _kernel(sts: Setup, rounds: int):
     # split score's gradient). One device: on the CPU its program already runs on every core
     # (a batch split over one device per core ran no faster, docs/performance.md)
     cell = lambda sets, *a: {k: v for k, v in one_period(sts, sets, *a, rounds=rounds).items() if k in OUTPUTS}
-    # fully optimised (the default): 3x the throughput of _certify's level 0 for 3.4 s against 2.7 s to compile
+    # fully optimised (the default): about 3x the throughput of _certify's level 0, for a longer compile
     return jax.jit(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
 
 
