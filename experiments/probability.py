@@ -58,7 +58,12 @@ def _main(argv) -> int:
         default=[600.0],
         help="seconds of branch and bound per value: one for all, or one per --values (default 600)",
     )
-    ap.add_argument("--draws", type=number(int, "--draws", 1, exclusive=False), default=20_000, help="stratified draws (default 20000)")
+    ap.add_argument(
+        "--draws",
+        type=number(int, "--draws", 1, exclusive=False),
+        default=200_000,
+        help="stratified draws in the undecided boxes (default 200000)",
+    )
     ap.add_argument(
         "--crude", type=number(int, "--crude", 0, exclusive=False), default=20_000, help="crude draws over P for comparison (default 20000)"
     )

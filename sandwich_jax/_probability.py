@@ -44,6 +44,7 @@ from .knobs import Knob, knob_of
 X0_CANDIDATES = 64  # K: candidate x0 per draw, of which the first in the layer is taken
 FEW = 10  # stratified sampling with fewer failures than this hands over to subset simulation
 CHUNK = 8192  # draws simulated per call of the engine
+PROGRESS_CHUNKS = 8  # a progress line per this many chunks of draws
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,7 +151,7 @@ def failure_probability(
     budget_s: float = 600.0,
     target: float = 0.0,
     max_depth: int = 12,
-    draws: int = 20_000,
+    draws: int = 200_000,
     crude: int = 0,
     subset_n: int = 2000,
     replicas: int = 4,
@@ -216,9 +217,9 @@ def failure_probability(
     failures = missed = 0
     if open_:
         g = _Draws(pt, open_, tiling["p_lo"], tiling["p_hi"], horizon)
-        u = np.random.default_rng(seed).uniform(size=(draws, g.dim))
         say(f"stratified sampling: {draws} draws in the undecided {m_u:.3g} of P")
-        failures, missed = int((g(u) > 1).sum()), g.missed  # misses of these draws (those of subset simulation fail too, uncounted)
+        failures = g.count(np.random.default_rng(seed), draws, say)
+        missed = g.missed  # misses of these draws (those of subset simulation fail too, uncounted)
         lo, hi = clopper_pearson_interval(failures, draws)
         out = {"estimate": m_u * failures / draws, "ci95": (m_u * lo, m_u * hi), "method": "stratified", "simulations": draws}
         p = failures / draws
@@ -245,7 +246,7 @@ def failure_probability(
     if crude:
         g = _Draws(pt, [{"lo": tiling["p_lo"], "hi": tiling["p_hi"], "mass": 1}], tiling["p_lo"], tiling["p_hi"], horizon)
         say(f"crude Monte Carlo for comparison: {crude} draws over all of P")
-        k = int((g(np.random.default_rng([seed, 1]).uniform(size=(crude, g.dim))) > 1).sum())
+        k = g.count(np.random.default_rng([seed, 1]), crude, say)
         crude_row = {"n": crude, "failures": k, "fraction": k / crude, "ci95": list(clopper_pearson_interval(k, crude))}
     return FailureProbability(
         crude=crude_row if crude else None,
@@ -280,6 +281,16 @@ class _Draws:
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
         return np.concatenate([self._chunk(u[i : i + CHUNK]) for i in range(0, len(u), CHUNK)])
+
+    def count(self, rng: np.random.Generator, n: int, say) -> int:
+        """The failures (g > 1) among n draws of u from ``rng``, CHUNK at a time (the same u as one
+        call of ``rng.uniform`` for all n); a line to ``say`` every PROGRESS_CHUNKS chunks."""
+        failures = 0
+        for j, i in enumerate(range(0, n, CHUNK), 1):
+            failures += int((self._chunk(rng.uniform(size=(min(CHUNK, n - i), self.dim))) > 1).sum())
+            if j % PROGRESS_CHUNKS == 0 and i + CHUNK < n:
+                say(f"  {i + CHUNK} of {n} draws, {failures} failures")
+        return failures
 
     def _chunk(self, u):
         k, P = len(u), self.lo.shape[1]

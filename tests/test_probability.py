@@ -11,7 +11,7 @@ from cases import mutant
 from cli_helpers import ROOT
 
 import sandwich_jax as sj
-from sandwich_jax import _probability as Pr, _reach as R
+from sandwich_jax import _margin as M, _probability as Pr, _reach as R
 from sandwich_jax._subset import student_t_quantile, subset_simulation
 
 P_TRUE = 1e-6
@@ -224,6 +224,24 @@ def test_the_estimate_counts_a_planted_failure_inside_the_bound(monkeypatch):
     assert res.crude["ci95"][1] - res.crude["ci95"][0] > 4 * (res.ci95[1] - res.ci95[0])
     assert sum(b["mass"] for b in res.boxes) == pytest.approx(1.0, abs=1e-12)
     assert "P(some x0 fails) <=" in res.summary() and "within 5 s" in res.summary()
+
+
+def test_draws_counted_chunk_by_chunk_are_those_of_one_call(monkeypatch):
+    """The stratified draws come CHUNK at a time from one generator, with a progress line: the
+    same u, so the same failures, as one call of the generator for all of them."""
+    sc = sj.paper_scenario("deadzone")
+    names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    k = names.index("a3")
+    edge = float(lo[k] + 0.9 * (hi[k] - lo[k]))
+    monkeypatch.setattr(Pr, "performance", lambda pt, flat, x0, horizon: np.where(flat[:, k] > edge, 2.0, 0.5))
+    monkeypatch.setattr(Pr, "CHUNK", 7)
+    monkeypatch.setattr(Pr, "PROGRESS_CHUNKS", 4)
+    g = Pr._Draws(M.point(sc, "spread", 1.3, 1e-3), [{"lo": lo, "hi": hi, "mass": 1}], lo, hi, 5.0)
+    lines = []
+    counted = g.count(np.random.default_rng(5), 100, lines.append)
+    whole = int((g(np.random.default_rng(5).uniform(size=(100, g.dim))) > 1).sum())
+    assert counted == whole and 2 <= whole <= 25  # about a tenth of the draws lie above the edge
+    assert len(lines) == 3 and lines[0].startswith("  28 of 100 draws, ") and lines[-1].startswith("  84 of 100 draws, ")
 
 
 def test_a_certified_value_has_a_proven_zero():
