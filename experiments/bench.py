@@ -22,7 +22,7 @@ compile inside its time). ``--baseline DIR`` (a checkout of other code, such as
 turns, and prints the ratio; the throughput is in enclosures (the certificate's kept one-period
 enclosures, its ``cells``) per wall-clock second and per CPU second. ``--rows probability`` times
 ``sj.failure_probability`` at spread 1.3 for each actuator (a 120 s branch and bound, then the
-estimate; its loop simulations are counted). ``--rows checks`` times the
+estimate from 20,000 stratified draws; its loop simulations are counted). ``--rows checks`` times the
 independent checker (``sj.check_certificate``) on the file of the dead zone's certificate at
 spread 1.2 and 1.248 (the margin's lower bound), with the prover's own time in the same process;
 its enclosures per second count the prover's enclosures.
@@ -201,7 +201,7 @@ elif what == "check":  # the prover's certificate, then the independent checker 
     v = sj.check_certificate(folder)
     out = {"status": f"{'holds' if v.holds else 'fails'}, prover {prover:.1f} s", "cells": cert.cells}
 elif what == "probability":  # the proven bound after a 120 s branch and bound, then the estimate
-    res = sj.failure_probability(sc, arg, budget_s=120.0)
+    res = sj.failure_probability(sc, arg, budget_s=120.0, draws=20_000)
     out = {"status": f"upper {res.upper:.2g}, estimate {res.estimate:.2g}", "cells": None, "simulations": res.simulations, "method": res.method}
 else:
     if hasattr(sj, "MarginSettings"):  # boxes: the default ("auto"), or as given

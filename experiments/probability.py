@@ -7,8 +7,10 @@ interval (stratified sampling in the undecided boxes, subset simulation where th
 
 Writes results/probability/<actuator>_<knob>/: summary.json (every result, its boxes, the seed,
 the versions), report.md, probability.png (log axis from 1e-9 to 1, the margin's certified and
-falsified values marked where results/margin/<actuator>_<knob>/summary.json has them), and per
-value bound_<value>/, the proven bound's certificate file (``experiments/check.py`` checks it).
+falsified values marked where results/margin/<actuator>_<knob>/summary.json, beside the output
+folder, has them; that margin's one_scale.png is then redrawn with these rows on its right axis),
+and per value bound_<value>/, the proven bound's certificate file (``experiments/check.py`` checks
+it).
 
     python experiments/probability.py --actuator deadzone --values 1.25 1.3 1.35
     python experiments/probability.py --actuator backlash --values 1.3 --budget 600
@@ -77,13 +79,11 @@ def _main(argv) -> int:
     return launch(PROG, args, lambda sj, writer: _run(args, sj), args.out, cluster=False)
 
 
-def _margin_marks(actuator: str, knob: str) -> dict:
-    """The committed margin's certified and falsified values, where there are any."""
-    path = ROOT / "results" / "margin" / f"{actuator}_{knob}" / "summary.json"
-    if not path.exists():
-        return {}
-    s = json.loads(path.read_text())
-    return {k: s[k] for k in ("lower", "upper") if isinstance(s.get(k), (int, float))}
+def _margin_summary(out, actuator: str, knob: str) -> tuple:
+    """The margin of the same results tree as ``out`` (``results/margin/<actuator>_<knob>/`` beside
+    ``results/probability/``): its folder and its summary, or None where it has not run."""
+    path = out.parent.parent / "margin" / f"{actuator}_{knob}"
+    return path, json.loads((path / "summary.json").read_text()) if (path / "summary.json").exists() else None
 
 
 def crossings(rows: list) -> dict:
@@ -134,7 +134,7 @@ def _report(rows: list, head: str) -> str:
 
 
 def _run(args, sj) -> int:
-    from sandwich_jax.plotting import figure_probability
+    from sandwich_jax.plotting import figure_margin, figure_probability
 
     step = Steps(args, sj)  # the knob values finished and the boxes decided: Ctrl-C, then the same command resumes
     sc = sj.paper_scenario(args.actuator)
@@ -167,8 +167,11 @@ def _run(args, sj) -> int:
     step.finished()
     results_in(args.out)
     label = sj.knobs.KNOBS[args.knob].label
-    marks = _margin_marks(args.actuator, args.knob)
+    where, margin = _margin_summary(args.out, args.actuator, args.knob)
+    marks = {k: margin[k] for k in ("lower", "upper") if isinstance(margin.get(k), (int, float))} if margin else {}
     figure(PROG, args.out / "probability.png", lambda path: figure_probability(rows, marks, head, label, path))
+    if margin:  # the margin's one-scale figure draws these rows on its right axis: redrawn with them
+        figure(PROG, where / "one_scale.png", lambda path: figure_margin(margin, path, rows))
     return 0
 
 

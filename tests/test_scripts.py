@@ -429,6 +429,41 @@ def test_probability_py_interrupted_keeps_the_boxes_decided_and_resumes_them(tmp
     assert saved == [out / "bound_1.3"]  # the proven bound's certificate file, once the value is finished
 
 
+def test_probability_py_redraws_the_margins_one_scale_figure_of_its_results_tree(tmp, capsys, monkeypatch):
+    """The margin's one-scale figure draws the probability rows on its right axis, so probability.py
+    redraws it with its new rows where a margin ran in the same results tree (and marks that
+    margin's values on its own figure); with no margin there it draws only its own figure."""
+    import json
+
+    import probability
+
+    from sandwich_jax import plotting
+
+    box = {"lo": {"a3": 0.0}, "hi": {"a3": 1.0}, "mass": 1.0, "status": "undecided", "depth": 0}
+    fields = dict(knob="spread", dt=1e-3, horizon=5.0, upper=1.0, boxes=[box], estimate=2e-5, ci95=(1e-5, 4e-5), method="stratified")
+    fields |= dict(simulations=100, cov=0.3, seconds=6.0, fixpoints=1, stopped="budget", seed=0, failures=11, x0_missed=0)
+    monkeypatch.setattr(sj, "failure_probability", lambda sc, value, **kw: sj.FailureProbability(value=value, **fields))
+    monkeypatch.setattr(sj.FailureProbability, "save", lambda self, folder: None)  # a fake result has no proof
+    drawn = []
+    monkeypatch.setattr(plotting, "figure_margin", lambda summary, path, rows: drawn.append(("margin", summary, path, rows)))
+    monkeypatch.setattr(plotting, "figure_probability", lambda rows, marks, *a: drawn.append(("probability", marks)))
+    alone = tmp / "alone" / "probability" / "deadzone_spread"
+    assert run_main(probability.main, "--values", "1.3", "--out", alone, capsys=capsys)[0] == 0
+    assert drawn == [("probability", {})]
+    margin = tmp / "tree" / "margin" / "deadzone_spread"
+    margin.mkdir(parents=True)
+    (margin / "summary.json").write_text(json.dumps({"lower": 1.248, "upper": 1.294, "knob": "spread"}))
+    drawn.clear()
+    assert (
+        run_main(probability.main, "--values", "1.3", "1.35", "--out", tmp / "tree" / "probability" / "deadzone_spread", capsys=capsys)[0]
+        == 0
+    )
+    (what, marks), (kind, summary, path, rows) = drawn
+    assert what == "probability" and marks == {"lower": 1.248, "upper": 1.294}
+    assert kind == "margin" and summary["lower"] == 1.248 and path == margin / "one_scale.png"
+    assert [r["value"] for r in rows] == [1.3, 1.35] and rows[0]["estimate"] == 2e-5
+
+
 def test_probability_py_finds_where_the_probability_crosses_each_level():
     from probability import crossings
 
