@@ -170,7 +170,7 @@ def _run(args, sj) -> int:
     sj.io.atomic_write_text(args.out / "report.md", _report_md(summary, args.actuator))
     step.finished()
     results_in(args.out)
-    prob = ROOT / "results" / "probability" / f"{args.actuator}_{args.knob}" / "summary.json"  # probability.py's, where it ran
+    prob = args.out.parent.parent / "probability" / f"{args.actuator}_{args.knob}" / "summary.json"  # probability.py's in this results tree
     rows = json.loads(prob.read_text())["results"] if prob.exists() else None
     figure(PROG, args.out / "one_scale.png", lambda path: figure_margin(summary, path, rows))
     print(m.headline())

@@ -233,13 +233,16 @@ def test_draws_counted_chunk_by_chunk_are_those_of_one_call(monkeypatch):
     names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
     k = names.index("a3")
     edge = float(lo[k] + 0.9 * (hi[k] - lo[k]))
-    monkeypatch.setattr(Pr, "performance", lambda pt, flat, x0, horizon: np.where(flat[:, k] > edge, 2.0, 0.5))
+    seen = []  # the true parameters and starts of every simulated draw, in order
+    monkeypatch.setattr(Pr, "performance", lambda pt, flat, x0, horizon: seen.append((flat, x0)) or np.where(flat[:, k] > edge, 2.0, 0.5))
     monkeypatch.setattr(Pr, "CHUNK", 7)
     monkeypatch.setattr(Pr, "PROGRESS_CHUNKS", 4)
     g = Pr._Draws(M.point(sc, "spread", 1.3, 1e-3), [{"lo": lo, "hi": hi, "mass": 1}], lo, hi, 5.0)
     lines = []
     counted = g.count(np.random.default_rng(5), 100, lines.append)
+    chunked, seen[:] = [np.concatenate(v) for v in zip(*seen)], []
     whole = int((g(np.random.default_rng(5).uniform(size=(100, g.dim))) > 1).sum())
+    assert all(np.array_equal(a, np.concatenate(b)) for a, b in zip(chunked, zip(*seen)))  # the same draws, in the same order
     assert counted == whole and 2 <= whole <= 25  # about a tenth of the draws lie above the edge
     assert len(lines) == 3 and lines[0].startswith("  28 of 100 draws, ") and lines[-1].startswith("  84 of 100 draws, ")
 
