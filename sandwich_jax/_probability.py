@@ -13,9 +13,10 @@ has entered the layer, |s_k| > eps^max at a later sample within the horizon. Two
   boxes and M_u their mass. First stratified sampling (p in U with each box's share of M_u, so the
   count of failures is binomial and its Clopper-Pearson interval exact); where it sees fewer than
   ``FEW`` failures, subset simulation (``_subset``) of the same conditional probability, used only
-  where every replica reached the threshold and its estimate lies inside the stratified interval
-  (else the result says why it was set aside: g = max |s| / eps^max can plateau below 1 over most
-  of P, and chains held there never reach the failures of another corner).
+  where every replica reached the threshold, its estimate lies inside the stratified interval and
+  its CoV is below the stratified one (about 1/sqrt(failures), infinite for none); else the result
+  says why it was set aside (g = max |s| / eps^max can plateau below 1 over most of P, and chains
+  held there never reach the failures of another corner).
 
 The estimate's draws are a function of uniform numbers u in (0, 1)^(1 + P + 2K): u_0 picks the box
 (by mass), the next P place p in it, and K candidate states x0 in the rectangle around X0 of which
@@ -228,11 +229,14 @@ def failure_probability(
             say(f"stratified sampling saw {failures} failures (< {FEW}): subset simulation")
             sus = subset_simulation(g, g.dim, n=subset_n, replicas=replicas, seed=seed, progress=say)
             stalled = sum(not r for r in sus.reached)
-            if stalled or not lo <= sus.estimate <= hi:  # a guard: it must agree with the exact interval
+            cov = out["cov"] if failures else math.inf  # stratified: no failure, no relative precision
+            if stalled or not lo <= sus.estimate <= hi or not sus.cov < cov:  # it must agree, and be more precise
                 why = (
                     f"{stalled} of {replicas} replicas stalled below the threshold (g's levels do not lead to the failures)"
                     if stalled
                     else f"its estimate {m_u * sus.estimate:.3g} lies outside the stratified 95% interval"
+                    if not lo <= sus.estimate <= hi
+                    else f"it agrees, {m_u * sus.estimate:.3g} with CoV {sus.cov:.2g}, not below the stratified CoV {cov:.2g}"
                 )
                 out = {**out, "method": f"stratified (subset simulation set aside: {why})", "simulations": draws + sus.simulations}
             else:

@@ -12,7 +12,8 @@ from cli_helpers import ROOT
 
 import sandwich_jax as sj
 from sandwich_jax import _margin as M, _probability as Pr, _reach as R
-from sandwich_jax._subset import student_t_quantile, subset_simulation
+from sandwich_jax._report import clopper_pearson_interval
+from sandwich_jax._subset import SubsetResult, student_t_quantile, subset_simulation
 
 P_TRUE = 1e-6
 CORNER = math.sqrt(2 * P_TRUE)  # P(u1 + u2 > 2 - t) = t^2 / 2 for u uniform, t <= 1
@@ -224,6 +225,40 @@ def test_the_estimate_counts_a_planted_failure_inside_the_bound(monkeypatch):
     assert res.crude["ci95"][1] - res.crude["ci95"][0] > 4 * (res.ci95[1] - res.ci95[0])
     assert sum(b["mass"] for b in res.boxes) == pytest.approx(1.0, abs=1e-12)
     assert "P(some x0 fails) <=" in res.summary() and "within 5 s" in res.summary()
+
+
+@pytest.mark.parametrize("sus_cov, kept", [(0.05, "subset simulation"), (0.9, "stratified"), (math.nan, "stratified")])
+def test_subset_simulation_is_kept_only_where_it_agrees_and_is_more_precise(monkeypatch, sus_cov, kept):
+    """A few stratified failures (CoV about 1/sqrt(k)) hand over to subset simulation; its answer,
+    at the stratified fraction (so inside the stratified interval), replaces the stratified one
+    only where its CoV is lower."""
+    sc = sj.paper_scenario("deadzone")
+    names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    k = names.index("a3")
+    edge = float(lo[k] + 0.998 * (hi[k] - lo[k]))
+    _planted(monkeypatch, sc, (lo, hi), along=0)  # nothing certifies: U = P
+    monkeypatch.setattr(Pr, "performance", lambda pt, flat, x0, horizon: np.where(flat[:, k] > edge, 2.0, 0.5))
+    fraction = []
+    count = Pr._Draws.count
+    monkeypatch.setattr(
+        Pr._Draws, "count", lambda self, rng, n, say: fraction.append(count(self, rng, n, say) / n) or round(fraction[-1] * n)
+    )
+
+    def subset(g, dim, n, replicas, seed, progress):
+        p = fraction[-1]
+        kw = {"replicas": (p,) * replicas, "levels": (), "thresholds": (), "reached": (True,) * replicas, "acceptance": 0.5}
+        return SubsetResult(estimate=p, cov=sus_cov, ci95=(p / 2, 2 * p), simulations=123, n=n, p0=0.1, **kw)
+
+    monkeypatch.setattr(Pr, "subset_simulation", subset)
+    res = sj.failure_probability(sc, 1.3, max_depth=1, draws=2000, seed=4)
+    k_ = res.failures
+    assert res.upper == 1.0 and 1 <= k_ < Pr.FEW and res.simulations == 2000 + 123  # subset simulation was asked
+    if kept == "subset simulation":
+        assert res.method == kept and res.cov == sus_cov and res.ci95 == (k_ / 4000, k_ / 1000)
+    else:
+        assert res.method.startswith("stratified (subset simulation set aside: it agrees")
+        assert res.cov == pytest.approx(math.sqrt((1 - k_ / 2000) / k_)) and res.ci95 == clopper_pearson_interval(k_, 2000)
+    assert res.estimate == pytest.approx(k_ / 2000, rel=1e-12)
 
 
 def test_draws_counted_chunk_by_chunk_are_those_of_one_call(monkeypatch):
