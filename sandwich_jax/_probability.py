@@ -151,7 +151,7 @@ def failure_probability(
     dt: float = 1e-3,
     budget_s: float = 600.0,
     target: float = 0.0,
-    max_depth: int = 12,
+    max_depth: int = 16,
     draws: int = 200_000,
     crude: int = 0,
     subset_n: int = 2000,

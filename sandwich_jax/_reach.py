@@ -849,7 +849,7 @@ def uncertified_boxes(
     spreads: dict | None = None,
     budget_s: float = 600.0,
     target: float = 0.0,
-    max_depth: int = 12,
+    max_depth: int = 16,
     grid: tuple = GRID,
     refine: int = REFINE,
     max_items: int = MAX_ITEMS,
