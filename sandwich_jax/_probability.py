@@ -35,7 +35,7 @@ import numpy as np
 
 from ._certfile import write_bound
 from ._margin import HORIZON, check_keep, layer_starts, performance, point
-from ._reach import GRID, MAX_ITEMS, REFINE, uncertified_boxes
+from ._reach import GRID, MAX_DEPTH, MAX_ITEMS, REFINE, uncertified_boxes
 from ._report import clopper_pearson_interval
 from ._scenario import Scenario
 from ._subset import MAX_LEVELS, P0, SIGMA, check_settings, subset_simulation
@@ -151,7 +151,7 @@ def failure_probability(
     dt: float = 1e-3,
     budget_s: float = 600.0,
     target: float = 0.0,
-    max_depth: int = 16,
+    max_depth: int = MAX_DEPTH,
     draws: int = 200_000,
     crude: int = 0,
     subset_n: int = 2000,
@@ -230,12 +230,13 @@ def failure_probability(
             sus = subset_simulation(g, g.dim, n=subset_n, replicas=replicas, seed=seed, progress=say)
             stalled = sum(not r for r in sus.reached)
             cov = out["cov"] if failures else math.inf  # stratified: no failure, no relative precision
-            if stalled or not lo <= sus.estimate <= hi or not sus.cov < cov:  # it must agree, and be more precise
+            agrees = lo <= sus.estimate <= hi
+            if stalled or not agrees or not sus.cov < cov:  # it must agree, and be more precise
                 why = (
                     f"{stalled} of {replicas} replicas stalled below the threshold (g's levels do not lead to the failures)"
                     if stalled
                     else f"its estimate {m_u * sus.estimate:.3g} lies outside the stratified 95% interval"
-                    if not lo <= sus.estimate <= hi
+                    if not agrees
                     else f"it agrees, {m_u * sus.estimate:.3g} with CoV {sus.cov:.2g}, not below the stratified CoV {cov:.2g}"
                 )
                 out = {**out, "method": f"stratified (subset simulation set aside: {why})", "simulations": draws + sus.simulations}

@@ -80,6 +80,7 @@ STREAK_ROUNDS = 5  # raises of the adaptive DOWN bound (4.5) per grid, after the
 MAX_ITEMS = 30_000_000  # kept one-period enclosures per certificate (the halved parents and command pieces evaluated on the way are not counted): a bound on time
 SPLITS = 6  # halvings of P that lead to a box before it is given up (1/64 of P): past them a failing box is
 # most likely a corner chase, its failing cell reached from every smaller box around it
+MAX_DEPTH = 16  # halvings of P at most in uncertified_boxes (a box of 2^-16 of P): its budget, not this, should stop it
 REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up
 BATCH = 1024  # items per kernel call: most calls are a round's remainder, padded to a full batch
 # (backlash at spread 1.2: 15.7-17.8 s against 19.5-22.4 s with 2048 in alternating runs; 512 no faster)
@@ -849,7 +850,7 @@ def uncertified_boxes(
     spreads: dict | None = None,
     budget_s: float = 600.0,
     target: float = 0.0,
-    max_depth: int = 16,
+    max_depth: int = MAX_DEPTH,
     grid: tuple = GRID,
     refine: int = REFINE,
     max_items: int = MAX_ITEMS,

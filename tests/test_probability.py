@@ -238,14 +238,16 @@ def test_subset_simulation_is_kept_only_where_it_agrees_and_is_more_precise(monk
     edge = float(lo[k] + 0.998 * (hi[k] - lo[k]))
     _planted(monkeypatch, sc, (lo, hi), along=0)  # nothing certifies: U = P
     monkeypatch.setattr(Pr, "performance", lambda pt, flat, x0, horizon: np.where(flat[:, k] > edge, 2.0, 0.5))
-    fraction = []
-    count = Pr._Draws.count
-    monkeypatch.setattr(
-        Pr._Draws, "count", lambda self, rng, n, say: fraction.append(count(self, rng, n, say) / n) or round(fraction[-1] * n)
-    )
+    counted, count = [], Pr._Draws.count
+
+    def counting(self, rng, n, say):  # the stratified failures, for the planted subset result below
+        counted.append(count(self, rng, n, say))
+        return counted[-1]
+
+    monkeypatch.setattr(Pr._Draws, "count", counting)
 
     def subset(g, dim, n, replicas, seed, progress):
-        p = fraction[-1]
+        p = counted[-1] / 2000  # the stratified fraction (draws=2000 below)
         kw = {"replicas": (p,) * replicas, "levels": (), "thresholds": (), "reached": (True,) * replicas, "acceptance": 0.5}
         return SubsetResult(estimate=p, cov=sus_cov, ci95=(p / 2, 2 * p), simulations=123, n=n, p0=0.1, **kw)
 
