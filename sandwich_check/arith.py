@@ -3,7 +3,8 @@ sandwich_jax). Every operation returns an interval that contains (mode OUT) or l
 IN) the exact image of its real arguments, whatever the FPU does near zero: a result closer to
 zero than the smallest normal number moves past +-that number (so a flushed subnormal cannot end
 on the wrong side), and every result at least one ulp outward (inward). sin and cos are widened by
-``TRIG_ULPS`` (the C library's 1 ulp plus what NumPy's differ from it, probed at import).
+``TRIG_ULPS`` (the C library's 1 ulp plus what NumPy's differ from it, probed at import), and exp,
+tanh, log and sqrt by ``MONO_ULPS`` alike.
 Intervals are pairs (lo, hi) of arrays; an IN interval that would invert is (nan, nan).
 """
 
@@ -19,18 +20,23 @@ OUT, IN = 1, -1
 PI_LO = math.pi  # below pi by 1.2e-16
 
 
-def _trig_ulps() -> int:
-    """How far sin and cos are widened: the C library's 1 ulp plus the most NumPy's differ from it
-    on a probe of 20,000 points (0 here; some SIMD builds of NumPy differ by up to 4), at least 2."""
-    x = np.concatenate([np.linspace(-8.0, 8.0, 10_000), np.random.default_rng(0).uniform(-1e3, 1e3, 10_000)])
+def _ulps(pairs, x) -> int:
+    """How far the NumPy functions of ``pairs`` ((numpy, math) each) are widened: the C library's
+    1 ulp plus the most NumPy's differ from it on the probe points x (0 here; some SIMD builds of
+    NumPy differ by up to 4), at least 2."""
     worst = 0.0
-    for fn, ref in ((np.sin, math.sin), (np.cos, math.cos)):
+    for fn, ref in pairs:
         r = np.array([ref(v) for v in x])
         worst = max(worst, float(np.max(np.abs(fn(x) - r) / np.spacing(np.abs(r)))))
     return max(2, 1 + math.ceil(worst))
 
 
-TRIG_ULPS = _trig_ulps()
+_PROBE = np.concatenate([np.linspace(-8.0, 8.0, 10_000), np.random.default_rng(0).uniform(-1e3, 1e3, 10_000)])
+TRIG_ULPS = _ulps(((np.sin, math.sin), (np.cos, math.cos)), _PROBE)
+# exp, tanh and log, the increasing functions a user's plant may use (``equations``), probed alike
+MONO_ULPS = max(
+    _ulps(((np.exp, math.exp), (np.tanh, math.tanh)), _PROBE[np.abs(_PROBE) < 700]), _ulps(((np.log, math.log),), np.abs(_PROBE) + 1e-3)
+)
 
 
 def _pad(x):
@@ -136,11 +142,26 @@ def cos(a, mode=OUT):
     return _trig(a, mode, np.cos, 0.0, 1.0)
 
 
+def _widened(lo, hi, mode, ulps):
+    for _ in range(ulps):
+        lo, hi = (dn(lo), up(hi)) if mode == OUT else (up(lo), dn(hi))
+    return lo, hi
+
+
+def increasing(a, fn, mode=OUT):
+    """The image of an increasing NumPy function (exp, tanh, log) over [lo, hi]: its ends' values
+    widened by ``MONO_ULPS`` (NaN where an IN interval would invert)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lo, hi = _widened(fn(a[0]), fn(a[1]), mode, MONO_ULPS)
+    if mode == IN:
+        bad = ~(lo <= hi)
+        return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
+    return lo, hi
+
+
 def _trig(a, mode, fn, top, bottom):
     fa, fb = fn(a[0]), fn(a[1])
-    lo, hi = np.minimum(fa, fb), np.maximum(fa, fb)
-    for _ in range(TRIG_ULPS):
-        lo, hi = (dn(lo), up(hi)) if mode == OUT else (up(lo), dn(hi))
+    lo, hi = _widened(np.minimum(fa, fb), np.maximum(fa, fb), mode, TRIG_ULPS)
     hi = np.where(_holds(a[0], a[1], top, mode), 1.0, np.minimum(hi, 1.0))
     lo = np.where(_holds(a[0], a[1], bottom, mode), -1.0, np.maximum(lo, -1.0))
     if mode == IN:

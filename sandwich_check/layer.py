@@ -33,7 +33,7 @@ import numpy as np
 
 from .adaptive import down_bounds, up_bound
 from .arith import IN, OUT, add, dn, mul, point, up
-from .model import Claim, Failed, check_signs, h_robot, input_set
+from .model import Claim, Failed, check_signs, input_set
 
 Y_PIECE = 0.5  # y pieces per channel, in units of 2 m rho (the width of one Q_i)
 U_PIECE = 5.0  # pieces of the held command's magnitude
@@ -123,7 +123,7 @@ class Box:
         lo, hi = box["lo"], box["hi"]
         pair = lambda k: (np.float64(lo[k]), np.float64(hi[k]))
         vec = lambda k: (np.array([lo[f"{k}1"], lo[f"{k}2"]]), np.array([hi[f"{k}1"], hi[f"{k}2"]]))
-        self.p = {k: pair(k) for k in ("a1", "a2", "a3")}
+        self.p = {k: pair(k) for k in claim.plant.names}
         acts = ("mu_r", "mu_l", "beta_r", "beta_l") if claim.inputs["actuator"] == "deadzone" else ("nu", "c_r", "c_l")
         self.act = {k: pair(k) for k in acts}
         self.b_r, self.b_l = vec("b_r"), vec("b_l")
@@ -209,7 +209,7 @@ class Box:
             u = input_set(cl.inputs["actuator"], self.act, case, va, vb)
             (r_lo, r_hi), found = self.enclose(lo, hi, u)
             x1r, x2r = (r_lo[0], r_hi[0]), (r_lo[1], r_hi[1])
-            S = add(mul(point(c[0]), x2r), mul(point(c[1]), add(h_robot(x1r, x2r, self.p), u)))
+            S = add(mul(point(c[0]), x2r), mul(point(c[1]), self.x2_rate(x1r, x2r, u)))
             ok = found & gains_ok & np.isfinite(S[0]) & np.isfinite(S[1])
         return {
             "valid": possible & nonempty & in_piece,
@@ -228,13 +228,19 @@ class Box:
             "r2_hi": r_hi[1],
         }
 
+    def x2_rate(self, x1, x2, u):
+        """x2' = h + g u (2.1) over x1 x x2, the box's P and the inputs u (g = 1: h + u)."""
+        plant = self.claim.plant
+        g = plant.interval("g", x1, x2, self.p)
+        return add(plant.interval("h", x1, x2, self.p), u if g is None else mul(g, u))
+
     def enclose(self, lo, hi, u):
         """R with X + [0, Ts] F(R) inside R (then x stays in it over the period): ((lo, hi), found)."""
         dt = self.claim.dt
 
         def image(r_lo, r_hi):
             f1 = (r_lo[1], r_hi[1])
-            f2 = add(h_robot((r_lo[0], r_hi[0]), (r_lo[1], r_hi[1]), self.p), u)
+            f2 = self.x2_rate((r_lo[0], r_hi[0]), (r_lo[1], r_hi[1]), u)
             step = lambda x_lo, x_hi, f: (dn(x_lo + dn(dt * np.minimum(f[0], 0.0))), up(x_hi + up(dt * np.maximum(f[1], 0.0))))
             (a1, b1), (a2, b2) = step(lo[0], hi[0], f1), step(lo[1], hi[1], f2)
             return (a1, a2), (b1, b2)

@@ -1,29 +1,25 @@
 """The paper's closed loop as the checker knows it, written from the paper, not from sandwich_jax:
-the Section 5 robot (h of (2.1)), the controller's box Q(y) (3.6) and its width eps(y)
+the Section 5 robot (h of (2.1)) or a user's plant from its jaxpr text (``equations``), the controller's box Q(y) (3.6) and its width eps(y)
 (3.9)-(3.11), the gains of Theorem 3 (3.12)-(3.15) and Theorem 4 (4.4) (theta constant, or the
 backlash's adaptive theta of (4.5): ``adaptive``), and the actuators' input sets (2.3) dead zone,
 (2.4) backlash.
 
-A ``Claim`` is read from the certificate's inputs; anything else (another plant, the as-printed
-gain (4.4b)) raises ``CannotCheck``.
+A ``Claim`` is read from the certificate's inputs; anything else (a plant of another order or with
+a hand-written bound, the as-printed gain (4.4b)) raises ``CannotCheck``.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from .adaptive import observer
 from .arith import OUT, add, cos, dn, mag, mul, neg, point, sin, sqr, sub, up
+from .equations import Program
+from .errors import CannotCheck, Failed
 
 GAIN_RTOL, CASE_TOL = 3e-5, 1e-5  # the float32 law against the real one: measured (docs/design.md section 8)
-
-
-class Failed(Exception):
-    """A check that fails: the message names the cell, the box of P or the input, and the check."""
-
-
-class CannotCheck(Exception):
-    """The claim is outside what this checker has equations for: never "holds"."""
 
 
 def h_robot(x1, x2, p, mode=OUT):
@@ -34,14 +30,56 @@ def h_robot(x1, x2, p, mode=OUT):
     return sub(add(t1, t2, mode), mul(p["a3"], sin(x1, mode), mode), mode)
 
 
+class Plant:
+    """h and g of (2.1) over boxes and at points: the Section 5 robot's (g = 1), or a user's order-2
+    plant from the jaxpr text of h and g that its file carries (``equations``)."""
+
+    def __init__(self, inputs: dict):
+        name, eq = inputs["plant"], inputs.get("equations")
+        if inputs["order"] != 2:
+            raise CannotCheck(f"the plant {name!r} of order {inputs['order']}: the layer invariant is of order-2 plants")
+        self.programs = None
+        if eq is None:
+            if name != "robot_arm":
+                raise CannotCheck(
+                    f"the plant {name!r}: its file carries no equations (h, g) and this checker has the Section 5 robot's only"
+                )
+            self.names = ("a1", "a2", "a3")
+        elif "bound" in eq:
+            raise CannotCheck(
+                f"the plant {name!r} has a hand-written bound (Plant.bound): the law's h_M, g_m, g_M are its, not its equations'"
+            )
+        else:
+            self.names = tuple(eq["params"])
+            self.programs = {k: (Program(eq[k]["jaxpr"]), eq[k]["consts"]) for k in ("h", "g")}
+
+    def interval(self, key: str, x1, x2, p: dict, mode=OUT):
+        """h or g ("h", "g") over x1 x x2 (intervals of arrays) x p ({name: (lo, hi)}), an OUT or
+        IN interval of the law's natural interval extension; the robot's g: None (exactly 1)."""
+        if self.programs is None:
+            return h_robot(x1, x2, p, mode) if key == "h" else None
+        prog, consts = self.programs[key]
+        x = tuple(np.stack(np.broadcast_arrays(x1[e], x2[e]), -1) for e in (0, 1))
+        pv = tuple(np.array([p[n][e] for n in self.names], float) for e in (0, 1))
+        shape = x[0].shape[:-1]
+        return tuple(np.broadcast_to(np.asarray(e, float), shape) for e in prog.interval(x, pv, consts, mode))
+
+    def x2_rate(self, x, p: dict, u: float) -> float:
+        """x2' = h(x, p) + g(x, p) u at the point x (float64), p {name: value}."""
+        if self.programs is None:
+            return -p["a1"] * x[1] + p["a2"] * x[1] ** 2 * math.cos(x[0]) - p["a3"] * math.sin(x[0]) + u
+        pv = np.array([p[n] for n in self.names], float)
+        h, g = (float(self.programs[k][0].point(x, pv, self.programs[k][1])) for k in ("h", "g"))
+        return h + g * u
+
+
 class Claim:
     """The claim's numbers: the law's (design) sets, the sensors, c, eta, theta, dt, the band."""
 
     def __init__(self, inputs: dict):
         self.inputs = inputs
         ctrl = inputs["controller"]
-        if inputs["plant"] != "robot_arm" or inputs["order"] != 2:
-            raise CannotCheck(f"the plant {inputs['plant']!r}: this checker has the equations of the Section 5 robot only")
+        self.plant = Plant(inputs)
         if inputs["actuator"] not in ("deadzone", "backlash"):
             raise CannotCheck(f"the actuator {inputs['actuator']!r}: this checker has the dead zone (2.3) and the backlash (2.4)")
         self.adaptive = ctrl["theta_rule"] == "adaptive"
@@ -113,18 +151,22 @@ class Claim:
 
     def gains(self, lo, hi, mode):
         """K_r, K_l of (3.15)/(4.4) over Q = [lo, hi] (arrays (N, 2)) and P: upper bounds (OUT) or
-        lower bounds (IN) of their real values. (3.12) h_M = max |h| by ``h_robot``, g = 1;
+        lower bounds (IN) of their real values. (3.12) h_M = max |h|, g_m, g_M by ``Plant.interval``;
         (3.13) sigma_M = c1 max |x2|; (3.14) rho_M = sigma_M + c2 h_M; K = (eta + rho_M + g_M A)/(g_m D)."""
-        r = up if mode == OUT else dn
-        p = {k: self.design[k] for k in ("a1", "a2", "a3")}
-        H = h_robot((lo[:, 0], hi[:, 0]), (lo[:, 1], hi[:, 1]), p, mode)
+        r, other = (up, dn) if mode == OUT else (dn, up)
+        p = {k: self.design[k] for k in self.plant.names}
+        x1, x2 = (lo[:, 0], hi[:, 0]), (lo[:, 1], hi[:, 1])
+        H, G = self.plant.interval("h", x1, x2, p, mode), self.plant.interval("g", x1, x2, p, mode)
         h_M = mag(H)
         sigma = r(self.c[0] * np.maximum(np.abs(lo[:, 1]), np.abs(hi[:, 1])))
         rho = r(sigma + r(self.c[1] * h_M))
         end = 1 if mode == OUT else 0
         out = []
         for A, D in ((self.allow[0], self.allow[2]), (self.allow[1], self.allow[3])):
-            out.append(r(r(r(self.eta + rho) + A[end]) / D[1 - end]))
+            if G is None:  # g = 1 (Section 5): g_M A and g_m D are A and D exactly
+                out.append(r(r(r(self.eta + rho) + A[end]) / D[1 - end]))
+            else:  # g_M, g_m: the ends of g's extension (upper and lower bounds OUT, inside them IN); NaN where g_m may be <= 0
+                out.append(np.where(G[0] > 0, r(r(r(self.eta + rho) + r(G[1] * A[end])) / other(G[0] * D[1 - end])), np.nan))
         return out
 
 

@@ -2,7 +2,7 @@
 zones (2.2), the controller's box Q(y) (3.6, ``Claim.x_end``) and its bounds s_min, s_max (3.9),
 the law of Theorem 3 (3.15) or Theorem 4 (4.4) (theta constant or raised by the engagement
 observer of (4.5)), the actuator's dead zone (2.3) or sampled backlash (2.4) from u = 0, and RK4
-with substeps over each period of the Section 5 robot (2.1). Check 6 of ``sandwich_check``."""
+with substeps over each period of the plant (2.1). Check 6 of ``sandwich_check``."""
 
 from __future__ import annotations
 
@@ -79,7 +79,7 @@ def replay(claim: Claim, margin: dict) -> str:
         return p["mu_r"] * (v - p["beta_r"]) if v >= p["beta_r"] else (p["mu_l"] * (v + p["beta_l"]) if v <= -p["beta_l"] else 0.0)
 
     def f(x, u):
-        return np.array([x[1], -p["a1"] * x[1] + p["a2"] * x[1] ** 2 * math.cos(x[0]) - p["a3"] * math.sin(x[0]) + u])
+        return np.array([x[1], claim.plant.x2_rate(x, p, u)])
 
     x = np.asarray(cex["x0"], float)
     n_sub, band = int(cex["substeps"]), claim.band

@@ -1,7 +1,8 @@
 """The certificate file of a layer certificate (docs/design.md section 13): what is claimed, with
 every input of the claim, and the invariant that proves it, and nothing about how it was found.
 
-``certificate.json`` holds the claim in words, its inputs (the plant, every set at the knob value
+``certificate.json`` holds the claim in words, its inputs (the plant, for a user's plant with
+its h and g as jaxpr text, every set at the knob value
 and as the controller knows it, the law's settings, dt, the band, X0 and the region) and per box
 of P its status and the names of its arrays; ``certificate.npz`` holds the arrays: per box the grid
 (edges along x1 and s), the kept cells, the barrier lines per column (``_reach._line``: per side k,
@@ -20,10 +21,14 @@ import io
 import json
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from ._bounds import flat_params
 from ._io import atomic_write_bytes, atomic_write_json
 from ._period import CASE_TOL, GAIN_RTOL, Setup, is_adaptive, scaled_sets
+from ._plant import Plant, _robot_h, _unit_gain
 from ._version import __version__
 
 FORMAT = "sandwich_jax layer certificate"
@@ -36,6 +41,26 @@ def _num(v):
     return a.tolist() if a.ndim else float(a)
 
 
+def equations(plant: Plant) -> dict | None:
+    """h and g as the checker reads them: the text of their jaxprs ((x, pv) in float64, as the
+    certificate evaluates the plant, pv the parameters in the order ``params``; the float32 law
+    differs by its ``model``'s widening) with their constants' values; a
+    hand-written ``Plant.bound`` by that fact alone (the law's h_M, g_m, g_M are then its own); None
+    for the Section 5 robot's own functions, whose equations the checker has."""
+    if plant.h is _robot_h and plant.g is _unit_gain:
+        return None
+    if plant.bound is not None:
+        return {"bound": "hand-written"}
+    names = [name for name, _ in plant.params]
+    out = {"params": names}
+    with jax.enable_x64(True):
+        args = (jnp.zeros(plant.order, jnp.float64), jnp.zeros(len(names), jnp.float64))
+        for key, fn in (("h", plant.h), ("g", plant.g)):
+            closed = jax.make_jaxpr(flat_params(plant, fn))(*args)
+            out[key] = {"jaxpr": str(closed), "consts": [np.asarray(c, float).tolist() for c in closed.consts]}
+    return out
+
+
 def claim_inputs(sts: Setup, region, b1: float, names, p_lo, p_hi, spread: float, spreads) -> dict:
     """Every input of a layer certificate's claim, JSON-ready: the controller's (design) sets, the
     true sets at the knob value, the law, the sensors' slopes, dt, the band eps^max, X0's |x1|
@@ -43,8 +68,10 @@ def claim_inputs(sts: Setup, region, b1: float, names, p_lo, p_hi, spread: float
     outward), with the law's float32 model (gains within ``gain_rtol``, cases within ``case_tol``)."""
     sc, law = sts.sc, sts.sc.controller
     unc = sc.uncertain_params()
+    eq = equations(sc.plant)
     return {
         "plant": sc.plant.name,
+        **({"equations": eq} if eq else {}),  # a user's plant: its h and g (the robot's files stay as they were)
         "order": sc.order,
         "actuator": sc.actuator.name,
         "controller": {"name": law.name, "theta": _num(law.theta), "theta_rule": law.theta_rule, "gain": law.gain},

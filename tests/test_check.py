@@ -15,6 +15,7 @@ import sys
 from fractions import Fraction
 from pathlib import Path
 
+import jax.numpy as jnp
 import mpmath
 import numpy as np
 import pytest
@@ -677,3 +678,126 @@ def test_the_checker_agrees_with_the_prover_on_random_settings(tmp_path):
         assert v.holds, (act, spread, dt, v.message)
         done += 1
     assert done >= 3
+
+
+# ------------------------------------------------------------------ a user's plant: h and g as jaxpr text
+
+
+def _user_plant(name="arm_with_gain", **kw):
+    """The Section 5 robot with tanh friction and an uncertain, state-dependent gain g = b (1 + 0.1 cos^2 x1)."""
+    params = {**dict(sj.paper_scenario("deadzone").plant.params), "b": sj.Uncertain(1.0, 0.1)}
+    h = lambda x, p: -p["a1"] * x[1] + p["a2"] * np.tanh(1.0) * jnp.tanh(x[1]) * jnp.cos(x[0]) - p["a3"] * jnp.sin(x[0])
+    return sj.Plant(2, h, lambda x, p: p["b"] * (1.0 + 0.1 * jnp.cos(x[0]) ** 2), params, name=name, **kw)
+
+
+@pytest.fixture(scope="module")
+def user_made(tmp_path_factory):
+    sc = sj.make_scenario(_user_plant(), sj.DeadZone.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
+    cert = sj.certify_layer(sc, dt=1e-3)
+    assert cert.status == "certified"
+    out = tmp_path_factory.mktemp("user_plant")
+    cert.save(out)
+    return out
+
+
+def _equation_edit(key, old, new):
+    def edit(doc):
+        eq = doc["inputs"]["equations"][key]
+        assert old in eq["jaxpr"]
+        eq["jaxpr"] = eq["jaxpr"].replace(old, new)
+
+    return edit
+
+
+def test_a_users_plant_is_checked_from_the_jaxpr_text_of_its_h_and_g(user_made, tmp_path):
+    """The file of a user's plant carries h and g as jaxpr text, and the checker re-derives the
+    invariant from them: it holds. The same file with sin(x1) in h edited to cos(x1) (hashes
+    recomputed) is another plant, and its invariant fails; a primitive the checker has no rule
+    for, or a hand-written bound, is "cannot check"."""
+    doc = json.loads((user_made / "certificate.json").read_text())
+    eq = doc["inputs"]["equations"]
+    assert eq["params"] == ["a1", "a2", "a3", "b"] and " tanh " in eq["h"]["jaxpr"] and " cos " in eq["g"]["jaxpr"]
+    v = sandwich_check.check(user_made)
+    assert v.holds, v.message
+    import jax
+
+    plant, mine = sandwich_check.model.Plant(doc["inputs"]), _user_plant()  # x2' at a point, for the replay
+    p, x, u = {"a1": 1.1, "a2": 3.4, "a3": 33.0, "b": 0.95}, np.array([0.3, -0.7]), 2.5
+    with jax.enable_x64(True):
+        want = float(mine.h(jnp.asarray(x), p) + mine.g(jnp.asarray(x), p) * u)
+    assert plant.x2_rate(x, p, u) == pytest.approx(want, rel=1e-12)
+    edits = {
+        "sin edited to cos": (_equation_edit("h", " sin ", " cos "), r"^fails: .*\(check [1234]\)"),
+        "g doubled": (_equation_edit("g", "add 1.0:f64[]", "add 2.0:f64[]"), r"^fails: .*\(check [1234]\)"),
+        "a primitive without a rule": (_equation_edit("h", " tanh ", " erf_inv "), r"^cannot check: .*erf_inv: this checker has no rule"),
+        "text it cannot read": (_equation_edit("g", "let", "lett"), r"^cannot check: the plant's equations are not jaxpr text"),
+        "a hand-written bound": (
+            _set(("inputs", "equations"), lambda v: {"bound": "hand-written"}),
+            r"^cannot check: .*hand-written bound",
+        ),
+    }
+    for name, (edit, expected) in edits.items():
+        v = sandwich_check.check(_edit(user_made, tmp_path / name.replace(" ", "_"), edit))
+        assert not v.holds and re.search(expected, v.message), (name, v.message)
+
+
+def test_only_the_section_5_robots_own_functions_go_without_equations():
+    """The robot's file names it (the checker has its equations); any other plant carries its own,
+    even one that calls itself "robot_arm", and a hand-written bound is written as such."""
+    from sandwich_jax._certfile import equations
+
+    assert equations(sj.paper_scenario("deadzone").plant) is None
+    assert equations(_user_plant(name="robot_arm"))["params"] == ["a1", "a2", "a3", "b"]
+    assert equations(_user_plant(bound=lambda lo, hi, p_lo, p_hi: (50.0, 0.8, 1.3))) == {"bound": "hand-written"}
+
+
+def _program(fn, n_params):
+    import jax
+
+    with jax.enable_x64(True):
+        closed = jax.make_jaxpr(fn)(jnp.zeros(2), jnp.zeros(n_params))
+    return sandwich_check.equations.Program(str(closed)), [np.asarray(c, float) for c in closed.consts]
+
+
+PROGRAMS = {  # (jnp form, NumPy form of the same function of x (2,) and pv (2,))
+    "powers and quotients": (
+        lambda x, pv: pv[0] * x[0] ** 3 - x[1] ** 2 / (1.5 + x[0] ** 2) + x[1] ** -2 + jnp.abs(x[0] - pv[1]),
+        lambda x, pv: pv[0] * x[0] ** 3 - x[1] ** 2 / (1.5 + x[0] ** 2) + x[1] ** -2.0 + np.abs(x[0] - pv[1]),
+    ),
+    "transcendental": (
+        lambda x, pv: (
+            jnp.exp(-pv[0] * x[1] ** 2) * jnp.sin(x[0]) + jnp.log(2.0 + jnp.cos(x[1])) - jnp.tanh(pv[1] * x[0]) + jnp.sqrt(x[0] ** 2 + 1)
+        ),
+        lambda x, pv: (
+            np.exp(-pv[0] * x[1] ** 2) * np.sin(x[0]) + np.log(2.0 + np.cos(x[1])) - np.tanh(pv[1] * x[0]) + np.sqrt(x[0] ** 2 + 1)
+        ),
+    ),
+    "where, clip and constants": (
+        lambda x, pv: (
+            jnp.where(x[1] > 0, 1.0, -0.5) * jnp.clip(x[0], -1.0, 1.0) + jnp.maximum(pv[0], x[1]) + jnp.asarray([0.3, 0.7])[1] * x[0]
+        ),
+        lambda x, pv: np.where(x[1] > 0, 1.0, -0.5) * np.clip(x[0], -1.0, 1.0) + np.maximum(pv[0], x[1]) + 0.7 * x[0],
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PROGRAMS))
+def test_the_checkers_jaxpr_reader_encloses_the_function_and_evaluates_it_at_points(name):
+    """On random boxes: every float64 value of the function at points of the box lies in the OUT
+    interval, the IN interval lies inside the OUT one, and a degenerate box or a point gives the
+    function's value."""
+    fn, ref = PROGRAMS[name]
+    prog, consts = _program(fn, 2)
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        c, w = rng.uniform(-2, 2, (1, 2)), rng.uniform(0, 1, (1, 2)) * rng.choice([1e-9, 0.1, 1.0])
+        pv = rng.uniform(0.5, 1.5, 2)
+        x = (c - w, c + w)
+        out = prog.interval(x, (pv, pv), consts, arith.OUT)
+        inn = prog.interval(x, (pv, pv), consts, arith.IN)
+        pts = c + w * rng.uniform(-1, 1, (200, 2))
+        vals = np.array([ref(p, pv) for p in pts])
+        finite = np.isfinite(vals)
+        assert np.all(out[0] <= vals[finite]) and np.all(vals[finite] <= out[1]), (name, c, w)
+        assert np.isnan(inn[0]).all() or (out[0] <= inn[0] <= inn[1] <= out[1]), (name, c, w)
+        assert prog.point(c[0], pv, consts) == pytest.approx(ref(c[0], pv), rel=1e-12, abs=1e-12)
