@@ -6,6 +6,7 @@ rationals and mpmath)."""
 import dataclasses
 import hashlib
 import io
+import itertools
 import json
 import math
 import re
@@ -739,6 +740,24 @@ def test_a_users_plant_is_checked_from_the_jaxpr_text_of_its_h_and_g(user_made, 
     for name, (edit, expected) in edits.items():
         v = sandwich_check.check(_edit(user_made, tmp_path / name.replace(" ", "_"), edit))
         assert not v.holds and re.search(expected, v.message), (name, v.message)
+
+
+@pytest.mark.slow  # fast twin: test_a_users_plant_is_checked_from_the_jaxpr_text_of_its_h_and_g (the dead zone at spread 1)
+def test_the_checker_agrees_with_the_prover_on_a_users_plant(tmp_path):
+    """The user's plant with both actuators (the backlash's adaptive theta) at two spreads and
+    periods: every certificate the prover certifies, the checker holds."""
+    done = 0
+    for act, (spread, dt) in itertools.product((sj.DeadZone, sj.Backlash), ((1.0, 1e-3), (1.1, 5e-4))):
+        sc = sj.make_scenario(_user_plant(), act.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01)
+        cert = sj.certify_layer(sc, dt=dt, spread=spread)
+        if cert.status != "certified":
+            continue
+        folder = tmp_path / f"{act.__name__}_{spread}"
+        cert.save(folder)
+        v = sandwich_check.check(folder)
+        assert v.holds, (act.__name__, spread, dt, v.message)
+        done += 1
+    assert done >= 3
 
 
 def test_only_the_section_5_robots_own_functions_go_without_equations():
