@@ -60,13 +60,17 @@ def dn(x):
     return np.minimum(x - _pad(x), _MAX)
 
 
+def emptied(lo, hi):
+    """An IN interval: (nan, nan) where it would invert (the image has no inner interval there)."""
+    bad = ~(lo <= hi)
+    return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
+
+
 def _ends(lo, hi, mode):
     """Round an exact image's computed ends outward (OUT) or inward (IN, NaN where empty)."""
     if mode == OUT:
         return dn(lo), up(hi)
-    lo, hi = up(lo), dn(hi)
-    bad = ~(lo <= hi)
-    return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
+    return emptied(up(lo), dn(hi))
 
 
 def point(v):
@@ -153,10 +157,7 @@ def increasing(a, fn, mode=OUT):
     widened by ``MONO_ULPS`` (NaN where an IN interval would invert)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         lo, hi = _widened(fn(a[0]), fn(a[1]), mode, MONO_ULPS)
-    if mode == IN:
-        bad = ~(lo <= hi)
-        return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
-    return lo, hi
+    return emptied(lo, hi) if mode == IN else (lo, hi)
 
 
 def _trig(a, mode, fn, top, bottom):
@@ -164,10 +165,7 @@ def _trig(a, mode, fn, top, bottom):
     lo, hi = _widened(np.minimum(fa, fb), np.maximum(fa, fb), mode, TRIG_ULPS)
     hi = np.where(_holds(a[0], a[1], top, mode), 1.0, np.minimum(hi, 1.0))
     lo = np.where(_holds(a[0], a[1], bottom, mode), -1.0, np.maximum(lo, -1.0))
-    if mode == IN:
-        bad = ~(lo <= hi)
-        return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
-    return lo, hi
+    return emptied(lo, hi) if mode == IN else (lo, hi)
 
 
 def hull(a, b):

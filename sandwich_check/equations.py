@@ -1,5 +1,5 @@
 """A user's plant as its certificate file carries it: h and g of (2.1) as the text of their jaxprs
-(``jax.make_jaxpr`` of (x, pv) -> scalar in float64, with the values of their constants), read and
+(``jax.make_jaxpr`` of (x, pv) -> scalar in float64, with the values of its constants), read and
 evaluated here with rules of this package's own.
 
 The law bounds h and g over a box Q x P by the natural interval extension of that program: each
@@ -26,6 +26,7 @@ _BINDER = re.compile(r"\s*([A-Za-z_]\w*):(\w+)\[([\d,\s]*)\]")
 _LITERAL = re.compile(r"\s*(-?(?:\d[\w.+-]*|inf|nan)|True|False):(\w+)\[\]")
 _VAR = re.compile(r"\s*([A-Za-z_]\w*)(?![\w:])")
 _WORD = re.compile(r"\s*([A-Za-z_]\w*)")
+_DEPTH = {"[": 1, "{": 1, "(": 1, "]": -1, "}": -1, ")": -1}  # brackets, for a parameter list's extent
 
 
 class _Unknown:
@@ -39,8 +40,8 @@ class Program:
     """One jaxpr: its constants' and inputs' names and ranks, its equations (out, rank, primitive,
     parameters, arguments) and its outputs; arguments are names or literal floats."""
 
-    def __init__(self, text: str):
-        self.text, self.at = text, 0
+    def __init__(self, text: str, consts=()):
+        self.text, self.at, self.values = text, 0, [np.asarray(c, float) for c in consts]
         try:
             self._lambda()
         except (AttributeError, IndexError, KeyError, TypeError, ValueError, SyntaxError) as e:
@@ -109,13 +110,13 @@ class Program:
         """``[k=v ...]``: the values as Python literals, a nested jaxpr as a Program, else text."""
         depth, start = 0, self.at
         for i in range(self.at, len(self.text)):
-            depth += {"[": 1, "{": 1, "(": 1, "]": -1, "}": -1, ")": -1}.get(self.text[i], 0)
+            depth += _DEPTH.get(self.text[i], 0)
             if depth == 0:
                 break
         body, self.at = self.text[start + 1 : i], i + 1
         params, key, depth, begin = {}, None, 0, 0
         for j, ch in enumerate(body + " "):
-            depth += {"[": 1, "{": 1, "(": 1, "]": -1, "}": -1, ")": -1}.get(ch, 0)
+            depth += _DEPTH.get(ch, 0)
             if ch == "=" and depth == 0 and key is None:
                 key, begin = body[begin:j].strip(), j + 1
             elif ch.isspace() and depth == 0 and key is not None and body[begin:j].strip():
@@ -125,14 +126,14 @@ class Program:
         return params
 
     # ---------------------------------------------------------------- evaluating
-    def interval(self, x, pv, consts, mode):
+    def interval(self, x, pv, mode):
         """The program's output over x = (lo, hi) (arrays (..., n)) and pv = (lo, hi) (arrays (k,)):
         an interval that holds (OUT) or lies inside (IN) its real natural interval extension."""
-        return self._run([_point(c) for c in consts] + [x, pv], _IntervalRules(mode))
+        return self._run([_point(c) for c in self.values] + [x, pv], _IntervalRules(mode))
 
-    def point(self, x, pv, consts):
+    def point(self, x, pv):
         """The program's output at the point x, pv, in float64."""
-        return self._run([np.asarray(c, float) for c in consts] + [np.asarray(x, float), np.asarray(pv, float)], _PointRules())
+        return self._run([*self.values, np.asarray(x, float), np.asarray(pv, float)], _PointRules())
 
     def _run(self, args, rules):
         names = self.consts + self.inputs
@@ -308,7 +309,4 @@ def _integer_pow(a, y: int, mode):
         straddles = (lo <= 0) & (hi >= 0)
         small = np.where(straddles, 0.0, np.minimum(np.abs(lo), np.abs(hi)))
         res = np.where(straddles, 0.0, _power(small, y, low)), _power(np.maximum(np.abs(lo), np.abs(hi)), y, high)
-    if mode == IN:
-        bad = ~(res[0] <= res[1])
-        return np.where(bad, np.nan, res[0]), np.where(bad, np.nan, res[1])
-    return res
+    return arith.emptied(*res) if mode == IN else res

@@ -1,6 +1,6 @@
 """The paper's closed loop as the checker knows it, written from the paper, not from sandwich_jax:
-the Section 5 robot (h of (2.1)) or a user's plant from its jaxpr text (``equations``), the controller's box Q(y) (3.6) and its width eps(y)
-(3.9)-(3.11), the gains of Theorem 3 (3.12)-(3.15) and Theorem 4 (4.4) (theta constant, or the
+the Section 5 robot (h of (2.1)) or a user's plant from its jaxpr text (``equations``), the
+controller's box Q(y) (3.6) and its width eps(y) (3.9)-(3.11), the gains of Theorem 3 (3.12)-(3.15) and Theorem 4 (4.4) (theta constant, or the
 backlash's adaptive theta of (4.5): ``adaptive``), and the actuators' input sets (2.3) dead zone,
 (2.4) backlash.
 
@@ -51,25 +51,24 @@ class Plant:
             )
         else:
             self.names = tuple(eq["params"])
-            self.programs = {k: (Program(eq[k]["jaxpr"]), eq[k]["consts"]) for k in ("h", "g")}
+            self.programs = {k: Program(eq[k]["jaxpr"], eq[k]["consts"]) for k in ("h", "g")}
 
     def interval(self, key: str, x1, x2, p: dict, mode=OUT):
         """h or g ("h", "g") over x1 x x2 (intervals of arrays) x p ({name: (lo, hi)}), an OUT or
         IN interval of the law's natural interval extension; the robot's g: None (exactly 1)."""
         if self.programs is None:
             return h_robot(x1, x2, p, mode) if key == "h" else None
-        prog, consts = self.programs[key]
         x = tuple(np.stack(np.broadcast_arrays(x1[e], x2[e]), -1) for e in (0, 1))
         pv = tuple(np.array([p[n][e] for n in self.names], float) for e in (0, 1))
         shape = x[0].shape[:-1]
-        return tuple(np.broadcast_to(np.asarray(e, float), shape) for e in prog.interval(x, pv, consts, mode))
+        return tuple(np.broadcast_to(np.asarray(e, float), shape) for e in self.programs[key].interval(x, pv, mode))
 
     def x2_rate(self, x, p: dict, u: float) -> float:
         """x2' = h(x, p) + g(x, p) u at the point x (float64), p {name: value}."""
         if self.programs is None:
             return -p["a1"] * x[1] + p["a2"] * x[1] ** 2 * math.cos(x[0]) - p["a3"] * math.sin(x[0]) + u
         pv = np.array([p[n] for n in self.names], float)
-        h, g = (float(self.programs[k][0].point(x, pv, self.programs[k][1])) for k in ("h", "g"))
+        h, g = (float(self.programs[k].point(x, pv)) for k in ("h", "g"))
         return h + g * u
 
 

@@ -775,7 +775,7 @@ def _program(fn, n_params):
 
     with jax.enable_x64(True):
         closed = jax.make_jaxpr(fn)(jnp.zeros(2), jnp.zeros(n_params))
-    return sandwich_check.equations.Program(str(closed)), [np.asarray(c, float) for c in closed.consts]
+    return sandwich_check.equations.Program(str(closed), [np.asarray(c, float) for c in closed.consts])
 
 
 PROGRAMS = {  # (jnp form, NumPy form of the same function of x (2,) and pv (2,))
@@ -806,17 +806,17 @@ def test_the_checkers_jaxpr_reader_encloses_the_function_and_evaluates_it_at_poi
     interval, the IN interval lies inside the OUT one, and a degenerate box or a point gives the
     function's value."""
     fn, ref = PROGRAMS[name]
-    prog, consts = _program(fn, 2)
+    prog = _program(fn, 2)
     rng = np.random.default_rng(1)
     for _ in range(40):
         c, w = rng.uniform(-2, 2, (1, 2)), rng.uniform(0, 1, (1, 2)) * rng.choice([1e-9, 0.1, 1.0])
         pv = rng.uniform(0.5, 1.5, 2)
         x = (c - w, c + w)
-        out = prog.interval(x, (pv, pv), consts, arith.OUT)
-        inn = prog.interval(x, (pv, pv), consts, arith.IN)
+        out = prog.interval(x, (pv, pv), arith.OUT)
+        inn = prog.interval(x, (pv, pv), arith.IN)
         pts = c + w * rng.uniform(-1, 1, (200, 2))
         vals = np.array([ref(p, pv) for p in pts])
         finite = np.isfinite(vals)
         assert np.all(out[0] <= vals[finite]) and np.all(vals[finite] <= out[1]), (name, c, w)
         assert np.isnan(inn[0]).all() or (out[0] <= inn[0] <= inn[1] <= out[1]), (name, c, w)
-        assert prog.point(c[0], pv, consts) == pytest.approx(ref(c[0], pv), rel=1e-12, abs=1e-12)
+        assert prog.point(c[0], pv) == pytest.approx(ref(c[0], pv), rel=1e-12, abs=1e-12)
