@@ -87,6 +87,21 @@ def _pieces(rows, lo, hi, width):
     return rows[rep], edge(k), edge(k + 1)
 
 
+def _rows(v, rows):
+    """The rows ``rows`` of an array, of each array of a tuple or of each value of a dict."""
+    if isinstance(v, dict):
+        return {k: x[rows] for k, x in v.items()}
+    return tuple(x[rows] for x in v) if isinstance(v, tuple) else v[rows]
+
+
+def _placed(n: int, rows, out: dict) -> dict:
+    """Arrays of n rows with ``out`` at ``rows``; the other rows False or NaN (not valid: unread)."""
+    full = {k: np.full((n,) + v.shape[1:], False if v.dtype == bool else np.nan, v.dtype) for k, v in out.items()}
+    for k, v in out.items():
+        full[k][rows] = v
+    return full
+
+
 class Box:
     """One box of P with its grid, kept cells and lines."""
 
@@ -191,6 +206,10 @@ class Box:
         hi = (np.minimum(true_hi[:, 0], it["x1b"]), np.minimum(true_hi[:, 1], it["x2b"]))
         lo, hi = _strip(c, lo, hi, it["sa"], it["sb"])
         nonempty = (lo[0] <= hi[0]) & (lo[1] <= hi[1])
+        # the rest only on the items the law may take: the others are not valid, and no caller reads their outputs
+        take = np.flatnonzero(possible & nonempty)
+        it, q_in, q_out, in_ok, lo, hi = (_rows(v, take) for v in (it, q_in, q_out, in_ok, lo, hi))
+        case = it["case"]
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             K_in, K_out = cl.gains(*q_in, IN), cl.gains(*q_out, OUT)
             up_case = case > 0
@@ -204,29 +223,33 @@ class Box:
             a, b = np.maximum(mag_lo, it["v_a"]), np.minimum(mag_hi, it["v_b"])
             in_piece = (case == 0) | ~gains_ok | (a <= b)
             a, b = np.where(gains_ok, a, 0.0), np.where(gains_ok, b, 0.0)
-            va = np.where(case > 0, a, np.where(case < 0, -b, 0.0))
-            vb = np.where(case > 0, b, np.where(case < 0, -a, 0.0))
-            u = input_set(cl.inputs["actuator"], self.act, case, va, vb)
-            (r_lo, r_hi), found = self.enclose(lo, hi, u)
+            # the period only where the piece holds a command (the law commands no |v| of an empty one)
+            held = np.flatnonzero(in_piece)
+            case_h, a_h, b_h = case[held], a[held], b[held]
+            va = np.where(case_h > 0, a_h, np.where(case_h < 0, -b_h, 0.0))
+            vb = np.where(case_h > 0, b_h, np.where(case_h < 0, -a_h, 0.0))
+            u = input_set(cl.inputs["actuator"], self.act, case_h, va, vb)
+            (r_lo, r_hi), found = self.enclose(_rows(lo, held), _rows(hi, held), u)
             x1r, x2r = (r_lo[0], r_hi[0]), (r_lo[1], r_hi[1])
             S = add(mul(point(c[0]), x2r), mul(point(c[1]), self.x2_rate(x1r, x2r, u)))
-            ok = found & gains_ok & np.isfinite(S[0]) & np.isfinite(S[1])
-        return {
-            "valid": possible & nonempty & in_piece,
-            "ok": ok,
-            "gains_ok": gains_ok,
-            "mag_lo": a,
-            "mag_hi": b,
-            "gain_hi": gain_hi,
-            "S_lo": S[0],
-            "S_hi": S[1],
-            "s_lo": np.maximum(_s_of(c, lo[0], lo[1], dn), it["sa"]),
-            "s_hi": np.minimum(_s_of(c, hi[0], hi[1], up), it["sb"]),
-            "x1_lo": lo[0],
-            "x1_hi": hi[0],
-            "r2_lo": r_lo[1],
-            "r2_hi": r_hi[1],
-        }
+            ok = found & gains_ok[held] & np.isfinite(S[0]) & np.isfinite(S[1])
+        enclosed = _placed(len(take), held, {"ok": ok, "S_lo": S[0], "S_hi": S[1], "r2_lo": r_lo[1], "r2_hi": r_hi[1]})
+        return _placed(
+            len(cls),
+            take,
+            {
+                "valid": in_piece,
+                "gains_ok": gains_ok,
+                "mag_lo": a,
+                "mag_hi": b,
+                "gain_hi": gain_hi,
+                "s_lo": np.maximum(_s_of(c, lo[0], lo[1], dn), it["sa"]),
+                "s_hi": np.minimum(_s_of(c, hi[0], hi[1], up), it["sb"]),
+                "x1_lo": lo[0],
+                "x1_hi": hi[0],
+                **enclosed,
+            },
+        )
 
     def x2_rate(self, x1, x2, u):
         """x2' = h + g u (2.1) over x1 x x2, the box's P and the inputs u (g = 1: h + u)."""
@@ -235,30 +258,38 @@ class Box:
         return add(plant.interval("h", x1, x2, self.p), u if g is None else mul(g, u))
 
     def enclose(self, lo, hi, u):
-        """R with X + [0, Ts] F(R) inside R (then x stays in it over the period): ((lo, hi), found)."""
+        """R with X + [0, Ts] F(R) inside R (then x stays in it over the period): ((lo, hi), found).
+        A found R stays as it is, so each round evaluates only the items still without one."""
         dt = self.claim.dt
+        every = np.arange(len(lo[0]))
+        at_ = lambda v, at: np.broadcast_to(np.asarray(v, float), every.shape)[at]
 
-        def image(r_lo, r_hi):
+        def image(r_lo, r_hi, at):  # X + [0, Ts] F(R) of the items ``at``
             f1 = (r_lo[1], r_hi[1])
-            f2 = self.x2_rate((r_lo[0], r_hi[0]), (r_lo[1], r_hi[1]), u)
+            f2 = self.x2_rate((r_lo[0], r_hi[0]), (r_lo[1], r_hi[1]), tuple(at_(v, at) for v in u))
             step = lambda x_lo, x_hi, f: (dn(x_lo + dn(dt * np.minimum(f[0], 0.0))), up(x_hi + up(dt * np.maximum(f[1], 0.0))))
-            (a1, b1), (a2, b2) = step(lo[0], hi[0], f1), step(lo[1], hi[1], f2)
+            (a1, b1), (a2, b2) = (step(at_(lo[i], at), at_(hi[i], at), f) for i, f in ((0, f1), (1, f2)))
             return (a1, a2), (b1, b2)
 
         def widen(r_lo, r_hi):
             w = [0.1 * (b - a) + 1e-12 * (1.0 + np.abs(a) + np.abs(b)) for a, b in zip(r_lo, r_hi)]
             return tuple(a - x for a, x in zip(r_lo, w)), tuple(b + x for b, x in zip(r_hi, w))
 
-        r = widen(*image(lo, hi))
-        best, done = r, np.zeros(len(lo[0]), bool)
+        r = widen(*image(lo, hi, every))
+        best, done = [[np.array(v) for v in end] for end in r], np.zeros(len(every), bool)
+        at = every  # the items whose R is not found yet; r holds theirs alone
         for _ in range(ROUNDS):
-            n = image(*r)
-            inside = np.all([(n[0][i] >= r[0][i]) & (n[1][i] <= r[1][i]) for i in (0, 1)], axis=0) & ~done
-            best = tuple(tuple(np.where(inside, n[e][i], best[e][i]) for i in (0, 1)) for e in (0, 1))
-            done |= inside
+            if not at.size:
+                break
+            n = image(*r, at)
+            inside = np.all([(n[0][i] >= r[0][i]) & (n[1][i] <= r[1][i]) for i in (0, 1)], axis=0)
+            for e in (0, 1):
+                for i in (0, 1):
+                    best[e][i][at[inside]] = n[e][i][inside]
+            done[at[inside]] = True
             g = widen(tuple(np.minimum(n[0][i], r[0][i]) for i in (0, 1)), tuple(np.maximum(n[1][i], r[1][i]) for i in (0, 1)))
-            r = tuple(tuple(np.where(done, r[e][i], g[e][i]) for i in (0, 1)) for e in (0, 1))
-        return best, done
+            r, at = tuple(tuple(v[~inside] for v in end) for end in g), at[~inside]
+        return tuple(tuple(end) for end in best), done
 
     # ------------------------------------------------------------------ the kept cells' images
 

@@ -627,6 +627,84 @@ def test_interval_sin_and_cos_enclose_outward_and_lie_inside_inward(name):
         assert math.isnan(inn[0][i]) or (true_lo <= inn[0][i] <= inn[1][i] <= true_hi), (lo[i], hi[i])
 
 
+def _robot_rate(x1, x2, p, u):
+    """x2' of the Section 5 robot at points (Section 5: g = 1), written here from the paper."""
+    return -p["a1"] * x2 + p["a2"] * x2**2 * np.cos(x1) - p["a3"] * np.sin(x1) + u
+
+
+def _enclosures(box, n, seed):
+    """``box.enclose`` on n random state boxes and held-input ranges near the robot's layer."""
+    rng = np.random.default_rng(seed)
+    mid = np.stack([rng.uniform(-3.6, 3.6, n), rng.uniform(-1.5, 1.5, n)])
+    half = rng.uniform(0.0, 0.03, (2, n))
+    u_mid, u_half = rng.uniform(-60.0, 60.0, n), rng.choice([0.0, 0.5, 3.0], n)
+    lo, hi, u = tuple(mid - half), tuple(mid + half), (u_mid - u_half, u_mid + u_half)
+    return (lo, hi, u), box.enclose(lo, hi, u)
+
+
+def test_the_checkers_one_period_enclosure_holds_rk4_trajectories_and_a_found_r_stays(monkeypatch):
+    """R of the checker's ``Box.enclose`` (X + [0, Ts] F(R) inside R): every RK4 trajectory (64
+    substeps) from a corner or a random point of X, with parameters at random in the box of P and a
+    held input in U, stays in R over the period wherever R is found. Each round evaluates only the
+    items still without R: that gives bit for bit the R of every round on every item, the
+    definition (a found R stays). A mutant without the motion of x2 (F_2 = 0) is caught."""
+    box = _box(ADAPTIVE.parent / "deadzone_dt")
+    dt = box.claim.dt
+    (lo, hi, u), ((r_lo, r_hi), found) = _enclosures(box, 300, 0)
+    assert found.mean() > 0.9
+
+    def escapes(r_lo, r_hi, found, seed):
+        rng = np.random.default_rng(seed)
+        rows = np.repeat(np.flatnonzero(found), 6)
+        pick = lambda a, b, k: a[k][rows] + rng.integers(0, 2, len(rows)) * (b[k][rows] - a[k][rows]) * rng.choice([1.0, rng.random()])
+        x1, x2 = pick(lo, hi, 0), pick(lo, hi, 1)
+        p = {k: rng.uniform(*box.p[k], len(rows)) for k in box.p}
+        v = rng.uniform(u[0][rows], u[1][rows])
+        f = lambda a, b: (b, _robot_rate(a, b, p, v))
+        h, out = dt / 64, np.zeros(len(rows), bool)
+        for _ in range(64):
+            k1 = f(x1, x2)
+            k2 = f(x1 + h / 2 * k1[0], x2 + h / 2 * k1[1])
+            k3 = f(x1 + h / 2 * k2[0], x2 + h / 2 * k2[1])
+            k4 = f(x1 + h * k3[0], x2 + h * k3[1])
+            x1 = x1 + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+            x2 = x2 + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+            for i, x in enumerate((x1, x2)):
+                out |= (x < r_lo[i][rows] - 1e-12) | (x > r_hi[i][rows] + 1e-12)
+        return int(out.sum())
+
+    assert escapes(r_lo, r_hi, found, 1) == 0
+    # the definition: every round on every item, a found R kept as it was found
+    image = lambda r: tuple(
+        zip(
+            *(
+                (arith.dn(lo[i] + arith.dn(dt * np.minimum(f[0], 0.0))), arith.up(hi[i] + arith.up(dt * np.maximum(f[1], 0.0))))
+                for i, f in ((0, (r[0][1], r[1][1])), (1, box.x2_rate((r[0][0], r[1][0]), (r[0][1], r[1][1]), u)))
+            )
+        )
+    )
+    widen = lambda a, b: (
+        tuple(x - (0.1 * (y - x) + 1e-12 * (1.0 + abs(x) + abs(y))) for x, y in zip(a, b)),
+        tuple(y + (0.1 * (y - x) + 1e-12 * (1.0 + abs(x) + abs(y))) for x, y in zip(a, b)),
+    )
+    r = widen(*image((lo, hi)))
+    best, done = r, np.zeros(len(lo[0]), bool)
+    for _ in range(layer.ROUNDS):
+        n = image(r)
+        inside = np.all([(n[0][i] >= r[0][i]) & (n[1][i] <= r[1][i]) for i in (0, 1)], axis=0) & ~done
+        best = tuple(tuple(np.where(inside, n[e][i], best[e][i]) for i in (0, 1)) for e in (0, 1))
+        done |= inside
+        g = widen(tuple(np.minimum(n[0][i], r[0][i]) for i in (0, 1)), tuple(np.maximum(n[1][i], r[1][i]) for i in (0, 1)))
+        r = tuple(tuple(np.where(done, r[e][i], g[e][i]) for i in (0, 1)) for e in (0, 1))
+    assert np.array_equal(done, found)
+    for e, mine in ((0, r_lo), (1, r_hi)):
+        for i in (0, 1):
+            assert np.array_equal(best[e][i][done], mine[i][done])
+    monkeypatch.setattr(Box, "x2_rate", lambda self, x1, x2, u: (np.zeros_like(x1[0]), np.zeros_like(x1[0])))
+    _, ((m_lo, m_hi), m_found) = _enclosures(box, 300, 0)
+    assert escapes(m_lo, m_hi, m_found, 1) > 0
+
+
 COMMITTED = sorted((ROOT / "results").glob("margin/*/certificate.json")) + sorted(
     (ROOT / "results").glob("probability/*/bound_*/certificate.json")
 )
