@@ -225,7 +225,7 @@ class Box:
             a, b = np.where(gains_ok, a, 0.0), np.where(gains_ok, b, 0.0)
             # the period only where the piece holds a command (the law commands no |v| of an empty one)
             held = np.flatnonzero(in_piece)
-            case_h, a_h, b_h = case[held], a[held], b[held]
+            case_h, a_h, b_h = _rows((case, a, b), held)
             va = np.where(case_h > 0, a_h, np.where(case_h < 0, -b_h, 0.0))
             vb = np.where(case_h > 0, b_h, np.where(case_h < 0, -a_h, 0.0))
             u = input_set(cl.inputs["actuator"], self.act, case_h, va, vb)
@@ -261,23 +261,21 @@ class Box:
         """R with X + [0, Ts] F(R) inside R (then x stays in it over the period): ((lo, hi), found).
         A found R stays as it is, so each round evaluates only the items still without one."""
         dt = self.claim.dt
-        every = np.arange(len(lo[0]))
-        at_ = lambda v, at: np.broadcast_to(np.asarray(v, float), every.shape)[at]
 
         def image(r_lo, r_hi, at):  # X + [0, Ts] F(R) of the items ``at``
             f1 = (r_lo[1], r_hi[1])
-            f2 = self.x2_rate((r_lo[0], r_hi[0]), (r_lo[1], r_hi[1]), tuple(at_(v, at) for v in u))
+            f2 = self.x2_rate((r_lo[0], r_hi[0]), (r_lo[1], r_hi[1]), _rows(u, at))
             step = lambda x_lo, x_hi, f: (dn(x_lo + dn(dt * np.minimum(f[0], 0.0))), up(x_hi + up(dt * np.maximum(f[1], 0.0))))
-            (a1, b1), (a2, b2) = (step(at_(lo[i], at), at_(hi[i], at), f) for i, f in ((0, f1), (1, f2)))
+            (a1, b1), (a2, b2) = (step(lo[i][at], hi[i][at], f) for i, f in ((0, f1), (1, f2)))
             return (a1, a2), (b1, b2)
 
         def widen(r_lo, r_hi):
             w = [0.1 * (b - a) + 1e-12 * (1.0 + np.abs(a) + np.abs(b)) for a, b in zip(r_lo, r_hi)]
             return tuple(a - x for a, x in zip(r_lo, w)), tuple(b + x for b, x in zip(r_hi, w))
 
-        r = widen(*image(lo, hi, every))
-        best, done = [[np.array(v) for v in end] for end in r], np.zeros(len(every), bool)
-        at = every  # the items whose R is not found yet; r holds theirs alone
+        r = widen(*image(lo, hi, slice(None)))
+        best, done = [[np.array(v) for v in end] for end in r], np.zeros(len(lo[0]), bool)
+        at = np.arange(len(done))  # the items whose R is not found yet; r holds theirs alone
         for _ in range(ROUNDS):
             if not at.size:
                 break
@@ -306,12 +304,13 @@ class Box:
         for depth in range(DEPTH + 1):
             out = self.period(todo)
             wide, rows, a, b = _command_cuts(out, todo["case"], self.claim.adaptive)
-            parts = [({k: v[~wide & out["valid"]] for k, v in todo.items()}, {k: v[~wide & out["valid"]] for k, v in out.items()})]
+            narrow = ~wide & out["valid"]
+            parts = [(_rows(todo, narrow), _rows(out, narrow))]
             if wide.any():
-                sub = {k: v[rows] for k, v in todo.items()}
+                sub = _rows(todo, rows)
                 sub["v_a"], sub["v_b"] = a, b
                 o2 = self.period(sub)
-                parts.append(({k: v[o2["valid"]] for k, v in sub.items()}, {k: v[o2["valid"]] for k, v in o2.items()}))
+                parts.append((_rows(sub, o2["valid"]), _rows(o2, o2["valid"])))
             it = {k: np.concatenate([p[0][k] for p in parts]) for k in todo}
             o = {k: np.concatenate([p[1][k] for p in parts]) for k in out}
             with np.errstate(invalid="ignore"):
@@ -350,7 +349,7 @@ class Box:
                 )
             if not (bad | loose).any():
                 break
-            todo = _halve({k: v[bad | loose] for k, v in it.items()}, self.claim)
+            todo = _halve(_rows(it, bad | loose), self.claim)
         return {k: v.reshape(n, ns) for k, v in H.items()}, pieces
 
     def _hulls(self, cells):

@@ -1,8 +1,8 @@
 """The paper's closed loop as the checker knows it, written from the paper, not from sandwich_jax:
 the Section 5 robot (h of (2.1)) or a user's plant from its jaxpr text (``equations``), the
-controller's box Q(y) (3.6) and its width eps(y) (3.9)-(3.11), the gains of Theorem 3 (3.12)-(3.15) and Theorem 4 (4.4) (theta constant, or the
-backlash's adaptive theta of (4.5): ``adaptive``), and the actuators' input sets (2.3) dead zone,
-(2.4) backlash.
+controller's box Q(y) (3.6) and its width eps(y) (3.9)-(3.11), the gains of Theorem 3
+(3.12)-(3.15) and Theorem 4 (4.4) (theta constant, or the backlash's adaptive theta of (4.5):
+``adaptive``), and the actuators' input sets (2.3) dead zone, (2.4) backlash.
 
 A ``Claim`` is read from the certificate's inputs; anything else (a plant of another order or with
 a hand-written bound, the as-printed gain (4.4b)) raises ``CannotCheck``.

@@ -648,7 +648,7 @@ def test_the_checkers_one_period_enclosure_holds_rk4_trajectories_and_a_found_r_
     held input in U, stays in R over the period wherever R is found. Each round evaluates only the
     items still without R: that gives bit for bit the R of every round on every item, the
     definition (a found R stays). A mutant without the motion of x2 (F_2 = 0) is caught."""
-    box = _box(ADAPTIVE.parent / "deadzone_dt")
+    box = _box(ROOT / "results" / "margin" / "deadzone_dt")
     dt = box.claim.dt
     (lo, hi, u), ((r_lo, r_hi), found) = _enclosures(box, 300, 0)
     assert found.mean() > 0.9
@@ -656,7 +656,8 @@ def test_the_checkers_one_period_enclosure_holds_rk4_trajectories_and_a_found_r_
     def escapes(r_lo, r_hi, found, seed):
         rng = np.random.default_rng(seed)
         rows = np.repeat(np.flatnonzero(found), 6)
-        pick = lambda a, b, k: a[k][rows] + rng.integers(0, 2, len(rows)) * (b[k][rows] - a[k][rows]) * rng.choice([1.0, rng.random()])
+        t = lambda: np.where(rng.random(len(rows)) < 0.5, rng.integers(0, 2, len(rows)), rng.random(len(rows)))  # a corner's end or any
+        pick = lambda a, b, k: a[k][rows] + t() * (b[k][rows] - a[k][rows])
         x1, x2 = pick(lo, hi, 0), pick(lo, hi, 1)
         p = {k: rng.uniform(*box.p[k], len(rows)) for k in box.p}
         v = rng.uniform(u[0][rows], u[1][rows])
