@@ -54,7 +54,7 @@ class FailureProbability:
 
     ``upper``: proven, P_exists <= upper (the undecided boxes' mass, rounded up). ``boxes``: the
     tiling of P, each {"lo", "hi"} (by flat parameter name), "mass", "status" ("certified" or
-    "undecided") and "depth" (halvings of P). ``estimate``, ``ci95``: of P_joint (<= upper), by
+    "undecided") and "depth" (cuts of P). ``estimate``, ``ci95``: of P_joint (<= upper), by
     ``method`` ("proven: every box certified", "stratified" or "subset simulation") from
     ``simulations`` closed-loop runs; ``cov``: the estimate's coefficient of variation (subset
     simulation: from its replicas). ``failures``: the failing draws the stratified sampling saw;
@@ -166,7 +166,7 @@ def failure_probability(
 ) -> FailureProbability:
     """The proven upper bound and the estimate of the probability of failure at knob value
     ``value`` (module docstring): a branch and bound over P for ``budget_s`` seconds (or until the
-    undecided mass is <= ``target``, or ``max_depth`` halvings), then ``draws`` stratified draws
+    undecided mass is <= ``target``, or ``max_depth`` cuts deep), then ``draws`` stratified draws
     in the undecided boxes and, where they see fewer than FEW failures, subset simulation with
     ``subset_n`` points per level and ``replicas`` replicas; ``crude`` > 0: that many crude draws
     over all of P as well, for comparison (``FailureProbability.crude``). ``seed`` fixes every draw; ``horizon``:

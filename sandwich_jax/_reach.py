@@ -80,7 +80,8 @@ STREAK_ROUNDS = 5  # raises of the adaptive DOWN bound (4.5) per grid, after the
 MAX_ITEMS = 30_000_000  # kept one-period enclosures per certificate (the halved parents and command pieces evaluated on the way are not counted): a bound on time
 SPLITS = 6  # halvings of P that lead to a box before it is given up (1/64 of P): past them a failing box is
 # most likely a corner chase, its failing cell reached from every smaller box around it
-MAX_DEPTH = 16  # halvings of P at most in uncertified_boxes (a box of 2^-16 of P): its budget, not this, should stop it
+MAX_DEPTH = 16  # cuts of P at most in uncertified_boxes (halvings: a box of 2^-16 of P): its budget, not this, should stop it
+CUTS = (0.75, 0.875, 0.9375)  # the clean side's shares of a box tried by uncertified_boxes' one-sided cuts (_cut)
 REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is given up
 BATCH = 1024  # items per kernel call: most calls are a round's remainder, padded to a full batch
 # (backlash at spread 1.2: 15.7-17.8 s against 19.5-22.4 s with 2048 in alternating runs; 512 no faster)
@@ -860,13 +861,14 @@ def uncertified_boxes(
 ) -> dict:
     """The branch and bound over P as an anytime engine (docs/design.md section 12): a tiling of
     the box P (the sets scaled by ``spread``, ``spreads``) into boxes that the layer fixpoint
-    certified and boxes it did not. It certifies P, then halves the undecided box of largest mass
-    (along the coordinate ``_split`` picks from the failing cell, or the widest one where a budget
-    ended the fixpoint) and certifies each half with its own fixpoint, until the undecided mass is
-    <= ``target``, ``budget_s`` seconds have passed (checked between fixpoints: one fixpoint may run
-    past it) or every undecided box is ``max_depth`` halvings deep. A half in which the failing
-    cell's image still leaves the band is left undecided without a fixpoint (a heuristic: it
-    would most likely fail there too) and halved when its turn comes. Every state on the way is a
+    certified and boxes it did not. It certifies P, then cuts the undecided box of largest mass in
+    two (along the coordinate ``_split`` picks from the failing cell, at the point ``_cut`` picks;
+    the widest coordinate, halved, where a budget ended the fixpoint) and certifies each side with
+    its own fixpoint, until the undecided mass is <= ``target``, ``budget_s`` seconds have passed
+    (checked between fixpoints: one fixpoint may run past it) or every undecided box is
+    ``max_depth`` cuts deep. A side in which the failing cell's image still leaves the band is left
+    undecided without a fixpoint (a heuristic: it would most likely fail there too) and cut when
+    its turn comes. Every state on the way is a
     valid tiling; ``progress`` gets a line per fixpoint, and ``keep`` (if given) the state after
     each (picklable), which ``resume`` goes on from: the same boxes, and the budget less the
     seconds already spent (for the same scenario and settings: the caller's to check).
@@ -880,7 +882,7 @@ def uncertified_boxes(
     check_positive_sets(scenario, spread, dict(spreads))
     shape = tuple(int(g) for g in np.broadcast_to(np.asarray(grid), (2,)))
     if not (isinstance(max_depth, int) and not isinstance(max_depth, bool) and max_depth >= 0):
-        raise ValueError(f"max_depth={max_depth!r} is invalid: give the most halvings of P, an integer >= 0")
+        raise ValueError(f"max_depth={max_depth!r} is invalid: give the most cuts of P, an integer >= 0")
     t0 = time.perf_counter()
     with jax.enable_x64(True):
         sts, full, region, b1 = _setup(scenario, float(dt), float(spread), spreads)
@@ -889,7 +891,7 @@ def uncertified_boxes(
         p_lo = np.concatenate([np.atleast_1d(np.asarray(u.lo, float)) for u in exact.values()])
         p_hi = np.concatenate([np.atleast_1d(np.asarray(u.hi, float)) for u in exact.values()])
         width = np.where(hi0 > lo0, hi0 - lo0, 1.0)
-        free = p_hi > p_lo  # a coordinate with a set of one value is never halved: both halves would hold all its mass
+        free = p_hi > p_lo  # a coordinate with a set of one value is never cut: both sides would hold all its mass
 
         def mass(lo, hi):
             m = fractions.Fraction(1)
@@ -937,7 +939,7 @@ def uncertified_boxes(
                 break
             if not splittable:
                 stopped = (
-                    f"every undecided box is {max_depth} halvings of P deep (max_depth)"
+                    f"every undecided box is {max_depth} cuts of P deep (max_depth)"
                     if free.any()
                     else "P is a single point: nothing to halve"
                 )
@@ -951,10 +953,12 @@ def uncertified_boxes(
                 (-1, None) if box["hint"] is None else _split(sts, scenario, full, lo, hi, width, *box["hint"], sts.eps_max, region.hi[0])
             )
             if k < 0 or not free[k]:  # a budget ended the fixpoint, or a set of one value was picked: the widest coordinate against P
-                k, excess = int(np.argmax(np.where(free, (hi - lo) / width, -1.0))), (0.0, 0.0)
-            halves = _halves(lo, hi, k)
+                k, excess, at = int(np.argmax(np.where(free, (hi - lo) / width, -1.0))), (0.0, 0.0), None
+            else:
+                at, excess = _cut(sts, scenario, full, lo, hi, k, excess, *box["hint"], sts.eps_max, region.hi[0])
+            halves = _halves(lo, hi, k, at)
             if not _cover(lo, hi, *halves):
-                raise RuntimeError(f"the halves of a box of P along {names[k]} do not cover it: report this as a bug")
+                raise RuntimeError(f"the two sides of a box of P cut along {names[k]} do not cover it: report this as a bug")
             tiles = [t for t in tiles if t is not box]
             for (a, b), e in zip(halves, excess):
                 if e > 0:  # the parent's failing image leaves here too: undecided, no fixpoint
@@ -967,7 +971,7 @@ def uncertified_boxes(
                             "depth": box["depth"] + 1,
                             "fixpoint": None,
                             "status": "undecided",
-                            "reason": "the failing cell's image of the box it was halved from leaves the band here too",
+                            "reason": "the failing cell's image of the box it was cut from leaves the band here too",
                         }
                     )
                 else:
@@ -1076,10 +1080,10 @@ def _box_sets(sc: Scenario, full, lo, hi):
     return full._replace(p_lo=p_lo, p_hi=p_hi, act=act, b_r=b_r, b_l=b_l, ends=state_ends(sc, b_r, b_l))
 
 
-def _halves(lo, hi, k: int):
-    """The box [lo, hi] halved along coordinate k: two closed boxes that share the face at the
-    midpoint, so that together they cover it."""
-    mid = 0.5 * (lo[k] + hi[k])
+def _halves(lo, hi, k: int, mid: float | None = None):
+    """The box [lo, hi] cut along coordinate k at ``mid`` (None: the midpoint): two closed boxes
+    that share the face there, so that together they cover it."""
+    mid = 0.5 * (lo[k] + hi[k]) if mid is None else mid
     low_hi, high_lo = hi.copy(), lo.copy()
     low_hi[k], high_lo[k] = mid, mid
     return (lo, low_hi), (high_lo, hi)
@@ -1096,6 +1100,22 @@ def _cover(lo, hi, low, high) -> bool:
     return bool(np.array_equal(a1, lo) and np.array_equal(b2, hi) and b1[k] == a2[k] and lo[k] <= b1[k] <= hi[k])
 
 
+def _excess(sts: Setup, sc: Scenario, full, lo, hi, item: dict, vup_hi, band: float, b1: float) -> float:
+    """How far the failing item's one-period image over the box [lo, hi] of P leaves the band and
+    the region (> 0: outside; inf where its enclosure is not found)."""
+    out = _evaluate(sts, _box_sets(sc, full, lo, hi), item, vup_hi)
+    st = _step_bounds(sts.dt, out)
+    e = np.max([st["t_hi"] - band, -band - st["t_lo"], -b1 - st["x1_next_lo"], st["x1_next_hi"] - b1], axis=0)
+    return float(np.where(out["valid"], np.where(out["bounds_ok"], e, np.inf), -np.inf).max())
+
+
+def _side(lo, hi, k: int, a: float, b: float):
+    """The box [lo, hi] with its range along coordinate k replaced by [a, b]."""
+    h_lo, h_hi = lo.copy(), hi.copy()
+    h_lo[k], h_hi[k] = a, b
+    return h_lo, h_hi
+
+
 def _split(sts: Setup, sc: Scenario, full, lo, hi, width, item: dict, vup_hi, band: float, b1: float):
     """The coordinate k of P to halve: the one whose worse half takes the failing item's one-period
     image least far outside the band and the region (a heuristic: any choice keeps the cover);
@@ -1105,18 +1125,31 @@ def _split(sts: Setup, sc: Scenario, full, lo, hi, width, item: dict, vup_hi, ba
     for k in range(len(lo)):
         if not hi[k] > lo[k]:
             continue
-        mid, excess = 0.5 * (lo[k] + hi[k]), []
-        for a, b in ((lo[k], mid), (mid, hi[k])):
-            h_lo, h_hi = lo.copy(), hi.copy()
-            h_lo[k], h_hi[k] = a, b
-            out = _evaluate(sts, _box_sets(sc, full, h_lo, h_hi), item, vup_hi)
-            st = _step_bounds(sts.dt, out)
-            e = np.max([st["t_hi"] - band, -band - st["t_lo"], -b1 - st["x1_next_lo"], st["x1_next_hi"] - b1], axis=0)
-            e = np.where(out["valid"], np.where(out["bounds_ok"], e, np.inf), -np.inf)
-            excess.append(float(e.max()))
+        mid = 0.5 * (lo[k] + hi[k])
+        excess = [_excess(sts, sc, full, *_side(lo, hi, k, a, b), item, vup_hi, band, b1) for a, b in ((lo[k], mid), (mid, hi[k]))]
         key = (max(excess), -(hi[k] - lo[k]) / width[k])
         if best is None or key < best:
             best, pick = key, (k, tuple(excess))
+    return pick
+
+
+def _cut(sts: Setup, sc: Scenario, full, lo, hi, k: int, excess, item: dict, vup_hi, band: float, b1: float):
+    """Where to cut the box [lo, hi] of P along k (``_split``'s pick, ``excess`` its halves'): where
+    the failing item's image leaves the band from one half only, the cut nearest the failing end
+    (the clean side's share of the box in CUTS) whose clean side it still does not leave, so that
+    the side left undecided without a fixpoint is as small as the item allows; else the midpoint.
+    A heuristic: the two sides cover the box at any cut. Returns (the cut, each side's excess)."""
+    mid = 0.5 * (lo[k] + hi[k])
+    if (excess[0] > 0) == (excess[1] > 0):
+        return mid, excess
+    up = excess[1] > 0  # the high side fails
+    pick = (mid, excess)
+    for f in CUTS:
+        m = lo[k] + f * (hi[k] - lo[k]) if up else hi[k] - f * (hi[k] - lo[k])
+        sides = [_excess(sts, sc, full, *_side(lo, hi, k, a, b), item, vup_hi, band, b1) for a, b in ((lo[k], m), (m, hi[k]))]
+        if sides[1 - up] > 0:  # the clean side no longer is: the image grows with the box
+            break
+        pick = (m, tuple(sides))
     return pick
 
 

@@ -134,6 +134,34 @@ def test_the_boxes_tile_p_and_the_planted_failure_holds_the_undecided_mass(monke
     assert uppers[0] > uppers[1] > uppers[2] > 0
 
 
+def test_a_one_sided_failure_is_cut_toward_its_end_and_the_boxes_still_tile_p(monkeypatch):
+    """Where the failing item's image leaves the band from one half only, the box is cut nearest
+    the failing end that keeps the other side clean (CUTS): a planted failure in the top 3% of a3
+    is left in a box of 1/32 of P after two cuts and three fixpoints, where halving leaves 1/4."""
+    sc = sj.paper_scenario("deadzone")
+    names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
+    k = names.index("a3")
+    t = lo[k] + 0.97 * (hi[k] - lo[k])  # the failure: a3 >= t, every other coordinate
+    hit_lo = lo.copy()
+    hit_lo[k] = t
+    calls = _planted(monkeypatch, sc, (hit_lo, hi + 1.0))
+    excess = lambda sts, sc_, full, a, b, *rest: float(b[k] - t)  # > 0: the box reaches the failure
+    monkeypatch.setattr(R, "_excess", excess)
+    monkeypatch.setattr(R, "_split", lambda sts, sc_, full, a, b, w, *r: (k, tuple(excess(0, 0, 0, *h) for h in R._halves(a, b, k))))
+    uppers, cuts_now = {}, R.CUTS
+    for cuts in (cuts_now, ()):
+        monkeypatch.setattr(R, "CUTS", cuts)
+        del calls[:]
+        out = R.uncertified_boxes(sc, dt=1e-3, spread=1.3, max_depth=2)
+        assert sum(b["mass"] for b in out["boxes"]) == 1
+        undecided = [b for b in out["boxes"] if b["status"] != "certified"]
+        assert len(undecided) == 1 and undecided[0]["lo"][k] <= t and undecided[0]["hi"][k] == hi[k]
+        assert all(b["hi"][k] < t for b in out["boxes"] if b["status"] == "certified")
+        uppers[cuts] = (pytest.approx(float(out["upper"]), rel=1e-12), len(calls))  # cut ends are rounded
+    assert uppers[cuts_now] == (1 / 32, 3)  # cut at 15/16 of a3, then at the midpoint (3/4 would reach t)
+    assert uppers[()] == (1 / 4, 3)  # halved: the failing half has no fixpoint of its own
+
+
 def test_the_branch_and_bound_stops_at_its_target_and_every_state_is_a_bound(monkeypatch):
     sc = sj.paper_scenario("deadzone")
     _, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
