@@ -1109,13 +1109,6 @@ def _excess(sts: Setup, sc: Scenario, full, lo, hi, item: dict, vup_hi, band: fl
     return float(np.where(out["valid"], np.where(out["bounds_ok"], e, np.inf), -np.inf).max())
 
 
-def _side(lo, hi, k: int, a: float, b: float):
-    """The box [lo, hi] with its range along coordinate k replaced by [a, b]."""
-    h_lo, h_hi = lo.copy(), hi.copy()
-    h_lo[k], h_hi[k] = a, b
-    return h_lo, h_hi
-
-
 def _split(sts: Setup, sc: Scenario, full, lo, hi, width, item: dict, vup_hi, band: float, b1: float):
     """The coordinate k of P to halve: the one whose worse half takes the failing item's one-period
     image least far outside the band and the region (a heuristic: any choice keeps the cover);
@@ -1125,8 +1118,7 @@ def _split(sts: Setup, sc: Scenario, full, lo, hi, width, item: dict, vup_hi, ba
     for k in range(len(lo)):
         if not hi[k] > lo[k]:
             continue
-        mid = 0.5 * (lo[k] + hi[k])
-        excess = [_excess(sts, sc, full, *_side(lo, hi, k, a, b), item, vup_hi, band, b1) for a, b in ((lo[k], mid), (mid, hi[k]))]
+        excess = [_excess(sts, sc, full, *side, item, vup_hi, band, b1) for side in _halves(lo, hi, k)]
         key = (max(excess), -(hi[k] - lo[k]) / width[k])
         if best is None or key < best:
             best, pick = key, (k, tuple(excess))
@@ -1146,7 +1138,7 @@ def _cut(sts: Setup, sc: Scenario, full, lo, hi, k: int, excess, item: dict, vup
     pick = (mid, excess)
     for f in CUTS:
         m = lo[k] + f * (hi[k] - lo[k]) if up else hi[k] - f * (hi[k] - lo[k])
-        sides = [_excess(sts, sc, full, *_side(lo, hi, k, a, b), item, vup_hi, band, b1) for a, b in ((lo[k], m), (m, hi[k]))]
+        sides = [_excess(sts, sc, full, *side, item, vup_hi, band, b1) for side in _halves(lo, hi, k, m)]
         if sides[1 - up] > 0:  # the clean side no longer is: the image grows with the box
             break
         pick = (m, tuple(sides))

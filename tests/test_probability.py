@@ -160,6 +160,9 @@ def test_a_one_sided_failure_is_cut_toward_its_end_and_the_boxes_still_tile_p(mo
         uppers[cuts] = (pytest.approx(float(out["upper"]), rel=1e-12), len(calls))  # cut ends are rounded
     assert uppers[cuts_now] == (1 / 32, 3)  # cut at 15/16 of a3, then at the midpoint (3/4 would reach t)
     assert uppers[()] == (1 / 4, 3)  # halved: the failing half has no fixpoint of its own
+    monkeypatch.setattr(R, "_cut", lambda sts, sc_, full, a, b, k_, e, *r: (b[k_] + 1.0, e))  # a mutant: a cut outside the box
+    with pytest.raises(RuntimeError, match="do not cover"):
+        R.uncertified_boxes(sc, dt=1e-3, spread=1.3, max_depth=2)
 
 
 def test_the_branch_and_bound_stops_at_its_target_and_every_state_is_a_bound(monkeypatch):
