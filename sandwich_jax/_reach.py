@@ -1130,12 +1130,12 @@ def _cut(sts: Setup, sc: Scenario, full, lo, hi, k: int, excess, item: dict, vup
     the failing item's image leaves the band from one half only, the cut nearest the failing end
     (the clean side's share of the box in CUTS) whose clean side it still does not leave, so that
     the side left undecided without a fixpoint is as small as the item allows; else the midpoint.
-    A heuristic: the two sides cover the box at any cut. Returns (the cut, each side's excess)."""
-    mid = 0.5 * (lo[k] + hi[k])
+    A heuristic: the two sides cover the box at any cut. Returns (the cut, None for the midpoint
+    as ``_halves`` takes it; each side's excess)."""
     if (excess[0] > 0) == (excess[1] > 0):
-        return mid, excess
+        return None, excess
     up = excess[1] > 0  # the high side fails
-    pick = (mid, excess)
+    pick = (None, excess)
     for f in CUTS:
         m = lo[k] + f * (hi[k] - lo[k]) if up else hi[k] - f * (hi[k] - lo[k])
         sides = [_excess(sts, sc, full, *side, item, vup_hi, band, b1) for side in _halves(lo, hi, k, m)]
