@@ -6,6 +6,12 @@ JAX_COMPILATION_CACHE_DIR, so a program that two tests (or two scripts) compile 
 once. The cache holds executables only, so a hit runs the same program as a fresh compile. It is
 removed at the end; a JAX_COMPILATION_CACHE_DIR set by the caller is used and kept.
 
+The tests compile with LLVM's optimisation level 1 (XLA_FLAGS, inherited by the subprocesses too)
+unless the caller chose a level: about a quarter less compile time, which is most of the suite's
+CPU time. On the CPU it gives the same bits as the default level, and the tests hold the code to
+that: the identity tests compare what the code writes with the committed results, which
+``experiments/montecarlo.py`` wrote at the default level.
+
 SANDWICH_CHECK_EVERY=log.jsonl runs every certified layer certificate a test makes through the
 independent checker (tests/check_every.py).
 
@@ -31,6 +37,9 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
 else:
     _OWN_CACHE = None
+
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1").strip()
 
 import sandwich_jax  # noqa: F401  (device setup before any JAX computation)
 

@@ -129,3 +129,29 @@ def test_the_committed_main_job_results_are_what_this_code_writes():
     todo, reused = montecarlo.plan(args, sj)
     stale = {job["act"]: sj.results.finished_run(job["folder"], job["prov"])[1] or "no finished run there" for job in todo}
     assert not stale and len(reused) == 2, f"{stale}: run `python experiments/montecarlo.py --n 10000` and commit results/"
+
+
+@pytest.mark.parametrize("actuator", ["deadzone", "backlash"])
+def test_the_committed_per_draw_results_are_what_this_code_computes_bit_for_bit(actuator):
+    """The first 64 draws of the committed main job (seed 0, the same draws at any n: they are
+    drawn by index) recomputed here equal results/<actuator>/draws.npz bit for bit. The suite
+    compiles at another optimisation level than the main job (tests/conftest.py), so this also
+    holds the two levels to the same bits."""
+    import json
+
+    import jax
+    from _args import ROOT
+
+    folder = ROOT / "results" / actuator
+    summary = json.loads((folder / "summary.json").read_text())
+    if jax.__version__ != summary["environment"]["jax"]:
+        pytest.skip(f"the committed results were made with jax {summary['environment']['jax']}")
+    report = sj.run_montecarlo(sj.paper_scenario(actuator), 64, seed=summary["settings"]["seed"], recording=sj.Recording(0, 0, 0))
+    mine_all = sj.results._draw_arrays(report)  # as the main job writes them
+    with np.load(folder / "draws.npz") as committed:
+        fields = [k for k in committed.files if "/" not in k]
+        assert len(fields) > 20, fields
+        for key in fields:
+            mine, theirs = mine_all[key], committed[key][:64]
+            assert mine.dtype == theirs.dtype and mine.shape == theirs.shape, key
+            assert mine.tobytes() == theirs.tobytes(), f"{key} differs from the committed main job"
