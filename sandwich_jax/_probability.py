@@ -11,12 +11,13 @@ has entered the layer, |s_k| > eps^max at a later sample within the horizon. Two
 - P_joint = P_(p, x0)(fail) <= P_exists: the ``estimate``, drawn only inside the undecided boxes
   (certified ones contribute exactly 0): P_joint = M_u P(fail | p in U), with U the undecided
   boxes and M_u their mass. First stratified sampling (p in U with each box's share of M_u, so the
-  count of failures is binomial and its Clopper-Pearson interval exact); where it sees fewer than
-  ``FEW`` failures, subset simulation (``_subset``) of the same conditional probability, used only
-  where every replica reached the threshold, its estimate lies inside the stratified interval and
-  its CoV is below the stratified one (about 1/sqrt(failures), infinite for none); else the result
-  says why it was set aside (g = max |s| / eps^max can plateau below 1 over most of P, and chains
-  held there never reach the failures of another corner).
+  count of failures is binomial and its Clopper-Pearson interval exact): that is the estimate.
+  Where it sees fewer than ``FEW`` failures, subset simulation (``_subset``) of the same
+  conditional probability runs beside it and is reported (``subset``), never used as the estimate:
+  its interval comes from its replicas' spread, and on Section 5's loop at spread 1.4, where every
+  replica reached the threshold, it came out at 0.56 times a million-draw crude Monte Carlo, far
+  outside both intervals (docs/design.md section 12); g = max |s| / eps^max plateaus below 1 over
+  most of P, and chains held there reach only some of the failing corners.
 
 The estimate's draws are a function of uniform numbers u in (0, 1)^(1 + P + 2K): u_0 picks the box
 (by mass), the next P place p in it, and K candidate states x0 in the rectangle around X0 of which
@@ -43,7 +44,7 @@ from ._uncertain import SetsError, is_real
 from .knobs import Knob, knob_of
 
 X0_CANDIDATES = 64  # K: candidate x0 per draw, of which the first in the layer is taken
-FEW = 10  # stratified sampling with fewer failures than this hands over to subset simulation
+FEW = 10  # stratified sampling with fewer failures than this runs subset simulation beside it
 CHUNK = 8192  # draws simulated per call of the engine
 PROGRESS_CHUNKS = 8  # a progress line per this many chunks of draws
 
@@ -55,12 +56,14 @@ class FailureProbability:
     ``upper``: proven, P_exists <= upper (the undecided boxes' mass, rounded up). ``boxes``: the
     tiling of P, each {"lo", "hi"} (by flat parameter name), "mass", "status" ("certified" or
     "undecided") and "depth" (cuts of P). ``estimate``, ``ci95``: of P_joint (<= upper), by
-    ``method`` ("proven: every box certified", "stratified" or "subset simulation") from
-    ``simulations`` closed-loop runs; ``cov``: the estimate's coefficient of variation (subset
-    simulation: from its replicas). ``failures``: the failing draws the stratified sampling saw;
-    ``x0_missed``: draws without an x0 candidate in X0, counted as failing. ``crude``: where asked
-    for, crude Monte Carlo over all of P for comparison, {"n", "failures", "fraction", "ci95"}
-    (Clopper-Pearson) of P(p, x0 fails)."""
+    ``method`` ("proven: every box certified", or "stratified", with why subset simulation was set
+    aside where it ran) from ``simulations`` closed-loop runs; ``cov``: the estimate's coefficient
+    of variation. ``failures``: the failing draws the stratified sampling saw; ``x0_missed``: draws
+    without an x0 candidate in X0, counted as failing. ``crude``: where asked for, crude Monte
+    Carlo over all of P for comparison, {"n", "failures", "fraction", "ci95"} (Clopper-Pearson) of
+    P(p, x0 fails). ``subset``: where subset simulation ran beside the stratified sampling, its own
+    answer for P_joint, {"estimate", "ci95", "cov", "replicas", "reached", "thresholds",
+    "simulations"} (estimates scaled by the undecided mass, as ``estimate`` is)."""
 
     knob: str
     value: float
@@ -80,6 +83,7 @@ class FailureProbability:
     failures: int
     x0_missed: int
     crude: dict | None = None
+    subset: dict | None = None
     tiling: dict | None = dataclasses.field(default=None, repr=False, compare=False)  # the proof: boxes with invariants
 
     def summary(self) -> str:
@@ -167,10 +171,11 @@ def failure_probability(
     """The proven upper bound and the estimate of the probability of failure at knob value
     ``value`` (module docstring): a branch and bound over P for ``budget_s`` seconds (or until the
     undecided mass is <= ``target``, or ``max_depth`` cuts deep), then ``draws`` stratified draws
-    in the undecided boxes and, where they see fewer than FEW failures, subset simulation with
-    ``subset_n`` points per level and ``replicas`` replicas; ``crude`` > 0: that many crude draws
-    over all of P as well, for comparison (``FailureProbability.crude``). ``seed`` fixes every draw; ``horizon``:
-    seconds simulated per draw; ``grid``, ``refine``, ``max_items``: each fixpoint's, as in
+    in the undecided boxes (the estimate) and, where they see fewer than FEW failures, subset
+    simulation beside them (reported in ``subset``, not used) with ``subset_n`` points per level
+    and ``replicas`` replicas; ``crude`` > 0: that many crude draws over all of P as well, for
+    comparison (``FailureProbability.crude``). ``seed`` fixes every draw; ``horizon``: seconds
+    simulated per draw; ``grid``, ``refine``, ``max_items``: each fixpoint's, as in
     ``certify_layer``; ``progress``: called with a line per fixpoint and per stage; ``keep``: a
     mapping (as :func:`sj.margin`'s) in which the branch and bound's state is stored after each
     fixpoint, under ``"tiling_<knob>_<value>"``; given again, the boxes already decided there are
@@ -216,6 +221,7 @@ def failure_probability(
     ]
     out = {"estimate": 0.0, "ci95": (0.0, 0.0), "method": "proven: every box certified", "simulations": 0, "cov": 0.0}
     failures = missed = 0
+    subset = None
     if open_:
         g = _Draws(pt, open_, tiling["p_lo"], tiling["p_hi"], horizon)
         say(f"stratified sampling: {draws} draws in the undecided {m_u:.3g} of P")
@@ -228,26 +234,24 @@ def failure_probability(
         if failures < FEW:
             say(f"stratified sampling saw {failures} failures (< {FEW}): subset simulation")
             sus = subset_simulation(g, g.dim, n=subset_n, replicas=replicas, seed=seed, progress=say)
+            subset = {
+                "estimate": m_u * sus.estimate,
+                "ci95": [m_u * sus.ci95[0], m_u * sus.ci95[1]],
+                "cov": sus.cov if math.isfinite(sus.cov) else None,
+                "replicas": [m_u * r for r in sus.replicas],
+                "reached": list(sus.reached),
+                "thresholds": [list(map(float, t)) for t in sus.thresholds],
+                "simulations": sus.simulations,
+            }
             stalled = sum(not r for r in sus.reached)
-            cov = out["cov"] if failures else math.inf  # stratified: no failure, no relative precision
-            agrees = lo <= sus.estimate <= hi
-            if stalled or not agrees or not sus.cov < cov:  # it must agree, and be more precise
-                why = (
-                    f"{stalled} of {replicas} replicas stalled below the threshold (g's levels do not lead to the failures)"
-                    if stalled
-                    else f"its estimate {m_u * sus.estimate:.3g} lies outside the stratified 95% interval"
-                    if not agrees
-                    else f"it agrees, {m_u * sus.estimate:.3g} with CoV {sus.cov:.2g}, not below the stratified CoV {cov:.2g}"
-                )
-                out = {**out, "method": f"stratified (subset simulation set aside: {why})", "simulations": draws + sus.simulations}
-            else:
-                out = {
-                    "estimate": m_u * sus.estimate,
-                    "ci95": (m_u * sus.ci95[0], m_u * sus.ci95[1]),
-                    "method": "subset simulation",
-                    "simulations": draws + sus.simulations,
-                    "cov": sus.cov,
-                }
+            why = (
+                f"{stalled} of {replicas} replicas stalled below the threshold (g's levels do not lead to the failures)"
+                if stalled
+                else f"its estimate {m_u * sus.estimate:.3g} lies outside the stratified 95% interval"
+                if not lo <= sus.estimate <= hi
+                else f"it agrees, {m_u * sus.estimate:.3g} with CoV {sus.cov:.2g}, but its interval, from its replicas' spread, is not exact"
+            )
+            out = {**out, "method": f"stratified (subset simulation set aside: {why})", "simulations": draws + sus.simulations}
     if crude:
         g = _Draws(pt, [{"lo": tiling["p_lo"], "hi": tiling["p_hi"], "mass": 1}], tiling["p_lo"], tiling["p_hi"], horizon)
         say(f"crude Monte Carlo for comparison: {crude} draws over all of P")
@@ -255,6 +259,7 @@ def failure_probability(
         crude_row = {"n": crude, "failures": k, "fraction": k / crude, "ci95": list(clopper_pearson_interval(k, crude))}
     return FailureProbability(
         crude=crude_row if crude else None,
+        subset=subset,
         knob=kn.name,
         value=float(value),
         dt=float(pt.dt),

@@ -86,7 +86,7 @@ REFINE_DEPTH = 6  # halvings of an item's measurement box before its image is gi
 BATCH = 1024  # items per kernel call: most calls are a round's remainder, padded to a full batch
 # (backlash at spread 1.2: 15.7-17.8 s against 19.5-22.4 s with 2048 in alternating runs; 512 no faster)
 IN_FLIGHT = 16  # batches dispatched ahead of the one read back (outputs of about 120 kB each)
-FIRST_ROUNDS = 2  # rounds of the a-priori enclosure in the first kernel: enough for all but a few items
+FIRST_ROUNDS = 2  # rounds of the a-priori enclosure in the kernel's first pass: enough for all but a few items
 ENTRY_STEPS = 8  # entry ranges are rounded outward to 1/ENTRY_STEPS of a cell's height
 
 
@@ -248,13 +248,14 @@ INPUTS = ("ylo", "yhi", "cls", "case", "v_a", "v_b", "x_lo", "x_hi", "s_a", "s_b
 
 
 @functools.lru_cache(maxsize=16)
-def _kernel(sts: Setup, rounds: int):
+def _kernel(sts: Setup):
     # only the outputs the fixpoint reads: XLA drops the rest (the one-step lemma's status, the
     # split score's gradient). One device: on the CPU its program already runs on every core
-    # (a batch split over one device per core ran no faster, docs/performance.md)
-    cell = lambda sets, *a: {k: v for k, v in one_period(sts, sets, *a, rounds=rounds).items() if k in OUTPUTS}
+    # (a batch split over one device per core ran no faster, docs/performance.md). The rounds of
+    # the a-priori enclosure are an argument: one program for FIRST_ROUNDS and ENCLOSURE_ROUNDS
+    cell = lambda sets, rounds, *a: {k: v for k, v in one_period(sts, sets, *a, rounds=rounds).items() if k in OUTPUTS}
     # fully optimised (the default): about 3x the throughput of _certify's level 0, for a longer compile
-    return jax.jit(jax.vmap(cell, in_axes=(None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
+    return jax.jit(jax.vmap(cell, in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, None, 0)))
 
 
 def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
@@ -268,10 +269,11 @@ def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
     n = len(items["case"])
     rows = np.flatnonzero(may_take(sts, items["ylo"], items["yhi"], items["cls"], items["case"]))
     rows = rows if len(rows) else np.arange(min(n, 1))  # one row at least: every output gets its shape
-    got = _batches(_kernel(sts, FIRST_ROUNDS), sets, {k: items[k][rows] for k in INPUTS}, vup_hi)
+    kernel = _kernel(sts)
+    got = _batches(functools.partial(kernel, sets, FIRST_ROUNDS), {k: items[k][rows] for k in INPUTS}, vup_hi)
     again = np.flatnonzero(got["valid"] & ~got["bounds_ok"])
     if len(again):
-        more = _batches(_kernel(sts, ENCLOSURE_ROUNDS), sets, {k: items[k][rows[again]] for k in INPUTS}, vup_hi)
+        more = _batches(functools.partial(kernel, sets, ENCLOSURE_ROUNDS), {k: items[k][rows[again]] for k in INPUTS}, vup_hi)
         for k, v in more.items():
             got[k][again] = v
     if len(rows) == n:
@@ -282,7 +284,7 @@ def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
     return res
 
 
-def _batches(kernel, sets, todo: dict, vup_hi) -> dict:
+def _batches(kernel, todo: dict, vup_hi) -> dict:
     """``kernel`` on the rows of ``todo`` in batches of BATCH, the last one padded. Up to
     IN_FLIGHT batches are dispatched before the first is read back, so the host prepares the next
     while the device computes, and the outputs held at once stay bounded."""
@@ -300,7 +302,7 @@ def _batches(kernel, sets, todo: dict, vup_hi) -> dict:
         part = [todo[k][start : start + BATCH] for k in INPUTS]
         size = len(part[0])
         part = [batch_rows(v, BATCH) for v in part]
-        running.append((start, size, kernel(sets, *part[:-1], vup_hi, part[-1])))
+        running.append((start, size, kernel(*part[:-1], vup_hi, part[-1])))
         if len(running) > IN_FLIGHT:
             collect()
     while running:

@@ -668,8 +668,8 @@ def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit(monkeypat
     """The kernel returns only the outputs the fixpoint reads (XLA drops the rest): each must be
     the one of the full ``one_period``, bit for bit, on the items of random cells that the law can
     take, over several batches (the last one padded) read back while the next ones are in flight,
-    whether their enclosure is found in the first kernel's FIRST_ROUNDS rounds or in all rounds
-    of the second. The items ``may_take`` sends nowhere are not valid for ``one_period`` either."""
+    whether their enclosure is found in the kernel's first pass of FIRST_ROUNDS rounds or in its
+    second with all rounds (one compiled program: the rounds are an argument). The items ``may_take`` sends nowhere are not valid for ``one_period`` either."""
     monkeypatch.setattr(R, "IN_FLIGHT", 1)
     rng = np.random.default_rng(4)
     sc = sj.paper_scenario(act)
@@ -686,20 +686,20 @@ def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit(monkeypat
         assert 0 < valid.sum() < len(valid)
         kernel, again = R._kernel, []
 
-        def first_misses(sts, rounds):  # the first kernel "finds no bounds" on every third item
-            k = kernel(sts, rounds)
-            if rounds == R.ENCLOSURE_ROUNDS:
-                return k
+        def first_misses(sts):  # the first pass (FIRST_ROUNDS) "finds no bounds" on every third item
+            k = kernel(sts)
 
-            def run(*a):
-                out = dict(k(*a))
+            def run(sets, rounds, *a):
+                out = dict(k(sets, rounds, *a))
+                if rounds == R.ENCLOSURE_ROUNDS:
+                    return out
                 miss = np.arange(len(out["valid"])) % 3 == 0
                 again.append(int((np.asarray(out["valid"]) & miss).sum()))
                 return {**out, "bounds_ok": np.asarray(out["bounds_ok"]) & ~miss}
 
             return run
 
-        for patched in (False, True):  # True: a third of the valid items through the second kernel, with all rounds
+        for patched in (False, True):  # True: a third of the valid items through the second pass, with all rounds
             if patched:
                 monkeypatch.setattr(R, "_kernel", first_misses)
             got = R._evaluate(sts, sets, part, 40.0)

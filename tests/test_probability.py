@@ -3,6 +3,7 @@ tiling of P (planted fixpoints), and the bound and the estimate together (plante
 
 import dataclasses
 import fractions
+import json
 import math
 
 import numpy as np
@@ -258,11 +259,15 @@ def test_the_estimate_counts_a_planted_failure_inside_the_bound(monkeypatch):
     assert "P(some x0 fails) <=" in res.summary() and "within 5 s" in res.summary()
 
 
-@pytest.mark.parametrize("sus_cov, kept", [(0.05, "subset simulation"), (0.9, "stratified"), (math.nan, "stratified")])
-def test_subset_simulation_is_kept_only_where_it_agrees_and_is_more_precise(monkeypatch, sus_cov, kept):
-    """A few stratified failures (CoV about 1/sqrt(k)) hand over to subset simulation; its answer,
-    at the stratified fraction (so inside the stratified interval), replaces the stratified one
-    only where its CoV is lower."""
+@pytest.mark.parametrize(
+    "sus_cov, reached, why", [(0.05, True, "it agrees"), (0.9, True, "it agrees"), (math.nan, False, "1 of 4 replicas stalled")]
+)
+def test_subset_simulation_runs_beside_the_stratified_estimate_and_never_replaces_it(monkeypatch, sus_cov, reached, why):
+    """A few stratified failures (CoV about 1/sqrt(k)) run subset simulation beside the stratified
+    sampling: its answer (here at the stratified fraction, inside the stratified interval, with a
+    CoV below or above the stratified one, or with a stalled replica) is reported in ``subset``,
+    and the estimate stays the stratified one with its exact interval (on the real loop subset
+    simulation's interval missed a million-draw crude one: docs/design.md section 12)."""
     sc = sj.paper_scenario("deadzone")
     names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
     k = names.index("a3")
@@ -279,19 +284,26 @@ def test_subset_simulation_is_kept_only_where_it_agrees_and_is_more_precise(monk
 
     def subset(g, dim, n, replicas, seed, progress):
         p = counted[-1] / 2000  # the stratified fraction (draws=2000 below)
-        kw = {"replicas": (p,) * replicas, "levels": (), "thresholds": (), "reached": (True,) * replicas, "acceptance": 0.5}
+        kw = {
+            "replicas": (p,) * replicas,
+            "levels": (),
+            "thresholds": (),
+            "reached": (reached,) + (True,) * (replicas - 1),
+            "acceptance": 0.5,
+        }
         return SubsetResult(estimate=p, cov=sus_cov, ci95=(p / 2, 2 * p), simulations=123, n=n, p0=0.1, **kw)
 
     monkeypatch.setattr(Pr, "subset_simulation", subset)
     res = sj.failure_probability(sc, 1.3, max_depth=1, draws=2000, seed=4)
     k_ = res.failures
     assert res.upper == 1.0 and 1 <= k_ < Pr.FEW and res.simulations == 2000 + 123  # subset simulation was asked
-    if kept == "subset simulation":
-        assert res.method == kept and res.cov == sus_cov and res.ci95 == (k_ / 4000, k_ / 1000)
-    else:
-        assert res.method.startswith("stratified (subset simulation set aside: it agrees")
-        assert res.cov == pytest.approx(math.sqrt((1 - k_ / 2000) / k_)) and res.ci95 == clopper_pearson_interval(k_, 2000)
+    assert res.method.startswith(f"stratified (subset simulation set aside: {why}")
+    assert res.cov == pytest.approx(math.sqrt((1 - k_ / 2000) / k_)) and res.ci95 == clopper_pearson_interval(k_, 2000)
     assert res.estimate == pytest.approx(k_ / 2000, rel=1e-12)
+    # the subset run's own answer, reported beside (here M_u = 1)
+    assert res.subset["estimate"] == k_ / 2000 and res.subset["ci95"] == [k_ / 4000, k_ / 1000] and res.subset["simulations"] == 123
+    assert res.subset["cov"] == (sus_cov if math.isfinite(sus_cov) else None) and res.subset["reached"] == [reached, True, True, True]
+    assert json.loads(json.dumps(res.to_dict(), allow_nan=False))["subset"]["replicas"] == [k_ / 2000] * 4
 
 
 def test_draws_counted_chunk_by_chunk_are_those_of_one_call(monkeypatch):
@@ -318,7 +330,7 @@ def test_draws_counted_chunk_by_chunk_are_those_of_one_call(monkeypatch):
 def test_a_certified_value_has_a_proven_zero():
     res = sj.failure_probability(sj.paper_scenario("deadzone"), 1.0)
     assert res.upper == 0.0 and res.estimate == 0.0 and res.simulations == 0 and res.fixpoints == 1
-    assert res.method.startswith("proven") and res.boxes[0]["status"] == "certified"
+    assert res.method.startswith("proven") and res.boxes[0]["status"] == "certified" and res.subset is None
 
 
 @pytest.mark.parametrize(
