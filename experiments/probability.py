@@ -3,7 +3,8 @@
 a PROVEN upper bound on P(some x0 in the layer fails) (the mass of the boxes of P that the layer
 fixpoint did not certify in --budget seconds) and an estimate of P(p, x0 fails) with its 95%
 interval (stratified sampling in the undecided boxes; subset simulation beside it, reported, where
-that sees fewer than 10 failures). x0 uniform in the layer, p uniform in P; failure: |s| > eps^max after entering.
+that sees fewer than 10 failures). x0 uniform in the layer, p uniform in P; failure: |s| > eps^max
+after entering.
 
 Writes results/probability/<actuator>_<knob>/: summary.json (every result, its boxes, the seed,
 the versions), report.md, probability.png (log axis from 1e-9 to 1, the margin's certified and

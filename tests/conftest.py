@@ -8,9 +8,9 @@ removed at the end; a JAX_COMPILATION_CACHE_DIR set by the caller is used and ke
 
 The tests compile with LLVM's optimisation level 1 (XLA_FLAGS, inherited by the subprocesses too)
 unless the caller chose a level: about a quarter less compile time, which is most of the suite's
-CPU time. On the CPU it gives the same bits as the default level, and the tests hold the code to
-that: the identity tests compare what the code writes with the committed results, which
-``experiments/montecarlo.py`` wrote at the default level.
+CPU time. On the CPU it gives the same bits as the default level, and a test holds the code to
+that: ``test_fingerprint.py``'s bit-for-bit test recomputes draws of the committed main job,
+which ``experiments/montecarlo.py`` wrote at the default level.
 
 SANDWICH_CHECK_EVERY=log.jsonl runs every certified layer certificate a test makes through the
 independent checker (tests/check_every.py).
