@@ -17,7 +17,7 @@ has entered the layer, |s_k| > eps^max at a later sample within the horizon. Two
   its interval comes from its replicas' spread, and on Section 5's loop at spread 1.4, where every
   replica reached the threshold, it came out at 0.56 times a million-draw crude Monte Carlo, far
   outside both intervals (docs/design.md section 12); g = max |s| / eps^max plateaus below 1 over
-  most of P, and chains held there reach only some of the failing corners.
+  most of P, and chains held there most likely reach only some of the failing corners.
 
 The estimate's draws are a function of uniform numbers u in (0, 1)^(1 + P + 2K): u_0 picks the box
 (by mass), the next P place p in it, and K candidate states x0 in the rectangle around X0 of which
