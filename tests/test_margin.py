@@ -669,7 +669,8 @@ def test_the_fixpoints_kernel_gives_the_full_cells_outputs_bit_for_bit(monkeypat
     the one of the full ``one_period``, bit for bit, on the items of random cells that the law can
     take, over several batches (the last one padded) read back while the next ones are in flight,
     whether their enclosure is found in the kernel's first pass of FIRST_ROUNDS rounds or in its
-    second with all rounds (one compiled program: the rounds are an argument). The items ``may_take`` sends nowhere are not valid for ``one_period`` either."""
+    second with all rounds (one compiled program: the rounds are an argument). The items
+    ``may_take`` sends nowhere are not valid for ``one_period`` either."""
     monkeypatch.setattr(R, "IN_FLIGHT", 1)
     rng = np.random.default_rng(4)
     sc = sj.paper_scenario(act)

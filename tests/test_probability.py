@@ -260,14 +260,16 @@ def test_the_estimate_counts_a_planted_failure_inside_the_bound(monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "sus_cov, reached, why", [(0.05, True, "it agrees"), (0.9, True, "it agrees"), (math.nan, False, "1 of 4 replicas stalled")]
+    "scale, sus_cov, reached, why",
+    [(1.0, 0.05, True, "it agrees"), (50.0, 0.05, True, "its estimate"), (1.0, math.nan, False, "1 of 4 replicas stalled")],
 )
-def test_subset_simulation_runs_beside_the_stratified_estimate_and_never_replaces_it(monkeypatch, sus_cov, reached, why):
+def test_subset_simulation_runs_beside_the_stratified_estimate_and_never_replaces_it(monkeypatch, scale, sus_cov, reached, why):
     """A few stratified failures (CoV about 1/sqrt(k)) run subset simulation beside the stratified
-    sampling: its answer (here at the stratified fraction, inside the stratified interval, with a
-    CoV below or above the stratified one, or with a stalled replica) is reported in ``subset``,
-    and the estimate stays the stratified one with its exact interval (on the real loop subset
-    simulation's interval missed a million-draw crude one: docs/design.md section 12)."""
+    sampling: its answer (``scale`` times the stratified fraction: inside the stratified interval,
+    or far above it; more precise than the stratified one, or with a stalled replica) is reported
+    in ``subset``, ``method`` says which reason set it aside, and the estimate stays the stratified
+    one with its exact interval (on the real loop subset simulation's interval missed a
+    million-draw crude one: docs/design.md section 12)."""
     sc = sj.paper_scenario("deadzone")
     names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
     k = names.index("a3")
@@ -283,7 +285,7 @@ def test_subset_simulation_runs_beside_the_stratified_estimate_and_never_replace
     monkeypatch.setattr(Pr._Draws, "count", counting)
 
     def subset(g, dim, n, replicas, seed, progress):
-        p = counted[-1] / 2000  # the stratified fraction (draws=2000 below)
+        p = scale * counted[-1] / 2000  # at the stratified fraction or above it (draws=2000 below)
         kw = {
             "replicas": (p,) * replicas,
             "levels": (),
@@ -301,9 +303,10 @@ def test_subset_simulation_runs_beside_the_stratified_estimate_and_never_replace
     assert res.cov == pytest.approx(math.sqrt((1 - k_ / 2000) / k_)) and res.ci95 == clopper_pearson_interval(k_, 2000)
     assert res.estimate == pytest.approx(k_ / 2000, rel=1e-12)
     # the subset run's own answer, reported beside (here M_u = 1)
-    assert res.subset["estimate"] == k_ / 2000 and res.subset["ci95"] == [k_ / 4000, k_ / 1000] and res.subset["simulations"] == 123
+    p = scale * k_ / 2000
+    assert res.subset["estimate"] == p and res.subset["ci95"] == [p / 2, 2 * p] and res.subset["simulations"] == 123
     assert res.subset["cov"] == (sus_cov if math.isfinite(sus_cov) else None) and res.subset["reached"] == [reached, True, True, True]
-    assert json.loads(json.dumps(res.to_dict(), allow_nan=False))["subset"]["replicas"] == [k_ / 2000] * 4
+    assert json.loads(json.dumps(res.to_dict(), allow_nan=False))["subset"]["replicas"] == [p] * 4
 
 
 def test_draws_counted_chunk_by_chunk_are_those_of_one_call(monkeypatch):
