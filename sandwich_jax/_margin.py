@@ -604,9 +604,11 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
         lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
         cert = found or cert
     if cex is not None:
-        here = lambda: _boxes_check(at(upper), x0_set, cex, effort)
-        walked = lambda k: steps(check_key, lambda say: here() if check is None else _result(check, here), log)
+        log(f"check {upper:.4g}: a trajectory leaves the band there, so no certificate may hold ...")
+        here = lambda say: _boxes_check(at(upper), x0_set, cex, effort, lambda line: say("  " + line))
+        walked = lambda k: steps(check_key, lambda say: here(say) if check is None else _result(check, lambda: here(say)), log)
         check_consistent(walked if toward else cert_of, upper, cex)
+        log(f"check {upper:.4g}: none holds, as it must be")
         upper, cex = _tighten(falsified, lo if cert is not None else below, upper, cex, tol, log)
     return (lo if cert is not None else math.nan), cert, upper, cex
 
@@ -657,15 +659,18 @@ def _result(check, here):
         return here()
 
 
-def _boxes_check(pt: _Point, x0_set: str, cex: dict, effort: _Effort = MAIN) -> dict | Certificate | None:
+def _boxes_check(pt: _Point, x0_set: str, cex: dict, effort: _Effort = MAIN, progress=None) -> dict | Certificate | None:
     """The first box of P that holds the counterexample's parameters and certifies, from P down
-    ``CHECK_DEPTH`` halvings as the branch and bound over P halves (``_reach.boxes_toward``), or
-    None as it must be; where the layer fixpoint does not apply, the plain certificate's."""
+    ``CHECK_DEPTH`` halvings as the branch and bound over P halves (``_reach.boxes_toward``,
+    ``progress``: a line per box), or None as it must be; where the layer fixpoint does not
+    apply, the plain certificate's."""
     if not _layer_applies(pt, x0_set):
         return _certified(pt, x0_set, effort, 0)
     point = [cex["params"][k] for k in flat_names(pt.sc.uncertain_params())]
     spreads = dict(pt.spreads) or None
-    boxes = boxes_toward(pt.sc, point, dt=pt.dt, spread=pt.spread, spreads=spreads, depth=CHECK_DEPTH, max_items=effort.items)
+    boxes = boxes_toward(
+        pt.sc, point, dt=pt.dt, spread=pt.spread, spreads=spreads, depth=CHECK_DEPTH, max_items=effort.items, progress=progress
+    )
     return boxes[-1] if boxes[-1]["status"] == "certified" else None
 
 

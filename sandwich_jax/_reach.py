@@ -199,7 +199,6 @@ def _items(sc: Scenario, sets, grid: _Grid, idx) -> dict:
         "s_b": sb[at],
         "v_a": np.full(n, FULL_PIECE[0]),
         "v_b": np.full(n, FULL_PIECE[1]),
-        "_m": np.tile(np.minimum(np.asarray(sc.sensors.m_r), np.asarray(sc.sensors.m_l)), (n, 1)),
     }
 
 
@@ -310,29 +309,30 @@ def _batches(kernel, todo: dict, vup_hi) -> dict:
     return got
 
 
-def _halve_y(items: dict) -> dict:
-    """Both halves of each item's measurement box along its widest channel (in x units)."""
-    m = np.minimum(np.asarray(items["_m"]), 1.0)
-    w = np.where(items["cls"] != 0, (items["yhi"] - items["ylo"]) / m, -1.0)
+def _halve_y(items: dict, m) -> dict:
+    """Both halves of each item's measurement box along its widest channel in x units (``m``: the
+    sensors' least slope per channel): the low halves, then the high ones."""
+    w = np.where(items["cls"] != 0, (items["yhi"] - items["ylo"]) / np.minimum(m, 1.0), -1.0)
     dim = np.argmax(w, axis=1)
-    rows = np.arange(len(dim))
+    n = len(dim)
+    rows = np.arange(n)
     mid = 0.5 * (items["ylo"][rows, dim] + items["yhi"][rows, dim])
-    low = {k: v.copy() for k, v in items.items()}
-    high = {k: v.copy() for k, v in items.items()}
-    low["yhi"][rows, dim] = mid
-    high["ylo"][rows, dim] = mid
-    return {k: np.concatenate([low[k], high[k]]) for k in items}
+    out = {k: np.concatenate([v, v]) for k, v in items.items()}
+    out["yhi"][rows, dim] = mid
+    out["ylo"][n + rows, dim] = mid
+    return out
 
 
 def _step_bounds(dt: float, out: dict) -> dict:
     """From one item's enclosure: s over the period and the box (x1, s) at the next sample,
     rounded outward."""
     S_lo, S_hi = out["S_lo"], out["S_hi"]
+    s_next_lo, s_next_hi = _dn(out["s_lo"] + _dn(dt * S_lo)), _up(out["s_hi"] + _up(dt * S_hi))
     return {
-        "t_lo": np.where(S_lo >= 0, out["s_lo"], _dn(out["s_lo"] + _dn(dt * S_lo))),  # exact when s cannot fall
-        "t_hi": np.where(S_hi <= 0, out["s_hi"], _up(out["s_hi"] + _up(dt * S_hi))),
-        "s_next_lo": _dn(out["s_lo"] + _dn(dt * S_lo)),
-        "s_next_hi": _up(out["s_hi"] + _up(dt * S_hi)),
+        "t_lo": np.where(S_lo >= 0, out["s_lo"], s_next_lo),  # exact when s cannot fall
+        "t_hi": np.where(S_hi <= 0, out["s_hi"], s_next_hi),
+        "s_next_lo": s_next_lo,
+        "s_next_hi": s_next_hi,
         "x1_next_lo": _dn(out["x1_lo"] + _dn(dt * out["r2_lo"])),
         "x1_next_hi": _up(out["x1_hi"] + _up(dt * out["r2_hi"])),
     }
@@ -350,7 +350,8 @@ def _images(sts: Setup, sets, items: dict, vup_hi, band: float, b1: float, cap: 
     Returns (items absorbed, None) or, if an item stays outside after refinement, (0, its
     record)."""
     used = kept = 0
-    dt = sts.dt
+    dt, sensors = sts.dt, sts.sc.sensors
+    least_slope = np.minimum(np.asarray(sensors.m_r, float), np.asarray(sensors.m_l, float))
     todo, wanted = items, absorbed or _ABSORBED
     for depth in range(REFINE_DEPTH + 1):
         used += len(todo["case"])
@@ -405,7 +406,7 @@ def _images(sts: Setup, sets, items: dict, vup_hi, band: float, b1: float, cap: 
             break
         # the halves keep their command piece [v_a, v_b]: the law's |v| over a half lies inside the
         # parent's range (isotonicity), whose other pieces were kept over the whole parent box
-        todo = _halve_y({k: rows(k, bad | loose) for k in todo})
+        todo = _halve_y({k: rows(k, bad | loose) for k in todo}, least_slope)
     return kept, None
 
 
@@ -1012,6 +1013,7 @@ def boxes_toward(
     grid: tuple = GRID,
     refine: int = REFINE,
     max_items: int = MAX_ITEMS,
+    progress=None,
 ) -> list[dict]:
     """The boxes of P that the branch and bound over P visits toward the flat parameters
     ``point`` (``_coordinates``' order, inside P): P, then at each halving (along the coordinate
@@ -1019,7 +1021,8 @@ def boxes_toward(
     the branch and bound picks it) the half that holds ``point``, down to ``depth`` halvings, each
     with its own fixpoint (``_box_sets``, ``_one_box``: the branch and bound's own pieces). The
     list ends at the first box that certifies. A margin's consistency check: where a trajectory
-    with these parameters leaves the band, no box that holds them may certify."""
+    with these parameters leaves the band, no box that holds them may certify. ``progress``:
+    called with a line per box."""
     shape = tuple(int(g) for g in np.broadcast_to(np.asarray(grid), (2,)))
     spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
     out = []
@@ -1034,6 +1037,8 @@ def boxes_toward(
             res = _one_box(sts, _box_sets(scenario, full, lo, hi), region, b1, shape, refine, max_items, level)
             level = refinements(res["cell_boxes"]["x1_edges"], shape[0])
             out.append({"lo": lo, "hi": hi, "depth": d, **{k: res[k] for k in ("status", "lam1", "lam2", "cells", "reason")}})
+            if progress:
+                progress(f"{'P' if d == 0 else f'the box of 1/{2**d} of P'} that holds the point: {res['status']}")
             if res["status"] == "certified" or d == depth:
                 break
             item = (res["diagnostic"] or {}).pop("_item", None)

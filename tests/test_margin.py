@@ -412,8 +412,8 @@ def test_mutant_halves_that_drop_part_of_their_piece_are_caught(monkeypatch):
     """A planted bug: the halves of a refined item keep only the lower half of its command piece."""
     real = R._halve_y
 
-    def halve(items):
-        out = real(items)
+    def halve(items, m):
+        out = real(items, m)
         finite = np.isfinite(out["v_b"])
         out["v_b"] = np.where(finite, 0.5 * (out["v_a"] + out["v_b"]), out["v_b"])
         return out
@@ -1073,13 +1073,15 @@ def test_a_search_with_a_gap_goal_tries_the_goal_first(monkeypatch, plain_to, bo
             return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.3 else None
 
     monkeypatch.setattr(M, "_certified", certified)
-    monkeypatch.setattr(M, "_boxes_check", lambda pt, x0_set, cex, effort=M.MAIN: calls.append((pt.spread, "walk")) or None)
+    monkeypatch.setattr(M, "_boxes_check", lambda pt, x0_set, cex, effort=M.MAIN, progress=None: calls.append((pt.spread, "walk")) or None)
     tol, lines = 0.02, []
     search = lambda goal: M._search(sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, tol, None, Falsifier(), lines.append, goal=goal)
     lower, cert, upper, cex = search((0.05, 64))
     goal, checked = calls[0][0], calls[-1][0]  # the falsified value before the tightening from the last exit
     assert 1.3 <= upper <= checked <= 1.3 * (1 + tol) and calls[0] == (goal, 64, R.REFINE) and goal == float(M.outward(checked * 0.95, 1))
     assert all(b == 1 for _, b in calls[1:-1]) and calls[-1] == (checked, "walk")  # then plain ones; the last: the consistency check
+    said = [i for i, line in enumerate(lines) if line.startswith(f"check {checked:.4g}: ")]  # the check says it runs, and its end
+    assert len(said) == 2 and "no certificate may hold" in lines[said[0]] and lines[said[1]].endswith("none holds, as it must be")
     if boxes_to >= goal > plain_to:
         assert lower == goal and len(calls) == 2 and any("yes, 3 boxes cover P (5 fixpoints)" in line for line in lines)
     elif plain_to >= goal:
@@ -1106,7 +1108,7 @@ def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bu
         assert effort.boxes > 1, "the check walks boxes: no plain certificate at the falsified value"
         return Cert() if pt.spread <= 1.26 else None
 
-    def walk(pt, x0_set, cex, effort=M.MAIN):
+    def walk(pt, x0_set, cex, effort=M.MAIN, progress=None):
         checks.append((pt.spread, 0, threading.current_thread() is threading.main_thread()))
         return {"depth": 1, "status": "certified", "lam1": 0.3} if bug else None
 
@@ -1136,8 +1138,10 @@ def test_the_walk_toward_a_point_halves_boxes_that_hold_it_with_the_branch_and_b
     sc = sj.paper_scenario("deadzone")
     names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
     point = lo + 0.3 * (hi - lo)
-    walk = R.boxes_toward(sc, point, dt=1e-3, spread=1.3, depth=2, grid=(48, 12), refine=0)
+    lines = []
+    walk = R.boxes_toward(sc, point, dt=1e-3, spread=1.3, depth=2, grid=(48, 12), refine=0, progress=lines.append)
     assert [b["depth"] for b in walk] == [0, 1, 2] and all(b["status"] == "undecided" for b in walk)
+    assert lines == [f"{box} that holds the point: undecided" for box in ("P", "the box of 1/2 of P", "the box of 1/4 of P")]
     assert np.array_equal(walk[0]["lo"], lo) and np.array_equal(walk[0]["hi"], hi)
     for parent, child in zip(walk, walk[1:]):
         cut = np.flatnonzero((child["lo"] != parent["lo"]) | (child["hi"] != parent["hi"]))
@@ -1245,7 +1249,9 @@ def test_a_search_interrupted_resumes_from_its_kept_steps_and_ends_as_an_uninter
             return {"k": pt.spread, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5} if pt.spread >= 1.37 else None
 
     monkeypatch.setattr(M, "_certified", certified)
-    monkeypatch.setattr(M, "_boxes_check", lambda pt, x0_set, cex, effort=M.MAIN: calls.append((pt.spread, "walk", 0)) or None)
+    monkeypatch.setattr(
+        M, "_boxes_check", lambda pt, x0_set, cex, effort=M.MAIN, progress=None: calls.append((pt.spread, "walk", 0)) or None
+    )
     search = lambda keep, log: M._search(
         sj.paper_scenario("deadzone"), "spread", "layer", 1e-3, 0.02, None, Falsifier(), log, goal=(0.01, 64), steps=M._Steps(keep)
     )
