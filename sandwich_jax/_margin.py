@@ -662,14 +662,23 @@ def _result(check, here):
 def _boxes_check(pt: _Point, x0_set: str, cex: dict, effort: _Effort = MAIN, progress=None) -> dict | Certificate | None:
     """The first box of P that holds the counterexample's parameters and certifies, from P down
     ``CHECK_DEPTH`` halvings as the branch and bound over P halves (``_reach.boxes_toward``,
-    ``progress``: a line per box), or None as it must be; where the layer fixpoint does not
-    apply, the plain certificate's."""
+    ``progress``: a line per box), every box on the finest grid as in the goal's branch and
+    bound (``_at_goal``), or None as it must be; where the layer fixpoint does not apply, the
+    plain certificate's."""
     if not _layer_applies(pt, x0_set):
         return _certified(pt, x0_set, effort, 0)
     point = [cex["params"][k] for k in flat_names(pt.sc.uncertain_params())]
     spreads = dict(pt.spreads) or None
     boxes = boxes_toward(
-        pt.sc, point, dt=pt.dt, spread=pt.spread, spreads=spreads, depth=CHECK_DEPTH, max_items=effort.items, progress=progress
+        pt.sc,
+        point,
+        dt=pt.dt,
+        spread=pt.spread,
+        spreads=spreads,
+        depth=CHECK_DEPTH,
+        max_items=effort.items,
+        start=REFINE,
+        progress=progress,
     )
     return boxes[-1] if boxes[-1]["status"] == "certified" else None
 

@@ -1013,6 +1013,7 @@ def boxes_toward(
     grid: tuple = GRID,
     refine: int = REFINE,
     max_items: int = MAX_ITEMS,
+    start: int = 0,
     progress=None,
 ) -> list[dict]:
     """The boxes of P that the branch and bound over P visits toward the flat parameters
@@ -1021,8 +1022,9 @@ def boxes_toward(
     the branch and bound picks it) the half that holds ``point``, down to ``depth`` halvings, each
     with its own fixpoint (``_box_sets``, ``_one_box``: the branch and bound's own pieces). The
     list ends at the first box that certifies. A margin's consistency check: where a trajectory
-    with these parameters leaves the band, no box that holds them may certify. ``progress``:
-    called with a line per box."""
+    with these parameters leaves the band, no box that holds them may certify. ``start``: P's
+    fixpoint starts on ``grid`` refined this many times (a box, as in the branch and bound, on
+    the grid its parent stopped on); ``progress``: called with a line per box."""
     shape = tuple(int(g) for g in np.broadcast_to(np.asarray(grid), (2,)))
     spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
     out = []
@@ -1032,7 +1034,7 @@ def boxes_toward(
         point = np.asarray(point, float)
         if point.shape != lo.shape or not np.all((lo <= point) & (point <= hi)):
             raise ValueError(f"point={point.tolist()} is invalid: give the flat parameters {names}, inside P")
-        width, level = np.where(hi > lo, hi - lo, 1.0), 0
+        width, level = np.where(hi > lo, hi - lo, 1.0), start
         for d in range(depth + 1):
             res = _one_box(sts, _box_sets(scenario, full, lo, hi), region, b1, shape, refine, max_items, level)
             level = refinements(res["cell_boxes"]["x1_edges"], shape[0])

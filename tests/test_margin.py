@@ -1154,15 +1154,16 @@ def test_the_walk_toward_a_point_halves_boxes_that_hold_it_with_the_branch_and_b
 
 def test_a_box_that_holds_the_counterexample_and_certifies_is_an_inconsistent_margin(monkeypatch):
     """A planted bug specific to the branch and bound (a box smaller than P certifies where P
-    fails): the walk of the boxes that hold the counterexample's parameters finds it and the
-    margin stops; the plain check (P at once) would not have met it."""
+    fails): the walk of the boxes that hold the counterexample's parameters (from P on the
+    finest grid) finds it and the margin stops; the plain check (P at once) would not have met it."""
     sc = sj.paper_scenario("deadzone")
     pt = M.point(sc, "spread", 1.3, 1e-3, None)
     names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
     cex = {"params": dict(zip(names, lo + 0.3 * (hi - lo))), "x0": [0.0, 0.0], "sample": 9, "width": 0.5, "band": 0.368}
-    real = R._one_box
+    real, starts = R._one_box, []
 
     def one_box(sts, sets, region, b1, shape, refine, max_items, start=0):
+        starts.append(start)
         out = real(sts, sets, region, b1, (48, 12), 0, max_items, 0)
         _, a, b = R._coordinates(sc, sets)
         if np.any((b - a) < 0.99 * (hi - lo)):  # the bug: any box smaller than P certifies
@@ -1172,6 +1173,7 @@ def test_a_box_that_holds_the_counterexample_and_certifies_is_an_inconsistent_ma
     monkeypatch.setattr(R, "_one_box", one_box)
     found = M._boxes_check(pt, "layer", cex)
     assert found is not None and found["depth"] == 1 and found["status"] == "certified"
+    assert starts[0] == R.REFINE  # P, too, on the finest grid, as the goal's branch and bound runs every box
     with pytest.raises(M.InconsistentMargin, match=r"certified \(a box of P 1 halvings deep that holds its parameters"):
         M.check_consistent(lambda k: M._boxes_check(M.point(sc, "spread", k, 1e-3, None), "layer", cex), 1.3, cex)
     assert R.boxes_toward(sc, lo + 0.3 * (hi - lo), dt=1e-3, spread=1.3, depth=0)[-1]["status"] == "undecided"  # P itself
