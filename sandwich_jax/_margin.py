@@ -635,9 +635,9 @@ def _tighten(falsified, lo: float, upper: float, cex: dict, tol: float, log) -> 
 @contextlib.contextmanager
 def _beside(boxes: int, wanted: bool):
     """An executor of one more process for the consistency check, beside the goal's branch and
-    bound (both take one core; the check is one plain fixpoint, 60-80 s for the backlash), or None
-    where not ``wanted``, with one core or with ``boxes`` = 1 (then the check runs after the
-    search). On an error the worker is not waited for."""
+    bound (both take one core; for the backlash the check is three fixpoints on the finest
+    grid), or None where not ``wanted``, with one core or with ``boxes`` = 1 (then the check runs
+    after the search). On an error the worker is not waited for."""
     if not wanted or boxes == 1 or (os.cpu_count() or 1) < 2:
         yield None
         return

@@ -1128,7 +1128,7 @@ def test_the_consistency_check_beside_the_goal_guards_the_search(monkeypatch, bu
         else:
             lower, _, upper, _ = search(side)
             assert lower == float(M.outward(checks[0][0] * 0.95, 1)) and upper <= checks[0][0]
-    assert len(checks) == 1 and checks[0][1] == 0 and not checks[0][2]  # one check, every grid in turn, in the side thread
+    assert len(checks) == 1 and checks[0][1] == 0 and not checks[0][2]  # one check, in the side thread
     assert 1.3 <= checks[0][0] <= 1.3 * 1.02
 
 
