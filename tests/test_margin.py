@@ -1160,12 +1160,13 @@ def test_a_box_that_holds_the_counterexample_and_certifies_is_an_inconsistent_ma
     pt = M.point(sc, "spread", 1.3, 1e-3, None)
     names, lo, hi = R._coordinates(sc, R.true_sets(sc, 1.3, ()))
     cex = {"params": dict(zip(names, lo + 0.3 * (hi - lo))), "x0": [0.0, 0.0], "sample": 9, "width": 0.5, "band": 0.368}
-    real, starts = R._one_box, []
+    real, starts, runs = R._one_box, [], {}
 
     def one_box(sts, sets, region, b1, shape, refine, max_items, start=0):
         starts.append(start)
-        out = real(sts, sets, region, b1, (48, 12), 0, max_items, 0)
         _, a, b = R._coordinates(sc, sets)
+        key = (a.tobytes(), b.tobytes())  # the walks meet P three times: its fixpoint runs once
+        out = runs[key] = runs.get(key) or real(sts, sets, region, b1, (48, 12), 0, max_items, 0)
         if np.any((b - a) < 0.99 * (hi - lo)):  # the bug: any box smaller than P certifies
             out = {**out, "status": "certified", "lam1": 0.3, "lam2": 0.3}
         return out
