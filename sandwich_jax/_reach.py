@@ -285,8 +285,9 @@ def _evaluate(sts: Setup, sets, items: dict, vup_hi) -> dict:
 
 def _batches(kernel, todo: dict, vup_hi) -> dict:
     """``kernel`` on the rows of ``todo`` in batches of BATCH, the last one padded. Up to
-    IN_FLIGHT batches are dispatched before the first is read back, so the host prepares the next
-    while the device computes, and the outputs held at once stay bounded."""
+    IN_FLIGHT batches are dispatched before the first is read back, so that on an accelerator the
+    host prepares the next while the device computes (on the CPU a batch keeps both cores busy
+    itself, docs/performance.md), and the outputs held at once stay bounded."""
     m = len(todo["case"])
     got, running = {}, collections.deque()
 
