@@ -81,8 +81,9 @@ def _engine(sc, n, t_final, dtype="float32", envelope_points=0, **kw):
 
     import sandwich_jax as sj
 
-    quiet = dict(config=sj.SimConfig(t_final=t_final, dtype=dtype), recording=sj.Recording(envelope_points, 0, 0), **kw)
     x64 = jax.enable_x64(True) if dtype == "float64" else contextlib.nullcontext()
+    with x64:  # a float64 config is made (and checked) where float64 is on
+        quiet = dict(config=sj.SimConfig(t_final=t_final, dtype=dtype), recording=sj.Recording(envelope_points, 0, 0), **kw)
 
     def call():
         with x64:

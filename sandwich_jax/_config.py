@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 MAX_STEPS = 2**31 - 1  # the sample counter of the scan is an int32
-HORIZON_RTOL = 1e-9  # t_final / dt may miss an integer by this much (relative): the float rounding of a true multiple
+HORIZON_RTOL = 1e-6  # t_final / dt may miss an integer by this much (relative): the rounding of a true multiple, a float32 dt's too
 
 
 def _is_int(value) -> bool:

@@ -17,6 +17,7 @@ a scenario is one). The engine calls ``step`` once per control sample and holds 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import ClassVar
 
@@ -61,8 +62,8 @@ def _theta(theta, law: str, strict: bool) -> tuple[float, float]:
         theta = tuple(float(t) for t in theta)
     except (TypeError, ValueError):
         raise ValueError(f"theta={theta!r} is invalid: give (theta1, theta2)") from None
-    if len(theta) != 2:
-        raise ValueError(f"theta={theta} is invalid: give (theta1, theta2)")
+    if len(theta) != 2 or not all(math.isfinite(t) for t in theta):
+        raise ValueError(f"theta={theta} is invalid: give (theta1, theta2), two finite numbers")
     if strict and not min(theta) > 1:
         raise ValueError(f"theta={theta} is invalid: {law} needs theta1 > 1 and theta2 > 1")
     if not strict and not min(theta) >= 1:

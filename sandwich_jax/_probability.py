@@ -131,8 +131,8 @@ def _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon
             "order-2 plant; for this plant use sj.run_montecarlo for a sampled violation probability"
         )
     kn = knob_of(knob)
+    kn.check(value)
     for name, v, ok, words in (
-        ("value", value, lambda v: 0 < v < kn.limit, f"a knob value in (0, {kn.limit:g})"),
         ("dt", dt, lambda v: v > 0, "the control period, a number > 0"),
         ("budget_s", budget_s, lambda v: v > 0, "seconds for the branch and bound, a number > 0"),
         ("target", target, lambda v: 0 <= v < 1, "the undecided mass to stop at, in [0, 1)"),

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import math
 from typing import ClassVar
 
 from ._scenario import Scenario
+from ._uncertain import is_real
 
 
 class Knob(abc.ABC):
@@ -22,6 +24,7 @@ class Knob(abc.ABC):
     words: ClassVar[str]  # after a value in a sentence: "certified up to 1.25 {words}"
     label: ClassVar[str]  # the figure's axis, with its unit
     limit: ClassVar[float]  # the search stops here: no failure up to it gives upper = inf
+    least: ClassVar[float] = 0.0  # the knob's values lie in (least, limit]: at least the closed loop is not defined
     per_parameter: ClassVar[bool] = False  # a sensitivity row per uncertain parameter makes sense
 
     @abc.abstractmethod
@@ -32,6 +35,12 @@ class Knob(abc.ABC):
     def at(self, sc: Scenario, k: float, dt: float, only: str | None = None) -> tuple[Scenario, float, float, tuple]:
         """(scenario, dt, spread, spreads) of the closed loop at knob value ``k``; ``only``: one
         parameter's set alone (``per_parameter`` knobs)."""
+
+    def check(self, k) -> float:
+        """``k`` as a float, or a one-line ValueError unless ``least < k <= limit``."""
+        if not (is_real(k) and math.isfinite(float(k)) and self.least < float(k) <= self.limit):
+            raise ValueError(f"{self.name}={k!r} is invalid: give a {self.name} value in ({self.least:g}, {self.limit:g}]")
+        return float(k)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
@@ -70,7 +79,7 @@ class Period(Knob):
 class Theta(Knob):
     """The paper's law with theta1 = theta2 = k ((3.15), (4.4))."""
 
-    name, words, label, limit = "theta", "for theta1 = theta2", "theta1 = theta2", 20.0
+    name, words, label, limit, least = "theta", "for theta1 = theta2", "theta1 = theta2", 20.0, 1.0  # (3.15) and (4.5) need theta > 1, >= 1
 
     def start(self, sc, dt):
         return float(sc.controller.theta[0])

@@ -197,6 +197,7 @@ def test_settings_objects_validate_themselves_and_each_setting_is_said_one_way()
     ]:
         with pytest.raises(ValueError, match=message):
             sj.SimConfig(**kwargs)
+    assert sj.SimConfig(t_final=1.0, dt=np.float32(1e-3)).n_steps == 1000  # a float32 period: 999.99995 periods, a true multiple
     with pytest.raises(ValueError, match="traces=-1 is invalid"):
         sj.Recording(traces=-1)
     sc = sj.paper_scenario("deadzone")

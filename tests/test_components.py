@@ -170,6 +170,8 @@ def test_controllers_carry_their_parameters_and_the_shorthands_build_the_same_on
         (lambda: sj.Theorem3((1.0, 1.2)), r"theta=\(1.0, 1.2\) is invalid: Theorem 3 needs theta1 > 1"),
         (lambda: sj.Theorem4((0.9, 1.0)), r"theta=\(0.9, 1.0\) is invalid: \(4.5\) needs theta1 >= 1"),
         (lambda: sj.Theorem4(theta=(1.1,)), r"theta=\(1.1,\) is invalid: give \(theta1, theta2\)"),
+        (lambda: sj.Theorem3((1.2, float("nan"))), r"theta=\(1.2, nan\) is invalid: give \(theta1, theta2\), two finite numbers"),
+        (lambda: sj.paper_scenario("backlash", theta=(np.inf, 1.2)), r"theta=\(inf, 1.2\) is invalid: give \(theta1, theta2\), two"),
         (lambda: sj.Theorem4(gain="printed"), r"gain='printed' is invalid: use one of"),
         (lambda: sj.paper_scenario("deadzone", gain="printed"), r"gain='printed' is invalid: use one of"),
         (lambda: sj.paper_scenario("deadzone", theta_rule="fixed"), r"theta_rule='fixed' is invalid: use one of"),

@@ -1308,6 +1308,7 @@ def test_a_certificate_in_the_second_process_is_the_one_computed_here():
             {"dt": np.float32(2e-3), "settings": sj.MarginSettings(horizon=np.float32(1e-3))},
             r"^horizon=0.001 is invalid: give the simulated time in s, at least dt = 0.002",
         ),
+        ({"knob": "dt", "dt": 1.0}, r"^dt=1.0 is invalid: give a dt value in \(0, 0.05\]$"),  # the design value, where the walk starts
     ],
 )
 def test_margin_refuses_bad_input(kwargs, match):
@@ -1402,6 +1403,26 @@ def test_margin_along_dt_brackets_a_certified_and_a_falsified_period():
     assert m.lower_certificate["status"] == "certified" and m.lower_certificate["dt"] == pytest.approx(m.lower)
     assert m.counterexample["dt"] == pytest.approx(m.upper) and m.counterexample["width"] > m.band
     json.dumps(m.summary(), allow_nan=False)
+
+
+def test_a_search_not_certified_at_the_design_value_looks_below_it_only_at_knob_values(monkeypatch):
+    """theta at a long period: the design value fails, the certificates' bisection goes below it,
+    and every value it tries is one the laws take ((3.15), (4.5): theta > 1), never theta <= 1."""
+    tried = []
+
+    class Falsifier:
+        def search(self, pt, previous=None):
+            return {"k": 1.0, "x0": [0.0], "sample": 1, "width": 1.0, "band": 0.5}  # every value fails
+
+    def certified(pt, x0_set, *effort):
+        tried.append(pt.sc.controller.theta[0])  # at(k) made the law: it refuses theta <= 1
+        return None
+
+    monkeypatch.setattr(M, "_certified", certified)
+    sc = sj.paper_scenario("backlash")
+    lower, cert, upper, _ = M._search(sc, "theta", "layer", 0.5, 0.02, None, Falsifier(), lambda line: None)
+    assert cert is None and np.isnan(lower) and upper == sc.controller.theta[0]
+    assert len(tried) > 3 and all(1.0 < t <= upper for t in tried) and min(tried) < 1.01
 
 
 def test_each_knob_moves_only_its_own_setting():

@@ -120,6 +120,10 @@ EXIT_2 = [
     ("probability.py --knob speed", "invalid choice: 'speed'"),
     ("probability.py --values 1.3 1.4 --budget 1 2 3", "--budget gives 3 values for 2 --values: give one, or one per value"),
     ("probability.py --out {file}", "--out {file} is not writable (a file, not a folder)"),
+    ("probability.py --values 1.3 5", "spread=5.0 is invalid: give a spread value in (0, 4]"),  # every value before the first is computed
+    ("probability.py --knob dt --values 1.3", "dt=1.3 is invalid: give a dt value in (0, 0.05]"),
+    ("probability.py --knob theta --values 0.9", "theta=0.9 is invalid: give a theta value in (1, 20]"),
+    ("margin.py --knob dt --dt 1", "dt=1.0 is invalid: give a dt value in (0, 0.05]"),  # the design value, where the search starts
     ("bench.py --n 0", "--n must be > 0, got 0"),
     ("bench.py --reps 1.5", "--reps must be an integer > 0, got '1.5'"),
     ("bench.py --cluster-timeout 0", "--cluster-timeout must be > 0, got 0"),
@@ -513,3 +517,13 @@ def test_bench_proof_rows_report_the_median_of_their_turns(monkeypatch):
     monkeypatch.setitem(bench.PROOF_ROWS, "certificates", bench.PROOF_ROWS["certificates"][:1])
     (row,) = bench._proof_rows(["certificates"], 3, None)
     assert row["this code"] == {"wall_s": 2.0, "cpu_s": 20.0, "status": "certified", "cells": 5}
+
+
+def test_bench_times_the_engine_in_float64():
+    """bench.py's float64 engine rows: their config is made where float64 is on (it was refused
+    outside, and the default engine table stopped there)."""
+    import bench
+
+    call, compile_s = bench._engine(sj.paper_scenario("deadzone"), 32, 0.01, dtype="float64")
+    wall, cpu = call()
+    assert compile_s > 0 and wall > 0 and cpu > 0
