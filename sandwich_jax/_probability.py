@@ -131,7 +131,7 @@ def _check(scenario, value, knob, dt, budget_s, target, draws, replicas, horizon
             "order-2 plant; for this plant use sj.run_montecarlo for a sampled violation probability"
         )
     kn = knob_of(knob)
-    kn.check(value)
+    kn.check(value, "value")
     for name, v, ok, words in (
         ("dt", dt, lambda v: v > 0, "the control period, a number > 0"),
         ("budget_s", budget_s, lambda v: v > 0, "seconds for the branch and bound, a number > 0"),

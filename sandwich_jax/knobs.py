@@ -36,10 +36,11 @@ class Knob(abc.ABC):
         """(scenario, dt, spread, spreads) of the closed loop at knob value ``k``; ``only``: one
         parameter's set alone (``per_parameter`` knobs)."""
 
-    def check(self, k) -> float:
-        """``k`` as a float, or a one-line ValueError unless ``least < k <= limit``."""
+    def check(self, k, name: str | None = None) -> float:
+        """``k`` as a float, or a one-line ValueError unless ``least < k <= limit`` (``name``: what
+        the message calls k, by default the knob's name)."""
         if not (is_real(k) and math.isfinite(float(k)) and self.least < float(k) <= self.limit):
-            raise ValueError(f"{self.name}={k!r} is invalid: give a {self.name} value in ({self.least:g}, {self.limit:g}]")
+            raise ValueError(f"{name or self.name}={k!r} is invalid: give a {self.name} value in ({self.least:g}, {self.limit:g}]")
         return float(k)
 
     def __repr__(self) -> str:

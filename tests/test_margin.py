@@ -1319,6 +1319,24 @@ def test_margin_refuses_bad_input(kwargs, match):
 @pytest.mark.parametrize(
     "kwargs, match",
     [
+        ({"grid": (8,)}, r"^grid=\(8,\) is invalid: give \(cells along x1, cells along s\), two integers >= 2$"),
+        ({"grid": (8.5, 4)}, r"^grid=\(8.5, 4\) is invalid"),  # not truncated to 8
+        ({"grid": (8, 4, 2)}, r"^grid=\(8, 4, 2\) is invalid"),
+        ({"grid": "8x4"}, r"^grid='8x4' is invalid"),
+        ({"grid": (8, 1)}, r"^grid=\(8, 1\) is invalid"),
+        ({"max_items": 0}, r"^max_items=0 is invalid: give an integer >= 1$"),
+        ({"refine": 1.0}, r"^refine=1.0 is invalid: give an integer >= 0$"),
+        ({"boxes": 0}, r"^boxes=0 is invalid: give an integer >= 1$"),
+    ],
+)
+def test_certify_layer_refuses_bad_settings_in_one_line(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        sj.certify_layer(sj.paper_scenario("deadzone"), dt=1e-3, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
         ({"budget": 10}, "^budget=10 is invalid: give an integer >= 128"),
         ({"boxes": 0}, "^boxes=0 is invalid"),
         ({"boxes": 2.0}, "^boxes=2.0 is invalid"),

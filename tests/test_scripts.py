@@ -120,9 +120,9 @@ EXIT_2 = [
     ("probability.py --knob speed", "invalid choice: 'speed'"),
     ("probability.py --values 1.3 1.4 --budget 1 2 3", "--budget gives 3 values for 2 --values: give one, or one per value"),
     ("probability.py --out {file}", "--out {file} is not writable (a file, not a folder)"),
-    ("probability.py --values 1.3 5", "spread=5.0 is invalid: give a spread value in (0, 4]"),  # every value before the first is computed
-    ("probability.py --knob dt --values 1.3", "dt=1.3 is invalid: give a dt value in (0, 0.05]"),
-    ("probability.py --knob theta --values 0.9", "theta=0.9 is invalid: give a theta value in (1, 20]"),
+    ("probability.py --values 1.3 5", "--values=5.0 is invalid: give a spread value in (0, 4]"),  # every value before the first is computed
+    ("probability.py --knob dt --values 1.3", "--values=1.3 is invalid: give a dt value in (0, 0.05]"),
+    ("probability.py --knob theta --values 0.9", "--values=0.9 is invalid: give a theta value in (1, 20]"),
     ("margin.py --knob dt --dt 1", "dt=1.0 is invalid: give a dt value in (0, 0.05]"),  # the design value, where the search starts
     ("bench.py --n 0", "--n must be > 0, got 0"),
     ("bench.py --reps 1.5", "--reps must be an integer > 0, got '1.5'"),
