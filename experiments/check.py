@@ -10,17 +10,19 @@ neither JAX nor sandwich_jax: it runs in a Python with only NumPy.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the checker from this checkout, installed or not
+HERE = Path(__file__).resolve().parent
+sys.path[:0] = [str(HERE), str(HERE.parent)]  # the scripts' helpers, and the checker from this checkout, installed or not
+
+from _args import parser as one_line_parser  # noqa: E402  (the scripts' parser: a bad argument is one line, exit 2; no JAX)
 
 import sandwich_check  # noqa: E402
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = one_line_parser("check.py", __doc__)
     parser.add_argument("folder", help="the folder with certificate.json and certificate.npz")
     args = parser.parse_args(argv)
     try:

@@ -83,6 +83,7 @@ EXIT_2 = [
     ("bench.py --rows checks --baseline {tmp}", "--rows checks times the checker against the prover in one process: leave out --baseline"),
     ("check.py {tmp}/none", "{tmp}/none is not a folder: give the folder that holds certificate.json and certificate.npz"),
     ("check.py {tmp}", "{tmp}/certificate.json is missing: Certificate.save(folder) writes certificate.json and certificate.npz"),
+    ("check.py {tmp} {tmp}", "unrecognized arguments: {tmp} (see --help)"),  # one line, as every script's
     ("merge.py --out {file} {tmp}", "--out {file} is not writable (a file, not a folder)"),
     ("merge.py --out '' {tmp}", "--out must name a folder, got ''"),
     ("merge.py --out {tmp}/out {tmp}", "{tmp} holds no shard (no <actuator>/shard.json)"),
