@@ -84,7 +84,9 @@ def _main(argv) -> int:
     args.out = args.out or ROOT / "results" / "margin" / f"{args.actuator}_{args.knob}"
     check_writable(args.out)
     design = lambda sj, kn: kn.check(kn.start(sj.paper_scenario(args.actuator), args.dt))  # the search starts there
-    return launch(PROG, args, lambda sj, writer: _run(args, sj), args.out, cluster=False, check=lambda sj: design(sj, sj.knobs.KNOBS[args.knob]))
+    return launch(
+        PROG, args, lambda sj, writer: _run(args, sj), args.out, cluster=False, check=lambda sj: design(sj, sj.knobs.KNOBS[args.knob])
+    )
 
 
 def _report_md(summary: dict, actuator: str) -> str:

@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import time
 import zipfile
 from fractions import Fraction
@@ -66,6 +67,8 @@ def _digest(doc: dict) -> str:
 
 
 def _read(folder):
+    if not isinstance(folder, (str, os.PathLike)):
+        raise BadInput(f"folder={folder!r} is invalid: give the path of the folder that holds certificate.json and certificate.npz")
     folder = Path(folder)
     if not folder.is_dir():
         raise BadInput(f"{folder} is not a folder: give the folder that holds certificate.json and certificate.npz")

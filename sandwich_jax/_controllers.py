@@ -141,7 +141,12 @@ class PD:
     name: ClassVar[str] = "pd"
 
     def __post_init__(self):
-        gains = tuple(float(k) for k in self.gains)
+        try:
+            gains = tuple(float(k) for k in self.gains)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"baseline_gains={self.gains!r} is invalid for the PD baseline: give one gain > 0 per state (kp, kd, ...)"
+            ) from None
         if not (gains and all(k > 0 for k in gains)):
             raise ValueError(f"baseline_gains={gains} is invalid for the PD baseline: give one gain > 0 per state (kp, kd, ...)")
         object.__setattr__(self, "gains", gains)

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ._config import check_int
+
 RATE_PER_DEVICE = {"float32": 3.0e7, "float64": 1.5e7}
 HOST_BYTES_PER_DRAW = {"float32": 400, "float64": 700}
 CHUNK_BYTES_PER_DRAW = {"float32": 20_000, "float64": 30_000}
@@ -30,6 +32,8 @@ def projected_cost(n: int, chunk: int, n_steps: int, substeps: int = 1, dtype: s
     the files of each) and the time of all."""
     if dtype not in RATE_PER_DEVICE:
         raise ValueError(f"dtype={dtype!r} is invalid: use one of {tuple(RATE_PER_DEVICE)}")
+    for name, v in (("n", n), ("chunk", chunk), ("n_steps", n_steps), ("substeps", substeps), ("devices", devices), ("runs", runs)):
+        check_int(name, v)
     # Each extra RK4 substep costs about 1.2 steps (measured: 4 substeps ran 4.6x slower than 1).
     rate = RATE_PER_DEVICE[dtype] * devices / (1 + 1.2 * (substeps - 1))
     return {

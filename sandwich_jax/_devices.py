@@ -87,6 +87,8 @@ def draw_devices(devices=None) -> list:
                 " (on a CPU, import sandwich_jax before any JAX computation to get one device per core)"
             )
         return [d for group in _by_process() for d in group[:devices]]
+    if isinstance(devices, (str, bytes)) or not hasattr(devices, "__iter__"):
+        raise ValueError(f"devices={devices!r} is invalid: give a count of local devices, a list of JAX devices, or None (all)")
     return list(devices)
 
 

@@ -600,7 +600,9 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
                 c_top = cert_of(top)
                 if c_top is not None:
                     return top, c_top, upper, cex
-            lo, hi = (k0, top) if cert is not None else (knob.least, k0)  # not certified at the design value: look below it, 6 halvings at most
+            lo, hi = (
+                (k0, top) if cert is not None else (knob.least, k0)
+            )  # not certified at the design value: look below it, 6 halvings at most
         lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
         cert = found or cert
     if cex is not None:

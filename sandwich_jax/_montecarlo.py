@@ -147,6 +147,9 @@ def plan_montecarlo(
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario={scenario!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
+    for name, v, kind in (("config", config, SimConfig), ("recording", recording, Recording)):
+        if v is not None and not isinstance(v, kind):
+            raise ValueError(f"{name}={v!r} is invalid: give an sj.{kind.__name__} (or None for its defaults)")
     if isinstance(n, (int, np.integer)) and n > MAX_DRAWS:
         raise ValueError(f"n={n} is too large: at most {MAX_DRAWS} draws per Monte Carlo (draw indices are int32)")
     check_int("n", n)
@@ -274,7 +277,10 @@ def replay(report: Report, draw: int, *, points: int = MAX_TRACE_POINTS):
     """Draw ``draw`` of a finished run, re-simulated alone from its recorded true parameters with
     every signal recorded: ``(per-draw values, signals, t)``, the values scalars (``values["ds_max"]``
     equals ``report.ds_max[draw]``) and the signals of that draw, ``{name: (T, ...)}``."""
+    if not isinstance(report, Report):
+        raise ValueError(f"report=<{type(report).__name__}> is invalid: give the sj.Report of sj.run_montecarlo (or of sj.load_report)")
     check_int("draw", draw, minimum=0, maximum=report.n - 1)
+    check_int("points", points)
     sets = report.scenario.uncertain_params()
     params = structure(sets, {k: v[[draw]] for k, v in report.params.items()})
     per_draw, signals, t = trace_draws(report.scenario, report.settings.config, params, points=points)

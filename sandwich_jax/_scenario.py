@@ -30,9 +30,13 @@ ACTUATORS = tuple(sorted(BUILT_IN_ACTUATORS))  # the shorthands: "backlash", "de
 
 
 def _tuple(x, n=None, what="value"):
-    arr = np.atleast_1d(np.asarray(x, dtype=float))
+    try:
+        arr = np.atleast_1d(np.asarray(x, dtype=float))
+    except (TypeError, ValueError):
+        arr = np.zeros((0, 0))  # not numbers: refused below
     if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
-        raise ValueError(f"{what}={x!r} is invalid: expected {n} numbers (one per state of the order-{n} plant)")
+        count = "a 1-d vector of numbers" if n is None else f"{n} numbers (one per state of the order-{n} plant)"
+        raise ValueError(f"{what}={x.tolist() if isinstance(x, np.ndarray) else x!r} is invalid: expected {count}")  # one line
     return tuple(float(a) for a in arr)
 
 

@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._uncertain import is_real
+
 STALL = 1e-3  # a level that rises by less than this, relative, ends the replica
 
 
@@ -107,10 +109,19 @@ def subset_simulation(
     seeds = check_settings(n, p0, replicas, max_levels, float(sigma))
     if not (isinstance(dim, int) and dim >= 1):
         raise ValueError(f"dim={dim!r} is invalid: give the number of coordinates, an integer >= 1")
+    if not (is_real(threshold) and math.isfinite(float(threshold))):
+        raise ValueError(f"threshold={threshold!r} is invalid: give a finite number (the event is g(u) > threshold)")
     chain = round(1 / p0)
     key = jax.random.PRNGKey(seed)
     ties = jax.random.fold_in(key, 2**31 - 1)
-    evaluate = lambda xi: np.asarray(g(ndtr(xi).reshape(-1, dim)), np.float64)
+
+    def evaluate(xi):
+        u = ndtr(xi).reshape(-1, dim)
+        values = np.asarray(g(u), np.float64)
+        if values.shape != (len(u),):
+            raise ValueError(f"g returned shape {values.shape} for {len(u)} points u of shape {u.shape}: give one value per row of u")
+        return values
+
     with jax.enable_x64(True):
         key, k0 = jax.random.split(key)
         xi = np.array(jax.random.normal(k0, (replicas, n, dim), jnp.float64))

@@ -44,7 +44,10 @@ def is_real(value) -> bool:
 
 
 def _as_tuple(value) -> float | tuple[float, ...]:
-    arr = np.asarray(value, dtype=float)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"nominal={value!r} is invalid: give a number or a 1-d vector of numbers") from None
     if arr.ndim == 0:
         return float(arr)
     if arr.ndim == 1:

@@ -173,6 +173,43 @@ def test_simulate_is_the_engine_one_draw_at_a_time_and_is_jit_vmap_and_grad_safe
     assert grad.shape == (2,) and np.all(np.isfinite(np.asarray(grad)))
 
 
+_DZ = sj.paper_scenario("deadzone")
+
+
+@pytest.mark.parametrize(
+    "call, words",
+    [
+        (lambda: sj.run_montecarlo(_DZ, 8, recording=5), r"^recording=5 is invalid: give an sj.Recording"),
+        (lambda: sj.run_montecarlo(_DZ, 8, config={"t_final": 1}), r"^config=\{'t_final': 1\} is invalid: give an sj.SimConfig"),
+        (lambda: sj.replay(_DZ, 1), r"^report=<Scenario> is invalid: give the sj.Report"),
+        (lambda: sj.simulate(_DZ, {"t_final": 1}, {}), r"^config=<dict> is invalid: give an sj.SimConfig"),
+        (lambda: sj.simulate(_DZ, sj.SimConfig(t_final=0.01), {}), r"^params has no a1, a2, a3, .*: give every true parameter"),
+        (lambda: sj.projected_cost(-5, 64, 100), r"^n=-5 is invalid: use an integer >= 1"),
+        (lambda: sj.projected_cost(64, 0, 100), r"^chunk=0 is invalid"),
+        (lambda: sj.Uncertain("a", 0.1), r"^nominal='a' is invalid: give a number or a 1-d vector"),
+        (lambda: sj.Sensors.paper(2.5, 0.15), r"^n=2.5 is invalid: give the number of sensor channels"),
+        (lambda: sj.PD(5), r"^baseline_gains=5 is invalid for the PD baseline"),
+        (lambda: sj.draw_devices(1.5), r"^devices=1.5 is invalid: give a count of local devices"),
+        (lambda: sj.paper_scenario("deadzone", x0=np.zeros((2, 1))), r"^x0=\[\[0.0\], \[0.0\]\] is invalid: expected a 1-d vector"),
+        (lambda: sj.subset_simulation(lambda u: u.sum(-1), 2, threshold=float("nan")), r"^threshold=nan is invalid: give a finite"),
+        (lambda: sj.subset_simulation(lambda u: 3.0, 2, n=100), r"^g returned shape \(\) for 400 points u of shape \(400, 2\)"),
+    ],
+)
+def test_the_api_names_a_wrong_argument_in_one_line(call, words):
+    """A wrong type or value at the top of the API is named, with what would be valid, before any
+    computation: never an AttributeError, KeyError or NumPy error from deep inside."""
+    with pytest.raises(ValueError, match=words) as info:
+        call()
+    assert "\n" not in str(info.value)
+
+
+def test_the_checker_names_a_folder_that_is_not_a_path():
+    import sandwich_check
+
+    with pytest.raises(sandwich_check.BadInput, match=r"^folder=5 is invalid: give the path"):
+        sj.check_certificate(5)
+
+
 def test_the_report_is_frozen_and_replay_is_a_function_of_it():
     r = sj.run_montecarlo(sj.paper_scenario("deadzone"), 32, t_final=0.5, **QUIET)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -182,6 +219,9 @@ def test_the_report_is_frozen_and_replay_is_a_function_of_it():
     assert signals["s"].shape == (t.size,) and signals["x"].shape == (t.size, 2)  # the signals of that draw
     with pytest.raises(ValueError, match="draw=32 is invalid"):
         sj.replay(r, 32)
+    for points in (-5, 2.5):
+        with pytest.raises(ValueError, match=f"^points={points} is invalid: use an integer >= 1"):
+            sj.replay(r, 5, points=points)
 
 
 def test_settings_objects_validate_themselves_and_each_setting_is_said_one_way():
