@@ -53,6 +53,16 @@ def parser(prog: str, doc: str) -> Parser:
     return Parser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
+def distinct(values: list, option: str) -> list:
+    """``values`` (of an option with nargs), or a UsageError naming the first one given twice."""
+    seen = set()
+    for v in values:
+        if v in seen:
+            raise UsageError(f"{option} gives {v:g} twice: give each value once")
+        seen.add(v)
+    return values
+
+
 def number(kind, name, minimum=None, exclusive=True, below=None):
     """A finite number (an int may be written 1e6 or 10_000) above ``minimum`` (and below ``below``)."""
     what = "an integer" if kind is int else "a number"

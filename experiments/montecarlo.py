@@ -200,6 +200,17 @@ def check_arguments(args) -> None:
         raise UsageError(f"--rerun-save {args.rerun_save} is invalid: a Rerun recording is an .rrd file (e.g. run.rrd)")
     if args.rerun_connect is not None:
         parse_viewer_url(args.rerun_connect)
+    if args.shard:  # a shard holds a part of the draws; merge.py writes the run (docs/design.md section 9)
+        for option, given in (
+            ("--certify", args.certify),
+            ("--rerun", args.rerun),
+            ("--rerun-save", args.rerun_save),
+            ("--rerun-connect", args.rerun_connect),
+        ):
+            if given:
+                raise UsageError(
+                    f"{option} is invalid with --shard: a shard holds only a part of the draws; use it on a run without --shard"
+                )
 
 
 def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:

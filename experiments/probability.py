@@ -31,6 +31,7 @@ from _args import (
     Steps,
     UsageError,
     check_writable,
+    distinct,
     exit_process,
     figure,
     folder,
@@ -73,6 +74,7 @@ def _main(argv) -> int:
     ap.add_argument("--seed", type=number(int, "--seed", 0, exclusive=False), default=0, help="seed of every draw (default 0)")
     ap.add_argument("--out", type=folder("--out"), default=None, help="output folder (default results/probability/<actuator>_<knob>/)")
     args = ap.parse_args(argv)
+    distinct(args.values, "--values")
     if len(args.budget) not in (1, len(args.values)):
         raise UsageError(f"--budget gives {len(args.budget)} values for {len(args.values)} --values: give one, or one per value")
     args.out = args.out or ROOT / "results" / "probability" / f"{args.actuator}_{args.knob}"

@@ -23,6 +23,7 @@ from _args import (
     add_cluster_options,
     check_horizon,
     check_writable,
+    distinct,
     exit_process,
     figure,
     folder,
@@ -63,6 +64,7 @@ def _main(argv) -> int:
     )
     add_cluster_options(ap)
     args = ap.parse_args(argv)
+    distinct(args.spread, "--spread")
     if args.budget < args.popsize:
         raise UsageError(f"--budget={args.budget} is less than --popsize={args.popsize}: give a budget of at least one population")
     check_horizon(args.t_final, args.dt)

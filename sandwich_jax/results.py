@@ -34,6 +34,7 @@ from ._montecarlo import MonteCarloSettings, trace_draws, traced_params, worst_t
 from ._plant import Plant, jerk_duffing, robot_arm
 from ._report import PER_DRAW, Report, Traces, environment as environment, trace_kinds
 from ._scenario import Scenario, validate
+from ._shards import MANIFEST
 from ._uncertain import Uncertain, structure
 
 SUMMARY = "summary.json"
@@ -132,7 +133,7 @@ def finished_run(folder, provenance) -> tuple[dict | None, str]:
         return None, f"{missing[0]} is missing"
     old = summary.get("cli", {}).get("provenance")
     if not isinstance(old, dict):
-        return None, "its summary.json records no provenance (an earlier version wrote it)"
+        return None, "its summary.json records no provenance of a montecarlo.py run (merge.py, or an earlier version, wrote it)"
     if old != (new := provenance()):
         return None, differences(old, new) or "another provenance"
     check_files(folder, summary)
@@ -371,6 +372,10 @@ def _run_folder(folder) -> Path:
     folder = Path(folder)
     if folder.is_file():
         raise ValueError(f"{folder} is a file: give the folder of a finished run, such as {str(folder.parent)!r}")
+    if not folder.exists():
+        raise ValueError(f"{folder} does not exist: give the folder of a finished run, such as 'results/deadzone'")
+    if (folder / MANIFEST).is_file():
+        raise ValueError(f"{folder} holds one shard of a job array, not a finished run: merge the shards with experiments/merge.py")
     return folder
 
 

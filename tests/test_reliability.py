@@ -27,6 +27,8 @@ _spec.loader.exec_module(mc)
 EXIT_2 = [
     ("--n 0", "--n must be > 0, got 0"),
     ("--n ten", "--n must be an integer > 0, got 'ten'"),
+    ("--shard 0/2 --rerun-save x.rrd", "--rerun-save is invalid with --shard: a shard holds only a part of the draws"),
+    ("--shard 0/2 --certify", "--certify is invalid with --shard: a shard holds only a part of the draws"),
     ("--n 1.5", "--n must be an integer > 0, got '1.5'"),
     ("--n=-5", "--n must be > 0, got -5"),
     ("--n 1e12", "n=1000000000000 is too large: at most 2146435072 draws per Monte Carlo"),
@@ -352,8 +354,15 @@ def test_load_report_needs_a_users_plant_and_names_a_missing_run(diverged, tmp_p
         load_report(tmp_path)
     loaded = load_report(tmp_path, plant=plant)
     assert loaded.scenario == mine and loaded.scenario.plant.state_names == ("pos", "vel")
-    with pytest.raises(ValueError, match=r"holds no finished run: summary.json is missing"):
+    with pytest.raises(ValueError, match=rf"^{tmp_path / 'nothing'} does not exist: give the folder of a finished run"):
         load_report(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match=r"holds no finished run: summary.json is missing"):
+        load_report(tmp_path / "empty")
+    (tmp_path / "shard").mkdir()
+    (tmp_path / "shard" / "shard.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"shard holds one shard of a job array, not a finished run: merge the shards with"):
+        load_report(tmp_path / "shard")
     with pytest.raises(
         ValueError, match=rf"^{tmp_path / 'summary.json'} is a file: give the folder of a finished run, such as '{tmp_path}'"
     ):

@@ -100,6 +100,7 @@ EXIT_2 = [
     ("worstcase.py --popsize ten", "--popsize must be an integer >= 4, got 'ten'"),
     ("worstcase.py --seed -1", "--seed must be >= 0 and < 4294967296, got -1"),
     ("worstcase.py --spread nan", "--spread must be a finite number > 0, got nan"),
+    ("worstcase.py --spread 1 1.6 1", "--spread gives 1 twice: give each value once"),
     ("worstcase.py --actuator deadzone --spread 1 2 7", "rho*spread=1.05 makes mu_r^min = -0.05 <= 0 at spread=7.0"),
     ("worstcase.py --out ''", "--out must name a folder, got ''"),
     ("worstcase.py --out {file}/sub", "--out {file}/sub is not writable (Not a directory)"),
@@ -121,6 +122,7 @@ EXIT_2 = [
     ("probability.py --knob speed", "invalid choice: 'speed'"),
     ("probability.py --values 1.3 1.4 --budget 1 2 3", "--budget gives 3 values for 2 --values: give one, or one per value"),
     ("probability.py --out {file}", "--out {file} is not writable (a file, not a folder)"),
+    ("probability.py --values 1.3 1.3", "--values gives 1.3 twice: give each value once"),
     ("probability.py --values 1.3 5", "--values=5.0 is invalid: give a spread value in (0, 4]"),  # every value before the first is computed
     ("probability.py --knob dt --values 1.3", "--values=1.3 is invalid: give a dt value in (0, 0.05]"),
     ("probability.py --knob theta --values 0.9", "--values=0.9 is invalid: give a theta value in (1, 20]"),
@@ -528,3 +530,17 @@ def test_bench_times_the_engine_in_float64():
     call, compile_s = bench._engine(sj.paper_scenario("deadzone"), 32, 0.01, dtype="float64")
     wall, cpu = call()
     assert compile_s > 0 and wall > 0 and cpu > 0
+
+
+def test_merge_py_refuses_to_write_into_a_shard_folder(tmp_path, capsys):
+    import merge
+
+    (tmp_path / "task0" / "deadzone").mkdir(parents=True)
+    (tmp_path / "task0" / "deadzone" / "shard.json").write_text("{}")  # read only after the options are checked
+    for out in (tmp_path / "task0", tmp_path / "task0" / "merged"):
+        code, out_text, err = run_main(merge.main, "--out", out, tmp_path / "task0", capsys=capsys)
+        assert (
+            code == 2
+            and out_text == ""
+            and err.strip() == f"merge.py: error: --out {out} is a shard folder, or inside one: give a folder of its own for the merged run"
+        )
