@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import collections.abc
-import fcntl
 import functools
 import os
 import pickle
@@ -154,6 +153,8 @@ def hold(path: Path, what: str = "--out") -> None:
     """Take ``path`` for this run: a second run into the same folder at the same time is refused
     with one line instead of failing half-way through. The lock (flock on .NAME.lock beside the
     folder) goes with the process, also when it is killed; guarded() removes the file."""
+    import fcntl  # here, not at the top: check.py imports this module and runs on any Python with NumPy
+
     path = path.resolve()
     _made.extend(reversed([p for p in path.parents if not p.exists()]))
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -44,9 +44,8 @@ def _main(argv) -> int:
         if len(folders) != len(args.shards):
             lacking = [str(d) for d in args.shards if d / name not in folders]
             raise UsageError(f"{', '.join(lacking)} holds no {name} shard while {folders[0].parent} does: give tasks of the same run")
-    shards = {d.resolve() for d in args.shards}
-    if args.out.resolve() in shards or any(d in args.out.resolve().parents for d in shards):
-        raise UsageError(f"--out {args.out} is a shard folder, or inside one: give a folder of its own for the merged run")
+    if args.out.resolve() in {d.resolve() for d in args.shards}:  # OUT/<actuator>/ would be a shard's own folder
+        raise UsageError(f"--out {args.out} is a shard folder: give a folder of its own for the merged run")
     for name in groups:
         check_writable(args.out / name)
     return launch(PROG, args, lambda sj, writer: _merge(args, groups, sj), None, cluster=False)

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 MAX_STEPS = 2**31 - 1  # the sample counter of the scan is an int32
-HORIZON_RTOL = 1e-6  # t_final / dt may miss an integer by this much (relative): the rounding of a true multiple, a float32 dt's too
+HORIZON_RTOL = 1e-9  # t_final / dt may miss an integer by this much (relative): the float rounding of a true multiple
 
 
 def _is_int(value) -> bool:
@@ -47,11 +47,19 @@ def resolve_dtype(dtype) -> str:
     return name
 
 
+def _shown(v: float) -> str:
+    """``v`` in 6 digits, or in full where those would read as another number (a float32 period
+    such as np.float32(1e-3) = 0.0010000000474974513 is not 0.001)."""
+    v = float(v)
+    return f"{v:g}" if float(f"{v:g}") == v else repr(v)
+
+
 def horizon_steps(t_final: float, dt: float, substeps: int = 1, *, names=("t_final", "dt", "substeps"), sep="=", suggest_dt=True) -> int:
     """The number of control samples t_final / dt. ValueError unless dt <= t_final, dt divides
     t_final (to HORIZON_RTOL) and the integration steps fit MAX_STEPS. The one rule of the library
     and the scripts: ``names`` spell t_final, dt and substeps in the message (the scripts give
     their options, with ``sep`` " " before a suggested value); ``suggest_dt``: also suggest a dt."""
+    t_final, dt = float(t_final), float(dt)  # a NumPy scalar (a float32 period) in float64, as the run takes it
     t_name, dt_name, sub_name = names
     if dt > t_final:
         raise ValueError(f"{dt_name}={dt:g} is invalid: the control period must not exceed {t_name}={t_final:g}")
@@ -60,8 +68,10 @@ def horizon_steps(t_final: float, dt: float, substeps: int = 1, *, names=("t_fin
     if abs(n_steps - steps) > HORIZON_RTOL * max(1.0, steps):
         fits = n_steps * dt if n_steps * dt <= t_final else (n_steps - 1) * dt
         other = f", or {dt_name}{sep}{t_final / -(-t_final // dt):g}" if suggest_dt else ""
+        periods = f"{steps:.4g}" if float(f"{steps:.4g}") != n_steps else f"{steps:.10g}"  # never a whole number that it is not
         raise ValueError(
-            f"{dt_name}={dt:g} does not divide {t_name}={t_final:g} ({steps:.4g} periods): use {t_name}{sep}{fits:g} or {fits + dt:g}{other}"
+            f"{dt_name}={_shown(dt)} does not divide {t_name}={_shown(t_final)} ({periods} periods): "
+            f"use {t_name}{sep}{fits:g} or {fits + dt:g}{other}"
         )
     if n_steps * substeps > MAX_STEPS:
         raise ValueError(

@@ -80,7 +80,7 @@ def draw_devices(devices=None) -> list:
                 stacklevel=3,
             )
         return [d for group in _by_process() for d in group]
-    if isinstance(devices, int):
+    if isinstance(devices, (int, np.integer)) and not isinstance(devices, bool):
         if not 1 <= devices <= len(local):
             raise ValueError(
                 f"devices={devices} is invalid: this process has {len(local)} local device(s); use 1..{len(local)}"

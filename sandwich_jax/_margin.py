@@ -600,9 +600,8 @@ def _search(sc, knob, x0_set, dt, tol, only, falsifier, log, effort=MAIN, goal=N
                 c_top = cert_of(top)
                 if c_top is not None:
                     return top, c_top, upper, cex
-            lo, hi = (
-                (k0, top) if cert is not None else (knob.least, k0)
-            )  # not certified at the design value: look below it, 6 halvings at most
+            # not certified at the design value: look below it, down to the knob's least (from 0: 6 halvings at most)
+            lo, hi = (k0, top) if cert is not None else (knob.least, k0)
         lo, _, found = _bisect(cert_of, lo, hi, tol / 2, log, "certify", "lo", floor=0.0 if cert is not None else k0 / 64)
         cert = found or cert
     if cex is not None:
@@ -861,7 +860,8 @@ def margin(
         raise ValueError(f"dt={dt!r} is invalid: give the control period, a number > 0")
     if st.horizon < dt:
         raise ValueError(f"horizon={st.horizon:g} is invalid: give the simulated time in s, at least dt = {float(dt):g}")
-    knob.check(knob.start(scenario, float(dt)))  # the search walks up from the design value: it must be a knob value
+    if (k0 := knob.start(scenario, float(dt))) != knob.least:  # the walk up starts at the design value (at least: nothing below)
+        knob.check(k0)
     check_keep(keep)
     dt, tol = float(dt), float(tol)
     t_start = time.perf_counter()

@@ -729,7 +729,7 @@ def certify_layer(
     check_arguments(scenario, dt, spread, spreads, None, 1.0, 1, 1.0)
     if not dt > 0:
         raise ValueError(f"dt={dt!r} is invalid: certify_layer is about the sampled loop, give dt > 0")
-    shape = _fixpoint_settings(grid, refine, max_items)
+    shape, refine, max_items = _fixpoint_settings(grid, refine, max_items)
     if not (isinstance(boxes, int) and not isinstance(boxes, bool) and boxes >= 1):
         raise ValueError(f"boxes={boxes!r} is invalid: give an integer >= 1")
     spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
@@ -740,17 +740,18 @@ def certify_layer(
     return Certificate(**{**cert, "seconds": time.perf_counter() - t_start, "scenario": described(scenario)})
 
 
-def _fixpoint_settings(grid, refine, max_items) -> tuple[int, int]:
-    """The first grid's shape of ``grid`` (cells along x1 and s), or a one-line ValueError for it,
-    ``refine`` or ``max_items``."""
+def _fixpoint_settings(grid, refine, max_items) -> tuple[tuple[int, int], int, int]:
+    """(the first grid's shape, refine, max_items) as Python ints, or a one-line ValueError for
+    ``grid`` (cells along x1 and s), ``refine`` or ``max_items``."""
     integer = lambda v, least: isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least
     pair = tuple(grid) if isinstance(grid, (tuple, list, np.ndarray)) else ()
     if not (len(pair) == 2 and all(integer(g, 2) for g in pair)):
-        raise ValueError(f"grid={grid!r} is invalid: give (cells along x1, cells along s), two integers >= 2")
+        shown = grid.tolist() if isinstance(grid, np.ndarray) else grid  # one line
+        raise ValueError(f"grid={shown!r} is invalid: give (cells along x1, cells along s), two integers >= 2")
     for name, v, least in (("refine", refine, 0), ("max_items", max_items, 1)):
         if not integer(v, least):
             raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
-    return int(pair[0]), int(pair[1])
+    return (int(pair[0]), int(pair[1])), int(refine), int(max_items)
 
 
 def _setup(sc: Scenario, dt: float, spread: float, spreads) -> tuple:
@@ -894,7 +895,7 @@ def uncertified_boxes(
         raise ValueError(f"dt={dt!r} is invalid: the layer fixpoint is about the sampled loop, give dt > 0")
     spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
     check_positive_sets(scenario, spread, dict(spreads))
-    shape = _fixpoint_settings(grid, refine, max_items)
+    shape, refine, max_items = _fixpoint_settings(grid, refine, max_items)
     if not (isinstance(max_depth, int) and not isinstance(max_depth, bool) and max_depth >= 0):
         raise ValueError(f"max_depth={max_depth!r} is invalid: give the most cuts of P, an integer >= 0")
     t0 = time.perf_counter()

@@ -36,7 +36,8 @@ def _tuple(x, n=None, what="value"):
         arr = np.zeros((0, 0))  # not numbers: refused below
     if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
         count = "a 1-d vector of numbers" if n is None else f"{n} numbers (one per state of the order-{n} plant)"
-        raise ValueError(f"{what}={x.tolist() if isinstance(x, np.ndarray) else x!r} is invalid: expected {count}")  # one line
+        shown = np.asarray(x).tolist() if hasattr(x, "shape") else x  # an array (NumPy's or JAX's) in one line
+        raise ValueError(f"{what}={shown!r} is invalid: expected {count}")
     return tuple(float(a) for a in arr)
 
 

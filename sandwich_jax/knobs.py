@@ -24,7 +24,7 @@ class Knob(abc.ABC):
     words: ClassVar[str]  # after a value in a sentence: "certified up to 1.25 {words}"
     label: ClassVar[str]  # the figure's axis, with its unit
     limit: ClassVar[float]  # the search stops here: no failure up to it gives upper = inf
-    least: ClassVar[float] = 0.0  # the knob's values lie in (least, limit]: at least the closed loop is not defined
+    least: ClassVar[float] = 0.0  # the knob's values lie in (least, limit]; the closed loop is not defined at least or below
     per_parameter: ClassVar[bool] = False  # a sensitivity row per uncertain parameter makes sense
 
     @abc.abstractmethod

@@ -374,7 +374,7 @@ def _run_folder(folder) -> Path:
         raise ValueError(f"{folder} is a file: give the folder of a finished run, such as {str(folder.parent)!r}")
     if not folder.exists():
         raise ValueError(f"{folder} does not exist: give the folder of a finished run, such as 'results/deadzone'")
-    if (folder / MANIFEST).is_file():
+    if (folder / MANIFEST).is_file() and not (folder / SUMMARY).is_file():  # a shard, and no run written there
         raise ValueError(f"{folder} holds one shard of a job array, not a finished run: merge the shards with experiments/merge.py")
     return folder
 

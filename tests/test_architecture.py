@@ -203,6 +203,14 @@ def test_the_api_names_a_wrong_argument_in_one_line(call, words):
     assert "\n" not in str(info.value)
 
 
+def test_numpy_integers_are_counts_and_arrays_are_named_in_one_line():
+    assert sj.draw_devices(np.int64(1)) == sj.draw_devices(1)
+    with pytest.raises(ValueError, match=r"^grid=\[\[8, 4\], \[2, 2\]\] is invalid"):
+        sj.certify_layer(_DZ, dt=1e-3, grid=np.array([[8, 4], [2, 2]]))
+    with pytest.raises(ValueError, match=r"^x0=\[\[0.0\], \[0.0\]\] is invalid"):
+        sj.paper_scenario("deadzone", x0=jnp.zeros((2, 1)))  # a JAX array too
+
+
 def test_the_checker_names_a_folder_that_is_not_a_path():
     import sandwich_check
 
@@ -237,7 +245,10 @@ def test_settings_objects_validate_themselves_and_each_setting_is_said_one_way()
     ]:
         with pytest.raises(ValueError, match=message):
             sj.SimConfig(**kwargs)
-    assert sj.SimConfig(t_final=1.0, dt=np.float32(1e-3)).n_steps == 1000  # a float32 period: 999.99995 periods, a true multiple
+    with pytest.raises(ValueError, match=r"^dt=0.0010000000474974513 does not divide t_final=1 \(999.9999525 periods\): .*, or dt=0.001$"):
+        sj.SimConfig(t_final=1.0, dt=np.float32(1e-3))  # a float32 period is not 1e-3: said in full, not as the 0.001 it suggests
+    with pytest.raises(ValueError, match=r"^dt=0.001 does not divide t_final=1000.0005 "):
+        sj.SimConfig(t_final=1000.0005, dt=1e-3)  # a long horizon that dt does not divide (1,000,000.5 periods)
     with pytest.raises(ValueError, match="traces=-1 is invalid"):
         sj.Recording(traces=-1)
     sc = sj.paper_scenario("deadzone")

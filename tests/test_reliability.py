@@ -363,6 +363,8 @@ def test_load_report_needs_a_users_plant_and_names_a_missing_run(diverged, tmp_p
     (tmp_path / "shard" / "shard.json").write_text("{}")
     with pytest.raises(ValueError, match=r"shard holds one shard of a job array, not a finished run: merge the shards with"):
         load_report(tmp_path / "shard")
+    (tmp_path / "shard.json").write_text("{}")  # a finished run where a shard once ran (both write results/<actuator>/) loads
+    assert load_report(tmp_path, plant=plant).scenario == mine
     with pytest.raises(
         ValueError, match=rf"^{tmp_path / 'summary.json'} is a file: give the folder of a finished run, such as '{tmp_path}'"
     ):

@@ -126,7 +126,7 @@ EXIT_2 = [
     ("probability.py --values 1.3 5", "--values=5.0 is invalid: give a spread value in (0, 4]"),  # every value before the first is computed
     ("probability.py --knob dt --values 1.3", "--values=1.3 is invalid: give a dt value in (0, 0.05]"),
     ("probability.py --knob theta --values 0.9", "--values=0.9 is invalid: give a theta value in (1, 20]"),
-    ("margin.py --knob dt --dt 1", "dt=1.0 is invalid: give a dt value in (0, 0.05]"),  # the design value, where the search starts
+    ("margin.py --knob dt --dt 1", "--dt=1.0 is invalid: give a dt value in (0, 0.05]"),  # the design value, where the search starts
     ("bench.py --n 0", "--n must be > 0, got 0"),
     ("bench.py --reps 1.5", "--reps must be an integer > 0, got '1.5'"),
     ("bench.py --cluster-timeout 0", "--cluster-timeout must be > 0, got 0"),
@@ -537,10 +537,10 @@ def test_merge_py_refuses_to_write_into_a_shard_folder(tmp_path, capsys):
 
     (tmp_path / "task0" / "deadzone").mkdir(parents=True)
     (tmp_path / "task0" / "deadzone" / "shard.json").write_text("{}")  # read only after the options are checked
-    for out in (tmp_path / "task0", tmp_path / "task0" / "merged"):
-        code, out_text, err = run_main(merge.main, "--out", out, tmp_path / "task0", capsys=capsys)
-        assert (
-            code == 2
-            and out_text == ""
-            and err.strip() == f"merge.py: error: --out {out} is a shard folder, or inside one: give a folder of its own for the merged run"
-        )
+    out = tmp_path / "task0"
+    code, out_text, err = run_main(merge.main, "--out", out, out, capsys=capsys)
+    assert (
+        code == 2
+        and out_text == ""
+        and err.strip() == f"merge.py: error: --out {out} is a shard folder: give a folder of its own for the merged run"
+    )
