@@ -27,6 +27,7 @@ module adds the lemmas' branch and bound over cells, the region and the command'
 
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
 import functools
 import itertools
@@ -621,6 +622,8 @@ def check_arguments(scenario, dt, spread, spreads, region, min_width, max_cells,
     if not (real(spread) and spread > 0):
         raise ValueError(f"spread={spread!r} is invalid: it must be a finite number > 0 (1 = the design set)")
     names = scenario.uncertain_params()
+    if spreads is not None and not isinstance(spreads, collections.abc.Mapping):
+        raise ValueError(f"spreads={spreads!r} is invalid: give a mapping {{parameter: spread}} (or None)")
     for name, v in dict(spreads or {}).items():
         if name not in names:
             raise ValueError(f"spreads key {name!r} is invalid: use the uncertain parameters {tuple(names)}")

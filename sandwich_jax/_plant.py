@@ -47,8 +47,15 @@ class Plant:
             raise ValueError(f"order={self.order!r} is invalid: a plant (2.1) has an integer order n >= 1")
         if not callable(self.h) or not callable(self.g):
             raise ValueError("h and g must be callables (x, p) -> scalar written with jax.numpy")
-        params = dict(self.params)
+        if self.bound is not None and not callable(self.bound):
+            raise ValueError(f"bound={self.bound!r} is invalid: give a callable (lo, hi, p_lo, p_hi) -> (h_M, g_m, g_M), or None")
+        try:
+            params = dict(self.params)
+        except (TypeError, ValueError):
+            raise ValueError(f"params={self.params!r} is invalid: give a mapping {{name: sj.Uncertain}}") from None
         for key, unc in params.items():
+            if not isinstance(key, str):
+                raise ValueError(f"params key {key!r} is invalid: a parameter's name is a string")
             if not isinstance(unc, Uncertain) or unc.size != 1:
                 raise ValueError(f"params[{key!r}]={unc!r} is invalid: each plant parameter is a scalar sj.Uncertain")
         # A tuple of items keeps the dataclass hashable (a static jit argument).

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import traceback
 import warnings
 from collections.abc import Callable, Mapping
@@ -24,7 +25,7 @@ from ._controllers import BUILT_IN, PAPER_LAWS, PD, THEOREM4, NaiveSMC, _setting
 from ._laws import Design, measured_box
 from ._measurement import Sensors
 from ._plant import Plant, robot_arm
-from ._uncertain import SetsError as SetsError, Uncertain
+from ._uncertain import SetsError as SetsError, Uncertain, is_real
 
 ACTUATORS = tuple(sorted(BUILT_IN_ACTUATORS))  # the shorthands: "backlash", "deadzone"
 
@@ -285,11 +286,19 @@ def make_scenario(
     the initial state ``x0`` and the reaching rate ``eta``. The names and shorthands ("deadzone",
     rho, theta=..., controller="pd") are :func:`paper_scenario`'s.
     """
+    if not isinstance(plant, Plant):
+        raise ValueError(
+            f"plant={plant!r} is invalid: give an sj.Plant (sj.robot_arm(), sj.jerk_duffing(), a user's own); the names are sj.paper_scenario's"
+        )
     if not isinstance(actuator, Actuator):
         raise ValueError(
             f"actuator={actuator!r} is invalid: give an sj.Actuator (sj.DeadZone.paper(), sj.Backlash(...), a user's own); "
             "the names are sj.paper_scenario's"
         )
+    if not (is_real(eta) and math.isfinite(float(eta)) and eta > 0):
+        raise ValueError(f"eta={eta!r} is invalid: the reaching condition needs a number eta > 0")
+    if name is not None and not isinstance(name, str):
+        raise ValueError(f"name={name!r} is invalid: give a string, or None for the actuator's name")
     if controller is not None and not is_controller(controller):
         raise ValueError(
             f"controller={controller!r} is invalid: give a controller (sj.Theorem3(...), sj.Theorem4(...), sj.PD(...), "

@@ -32,6 +32,8 @@ FORMAT = 2
 def check_shard(s: MonteCarloSettings, shard) -> list[int]:
     """The chunk starts of job-array task ``shard = (i, k)`` of the run ``s``; ValueError if it has none."""
     n_chunks = len(chunk_starts(s))
+    if not (isinstance(shard, (tuple, list)) and len(shard) == 2):
+        raise ValueError(f"shard={shard!r} is invalid: give (I, N), task I of N, with 0 <= I < N <= {n_chunks}")
     i, k = shard
     if not (isinstance(i, int) and isinstance(k, int) and 0 <= i < k <= n_chunks):
         raise ValueError(
@@ -100,6 +102,8 @@ def merge_shards(folders, *, devices=None) -> Report:
     shard, and a damaged chunk (naming its file). Counts, Clopper-Pearson bounds, per-draw arrays, envelopes and traced draws are those of
     one run with the same settings (chunk size included); only the timing and the devices differ."""
     wall0 = time.perf_counter()
+    if isinstance(folders, (str, bytes, Path)):
+        raise ValueError(f"folders={str(folders)!r} is invalid: give a list of shard folders (every task's), not one path")
     folders = [Path(f) for f in folders]
     if not folders:
         raise ValueError("no shard folders given")

@@ -50,9 +50,9 @@ def _as_tuple(value) -> float | tuple[float, ...]:
         raise ValueError(f"nominal={value!r} is invalid: give a number or a 1-d vector of numbers") from None
     if arr.ndim == 0:
         return float(arr)
-    if arr.ndim == 1:
+    if arr.ndim == 1 and arr.size:
         return tuple(float(a) for a in arr)
-    raise ValueError(f"an uncertain coefficient is a scalar or a 1-d vector, got shape {arr.shape}")
+    raise ValueError(f"nominal={value!r} is invalid: an uncertain coefficient is a number or a non-empty 1-d vector, got shape {arr.shape}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -232,6 +232,8 @@ def figures_for(report: Report) -> dict:
 
 def save_figures(report: Report, folder) -> list[Path]:
     """Every figure the report has data for, as PNG files in ``folder`` (written atomically)."""
+    if not isinstance(report, Report):
+        raise ValueError(f"report=<{type(report).__name__}> is invalid: give the sj.Report of sj.run_montecarlo")
     return [fn(report, Path(folder) / name) for name, fn in figures_for(report).items()]
 
 

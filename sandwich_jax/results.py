@@ -276,6 +276,14 @@ def write_run(report: Report, folder, *, figures: Mapping | None = None, keep=()
     a figure that fails is reported and skipped, never the results. ``keep``: files this run
     already wrote there itself (its Rerun recording); ``extra``: more summary entries.
     Returns {"summary", "draws", "report", "figures": [paths], "removed": [names]}."""
+    if not isinstance(report, Report):
+        raise ValueError(f"report=<{type(report).__name__}> is invalid: give the sj.Report of sj.run_montecarlo")
+    if figures is not None and not isinstance(figures, Mapping):
+        raise ValueError(
+            f"figures={figures!r} is invalid: give {{file name: fn(report, path)}}, e.g. sandwich_jax.plotting.figures_for(report)"
+        )
+    if not isinstance(folder, (str, os.PathLike)) or Path(folder).is_file():
+        raise ValueError(f"folder={folder!r} is invalid: give a folder (made if missing) for the run's files, not a file")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     removed = claim_folder(folder, keep)

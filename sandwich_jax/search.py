@@ -144,6 +144,7 @@ def worst_case_search(
         raise ValueError(f"scenario={scenario!r} is invalid: build one with sj.paper_scenario or sj.make_scenario")
     config = sim_config(config, t_final, dt)
     check_positive("spread", spread)
+    check_positive("sigma0", sigma0)
     check_int("seed", seed, minimum=0, maximum=2**32 - 2)
     check_positive_sets(scenario, spread)
     problem = _Problem(scenario, config, objective, spread, x0_box, devices)

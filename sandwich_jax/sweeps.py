@@ -10,6 +10,7 @@ Every point is one ``run_montecarlo`` call with the same seed, so the same unit 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -99,7 +100,18 @@ def sweep_point(
 def run_sweep(what: str, values=None, designs=("backlash", "deadzone"), *, n: int = 2000, progress=None, **kw) -> list[dict]:
     """Rows of a sweep of ``what`` over ``values`` (default: DEFAULT_VALUES) for each design (see
     :func:`sweep_point`; default: the Section 5 scenario with each actuator)."""
+    if what not in SWEEPS:
+        raise ValueError(f"what={what!r} is invalid: use one of {SWEEPS}")
     values = DEFAULT_VALUES[what] if values is None else values
+    if isinstance(designs, str) or not designs:
+        raise ValueError(f"designs={designs!r} is invalid: give a non-empty sequence of designs, e.g. ('backlash', 'deadzone')")
+    try:
+        values = [float(v) for v in values]
+    except (TypeError, ValueError):
+        raise ValueError(f"values={values!r} is invalid: give a non-empty sequence of numbers") from None
+    least, words = (0.0, ">= 0") if what == "rho" else (math.nextafter(0.0, 1.0), "> 0")
+    if not values or not all(math.isfinite(v) and v >= least for v in values):  # every value before the first run
+        raise ValueError(f"values={values!r} is invalid: give a non-empty sequence of finite numbers {words} for {what}")
     rows = []
     for design in designs:
         for v in values:

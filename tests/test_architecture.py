@@ -176,6 +176,12 @@ def test_simulate_is_the_engine_one_draw_at_a_time_and_is_jit_vmap_and_grad_safe
 _DZ = sj.paper_scenario("deadzone")
 
 
+def _plotting():
+    import sandwich_jax.plotting
+
+    return sandwich_jax.plotting
+
+
 @pytest.mark.parametrize(
     "call, words",
     [
@@ -193,6 +199,32 @@ _DZ = sj.paper_scenario("deadzone")
         (lambda: sj.paper_scenario("deadzone", x0=np.zeros((2, 1))), r"^x0=\[\[0.0\], \[0.0\]\] is invalid: expected a 1-d vector"),
         (lambda: sj.subset_simulation(lambda u: u.sum(-1), 2, threshold=float("nan")), r"^threshold=nan is invalid: give a finite"),
         (lambda: sj.subset_simulation(lambda u: 3.0, 2, n=100), r"^g returned shape \(\) for 400 points u of shape \(400, 2\)"),
+        # the third trial's
+        (
+            lambda: sj.make_scenario("robot_arm", sj.Backlash.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01),
+            r"^plant='robot_arm' is invalid",
+        ),
+        (lambda: sj.make_scenario(sj.robot_arm(), sj.Backlash.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta="1"), r"^eta='1' is invalid"),
+        (
+            lambda: sj.make_scenario(sj.robot_arm(), sj.Backlash.paper(), c=(0.1, 1.5), x0=(0.5, 0.0), eta=0.01, name=5),
+            r"^name=5 is invalid",
+        ),
+        (lambda: sj.Plant(2, sj.robot_arm().h, sj.robot_arm().g, [sj.Uncertain(1.0, 0.1)]), r"^params=\[.*\] is invalid: give a mapping"),
+        (lambda: sj.Plant(2, sj.robot_arm().h, sj.robot_arm().g, {1: sj.Uncertain(1.0, 0.1)}), r"^params key 1 is invalid"),
+        (lambda: sj.Plant(2, sj.robot_arm().h, sj.robot_arm().g, {"a": sj.Uncertain(1.0, 0.1)}, bound=5), r"^bound=5 is invalid"),
+        (lambda: sj.Uncertain((), 0.1), r"^nominal=\(\) is invalid: an uncertain coefficient is a number or a non-empty"),
+        (lambda: sj.certify(sj.paper_scenario("backlash"), dt=1e-3, spreads=[1.0]), r"^spreads=\[1.0\] is invalid: give a mapping"),
+        (lambda: worst_case_search(_DZ, sigma0=0.0, budget=8, popsize=8, t_final=0.2), r"^sigma0=0.0 is invalid"),
+        (lambda: sj.sweeps.run_sweep("nope", n=8), r"^what='nope' is invalid: use one of"),
+        (lambda: sj.sweeps.run_sweep("spread", designs="backlash", n=8), r"^designs='backlash' is invalid"),
+        (
+            lambda: sj.sweeps.run_sweep("spread", values=[0.5, -1.0], n=8),
+            r"^values=\[0.5, -1.0\] is invalid",
+        ),  # before the first point runs
+        (lambda: sj.cluster.merge_shards("/tmp/nope"), r"^folders='/tmp/nope' is invalid: give a list of shard folders"),
+        (lambda: sj.cluster.run_shard(_DZ, 16, 1, "unused"), r"^shard=1 is invalid: give \(I, N\)"),
+        (lambda: sj.results.write_run("report", "unused"), r"^report=<str> is invalid"),
+        (lambda: _plotting().save_figures("report", "unused"), r"^report=<str> is invalid"),
     ],
 )
 def test_the_api_names_a_wrong_argument_in_one_line(call, words):
