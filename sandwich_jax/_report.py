@@ -57,10 +57,20 @@ def environment(devices: list | None = None) -> dict:
     }
 
 
+def _check_counts(k, n, confidence) -> None:
+    """ValueError (one line) unless k and n are integer counts 0 <= k <= n and confidence in (0, 1)."""
+    integer = lambda v: isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+    if not (integer(k) and integer(n) and 0 <= k <= n):
+        raise ValueError(f"k={k!r}, n={n!r} is invalid: give integer counts 0 <= k <= n (k events in n trials)")
+    if isinstance(confidence, bool) or not (isinstance(confidence, (int, float, np.floating)) and 0 < confidence < 1):
+        raise ValueError(f"confidence={confidence!r} is invalid: give a number in (0, 1)")
+
+
 def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
     """Exact one-sided upper confidence bound on a probability from k events in n trials."""
     from scipy.special import betaincinv  # the Beta quantile; imported here, not with the package (0.3 s)
 
+    _check_counts(k, n, confidence)
     if n <= 0 or k >= n:
         return 1.0
     return float(betaincinv(k + 1, n - k, confidence))
@@ -70,6 +80,7 @@ def clopper_pearson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[
     """Exact two-sided confidence interval for a probability from k events in n trials."""
     from scipy.special import betaincinv
 
+    _check_counts(k, n, confidence)
     a = (1 - confidence) / 2
     lo = 0.0 if k <= 0 else float(betaincinv(k, n - k + 1, a))
     return lo, clopper_pearson_upper(k, n, 1 - a)

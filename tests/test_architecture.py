@@ -225,6 +225,9 @@ def _plotting():
         (lambda: sj.cluster.run_shard(_DZ, 16, 1, "unused"), r"^shard=1 is invalid: give \(I, N\)"),
         (lambda: sj.results.write_run("report", "unused"), r"^report=<str> is invalid"),
         (lambda: _plotting().save_figures("report", "unused"), r"^report=<str> is invalid"),
+        (lambda: sj.maths.clopper_pearson_upper(5, 3), r"^k=5, n=3 is invalid: give integer counts 0 <= k <= n"),
+        (lambda: sj.maths.clopper_pearson_upper(1.5, 10), r"^k=1.5, n=10 is invalid"),
+        (lambda: sj.maths.clopper_pearson_upper(1, 10, confidence=1.5), r"^confidence=1.5 is invalid: give a number in \(0, 1\)"),
     ],
 )
 def test_the_api_names_a_wrong_argument_in_one_line(call, words):
