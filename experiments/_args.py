@@ -52,14 +52,13 @@ def parser(prog: str, doc: str) -> Parser:
     return Parser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
-def distinct(values: list, option: str) -> list:
-    """``values`` (of an option with nargs), or a UsageError naming the first one given twice."""
+def distinct(values: list, option: str) -> None:
+    """A UsageError naming the first of ``values`` (an option with nargs) given twice."""
     seen = set()
     for v in values:
         if v in seen:
             raise UsageError(f"{option} gives {v:g} twice: give each value once")
         seen.add(v)
-    return values
 
 
 def number(kind, name, minimum=None, exclusive=True, below=None):

@@ -83,10 +83,12 @@ def _main(argv) -> int:
     args = ap.parse_args(argv)
     args.out = args.out or ROOT / "results" / "margin" / f"{args.actuator}_{args.knob}"
     check_writable(args.out)
-    design = lambda sj, kn: kn.check(kn.start(sj.paper_scenario(args.actuator), args.dt), "--dt" if args.knob == "dt" else None)
-    return launch(
-        PROG, args, lambda sj, writer: _run(args, sj), args.out, cluster=False, check=lambda sj: design(sj, sj.knobs.KNOBS[args.knob])
-    )
+
+    def check(sj):  # the design value, where the search starts, is a knob value (for the dt knob, --dt)
+        kn = sj.knobs.KNOBS[args.knob]
+        kn.check(kn.start(sj.paper_scenario(args.actuator), args.dt), "--dt" if args.knob == "dt" else None)
+
+    return launch(PROG, args, lambda sj, writer: _run(args, sj), args.out, cluster=False, check=check)
 
 
 def _report_md(summary: dict, actuator: str) -> str:

@@ -79,7 +79,11 @@ def _main(argv) -> int:
         raise UsageError(f"--budget gives {len(args.budget)} values for {len(args.values)} --values: give one, or one per value")
     args.out = args.out or ROOT / "results" / "probability" / f"{args.actuator}_{args.knob}"
     check_writable(args.out)
-    check = lambda sj: [sj.knobs.KNOBS[args.knob].check(v, "--values") for v in args.values]  # every value before the first is computed
+
+    def check(sj):  # every value before the first is computed
+        for v in args.values:
+            sj.knobs.KNOBS[args.knob].check(v, "--values")
+
     return launch(PROG, args, lambda sj, writer: _run(args, sj), args.out, cluster=False, check=check)
 
 

@@ -16,13 +16,14 @@ MAX_STEPS = 2**31 - 1  # the sample counter of the scan is an int32
 HORIZON_RTOL = 1e-9  # t_final / dt may miss an integer by this much (relative): the float rounding of a true multiple
 
 
-def _is_int(value) -> bool:
+def is_int(value) -> bool:
+    """An integer (Python's or NumPy's), not a bool."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 def check_int(name: str, value, minimum: int = 1, maximum: int | None = None) -> None:
     """ValueError unless ``value`` is an integer in [minimum, maximum]."""
-    if not _is_int(value) or value < minimum or (maximum is not None and value > maximum):
+    if not is_int(value) or value < minimum or (maximum is not None and value > maximum):
         valid = f">= {minimum}" if maximum is None else f"in {minimum}..{maximum}"
         raise ValueError(f"{name}={value!r} is invalid: use an integer {valid}")
 

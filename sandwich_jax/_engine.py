@@ -295,9 +295,9 @@ def simulate(scenario: Scenario, config: SimConfig, params: dict, x0=None) -> Me
     coefficient such as ``b_r`` stays a vector of shape (n,)); ``x0`` (shape (n,)) overrides the
     scenario's initial state. Pure: safe under ``jit``, ``vmap`` and ``grad``.
     """
-    if not isinstance(scenario, Scenario) or not isinstance(config, SimConfig):  # checked while tracing: nothing under jit
-        bad = ("scenario", scenario, "an sj.Scenario") if not isinstance(scenario, Scenario) else ("config", config, "an sj.SimConfig")
-        raise ValueError(f"{bad[0]}=<{type(bad[1]).__name__}> is invalid: give {bad[2]}")
+    for name, v, kind in (("scenario", scenario, Scenario), ("config", config, SimConfig)):  # checked while tracing: nothing under jit
+        if not isinstance(v, kind):
+            raise ValueError(f"{name}=<{type(v).__name__}> is invalid: give an sj.{kind.__name__}")
     if missing := sorted(set(scenario.uncertain_params()) - set(params)):
         raise ValueError(f"params has no {', '.join(missing)}: give every true parameter of the scenario (sj.maths.sample_true)")
     return run_loop(scenario, config, params, x0)[0]

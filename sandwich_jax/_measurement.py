@@ -11,6 +11,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from ._config import check_int
 from ._nonlinearities import dead_zone
 from ._uncertain import SetsError, Uncertain, spread_words
 
@@ -78,8 +79,7 @@ class Sensors:
     def paper(cls, n: int = 2, rho: float = 0.15) -> Sensors:
         """Section 5's sensors on each of ``n`` channels: slopes 1 and 0.7 (exact), breakpoints
         0.1 with relative uncertainty ``rho``."""
-        if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1):
-            raise ValueError(f"n={n!r} is invalid: give the number of sensor channels, an integer >= 1")
+        check_int("n", n)  # the number of channels
         return cls((1.0,) * n, (0.7,) * n, Uncertain((0.1,) * n, rho), Uncertain((0.1,) * n, rho))
 
     def check(self, n: int) -> None:

@@ -53,6 +53,7 @@ from ._certify import (
     streak_start,
     up_drift_bound,
 )
+from ._config import check_int, is_int
 from ._period import (
     DOWN,
     ENCLOSURE_ROUNDS,
@@ -730,8 +731,7 @@ def certify_layer(
     if not dt > 0:
         raise ValueError(f"dt={dt!r} is invalid: certify_layer is about the sampled loop, give dt > 0")
     shape, refine, max_items = _fixpoint_settings(grid, refine, max_items)
-    if not (isinstance(boxes, int) and not isinstance(boxes, bool) and boxes >= 1):
-        raise ValueError(f"boxes={boxes!r} is invalid: give an integer >= 1")
+    check_int("boxes", boxes)
     spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
     check_positive_sets(scenario, spread, dict(spreads))
     t_start = time.perf_counter()
@@ -743,14 +743,12 @@ def certify_layer(
 def _fixpoint_settings(grid, refine, max_items) -> tuple[tuple[int, int], int, int]:
     """(the first grid's shape, refine, max_items) as Python ints, or a one-line ValueError for
     ``grid`` (cells along x1 and s), ``refine`` or ``max_items``."""
-    integer = lambda v, least: isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least
     pair = tuple(grid) if isinstance(grid, (tuple, list, np.ndarray)) else ()
-    if not (len(pair) == 2 and all(integer(g, 2) for g in pair)):
+    if not (len(pair) == 2 and all(is_int(g) and g >= 2 for g in pair)):
         shown = grid.tolist() if isinstance(grid, np.ndarray) else grid  # one line
         raise ValueError(f"grid={shown!r} is invalid: give (cells along x1, cells along s), two integers >= 2")
-    for name, v, least in (("refine", refine, 0), ("max_items", max_items, 1)):
-        if not integer(v, least):
-            raise ValueError(f"{name}={v!r} is invalid: give an integer >= {least}")
+    check_int("refine", refine, minimum=0)
+    check_int("max_items", max_items)
     return (int(pair[0]), int(pair[1])), int(refine), int(max_items)
 
 
@@ -1037,7 +1035,7 @@ def boxes_toward(
     with these parameters leaves the band, no box that holds them may certify. ``start``: P's
     fixpoint starts on ``grid`` refined this many times (a box, as in the branch and bound, on
     the grid its parent stopped on); ``progress``: called with a line per box."""
-    shape = tuple(int(g) for g in np.broadcast_to(np.asarray(grid), (2,)))
+    shape, refine, max_items = _fixpoint_settings(grid, refine, max_items)
     spreads = tuple(sorted((k, float(v)) for k, v in dict(spreads or {}).items()))
     out = []
     with jax.enable_x64(True):

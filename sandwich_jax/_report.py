@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from ._config import is_int
 from ._envelope import Envelope
 from ._limitcycle import is_limit_cycle
 
@@ -59,8 +60,7 @@ def environment(devices: list | None = None) -> dict:
 
 def _check_counts(k, n, confidence) -> None:
     """ValueError (one line) unless k and n are integer counts 0 <= k <= n and confidence in (0, 1)."""
-    integer = lambda v: isinstance(v, (int, np.integer)) and not isinstance(v, bool)
-    if not (integer(k) and integer(n) and 0 <= k <= n):
+    if not (is_int(k) and is_int(n) and 0 <= k <= n):
         raise ValueError(f"k={k!r}, n={n!r} is invalid: give integer counts 0 <= k <= n (k events in n trials)")
     if isinstance(confidence, bool) or not (isinstance(confidence, (int, float, np.floating)) and 0 < confidence < 1):
         raise ValueError(f"confidence={confidence!r} is invalid: give a number in (0, 1)")

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import traceback
 import warnings
 from collections.abc import Callable, Mapping
@@ -119,8 +118,8 @@ def validate(sc: Scenario) -> None:
     for i, ci in enumerate(sc.c):
         if not ci > 0:
             raise ValueError(f"c{i + 1}={ci} is invalid: the sliding surface (2.5) needs every c_i > 0")
-    if not sc.eta > 0:
-        raise ValueError(f"eta={sc.eta} is invalid: the reaching condition needs eta > 0")
+    if not (np.isfinite(sc.eta) and sc.eta > 0):
+        raise ValueError(f"eta={sc.eta} is invalid: the reaching condition needs a number eta > 0")
     if (check := getattr(sc.controller, "check", None)) is not None:
         check(n)
     check_plant(sc)
@@ -295,7 +294,7 @@ def make_scenario(
             f"actuator={actuator!r} is invalid: give an sj.Actuator (sj.DeadZone.paper(), sj.Backlash(...), a user's own); "
             "the names are sj.paper_scenario's"
         )
-    if not (is_real(eta) and math.isfinite(float(eta)) and eta > 0):
+    if not is_real(eta):  # a number: validate() checks its value
         raise ValueError(f"eta={eta!r} is invalid: the reaching condition needs a number eta > 0")
     if name is not None and not isinstance(name, str):
         raise ValueError(f"name={name!r} is invalid: give a string, or None for the actuator's name")

@@ -109,8 +109,8 @@ def run_sweep(what: str, values=None, designs=("backlash", "deadzone"), *, n: in
         values = [float(v) for v in values]
     except (TypeError, ValueError):
         raise ValueError(f"values={values!r} is invalid: give a non-empty sequence of numbers") from None
-    least, words = (0.0, ">= 0") if what == "rho" else (math.nextafter(0.0, 1.0), "> 0")
-    if not values or not all(math.isfinite(v) and v >= least for v in values):  # every value before the first run
+    ok, words = ((lambda v: v >= 0), ">= 0") if what == "rho" else ((lambda v: v > 0), "> 0")
+    if not values or not all(math.isfinite(v) and ok(v) for v in values):  # every value before the first run
         raise ValueError(f"values={values!r} is invalid: give a non-empty sequence of finite numbers {words} for {what}")
     rows = []
     for design in designs:

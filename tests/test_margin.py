@@ -1324,9 +1324,9 @@ def test_margin_refuses_bad_input(kwargs, match):
         ({"grid": (8, 4, 2)}, r"^grid=\(8, 4, 2\) is invalid"),
         ({"grid": "8x4"}, r"^grid='8x4' is invalid"),
         ({"grid": (8, 1)}, r"^grid=\(8, 1\) is invalid"),
-        ({"max_items": 0}, r"^max_items=0 is invalid: give an integer >= 1$"),
-        ({"refine": 1.0}, r"^refine=1.0 is invalid: give an integer >= 0$"),
-        ({"boxes": 0}, r"^boxes=0 is invalid: give an integer >= 1$"),
+        ({"max_items": 0}, r"^max_items=0 is invalid: use an integer >= 1$"),
+        ({"refine": 1.0}, r"^refine=1.0 is invalid: use an integer >= 0$"),
+        ({"boxes": 0}, r"^boxes=0 is invalid: use an integer >= 1$"),
     ],
 )
 def test_certify_layer_refuses_bad_settings_in_one_line(kwargs, match):

@@ -343,7 +343,7 @@ def test_a_certified_value_has_a_proven_zero():
         ({"value": 0.1, "knob": "dt"}, r"value=0.1 is invalid: give a dt value in \(0, 0.05\]"),
         ({"value": 1.0, "knob": "theta"}, r"value=1.0 is invalid: give a theta value in \(1, 20\]"),
         ({"grid": (1, 1)}, r"grid=\(1, 1\) is invalid: give \(cells along x1, cells along s\), two integers >= 2"),
-        ({"max_items": 1e6}, r"max_items=1000000.0 is invalid: give an integer >= 1"),
+        ({"max_items": 1e6}, r"max_items=1000000.0 is invalid: use an integer >= 1"),
         ({"budget_s": 0}, "budget_s=0 is invalid"),
         ({"draws": 0}, "draws=0 is invalid"),
         ({"replicas": 1}, "replicas=1 is invalid"),
