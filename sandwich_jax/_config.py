@@ -12,13 +12,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._uncertain import is_int
+
 MAX_STEPS = 2**31 - 1  # the sample counter of the scan is an int32
 HORIZON_RTOL = 1e-9  # t_final / dt may miss an integer by this much (relative): the float rounding of a true multiple
-
-
-def is_int(value) -> bool:
-    """An integer (Python's or NumPy's), not a bool."""
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 def check_int(name: str, value, minimum: int = 1, maximum: int | None = None) -> None:

@@ -11,9 +11,8 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from ._config import check_int
 from ._nonlinearities import dead_zone
-from ._uncertain import SetsError, Uncertain, spread_words
+from ._uncertain import SetsError, Uncertain, is_int, spread_words
 
 
 def state_box(y, m_r, m_l, b_r_hat, b_l_hat, rho_br, rho_bl):
@@ -79,7 +78,8 @@ class Sensors:
     def paper(cls, n: int = 2, rho: float = 0.15) -> Sensors:
         """Section 5's sensors on each of ``n`` channels: slopes 1 and 0.7 (exact), breakpoints
         0.1 with relative uncertainty ``rho``."""
-        check_int("n", n)  # the number of channels
+        if not (is_int(n) and n >= 1):
+            raise ValueError(f"n={n!r} is invalid: give the number of sensor channels, an integer >= 1")
         return cls((1.0,) * n, (0.7,) * n, Uncertain((0.1,) * n, rho), Uncertain((0.1,) * n, rho))
 
     def check(self, n: int) -> None:

@@ -53,7 +53,7 @@ from ._certify import (
     streak_start,
     up_drift_bound,
 )
-from ._config import check_int, is_int
+from ._config import check_int
 from ._period import (
     DOWN,
     ENCLOSURE_ROUNDS,
@@ -71,6 +71,7 @@ from ._period import (
     true_sets,
 )
 from ._scenario import Scenario, check_positive_sets, described
+from ._uncertain import is_int
 
 GRID = (192, 48)  # cells along x1 and s of the first grid; each refinement doubles both
 X1_MARGIN = 1.125  # the grid reaches this many times B1 along x1: room for the images of cells at |x1| = B1

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from ._config import is_int
 from ._envelope import Envelope
 from ._limitcycle import is_limit_cycle
+from ._uncertain import is_int
 
 PER_DRAW = (
     "reached",

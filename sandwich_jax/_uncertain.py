@@ -27,6 +27,11 @@ def spread_words(u: Uncertain, spread: float) -> tuple[str, str]:
     return (f"rho*spread={u.rho:g}" if spread != 1.0 else f"rho={u.rho:g}"), ("" if spread == 1.0 else f" at spread={spread}")
 
 
+def is_int(value) -> bool:
+    """An integer (Python's or NumPy's), not a bool."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
 def is_real(value) -> bool:
     """A real number: a Python or NumPy int or float, or a 0-d int or float array (NumPy or JAX);
     not a bool, a string or a larger array."""

@@ -193,7 +193,7 @@ def _plotting():
         (lambda: sj.projected_cost(-5, 64, 100), r"^n=-5 is invalid: use an integer >= 1"),
         (lambda: sj.projected_cost(64, 0, 100), r"^chunk=0 is invalid"),
         (lambda: sj.Uncertain("a", 0.1), r"^nominal='a' is invalid: give a number or a 1-d vector"),
-        (lambda: sj.Sensors.paper(2.5, 0.15), r"^n=2.5 is invalid: use an integer >= 1$"),
+        (lambda: sj.Sensors.paper(2.5, 0.15), r"^n=2.5 is invalid: give the number of sensor channels, an integer >= 1$"),
         (lambda: sj.PD(5), r"^baseline_gains=5 is invalid for the PD baseline"),
         (lambda: sj.draw_devices(1.5), r"^devices=1.5 is invalid: give a count of local devices"),
         (lambda: sj.paper_scenario("deadzone", x0=np.zeros((2, 1))), r"^x0=\[\[0.0\], \[0.0\]\] is invalid: expected a 1-d vector"),
